@@ -1,0 +1,27 @@
+"""msd_casadi: on-line algebraic identification of mass, damping and stiffness
+in multi-DOF vibrating systems from position measurements, built on CasADi.
+
+The model, the integral-chain regressors and the estimator are CasADi
+expressions built once; the streaming estimator, the batch path and the
+generated C are all evaluated from them.
+"""
+
+from .errors import InputError, NotReadyError
+from .estimator import NOT_READY, READY, AlgebraicEstimator, StepResult, WindowResult, check_record
+from .examples import BENCHMARK_THETA, benchmark_record, random_chain_theta
+from .io import read_record, write_csv
+from .model import GROUND, Element, Model, Topology, chain
+from .regressors import Regressors
+from .simulate import Record, foh_discretize, multisine, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AlgebraicEstimator", "StepResult", "WindowResult", "READY", "NOT_READY", "check_record",
+    "InputError", "NotReadyError",
+    "BENCHMARK_THETA", "benchmark_record", "random_chain_theta",
+    "read_record", "write_csv",
+    "GROUND", "Element", "Model", "Topology", "chain",
+    "Regressors",
+    "Record", "foh_discretize", "multisine", "simulate",
+]

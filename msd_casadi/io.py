@@ -1,0 +1,111 @@
+"""Reading and writing records: CSV ``t,y1..yN,u1..uN`` (SI units) or NPZ."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+
+import numpy as np
+
+from .errors import InputError
+from .estimator import check_record
+
+__all__ = ["read_record", "write_csv", "write_json"]
+
+
+def read_record(path):
+    """Read ``(t, y, u)`` from a CSV with header ``t,y1..yN,u1..uM`` or an
+    NPZ with arrays ``t``, ``y`` (N, n) and ``u`` (N, m).
+
+    Raises :class:`InputError` with a one-line message for an unreadable
+    file, a bad header, ragged rows, non-numeric values, NaN/Inf, bad time
+    axis or too few samples.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise InputError(f"cannot read {path}: no such file")
+    if path.lower().endswith(".npz"):
+        t, y, u = _read_npz(path)
+    else:
+        t, y, u = _read_csv(path)
+    t, y, u, _ = check_record(t, y, u)
+    return t, y, u
+
+
+def _read_npz(path):
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ("t", "y", "u") if k not in data.files]
+            if missing:
+                raise InputError(f"{path}: missing array(s) {', '.join(missing)} "
+                                 f"(found {', '.join(data.files) or 'none'}); expected t, y, u")
+            return data["t"], data["y"], data["u"]
+    except InputError:
+        raise
+    except Exception as exc:  # zipfile/pickle/format errors of all kinds
+        raise InputError(f"cannot read {path} as NPZ: {exc}") from None
+
+
+def _read_csv(path):
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {path}: {exc}") from None
+    rows = [r for r in rows if r and any(c.strip() for c in r)]
+    if not rows:
+        raise InputError(f"{path} is empty")
+    header = [c.strip() for c in rows[0]]
+    n, m = _parse_header(header, path)
+    width = len(header)
+    data = np.empty((len(rows) - 1, width))
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) != width:
+            raise InputError(f"{path} line {i}: {len(row)} columns, the header has {width}")
+        try:
+            data[i - 2] = [float(c) for c in row]
+        except ValueError:
+            raise InputError(f"{path} line {i}: non-numeric value") from None
+    return data[:, 0], data[:, 1:1 + n], data[:, 1 + n:1 + n + m]
+
+
+def _parse_header(header, path):
+    if not header or header[0] != "t":
+        raise InputError(f"{path}: the first column must be 't', got {header[0]!r}" if header
+                         else f"{path}: empty header")
+    ys, us = [], []
+    for name in header[1:]:
+        mt = re.fullmatch(r"([yu])(\d+)", name)
+        if not mt:
+            raise InputError(f"{path}: unexpected column {name!r}; expected t,y1..yN,u1..uM")
+        (ys if mt.group(1) == "y" else us).append(int(mt.group(2)))
+    if not ys:
+        raise InputError(f"{path}: no position columns y1..yN")
+    if not us:
+        raise InputError(f"{path}: no force columns u1..uM")
+    if header[1:] != [f"y{i}" for i in range(1, len(ys) + 1)] + [f"u{i}" for i in range(1, len(us) + 1)]:
+        raise InputError(f"{path}: columns must be t,y1..y{len(ys)},u1..u{len(us)} in order, "
+                         f"got {','.join(header)}")
+    return len(ys), len(us)
+
+
+def write_csv(path, t, y, u):
+    """Write a record as CSV ``t,y1..yN,u1..uM`` with full double precision."""
+    y = np.atleast_2d(np.asarray(y))
+    u = np.atleast_2d(np.asarray(u))
+    header = ["t"] + [f"y{i + 1}" for i in range(y.shape[1])] + [f"u{i + 1}" for i in range(u.shape[1])]
+    data = np.column_stack([t, y, u])
+    tmp = f"{path}.tmp"
+    np.savetxt(tmp, data, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
+    os.replace(tmp, path)
+
+
+def write_json(path, obj):
+    """Write JSON atomically (no partial file on failure)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=2, allow_nan=False)
+        fh.write("\n")
+    os.replace(tmp, path)

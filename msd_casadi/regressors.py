@@ -1,0 +1,319 @@
+"""Integral-chain regressors of the algebraic identity, derived in CasADi.
+
+For a window starting at ``t0``, with ``tau = t - t0`` and ``I^j`` the j-fold
+iterated integral from ``t0``, multiplying every row of
+
+    M x'' + C x' + K x = B u
+
+by ``tau^2`` and integrating twice removes the unknown initial position and
+velocity (in the Laplace domain: two derivatives in ``s`` then division by
+``s^2``).  With
+
+    a(x) = tau^2 x - 4 I(tau x) + 2 I^2(x)      (mass channel)
+    b(x) = I(tau^2 x) - 2 I^2(tau x)            (damping channel)
+    d(x) = I^2(tau^2 x)                         (stiffness channel)
+    q(u) = I^2(tau^2 u)                         (force channel)
+
+the identity ``M a(x) + C b(x) + K d(x) = B q(u)`` holds for every
+``t >= t0`` and is affine in theta, i.e. ``P(t) theta = Q(t)``.  ``nu`` extra
+integrations apply ``I^nu`` to both sides.
+
+The chain state holds ``J[k, j] = I^j(tau^k x)`` for ``k = 0, 1, 2`` and
+``j = 1 .. nu + 2`` for every position, and ``I^j(tau^2 u)`` for every force.
+
+Time is normalised: chains are integrated in ``sigma = tau / T`` for a time
+scale ``T`` (by default the window length), so all integrals stay O(signal)
+and single precision works.  In normalised time the identity reads
+``M a / T^2 + C b / T + K d = B q`` with every channel in sigma units; theta
+stays in SI units.
+
+Everything here is a CasADi ``Function`` built from the model's expressions;
+the estimator, the batch path and the generated C all call these.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .model import Model
+
+__all__ = ["Regressors", "QUADRATURES"]
+
+#: Quadrature of the chains: weights applied to the integrand at samples
+#: n+1, n, n-1, n-2, and the number of start-up steps of a window.  The
+#: fourth-order Adams-Moulton rule needs three past samples: the first two
+#: steps of a window are placeholders and the third rebuilds every chain from
+#: the cubic through the window's first four samples (see ``start``).
+QUADRATURES = {
+    # name: (weights, number of start-up steps)
+    "trapezoid": ((0.5, 0.5), 0),
+    "am4": ((9 / 24, 19 / 24, -5 / 24, 1 / 24), 3),
+}
+
+
+class Regressors:
+    """Symbolic integral chains and regressors ``P(t) theta = Q(t)`` of a model.
+
+    Parameters
+    ----------
+    model : Model
+        The mechanical model (any topology).
+    nu : int, default 0
+        Extra integrations applied to both sides of the identity.
+    quadrature : {"am4", "trapezoid"}, default "am4"
+        Discrete update of the chains.  ``"trapezoid"`` is second order;
+        ``"am4"`` (Adams-Moulton, fourth order, with a cubic start) makes the
+        discretisation bias negligible at the same noise gain (interior
+        weights are the trapezoid's).
+
+    Attributes (all CasADi Functions, named, with named inputs and outputs)
+    ----------
+    ode : ``msd_chain_ode(tau, z, x, u) -> dz``
+        Continuous chain dynamics in (normalised) time.
+    regressor : ``msd_regressor(tau, z, x, u, T) -> P, Q``
+        P (n x p) and Q (n x 1) from the chain state at time tau.
+    residual : ``msd_residual(tau, z, x, u, T, theta) -> r``
+        ``P theta - Q``.
+    init : ``msd_est_init(x, u) -> S``
+        Estimator state at the first sample of a window.
+    step : ``msd_est_step(S, x, u, s, h, T) -> S``
+        One sample: chains by quadrature, then ``A += h P^T P``,
+        ``b += h P^T Q``.  ``s`` counts the steps already taken in the window
+        (0 for the step from the window's first sample to its second), ``h``
+        is the normalised sample time ``dt / T``.  Valid for
+        ``s >= n_start``.
+    start : ``msd_est_start(S, x, u, s, h, T) -> S`` or None
+        The steps ``s < n_start`` of a window (None for the trapezoid).
+        The normal equations start accumulating at sample ``n_start``; the
+        identity holds at every sample, so starting later is consistent.
+    step_solve : ``msd_est_step_solve(S, x, u, s, h, T) -> S_next, theta, rcond``
+        ``step`` followed by ``solve``.
+    solve : ``msd_est_solve(S) -> theta, rcond``
+        Jacobi-equilibrated sparse LDL^T solve of ``A theta = b``; ``rcond``
+        is the ratio of smallest to largest pivot of the equilibrated normal
+        matrix (<= 0 when it is not positive definite).
+    """
+
+    def __init__(self, model: Model, nu: int = 0, quadrature: str = "am4"):
+        if int(nu) != nu or nu < 0:
+            raise ValueError(f"extra integrations nu must be an integer >= 0, got {nu!r}")
+        if quadrature not in QUADRATURES:
+            raise ValueError(f"quadrature must be one of {sorted(QUADRATURES)}, got {quadrature!r}")
+        self.model = model
+        self.nu = int(nu)
+        self.quadrature = quadrature
+        self._rule, self.n_start = QUADRATURES[quadrature]
+        self.depth = len(self._rule) - 1  # integrand samples kept in the state
+        n, m, p = model.n, model.n_inputs, model.n_params
+        L = self.nu + 2  # integration levels per chain
+        self.levels = L
+        self.n_z = 3 * L * n + L * m
+
+        tau = ca.SX.sym("tau")
+        x = ca.SX.sym("x", n)
+        u = ca.SX.sym("u", m)
+        z = ca.SX.sym("z", self.n_z)
+        T = ca.SX.sym("T")
+        self._sym = dict(tau=tau, x=x, u=u, z=z, T=T)
+
+        # integrand of every integrator: dz/dtau = f(tau, z, x, u)
+        f = self._integrand(tau, z, x, u)
+        self.ode = ca.Function("msd_chain_ode", [tau, z, x, u], [f],
+                               ["tau", "z", "x", "u"], ["dz"])
+
+        a, b, d, q = self._channels(tau, z, x, u)
+        self.channels = ca.Function("msd_channels", [tau, z, x, u], [a, b, d, q],
+                                    ["tau", "z", "x", "u"], ["a", "b", "d", "q"])
+        theta = model.theta
+        r = (ca.mtimes(model.M, a) / T**2 + ca.mtimes(model.C, b) / T
+             + ca.mtimes(model.K, d) - ca.mtimes(ca.DM(model.B), q))
+        P = ca.jacobian(r, theta)
+        Q = -ca.substitute(r, theta, ca.DM.zeros(p))
+        if ca.depends_on(P, theta):
+            raise ValueError("the identity is not affine in theta: check the model")
+        self.regressor = ca.Function("msd_regressor", [tau, z, x, u, T], [P, Q],
+                                     ["tau", "z", "x", "u", "T"], ["P", "Q"])
+        self.residual = ca.Function("msd_residual", [tau, z, x, u, T, theta],
+                                    [ca.mtimes(P, theta) - Q],
+                                    ["tau", "z", "x", "u", "T", "theta"], ["r"])
+        self._build_estimator(P, Q)
+
+    # -- symbolic structure -------------------------------------------------
+    def _index(self, kind, i, k, j):
+        """Position in z of ``I^j(tau^k x_i)`` (kind 'x') or ``I^j(tau^2 u_i)``
+        (kind 'u'); ``j`` is 1-based."""
+        L = self.levels
+        if kind == "x":
+            return (i * 3 + k) * L + (j - 1)
+        return 3 * L * self.model.n + i * L + (j - 1)
+
+    def _integrand(self, tau, z, x, u):
+        n, m, L = self.model.n, self.model.n_inputs, self.levels
+        f = [None] * self.n_z
+        for i in range(n):
+            for k in range(3):
+                f[self._index("x", i, k, 1)] = tau**k * x[i]
+                for j in range(2, L + 1):
+                    f[self._index("x", i, k, j)] = z[self._index("x", i, k, j - 1)]
+        for i in range(m):
+            f[self._index("u", i, 2, 1)] = tau**2 * u[i]
+            for j in range(2, L + 1):
+                f[self._index("u", i, 2, j)] = z[self._index("u", i, 2, j - 1)]
+        return ca.vertcat(*f)
+
+    def _channels(self, tau, z, x, u):
+        """I^nu of the mass, damping, stiffness and force channels."""
+        n, m, nu = self.model.n, self.model.n_inputs, self.nu
+
+        def J(i, k, j):
+            if j == 0:
+                return tau**k * x[i]
+            return z[self._index("x", i, k, j)]
+
+        a = ca.vertcat(*[J(i, 2, nu) - 4 * J(i, 1, nu + 1) + 2 * J(i, 0, nu + 2) for i in range(n)])
+        b = ca.vertcat(*[J(i, 2, nu + 1) - 2 * J(i, 1, nu + 2) for i in range(n)])
+        d = ca.vertcat(*[J(i, 2, nu + 2) for i in range(n)])
+        q = ca.vertcat(*[z[self._index("u", i, 2, nu + 2)] for i in range(m)])
+        return a, b, d, q
+
+    def level_order(self):
+        """Indices of z grouped by integration level (level 1 first)."""
+        n, m, L = self.model.n, self.model.n_inputs, self.levels
+        out = []
+        for j in range(1, L + 1):
+            lev = [self._index("x", i, k, j) for i in range(n) for k in range(3)]
+            lev += [self._index("u", i, 2, j) for i in range(m)]
+            out.append(lev)
+        return out
+
+    # -- discrete estimator -------------------------------------------------
+    def _advance(self, zc, F, xn, un, tau_new, h, weights):
+        """Chains at the new sample by a linear multistep rule.
+
+        ``weights[0]`` multiplies the integrand at the new sample,
+        ``weights[r]`` the one r samples back (held in ``F[r-1]``).  Levels
+        are updated in order: the integrand of level j at the new sample is
+        level j-1 at the new sample.  Returns ``(z_new, f_new)``."""
+        nz = self.n_z
+        hist = sum(weights[r] * F[r - 1] for r in range(1, len(weights)))
+        f_lev1 = self._integrand(tau_new, zc, xn, un)
+        z_new, f_new = [None] * nz, [None] * nz
+        for lev, idx in enumerate(self.level_order()):
+            for i in idx:
+                # levels of one chain are contiguous in z: level j-1 is at i-1
+                f_new[i] = f_lev1[i] if lev == 0 else z_new[i - 1]
+                z_new[i] = zc[i] + h * (weights[0] * f_new[i] + hist[i])
+        return ca.vertcat(*z_new), ca.vertcat(*f_new)
+
+    def _rebuild(self, F, xn, un, tau_new, h):
+        """Chains at the fourth sample of a window, all integrals from cubic
+        interpolation of the first four samples (replaces the low-order
+        start).  Returns ``(z_new, [f_3, f_2, f_1])``."""
+        nz = self.n_z
+        f3 = self._integrand(tau_new, ca.SX.zeros(nz), xn, un)
+        g = [F[2], F[1], F[0], f3]  # level-1 integrands at t0..t3 (others overwritten)
+        z = [[None] * nz for _ in range(4)]  # chain values at t0..t3
+        f = [[None] * nz for _ in range(4)]  # integrand values at t0..t3
+        rules = ((9, 19, -5, 1), (-1, 13, 13, -1), (1, -5, 19, 9))
+        for lev, idx in enumerate(self.level_order()):
+            for i in idx:
+                gi = [g[r][i] for r in range(4)] if lev == 0 else [z[r][i - 1] for r in range(4)]
+                acc = ca.SX(0)
+                z[0][i] = acc
+                for r, rule in enumerate(rules):
+                    acc = acc + h / 24 * sum(c * gv for c, gv in zip(rule, gi))
+                    z[r + 1][i] = acc
+                for r in range(4):
+                    f[r][i] = gi[r]
+        return ca.vertcat(*z[3]), [ca.vertcat(*f[3]), ca.vertcat(*f[2]), ca.vertcat(*f[1])]
+
+    def _build_estimator(self, P, Q):
+        s = self._sym
+        tau, x, u, z = s["tau"], s["x"], s["u"], s["z"]
+        nz, depth = self.n_z, self.depth
+        p = self.model.n_params
+
+        # sparsity of the normal matrix: upper triangle of P^T P
+        self.A_sparsity = ca.triu(ca.mtimes(P.T, P)).sparsity()
+        nnzA = self.A_sparsity.nnz()
+        self.n_state = nz + depth * nz + nnzA + p
+        layout, off = {}, 0
+        for name, size in (("z", nz), ("F", depth * nz), ("A", nnzA), ("b", p)):
+            layout[name] = slice(off, off + size)
+            off += size
+        self.layout = layout
+
+        S = ca.SX.sym("S", self.n_state)
+        zc = S[layout["z"]]
+        F = [S[layout["F"]][r * nz:(r + 1) * nz] for r in range(depth)]  # f_n, f_{n-1}, ...
+        Anz, bv = S[layout["A"]], S[layout["b"]]
+        xn = ca.SX.sym("x", self.model.n)
+        un = ca.SX.sym("u", self.model.n_inputs)
+        sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
+        tau_new = (sidx + 1) * h
+        ins = [S, xn, un, sidx, h, T]
+        in_names = ["S", "x", "u", "s", "h", "T"]
+
+        def accumulate(z_new, F_new, weight):
+            Pn, Qn = self.regressor(tau_new, z_new, xn, un, T)
+            A_new = Anz + weight * h * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity)
+            b_new = bv + weight * h * ca.mtimes(Pn.T, Qn)
+            return ca.vertcat(z_new, *F_new, A_new, b_new), A_new, b_new
+
+        z_st, f_st = self._advance(zc, F, xn, un, tau_new, h, self._rule)
+        S_st, A_st, b_st = accumulate(z_st, [f_st] + F[:-1], 1)
+        self.step = ca.Function("msd_est_step", ins, [S_st], in_names, ["S_next"])
+        th, rc = self._solve_expr(A_st, b_st)
+        self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, th, rc],
+                                      in_names, ["S_next", "theta", "rcond"])
+
+        if self.n_start:
+            # steps 0 and 1: trapezoidal placeholders, no accumulation;
+            # step 2: all chains rebuilt from the cubic through samples 0..3
+            z_tr, f_tr = self._advance(zc, F, xn, un, tau_new, h, (0.5, 0.5))
+            z_rb, F_rb = self._rebuild(F, xn, un, tau_new, h)
+            last = sidx >= self.n_start - 1
+            z_new = ca.if_else(last, z_rb, z_tr)
+            F_new = [ca.if_else(last, a, b) for a, b in zip(F_rb, [f_tr] + F[:-1])]
+            S_start, _, _ = accumulate(z_new, F_new, ca.if_else(last, 1, 0))
+            self.start = ca.Function("msd_est_start", ins, [S_start], in_names, ["S_next"])
+        else:
+            self.start = None
+
+        # state at the first sample of a window: integrals zero, history f_0
+        f0 = ca.substitute(self._integrand(tau, z, xn, un), ca.vertcat(tau, z),
+                           ca.DM.zeros(nz + 1))
+        S0 = ca.vertcat(ca.DM.zeros(nz), f0, ca.DM.zeros((depth - 1) * nz + nnzA + p))
+        self.init = ca.Function("msd_est_init", [xn, un], [S0], ["x", "u"], ["S"])
+
+        theta, rcond = self._solve_expr(Anz, bv)
+        self.solve = ca.Function("msd_est_solve", [S], [theta, rcond], ["S"], ["theta", "rcond"])
+
+    def _solve_expr(self, Anz, bv):
+        """theta and rcond from the nonzeros of triu(A) and b, symbolically."""
+        p = self.model.n_params
+        Au = ca.SX(self.A_sparsity, Anz)
+        A = Au + Au.T - ca.diag(ca.diag(Au))
+        dA = ca.diag(A)
+        sc = 1 / ca.sqrt(ca.fmax(dA, 1e-30))
+        As = A * ca.mtimes(sc, sc.T)
+        D, LT, perm = ca.ldl(As, True)
+        y = ca.ldl_solve(bv * sc, D, LT, perm)
+        theta = y * sc
+        # a NaN pivot fails `D > 0`, so it counts as not positive definite
+        n_bad = sum(ca.if_else(D[i] > 0, 0, 1) for i in range(D.numel()))
+        rcond = ca.if_else(n_bad == 0, ca.mmin(D) / ca.mmax(D), 0)
+        return theta, rcond
+
+    # -- helpers ------------------------------------------------------------
+    def normal_matrix(self, S) -> np.ndarray:
+        """Full symmetric normal matrix A from an estimator state (numpy)."""
+        S = np.asarray(S, dtype=float).reshape(-1)
+        Au = np.array(ca.DM(self.A_sparsity, S[self.layout["A"]]))
+        return Au + Au.T - np.diag(np.diag(Au))
+
+
+def _nz(expr, sparsity):
+    """Nonzeros of ``expr`` projected on ``sparsity`` (structural zeros kept)."""
+    return ca.vertcat(*ca.project(expr, sparsity).nonzeros())

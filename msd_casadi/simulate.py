@@ -1,0 +1,173 @@
+"""Exact sampled simulation of the linear model, and the built-in excitation.
+
+The force record is taken as piecewise linear between samples (first-order
+hold), and the state is propagated with the exact matrix-exponential
+discretisation of that input, so the sampled positions are exact up to
+round-off: any error the estimator shows on them is its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import Model
+
+__all__ = ["expm", "foh_discretize", "simulate", "multisine", "Record"]
+
+
+def expm(A: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring with a [13/13] Pade
+    approximant (Higham 2005).  Accurate to round-off for the small dense
+    matrices of this package."""
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"expm needs a square matrix, got shape {A.shape}")
+    b = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
+         129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
+         40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+    norm = np.linalg.norm(A, 1)
+    theta13 = 5.371920351148152
+    s = max(0, int(np.ceil(np.log2(norm / theta13)))) if norm > 0 else 0
+    A = A / 2.0**s
+    I = np.eye(A.shape[0])
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * I)
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * I
+    E = np.linalg.solve(V - U, V + U)
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+def foh_discretize(A, B, dt):
+    """Exact discretisation with a first-order hold on the input.
+
+    Returns ``(Ad, G1, G2)`` such that for ``u`` linear between ``u_k`` and
+    ``u_{k+1}``: ``x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)``.
+    """
+    nx, nu = B.shape
+    Z = np.zeros((nx + 2 * nu, nx + 2 * nu))
+    Z[:nx, :nx] = A * dt
+    Z[:nx, nx:nx + nu] = B * dt
+    Z[nx:nx + nu, nx + nu:] = np.eye(nu)
+    E = expm(Z)
+    return E[:nx, :nx], E[:nx, nx:nx + nu], E[:nx, nx + nu:]
+
+
+@dataclass
+class Record:
+    """A sampled experiment: times (N,), positions (N, n), forces (N, m).
+
+    ``x`` holds the exact positions, ``y`` the measured (possibly noisy)
+    ones; ``u`` is the force record given to the estimator and ``u_applied``
+    the force the plant received.
+    """
+
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    x: np.ndarray
+    u_applied: np.ndarray
+    theta: np.ndarray
+    x0: np.ndarray
+
+    @property
+    def dt(self) -> float:
+        return float(self.t[1] - self.t[0])
+
+
+def simulate(model: Model, theta, t, u, x0=None, noise_y: float = 0.0, noise_u: float = 0.0,
+             seed: int | None = 0, oversample: int = 1) -> Record:
+    """Simulate the model exactly at the sample instants.
+
+    Parameters
+    ----------
+    model : Model
+    theta : array_like (p,)
+        True parameters (SI units).
+    t : array_like (N,)
+        Uniform sample times, s.
+    u : array_like (N, m) or callable
+        Force record in N, taken as linear between samples; or a function
+        ``u(t) -> (len(t), m)`` evaluated on a grid ``oversample`` times
+        finer (linear between those points), which approximates a smooth
+        force to O((dt / oversample)^2).
+    x0 : array_like (2n,), optional
+        Initial positions and velocities ``[x, x']`` (m, m/s); default zero.
+    noise_y, noise_u : float
+        Standard deviations of additive white Gaussian noise on the measured
+        positions (m) and on the recorded forces (N).  The plant receives
+        the noise-free forces; the noise models the sensors.
+    seed : int or None
+        Seed of the noise generator.
+    oversample : int
+        Internal steps per sample when ``u`` is a function.
+
+    Returns
+    -------
+    Record
+    """
+    th = model.check_theta(theta)
+    t = np.asarray(t, dtype=float).reshape(-1)
+    n, m = model.n, model.n_inputs
+    if t.size < 2:
+        raise ValueError("simulate needs at least two sample times")
+    dt = t[1] - t[0]
+    if not np.allclose(np.diff(t), dt, rtol=1e-9, atol=0):
+        raise ValueError("simulate needs uniformly spaced sample times")
+    r = int(oversample)
+    if r < 1 or r != oversample:
+        raise ValueError(f"oversample must be an integer >= 1, got {oversample!r}")
+    if callable(u):
+        t_fine = t[0] + np.arange((t.size - 1) * r + 1) * (dt / r)
+        u_fine = np.asarray(u(t_fine), dtype=float).reshape(t_fine.size, -1)
+        u = u_fine[::r]
+    else:
+        if r != 1:
+            raise ValueError("oversample > 1 needs the force as a function of time")
+        u = np.asarray(u, dtype=float)
+        if u.ndim == 1:
+            u = u[:, None]
+        u_fine = u
+    if u.shape != (t.size, m):
+        raise ValueError(f"u has shape {u.shape}, expected {(t.size, m)}")
+    A, B, _, _ = model.state_space(th)
+    Ad, G1, G2 = foh_discretize(A, B, dt / r)
+    xs = np.zeros(2 * n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
+    if xs.size != 2 * n:
+        raise ValueError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
+    X = _propagate(Ad, G1, G2, xs, u_fine)[::r]
+    x = X[:, :n]
+    rng = np.random.default_rng(seed)
+    y = x + noise_y * rng.standard_normal(x.shape) if noise_y > 0 else x.copy()
+    um = u + noise_u * rng.standard_normal(u.shape) if noise_u > 0 else u.copy()
+    return Record(t=t, y=y, u=um, x=x, u_applied=u, theta=th, x0=X[0].copy())
+
+
+def _propagate(Ad, G1, G2, x0, u):
+    """States at every input sample of x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)."""
+    X = np.empty((u.shape[0], x0.size))
+    X[0] = x0
+    drive = u[:-1] @ (G1 - G2).T + u[1:] @ G2.T
+    AdT = Ad.T
+    for k in range(u.shape[0] - 1):
+        X[k + 1] = X[k] @ AdT + drive[k]
+    return X
+
+
+def multisine(t, n_channels: int, n_sines: int = 5, f_min: float = 0.5, f_max: float = 20.0,
+              amplitude: float = 1.0, seed: int | None = 0) -> np.ndarray:
+    """Sum of ``n_sines`` sines per channel, log-spaced in [f_min, f_max] Hz,
+    each of the given amplitude with seeded random phases.  Returns (N, n_channels)."""
+    if n_sines < 1 or not 0 < f_min <= f_max:
+        raise ValueError("multisine needs n_sines >= 1 and 0 < f_min <= f_max")
+    t = np.asarray(t, dtype=float).reshape(-1)
+    freqs = np.geomspace(f_min, f_max, n_sines)
+    rng = np.random.default_rng(seed)
+    phases = rng.uniform(0.0, 2 * np.pi, size=(n_channels, n_sines))
+    arg = 2 * np.pi * t[:, None, None] * freqs[None, None, :] + phases[None, :, :]
+    return amplitude * np.sin(arg).sum(axis=2)
