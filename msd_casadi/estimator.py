@@ -173,7 +173,8 @@ class AlgebraicEstimator:
         Conditioning figure at the last sample.
     windows_ : list of WindowResult
     history_ : dict of arrays
-        ``t`` (N,), ``status`` (N,), ``rcond`` (N,), and ``t_theta``,
+        ``t`` (N,), ``status`` (N,), ``rcond`` (N,), ``residual`` (N,: relative
+        fit residual int|P theta - Q|^2 / int|Q|^2, a model-error indicator), and ``t_theta``,
         ``theta`` (reported estimate every ``record_every`` samples and at
         the last sample).
     """
@@ -200,6 +201,7 @@ class AlgebraicEstimator:
         self.extra_integrations = int(extra_integrations)
         self.quadrature = quadrature
         self.min_rcond = float(min_rcond)
+
         self.time_scale = time_scale
         self.hold = bool(hold)
         self.backend = backend
@@ -296,12 +298,12 @@ class AlgebraicEstimator:
             return self._stream_report(np.full(p, np.nan), 0.0, False)
         fn = reg.start if st["s"] < reg.n_start else reg.step
         S = fn(st["S"], y, u, st["s"], self.dt / self.T, self.T)
-        theta, rcond = reg.solve(S)
+        theta, rcond, resid = reg.solve(S)
         st["S"] = np.array(S).ravel()
         st["s"] += 1
         theta = np.array(theta).ravel()
-        rcond = float(rcond)
-        ready = rcond > self.min_rcond and bool(np.all(np.isfinite(theta)))
+        rcond, resid = float(rcond), float(resid)
+        ready = bool(self._ready(np.array([rcond]), np.array([resid]), theta[None, :])[0])
         res = self._stream_report(theta, rcond, ready)
         if st["W"] is not None and st["s"] >= st["W"]:
             last = self._close_stream_window()
@@ -357,6 +359,7 @@ class AlgebraicEstimator:
         policy = _Policy(p, self.hold)
         status = np.zeros(N, dtype=np.int8)
         rcond = np.zeros(N)
+        resid = np.ones(N)
         keep = np.zeros(N, dtype=bool)
         keep[::record_every] = True
         keep[-1] = True
@@ -370,11 +373,12 @@ class AlgebraicEstimator:
             S = np.array(reg.init(y[a], u[a])).ravel()
             th_win = np.full((b - a, p), np.nan)
             rc_win = np.zeros(b - a)
+            rs_win = np.ones(b - a)
             n_st = min(reg.n_start, b - a)
             for s in range(n_st):
                 S = np.array(reg.start(S, y[a + s + 1], u[a + s + 1], s, h, T)).ravel()
-                th, rc = reg.solve(S)
-                th_win[s], rc_win[s] = np.array(th).ravel(), float(rc)
+                th, rc, rs = reg.solve(S)
+                th_win[s], rc_win[s], rs_win[s] = np.array(th).ravel(), float(rc), float(rs)
             k = a + n_st + 1
             while k <= b:
                 K = min(BLOCK, b - k + 1)
@@ -383,12 +387,13 @@ class AlgebraicEstimator:
                 xs[:, :K] = y[k:k + K].T
                 us[:, :K] = u[k:k + K].T
                 svals = np.arange(k - a - 1, k - a - 1 + BLOCK, dtype=float)
-                S_next, th, rc = block_fn(S, xs, us, svals, h, T)
+                S_next, th, rc, rs = block_fn(S, xs, us, svals, h, T)
                 S = np.array(S_next).ravel()
                 th_win[k - a - 1:k - a - 1 + K] = np.array(th)[:, :K].T
                 rc_win[k - a - 1:k - a - 1 + K] = np.array(rc).ravel()[:K]
+                rs_win[k - a - 1:k - a - 1 + K] = np.array(rs).ravel()[:K]
                 k += K
-            ready = (rc_win > self.min_rcond) & np.isfinite(th_win).all(axis=1)
+            ready = self._ready(rc_win, rs_win, th_win)
             first = w_idx == 0
             if first:  # sample 0 of the record
                 rep0, st0, _ = policy.block(np.full((1, p), np.nan), np.array([False]))
@@ -411,9 +416,10 @@ class AlgebraicEstimator:
             sl = slice(a + 1, b + 1)
             status[sl] = st
             rcond[sl] = rc_win
+            resid[sl] = rs_win
             sel = keep[sl]
             kept_theta[kept_pos[sl][sel]] = rep[sel]
-        self.history_ = dict(t=t - t[0], status=status, rcond=rcond,
+        self.history_ = dict(t=t - t[0], status=status, rcond=rcond, residual=resid,
                              t_theta=(t - t[0])[keep], theta=kept_theta)
         self.theta_ = kept_theta[-1].copy()
         self.status_ = "ok" if status[-1] == READY else "not_ready"
@@ -421,6 +427,13 @@ class AlgebraicEstimator:
         self.rcond_ = float(rcond[-1])
         self.windows_ = windows
         return self
+
+    def _ready(self, rcond, resid, theta):
+        """Readiness of each sample: well-conditioned normal matrix and finite
+        numbers.  (The fit residual is reported, not used: with noise the
+        early least-squares fit absorbs the noise and its residual is small
+        even when the estimate is poor.)"""
+        return (rcond > self.min_rcond) & np.isfinite(theta).all(axis=1)
 
     def _block_function(self, N):
         reg = self.regressors
@@ -446,6 +459,7 @@ class AlgebraicEstimator:
             "t_ready": self.t_ready_,
             "condition": (1.0 / self.rcond_) if self.rcond_ > 0 else None,
             "rcond": self.rcond_,
+            "residual": float(self.history_["residual"][-1]),
             "windows": [dict(t_start=w.t_start, t_end=w.t_end, ready=w.ready,
                              t_ready=w.t_ready, rcond=w.rcond,
                              theta=[float(v) if np.isfinite(v) else None for v in w.theta])
@@ -512,7 +526,8 @@ _BLOCK_CACHE: dict = {}
 
 def _block(reg: Regressors, K: int, jit: bool):
     """``K`` samples of ``step_solve`` as one Function:
-    ``(S, X[n x K], U[m x K], s[1 x K], h, T) -> (S_K, theta[p x K], rcond[1 x K])``."""
+    ``(S, X[n x K], U[m x K], s[1 x K], h, T) -> (S_K, theta[p x K], rcond[1 x K],
+    residual[1 x K])``."""
     key = (id(reg), K, jit)
     fn = _BLOCK_CACHE.get(key)
     if fn is not None:
@@ -521,14 +536,16 @@ def _block(reg: Regressors, K: int, jit: bool):
     S = ca.MX.sym("S", reg.n_state)
     X, U = ca.MX.sym("X", n, K), ca.MX.sym("U", m, K)
     s, h, T = ca.MX.sym("s", 1, K), ca.MX.sym("h"), ca.MX.sym("T")
-    S_all, th, rc = reg.step_solve.mapaccum(K)(S, X, U, s, ca.repmat(h, 1, K), ca.repmat(T, 1, K))
+    S_all, th, rc, rs = reg.step_solve.mapaccum(K)(S, X, U, s, ca.repmat(h, 1, K),
+                                                   ca.repmat(T, 1, K))
     opts = {}
     if jit:
         opts = {"jit": True, "compiler": "shell",
                 "jit_options": {"compiler": _compiler(), "flags": ["-O2"], "verbose": False}}
     try:
-        fn = ca.Function(f"msd_est_block{K}", [S, X, U, s, h, T], [S_all[:, -1], th, rc],
-                         ["S", "X", "U", "s", "h", "T"], ["S_next", "theta", "rcond"], opts)
+        fn = ca.Function(f"msd_est_block{K}", [S, X, U, s, h, T], [S_all[:, -1], th, rc, rs],
+                         ["S", "X", "U", "s", "h", "T"], ["S_next", "theta", "rcond", "residual"],
+                         opts)
     except RuntimeError as exc:  # compiler present but failing: use the VM
         warnings.warn(f"JIT compilation failed, using CasADi's VM ({exc})", RuntimeWarning)
         return _block(reg, K, False)

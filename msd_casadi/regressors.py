@@ -87,12 +87,14 @@ class Regressors:
         The steps ``s < n_start`` of a window (None for the trapezoid).
         The normal equations start accumulating at sample ``n_start``; the
         identity holds at every sample, so starting later is consistent.
-    step_solve : ``msd_est_step_solve(S, x, u, s, h, T) -> S_next, theta, rcond``
+    step_solve : ``msd_est_step_solve(S, x, u, s, h, T) -> S_next, theta, rcond, residual``
         ``step`` followed by ``solve``.
-    solve : ``msd_est_solve(S) -> theta, rcond``
+    solve : ``msd_est_solve(S) -> theta, rcond, residual``
         Jacobi-equilibrated sparse LDL^T solve of ``A theta = b``; ``rcond``
         is the ratio of smallest to largest pivot of the equilibrated normal
-        matrix (<= 0 when it is not positive definite).
+        matrix (<= 0 when it is not positive definite); ``residual`` is the
+        relative fit residual ``int |P theta - Q|^2 / int |Q|^2`` (the state
+        also accumulates ``c = int |Q|^2``).
     """
 
     def __init__(self, model: Model, nu: int = 0, quadrature: str = "am4"):
@@ -237,9 +239,9 @@ class Regressors:
         # sparsity of the normal matrix: upper triangle of P^T P
         self.A_sparsity = ca.triu(ca.mtimes(P.T, P)).sparsity()
         nnzA = self.A_sparsity.nnz()
-        self.n_state = nz + depth * nz + nnzA + p
+        self.n_state = nz + depth * nz + nnzA + p + 1
         layout, off = {}, 0
-        for name, size in (("z", nz), ("F", depth * nz), ("A", nnzA), ("b", p)):
+        for name, size in (("z", nz), ("F", depth * nz), ("A", nnzA), ("b", p), ("c", 1)):
             layout[name] = slice(off, off + size)
             off += size
         self.layout = layout
@@ -247,7 +249,7 @@ class Regressors:
         S = ca.SX.sym("S", self.n_state)
         zc = S[layout["z"]]
         F = [S[layout["F"]][r * nz:(r + 1) * nz] for r in range(depth)]  # f_n, f_{n-1}, ...
-        Anz, bv = S[layout["A"]], S[layout["b"]]
+        Anz, bv, cv = S[layout["A"]], S[layout["b"]], S[layout["c"]]
         xn = ca.SX.sym("x", self.model.n)
         un = ca.SX.sym("u", self.model.n_inputs)
         sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
@@ -259,14 +261,14 @@ class Regressors:
             Pn, Qn = self.regressor(tau_new, z_new, xn, un, T)
             A_new = Anz + weight * h * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity)
             b_new = bv + weight * h * ca.mtimes(Pn.T, Qn)
-            return ca.vertcat(z_new, *F_new, A_new, b_new), A_new, b_new
+            c_new = cv + weight * h * ca.sumsqr(Qn)
+            return ca.vertcat(z_new, *F_new, A_new, b_new, c_new), (A_new, b_new, c_new)
 
         z_st, f_st = self._advance(zc, F, xn, un, tau_new, h, self._rule)
-        S_st, A_st, b_st = accumulate(z_st, [f_st] + F[:-1], 1)
+        S_st, normal_st = accumulate(z_st, [f_st] + F[:-1], 1)
         self.step = ca.Function("msd_est_step", ins, [S_st], in_names, ["S_next"])
-        th, rc = self._solve_expr(A_st, b_st)
-        self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, th, rc],
-                                      in_names, ["S_next", "theta", "rcond"])
+        self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, *self._solve_expr(*normal_st)],
+                                      in_names, ["S_next", "theta", "rcond", "residual"])
 
         if self.n_start:
             # steps 0 and 1: trapezoidal placeholders, no accumulation;
@@ -276,7 +278,7 @@ class Regressors:
             last = sidx >= self.n_start - 1
             z_new = ca.if_else(last, z_rb, z_tr)
             F_new = [ca.if_else(last, a, b) for a, b in zip(F_rb, [f_tr] + F[:-1])]
-            S_start, _, _ = accumulate(z_new, F_new, ca.if_else(last, 1, 0))
+            S_start, _ = accumulate(z_new, F_new, ca.if_else(last, 1, 0))
             self.start = ca.Function("msd_est_start", ins, [S_start], in_names, ["S_next"])
         else:
             self.start = None
@@ -284,14 +286,15 @@ class Regressors:
         # state at the first sample of a window: integrals zero, history f_0
         f0 = ca.substitute(self._integrand(tau, z, xn, un), ca.vertcat(tau, z),
                            ca.DM.zeros(nz + 1))
-        S0 = ca.vertcat(ca.DM.zeros(nz), f0, ca.DM.zeros((depth - 1) * nz + nnzA + p))
+        S0 = ca.vertcat(ca.DM.zeros(nz), f0, ca.DM.zeros((depth - 1) * nz + nnzA + p + 1))
         self.init = ca.Function("msd_est_init", [xn, un], [S0], ["x", "u"], ["S"])
 
-        theta, rcond = self._solve_expr(Anz, bv)
-        self.solve = ca.Function("msd_est_solve", [S], [theta, rcond], ["S"], ["theta", "rcond"])
+        self.solve = ca.Function("msd_est_solve", [S], list(self._solve_expr(Anz, bv, cv)), ["S"],
+                                 ["theta", "rcond", "residual"])
 
-    def _solve_expr(self, Anz, bv):
-        """theta and rcond from the nonzeros of triu(A) and b, symbolically."""
+    def _solve_expr(self, Anz, bv, cv):
+        """theta, rcond and the relative fit residual from the nonzeros of
+        triu(A), b and c = int Q^T Q, symbolically."""
         p = self.model.n_params
         Au = ca.SX(self.A_sparsity, Anz)
         A = Au + Au.T - ca.diag(ca.diag(Au))
@@ -304,7 +307,9 @@ class Regressors:
         # a NaN pivot fails `D > 0`, so it counts as not positive definite
         n_bad = sum(ca.if_else(D[i] > 0, 0, 1) for i in range(D.numel()))
         rcond = ca.if_else(n_bad == 0, ca.mmin(D) / ca.mmax(D), 0)
-        return theta, rcond
+        # int |P theta - Q|^2 / int |Q|^2 at the least-squares solution
+        residual = ca.fmax(cv - ca.dot(bv, theta), 0) / cv
+        return theta, rcond, residual
 
     # -- helpers ------------------------------------------------------------
     def normal_matrix(self, S) -> np.ndarray:

@@ -1,0 +1,124 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from msd_casadi.cli import EXIT_BAD_INPUT, EXIT_NOT_READY, main
+from msd_casadi.io import read_record, write_csv
+
+
+@pytest.fixture(scope="module")
+def sim_csv(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sim") / "data.csv"
+    assert main(["simulate", "--dof", "3", "--out", str(path), "--duration", "0.5", "--seed", "2"]) == 0
+    return path
+
+
+def test_simulate_writes_csv_and_params(sim_csv):
+    header = sim_csv.read_text().splitlines()[0]
+    assert header == "t,y1,y2,y3,u1,u2,u3"
+    params = json.loads(sim_csv.with_suffix(".params.json").read_text())
+    assert len(params["parameters"]["m"]) == 3 and len(params["parameters"]["k"]) == 4
+    t, y, u = read_record(sim_csv)
+    assert t.size == 5001 and y.shape == (5001, 3)
+
+
+def test_identify_recovers_parameters_and_writes_json(sim_csv, tmp_path, capsys):
+    out = tmp_path / "result.json"
+    rc = main(["identify", str(sim_csv), "--out", str(out), "--truth",
+               str(sim_csv.with_suffix(".params.json"))])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "m1 [kg]" in text and "k4 [N/m]" in text and "rel. error" in text
+    res = json.loads(out.read_text())
+    truth = json.loads(sim_csv.with_suffix(".params.json").read_text())["parameters"]
+    assert res["status"] == "ok" and res["t_ready"] < 0.1 and res["condition"] > 1
+    for key in "mck":
+        np.testing.assert_allclose(res["parameters"][key], truth[key], rtol=1e-5)
+
+
+def test_identify_reads_npz_and_windows(tmp_path, sim_csv):
+    t, y, u = read_record(sim_csv)
+    npz = tmp_path / "data.npz"
+    np.savez(npz, t=t, y=y, u=u)
+    out = tmp_path / "r.json"
+    assert main(["identify", str(npz), "--window", "0.25", "--extra-integrations", "1",
+                 "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert len(res["windows"]) == 2 and all(w["ready"] for w in res["windows"])
+
+
+def _bad(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _good_rows(n=20, dt=1e-3, cols=4):
+    return "\n".join(",".join([f"{k * dt!r}"] + ["0.5"] * cols) for k in range(n))
+
+
+@pytest.mark.parametrize("name, text, message", [
+    ("cols.csv", "t,y1,y2,u1,u2\n" + _good_rows(cols=3), "4 columns, the header has 5"),
+    ("names.csv", "t,x1,u1\n" + _good_rows(cols=2), "unexpected column 'x1'"),
+    ("order.csv", "t,u1,y1\n" + _good_rows(cols=2), "in order"),
+    ("time.csv", "time,y1,u1\n" + _good_rows(cols=2), "first column must be 't'"),
+    ("nan.csv", "t,y1,u1\n" + _good_rows(cols=2).replace("0.5", "nan", 1), "contains NaN"),
+    ("short.csv", "t,y1,u1\n" + _good_rows(n=5, cols=2), "too few samples"),
+    ("text.csv", "t,y1,u1\n" + _good_rows(cols=2).replace("0.5", "abc", 1), "non-numeric"),
+    ("mismatch.csv", "t,y1,y2,u1\n" + _good_rows(cols=3), "2 position columns but 1 force"),
+    ("jitter.csv", "t,y1,u1\n" + "\n".join(f"{k * 1e-3 + (2e-5 if k == 7 else 0)!r},0,0"
+                                         for k in range(20)), "not uniformly sampled.*tolerance"),
+    ("back.csv", "t,y1,u1\n" + "\n".join(f"{(k if k != 7 else 5) * 1e-3!r},0,0" for k in range(20)),
+     "not strictly increasing"),
+])
+def test_identify_bad_input_one_line_no_output(tmp_path, capsys, name, text, message):
+    import re
+    path = _bad(tmp_path, name, text)
+    out = tmp_path / "out.json"
+    rc = main(["identify", str(path), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == EXIT_BAD_INPUT
+    assert len(err.splitlines()) == 1 and re.search(message, err), err
+    assert not out.exists()
+
+
+def test_identify_missing_and_unreadable_files(tmp_path, capsys):
+    assert main(["identify", str(tmp_path / "nope.csv")]) == EXIT_BAD_INPUT
+    assert "no such file" in capsys.readouterr().err
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    assert main(["identify", str(bad)]) == EXIT_BAD_INPUT
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_identify_not_exciting_has_own_exit_code(tmp_path, capsys):
+    t = np.arange(2000) * 1e-4
+    path = tmp_path / "still.csv"
+    write_csv(path, t, np.zeros((t.size, 2)), np.zeros((t.size, 2)))
+    out = tmp_path / "out.json"
+    rc = main(["identify", str(path), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == EXIT_NOT_READY and "not_ready" in err and "excite" in err
+    assert not out.exists()
+
+
+def test_bad_options_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--dof", "0", "--out", str(tmp_path / "x.csv")])
+    assert exc.value.code == EXIT_BAD_INPUT
+    with pytest.raises(SystemExit) as exc:
+        main(["identify", "x.csv", "--window", "-1"])
+    assert exc.value.code == EXIT_BAD_INPUT
+
+
+def test_console_script_runs_demo(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "msd_casadi.cli", "demo", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "max relative error" in proc.stdout
+    assert (tmp_path / "estimates.png").stat().st_size > 10_000
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert all(v["status"] == "ok" for v in summary.values())

@@ -1,0 +1,221 @@
+import numpy as np
+import pytest
+
+from msd_casadi import (BENCHMARK_THETA, GROUND, NOT_READY, READY, AlgebraicEstimator, Element,
+                        InputError, Topology, benchmark_record, random_chain_theta, simulate)
+
+from conftest import max_rel
+
+
+def test_noise_free_benchmark_accurate_and_ready_early(bench_1s):
+    est = AlgebraicEstimator().fit(bench_1s.t, bench_1s.y, bench_1s.u)
+    assert est.status_ == "ok"
+    # issue target 1e-5; measured ~2e-8 (the simulator's oversampled hold)
+    assert max_rel(est.theta_, BENCHMARK_THETA) < 1e-5
+    assert est.t_ready_ < 0.05
+
+
+def test_no_numbers_before_ready(bench_1s):
+    est = AlgebraicEstimator().fit(bench_1s.t, bench_1s.y, bench_1s.u)
+    H = est.history_
+    not_ready = H["status"] == NOT_READY
+    assert not_ready[0] and not_ready.sum() > 10
+    assert np.all(np.isnan(H["theta"][not_ready]))
+    assert np.all(np.isfinite(H["theta"][~not_ready]))
+    # readiness is monotone here and the first ready estimate is sensible
+    k = int(np.argmax(~not_ready))
+    assert np.all(~not_ready[k:])
+    assert max_rel(H["theta"][k], BENCHMARK_THETA) < 0.1
+
+
+def test_noise_sigma_1e5_rms_error_at_half_second_window():
+    # 20 realisations, 0.5 s window; issue targets 0.2 % (m, k) and 3 % (c).
+    # Measured: about 0.036 % / 0.6 % / 0.038 %.
+    errs = []
+    for r in range(20):
+        rec = benchmark_record(duration=0.5, noise_y=1e-5, noise_seed=1000 + r)
+        est = AlgebraicEstimator(window=0.5).fit(rec.t, rec.y, rec.u)
+        assert est.status_ == "ok"
+        errs.append(est.theta_ / BENCHMARK_THETA - 1)
+    rms = np.sqrt(np.mean(np.square(errs), axis=0))
+    assert rms[:6].max() <= 2e-3
+    assert rms[6:12].max() <= 3e-2
+    assert rms[12:].max() <= 2e-3
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_chain_recovered_noise_free(seed):
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(2, 13))
+    theta = random_chain_theta(n, seed=seed)
+    rec = benchmark_record(duration=1.0, n=n, theta=theta, seed=seed)
+    est = AlgebraicEstimator().fit(rec.t, rec.y, rec.u)
+    assert est.status_ == "ok", n
+    # measured <= 1e-7 over n = 2..12; 1e-5 leaves room for worse conditioning
+    assert max_rel(est.theta_, theta) < 1e-5, n
+
+
+@pytest.mark.parametrize("nu", [1, 2])
+def test_extra_integrations_noise_free(bench_1s, nu):
+    est = AlgebraicEstimator(extra_integrations=nu).fit(bench_1s.t, bench_1s.y, bench_1s.u)
+    assert max_rel(est.theta_, BENCHMARK_THETA) < 1e-5
+    assert est.t_ready_ < 0.1
+
+
+def test_trapezoid_bias_is_second_order_am4_smaller(bench_1s):
+    short = benchmark_record(duration=0.1)
+    errs = {}
+    for quad in ("trapezoid", "am4"):
+        errs[quad] = max_rel(AlgebraicEstimator(quadrature=quad).fit(short.t, short.y, short.u).theta_,
+                             BENCHMARK_THETA)
+    coarse = benchmark_record(duration=0.1, dt=2e-4)
+    e2 = max_rel(AlgebraicEstimator(quadrature="trapezoid").fit(coarse.t, coarse.y, coarse.u).theta_,
+                 BENCHMARK_THETA)
+    assert 3.0 < e2 / errs["trapezoid"] < 5.0  # O(h^2): halving h divides the bias by ~4
+    assert errs["am4"] < errs["trapezoid"] / 50
+
+
+def test_general_topology_identified():
+    topo = Topology(3, elements=[
+        Element("spring", GROUND, 0), Element("spring", 0, 1), Element("spring", 1, 2, value=800.0),
+        Element("spring", 2, GROUND), Element("damper", 0, GROUND), Element("damper", 0, 1),
+        Element("damper", 2, GROUND, value=1.5),
+    ], masses=[None, 1.2, None], inputs=[0, 2])
+    model = topo.build()
+    assert model.names == ["m1", "m3", "c1", "c2", "k1", "k2", "k4"]
+    theta = np.array([1.1, 0.9, 2.0, 0.7, 1000.0, 1300.0, 600.0])
+    t = np.arange(10001) * 1e-4
+    from msd_casadi import multisine
+    rec = simulate(model, theta, t, lambda tt: multisine(tt, 2, seed=4), oversample=8,
+                   x0=np.array([1e-3, 0, -1e-3, 0, 0.01, 0]))
+    est = AlgebraicEstimator(model=model).fit(rec.t, rec.y, rec.u)
+    assert est.status_ == "ok"
+    assert max_rel(est.theta_, theta) < 1e-5
+
+
+def _stream(est, rec, n=None):
+    out = []
+    for k in range(rec.t.size if n is None else n):
+        out.append(est.update(rec.y[k], rec.u[k]))
+    return out
+
+
+@pytest.mark.parametrize("window", [None, 0.05])
+def test_streaming_equals_batch(window):
+    rec = benchmark_record(duration=0.16, noise_y=1e-5)
+    batch = AlgebraicEstimator(window=window).fit(rec.t, rec.y, rec.u)
+    res = _stream(AlgebraicEstimator(dt=rec.dt, window=window), rec)
+    th = np.array([r.theta for r in res])
+    np.testing.assert_array_equal(np.isnan(th), np.isnan(batch.history_["theta"]))
+    np.testing.assert_allclose(th, batch.history_["theta"], rtol=1e-13, equal_nan=True)
+    np.testing.assert_array_equal([r.status for r in res], batch.history_["status"])
+    np.testing.assert_allclose([r.rcond for r in res], batch.history_["rcond"], rtol=1e-12, atol=1e-300)
+
+
+def test_windows_hold_last_estimate_while_new_fills(bench_1s):
+    W = 0.2
+    est = AlgebraicEstimator(window=W).fit(bench_1s.t, bench_1s.y, bench_1s.u)
+    assert len(est.windows_) == 5 and all(w.ready for w in est.windows_)
+    H = est.history_
+    t, th = H["t_theta"], H["theta"]
+    # between two window ends the reported estimate is constant: the last
+    # completed window's, while the current one fills
+    for a in range(1, 4):
+        sel = (t >= a * W - 1e-9) & (t < (a + 1) * W - 1e-9)
+        np.testing.assert_array_equal(th[sel], np.broadcast_to(est.windows_[a - 1].theta, th[sel].shape))
+    # every window alone reaches the noise-free accuracy
+    for w in est.windows_:
+        assert max_rel(w.theta, BENCHMARK_THETA) < 1e-5
+    # without hold, the new window's own estimate is reported once it is ready
+    live = AlgebraicEstimator(window=W, hold=False).fit(bench_1s.t, bench_1s.y, bench_1s.u)
+    k = int(round(0.3 / bench_1s.dt))
+    assert not np.array_equal(live.history_["theta"][k], th[k])
+    assert max_rel(live.history_["theta"][k], BENCHMARK_THETA) < 1e-4
+
+
+def test_restart_on_request_starts_new_window():
+    rec = benchmark_record(duration=0.1)
+    est = AlgebraicEstimator(dt=rec.dt)
+    res = _stream(est, rec, 600)
+    assert res[-1].ready and res[-1].window == 0
+    est.restart()
+    r = est.update(rec.y[600], rec.u[600])
+    assert r.window == 1 and r.ready  # holds window 0's estimate
+    np.testing.assert_array_equal(r.theta, res[-1].theta_window)
+    assert np.all(np.isnan(r.theta_window))
+
+
+def test_zero_excitation_is_not_ready():
+    t = np.arange(2000) * 1e-4
+    est = AlgebraicEstimator().fit(t, np.zeros((t.size, 3)), np.zeros((t.size, 3)))
+    assert est.status_ == "not_ready" and est.t_ready_ is None
+    assert np.all(np.isnan(est.theta_))
+
+
+def test_unexciting_static_force_is_not_ready():
+    # a constant force on a system at rest from t = 0 gives a step response;
+    # with one carriage never moving (no force, no coupling) its mass cannot be found
+    from msd_casadi import chain
+    model = chain(2)
+    theta = np.array([1.0, 1.0, 1.0, 1.0, 100.0, 0.0, 100.0])  # k2 = 0 decouples the carriages
+    t = np.arange(3000) * 1e-4
+    u = np.column_stack([np.sin(40 * t), np.zeros_like(t)])
+    rec = simulate(model, theta, t, u)
+    est = AlgebraicEstimator().fit(rec.t, rec.y, rec.u)
+    assert est.status_ == "not_ready"
+
+
+def test_bad_sample_rejected_and_state_unchanged():
+    rec = benchmark_record(duration=0.05)
+    a = AlgebraicEstimator(dt=rec.dt)
+    b = AlgebraicEstimator(dt=rec.dt)
+    ra = _stream(a, rec)
+    for k in range(rec.t.size):
+        if k == 200:
+            bad = rec.y[k].copy()
+            bad[2] = np.nan
+            with pytest.raises(InputError, match="NaN"):
+                b.update(bad, rec.u[k])
+            with pytest.raises(InputError, match="expected 6"):
+                b.update(rec.y[k][:5], rec.u[k])
+            with pytest.raises(InputError, match="NaN or Inf"):
+                b.update(rec.y[k], np.full(6, np.inf))
+        rb = b.update(rec.y[k], rec.u[k])
+    np.testing.assert_array_equal(ra[-1].theta, rb.theta)
+
+
+@pytest.mark.parametrize("t, y, u, message", [
+    (np.arange(5) * 1e-3, np.zeros((5, 2)), np.zeros((5, 2)), "too few samples"),
+    (np.r_[0.0, 1e-3, 3e-3, np.arange(3, 20) * 1e-3], np.zeros((20, 2)), np.zeros((20, 2)),
+     "not strictly increasing|uniformly"),
+    (np.r_[0.0, 2e-3, 1e-3, np.arange(3, 20) * 1e-3], np.zeros((20, 2)), np.zeros((20, 2)),
+     "not strictly increasing"),
+    (np.arange(20) * 1e-3, np.zeros((19, 2)), np.zeros((20, 2)), "20 samples but y has 19"),
+    (np.arange(20) * 1e-3, np.full((20, 2), np.nan), np.zeros((20, 2)), "y contains NaN"),
+    (np.arange(20) * 1e-3, np.zeros((20, 2)), np.zeros((20, 3)), "one force per carriage"),
+])
+def test_fit_rejects_bad_records(t, y, u, message):
+    with pytest.raises(InputError, match=message):
+        AlgebraicEstimator().fit(t, y, u)
+
+
+def test_settings_validated():
+    with pytest.raises(InputError, match="window"):
+        AlgebraicEstimator(window=-1.0)
+    with pytest.raises(InputError, match="extra_integrations"):
+        AlgebraicEstimator(extra_integrations=1.5)
+    with pytest.raises(InputError, match="needs the sample time"):
+        AlgebraicEstimator().update(np.zeros(2), np.zeros(2))
+    t = np.arange(100) * 1e-3
+    with pytest.raises(InputError, match="window .* samples"):
+        AlgebraicEstimator(window=2e-3).fit(t, np.zeros((100, 2)), np.zeros((100, 2)))
+
+
+def test_jit_backend_matches_vm(bench_1s):
+    from msd_casadi.estimator import _compiler
+    if _compiler() is None:
+        pytest.skip("no C compiler: install gcc or clang to test the compiled batch path")
+    a = AlgebraicEstimator(backend="vm").fit(bench_1s.t, bench_1s.y, bench_1s.u)
+    b = AlgebraicEstimator(backend="jit").fit(bench_1s.t, bench_1s.y, bench_1s.u)
+    np.testing.assert_allclose(b.theta_, a.theta_, rtol=1e-12)
+    np.testing.assert_array_equal(a.history_["status"], b.history_["status"])

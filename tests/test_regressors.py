@@ -1,0 +1,164 @@
+"""The identity P(t) theta = Q(t), checked against the linear system.
+
+Symbolically: along the plant and chain dynamics the residual
+r = P theta - Q and its first nu + 1 time derivatives vanish at the window
+start for any initial state, and its (nu + 2)-th derivative is tau^2 times
+the model equation, i.e. zero.  (DESIGN.md words this as "the derivative
+vanishes"; the careful statement is this one: r' = I(tau^2 e) with e the
+model residual, so r' is zero only along trajectories.)
+
+Numerically: on the exact modal solution of the plant (independent of the
+package: scipy eigendecomposition plus adaptive quadrature of Cauchy's
+formula for the iterated integrals), P theta = Q to round-off.
+"""
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.linalg import eig
+
+from msd_casadi import GROUND, Element, Regressors, Topology, chain
+
+
+def _time_derivative(expr, w, wdot, tau):
+    return ca.jtimes(expr, w, wdot) + ca.jacobian(expr, tau)
+
+
+def _symbolic_derivatives(model, nu):
+    """Residual and its time derivatives along the dynamics, as Functions of
+    (tau, x, v, z, u-derivatives, theta), with T = 1."""
+    reg = Regressors(model, nu=nu)
+    n, m = model.n, model.n_inputs
+    tau = ca.SX.sym("tau")
+    x, v = ca.SX.sym("x", n), ca.SX.sym("v", n)
+    z = ca.SX.sym("z", reg.n_z)
+    order = nu + 2
+    us = [ca.SX.sym(f"u{j}", m) for j in range(order + 1)]  # u and its derivatives
+    theta = model.theta
+    vdot = ca.solve(model.M, ca.mtimes(ca.DM(model.B), us[0]) - ca.mtimes(model.C, v)
+                    - ca.mtimes(model.K, x))
+    zdot = reg.ode(tau, z, x, us[0])
+    w = ca.vertcat(x, v, z, *us[:-1])
+    wdot = ca.vertcat(v, vdot, zdot, *us[1:])
+    r = reg.residual(tau, z, x, us[0], 1.0, theta)
+    derivs = [r]
+    for _ in range(order):
+        derivs.append(_time_derivative(derivs[-1], w, wdot, tau))
+    args = [tau, x, v, z, ca.vertcat(*us), theta]
+    return reg, ca.Function("D", args, derivs), tau, x, v, z
+
+
+@pytest.mark.parametrize("nu", [0, 1, 2])
+def test_residual_derivatives_vanish_along_dynamics(nu):
+    model = chain(3)
+    reg, D, *_ = _symbolic_derivatives(model, nu)
+    rng = np.random.default_rng(nu)
+    for _ in range(5):
+        tau = rng.uniform(0.1, 2.0)
+        x, v = rng.standard_normal(3), rng.standard_normal(3)
+        z = rng.standard_normal(reg.n_z)
+        us = rng.standard_normal(3 * (nu + 3))
+        theta = rng.uniform(0.5, 2.0, model.n_params)
+        out = [np.array(o).ravel() for o in D(tau, x, v, z, us, theta)]
+        # highest derivative: tau^2 * (M v' + C v + K x - B u) = 0 identically
+        scale = np.abs(out[-2]).max() + 1.0
+        assert np.abs(out[-1]).max() < 1e-12 * scale
+        # at the window start (tau = 0, all integrals 0) r and its derivatives
+        # below the highest vanish whatever the position and velocity
+        start = [np.array(o).ravel() for o in D(0.0, x, v, np.zeros(reg.n_z), us, theta)]
+        for o in start[:-1]:
+            assert np.abs(o).max() < 1e-14
+
+
+def test_identity_for_a_general_topology():
+    # springs and a damper between carriages, one known spring, one input
+    topo = Topology(3, elements=[
+        Element("spring", GROUND, 0), Element("spring", 0, 1), Element("spring", 1, 2, value=400.0),
+        Element("spring", 0, 2), Element("damper", 0, GROUND), Element("damper", 1, 2),
+    ], inputs=[0, 2])
+    model = topo.build()
+    reg, D, *_ = _symbolic_derivatives(model, 0)
+    rng = np.random.default_rng(7)
+    out = [np.array(o).ravel() for o in D(0.7, rng.standard_normal(3), rng.standard_normal(3),
+                                          rng.standard_normal(reg.n_z), rng.standard_normal(6),
+                                          rng.uniform(0.5, 2, model.n_params))]
+    assert np.abs(out[-1]).max() < 1e-12 * (np.abs(out[-2]).max() + 1)
+
+
+def _modal_solution(model, theta, x0, v0, force_amp, omega):
+    """Exact x(t) for u(t) = force_amp * sin(omega t): particular solution from
+    the frequency response plus the free response matched to (x0, v0)."""
+    M, C, K = model.matrices(theta)
+    n = model.n
+    Bf = model.B @ force_amp
+    H = np.linalg.solve(K - omega ** 2 * M + 1j * omega * C, Bf)  # x_p = Im(H e^{i w t})
+    xp0, vp0 = np.imag(H), np.real(H) * omega
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
+    lam, V = eig(A)
+    coef = np.linalg.solve(V, np.concatenate([x0 - xp0, v0 - vp0]))
+
+    def x(t):
+        return np.real(V[:n] @ (coef * np.exp(lam * t))) + np.imag(H * np.exp(1j * omega * t))
+
+    def u(t):
+        return force_amp * np.sin(omega * t)
+    return x, u
+
+
+def _iterated(f, k, j, t):
+    """I^j(tau^k f)(t) by Cauchy's formula, adaptive quadrature."""
+    val, _ = quad(lambda s: (t - s) ** (j - 1) * s ** k * f(s), 0.0, t, epsabs=0, epsrel=1e-12,
+                  limit=200)
+    return val / math.factorial(j - 1)
+
+
+# quad warns when it reaches round-off before 1e-12; the assertion below is
+# the real check of the accuracy
+@pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
+@pytest.mark.parametrize("nu", [0, 1])
+def test_identity_holds_on_exact_solution(nu):
+    model = chain(2)
+    theta = np.array([1.0, 1.4, 0.8, 1.6, 900.0, 1100.0, 700.0])
+    reg = Regressors(model, nu=nu)
+    x, u = _modal_solution(model, theta, x0=np.array([2e-3, -1e-3]), v0=np.array([0.01, 0.02]),
+                           force_amp=np.array([1.0, -0.5]), omega=2 * np.pi * 7.0)
+    for t in (0.05, 0.13, 0.3):
+        z = np.zeros(reg.n_z)
+        for i in range(model.n):
+            for k in range(3):
+                for j in range(1, nu + 3):
+                    z[reg._index("x", i, k, j)] = _iterated(lambda s: x(s)[i], k, j, t)
+        for i in range(model.n_inputs):
+            for j in range(1, nu + 3):
+                z[reg._index("u", i, 2, j)] = _iterated(lambda s: u(s)[i], 2, j, t)
+        P, Q = (np.array(a) for a in reg.regressor(t, z, x(t), u(t), 1.0))
+        resid = P @ theta - Q.ravel()
+        # quadrature at 1e-12 relative on terms of size |P| |theta|
+        assert np.abs(resid).max() < 1e-11 * np.abs(P * theta).max()
+
+
+def test_regressor_sparsity_of_chain_row():
+    # DESIGN.md: row i of P has exactly four nonzeros: m_i, c_i, k_i, k_{i+1}
+    model = chain(4)
+    reg = Regressors(model)
+    P, _ = reg.regressor.call([ca.SX.sym("tau"), ca.SX.sym("z", reg.n_z), ca.SX.sym("x", 4),
+                               ca.SX.sym("u", 4), ca.SX.sym("T")])
+    sp = P.sparsity()
+    n = 4
+    for i in range(n):
+        cols = sorted(c for c in range(model.n_params) if sp.has_nz(i, c))
+        assert cols == [i, n + i, 2 * n + i, 2 * n + i + 1]
+
+
+def test_normal_matrix_cost_grows_linearly():
+    # the chain's normal matrix is sparse (banded after reordering): the
+    # number of nonzeros and the solve's operation count are O(n)
+    counts = {}
+    for n in (6, 12, 24):
+        reg = Regressors(chain(n))
+        counts[n] = (reg.A_sparsity.nnz(), reg.solve.n_instructions())
+    assert counts[24][0] <= 4.5 * counts[6][0]
+    assert counts[24][1] <= 4.5 * counts[6][1]
