@@ -296,9 +296,12 @@ class AlgebraicEstimator:
             st["S"] = np.array(reg.init(y, u)).ravel()
             st["t_start"] = t
             return self._stream_report(np.full(p, np.nan), 0.0, False)
-        fn = reg.start if st["s"] < reg.n_start else reg.step
-        S = fn(st["S"], y, u, st["s"], self.dt / self.T, self.T)
-        theta, rcond, resid = reg.solve(S)
+        args = (st["S"], y, u, st["s"], self.dt / self.T, self.T)
+        if st["s"] < reg.n_start:
+            S = reg.start(*args)
+            theta, rcond, resid = reg.solve(S)
+        else:  # one call: the Python overhead dominates the arithmetic here
+            S, theta, rcond, resid = reg.step_solve(*args)
         st["S"] = np.array(S).ravel()
         st["s"] += 1
         theta = np.array(theta).ravel()

@@ -89,10 +89,19 @@ class Regressors:
         identity holds at every sample, so starting later is consistent.
     step_solve : ``msd_est_step_solve(S, x, u, s, h, T) -> S_next, theta, rcond, residual``
         ``step`` followed by ``solve``.
+    kernels : dict of Functions
+        The same estimator split into parts with separate arguments, as the
+        generated C calls them: ``init(x, u) -> f0``;
+        ``step(z, f0.., A, b, c, x, u, s, h, T) -> z_next, f_next, A_next,
+        b_next, c_next`` (the caller keeps the integrand history);
+        ``start`` (same inputs, returns the whole history); and
+        ``solve(A, b, c) -> theta, rcond, residual``.  The functions above
+        are these kernels composed on one state vector ``S``.
     solve : ``msd_est_solve(S) -> theta, rcond, residual``
-        Jacobi-equilibrated sparse LDL^T solve of ``A theta = b``; ``rcond``
-        is the ratio of smallest to largest pivot of the equilibrated normal
-        matrix (<= 0 when it is not positive definite); ``residual`` is the
+        Sparse LDL^T solve of ``A theta = b`` (approximate minimum degree
+        ordering); ``rcond`` is the ratio of smallest to largest pivot of
+        the Jacobi-equilibrated normal matrix, 0 when it is not positive
+        definite; ``residual`` is the
         relative fit residual ``int |P theta - Q|^2 / int |Q|^2`` (the state
         also accumulates ``c = int |Q|^2``).
     """
@@ -231,45 +240,36 @@ class Regressors:
         return ca.vertcat(*z[3]), [ca.vertcat(*f[3]), ca.vertcat(*f[2]), ca.vertcat(*f[1])]
 
     def _build_estimator(self, P, Q):
-        s = self._sym
-        tau, x, u, z = s["tau"], s["x"], s["u"], s["z"]
         nz, depth = self.n_z, self.depth
-        p = self.model.n_params
+        n, m, p = self.model.n, self.model.n_inputs, self.model.n_params
 
         # sparsity of the normal matrix: upper triangle of P^T P
         self.A_sparsity = ca.triu(ca.mtimes(P.T, P)).sparsity()
         nnzA = self.A_sparsity.nnz()
-        self.n_state = nz + depth * nz + nnzA + p + 1
-        layout, off = {}, 0
-        for name, size in (("z", nz), ("F", depth * nz), ("A", nnzA), ("b", p), ("c", 1)):
-            layout[name] = slice(off, off + size)
-            off += size
-        self.layout = layout
 
-        S = ca.SX.sym("S", self.n_state)
-        zc = S[layout["z"]]
-        F = [S[layout["F"]][r * nz:(r + 1) * nz] for r in range(depth)]  # f_n, f_{n-1}, ...
-        Anz, bv, cv = S[layout["A"]], S[layout["b"]], S[layout["c"]]
-        xn = ca.SX.sym("x", self.model.n)
-        un = ca.SX.sym("u", self.model.n_inputs)
+        # -- kernels: the estimator split into its parts (what the C calls) --
+        zc = ca.SX.sym("z", nz)
+        F = [ca.SX.sym(f"f{r}", nz) for r in range(depth)]  # integrand at n, n-1, ...
+        Anz, bv, cv = ca.SX.sym("A", nnzA), ca.SX.sym("b", p), ca.SX.sym("c")
+        xn, un = ca.SX.sym("x", n), ca.SX.sym("u", m)
         sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
         tau_new = (sidx + 1) * h
-        ins = [S, xn, un, sidx, h, T]
-        in_names = ["S", "x", "u", "s", "h", "T"]
+        k_in = [zc, *F, Anz, bv, cv, xn, un, sidx, h, T]
+        k_in_names = ["z", *[f"f{r}" for r in range(depth)], "A", "b", "c", "x", "u", "s", "h", "T"]
+        normal_names = ["A_next", "b_next", "c_next"]
 
-        def accumulate(z_new, F_new, weight):
+        def accumulate(z_new, weight):
             Pn, Qn = self.regressor(tau_new, z_new, xn, un, T)
             A_new = Anz + weight * h * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity)
             b_new = bv + weight * h * ca.mtimes(Pn.T, Qn)
             c_new = cv + weight * h * ca.sumsqr(Qn)
-            return ca.vertcat(z_new, *F_new, A_new, b_new, c_new), (A_new, b_new, c_new)
+            return [A_new, b_new, c_new]
 
         z_st, f_st = self._advance(zc, F, xn, un, tau_new, h, self._rule)
-        S_st, normal_st = accumulate(z_st, [f_st] + F[:-1], 1)
-        self.step = ca.Function("msd_est_step", ins, [S_st], in_names, ["S_next"])
-        self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, *self._solve_expr(*normal_st)],
-                                      in_names, ["S_next", "theta", "rcond", "residual"])
-
+        kernels = {}
+        kernels["step"] = ca.Function(
+            "msd_kernel_step", k_in, [z_st, f_st, *accumulate(z_st, 1)], k_in_names,
+            ["z_next", "f_next", *normal_names])
         if self.n_start:
             # steps 0 and 1: trapezoidal placeholders, no accumulation;
             # step 2: all chains rebuilt from the cubic through samples 0..3
@@ -278,37 +278,63 @@ class Regressors:
             last = sidx >= self.n_start - 1
             z_new = ca.if_else(last, z_rb, z_tr)
             F_new = [ca.if_else(last, a, b) for a, b in zip(F_rb, [f_tr] + F[:-1])]
-            S_start, _ = accumulate(z_new, F_new, ca.if_else(last, 1, 0))
-            self.start = ca.Function("msd_est_start", ins, [S_start], in_names, ["S_next"])
+            kernels["start"] = ca.Function(
+                "msd_kernel_start", k_in, [z_new, *F_new, *accumulate(z_new, ca.if_else(last, 1, 0))],
+                k_in_names, ["z_next", *[f"f{r}_next" for r in range(depth)], *normal_names])
+        # first sample of a window: integrals zero, integrand history f_0
+        tau, z = self._sym["tau"], self._sym["z"]
+        f0 = ca.substitute(self._integrand(tau, z, xn, un), ca.vertcat(tau, z), ca.DM.zeros(nz + 1))
+        kernels["init"] = ca.Function("msd_kernel_init", [xn, un], [f0], ["x", "u"], ["f0"])
+        kernels["solve"] = ca.Function("msd_kernel_solve", [Anz, bv, cv],
+                                       list(self._solve_expr(Anz, bv, cv)), ["A", "b", "c"],
+                                       ["theta", "rcond", "residual"])
+        self.kernels = kernels
+
+        # -- the same kernels on one state vector S (Python, batch) ----------
+        self.n_state = nz + depth * nz + nnzA + p + 1
+        layout, off = {}, 0
+        for name, size in (("z", nz), ("F", depth * nz), ("A", nnzA), ("b", p), ("c", 1)):
+            layout[name] = slice(off, off + size)
+            off += size
+        self.layout = layout
+        S = ca.SX.sym("S", self.n_state)
+        parts = [S[layout["z"]], *[S[layout["F"]][r * nz:(r + 1) * nz] for r in range(depth)],
+                 S[layout["A"]], S[layout["b"]], S[layout["c"]]]
+        ins = [S, xn, un, sidx, h, T]
+        in_names = ["S", "x", "u", "s", "h", "T"]
+        z1, f1, *nrm = kernels["step"](*parts, xn, un, sidx, h, T)
+        S_st = ca.vertcat(z1, f1, *parts[1:depth], *nrm)  # history shifts by one
+        self.step = ca.Function("msd_est_step", ins, [S_st], in_names, ["S_next"])
+        self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, *kernels["solve"](*nrm)],
+                                      in_names, ["S_next", "theta", "rcond", "residual"])
+        if self.n_start:
+            out = kernels["start"](*parts, xn, un, sidx, h, T)
+            self.start = ca.Function("msd_est_start", ins, [ca.vertcat(*out)], in_names, ["S_next"])
         else:
             self.start = None
-
-        # state at the first sample of a window: integrals zero, history f_0
-        f0 = ca.substitute(self._integrand(tau, z, xn, un), ca.vertcat(tau, z),
-                           ca.DM.zeros(nz + 1))
-        S0 = ca.vertcat(ca.DM.zeros(nz), f0, ca.DM.zeros((depth - 1) * nz + nnzA + p + 1))
+        S0 = ca.vertcat(ca.DM.zeros(nz), kernels["init"](xn, un),
+                        ca.DM.zeros((depth - 1) * nz + nnzA + p + 1))
         self.init = ca.Function("msd_est_init", [xn, un], [S0], ["x", "u"], ["S"])
-
-        self.solve = ca.Function("msd_est_solve", [S], list(self._solve_expr(Anz, bv, cv)), ["S"],
+        self.solve = ca.Function("msd_est_solve", [S], kernels["solve"](*parts[depth + 1:]), ["S"],
                                  ["theta", "rcond", "residual"])
 
     def _solve_expr(self, Anz, bv, cv):
         """theta, rcond and the relative fit residual from the nonzeros of
         triu(A), b and c = int Q^T Q, symbolically."""
-        p = self.model.n_params
         Au = ca.SX(self.A_sparsity, Anz)
         A = Au + Au.T - ca.diag(ca.diag(Au))
+        D, LT, perm = ca.ldl(A, True)
+        theta = ca.ldl_solve(bv, D, LT, perm)
+        # Pivots of the Jacobi-equilibrated matrix diag(A)^-1/2 A diag(A)^-1/2
+        # are D_i / A_(p_i p_i): the conditioning figure needs no square root.
         dA = ca.diag(A)
-        sc = 1 / ca.sqrt(ca.fmax(dA, 1e-30))
-        As = A * ca.mtimes(sc, sc.T)
-        D, LT, perm = ca.ldl(As, True)
-        y = ca.ldl_solve(bv * sc, D, LT, perm)
-        theta = y * sc
-        # a NaN pivot fails `D > 0`, so it counts as not positive definite
-        n_bad = sum(ca.if_else(D[i] > 0, 0, 1) for i in range(D.numel()))
-        rcond = ca.if_else(n_bad == 0, ca.mmin(D) / ca.mmax(D), 0)
+        rel = [D[i] / dA[perm[i]] for i in range(D.numel())]
+        # a NaN pivot fails `> 0`, so it counts as not positive definite
+        n_bad = sum(ca.if_else(r > 0, 0, 1) for r in rel)
+        rcond = ca.if_else(n_bad == 0, _reduce(rel, "<") / _reduce(rel, ">"), 0)
         # int |P theta - Q|^2 / int |Q|^2 at the least-squares solution
-        residual = ca.fmax(cv - ca.dot(bv, theta), 0) / cv
+        J = cv - ca.dot(bv, theta)
+        residual = ca.if_else(J > 0, J, 0) / cv
         return theta, rcond, residual
 
     # -- helpers ------------------------------------------------------------
@@ -317,6 +343,15 @@ class Regressors:
         S = np.asarray(S, dtype=float).reshape(-1)
         Au = np.array(ca.DM(self.A_sparsity, S[self.layout["A"]]))
         return Au + Au.T - np.diag(np.diag(Au))
+
+
+def _reduce(values, op):
+    """Minimum ("<") or maximum (">") of SX scalars with comparisons only,
+    so the generated C needs no libm."""
+    out = values[0]
+    for v in values[1:]:
+        out = ca.if_else(v < out, v, out) if op == "<" else ca.if_else(v > out, v, out)
+    return out
 
 
 def _nz(expr, sparsity):

@@ -1,0 +1,632 @@
+"""Static-memory C for firmware, generated from the estimator's CasADi Functions.
+
+:func:`generate` writes a self-contained C99 module into a folder:
+
+``<prefix>_config.h``
+    ``<prefix>_real`` (float or double), sizes, status codes, parameter
+    order, the content hash of the description.
+``<prefix>_kernels.h/.c``
+    The estimator kernels (``init``, ``start``, ``step``, ``solve`` of
+    :attr:`msd_casadi.regressors.Regressors.kernels`) as CasADi's code
+    generator writes them, with the generator's run-time scaffolding
+    (metadata queries, null-pointer guards, helper functions) removed and
+    every symbol prefixed.
+``<prefix>_estimator.h/.c``
+    The firmware API: a caller-owned, fixed-size ``<prefix>_estimator_t``,
+    status codes, windows, readiness; no dynamic memory, no I/O, no
+    mutable globals.
+
+No timestamps: files carry a hash of what they were generated from, so
+regenerating the same description gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+
+import casadi as ca
+
+from . import __version__
+from .errors import InputError
+from .estimator import _model_key, _regressors
+from .model import Model, chain
+
+__all__ = ["generate", "GeneratedModule", "kernel_sources"]
+
+_PREFIX_RE = re.compile(r"[a-z][a-z0-9_]{0,15}")
+
+
+@dataclass
+class GeneratedModule:
+    """What :func:`generate` wrote."""
+
+    directory: str
+    prefix: str
+    precision: str
+    files: list[str] = field(default_factory=list)
+    digest: str = ""
+    sizes: dict = field(default_factory=dict)
+
+    @property
+    def sources(self) -> list[str]:
+        return [f for f in self.files if f.endswith(".c")]
+
+
+def kernel_sources(reg, prefix: str, precision: str) -> str:
+    """C source of the estimator kernels, from CasADi's code generator.
+
+    CasADi writes each Function as ``static int casadi_fN(arg, res, iw, w,
+    mem)`` plus public wrappers and metadata queries.  Only the bodies are
+    kept, renamed ``<prefix>_kernel_<name>(arg, res)``: they use neither
+    ``iw``, ``w`` nor ``mem`` (checked here), and the wrapper always passes
+    every argument, so the generator's null-pointer guards are dropped.
+    Anything else of the generator's found in a body is an error: the
+    output must be plain arithmetic on ``<prefix>_real``.
+    """
+    names = [k for k in ("init", "start", "step", "solve") if k in reg.kernels]
+    with tempfile.TemporaryDirectory() as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)
+        try:
+            cg = ca.CodeGenerator("kernels.c", {"casadi_real": f"{prefix}_real",
+                                                "with_export": False, "with_header": False})
+            for k in names:
+                cg.add(reg.kernels[k])
+            cg.generate()
+            text = open("kernels.c").read()
+        finally:
+            os.chdir(cwd)
+    bodies = {}
+    for m in re.finditer(r"/\* (msd_kernel_\w+):.*?\*/\nstatic int casadi_f(\d+)\(const casadi_real\*\* arg, "
+                         r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n\}\n",
+                         text, re.S):
+        bodies[m.group(1)[len("msd_kernel_"):]] = m.group(3)
+    if sorted(bodies) != sorted(names):
+        raise RuntimeError(f"unexpected CasADi code generator output: found kernels {sorted(bodies)}")
+    out = []
+    helpers = set()
+    for k in names:
+        body = bodies[k]
+        body = re.sub(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0", r"arg[\1][\2]", body)
+        body = re.sub(r"if \(res\[(\d+)\]!=0\) ", "", body)
+        body = re.sub(r"\n\s*return 0;\s*$", "", body)
+        body = body.replace("casadi_real", f"{prefix}_real")
+        for used in re.findall(r"\bcasadi_(\w+)\(", body):
+            helpers.add(used)
+        body = re.sub(r"\bcasadi_(sq)\(", rf"{prefix}_\1(", body)
+        if re.search(r"\b(iw|w|mem)\b", body):
+            raise RuntimeError(f"kernel {k} uses CasADi work arrays; the wrapper does not provide them")
+        if re.search(r"\bcasadi_|arg\[\d+\]\?|res\[\d+\]!=0", body):
+            raise RuntimeError(f"kernel {k} still references CasADi run-time code")
+        if precision == "float":
+            body = _float_literals(body)
+        fn = reg.kernels[k]
+        sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
+        doc = (f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
+               f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */")
+        out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
+    unknown = helpers - {"sq"}
+    if unknown:
+        raise RuntimeError(f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide")
+    head = ""
+    if "sq" in helpers:
+        head = f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n\n"
+    return head + "\n".join(out)
+
+
+_FLOAT_LIT = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(?![\w.])")
+
+
+def _float_literals(body: str) -> str:
+    """Suffix floating-point literals with ``f`` (no double arithmetic)."""
+    return _FLOAT_LIT.sub(lambda m: m.group(1) + "f", body)
+
+
+def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: int | None = None,
+             precision: str = "double", prefix: str = "msd", solve_every: int = 1,
+             extra_integrations: int = 0, quadrature: str = "am4",
+             min_rcond: float = 1e-6) -> GeneratedModule:
+    """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
+    chain) into ``out_dir``.
+
+    Parameters
+    ----------
+    model : Model, optional
+        Any topology; default ``chain(dof)``.
+    out_dir : str
+        Output folder (created if needed).
+    precision : {"double", "float"}
+        ``<prefix>_real``.  The float module contains no double-precision
+        operation (literals are suffixed, no libm calls).
+    prefix : str
+        Prefix of every exported symbol and file (lower case, <= 16 chars).
+    solve_every : int
+        Solve the normal equations every K samples (and at window ends);
+        the default 1 matches the Python estimator sample for sample.
+    extra_integrations, quadrature :
+        As for :class:`msd_casadi.AlgebraicEstimator`.
+    min_rcond : float
+        Default readiness threshold (changeable at run time).
+    """
+    if model is None:
+        if dof is None:
+            raise InputError("generate needs a model or dof")
+        model = chain(dof)
+    if precision not in ("double", "float"):
+        raise InputError(f"precision must be 'double' or 'float', got {precision!r}")
+    if not _PREFIX_RE.fullmatch(prefix or ""):
+        raise InputError(f"prefix must be a lower-case C identifier of at most 16 characters, "
+                         f"got {prefix!r}")
+    if int(solve_every) != solve_every or solve_every < 1:
+        raise InputError(f"solve_every must be an integer >= 1, got {solve_every!r}")
+    reg = _regressors(model, int(extra_integrations), quadrature)
+    P = prefix.upper()
+    real = "double" if precision == "double" else "float"
+    kernels = kernel_sources(reg, prefix, precision)
+    sizes = dict(N_DOF=model.n, N_INPUTS=model.n_inputs, N_PARAMS=model.n_params, N_Z=reg.n_z,
+                 N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
+                 SOLVE_EVERY=int(solve_every))
+    description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
+                             f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
+                             f"min_rcond={min_rcond!r}", f"casadi={ca.__version__}",
+                             f"msd_casadi={__version__}", kernels])
+    digest = hashlib.sha256(description.encode()).hexdigest()[:16]
+    os.makedirs(out_dir, exist_ok=True)
+    fmt = dict(p=prefix, P=P, real=real, digest=digest, version=__version__,
+               casadi=ca.__version__, names=", ".join(model.names), min_rcond=repr(float(min_rcond)),
+               lit="f" if precision == "float" else "", **sizes)
+    files = {
+        f"{prefix}_config.h": _CONFIG_H,
+        f"{prefix}_kernels.h": _KERNELS_H,
+        f"{prefix}_estimator.h": _ESTIMATOR_H,
+        f"{prefix}_estimator.c": _ESTIMATOR_C,
+    }
+    written = []
+    for name, template in files.items():
+        text = template.format(**fmt)
+        if not reg.n_start:
+            text = _drop_start(text)
+        written.append(_write(out_dir, name, text))
+    kc = _KERNELS_C_HEAD.format(**fmt) + kernels
+    written.append(_write(out_dir, f"{prefix}_kernels.c", kc))
+    return GeneratedModule(directory=os.path.abspath(out_dir), prefix=prefix, precision=precision,
+                           files=written, digest=digest, sizes=sizes)
+
+
+def _drop_start(text: str) -> str:
+    """Remove the blocks between ``/*START*/`` and ``/*END START*/`` (no
+    start-up kernel for the trapezoidal rule)."""
+    return re.sub(r"[ \t]*/\*START\*/.*?/\*END START\*/\n", "", text, flags=re.S)
+
+
+def _write(out_dir, name, text):
+    path = os.path.join(out_dir, name)
+    text = re.sub(r"[ \t]*/\*(END )?START\*/\n", "", text)
+    with open(path, "w") as fh:
+        fh.write(text)
+    return path
+
+
+_BANNER = """/* Generated by msd_casadi {version} (CasADi {casadi}) -- do not edit.
+ * Description hash {digest}: regenerating the same description gives this same file. */
+"""
+
+_CONFIG_H = _BANNER + """#ifndef {P}_CONFIG_H
+#define {P}_CONFIG_H
+
+/** Real type of the module ({real} precision). */
+typedef {real} {p}_real;
+
+#define {P}_N_DOF {N_DOF}          /**< positions (carriages) */
+#define {P}_N_INPUTS {N_INPUTS}       /**< forces */
+#define {P}_N_PARAMS {N_PARAMS}       /**< unknown parameters, order below */
+#define {P}_N_Z {N_Z}            /**< integral-chain states */
+#define {P}_N_HIST {N_HIST}          /**< integrand samples kept for the quadrature */
+#define {P}_N_A {N_A}            /**< nonzeros of the upper triangle of the normal matrix */
+#define {P}_N_START {N_START}         /**< start-up steps of a window */
+#define {P}_SOLVE_EVERY {SOLVE_EVERY}     /**< samples between solves of the normal equations */
+#define {P}_DEFAULT_MIN_RCOND {min_rcond}
+#define {P}_DESCRIPTION_HASH "{digest}"
+
+/** Parameter order (SI units: kg, N s/m, N/m): {names} */
+#define {P}_PARAM_NAMES "{names}"
+
+#define {P}_OK 0            /**< an estimate is available */
+#define {P}_NOT_READY 1     /**< no estimate yet (normal matrix not well conditioned) */
+#define {P}_BAD_INPUT (-1)  /**< NaN/Inf or out-of-range argument; nothing changed */
+
+#endif /* {P}_CONFIG_H */
+"""
+
+_KERNELS_H = _BANNER + """#ifndef {P}_KERNELS_H
+#define {P}_KERNELS_H
+
+#include "{p}_config.h"
+
+/* Internal kernels, called by {p}_estimator.c.  Every argument and result
+ * pointer must be valid (no NULL); results must not alias arguments. */
+void {p}_kernel_init(const {p}_real **arg, {p}_real **res);
+/*START*/void {p}_kernel_start(const {p}_real **arg, {p}_real **res);
+/*END START*/void {p}_kernel_step(const {p}_real **arg, {p}_real **res);
+void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
+
+#endif /* {P}_KERNELS_H */
+"""
+
+_KERNELS_C_HEAD = _BANNER + """/* Kernels of the algebraic estimator, written by CasADi's code generator
+ * from the Functions of msd_casadi.regressors.Regressors.kernels. */
+#include "{p}_kernels.h"
+
+"""
+
+_ESTIMATOR_H = _BANNER + """#ifndef {P}_ESTIMATOR_H
+#define {P}_ESTIMATOR_H
+
+/*
+ * On-line algebraic estimator of mass, damping and stiffness.
+ *
+ * Feed one sample of positions y (m) and forces u (N) per call of
+ * {p}_estimator_update().  The estimate (order {P}_PARAM_NAMES) is available
+ * once the normal matrix of the current window is well conditioned
+ * (rcond > min_rcond); before that {p}_estimator_parameters() returns
+ * {P}_NOT_READY and writes nothing.
+ *
+ * Windows: with window > 0 the integral chains restart every
+ * round(window / dt) samples; the last completed window's estimate is
+ * reported while a new one fills (hold = 1, default) or replaced as soon as
+ * the new window is ready (hold = 0).
+ *
+ * Memory: everything lives in the caller's {p}_estimator_t (no malloc, no
+ * globals); sizeof({p}_estimator_t) bytes, plus the stack of one call.
+ * Not thread-safe for one struct; separate structs are independent.
+ * Do not compile with -ffast-math: NaN checks must work.
+ */
+
+#include "{p}_config.h"
+
+typedef struct {{
+    {p}_real z[2][{P}_N_Z];                /* integral chains, two banks */
+    {p}_real A[2][{P}_N_A];                /* normal matrix (upper triangle nonzeros) */
+    {p}_real b[2][{P}_N_PARAMS];           /* right-hand side */
+    {p}_real c[2];                         /* integral of |Q|^2 */
+    {p}_real hist[{P}_N_HIST + 1][{P}_N_Z];  /* integrand history, a ring */
+/*START*/    {p}_real scratch[{P}_N_HIST][{P}_N_Z];   /* history out of the start-up kernel */
+/*END START*/    {p}_real theta_window[{P}_N_PARAMS];   /* current window's latest ready estimate */
+    {p}_real theta_last[{P}_N_PARAMS];     /* last completed window's estimate */
+    {p}_real rcond;                        /* conditioning figure at the last solve */
+    {p}_real residual;                     /* relative fit residual at the last solve */
+    {p}_real dt, h, T, min_rcond;
+    long window_steps;                     /* 0: a single window */
+    long steps;                            /* steps taken in the current window */
+    long since_solve;
+    long samples;                          /* samples accepted since reset */
+    int bank, ring;
+    int started, restart_pending, window_ready, have_last, hold, solve_every;
+}} {p}_estimator_t;
+
+/** Configure and reset.  dt > 0 (s); window >= 0 (s, 0: one window).
+ *  Returns {P}_OK, or {P}_BAD_INPUT (non-finite, non-positive dt, or a
+ *  window shorter than {P}_N_START + 2 samples) leaving *e unusable. */
+int {p}_estimator_init({p}_estimator_t *e, {p}_real dt, {p}_real window);
+
+/** Forget all data and estimates; keep the configuration. */
+void {p}_estimator_reset({p}_estimator_t *e);
+
+/** Start a new window at the next sample. */
+void {p}_estimator_restart({p}_estimator_t *e);
+
+/** Readiness threshold on rcond, in (0, 1).  {P}_OK or {P}_BAD_INPUT. */
+int {p}_estimator_set_min_rcond({p}_estimator_t *e, {p}_real min_rcond);
+
+/** Reporting policy: hold = 1 keeps the last completed window's estimate
+ *  while a new window fills, 0 switches as soon as the new one is ready. */
+void {p}_estimator_set_hold({p}_estimator_t *e, int hold);
+
+/** One sample.  Returns {P}_OK if an estimate is available, {P}_NOT_READY,
+ *  or {P}_BAD_INPUT (NULL pointer, NaN or Inf in y or u: state unchanged). */
+int {p}_estimator_update({p}_estimator_t *e, const {p}_real y[{P}_N_DOF],
+                         const {p}_real u[{P}_N_INPUTS]);
+
+/** Copy the reported estimate into theta.  {P}_OK, or {P}_NOT_READY (theta
+ *  untouched). */
+int {p}_estimator_parameters(const {p}_estimator_t *e, {p}_real theta[{P}_N_PARAMS]);
+
+/** Conditioning figure of the current window's normal matrix (0 if none). */
+{p}_real {p}_estimator_rcond(const {p}_estimator_t *e);
+
+#endif /* {P}_ESTIMATOR_H */
+"""
+
+_ESTIMATOR_C = _BANNER + """#include "{p}_estimator.h"
+#include "{p}_kernels.h"
+
+#include <math.h>   /* isfinite: a macro, no libm call */
+
+static int {p}_all_finite(const {p}_real *v, int n)
+{{
+    int i;
+    for (i = 0; i < n; ++i) {{
+        if (!isfinite(v[i])) {{
+            return 0;
+        }}
+    }}
+    return 1;
+}}
+
+static void {p}_zero({p}_real *v, int n)
+{{
+    int i;
+    for (i = 0; i < n; ++i) {{
+        v[i] = 0.0{lit};
+    }}
+}}
+
+static void {p}_copy({p}_real *dst, const {p}_real *src, int n)
+{{
+    int i;
+    for (i = 0; i < n; ++i) {{
+        dst[i] = src[i];
+    }}
+}}
+
+/* ring slot of the integrand k samples back */
+static int {p}_slot(const {p}_estimator_t *e, int k)
+{{
+    return (e->ring + ({P}_N_HIST + 1) - k) % ({P}_N_HIST + 1);
+}}
+
+/* first sample of a window: chains and normal equations zero, history f_0 */
+static void {p}_begin_window({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
+{{
+    const {p}_real *arg[2];
+    {p}_real *res[1];
+    int k;
+    e->bank = 0;
+    e->ring = 0;
+    {p}_zero(e->z[0], {P}_N_Z);
+    {p}_zero(e->A[0], {P}_N_A);
+    {p}_zero(e->b[0], {P}_N_PARAMS);
+    e->c[0] = 0.0{lit};
+    for (k = 1; k <= {P}_N_HIST; ++k) {{
+        {p}_zero(e->hist[k], {P}_N_Z);
+    }}
+    arg[0] = y;
+    arg[1] = u;
+    res[0] = e->hist[0];
+    {p}_kernel_init(arg, res);
+    e->steps = 0;
+    e->since_solve = 0;
+    e->window_ready = 0;
+    e->rcond = 0.0{lit};
+    e->residual = 1.0{lit};
+}}
+
+static void {p}_end_window({p}_estimator_t *e)
+{{
+    if (e->window_ready) {{
+        {p}_copy(e->theta_last, e->theta_window, {P}_N_PARAMS);
+        e->have_last = 1;
+    }}
+    e->window_ready = 0;
+}}
+
+static void {p}_solve({p}_estimator_t *e)
+{{
+    const {p}_real *arg[3];
+    {p}_real *res[3];
+    {p}_real theta[{P}_N_PARAMS];
+    {p}_real rcond, residual;
+    arg[0] = e->A[e->bank];
+    arg[1] = e->b[e->bank];
+    arg[2] = &e->c[e->bank];
+    res[0] = theta;
+    res[1] = &rcond;
+    res[2] = &residual;
+    {p}_kernel_solve(arg, res);
+    e->rcond = rcond;
+    e->residual = residual;
+    e->since_solve = 0;
+    if (rcond > e->min_rcond && {p}_all_finite(theta, {P}_N_PARAMS)) {{
+        {p}_copy(e->theta_window, theta, {P}_N_PARAMS);
+        e->window_ready = 1;
+    }}
+}}
+
+static void {p}_step({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
+{{
+    const {p}_real *arg[{P}_N_HIST + 10];
+    {p}_real *res[{P}_N_HIST + 4];
+    {p}_real s = ({p}_real)e->steps;
+    int nb = 1 - e->bank;
+    int k;
+    arg[0] = e->z[e->bank];
+    for (k = 0; k < {P}_N_HIST; ++k) {{
+        arg[1 + k] = e->hist[{p}_slot(e, k)];
+    }}
+    arg[{P}_N_HIST + 1] = e->A[e->bank];
+    arg[{P}_N_HIST + 2] = e->b[e->bank];
+    arg[{P}_N_HIST + 3] = &e->c[e->bank];
+    arg[{P}_N_HIST + 4] = y;
+    arg[{P}_N_HIST + 5] = u;
+    arg[{P}_N_HIST + 6] = &s;
+    arg[{P}_N_HIST + 7] = &e->h;
+    arg[{P}_N_HIST + 8] = &e->T;
+    res[0] = e->z[nb];
+/*START*/    if (e->steps < {P}_N_START) {{
+        for (k = 0; k < {P}_N_HIST; ++k) {{
+            res[1 + k] = e->scratch[k];
+        }}
+        res[{P}_N_HIST + 1] = e->A[nb];
+        res[{P}_N_HIST + 2] = e->b[nb];
+        res[{P}_N_HIST + 3] = &e->c[nb];
+        {p}_kernel_start(arg, res);
+        e->ring = {P}_N_HIST;
+        for (k = 0; k < {P}_N_HIST; ++k) {{
+            {p}_copy(e->hist[{P}_N_HIST - k], e->scratch[k], {P}_N_Z);
+        }}
+    }} else
+/*END START*/    {{
+        int next = (e->ring + 1) % ({P}_N_HIST + 1);
+        res[1] = e->hist[next];
+        res[2] = e->A[nb];
+        res[3] = e->b[nb];
+        res[4] = &e->c[nb];
+        {p}_kernel_step(arg, res);
+        e->ring = next;
+    }}
+    e->bank = nb;
+    e->steps += 1;
+    e->since_solve += 1;
+}}
+
+int {p}_estimator_init({p}_estimator_t *e, {p}_real dt, {p}_real window)
+{{
+    long steps = 0;
+    if (e == 0 || !isfinite(dt) || !isfinite(window) || !(dt > 0.0{lit}) || window < 0.0{lit}) {{
+        return {P}_BAD_INPUT;
+    }}
+    if (window > 0.0{lit}) {{
+        {p}_real ratio = window / dt;
+        if (!(ratio < 2.0e9{lit})) {{
+            return {P}_BAD_INPUT;
+        }}
+        steps = (long)(ratio + 0.5{lit});
+        if (steps < {P}_N_START + 2) {{
+            return {P}_BAD_INPUT;
+        }}
+    }}
+    e->dt = dt;
+    e->window_steps = steps;
+    e->T = window > 0.0{lit} ? window : 1.0{lit};
+    e->h = dt / e->T;
+    e->min_rcond = ({p}_real){P}_DEFAULT_MIN_RCOND;
+    e->hold = 1;
+    e->solve_every = {P}_SOLVE_EVERY;
+    {p}_estimator_reset(e);
+    return {P}_OK;
+}}
+
+void {p}_estimator_reset({p}_estimator_t *e)
+{{
+    if (e == 0) {{
+        return;
+    }}
+    e->started = 0;
+    e->restart_pending = 0;
+    e->window_ready = 0;
+    e->have_last = 0;
+    e->samples = 0;
+    e->steps = 0;
+    e->since_solve = 0;
+    e->rcond = 0.0{lit};
+    e->residual = 1.0{lit};
+}}
+
+void {p}_estimator_restart({p}_estimator_t *e)
+{{
+    if (e != 0 && e->started) {{
+        e->restart_pending = 1;
+    }}
+}}
+
+int {p}_estimator_set_min_rcond({p}_estimator_t *e, {p}_real min_rcond)
+{{
+    if (e == 0 || !(min_rcond > 0.0{lit}) || !(min_rcond < 1.0{lit})) {{
+        return {P}_BAD_INPUT;
+    }}
+    e->min_rcond = min_rcond;
+    return {P}_OK;
+}}
+
+void {p}_estimator_set_hold({p}_estimator_t *e, int hold)
+{{
+    if (e != 0) {{
+        e->hold = hold != 0;
+    }}
+}}
+
+static int {p}_status(const {p}_estimator_t *e)
+{{
+    return (e->window_ready || e->have_last) ? {P}_OK : {P}_NOT_READY;
+}}
+
+int {p}_estimator_update({p}_estimator_t *e, const {p}_real y[{P}_N_DOF],
+                         const {p}_real u[{P}_N_INPUTS])
+{{
+    if (e == 0 || y == 0 || u == 0 || !{p}_all_finite(y, {P}_N_DOF)
+        || !{p}_all_finite(u, {P}_N_INPUTS)) {{
+        return {P}_BAD_INPUT;
+    }}
+    e->samples += 1;
+    if (!e->started || e->restart_pending) {{
+        if (e->restart_pending) {{
+            {p}_end_window(e);
+        }}
+        e->started = 1;
+        e->restart_pending = 0;
+        {p}_begin_window(e, y, u);
+        return {p}_status(e);
+    }}
+    {p}_step(e, y, u);
+    if (e->since_solve >= e->solve_every
+        || (e->window_steps > 0 && e->steps >= e->window_steps)) {{
+        {p}_solve(e);
+    }}
+    if (e->window_steps > 0 && e->steps >= e->window_steps) {{
+        {p}_end_window(e);
+        {p}_begin_window(e, y, u);
+    }}
+    return {p}_status(e);
+}}
+
+int {p}_estimator_parameters(const {p}_estimator_t *e, {p}_real theta[{P}_N_PARAMS])
+{{
+    const {p}_real *src;
+    if (e == 0 || theta == 0) {{
+        return {P}_BAD_INPUT;
+    }}
+    if (e->have_last && (e->hold || !e->window_ready)) {{
+        src = e->theta_last;
+    }} else if (e->window_ready) {{
+        src = e->theta_window;
+    }} else {{
+        return {P}_NOT_READY;
+    }}
+    {p}_copy(theta, src, {P}_N_PARAMS);
+    return {P}_OK;
+}}
+
+{p}_real {p}_estimator_rcond(const {p}_estimator_t *e)
+{{
+    return e == 0 ? 0.0{lit} : e->rcond;
+}}
+"""
+
+
+def write_vectors(path, t, y, u, window: float | None = None, min_rcond: float = 1e-6,
+                  hold: bool = True, **estimator_kw) -> "np.ndarray":
+    """Run the Python estimator over a record and write what the C replay
+    test needs: the samples and, per sample, the status and reported
+    estimate, as exact hexadecimal floats.  Returns the reported estimates."""
+    import numpy as np
+
+    from .estimator import READY, AlgebraicEstimator
+
+    est = AlgebraicEstimator(window=window, min_rcond=min_rcond, hold=hold, **estimator_kw)
+    est.fit(t, y, u)
+    H = est.history_
+    dt = est.dt
+    with open(path, "w") as fh:
+        fh.write(f"msd-vectors 1 {t.size} {y.shape[1]} {u.shape[1]} {est.model.n_params}\n")
+        fh.write(f"{float(dt).hex()} {float(window or 0.0).hex()} {float(min_rcond).hex()} "
+                 f"{int(hold)} 1\n")
+        for k in range(t.size):
+            st = 0 if H["status"][k] == READY else 1
+            th = " ".join("nan" if not np.isfinite(v) else float(v).hex() for v in H["theta"][k])
+            fh.write(" ".join(float(v).hex() for v in y[k]) + " "
+                     + " ".join(float(v).hex() for v in u[k]) + f" {st} {th}\n")
+    return H["theta"]
