@@ -67,7 +67,8 @@ def kernel_sources(reg, prefix: str, precision: str) -> str:
     Anything else of the generator's found in a body is an error: the
     output must be plain arithmetic on ``<prefix>_real``.
     """
-    names = [k for k in ("init", "start", "step", "solve") if k in reg.kernels]
+    names = [k for k in ("init", "start", "rebuild_chain", "advance", "accumulate", "solve")
+             if k in reg.kernels]
     with tempfile.TemporaryDirectory() as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)
@@ -168,6 +169,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     real = "double" if precision == "double" else "float"
     kernels = kernel_sources(reg, prefix, precision)
     sizes = dict(N_DOF=model.n, N_INPUTS=model.n_inputs, N_PARAMS=model.n_params, N_Z=reg.n_z,
+                 N_CHAINS=reg.n_chains, N_LEVELS=reg.levels,
                  N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
                  SOLVE_EVERY=int(solve_every))
     description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
@@ -226,6 +228,8 @@ typedef {real} {p}_real;
 #define {P}_N_PARAMS {N_PARAMS}       /**< unknown parameters, order below */
 #define {P}_N_Z {N_Z}            /**< integral-chain states */
 #define {P}_N_HIST {N_HIST}          /**< integrand samples kept for the quadrature */
+#define {P}_N_CHAINS {N_CHAINS}        /**< integral chains (one per weighted signal) */
+#define {P}_N_LEVELS {N_LEVELS}        /**< integrations per chain */
 #define {P}_N_A {N_A}            /**< nonzeros of the upper triangle of the normal matrix */
 #define {P}_N_START {N_START}         /**< start-up steps of a window */
 #define {P}_SOLVE_EVERY {SOLVE_EVERY}     /**< samples between solves of the normal equations */
@@ -251,7 +255,9 @@ _KERNELS_H = _BANNER + """#ifndef {P}_KERNELS_H
  * pointer must be valid (no NULL); results must not alias arguments. */
 void {p}_kernel_init(const {p}_real **arg, {p}_real **res);
 /*START*/void {p}_kernel_start(const {p}_real **arg, {p}_real **res);
-/*END START*/void {p}_kernel_step(const {p}_real **arg, {p}_real **res);
+void {p}_kernel_rebuild_chain(const {p}_real **arg, {p}_real **res);
+/*END START*/void {p}_kernel_advance(const {p}_real **arg, {p}_real **res);
+void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
 
 #endif /* {P}_KERNELS_H */
@@ -294,7 +300,7 @@ typedef struct {{
     {p}_real b[2][{P}_N_PARAMS];           /* right-hand side */
     {p}_real c[2];                         /* integral of |Q|^2 */
     {p}_real hist[{P}_N_HIST + 1][{P}_N_Z];  /* integrand history, a ring */
-/*START*/    {p}_real scratch[{P}_N_HIST][{P}_N_Z];   /* history out of the start-up kernel */
+/*START*/    {p}_real scratch[3][{P}_N_Z];          /* history out of the start-up rebuild */
 /*END START*/    {p}_real theta_window[{P}_N_PARAMS];   /* current window's latest ready estimate */
     {p}_real theta_last[{P}_N_PARAMS];     /* last completed window's estimate */
     {p}_real rcond;                        /* conditioning figure at the last solve */
@@ -304,7 +310,7 @@ typedef struct {{
     long steps;                            /* steps taken in the current window */
     long since_solve;
     long samples;                          /* samples accepted since reset */
-    int bank, ring;
+    int bank, zbank, ring;                 /* banks of A/b/c and of z; f_n in hist[ring] */
     int started, restart_pending, window_ready, have_last, hold, solve_every;
 }} {p}_estimator_t;
 
@@ -386,6 +392,7 @@ static void {p}_begin_window({p}_estimator_t *e, const {p}_real *y, const {p}_re
     {p}_real *res[1];
     int k;
     e->bank = 0;
+    e->zbank = 0;
     e->ring = 0;
     {p}_zero(e->z[0], {P}_N_Z);
     {p}_zero(e->A[0], {P}_N_A);
@@ -436,51 +443,86 @@ static void {p}_solve({p}_estimator_t *e)
     }}
 }}
 
-static void {p}_step({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
+/* chains and integrand history at the new sample: advance (or a start-up
+ * step), then the normal equations unless still starting */
+/*START*/static void {p}_rebuild({p}_estimator_t *e)
 {{
-    const {p}_real *arg[{P}_N_HIST + 10];
-    {p}_real *res[{P}_N_HIST + 4];
+    /* every chain rebuilt from the cubic through the window's first four
+     * samples; hist holds the level-1 integrands at t0..t3 */
+    const {p}_real *arg[5];
+    {p}_real *res[4];
+    int c, k;
+    for (c = 0; c < {P}_N_CHAINS; ++c) {{
+        for (k = 0; k < 4; ++k) {{
+            arg[k] = &e->hist[{p}_slot(e, 3 - k)][c * {P}_N_LEVELS];
+        }}
+        arg[4] = &e->h;
+        res[0] = &e->z[e->zbank][c * {P}_N_LEVELS];
+        for (k = 0; k < 3; ++k) {{
+            res[1 + k] = &e->scratch[k][c * {P}_N_LEVELS];
+        }}
+        {p}_kernel_rebuild_chain(arg, res);
+    }}
+    for (k = 0; k < 3; ++k) {{
+        {p}_copy(e->hist[{p}_slot(e, k)], e->scratch[k], {P}_N_Z);
+    }}
+}}
+
+/*END START*/static void {p}_step({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
+{{
+    const {p}_real *arg[{P}_N_HIST + 9];   /* the larger of advance and accumulate */
+    {p}_real *res[3];
     {p}_real s = ({p}_real)e->steps;
+    int next = (e->ring + 1) % ({P}_N_HIST + 1);
     int nb = 1 - e->bank;
     int k;
-    arg[0] = e->z[e->bank];
-    for (k = 0; k < {P}_N_HIST; ++k) {{
-        arg[1 + k] = e->hist[{p}_slot(e, k)];
-    }}
-    arg[{P}_N_HIST + 1] = e->A[e->bank];
-    arg[{P}_N_HIST + 2] = e->b[e->bank];
-    arg[{P}_N_HIST + 3] = &e->c[e->bank];
-    arg[{P}_N_HIST + 4] = y;
-    arg[{P}_N_HIST + 5] = u;
-    arg[{P}_N_HIST + 6] = &s;
-    arg[{P}_N_HIST + 7] = &e->h;
-    arg[{P}_N_HIST + 8] = &e->T;
-    res[0] = e->z[nb];
+    arg[0] = e->z[e->zbank];
+    res[0] = e->z[1 - e->zbank];
+    res[1] = e->hist[next];
 /*START*/    if (e->steps < {P}_N_START) {{
-        for (k = 0; k < {P}_N_HIST; ++k) {{
-            res[1 + k] = e->scratch[k];
-        }}
-        res[{P}_N_HIST + 1] = e->A[nb];
-        res[{P}_N_HIST + 2] = e->b[nb];
-        res[{P}_N_HIST + 3] = &e->c[nb];
+        arg[1] = e->hist[e->ring];
+        arg[2] = y;
+        arg[3] = u;
+        arg[4] = &s;
+        arg[5] = &e->h;
         {p}_kernel_start(arg, res);
-        e->ring = {P}_N_HIST;
-        for (k = 0; k < {P}_N_HIST; ++k) {{
-            {p}_copy(e->hist[{P}_N_HIST - k], e->scratch[k], {P}_N_Z);
+        e->ring = next;
+        e->zbank = 1 - e->zbank;
+        e->steps += 1;
+        e->since_solve += 1;
+        if (e->steps < {P}_N_START) {{
+            return;             /* placeholders: the normal equations wait */
         }}
+        {p}_rebuild(e);
     }} else
 /*END START*/    {{
-        int next = (e->ring + 1) % ({P}_N_HIST + 1);
-        res[1] = e->hist[next];
-        res[2] = e->A[nb];
-        res[3] = e->b[nb];
-        res[4] = &e->c[nb];
-        {p}_kernel_step(arg, res);
+        for (k = 0; k < {P}_N_HIST; ++k) {{
+            arg[1 + k] = e->hist[{p}_slot(e, k)];
+        }}
+        arg[{P}_N_HIST + 1] = y;
+        arg[{P}_N_HIST + 2] = u;
+        arg[{P}_N_HIST + 3] = &s;
+        arg[{P}_N_HIST + 4] = &e->h;
+        {p}_kernel_advance(arg, res);
         e->ring = next;
+        e->zbank = 1 - e->zbank;
+        e->steps += 1;
+        e->since_solve += 1;
     }}
+    arg[0] = e->z[e->zbank];
+    arg[1] = e->A[e->bank];
+    arg[2] = e->b[e->bank];
+    arg[3] = &e->c[e->bank];
+    arg[4] = y;
+    arg[5] = u;
+    arg[6] = &s;
+    arg[7] = &e->h;
+    arg[8] = &e->T;
+    res[0] = e->A[nb];
+    res[1] = e->b[nb];
+    res[2] = &e->c[nb];
+    {p}_kernel_accumulate(arg, res);
     e->bank = nb;
-    e->steps += 1;
-    e->since_solve += 1;
 }}
 
 int {p}_estimator_init({p}_estimator_t *e, {p}_real dt, {p}_real window)

@@ -92,18 +92,13 @@ class Regressors:
     kernels : dict of Functions
         The same estimator split into parts with separate arguments, as the
         generated C calls them: ``init(x, u) -> f0``;
-        ``step(z, f0.., A, b, c, x, u, s, h, T) -> z_next, f_next, A_next,
-        b_next, c_next`` (the caller keeps the integrand history);
-        ``start`` (same inputs, returns the whole history); and
-        ``solve(A, b, c) -> theta, rcond, residual``.  The functions above
-        are these kernels composed on one state vector ``S``.
-    solve : ``msd_est_solve(S) -> theta, rcond, residual``
-        Sparse LDL^T solve of ``A theta = b`` (approximate minimum degree
-        ordering); ``rcond`` is the ratio of smallest to largest pivot of
-        the Jacobi-equilibrated normal matrix, 0 when it is not positive
-        definite; ``residual`` is the
-        relative fit residual ``int |P theta - Q|^2 / int |Q|^2`` (the state
-        also accumulates ``c = int |Q|^2``).
+        ``advance(z, f0.., x, u, s, h) -> z_next, f_next`` (the caller keeps
+        the integrand history); ``accumulate(z, A, b, c, x, u, s, h, T) ->
+        A_next, b_next, c_next`` (z: chains at the new sample);
+        ``start(z, f0, x, u, s, h)`` for the first ``n_start - 1`` steps and
+        ``rebuild_chain(g0..g3, h)`` applied to every chain at the last
+        start-up step; ``solve(A, b, c) -> theta, rcond, residual``.  The
+        functions above are these kernels composed on one state vector S.
     """
 
     def __init__(self, model: Model, nu: int = 0, quadrature: str = "am4"):
@@ -217,31 +212,31 @@ class Regressors:
                 z_new[i] = zc[i] + h * (weights[0] * f_new[i] + hist[i])
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
 
-    def _rebuild(self, F, xn, un, tau_new, h):
-        """Chains at the fourth sample of a window, all integrals from cubic
-        interpolation of the first four samples (replaces the low-order
-        start).  Returns ``(z_new, [f_3, f_2, f_1])``."""
-        nz = self.n_z
-        f3 = self._integrand(tau_new, ca.SX.zeros(nz), xn, un)
-        g = [F[2], F[1], F[0], f3]  # level-1 integrands at t0..t3 (others overwritten)
-        z = [[None] * nz for _ in range(4)]  # chain values at t0..t3
-        f = [[None] * nz for _ in range(4)]  # integrand values at t0..t3
+    def _rebuild_chain_function(self, h):
+        """One chain (all its levels) at the fourth sample of a window, every
+        integral from the cubic through the first four samples (replaces the
+        low-order start).  Inputs: the level-1 integrand at t0..t3.
+        Outputs: the chain at t3 and its integrands at t3, t2, t1."""
+        L = self.levels
+        g = [ca.SX.sym(f"g{r}") for r in range(4)]
         rules = ((9, 19, -5, 1), (-1, 13, 13, -1), (1, -5, 19, 9))
-        for lev, idx in enumerate(self.level_order()):
-            for i in idx:
-                gi = [g[r][i] for r in range(4)] if lev == 0 else [z[r][i - 1] for r in range(4)]
-                acc = ca.SX(0)
-                z[0][i] = acc
-                for r, rule in enumerate(rules):
-                    acc = acc + h / 24 * sum(c * gv for c, gv in zip(rule, gi))
-                    z[r + 1][i] = acc
-                for r in range(4):
-                    f[r][i] = gi[r]
-        return ca.vertcat(*z[3]), [ca.vertcat(*f[3]), ca.vertcat(*f[2]), ca.vertcat(*f[1])]
+        vals = [list(g)]  # integrand samples t0..t3 of each level
+        for _ in range(L):
+            gi = vals[-1]
+            acc, cum = ca.SX(0), [ca.SX(0)]
+            for rule in rules:
+                acc = acc + h / 24 * sum(c * gv for c, gv in zip(rule, gi))
+                cum.append(acc)
+            vals.append(cum)  # this level at t0..t3 feeds the next level
+        z3 = ca.vertcat(*[vals[j + 1][3] for j in range(L)])
+        hist = [ca.vertcat(*[vals[j][r] for j in range(L)]) for r in (3, 2, 1)]
+        return ca.Function("msd_kernel_rebuild_chain", [*g, h], [z3, *hist],
+                           ["g0", "g1", "g2", "g3", "h"], ["z_next", "f0_next", "f1_next", "f2_next"])
 
     def _build_estimator(self, P, Q):
-        nz, depth = self.n_z, self.depth
+        nz, depth, L = self.n_z, self.depth, self.levels
         n, m, p = self.model.n, self.model.n_inputs, self.model.n_params
+        self.n_chains = nz // L
 
         # sparsity of the normal matrix: upper triangle of P^T P
         self.A_sparsity = ca.triu(ca.mtimes(P.T, P)).sparsity()
@@ -254,33 +249,28 @@ class Regressors:
         xn, un = ca.SX.sym("x", n), ca.SX.sym("u", m)
         sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
         tau_new = (sidx + 1) * h
-        k_in = [zc, *F, Anz, bv, cv, xn, un, sidx, h, T]
-        k_in_names = ["z", *[f"f{r}" for r in range(depth)], "A", "b", "c", "x", "u", "s", "h", "T"]
-        normal_names = ["A_next", "b_next", "c_next"]
-
-        def accumulate(z_new, weight):
-            Pn, Qn = self.regressor(tau_new, z_new, xn, un, T)
-            A_new = Anz + weight * h * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity)
-            b_new = bv + weight * h * ca.mtimes(Pn.T, Qn)
-            c_new = cv + weight * h * ca.sumsqr(Qn)
-            return [A_new, b_new, c_new]
+        f_names = [f"f{r}" for r in range(depth)]
+        kernels = {}
 
         z_st, f_st = self._advance(zc, F, xn, un, tau_new, h, self._rule)
-        kernels = {}
-        kernels["step"] = ca.Function(
-            "msd_kernel_step", k_in, [z_st, f_st, *accumulate(z_st, 1)], k_in_names,
-            ["z_next", "f_next", *normal_names])
+        kernels["advance"] = ca.Function("msd_kernel_advance", [zc, *F, xn, un, sidx, h],
+                                         [z_st, f_st], ["z", *f_names, "x", "u", "s", "h"],
+                                         ["z_next", "f_next"])
+        # z here is the chains at the new sample (s + 1) h
+        Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
+        kernels["accumulate"] = ca.Function(
+            "msd_kernel_accumulate", [zc, Anz, bv, cv, xn, un, sidx, h, T],
+            [Anz + h * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
+             bv + h * ca.mtimes(Pn.T, Qn), cv + h * ca.sumsqr(Qn)],
+            ["z", "A", "b", "c", "x", "u", "s", "h", "T"], ["A_next", "b_next", "c_next"])
         if self.n_start:
-            # steps 0 and 1: trapezoidal placeholders, no accumulation;
-            # step 2: all chains rebuilt from the cubic through samples 0..3
-            z_tr, f_tr = self._advance(zc, F, xn, un, tau_new, h, (0.5, 0.5))
-            z_rb, F_rb = self._rebuild(F, xn, un, tau_new, h)
-            last = sidx >= self.n_start - 1
-            z_new = ca.if_else(last, z_rb, z_tr)
-            F_new = [ca.if_else(last, a, b) for a, b in zip(F_rb, [f_tr] + F[:-1])]
-            kernels["start"] = ca.Function(
-                "msd_kernel_start", k_in, [z_new, *F_new, *accumulate(z_new, ca.if_else(last, 1, 0))],
-                k_in_names, ["z_next", *[f"f{r}_next" for r in range(depth)], *normal_names])
+            # steps 0 and 1 of a window: trapezoidal placeholders, no
+            # accumulation; step 2 rebuilds every chain (rebuild_chain)
+            z_tr, f_tr = self._advance(zc, F[:1], xn, un, tau_new, h, (0.5, 0.5))
+            kernels["start"] = ca.Function("msd_kernel_start", [zc, F[0], xn, un, sidx, h],
+                                           [z_tr, f_tr], ["z", "f0", "x", "u", "s", "h"],
+                                           ["z_next", "f_next"])
+            kernels["rebuild_chain"] = self._rebuild_chain_function(ca.SX.sym("h"))
         # first sample of a window: integrals zero, integrand history f_0
         tau, z = self._sym["tau"], self._sym["z"]
         f0 = ca.substitute(self._integrand(tau, z, xn, un), ca.vertcat(tau, z), ca.DM.zeros(nz + 1))
@@ -298,24 +288,40 @@ class Regressors:
             off += size
         self.layout = layout
         S = ca.SX.sym("S", self.n_state)
-        parts = [S[layout["z"]], *[S[layout["F"]][r * nz:(r + 1) * nz] for r in range(depth)],
-                 S[layout["A"]], S[layout["b"]], S[layout["c"]]]
+        zs = S[layout["z"]]
+        Fs = [S[layout["F"]][r * nz:(r + 1) * nz] for r in range(depth)]
+        normal = [S[layout["A"]], S[layout["b"]], S[layout["c"]]]
         ins = [S, xn, un, sidx, h, T]
         in_names = ["S", "x", "u", "s", "h", "T"]
-        z1, f1, *nrm = kernels["step"](*parts, xn, un, sidx, h, T)
-        S_st = ca.vertcat(z1, f1, *parts[1:depth], *nrm)  # history shifts by one
+        z1, f1 = kernels["advance"](zs, *Fs, xn, un, sidx, h)
+        nrm = kernels["accumulate"](z1, *normal, xn, un, sidx, h, T)
+        S_st = ca.vertcat(z1, f1, *Fs[:-1], *nrm)  # history shifts by one
         self.step = ca.Function("msd_est_step", ins, [S_st], in_names, ["S_next"])
         self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, *kernels["solve"](*nrm)],
                                       in_names, ["S_next", "theta", "rcond", "residual"])
         if self.n_start:
-            out = kernels["start"](*parts, xn, un, sidx, h, T)
-            self.start = ca.Function("msd_est_start", ins, [ca.vertcat(*out)], in_names, ["S_next"])
+            z_tr, f_tr = kernels["start"](zs, Fs[0], xn, un, sidx, h)
+            S_tr = ca.vertcat(z_tr, f_tr, *Fs[:-1], *normal)
+            # rebuild: level-1 integrands at t0..t3 are F2, F1, F0 and f_tr
+            z_rb, F_rb = [], [[], [], []]
+            for c in range(self.n_chains):
+                g = [Fs[2][c * L], Fs[1][c * L], Fs[0][c * L], f_tr[c * L]]
+                zc_, *hc = kernels["rebuild_chain"](*g, h)
+                z_rb.append(zc_)
+                for r in range(3):
+                    F_rb[r].append(hc[r])
+            z_rb = ca.vertcat(*z_rb)
+            S_rb = ca.vertcat(z_rb, *[ca.vertcat(*col) for col in F_rb],
+                              *kernels["accumulate"](z_rb, *normal, xn, un, sidx, h, T))
+            self.start = ca.Function("msd_est_start", ins,
+                                     [ca.if_else(sidx >= self.n_start - 1, S_rb, S_tr)],
+                                     in_names, ["S_next"])
         else:
             self.start = None
         S0 = ca.vertcat(ca.DM.zeros(nz), kernels["init"](xn, un),
                         ca.DM.zeros((depth - 1) * nz + nnzA + p + 1))
         self.init = ca.Function("msd_est_init", [xn, un], [S0], ["x", "u"], ["S"])
-        self.solve = ca.Function("msd_est_solve", [S], kernels["solve"](*parts[depth + 1:]), ["S"],
+        self.solve = ca.Function("msd_est_solve", [S], kernels["solve"](*normal), ["S"],
                                  ["theta", "rcond", "residual"])
 
     def _solve_expr(self, Anz, bv, cv):

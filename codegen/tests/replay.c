@@ -33,34 +33,29 @@ static int read_real(FILE *f, double *out)
     return 1;
 }
 
-int main(int argc, char **argv)
+int replay_run(const char *path, double tol);
+
+int replay_run(const char *path, double tol)
 {
     static msd_estimator_t est;
     FILE *f;
     long n_samples, k, mismatches = 0, compared = 0;
     int n, m, p, hold, solve_every, i, status, expect;
-    double dt, window, min_rcond, tol = 1e-12, worst = 0.0, v;
+    double dt, window, min_rcond, worst = 0.0, v;
     msd_real y[MSD_N_DOF], u[MSD_N_INPUTS], theta[MSD_N_PARAMS];
     double ref[MSD_N_PARAMS];
 #ifdef MSD_COUNT_INSTRUCTIONS
     unsigned long c0, used, most = 0, total = 0, counted = 0;
 #endif
 
-    if (argc < 2) {
-        fprintf(stderr, "usage: replay VECTORS [TOLERANCE]\n");
-        return 2;
-    }
-    if (argc > 2) {
-        tol = strtod(argv[2], NULL);
-    }
-    f = fopen(argv[1], "r");
+    f = fopen(path, "r");
     if (f == NULL) {
-        fprintf(stderr, "replay: cannot open %s\n", argv[1]);
+        fprintf(stderr, "replay: cannot open %s\n", path);
         return 2;
     }
     if (fscanf(f, "msd-vectors 1 %ld %d %d %d", &n_samples, &n, &m, &p) != 4
         || n != MSD_N_DOF || m != MSD_N_INPUTS || p != MSD_N_PARAMS) {
-        fprintf(stderr, "replay: %s does not match this module's sizes\n", argv[1]);
+        fprintf(stderr, "replay: %s does not match this module's sizes\n", path);
         return 2;
     }
     if (!read_real(f, &dt) || !read_real(f, &window) || !read_real(f, &min_rcond)
@@ -138,7 +133,18 @@ int main(int argc, char **argv)
     return (mismatches == 0 && worst <= tol && compared > 0) ? 0 : 1;
 
 truncated:
-    fprintf(stderr, "replay: %s ends early at sample %ld\n", argv[1], k);
+    fprintf(stderr, "replay: %s ends early at sample %ld\n", path, k);
     fclose(f);
     return 2;
 }
+
+#ifndef MSD_FIRMWARE
+int main(int argc, char **argv)
+{
+    if (argc < 2) {
+        fprintf(stderr, "usage: replay VECTORS [TOLERANCE]\n");
+        return 2;
+    }
+    return replay_run(argv[1], argc > 2 ? strtod(argv[2], NULL) : 1e-12);
+}
+#endif
