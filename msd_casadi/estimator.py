@@ -26,7 +26,9 @@ window's estimate replaces the old one as soon as it is ready.
 from __future__ import annotations
 
 import functools
+import os
 import shutil
+import tempfile
 import warnings
 from dataclasses import dataclass
 
@@ -543,8 +545,11 @@ def _block(reg: Regressors, K: int, jit: bool):
                                                    ca.repmat(T, 1, K))
     opts = {}
     if jit:
-        opts = {"jit": True, "compiler": "shell",
-                "jit_options": {"compiler": _compiler(), "flags": ["-O2"], "verbose": False}}
+        tmp = _jit_dir()
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True,
+                "jit_name": f"msd_block{K}",
+                "jit_options": {"compiler": _compiler(), "flags": ["-O2"], "verbose": False,
+                                "directory": tmp}}
     try:
         fn = ca.Function(f"msd_est_block{K}", [S, X, U, s, h, T], [S_all[:, -1], th, rc, rs],
                          ["S", "X", "U", "s", "h", "T"], ["S_next", "theta", "rcond", "residual"],
@@ -554,6 +559,13 @@ def _block(reg: Regressors, K: int, jit: bool):
         return _block(reg, K, False)
     _BLOCK_CACHE[key] = fn
     return fn
+
+
+@functools.lru_cache(maxsize=1)
+def _jit_dir():
+    """A private folder for the just-in-time compiler's files (never the
+    working directory)."""
+    return tempfile.mkdtemp(prefix="msd_casadi_jit_")
 
 
 @functools.lru_cache(maxsize=1)
