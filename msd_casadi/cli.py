@@ -81,6 +81,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--truth", default=None, help="JSON of true parameters (as written by "
                    "simulate) to print relative errors")
 
+    g = sub.add_parser("codegen", help="write the estimator as static-memory C for firmware")
+    g.add_argument("--dof", type=_positive(int), required=True, help="carriages of the chain")
+    g.add_argument("--out", required=True, help="output folder")
+    g.add_argument("--precision", choices=["double", "float"], default="double")
+    g.add_argument("--prefix", default="msd", help="prefix of every C symbol (default msd)")
+    g.add_argument("--solve-every", type=_positive(int), default=1, metavar="K",
+                   help="solve the normal equations every K samples (default 1)")
+    g.add_argument("--extra-integrations", type=_nonneg(int), default=0, metavar="NU")
+    g.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
+
     d = sub.add_parser("demo", help="the 6-DOF benchmark identification example")
     d.add_argument("--out", default=None, help="directory for the figure and JSON summary")
     return p
@@ -89,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"simulate": cmd_simulate, "identify": cmd_identify, "demo": cmd_demo}[args.command](args)
+        return {"simulate": cmd_simulate, "identify": cmd_identify, "codegen": cmd_codegen,
+                "demo": cmd_demo}[args.command](args)
     except InputError as exc:
         print(f"msd-casadi {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -199,6 +210,25 @@ def cmd_identify(args) -> int:
         plot_estimates(est, truth=truth, path=args.plot)
     if args.out:
         write_json(args.out, est.result())
+    return EXIT_OK
+
+
+# -- codegen ----------------------------------------------------------------------
+def cmd_codegen(args) -> int:
+    from .codegen import generate
+
+    parent = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(parent):
+        raise InputError(f"cannot write {args.out}: directory {parent} does not exist")
+    mod = generate(dof=args.dof, out_dir=args.out, precision=args.precision, prefix=args.prefix,
+                   solve_every=args.solve_every, extra_integrations=args.extra_integrations,
+                   quadrature=args.quadrature)
+    sz = mod.sizes
+    print(f"{args.dof}-DOF chain estimator, {args.precision}, prefix {args.prefix}, "
+          f"hash {mod.digest}: {sz['N_PARAMS']} parameters, {sz['N_Z']} chain states, "
+          f"{sz['N_A']} normal-matrix nonzeros")
+    for path in mod.files:
+        print(f"  {path}")
     return EXIT_OK
 
 

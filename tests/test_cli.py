@@ -122,3 +122,21 @@ def test_console_script_runs_demo(tmp_path):
     assert (tmp_path / "estimates.png").stat().st_size > 10_000
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert all(v["status"] == "ok" for v in summary.values())
+
+
+def test_codegen_command_writes_module(tmp_path, capsys):
+    out = tmp_path / "mod"
+    assert main(["codegen", "--dof", "3", "--out", str(out), "--precision", "float",
+                 "--prefix", "vib"]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["vib_config.h", "vib_estimator.c", "vib_estimator.h", "vib_kernels.c",
+                     "vib_kernels.h"]
+    config = (out / "vib_config.h").read_text()
+    assert "typedef float vib_real;" in config and "#define VIB_N_PARAMS 10" in config
+    assert "m1, m2, m3, c1, c2, c3, k1, k2, k3, k4" in config
+
+
+def test_codegen_command_rejects_bad_prefix(tmp_path, capsys):
+    assert main(["codegen", "--dof", "3", "--out", str(tmp_path / "m"), "--prefix", "9x"]) == EXIT_BAD_INPUT
+    assert "prefix" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
