@@ -370,60 +370,55 @@ class AlgebraicEstimator:
         keep[-1] = True
         kept_theta = np.full((int(keep.sum()), p), np.nan)
         kept_pos = np.cumsum(keep) - 1
-        block_fn = self._block_function(N)
+        runner = _BlockRunner(self._block_function(N), reg, y.shape[1], u.shape[1])
         windows = []
         starts = list(range(0, N - 1, W)) if W is not None else [0]
+        # sample 0 of the record: nothing yet
+        rep0, st0, _ = policy.block(np.full((1, p), np.nan), np.array([False]))
+        status[0] = st0[0]
+        if keep[0]:
+            kept_theta[0] = rep0[0]
         for w_idx, a in enumerate(starts):
             b = min(a + W, N - 1) if W is not None else N - 1
+            win = dict(t_ready=None, theta=np.full(p, np.nan), rcond=0.0)
+
+            def consume(k0, th, rc, rs):
+                """Report samples k0 .. k0 + len(rc) - 1 of this window."""
+                ready = self._ready(rc, rs, th)
+                rep, st, wth = policy.block(th, ready)
+                if win["t_ready"] is None and ready.any():
+                    win["t_ready"] = float(t[k0 + int(np.argmax(ready))] - t[0])
+                sl = slice(k0, k0 + rc.size)
+                status[sl], rcond[sl], resid[sl] = st, rc, rs
+                sel = keep[sl]
+                kept_theta[kept_pos[sl][sel]] = rep[sel]
+                win["theta"], win["rcond"] = wth[-1], float(rc[-1])
+
             S = np.array(reg.init(y[a], u[a])).ravel()
-            th_win = np.full((b - a, p), np.nan)
-            rc_win = np.zeros(b - a)
-            rs_win = np.ones(b - a)
             n_st = min(reg.n_start, b - a)
             for s in range(n_st):
                 S = np.array(reg.start(S, y[a + s + 1], u[a + s + 1], s, h, T)).ravel()
                 th, rc, rs = reg.solve(S)
-                th_win[s], rc_win[s], rs_win[s] = np.array(th).ravel(), float(rc), float(rs)
+                consume(a + s + 1, np.array(th).reshape(1, p), np.array([float(rc)]),
+                        np.array([float(rs)]))
             k = a + n_st + 1
             while k <= b:
                 K = min(BLOCK, b - k + 1)
-                xs = np.zeros((y.shape[1], BLOCK))
-                us = np.zeros((u.shape[1], BLOCK))
-                xs[:, :K] = y[k:k + K].T
-                us[:, :K] = u[k:k + K].T
-                svals = np.arange(k - a - 1, k - a - 1 + BLOCK, dtype=float)
-                S_next, th, rc, rs = block_fn(S, xs, us, svals, h, T)
-                S = np.array(S_next).ravel()
-                th_win[k - a - 1:k - a - 1 + K] = np.array(th)[:, :K].T
-                rc_win[k - a - 1:k - a - 1 + K] = np.array(rc).ravel()[:K]
-                rs_win[k - a - 1:k - a - 1 + K] = np.array(rs).ravel()[:K]
+                S, th, rc, rs = runner(S, y[k:k + K], u[k:k + K], k - a - 1, h, T)
+                consume(k, th, rc, rs)
                 k += K
-            ready = self._ready(rc_win, rs_win, th_win)
-            first = w_idx == 0
-            if first:  # sample 0 of the record
-                rep0, st0, _ = policy.block(np.full((1, p), np.nan), np.array([False]))
-                status[0] = st0[0]
-                if keep[0]:
-                    kept_theta[0] = rep0[0]
-            rep, st, win = policy.block(th_win, ready)
-            t_ready_w = t[a + 1 + int(np.argmax(ready))] - t[0] if ready.any() else None
             complete = W is not None and b == a + W
             if complete or w_idx == len(starts) - 1:
                 windows.append(WindowResult(t_start=t[a] - t[0], t_end=t[b] - t[0],
-                                            theta=win[-1].copy(), rcond=float(rc_win[-1]),
-                                            ready=bool(np.isfinite(win[-1]).all()),
-                                            t_ready=t_ready_w))
+                                            theta=win["theta"].copy(), rcond=win["rcond"],
+                                            ready=bool(np.isfinite(win["theta"]).all()),
+                                            t_ready=win["t_ready"]))
             if complete:
                 last = policy.end_window()
-                if last is not None:
-                    rep[-1] = last
-                    st[-1] = READY
-            sl = slice(a + 1, b + 1)
-            status[sl] = st
-            rcond[sl] = rc_win
-            resid[sl] = rs_win
-            sel = keep[sl]
-            kept_theta[kept_pos[sl][sel]] = rep[sel]
+                if last is not None:  # the boundary sample reports the closed window
+                    status[b] = READY
+                    if keep[b]:
+                        kept_theta[kept_pos[b]] = last
         self.history_ = dict(t=t - t[0], status=status, rcond=rcond, residual=resid,
                              t_theta=(t - t[0])[keep], theta=kept_theta)
         self.theta_ = kept_theta[-1].copy()
@@ -527,6 +522,42 @@ def _regressors(model: Model, nu: int, quadrature: str) -> Regressors:
 
 
 _BLOCK_CACHE: dict = {}
+
+
+class _BlockRunner:
+    """Evaluates a block Function through CasADi's buffer interface: inputs
+    and outputs are numpy arrays passed without conversion (a (K, n) row-major
+    block of samples is the (n, K) column-major matrix CasADi expects)."""
+
+    def __init__(self, fn, reg, n, m):
+        K, p = BLOCK, reg.model.n_params
+        self.K = K
+        self.S = np.zeros(reg.n_state)
+        self.X, self.U = np.zeros((K, n)), np.zeros((K, m))
+        self.s, self.h, self.T = np.zeros(K), np.zeros(1), np.zeros(1)
+        self.S_next = np.zeros(reg.n_state)
+        self.theta, self.rcond, self.resid = np.zeros((K, p)), np.zeros(K), np.zeros(K)
+        self.buf, self._eval = fn.buffer()
+        for i, a in enumerate((self.S, self.X, self.U, self.s, self.h, self.T)):
+            self.buf.set_arg(i, memoryview(a))
+        for i, r in enumerate((self.S_next, self.theta, self.rcond, self.resid)):
+            self.buf.set_res(i, memoryview(r))
+
+    def __call__(self, S, y, u, s0, h, T):
+        """Steps s0, s0 + 1, ... over the samples y, u (at most K of them);
+        returns the state after the last one and per-sample theta, rcond,
+        residual (copies)."""
+        K = y.shape[0]
+        self.S[:] = S
+        self.X[:K], self.U[:K] = y, u
+        if K < self.K:  # padding: harmless samples whose outputs are dropped
+            self.X[K:] = 0.0
+            self.U[K:] = 0.0
+        self.s[:] = np.arange(s0, s0 + self.K)
+        self.h[0], self.T[0] = h, T
+        self._eval()
+        return (self.S_next.copy(), self.theta[:K].copy(), self.rcond[:K].copy(),
+                self.resid[:K].copy())
 
 
 def _block(reg: Regressors, K: int, jit: bool):

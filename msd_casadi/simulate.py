@@ -169,5 +169,7 @@ def multisine(t, n_channels: int, n_sines: int = 5, f_min: float = 0.5, f_max: f
     freqs = np.geomspace(f_min, f_max, n_sines)
     rng = np.random.default_rng(seed)
     phases = rng.uniform(0.0, 2 * np.pi, size=(n_channels, n_sines))
-    arg = 2 * np.pi * t[:, None, None] * freqs[None, None, :] + phases[None, :, :]
-    return amplitude * np.sin(arg).sum(axis=2)
+    out = np.zeros((t.size, n_channels))
+    for j, f in enumerate(freqs):  # one sine at a time: memory N x n_channels
+        out += np.sin(2 * np.pi * f * t[:, None] + phases[None, :, j])
+    return amplitude * out
