@@ -56,7 +56,7 @@ class GeneratedModule:
         return [f for f in self.files if f.endswith(".c")]
 
 
-def kernel_sources(reg, prefix: str, precision: str) -> str:
+def kernel_sources(reg, prefix: str, precision: str, loop: bool = False) -> str:
     """C source of the estimator kernels, from CasADi's code generator.
 
     CasADi writes each Function as ``static int casadi_fN(arg, res, iw, w,
@@ -67,7 +67,8 @@ def kernel_sources(reg, prefix: str, precision: str) -> str:
     Anything else of the generator's found in a body is an error: the
     output must be plain arithmetic on ``<prefix>_real``.
     """
-    names = [k for k in ("init", "start", "rebuild_chain", "advance", "accumulate", "solve")
+    chain_update = ("integrand", "advance_chain") if loop else ("advance",)
+    names = [k for k in ("init", "start", "rebuild_chain", *chain_update, "accumulate", "solve")
              if k in reg.kernels]
     with tempfile.TemporaryDirectory() as tmp:
         cwd = os.getcwd()
@@ -130,7 +131,7 @@ def _float_literals(body: str) -> str:
 def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: int | None = None,
              precision: str = "double", prefix: str = "msd", solve_every: int = 1,
              extra_integrations: int = 0, quadrature: str = "am4",
-             min_rcond: float = 1e-6) -> GeneratedModule:
+             min_rcond: float = 1e-6, loop_chains: bool | None = None) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
 
@@ -152,6 +153,12 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         As for :class:`msd_casadi.AlgebraicEstimator`.
     min_rcond : float
         Default readiness threshold (changeable at run time).
+    loop_chains : bool, optional
+        Update the integral chains in a loop over one generated per-chain
+        kernel instead of one unrolled kernel.  Unrolled is faster while the
+        code fits the instruction cache; the loop keeps the code size
+        independent of the model size.  Default: loop above 48 chains
+        (above 12 carriages for the chain).
     """
     if model is None:
         if dof is None:
@@ -167,14 +174,16 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     reg = _regressors(model, int(extra_integrations), quadrature)
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
-    kernels = kernel_sources(reg, prefix, precision)
+    loop = reg.n_chains > 48 if loop_chains is None else bool(loop_chains)
+    kernels = kernel_sources(reg, prefix, precision, loop)
     sizes = dict(N_DOF=model.n, N_INPUTS=model.n_inputs, N_PARAMS=model.n_params, N_Z=reg.n_z,
                  N_CHAINS=reg.n_chains, N_LEVELS=reg.levels,
                  N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
                  SOLVE_EVERY=int(solve_every))
     description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
-                             f"min_rcond={min_rcond!r}", f"casadi={ca.__version__}",
+                             f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
+                             f"casadi={ca.__version__}",
                              f"msd_casadi={__version__}", kernels])
     digest = hashlib.sha256(description.encode()).hexdigest()[:16]
     os.makedirs(out_dir, exist_ok=True)
@@ -191,7 +200,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     for name, template in files.items():
         text = template.format(**fmt)
         if not reg.n_start:
-            text = _drop_start(text)
+            text = _drop_block(text, "START")
+        text = _drop_block(text, "UNROLL" if loop else "LOOP")
         written.append(_write(out_dir, name, text))
     kc = _KERNELS_C_HEAD.format(**fmt) + kernels
     written.append(_write(out_dir, f"{prefix}_kernels.c", kc))
@@ -199,15 +209,16 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                            files=written, digest=digest, sizes=sizes)
 
 
-def _drop_start(text: str) -> str:
-    """Remove the blocks between ``/*START*/`` and ``/*END START*/`` (no
-    start-up kernel for the trapezoidal rule)."""
-    return re.sub(r"[ \t]*/\*START\*/.*?/\*END START\*/\n", "", text, flags=re.S)
+def _drop_block(text: str, tag: str) -> str:
+    """Remove the blocks between ``/*TAG*/`` and ``/*END TAG*/`` (optional
+    parts of the templates: START for the start-up kernels, LOOP/UNROLL for
+    the per-chain or unrolled chain update)."""
+    return re.sub(rf"/\*{tag}\*/.*?/\*END {tag}\*/", "", text, flags=re.S)
 
 
 def _write(out_dir, name, text):
     path = os.path.join(out_dir, name)
-    text = re.sub(r"[ \t]*/\*(END )?START\*/\n", "", text)
+    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL)\*/", "", text)
     with open(path, "w") as fh:
         fh.write(text)
     return path
@@ -256,7 +267,10 @@ _KERNELS_H = _BANNER + """#ifndef {P}_KERNELS_H
 void {p}_kernel_init(const {p}_real **arg, {p}_real **res);
 /*START*/void {p}_kernel_start(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_rebuild_chain(const {p}_real **arg, {p}_real **res);
-/*END START*/void {p}_kernel_advance(const {p}_real **arg, {p}_real **res);
+/*END START*//*UNROLL*/void {p}_kernel_advance(const {p}_real **arg, {p}_real **res);
+/*END UNROLL*//*LOOP*/void {p}_kernel_integrand(const {p}_real **arg, {p}_real **res);
+void {p}_kernel_advance_chain(const {p}_real **arg, {p}_real **res);
+/*END LOOP*/
 void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
 
@@ -496,7 +510,7 @@ static void {p}_solve({p}_estimator_t *e)
         {p}_rebuild(e);
     }} else
 /*END START*/    {{
-        for (k = 0; k < {P}_N_HIST; ++k) {{
+/*UNROLL*/        for (k = 0; k < {P}_N_HIST; ++k) {{
             arg[1 + k] = e->hist[{p}_slot(e, k)];
         }}
         arg[{P}_N_HIST + 1] = y;
@@ -504,7 +518,31 @@ static void {p}_solve({p}_estimator_t *e)
         arg[{P}_N_HIST + 3] = &s;
         arg[{P}_N_HIST + 4] = &e->h;
         {p}_kernel_advance(arg, res);
-        e->ring = next;
+/*END UNROLL*//*LOOP*/        /* one chain at a time: code size independent of the model size */
+        {p}_real g[{P}_N_CHAINS];
+        int c, slot[{P}_N_HIST];
+        for (k = 0; k < {P}_N_HIST; ++k) {{
+            slot[k] = {p}_slot(e, k);
+        }}
+        arg[0] = y;
+        arg[1] = u;
+        arg[2] = &s;
+        arg[3] = &e->h;
+        res[0] = g;
+        {p}_kernel_integrand(arg, res);
+        for (c = 0; c < {P}_N_CHAINS; ++c) {{
+            int off = c * {P}_N_LEVELS;
+            arg[0] = e->z[e->zbank] + off;
+            for (k = 0; k < {P}_N_HIST; ++k) {{
+                arg[1 + k] = e->hist[slot[k]] + off;
+            }}
+            arg[{P}_N_HIST + 1] = &g[c];
+            arg[{P}_N_HIST + 2] = &e->h;
+            res[0] = e->z[1 - e->zbank] + off;
+            res[1] = e->hist[next] + off;
+            {p}_kernel_advance_chain(arg, res);
+        }}
+/*END LOOP*/        e->ring = next;
         e->zbank = 1 - e->zbank;
         e->steps += 1;
         e->since_solve += 1;

@@ -115,6 +115,7 @@ class Regressors:
         L = self.nu + 2  # integration levels per chain
         self.levels = L
         self.n_z = 3 * L * n + L * m
+        self.n_chains = 3 * n + m
 
         tau = ca.SX.sym("tau")
         x = ca.SX.sym("x", n)
@@ -198,18 +199,27 @@ class Regressors:
         """Chains at the new sample by a linear multistep rule.
 
         ``weights[0]`` multiplies the integrand at the new sample,
-        ``weights[r]`` the one r samples back (held in ``F[r-1]``).  Levels
-        are updated in order: the integrand of level j at the new sample is
-        level j-1 at the new sample.  Returns ``(z_new, f_new)``."""
-        nz = self.n_z
+        ``weights[r]`` the one r samples back (held in ``F[r-1]``).
+        Returns ``(z_new, f_new)``."""
+        L = self.levels
+        g = self._integrand(tau_new, zc, xn, un)
+        z_new, f_new = [], []
+        for c in range(self.n_chains):
+            sl = slice(c * L, (c + 1) * L)
+            z1, f1 = self._advance_chain(zc[sl], [Fr[sl] for Fr in F], g[c * L], h, weights)
+            z_new.append(z1)
+            f_new.append(f1)
+        return ca.vertcat(*z_new), ca.vertcat(*f_new)
+
+    def _advance_chain(self, z, F, g, h, weights):
+        """One chain: its levels in order, the integrand of level j at the new
+        sample being level j-1 at the new sample (``g`` for level 1)."""
         hist = sum(weights[r] * F[r - 1] for r in range(1, len(weights)))
-        f_lev1 = self._integrand(tau_new, zc, xn, un)
-        z_new, f_new = [None] * nz, [None] * nz
-        for lev, idx in enumerate(self.level_order()):
-            for i in idx:
-                # levels of one chain are contiguous in z: level j-1 is at i-1
-                f_new[i] = f_lev1[i] if lev == 0 else z_new[i - 1]
-                z_new[i] = zc[i] + h * (weights[0] * f_new[i] + hist[i])
+        z_new, f_new = [], []
+        for j in range(self.levels):
+            f = g if j == 0 else z_new[j - 1]
+            z_new.append(z[j] + h * (weights[0] * f + hist[j]))
+            f_new.append(f)
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
 
     def _rebuild_chain_function(self, h):
@@ -236,7 +246,6 @@ class Regressors:
     def _build_estimator(self, P, Q):
         nz, depth, L = self.n_z, self.depth, self.levels
         n, m, p = self.model.n, self.model.n_inputs, self.model.n_params
-        self.n_chains = nz // L
 
         # sparsity of the normal matrix: upper triangle of P^T P
         self.A_sparsity = ca.triu(ca.mtimes(P.T, P)).sparsity()
@@ -256,6 +265,15 @@ class Regressors:
         kernels["advance"] = ca.Function("msd_kernel_advance", [zc, *F, xn, un, sidx, h],
                                          [z_st, f_st], ["z", *f_names, "x", "u", "s", "h"],
                                          ["z_next", "f_next"])
+        # the same, one chain at a time (for loops in the generated C)
+        zl, Fl, g1 = ca.SX.sym("z", L), [ca.SX.sym(f"f{r}", L) for r in range(depth)], ca.SX.sym("g")
+        kernels["advance_chain"] = ca.Function(
+            "msd_kernel_advance_chain", [zl, *Fl, g1, h],
+            list(self._advance_chain(zl, Fl, g1, h, self._rule)), ["z", *f_names, "g", "h"],
+            ["z_next", "f_next"])
+        g_all = self._integrand(tau_new, zc, xn, un)
+        kernels["integrand"] = ca.Function(
+            "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"])
         # z here is the chains at the new sample (s + 1) h
         Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
         kernels["accumulate"] = ca.Function(
