@@ -285,7 +285,8 @@ class AlgebraicEstimator:
         p = self.model.n_params
         st = self._stream
         if st is None:
-            st = self._stream = dict(k=0, s=0, window=0, S=None, restart=False,
+            runner = _BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
+            st = self._stream = dict(k=0, s=0, window=0, S=None, restart=False, runner=runner,
                                      policy=_Policy(p, self.hold), W=self._window_steps(self.dt),
                                      t_start=0.0)
             st["S"] = np.array(reg.init(y, u)).ravel()
@@ -298,16 +299,17 @@ class AlgebraicEstimator:
             st["S"] = np.array(reg.init(y, u)).ravel()
             st["t_start"] = t
             return self._stream_report(np.full(p, np.nan), 0.0, False)
-        args = (st["S"], y, u, st["s"], self.dt / self.T, self.T)
         if st["s"] < reg.n_start:
-            S = reg.start(*args)
+            S = reg.start(st["S"], y, u, st["s"], self.dt / self.T, self.T)
             theta, rcond, resid = reg.solve(S)
-        else:  # one call: the Python overhead dominates the arithmetic here
-            S, theta, rcond, resid = reg.step_solve(*args)
-        st["S"] = np.array(S).ravel()
+            st["S"] = np.array(S).ravel()
+            theta = np.array(theta).ravel()
+            rcond, resid = float(rcond), float(resid)
+        else:  # the same step_solve, through the buffer interface (no conversions)
+            S, theta, rc, rs = st["runner"](st["S"], y[None, :], u[None, :], st["s"],
+                                              self.dt / self.T, self.T)
+            st["S"], theta, rcond, resid = S, theta[0], float(rc[0]), float(rs[0])
         st["s"] += 1
-        theta = np.array(theta).ravel()
-        rcond, resid = float(rcond), float(resid)
         ready = bool(self._ready(np.array([rcond]), np.array([resid]), theta[None, :])[0])
         res = self._stream_report(theta, rcond, ready)
         if st["W"] is not None and st["s"] >= st["W"]:
@@ -529,8 +531,8 @@ class _BlockRunner:
     and outputs are numpy arrays passed without conversion (a (K, n) row-major
     block of samples is the (n, K) column-major matrix CasADi expects)."""
 
-    def __init__(self, fn, reg, n, m):
-        K, p = BLOCK, reg.model.n_params
+    def __init__(self, fn, reg, n, m, block=BLOCK):
+        K, p = block, reg.model.n_params
         self.K = K
         self.S = np.zeros(reg.n_state)
         self.X, self.U = np.zeros((K, n)), np.zeros((K, m))
