@@ -1,0 +1,127 @@
+"""Figures of the generated C: host cost per sample against the model size,
+and the Cortex-M4F build (instructions per update under QEMU, flash, RAM).
+
+Called by run.py; every figure lands in the same table as the Python ones.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+import msd_casadi as msd
+from msd_casadi.cbuild import (M4F_FLAGS, REPO_CODEGEN, compile_firmware, compile_host,
+                               run_qemu, toolchain_missing)
+from msd_casadi.codegen import generate, write_vectors
+
+TRACE = REPO_CODEGEN / "tests" / "trace.c"
+
+
+def _trace_ns(mod, rec, tmp, tag, reps=3):
+    """Best-of-reps ns per sample of msd_estimator_update (update + solve)."""
+    exe = compile_host(mod, [TRACE], Path(tmp) / f"trace_{tag}")
+    raw = Path(tmp) / f"rec_{tag}.bin"
+    np.hstack([rec.y, rec.u]).astype("<f8").tofile(raw)
+    best = np.inf
+    for _ in range(reps):
+        out = subprocess.run([str(exe), str(raw), str(10 ** 9), repr(rec.dt), "0.5"],
+                             capture_output=True, text=True, check=True)
+        best = min(best, float(re.search(r"per_sample_ns ([\d.]+)", out.stderr).group(1)))
+    return best
+
+
+def c_figures(tab, results, quick):
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        tab.add("e", "generated C", "skipped: no C compiler")
+        return
+    res = results.setdefault("c", {})
+    sizes = (6, 12) if quick else (6, 12, 24, 48, 96)
+    with tempfile.TemporaryDirectory() as tmp:
+        cost = {}
+        for n in sizes:
+            theta = None if n == 6 else msd.random_chain_theta(n, seed=n)
+            rec = msd.benchmark_record(duration=0.5 if quick else 2.0, n=n, theta=theta,
+                                       oversample=1)
+            mod = generate(dof=n, out_dir=str(Path(tmp) / f"mod{n}"))
+            cost[n] = _trace_ns(mod, rec, tmp, f"n{n}")
+        res["host_ns_per_sample"] = cost
+        tab.add("e", "C update + solve per sample, host, double, n = "
+                + "/".join(map(str, sizes)), " / ".join(f"{cost[n]:.0f}" for n in sizes) + " ns",
+                "<= 1 us at n = 6", cost[6] <= 1000)
+        if 96 in cost:
+            r = cost[96] / cost[6]
+            tab.add("e", "C cost(96) / cost(6) (n ratio 16; operation count ratio 16)",
+                    f"{r:.1f}", "<= 20", r <= 20)
+        # the same record through the Python batch path, per sample
+        rec6 = msd.benchmark_record(duration=2.0, oversample=1)
+        est = msd.AlgebraicEstimator(window=0.5, backend="jit")
+        est.fit(rec6.t, rec6.y, rec6.u)  # compile once
+        import time
+        t0 = time.perf_counter()
+        est.fit(rec6.t, rec6.y, rec6.u, record_every=100)
+        py_ns = 1e9 * (time.perf_counter() - t0) / rec6.t.size
+        tab.add("e", "ratio Python batch (compiled) / generated C, 6-DOF, per sample",
+                f"{py_ns / cost[6]:.1f} ({py_ns:.0f} ns vs {cost[6]:.0f} ns)")
+        res["python_batch_ns"] = py_ns
+
+        missing = toolchain_missing()
+        if missing:
+            tab.add("f", "Cortex-M4F", "skipped: install " + " ".join(missing))
+            return
+        vec = Path(tmp) / "vec.txt"
+        short = msd.benchmark_record(duration=0.05)
+        write_vectors(vec, short.t, short.y, short.u)
+        fw = {}
+        for prec in ("float", "double"):
+            mod = generate(dof=6, out_dir=str(Path(tmp) / f"fw_{prec}"), precision=prec)
+            elf = compile_firmware(mod, vec, Path(tmp) / f"fw_{prec}.elf",
+                                   tolerance=1e-12 if prec == "double" else 1e30)
+            rc, out, figs = run_qemu(elf)
+            objs = []
+            for src in mod.sources:
+                obj = Path(tmp) / f"{prec}_{Path(src).stem}.o"
+                subprocess.run(["arm-none-eabi-gcc", *M4F_FLAGS, "-std=c99", "-O2",
+                                "-ffunction-sections", "-fdata-sections", "-fstack-usage",
+                                "-I", mod.directory, "-c", src, "-o", str(obj)], check=True)
+                objs.append(obj)
+            size = subprocess.run(["arm-none-eabi-size", *map(str, objs)], capture_output=True,
+                                  text=True, check=True).stdout.splitlines()[1:]
+            flash = sum(int(l.split()[0]) + int(l.split()[1]) for l in size)
+            stack = {}
+            for obj in objs:
+                for line in obj.with_suffix(".su").read_text().splitlines():
+                    name, nbytes = line.split("\t")[0].split(":")[-1], int(line.split("\t")[1])
+                    stack[name] = nbytes
+            kernels = max(v for k, v in stack.items() if k.startswith("msd_kernel_"))
+            worst_stack = stack.get("msd_estimator_update", 0) + kernels
+            probe = Path(tmp) / f"probe_{prec}.c"
+            probe.write_text('#include "msd_estimator.h"\nmsd_estimator_t msd_probe;\n')
+            subprocess.run(["arm-none-eabi-gcc", *M4F_FLAGS, "-std=c99", "-fno-common", "-I",
+                            mod.directory, "-c", str(probe), "-o", str(probe.with_suffix(".o"))],
+                           check=True)
+            nm = subprocess.run(["arm-none-eabi-nm", "-S", str(probe.with_suffix(".o"))],
+                                capture_output=True, text=True, check=True).stdout
+            state = int(nm.split()[1], 16)
+            fw[prec] = dict(rc=rc, instructions=figs, flash=flash, stack=worst_stack, state=state)
+        res["firmware"] = fw
+        f, d = fw["float"], fw["double"]
+        tab.add("f", "instructions per update + solve, Cortex-M4F (QEMU -icount), float / double",
+                f"{f['instructions'].get('mean')} / {d['instructions'].get('mean')} "
+                f"(max {f['instructions'].get('max')} / {d['instructions'].get('max')})",
+                "<= 3000 (float)", (f["instructions"].get("mean") or 1e9) <= 3000)
+        tab.add("f", "flash of the module (text + data), float / double",
+                f"{f['flash'] / 1024:.1f} / {d['flash'] / 1024:.1f} KiB", "<= 16 KiB (float)",
+                f["flash"] <= 16 * 1024)
+        tab.add("f", "worst stack of one update (update frame + largest kernel), float / double",
+                f"{f['stack']} / {d['stack']} B")
+        ram = f["state"] + f["stack"]
+        tab.add("f", "RAM: sizeof(msd_estimator_t) + worst stack, float / double",
+                f"{f['state']} + {f['stack']} = {ram} B / {d['state'] + d['stack']} B",
+                "<= 4 KiB (float)", ram <= 4096)
+        tab.add("f", "double on Cortex-M4F replays Python bit for bit", "yes" if d["rc"] == 0
+                else "NO", "exit 0", d["rc"] == 0)
