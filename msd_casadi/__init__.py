@@ -11,6 +11,10 @@ from .estimator import NOT_READY, READY, AlgebraicEstimator, StepResult, WindowR
 from .examples import BENCHMARK_THETA, benchmark_record, random_chain_theta
 from .io import read_record, write_csv
 from .model import GROUND, Element, Model, Topology, chain
+from .closedloop import ClosedLoopResult, SwitchSettings, simulate_closed_loop, tracking_rms
+from .control import (FlatnessController, Flatness, Gains, GPIController, closed_loop_poles,
+                      flat_gains, gpi_gains, hurwitz_gains)
+from .reference import Multisine, Reference, Segment
 from .regressors import Regressors
 from .simulate import Record, foh_discretize, multisine, simulate
 
@@ -23,5 +27,9 @@ __all__ = [
     "read_record", "write_csv",
     "GROUND", "Element", "Model", "Topology", "chain",
     "Regressors",
+    "Flatness", "FlatnessController", "GPIController", "Gains", "closed_loop_poles",
+    "flat_gains", "gpi_gains", "hurwitz_gains",
+    "Multisine", "Reference", "Segment",
+    "ClosedLoopResult", "SwitchSettings", "simulate_closed_loop", "tracking_rms",
     "Record", "foh_discretize", "multisine", "simulate",
 ]

@@ -91,8 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--extra-integrations", type=_nonneg(int), default=0, metavar="NU")
     g.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
 
-    d = sub.add_parser("demo", help="the 6-DOF benchmark identification example")
-    d.add_argument("--out", default=None, help="directory for the figure and JSON summary")
+    d = sub.add_parser("demo", help="the paper's 6-DOF case: GPI tracking control with on-line "
+                       "identification (true, nominal and adaptive-like runs)")
+    d.add_argument("--out", default=None, help="directory for the PNG figures and summary.json")
     return p
 
 
@@ -234,33 +235,10 @@ def cmd_codegen(args) -> int:
 
 # -- demo -------------------------------------------------------------------------
 def cmd_demo(args) -> int:
-    from .estimator import AlgebraicEstimator
-    from .examples import BENCHMARK_THETA, benchmark_record
-    from .io import write_json
+    """The paper's 6-DOF case: GPI control with on-line identification (msd_casadi.demo)."""
+    from .demo import main as demo_main
 
-    print("msd_casadi demo: 6-DOF chain, five unit sines per force (0.5-20 Hz), h = 1e-4 s\n")
-    summary = {}
-    cases = [("noise-free, 1 s record, one window", dict(duration=1.0), dict()),
-             ("position noise 1e-5 m, 0.5 s window", dict(duration=0.5, noise_y=1e-5),
-              dict(window=0.5))]
-    last = None
-    for label, rec_kw, est_kw in cases:
-        rec = benchmark_record(**rec_kw)
-        est = AlgebraicEstimator(**est_kw).fit(rec.t, rec.y, rec.u)
-        print(f"== {label}")
-        print(format_table(est.model.names, est.theta_, BENCHMARK_THETA))
-        err = np.abs(est.theta_ / BENCHMARK_THETA - 1)
-        print(f"ready at t = {est.t_ready_:.4g} s; max relative error {err.max():.2e}\n")
-        summary[label] = dict(est.result(), max_rel_error=float(err.max()))
-        last = est
-    if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        from .plots import plot_estimates
-        plot_estimates(last, truth=BENCHMARK_THETA, path=os.path.join(args.out, "estimates.png"),
-                       title="6-DOF benchmark, position noise 1e-5 m (dashed: true values)")
-        write_json(os.path.join(args.out, "summary.json"), summary)
-        print(f"wrote {os.path.join(args.out, 'estimates.png')} and summary.json")
-    return EXIT_OK
+    return demo_main(args.out)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -118,10 +118,16 @@ def test_console_script_runs_demo(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "msd_casadi.cli", "demo", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "max relative error" in proc.stdout
-    assert (tmp_path / "estimates.png").stat().st_size > 10_000
+    assert "max relative error" in proc.stdout and "adaptive-like" in proc.stdout
+    for name in ("estimates.png", "positions.png", "tracking_errors.png", "forces.png"):
+        assert (tmp_path / name).stat().st_size > 10_000, name
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert all(v["status"] == "ok" for v in summary.values())
+    assert summary["status"] == "ok"
+    trk = summary["tracking"]
+    assert trk["within_limit"] and trk["ratio_to_true"]["adaptive"] <= 1.2
+    assert trk["ratio_to_true"]["nominal"] > 2.0
+    assert summary["identification"]["max_relative_error"]["m"] < 0.01
+    assert summary["total_runtime_s"] < 60
 
 
 def test_codegen_command_writes_module(tmp_path, capsys):
