@@ -83,7 +83,7 @@ def c_figures(tab, results, quick):
                                    tolerance=1e-12 if prec == "double" else 1e30)
             rc, out, figs = run_qemu(elf)
             objs = []
-            for src in mod.sources:
+            for src in [x for x in mod.sources if "_controller" not in Path(x).name]:
                 obj = Path(tmp) / f"{prec}_{Path(src).stem}.o"
                 subprocess.run(["arm-none-eabi-gcc", *M4F_FLAGS, "-std=c99", "-O2",
                                 "-ffunction-sections", "-fdata-sections", "-fstack-usage",
@@ -114,7 +114,7 @@ def c_figures(tab, results, quick):
                 f"{f['instructions'].get('mean')} / {d['instructions'].get('mean')} "
                 f"(max {f['instructions'].get('max')} / {d['instructions'].get('max')})",
                 "<= 3000 (float)", (f["instructions"].get("mean") or 1e9) <= 3000)
-        tab.add("f", "flash of the module (text + data), float / double",
+        tab.add("f", "flash of the estimator (text + data), float / double",
                 f"{f['flash'] / 1024:.1f} / {d['flash'] / 1024:.1f} KiB", "<= 16 KiB (float)",
                 f["flash"] <= 16 * 1024)
         tab.add("f", "worst stack of one update (update frame + largest kernel), float / double",

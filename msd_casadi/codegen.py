@@ -29,6 +29,7 @@ import tempfile
 from dataclasses import dataclass, field
 
 import casadi as ca
+import numpy as np
 
 from . import __version__
 from .errors import InputError
@@ -56,8 +57,9 @@ class GeneratedModule:
         return [f for f in self.files if f.endswith(".c")]
 
 
-def kernel_sources(reg, prefix: str, precision: str, loop: bool = False) -> str:
-    """C source of the estimator kernels, from CasADi's code generator.
+def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
+    """C source of kernels (``{name: casadi.Function}``), from CasADi's code
+    generator.
 
     CasADi writes each Function as ``static int casadi_fN(arg, res, iw, w,
     mem)`` plus public wrappers and metadata queries.  Only the bodies are
@@ -67,9 +69,7 @@ def kernel_sources(reg, prefix: str, precision: str, loop: bool = False) -> str:
     Anything else of the generator's found in a body is an error: the
     output must be plain arithmetic on ``<prefix>_real``.
     """
-    chain_update = ("integrand", "advance_chain") if loop else ("advance",)
-    names = [k for k in ("init", "start", "rebuild_chain", *chain_update, "accumulate", "solve")
-             if k in reg.kernels]
+    names = list(functions)
     with tempfile.TemporaryDirectory() as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)
@@ -77,16 +77,18 @@ def kernel_sources(reg, prefix: str, precision: str, loop: bool = False) -> str:
             cg = ca.CodeGenerator("kernels.c", {"casadi_real": f"{prefix}_real",
                                                 "with_export": False, "with_header": False})
             for k in names:
-                cg.add(reg.kernels[k])
+                cg.add(functions[k])
             cg.generate()
             text = open("kernels.c").read()
         finally:
             os.chdir(cwd)
     bodies = {}
-    for m in re.finditer(r"/\* (msd_kernel_\w+):.*?\*/\nstatic int casadi_f(\d+)\(const casadi_real\*\* arg, "
+    by_name = {fn.name(): k for k, fn in functions.items()}
+    for m in re.finditer(r"/\* (\w+):.*?\*/\nstatic int casadi_f(\d+)\(const casadi_real\*\* arg, "
                          r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n\}\n",
                          text, re.S):
-        bodies[m.group(1)[len("msd_kernel_"):]] = m.group(3)
+        if m.group(1) in by_name:
+            bodies[by_name[m.group(1)]] = m.group(3)
     if sorted(bodies) != sorted(names):
         raise RuntimeError(f"unexpected CasADi code generator output: found kernels {sorted(bodies)}")
     out = []
@@ -99,24 +101,28 @@ def kernel_sources(reg, prefix: str, precision: str, loop: bool = False) -> str:
         body = body.replace("casadi_real", f"{prefix}_real")
         for used in re.findall(r"\bcasadi_(\w+)\(", body):
             helpers.add(used)
-        body = re.sub(r"\bcasadi_(sq)\(", rf"{prefix}_\1(", body)
+        body = re.sub(r"\bcasadi_(sq|fabs)\(", rf"{prefix}_\1(", body)
+        body = re.sub(r"\bcasadi_nan\b", f"(({prefix}_real)NAN)", body)  # math.h macro
         if re.search(r"\b(iw|w|mem)\b", body):
             raise RuntimeError(f"kernel {k} uses CasADi work arrays; the wrapper does not provide them")
         if re.search(r"\bcasadi_|arg\[\d+\]\?|res\[\d+\]!=0", body):
             raise RuntimeError(f"kernel {k} still references CasADi run-time code")
         if precision == "float":
             body = _float_literals(body)
-        fn = reg.kernels[k]
+        fn = functions[k]
         sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
         doc = (f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
                f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */")
         out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
-    unknown = helpers - {"sq"}
+    unknown = helpers - {"sq", "fabs"}
     if unknown:
         raise RuntimeError(f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide")
     head = ""
     if "sq" in helpers:
-        head = f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n\n"
+        head += f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n"
+    if "fabs" in helpers:  # no libm
+        head += f"static {prefix}_real {prefix}_fabs({prefix}_real x) {{ return x < 0 ? -x : x; }}\n"
+    head += "\n" if head else ""
     return head + "\n".join(out)
 
 
@@ -124,14 +130,18 @@ _FLOAT_LIT = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(
 
 
 def _float_literals(body: str) -> str:
-    """Suffix floating-point literals with ``f`` (no double arithmetic)."""
-    return _FLOAT_LIT.sub(lambda m: m.group(1) + "f", body)
+    """Suffix floating-point literals with ``f`` (no double arithmetic);
+    magnitudes beyond the float range become the largest float."""
+    def fix(m):
+        return (m.group(1) if float(m.group(1)) < 3.4e38 else "3.40282347e+38") + "f"
+    return _FLOAT_LIT.sub(fix, body)
 
 
 def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: int | None = None,
              precision: str = "double", prefix: str = "msd", solve_every: int = 1,
              extra_integrations: int = 0, quadrature: str = "am4",
-             min_rcond: float = 1e-6, loop_chains: bool | None = None) -> GeneratedModule:
+             min_rcond: float = 1e-6, loop_chains: bool | None = None,
+             controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
 
@@ -159,6 +169,11 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         code fits the instruction cache; the loop keeps the code size
         independent of the model size.  Default: loop above 48 chains
         (above 12 carriages for the chain).
+    controller : bool, optional
+        Also write ``<prefix>_controller.h/.c``, the GPI controller of
+        :func:`msd_casadi.control.gpi_function` with ``integrals`` integrals
+        of the tracking error.  It needs the positions to be flat outputs
+        (square, invertible B); default: write it when they are.
     """
     if model is None:
         if dof is None:
@@ -175,7 +190,22 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
     loop = reg.n_chains > 48 if loop_chains is None else bool(loop_chains)
-    kernels = kernel_sources(reg, prefix, precision, loop)
+    chain_update = ("integrand", "advance_chain") if loop else ("advance",)
+    functions = {k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *chain_update,
+                                             "accumulate", "solve") if k in reg.kernels}
+    ctrl_sizes, ctrl_functions = {}, {}
+    if controller is None:
+        B = model.B
+        controller = B.shape[0] == B.shape[1] and abs(np.linalg.det(B)) > 1e-12
+    if controller:
+        from .codegen_controller import controller_kernels, controller_sizes
+        try:
+            ctrl_functions = controller_kernels(model, integrals)
+        except InputError as exc:
+            raise InputError(f"no controller for this model ({exc}); use controller=False") from None
+        ctrl_sizes = controller_sizes(model, integrals)
+    kernels = kernel_sources(functions, prefix, precision)
+    ctrl_kernels = kernel_sources(ctrl_functions, prefix, precision) if controller else ""
     sizes = dict(N_DOF=model.n, N_INPUTS=model.n_inputs, N_PARAMS=model.n_params, N_Z=reg.n_z,
                  N_CHAINS=reg.n_chains, N_LEVELS=reg.levels,
                  N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
@@ -183,13 +213,14 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
                              f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
+                             f"controller={controller}", f"integrals={integrals}", ctrl_kernels,
                              f"casadi={ca.__version__}",
                              f"msd_casadi={__version__}", kernels])
     digest = hashlib.sha256(description.encode()).hexdigest()[:16]
     os.makedirs(out_dir, exist_ok=True)
     fmt = dict(p=prefix, P=P, real=real, digest=digest, version=__version__,
                casadi=ca.__version__, names=", ".join(model.names), min_rcond=repr(float(min_rcond)),
-               lit="f" if precision == "float" else "", **sizes)
+               lit="f" if precision == "float" else "", **sizes, **ctrl_sizes)
     files = {
         f"{prefix}_config.h": _CONFIG_H,
         f"{prefix}_kernels.h": _KERNELS_H,
@@ -197,14 +228,23 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         f"{prefix}_estimator.c": _ESTIMATOR_C,
     }
     written = []
+    if controller:
+        from .codegen_controller import CONTROLLER_C, CONTROLLER_H
+        files[f"{prefix}_controller.h"] = _BANNER + CONTROLLER_H
+        files[f"{prefix}_controller.c"] = _BANNER + CONTROLLER_C
     for name, template in files.items():
         text = template.format(**fmt)
         if not reg.n_start:
             text = _drop_block(text, "START")
         text = _drop_block(text, "UNROLL" if loop else "LOOP")
+        if not controller:
+            text = _drop_block(text, "CTRL")
         written.append(_write(out_dir, name, text))
     kc = _KERNELS_C_HEAD.format(**fmt) + kernels
     written.append(_write(out_dir, f"{prefix}_kernels.c", kc))
+    if controller:  # a file of its own: the estimator's size stays measurable alone
+        kc = _KERNELS_C_HEAD.format(**fmt) + ctrl_kernels
+        written.append(_write(out_dir, f"{prefix}_controller_kernels.c", kc))
     return GeneratedModule(directory=os.path.abspath(out_dir), prefix=prefix, precision=precision,
                            files=written, digest=digest, sizes=sizes)
 
@@ -218,7 +258,7 @@ def _drop_block(text: str, tag: str) -> str:
 
 def _write(out_dir, name, text):
     path = os.path.join(out_dir, name)
-    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL)\*/", "", text)
+    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|CTRL)\*/", "", text)
     with open(path, "w") as fh:
         fh.write(text)
     return path
@@ -273,13 +313,19 @@ void {p}_kernel_advance_chain(const {p}_real **arg, {p}_real **res);
 /*END LOOP*/
 void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
-
+/*CTRL*/void {p}_kernel_gpi_step(const {p}_real **arg, {p}_real **res);
+void {p}_kernel_gpi_transfer(const {p}_real **arg, {p}_real **res);
+void {p}_kernel_ref_segment(const {p}_real **arg, {p}_real **res);
+/*END CTRL*/
 #endif /* {P}_KERNELS_H */
 """
 
-_KERNELS_C_HEAD = _BANNER + """/* Kernels of the algebraic estimator, written by CasADi's code generator
- * from the Functions of msd_casadi.regressors.Regressors.kernels. */
+_KERNELS_C_HEAD = _BANNER + """/* Kernels of the estimator (and controller), written by CasADi's code
+ * generator from the Functions of msd_casadi.regressors.Regressors.kernels
+ * (and msd_casadi.control). */
 #include "{p}_kernels.h"
+
+#include <math.h>   /* NAN: a macro, no libm call */
 
 """
 
@@ -330,7 +376,7 @@ typedef struct {{
 
 /** Configure and reset.  dt > 0 (s); window >= 0 (s, 0: one window).
  *  Returns {P}_OK, or {P}_BAD_INPUT (non-finite, non-positive dt, or a
- *  window shorter than {P}_N_START + 2 samples) leaving *e unusable. */
+ *  window shorter than {P}_N_START + 2 samples) leaving *e unchanged. */
 int {p}_estimator_init({p}_estimator_t *e, {p}_real dt, {p}_real window);
 
 /** Forget all data and estimates; keep the configuration. */

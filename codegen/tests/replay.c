@@ -26,7 +26,7 @@ static int read_real(FILE *f, double *out)
         return 0;
     }
     if (strcmp(tok, "nan") == 0) {
-        *out = NAN;
+        *out = (double)NAN;
         return 1;
     }
     *out = strtod(tok, NULL);

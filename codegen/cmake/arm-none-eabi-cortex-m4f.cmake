@@ -1,0 +1,31 @@
+# Toolchain file: Cortex-M4F (FPv4-SP single-precision FPU, hard-float ABI)
+# with the GNU Arm Embedded toolchain and newlib.  Debian/Ubuntu packages:
+# gcc-arm-none-eabi libnewlib-arm-none-eabi (and qemu-system-arm to run).
+#
+#   cmake -S codegen -B build-fw \
+#         -DCMAKE_TOOLCHAIN_FILE=codegen/cmake/arm-none-eabi-cortex-m4f.cmake \
+#         -DMSD_MODULE_DIR=mod_f -DMSD_VECTORS=$PWD/vectors.txt
+#
+# Selects the firmware mode of codegen/CMakeLists.txt (MSD_TARGET).
+set(CMAKE_SYSTEM_NAME Generic)
+set(CMAKE_SYSTEM_PROCESSOR arm)
+
+set(MSD_ARM_TOOLCHAIN_PREFIX "arm-none-eabi-" CACHE STRING
+    "Prefix of the cross tools (arm-none-eabi-gcc, -size, -nm)")
+set(CMAKE_C_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}gcc")
+set(CMAKE_ASM_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}gcc")
+
+# No host-style executable can be linked before the start-up code and the
+# linker script are given: check the compiler with a static library.
+set(CMAKE_TRY_COMPILE_TARGET_TYPE STATIC_LIBRARY)
+
+set(MSD_CPU_FLAGS "-mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard")
+set(CMAKE_C_FLAGS_INIT "${MSD_CPU_FLAGS}")
+
+# Programs (qemu-system-arm) from the host; headers and libraries only
+# from the cross toolchain.
+set(CMAKE_FIND_ROOT_PATH_MODE_PROGRAM NEVER)
+set(CMAKE_FIND_ROOT_PATH_MODE_LIBRARY ONLY)
+set(CMAKE_FIND_ROOT_PATH_MODE_INCLUDE ONLY)
+
+set(MSD_TARGET "cortex-m4f")

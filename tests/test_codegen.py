@@ -1,0 +1,472 @@
+"""The generated C module, built and run the way a firmware engineer would.
+
+Everything is generated and built under pytest's temporary folders with
+the CMake project in ``codegen/`` (host: gcc and clang, sanitizers, fuzz
+harness; firmware: arm-none-eabi-gcc for Cortex-M4F, run under QEMU).
+Modules, vectors and builds are made once per session and shared.
+
+Missing tools skip the tests that need them with a message naming the
+packages to install -- unless the environment variable ``CI`` is set: CI
+installs them (``.ci/run``), so there a missing tool fails the test.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from msd_casadi import BENCHMARK_THETA, GROUND, Element, Topology, chain, multisine, simulate
+from msd_casadi.codegen import generate, write_vectors
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+CODEGEN = ROOT / "codegen"
+TOOLCHAIN = CODEGEN / "cmake" / "arm-none-eabi-cortex-m4f.cmake"
+FIRMWARE_PACKAGES = "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm"
+WINDOW_END_STEPS = 5000            # 0.5 s windows at 10 kHz in the long-record test
+
+
+# ------------------------------------------------------------------ tools
+
+def require(ok: bool, what: str, packages: str):
+    """Skip (fail when ``CI`` is set) unless ``ok``."""
+    if ok:
+        return
+    msg = f"{what}; to run this test install {packages} (Debian/Ubuntu package names)"
+    if os.environ.get("CI"):
+        pytest.fail(f"{msg} -- CI is set, so this test must run, not skip", pytrace=False)
+    pytest.skip(msg)
+
+
+def require_tools(*tools: str, packages: str):
+    missing = [t for t in tools if shutil.which(t) is None]
+    require(not missing, f"{', '.join(missing)} not found", packages)
+
+
+def run(args, cwd=None, timeout=600, check=True) -> subprocess.CompletedProcess:
+    p = subprocess.run([str(a) for a in args], cwd=cwd, capture_output=True, text=True,
+                       timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"{' '.join(map(str, args))} exited {p.returncode}\n"
+                             f"{p.stdout[-6000:]}\n{p.stderr[-6000:]}")
+    return p
+
+
+_probed: dict = {}
+
+
+def require_clang_runtimes():
+    """clang's sanitizer and libFuzzer runtimes (a separate package on Debian)."""
+    require_tools("clang", packages="clang")
+    if "clang" not in _probed:
+        with tempfile.TemporaryDirectory() as tmp:
+            src = Path(tmp, "probe.c")
+            src.write_text("int LLVMFuzzerTestOneInput(const unsigned char *d, unsigned long n);\n"
+                           "int LLVMFuzzerTestOneInput(const unsigned char *d, unsigned long n)\n"
+                           "{ (void)d; (void)n; return 0; }\n")
+            p = run(["clang", "-fsanitize=fuzzer,address,undefined", src, "-o", Path(tmp, "probe")],
+                    check=False)
+        _probed["clang"] = p.returncode == 0
+    require(_probed["clang"], "clang cannot link -fsanitize=fuzzer,address,undefined",
+            "clang libclang-rt-dev (the clang runtime package, e.g. libclang-rt-14-dev)")
+
+
+def require_firmware_tools():
+    require_tools("cmake", packages="cmake")
+    require_tools("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm",
+                  "qemu-system-arm", packages=FIRMWARE_PACKAGES)
+    if "newlib" not in _probed:
+        p = run(["arm-none-eabi-gcc", "-print-file-name=rdimon.specs"], check=False)
+        _probed["newlib"] = os.path.isabs(p.stdout.strip())
+    require(_probed["newlib"], "newlib (nano.specs, rdimon.specs) not found for arm-none-eabi-gcc",
+            FIRMWARE_PACKAGES)
+
+
+# ------------------------------------------------------------ CMake builds
+
+@dataclass
+class Build:
+    """A configured, built and ctest-ed folder.  ``tests``: ctest name ->
+    (passed, output lines of that test)."""
+
+    dir: Path
+    tests: dict
+    ctest_output: str
+
+    def output(self, name: str) -> str:
+        assert name in self.tests, f"no ctest {name!r}; tests: {sorted(self.tests)}"
+        return "\n".join(self.tests[name][1])
+
+    def check(self, name: str) -> str:
+        out = self.output(name)
+        assert self.tests[name][0], f"ctest {name} failed in {self.dir}:\n{out[-4000:]}"
+        return out
+
+
+def _ctest(build_dir: Path) -> Build:
+    p = run(["ctest", "-V", "-j2"], cwd=build_dir, check=False)
+    lines: dict = {}
+    names: dict = {}
+    for line in p.stdout.splitlines():
+        m = re.match(r"^\s*\d+/\d+ Test\s+#(\d+): (\S+) \.+\s*(\**\s*\w+)", line)
+        if m:
+            names[m.group(1)] = (m.group(2), m.group(3).strip() == "Passed")
+            continue
+        m = re.match(r"^(\d+): (.*)$", line)
+        if m:
+            lines.setdefault(m.group(1), []).append(m.group(2))
+    tests = {name: (ok, lines.get(num, [])) for num, (name, ok) in names.items()}
+    return Build(build_dir, tests, p.stdout)
+
+
+def cmake_build(build_dir: Path, module: Path, *, cc: str | None = None, firmware=False,
+                vectors=(), **options) -> Build:
+    args = ["cmake", "-S", CODEGEN, "-B", build_dir, f"-DMSD_MODULE_DIR={module}"]
+    if firmware:
+        args.append(f"-DCMAKE_TOOLCHAIN_FILE={TOOLCHAIN}")
+    elif cc:
+        args.append(f"-DCMAKE_C_COMPILER={cc}")
+    if vectors:
+        args.append("-DMSD_VECTORS=" + ";".join(str(v) for v in vectors))
+    args += [f"-D{k}={v}" for k, v in options.items()]
+    run(args)
+    run(["cmake", "--build", build_dir, "-j2"])
+    return _ctest(build_dir)
+
+
+# ----------------------------------------------------- session fixtures
+
+@pytest.fixture(scope="session")
+def work(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("codegen")
+
+
+@pytest.fixture(scope="session")
+def modules(work):
+    """The 6-DOF modules, prefix msd: {'double': GeneratedModule, 'float': ...}."""
+    return {p: generate(out_dir=str(work / f"mod_{p}"), dof=6, precision=p, prefix="msd")
+            for p in ("double", "float")}
+
+
+@pytest.fixture(scope="session")
+def vectors(work, bench_1s):
+    """Replay vectors of the 1 s benchmark record: one window, and 0.2 s windows."""
+    r = bench_1s
+    out = {"plain": work / "plain.txt", "window": work / "window.txt"}
+    write_vectors(out["plain"], r.t, r.y, r.u)
+    write_vectors(out["window"], r.t, r.y, r.u, window=0.2)
+    return out
+
+
+@pytest.fixture(scope="session")
+def builds(work, modules, vectors):
+    """Build on demand, once per session: builds(key, precision, **cmake_build kw)."""
+    cache: dict = {}
+
+    def get(key: str, precision: str, **kw) -> Build:
+        if key not in cache:
+            require_tools("cmake", packages="cmake")
+            kw.setdefault("vectors", (vectors["plain"], vectors["window"]))
+            cache[key] = cmake_build(work / f"build_{key}", Path(modules[precision].directory),
+                                     **kw)
+        return cache[key]
+
+    return get
+
+
+def host_build(builds, cc: str, precision: str, sanitize=False) -> Build:
+    require_tools(cc, packages=cc)
+    if cc == "clang" and sanitize:
+        require_clang_runtimes()
+    opts = {}
+    if sanitize:
+        opts["MSD_SANITIZE"] = "ON"
+        if cc == "clang":
+            opts["MSD_LIBFUZZER"] = "ON"
+    return builds(f"{cc}_{precision}{'_san' if sanitize else ''}", precision, cc=cc, **opts)
+
+
+def replay_summary(out: str) -> dict:
+    m = re.search(r"samples (\d+) compared (\d+) status_mismatches (\d+) max_rel_err (\S+)", out)
+    assert m, f"no replay summary in:\n{out}"
+    return dict(samples=int(m.group(1)), compared=int(m.group(2)),
+                mismatches=int(m.group(3)), max_rel_err=float(m.group(4)), line=m.group(0))
+
+
+def report_figures(out: str) -> dict:
+    m = re.search(r"firmware_report (.*)", out)
+    assert m, f"no firmware_report line in:\n{out}"
+    return dict(kv.split("=", 1) for kv in m.group(1).split())
+
+
+# ------------------------------------------------------- (a) host builds
+
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+def test_host_double_replays_python_bit_for_bit(builds, cc):
+    b = host_build(builds, cc, "double")
+    for name in ("replay_plain", "replay_window"):
+        s = replay_summary(b.check(name))
+        assert s["samples"] == 10001 and s["compared"] > 9000
+        assert s["mismatches"] == 0
+        assert s["max_rel_err"] <= 1e-12      # measured: 0 (bit-identical) with gcc and clang
+    assert "all checks passed" in b.check("fuzz")
+    b.check("symbols")
+
+
+# --------------------------------------------------------- (b) sanitizers
+
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_sanitized_build_replays_and_survives_fuzzing(builds, cc, precision):
+    b = host_build(builds, cc, precision, sanitize=True)
+    flags = (b.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
+    assert "-fsanitize=address,undefined" in flags and "-fno-sanitize-recover=all" in flags
+    for name in ("replay_plain", "replay_window"):
+        s = replay_summary(b.check(name))
+        if precision == "double":
+            assert s["mismatches"] == 0 and s["max_rel_err"] <= 1e-12
+    out = b.check("fuzz")
+    m = re.search(r"updates (\d+) ok (\d+) ok_extreme (\d+) not_ready (\d+) bad_input (\d+)", out)
+    assert m and all(int(g) > 0 for g in m.groups()), out
+    if cc == "clang":
+        assert re.search(r"Done \d+ runs", b.check("libfuzzer"))
+
+
+# ------------------------------------------- (c) the generated files
+
+def _all_text(directory) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(Path(directory).iterdir())}
+
+
+def test_regeneration_is_byte_identical_and_carries_the_digest(work, modules):
+    for precision, mod in modules.items():
+        again = generate(out_dir=str(work / f"again_{precision}"), dof=6, precision=precision)
+        assert again.digest == mod.digest
+        first, second = _all_text(mod.directory), _all_text(again.directory)
+        assert first == second
+        assert sorted(first) == sorted(Path(f).name for f in mod.files)
+        for name, data in first.items():
+            text = data.decode()
+            assert mod.digest in text, f"{name} does not carry the description hash"
+            assert not re.search(r"\b\d{4}-\d{2}-\d{2}\b|\b\d{1,2}:\d{2}:\d{2}\b|__DATE__|__TIME__",
+                                 text), f"{name} looks time-stamped"
+    assert modules["double"].digest != modules["float"].digest
+
+
+def _defined_symbols(nm: str, lib: Path):
+    out = run([nm, "--defined-only", lib]).stdout
+    return re.findall(r"^[0-9a-fA-F]+ ([A-Za-z]) (\S+)$", out, re.M)
+
+
+def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modules):
+    require_tools("gcc", "nm", packages="gcc binutils")
+    abc = generate(out_dir=str(work / "mod_abc"), dof=6, prefix="abc")
+    assert sorted(Path(f).name for f in abc.files) == [
+        "abc_config.h", "abc_controller.c", "abc_controller.h", "abc_controller_kernels.c",
+        "abc_estimator.c",
+        "abc_estimator.h", "abc_kernels.c", "abc_kernels.h"]
+    require_tools("cmake", packages="cmake")
+    b = cmake_build(work / "build_abc", Path(abc.directory), cc="gcc")
+    b.check("symbols")
+    assert sorted(b.tests) == ["symbols"]     # the C test programs are written for msd_
+    lib = b.dir / "libabc_module.a"
+    syms = _defined_symbols("nm", lib)
+    glob = [name for kind, name in syms if kind in "TDBRCGSVW"]
+    assert glob and all(name.startswith("abc_") for name in glob), glob
+    # no mutable globals: nothing in .data or .bss, global or file-local
+    assert not [s for s in syms if s[0] in "DdBbCGgSs"], syms
+    # two modules with different prefixes link into one program
+    msd = host_build(builds, "gcc", "double")
+    main = work / "two_modules.c"
+    main.write_text(
+        '#include "abc_estimator.h"\n#include "msd_estimator.h"\n'
+        "int main(void)\n{\n    static abc_estimator_t a;\n    static msd_estimator_t m;\n"
+        "    return abc_estimator_init(&a, 1e-4, 0.1) != ABC_OK\n"
+        "        || msd_estimator_init(&m, 1e-4, 0.1) != MSD_OK;\n}\n")
+    exe = work / "two_modules"
+    run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", f"-I{abc.directory}",
+         f"-I{modules['double'].directory}", main, lib, msd.dir / "libmsd_module.a", "-lm",
+         "-o", exe])
+    run([exe])
+
+
+def test_no_error_directive_in_any_generated_file(work, modules):
+    # CasADi's generator writes '#error' for some plugins instead of failing
+    folder = work / "variants"
+    variants = [m.directory for m in modules.values()] + [
+        generate(out_dir=str(folder / "abc"), dof=2, prefix="abc", precision="float").directory,
+        generate(out_dir=str(folder / "trap"), dof=3, quadrature="trapezoid").directory,
+        generate(out_dir=str(folder / "nu1"), dof=2, extra_integrations=1).directory,
+        generate(out_dir=str(folder / "k4"), dof=4, solve_every=4).directory,
+        generate(_topology(), str(folder / "topology"), precision="float").directory,
+    ]
+    for directory in variants:
+        for f in Path(directory).iterdir():
+            assert "#error" not in f.read_text(), f"{f} contains #error"
+    # and every variant compiles with the strict flags
+    require_tools("gcc", packages="gcc")
+    for directory in variants:
+        config = next(Path(directory).glob("*_config.h")).read_text()
+        extra = ["-Wdouble-promotion"] if "typedef float" in config else []
+        for src in sorted(Path(directory).glob("*.c")):
+            run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", *extra, "-O1",
+                 "-c", src, "-o", os.devnull])
+
+
+def _topology():
+    """Three carriages, a triangle of springs, a known mass, a known damper
+    and a known spring, forces on two carriages only."""
+    return Topology(3, masses=[None, 2.0, None], inputs=[0, 2], elements=[
+        Element("spring", GROUND, 0), Element("damper", GROUND, 0),
+        Element("spring", 0, 1), Element("damper", 0, 1, value=0.3),
+        Element("spring", 1, 2), Element("spring", 0, 2, value=400.0),
+        Element("damper", 2, GROUND), Element("spring", 2, GROUND)]).build()
+
+
+def test_trapezoid_module_compiles_and_replays(builds, work, bench_1s):
+    mod = generate(out_dir=str(work / "mod_trapezoid"), dof=6, quadrature="trapezoid")
+    assert "#error" not in Path(mod.directory, "msd_kernels.c").read_text()
+    vec = work / "trapezoid.txt"
+    r = bench_1s
+    write_vectors(vec, r.t, r.y, r.u, window=0.25, quadrature="trapezoid")
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    b = cmake_build(work / "build_trapezoid", Path(mod.directory), cc="gcc", vectors=(vec,))
+    s = replay_summary(b.check("replay"))
+    assert s["mismatches"] == 0 and s["compared"] > 9000 and s["max_rel_err"] <= 1e-12
+    b.check("fuzz")
+
+
+def test_non_chain_topology_compiles_and_replays(work):
+    model = _topology()
+    theta = np.array([1.0, 0.7, 1.5, 0.8, 900.0, 1100.0, 1300.0, 700.0])
+    assert model.n_params == theta.size and model.n_inputs == 2
+    t = np.arange(10001) * 1e-4
+    rec = simulate(model, theta, t, lambda tt: multisine(tt, 2, seed=3), oversample=4)
+    vec = work / "topology.txt"
+    write_vectors(vec, rec.t, rec.y, rec.u, model=model, window=0.25)
+    mod = generate(model, str(work / "mod_topology"))
+    assert mod.sizes["N_DOF"] == 3 and mod.sizes["N_INPUTS"] == 2 and mod.sizes["N_PARAMS"] == 8
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    b = cmake_build(work / "build_topology", Path(mod.directory), cc="gcc", vectors=(vec,))
+    s = replay_summary(b.check("replay"))
+    assert s["mismatches"] == 0 and s["compared"] > 9000 and s["max_rel_err"] <= 1e-12
+    b.check("fuzz")
+
+
+# ------------------------------------------- (d) float on a long record
+
+@pytest.fixture(scope="session")
+def long_record(work):
+    """60 s at 10 kHz of the 6-DOF benchmark chain (multisine forces), as the
+    binary trace.c reads: per sample 6 positions then 6 forces, doubles."""
+    t = np.arange(600001) * 1e-4
+    rec = simulate(chain(6), BENCHMARK_THETA, t, lambda tt: multisine(tt, 6, seed=0),
+                   oversample=1)
+    path = work / "long.bin"
+    np.ascontiguousarray(np.hstack([rec.y, rec.u]), dtype=np.float64).tofile(path)
+    return path
+
+
+def _trace(build: Build, record: Path):
+    out = run([build.dir / "trace", record, WINDOW_END_STEPS, 1e-4, 0.5]).stdout
+    est = {}
+    for line in out.splitlines():
+        k, status, *theta = line.split()
+        if int(status) == 0 and theta:
+            est[int(k)] = np.array([float.fromhex(v) for v in theta])
+    return est
+
+
+def test_float_module_within_documented_bound_of_double_on_60s(builds, long_record):
+    b_f = host_build(builds, "gcc", "float")
+    b_d = host_build(builds, "gcc", "double")
+    flags = (b_f.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
+    assert "-Wdouble-promotion" in flags and "-Werror" in flags and "-std=c99" in flags
+    est_f, est_d = _trace(b_f, long_record), _trace(b_d, long_record)
+    ends = list(range(WINDOW_END_STEPS, 600001, WINDOW_END_STEPS))     # 120 windows of 0.5 s
+    assert all(k in est_f and k in est_d for k in ends)
+    F = np.array([est_f[k] for k in ends])
+    D = np.array([est_d[k] for k in ends])
+    groups = {"masses": slice(0, 6), "dampers": slice(6, 12), "springs": slice(12, 19)}
+    # Measured (gcc 12 and clang 14, x86-64, -std=c99), max over the 120
+    # window ends, float C vs double C: masses 3.62e-4, dampers 1.06e-2,
+    # springs 3.92e-4 (vs truth the same to 3 digits: the double estimate is
+    # within 2e-5 of the truth).  Dampers are the least excited parameters.
+    # The bound is about 3x the measured figure: rounding of the window's
+    # accumulation changes with the compiler's operation order (e.g. FMA
+    # contraction on other hosts) by amounts of the same size, not by orders
+    # of magnitude; a regression in the time normalisation or the windows
+    # shows up as 10-1000x.
+    bound = {"masses": 1e-3, "dampers": 3e-2, "springs": 1e-3}
+    for name, s in groups.items():
+        err_fd = float(np.max(np.abs(F[:, s] / D[:, s] - 1)))
+        err_truth = float(np.max(np.abs(F[:, s] / BENCHMARK_THETA[s] - 1)))
+        print(f"float vs double {name}: {err_fd:.3e} (vs truth {err_truth:.3e})")
+        assert err_fd <= bound[name], f"{name}: float vs double {err_fd:.3e} > {bound[name]}"
+        assert err_truth <= bound[name] + 1e-4
+    # the double build itself: close to the truth on this record
+    assert float(np.max(np.abs(D / BENCHMARK_THETA - 1))) < 1e-4
+
+
+# ---------------------------------------------------- (e) firmware, QEMU
+
+@pytest.fixture(scope="session")
+def firmware(builds, vectors):
+    """Cortex-M4F builds, both precisions, replaying the plain 1 s vectors
+    (update + solve every sample: the steady-state instruction count)."""
+    def get(precision):
+        require_firmware_tools()
+        opts = {}
+        if precision == "float":      # issue 4: 6-DOF float in 16 KiB flash, 4 KiB RAM
+            opts = {"MSD_FLASH_LIMIT": 16384, "MSD_RAM_LIMIT": 4096}
+        return builds(f"fw_{precision}", precision, firmware=True, vectors=(vectors["plain"],),
+                      **opts)
+    return get
+
+
+def _instructions(out: str):
+    m = re.search(r"instructions_per_update mean (\d+) max (\d+)", out)
+    assert m, out
+    return int(m.group(1)), int(m.group(2))
+
+
+def test_firmware_double_is_bit_identical_to_python(firmware):
+    b = firmware("double")
+    out = b.check("fw_replay")
+    s = replay_summary(out)
+    assert s["samples"] == 10001 and s["mismatches"] == 0
+    assert s["max_rel_err"] <= 1e-12          # measured: 0 (software double, -std=c99)
+    mean, most = _instructions(out)
+    print(f"double on Cortex-M4F: instructions_per_update mean {mean} max {most}")
+    assert mean > 10_000                      # software double: measured ~112,700
+    fig = report_figures(b.check("firmware_report"))
+    print(f"double module: flash {fig['flash']} B, state {fig['state']} B, stack {fig['stack']} B")
+
+
+def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
+    b = firmware("float")
+    out = b.check("fw_replay")
+    # the float firmware prints what the host float build prints on the same
+    # vectors: the same statuses and estimates, to the last bit
+    host = host_build(builds, "gcc", "float")
+    assert replay_summary(out)["line"] == replay_summary(host.output("replay_plain"))["line"]
+    mean, most = _instructions(out)
+    print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
+    assert mean <= 3000                       # measured: 2857 (max 2880)
+    fig = report_figures(b.check("firmware_report"))
+    flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
+    print(f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
+          f"({fig['stack_path']}), calls {fig['calls']}")
+    assert fig["stack_method"] == "callgraph"
+    assert flash <= 16 * 1024                 # measured: 13,600 B
+    assert state + stack <= 4 * 1024          # measured: 2,556 + 504 = 3,060 B
+    assert "__aeabi_d" not in fig["calls"]    # no software double in the float module
