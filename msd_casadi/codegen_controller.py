@@ -332,3 +332,45 @@ int {p}_controller_update({p}_controller_t *c, {p}_real t, const {p}_real y[{P}_
     return {P}_OK;
 }}
 """
+
+
+def write_controller_vectors(path, model, gains, theta0, reference, t, y, *, theta_new=None,
+                             k_switch: int = -1, integrals: int = 1):
+    """Run the controller's CasADi Functions over positions ``y`` (N, n) at
+    times ``t`` with a :class:`msd_casadi.reference.Reference` and write what
+    ``codegen/tests/controller_replay.c`` needs, as exact hexadecimal floats.
+    ``theta_new`` replaces ``theta0`` (bumplessly) at sample ``k_switch``.
+    Returns the forces (N, m)."""
+    step = gpi_function(model, integrals)
+    transfer = gpi_transfer_function(model, integrals)
+    n, m, p = model.n, model.n_inputs, model.n_params
+    K = np.asarray(gains, dtype=float).reshape(integrals + 2, n)
+    h = float(t[1] - t[0])
+    R = reference.evaluate(t, order=2)
+    theta = np.asarray(theta0, dtype=float)
+    th_new = theta if theta_new is None else np.asarray(theta_new, dtype=float)
+    xi = np.zeros(step.nnz_in(0))
+    zero = np.zeros(m)
+    U = np.zeros((len(t), m))
+    for k in range(len(t)):
+        args = (y[k], R[0][k], R[1][k], R[2][k], zero)
+        if k == k_switch:
+            xi = np.array(transfer(xi, *args, theta, th_new, K, h)[0]).ravel()
+            theta = th_new
+        out = step(xi, *args, theta, K, h)
+        U[k] = np.array(out[0]).ravel()
+        xi = np.array(out[1]).ravel()
+    segs = [(i, s) for i, chan in enumerate(reference.segments) for s in chan]
+    hx = lambda v: float(v).hex()
+    with open(path, "w") as fh:
+        fh.write(f"msd-ctrl-vectors 1 {len(t)} {n} {m} {p} {integrals + 2} {len(segs)} {k_switch}\n")
+        fh.write(hx(h) + "\n")
+        fh.write(" ".join(hx(v) for v in K.T.ravel()) + "\n")  # gains[i * order + j] = K[j, i]
+        fh.write(" ".join(hx(v) for v in np.asarray(theta0, dtype=float)) + "\n")
+        fh.write(" ".join(hx(v) for v in th_new) + "\n")
+        fh.write(" ".join(hx(v) for v in reference.initial) + "\n")
+        for i, sg in segs:
+            fh.write(f"{i} {hx(sg.t_start)} {hx(sg.t_end)} {hx(sg.target)}\n")
+        for k in range(len(t)):
+            fh.write(" ".join(hx(v) for v in (t[k], *y[k], *U[k])) + "\n")
+    return U
