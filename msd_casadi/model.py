@@ -28,6 +28,8 @@ from typing import Sequence
 import casadi as ca
 import numpy as np
 
+from .errors import InputError
+
 __all__ = ["GROUND", "Element", "Topology", "Model", "chain"]
 
 #: Index used for the ground (the fixed frame) in :class:`Element`.
@@ -249,13 +251,13 @@ class Model:
 
     # -- numeric evaluation -------------------------------------------------
     def check_theta(self, theta) -> np.ndarray:
-        """Return ``theta`` as a float vector of length p, or raise ValueError."""
+        """Return ``theta`` as a float vector of length p, or raise InputError."""
         th = np.asarray(theta, dtype=float).reshape(-1)
         if th.size != self.n_params:
-            raise ValueError(f"theta has {th.size} entries, the model has {self.n_params} "
+            raise InputError(f"theta has {th.size} entries, the model has {self.n_params} "
                              f"parameters {self.names}")
         if not np.all(np.isfinite(th)):
-            raise ValueError("theta contains NaN or Inf")
+            raise InputError("theta contains NaN or Inf")
         return th
 
     def matrices(self, theta):
