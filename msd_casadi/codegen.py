@@ -51,6 +51,8 @@ class GeneratedModule:
     files: list[str] = field(default_factory=list)
     digest: str = ""
     sizes: dict = field(default_factory=dict)
+    #: name -> CasADi Function of every generated kernel (C: <prefix>_kernel_<name>)
+    functions: dict = field(default_factory=dict)
 
     @property
     def sources(self) -> list[str]:
@@ -246,7 +248,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         kc = _KERNELS_C_HEAD.format(**fmt) + ctrl_kernels
         written.append(_write(out_dir, f"{prefix}_controller_kernels.c", kc))
     return GeneratedModule(directory=os.path.abspath(out_dir), prefix=prefix, precision=precision,
-                           files=written, digest=digest, sizes=sizes)
+                           files=written, digest=digest, sizes=sizes,
+                           functions={**functions, **ctrl_functions})
 
 
 def _drop_block(text: str, tag: str) -> str:

@@ -135,8 +135,9 @@ def test_codegen_command_writes_module(tmp_path, capsys):
     assert main(["codegen", "--dof", "3", "--out", str(out), "--precision", "float",
                  "--prefix", "vib"]) == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["vib_config.h", "vib_estimator.c", "vib_estimator.h", "vib_kernels.c",
-                     "vib_kernels.h"]
+    assert names == ["vib_config.h", "vib_controller.c", "vib_controller.h",
+                     "vib_controller_kernels.c", "vib_estimator.c", "vib_estimator.h",
+                     "vib_kernels.c", "vib_kernels.h"]
     config = (out / "vib_config.h").read_text()
     assert "typedef float vib_real;" in config and "#define VIB_N_PARAMS 10" in config
     assert "m1, m2, m3, c1, c2, c3, k1, k2, k3, k4" in config
