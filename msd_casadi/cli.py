@@ -28,28 +28,25 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
 
-def _positive(kind=float):
+def _number(kind=float, strict=True):
+    """argparse type: a finite number > 0 (strict) or >= 0."""
     def conv(text):
         try:
             v = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not np.isfinite(v) or v <= 0:
-            raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+        if not np.isfinite(v) or v < 0 or (strict and v == 0):
+            raise argparse.ArgumentTypeError(f"{text!r} must be {'positive' if strict else '>= 0'}")
         return v
     return conv
+
+
+def _positive(kind=float):
+    return _number(kind, strict=True)
 
 
 def _nonneg(kind=float):
-    def conv(text):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not np.isfinite(v) or v < 0:
-            raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-        return v
-    return conv
+    return _number(kind, strict=False)
 
 
 def build_parser() -> argparse.ArgumentParser:

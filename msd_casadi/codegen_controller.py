@@ -146,6 +146,19 @@ static int {p}_c_finite(const {p}_real *v, int n)
     return 1;
 }}
 
+/* copy n finite values, or refuse (nothing written) */
+static int {p}_c_set({p}_real *dst, const {p}_real *src, int n)
+{{
+    int i;
+    if (src == 0 || !{p}_c_finite(src, n)) {{
+        return {P}_BAD_INPUT;
+    }}
+    for (i = 0; i < n; ++i) {{
+        dst[i] = src[i];
+    }}
+    return {P}_OK;
+}}
+
 int {p}_controller_init({p}_controller_t *c, {p}_real dt,
                         const {p}_real gains[{P}_CTRL_N_GAINS],
                         const {p}_real theta[{P}_N_PARAMS])
@@ -184,12 +197,8 @@ int {p}_controller_init({p}_controller_t *c, {p}_real dt,
 
 int {p}_controller_set_parameters({p}_controller_t *c, const {p}_real theta[{P}_N_PARAMS])
 {{
-    int i;
-    if (c == 0 || theta == 0 || !{p}_c_finite(theta, {P}_N_PARAMS)) {{
+    if (c == 0 || {p}_c_set(c->theta_next, theta, {P}_N_PARAMS) != {P}_OK) {{
         return {P}_BAD_INPUT;
-    }}
-    for (i = 0; i < {P}_N_PARAMS; ++i) {{
-        c->theta_next[i] = theta[i];
     }}
     c->pending = 1;
     return {P}_OK;
@@ -197,14 +206,7 @@ int {p}_controller_set_parameters({p}_controller_t *c, const {p}_real theta[{P}_
 
 int {p}_controller_set_start({p}_controller_t *c, const {p}_real start[{P}_N_DOF])
 {{
-    int i;
-    if (c == 0 || start == 0 || !{p}_c_finite(start, {P}_N_DOF)) {{
-        return {P}_BAD_INPUT;
-    }}
-    for (i = 0; i < {P}_N_DOF; ++i) {{
-        c->start[i] = start[i];
-    }}
-    return {P}_OK;
+    return c == 0 ? {P}_BAD_INPUT : {p}_c_set(c->start, start, {P}_N_DOF);
 }}
 
 int {p}_controller_add_segment({p}_controller_t *c, int i, {p}_real t_start, {p}_real t_end,
@@ -228,14 +230,7 @@ int {p}_controller_add_segment({p}_controller_t *c, int i, {p}_real t_start, {p}
 
 int {p}_controller_set_excitation({p}_controller_t *c, const {p}_real u_ext[{P}_N_INPUTS])
 {{
-    int i;
-    if (c == 0 || u_ext == 0 || !{p}_c_finite(u_ext, {P}_N_INPUTS)) {{
-        return {P}_BAD_INPUT;
-    }}
-    for (i = 0; i < {P}_N_INPUTS; ++i) {{
-        c->u_ext[i] = u_ext[i];
-    }}
-    return {P}_OK;
+    return c == 0 ? {P}_BAD_INPUT : {p}_c_set(c->u_ext, u_ext, {P}_N_INPUTS);
 }}
 
 void {p}_controller_reference(const {p}_controller_t *c, {p}_real t, {p}_real r[{P}_N_DOF],
@@ -281,14 +276,15 @@ int {p}_controller_update({p}_controller_t *c, {p}_real t, const {p}_real y[{P}_
     }}
     {p}_controller_reference(c, t, r, dr, ddr);
     nb = 1 - c->bank;
+    /* arguments 1-5 are the same for the transfer and the step */
+    arg[1] = y;
+    arg[2] = r;
+    arg[3] = dr;
+    arg[4] = ddr;
+    arg[5] = c->u_ext;
     if (c->pending) {{
         /* bumpless: shift the error integral so the force is continuous */
         arg[0] = c->xi[c->bank];
-        arg[1] = y;
-        arg[2] = r;
-        arg[3] = dr;
-        arg[4] = ddr;
-        arg[5] = c->u_ext;
         arg[6] = c->theta;
         arg[7] = c->theta_next;
         arg[8] = c->gains;
@@ -308,11 +304,6 @@ int {p}_controller_update({p}_controller_t *c, {p}_real t, const {p}_real y[{P}_
         nb = 1 - c->bank;
     }}
     arg[0] = c->xi[c->bank];
-    arg[1] = y;
-    arg[2] = r;
-    arg[3] = dr;
-    arg[4] = ddr;
-    arg[5] = c->u_ext;
     arg[6] = c->theta;
     arg[7] = c->gains;
     arg[8] = &c->h;
