@@ -1,5 +1,5 @@
 # Two commands on a fresh machine with Python 3.11 and a C compiler:
-#   make demo   -- the 6-DOF identification example
+#   make demo   -- the 6-DOF adaptive-like control demo (identification + GPI tracking)
 #   make test   -- the whole test suite
 PYTHON ?= python3
 VENV   := .venv
