@@ -1,4 +1,4 @@
-"""Command line: ``msd-casadi simulate | identify | demo``.
+"""Command line: ``msd-casadi simulate | identify | codegen | sensitivity | demo``.
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the problem,
 no output file written), 3 the data never excited the system enough for an
@@ -88,6 +88,39 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--extra-integrations", type=_nonneg(int), default=0, metavar="NU")
     g.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
 
+    e = sub.add_parser("sensitivity", help="predicted and Monte Carlo standard deviations of the "
+                       "estimate (and the Cramer-Rao bound) for given noise levels")
+    e.add_argument("data", nargs="?", default=None, help="noise-free record (CSV t,y1..yN,u1..uN "
+                   "or NPZ) to linearise about; default: the built-in benchmark (--dof)")
+    e.add_argument("--dof", type=_positive(int), default=None,
+                   help="carriages of the built-in benchmark chain (default 6)")
+    e.add_argument("--noise-y", type=_nonneg(), required=True, help="position noise std, m")
+    e.add_argument("--noise-u", type=_nonneg(), default=0.0, help="force noise std, N")
+    e.add_argument("--runs", type=_nonneg(int), default=200,
+                   help="Monte Carlo realisations (default 200; 0: prediction only)")
+    e.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the Monte Carlo on this Dask scheduler (tcp://host:8786)")
+    e.add_argument("--workers", type=_positive(int), default=None,
+                   help="local processes (default: every core)")
+    e.add_argument("--window", type=_positive(), default=None,
+                   help="estimation window, s (default 0.5; with data: the whole record)")
+    e.add_argument("--dt", type=_positive(), default=1e-4,
+                   help="sample time of the benchmark, s (default 1e-4)")
+    e.add_argument("--extra-integrations", type=_nonneg(int), default=0, metavar="NU")
+    e.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
+    e.add_argument("--seed", type=_nonneg(int), default=0, help="Monte Carlo seed (default 0)")
+    e.add_argument("--param", default=None, metavar="NAME",
+                   help="parameter whose Monte Carlo histogram is drawn (default: the "
+                   "least accurate one)")
+    e.add_argument("--truth", default=None, help="JSON of true parameters and x0 (as written by "
+                   "simulate; default data.params.json beside the data if present)")
+    e.add_argument("--tables", action="store_true",
+                   help="also print how the predicted bias and std change with the sample "
+                   "time, window, extra integrations, ADC step and (benchmark only) an unmodelled "
+                   "spring between carriages 2 and 4 (one Jacobian per row)")
+    e.add_argument("--out", default=".", help="directory for sensitivity.png and "
+                   "sensitivity.json (default: the current one)")
+
     d = sub.add_parser("demo", help="the paper's 6-DOF case: GPI tracking control with on-line "
                        "identification (true, nominal and adaptive-like runs)")
     d.add_argument("--out", default=None, help="directory for the PNG figures and summary.json")
@@ -98,7 +131,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return {"simulate": cmd_simulate, "identify": cmd_identify, "codegen": cmd_codegen,
-                "demo": cmd_demo}[args.command](args)
+                "sensitivity": cmd_sensitivity, "demo": cmd_demo}[args.command](args)
     except InputError as exc:
         print(f"msd-casadi {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -228,6 +261,153 @@ def cmd_codegen(args) -> int:
     for path in mod.files:
         print(f"  {path}")
     return EXIT_OK
+
+
+# -- sensitivity ------------------------------------------------------------------
+def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
+    """CRLB standard deviations from msd_casadi.crlb if that module exists
+    (None otherwise, or when the experiment lacks what it needs)."""
+    try:
+        from .crlb import crlb
+    except ImportError:
+        return None
+    if theta is None or x0 is None or (noise_y <= 0 and noise_u <= 0):
+        return None
+    try:
+        res = crlb(model, theta, t, u, x0, noise_y, noise_u=noise_u)
+    except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:  # InputError included
+        print(f"msd-casadi sensitivity: no Cramer-Rao bound for this experiment ({exc})",
+              file=sys.stderr)
+        return None
+    return np.asarray(res["std"], dtype=float).reshape(-1)
+
+
+def cmd_sensitivity(args) -> int:
+    from .io import read_record, write_json
+    from .montecarlo import monte_carlo
+    from .plots import unit_of
+    from .sensitivity import Experiment, plot_sensitivity, predict
+
+    if args.data is not None and args.dof is not None:
+        raise InputError("give either a data file or --dof, not both")
+    if not os.path.isdir(args.out):
+        raise InputError(f"cannot write to {args.out}: no such directory")
+    if args.noise_y == 0 and args.noise_u == 0:
+        raise InputError("--noise-y and --noise-u are both 0: there is nothing to propagate")
+    truth = x0 = None
+    if args.data is not None:
+        t, y, u = read_record(args.data)
+        if y.shape[1] != u.shape[1]:
+            raise InputError(f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
+                             "columns; the chain needs one force per carriage")
+        from .model import chain
+        names = chain(y.shape[1]).names
+        tpath = args.truth or (_params_path(args.data)
+                               if os.path.isfile(_params_path(args.data)) else None)
+        if tpath is not None:
+            truth = _load_truth(tpath, names)
+            try:
+                with open(tpath) as fh:
+                    x0 = json.load(fh).get("x0")
+            except (OSError, ValueError):
+                x0 = None
+        window = args.window if args.window is not None else float(t[-1] - t[0])
+        exp = Experiment(record=(t, y, u), window=window, dt=float(t[1] - t[0]),
+                         noise_y=args.noise_y, noise_u=args.noise_u,
+                         nu=args.extra_integrations, quadrature=args.quadrature, theta=truth)
+    else:
+        if args.truth is not None:
+            raise InputError("--truth goes with a data file")
+        exp = Experiment(dof=args.dof or 6, window=args.window or 0.5, dt=args.dt,
+                         noise_y=args.noise_y, noise_u=args.noise_u,
+                         nu=args.extra_integrations, quadrature=args.quadrature)
+        truth = exp.true_theta()
+    exp.check()
+    t0 = time.perf_counter()
+    pred = predict(exp)
+    t_pred = time.perf_counter() - t0
+    names = pred.names
+    if args.param is not None and args.param not in names:
+        raise InputError(f"--param {args.param!r} is not a parameter ({', '.join(names)})")
+    mc = None
+    if args.runs > 0:
+        mc = monte_carlo(exp, runs=args.runs, seed=args.seed, n_workers=args.workers,
+                         scheduler=args.scheduler, progress=True)
+    t_c, _, u_c = exp.clean_record()
+    if x0 is None and args.data is None:
+        from .examples import benchmark_record
+        x0 = benchmark_record(duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=exp.dof,
+                              theta=truth).x0
+    crlb = _crlb_std(exp.get_model(), truth, t_c, u_c, x0, exp.noise_y, exp.noise_u)
+    ref = np.abs(pred.reference)
+
+    print(f"{len(names)} parameters, window {exp.window:g} s at dt = {exp.dt:g} s, "
+          f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu = {exp.nu}; "
+          f"prediction {t_pred:.2f} s" + (f", {mc.runs} Monte Carlo runs {mc.seconds:.1f} s "
+                                          f"on {mc.n_workers} worker{'s' if mc.n_workers != 1 else ''}" if mc else ""))
+    head = (f"{'parameter':<16}{'value':>12}{'pred. std':>11}{'MC std':>11}{'CRLB std':>11}"
+            f"{'pred. rel':>11}{'MC rel':>10}{'MC/pred':>9}{'MC bias':>10}")
+    lines = [head, "-" * len(head)]
+    for j, nm in enumerate(names):
+        mcs = f"{mc.std[j]:.3e}" if mc else "-"
+        cr = f"{crlb[j]:.3e}" if crlb is not None else "-"
+        mcr = f"{mc.std[j] / ref[j]:.2e}" if mc else "-"
+        ratio = f"{mc.std[j] / pred.std[j]:.3f}" if mc and pred.std[j] > 0 else "-"
+        bias = f"{mc.mean[j] / ref[j] - 1:.2e}" if mc else "-"
+        lines.append(f"{nm + ' [' + unit_of(nm) + ']':<16}{ref[j]:>12.6g}{pred.std[j]:>11.3e}"
+                     f"{mcs:>11}{cr:>11}{pred.rel_std[j]:>11.2e}{mcr:>10}{ratio:>9}{bias:>10}")
+    print("\n".join(lines))
+    print("MC bias: relative mean error of the Monte Carlo estimates; the predicted std is a "
+          "linearisation, trust it while |MC bias| stays well below the relative std")
+    if mc is not None and mc.failed:
+        print(f"{mc.failed} of {mc.runs} runs never became ready (left out)")
+    param = args.param or names[int(np.argmax(pred.rel_std))]
+    fig_path = os.path.join(args.out, "sensitivity.png")
+    plot_sensitivity(names, ref, pred.std, None if mc is None else mc.std, crlb,
+                     None if mc is None else mc.theta[:, names.index(param)], param,
+                     pred.theta[names.index(param)], path=fig_path,
+                     runs=0 if mc is None else mc.runs)
+    summary = {
+        "names": names, "value": ref.tolist(), "predicted_std": pred.std.tolist(),
+        "mc_std": None if mc is None else mc.std.tolist(),
+        "crlb_std": None if crlb is None else crlb.tolist(),
+        "window": exp.window, "dt": exp.dt, "noise_y": exp.noise_y, "noise_u": exp.noise_u,
+        "nu": exp.nu, "runs": 0 if mc is None else mc.runs, "seed": args.seed,
+    }
+    if args.tables:
+        summary["tables"] = _print_tables(exp)
+    write_json(os.path.join(args.out, "sensitivity.json"), summary)
+    print(f"wrote {fig_path} and {os.path.join(args.out, 'sensitivity.json')}")
+    return EXIT_OK
+
+
+def _print_tables(exp) -> dict:
+    """The sensitivity tables of an experiment (markdown), returned for the JSON."""
+    from .sensitivity import format_sensitivity_table, sensitivity_table, unmodelled_spring
+
+    sig = exp.noise_y if exp.noise_y > 0 else 1e-5
+    out = {}
+    specs = []
+    if exp.record is None:
+        specs.append(("dt", "dt [s]", [exp.dt / 2, exp.dt, 2 * exp.dt, 5 * exp.dt]))
+        specs.append(("window", "window [s]", [exp.window * f for f in (0.4, 1.0, 2.0, 4.0)]))
+    specs.append(("nu", "nu", [0, 1, 2]))
+    specs.append(("quantization", "ADC step q [m] (as white noise q^2/12)",
+                  [sig / 10, sig, 10 * sig]))
+    print("\nrelative bias of the noise-free estimate and predicted relative std "
+          "(max over masses / dampers / springs)")
+    for vary, label, values in specs:
+        rows = sensitivity_table(exp, vary, values)
+        text = format_sensitivity_table(rows, label)
+        print("\n" + text)
+        out[vary] = text
+    if exp.record is None and exp.dof >= 4:
+        rows = unmodelled_spring(exp, [1.0, 10.0, 100.0])
+        text = format_sensitivity_table(rows, "unmodelled k 2-4 [N/m]")
+        print("\nbias from an unmodelled spring between carriages 2 and 4 (actual, and its "
+              "first-order prediction through the Jacobian)\n" + text)
+        out["unmodelled_spring"] = text
+    return out
 
 
 # -- demo -------------------------------------------------------------------------
