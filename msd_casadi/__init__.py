@@ -17,6 +17,9 @@ from .control import (FlatnessController, Flatness, Gains, GPIController, closed
 from .reference import Multisine, Reference, Segment
 from .regressors import Regressors
 from .simulate import Record, foh_discretize, multisine, simulate
+from .sensitivity import (Experiment, Prediction, WindowSensitivity, assert_accuracy, predict,
+                          window_sensitivity)
+from .montecarlo import MonteCarloResult, monte_carlo
 
 __version__ = "0.1.0"
 
@@ -32,4 +35,12 @@ __all__ = [
     "Multisine", "Reference", "Segment",
     "ClosedLoopResult", "SwitchSettings", "simulate_closed_loop", "tracking_rms",
     "Record", "foh_discretize", "multisine", "simulate",
+    "Experiment", "Prediction", "WindowSensitivity", "assert_accuracy", "predict",
+    "window_sensitivity", "MonteCarloResult", "monte_carlo",
 ]
+
+# sensitivity of the estimates: Cramer-Rao bound and output-error refinement
+from .crlb import OutputErrorModel, crlb, group_max  # noqa: E402
+from .refine import RefineResult, initial_state, refine  # noqa: E402
+
+__all__ += ["OutputErrorModel", "crlb", "group_max", "RefineResult", "initial_state", "refine"]
