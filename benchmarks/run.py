@@ -351,6 +351,11 @@ def main(argv=None):
     c_figures(tab, results, quick)
     _log("generated C done")
 
+    # ---- (g) peer comparison on the same records (peers.py; bench extras: scipy, pysindy) --------
+    from peers import peer_figures
+    peer_figures(tab, results, quick, log=_log)
+    _log("peer comparison done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())

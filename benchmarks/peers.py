@@ -1,0 +1,396 @@
+"""Section g of `make bench`: this project's estimator against peer methods.
+
+Same records for every method: the 6-DOF benchmark (``benchmark_record``),
+windows T = 0.2 / 0.5 / 2 s (a record of length T; every method estimates from
+[0, T] and reports at T), position noise sigma = 0 / 1e-5 / 1e-4 m, noise seeds
+1..R (R = 10, or 2 with --quick; sigma = 0 is one deterministic record).  The
+noisy records are the prefix of one noise-free 2 s simulation plus
+``sigma * default_rng(seed).standard_normal`` (section d checks that this is
+bit-identical to ``benchmark_record(duration=T, noise_y=sigma, noise_seed=seed)``).
+
+Figure: relative error of each parameter, RMS over the realisations, then the
+max over masses / dampers / springs; and wall time per fit (mean, this process,
+2 shared cores: noisy).
+
+Methods
+-------
+alg    ``AlgebraicEstimator()`` (am4, nu = 0, no window), estimate at T.
+refine ``msd_casadi.refine.refine`` started from ``alg`` (only if the module
+       exists).
+rls    Recursive least squares on the state-variable-filtered chain equation.
+       F(s) = l^3 / (s + l)^3, l = 2 pi 10 rad/s, on every position and force
+       (exact first-order-hold discretisation of the filter, zero filter state
+       at t = 0); the filter states give y_f, y_f', y_f'' and u_f.  Row i:
+           m_i y_f,i'' + c_i y_f,i' + k_i (y_f,i - y_f,i-1) + k_{i+1} (y_f,i - y_f,i+1)
+             - sum_{j=0..2} g_ij (l t)^j e^{-l t} = u_f,i
+       The g_ij absorb the filter's response to the plant's unknown initial
+       state (F(s) (M (s x0 + v0) + C x0) is a combination of t^j e^{-lt}).
+       One joint RLS over the 19 parameters + 18 g_ij with all six rows as a
+       vector measurement and no forgetting; it is computed in information form
+       (R += phi^T phi, r += phi^T u_f, solve at T), which is RLS with an
+       uninformative start (P0^-1 = 0), vectorised over the samples.
+sindy  PySINDy, linear library (degree 1, no bias) in the state [x, v] and the
+       forces, plain least squares (STLSQ threshold 0, alpha 0), with its own
+       differentiation: ``SmoothedFiniteDifference`` (Savitzky-Golay, cubic)
+       gives v = x' from x and then SINDy differentiates [x, v].  Mapping of
+       the v'-rows' coefficients Xi (v_i' = sum_j Xi_ij^x x_j + Xi_ij^v v_j +
+       Xi_ij^u u_j) back to the chain: m_i = 1 / Xi_ii^u; c_i = -m_i Xi_ii^v;
+       the stiffness matrix estimate K_hat[i, :] = -m_i Xi_i^x, then the 7
+       springs by least squares on K_hat's tridiagonal entries
+       (K_ii = k_i + k_{i+1}, K_i,i+1 = K_i+1,i = -k_{i+1}).  Two variants:
+       the default smoothing window (11 samples) and the window picked from a
+       grid (5 .. 801 samples) by the true error, per (T, sigma): "tuned with
+       the truth", an optimistic bound on what tuning can give.
+oe     ``scipy.optimize.least_squares`` (method "lm", finite-difference
+       Jacobian "2-point") on the output error y_sim(theta, x0) - y over the 19
+       parameters and the 12 initial states, started at truth * (1 + 0.3 s_j),
+       s_j = +-1 drawn once from default_rng(2026) (the same offsets for every
+       record).  The simulation is the exact first-order hold of the recorded
+       force (``msd_casadi.simulate.foh_discretize``), propagated in the modal
+       basis of Ad with ``scipy.signal.lfilter`` (vectorised; equal to the
+       state-by-state recursion to ~1e-12).  Parameters are scaled to O(1).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+DT = 1e-4
+N_DOF = 6
+GROUPS = {"m": slice(0, 6), "c": slice(6, 12), "k": slice(12, 19)}
+LAMBDA_SVF = 2 * np.pi * 10.0
+SINDY_GRID = (5, 11, 21, 41, 81, 161, 321, 801)
+OE_OFFSET = 0.30
+OE_OFFSET_SEED = 2026
+
+
+# ---------------------------------------------------------------- helpers
+def group_rms(errs):
+    """RMS over realisations of each parameter's relative error, max per group."""
+    e = np.asarray(errs, dtype=float)
+    rms = np.sqrt(np.mean(e ** 2, axis=0))
+    return {g: float(np.max(rms[s])) for g, s in GROUPS.items()}
+
+
+def chain_matrices(theta, n=N_DOF):
+    """M, C, K of the chain (numpy, by hand; same convention as msd.chain)."""
+    m, c, k = theta[:n], theta[n:2 * n], theta[2 * n:]
+    K = np.zeros((n, n))
+    for i in range(n):
+        K[i, i] = k[i] + k[i + 1]
+        if i + 1 < n:
+            K[i, i + 1] = K[i + 1, i] = -k[i + 1]
+    return np.diag(m), np.diag(c), K
+
+
+def records(windows, sigmas, seeds):
+    """{(T, sigma): [(t, y, u), ...]} and the noise-free base record."""
+    import msd_casadi as msd
+    base = msd.benchmark_record(duration=max(windows))
+    out = {}
+    for T in windows:
+        NT = int(round(T / DT)) + 1
+        t, u, x = base.t[:NT], base.u[:NT], base.x[:NT]
+        for sig in sigmas:
+            if sig == 0:
+                out[(T, sig)] = [(t, x.copy(), u)]
+            else:
+                out[(T, sig)] = [(t, x + sig * np.random.default_rng(s).standard_normal(x.shape), u)
+                                 for s in seeds]
+    return out, base
+
+
+# ---------------------------------------------------------------- (0) this project
+def alg_fit(t, y, u, **kw):
+    import msd_casadi as msd
+    est = msd.AlgebraicEstimator(**kw).fit(t, y, u, record_every=max(1, t.size))
+    return est.theta_ if est.status_ == "ok" else None
+
+
+# ---------------------------------------------------------------- (b) RLS + SVF
+def svf(w, lam=LAMBDA_SVF, dt=DT):
+    """Filter the columns of w (N, c) through 1/(s + lam)^3 in controllable
+    form, exact FOH, zero initial state; returns lam^3 * [xi1, xi2, xi3], i.e.
+    F w, s F w, s^2 F w (each (N, c))."""
+    from msd_casadi.simulate import foh_discretize
+    A = np.array([[0, 1, 0], [0, 0, 1], [-lam ** 3, -3 * lam ** 2, -3 * lam]], dtype=float)
+    B = np.array([[0.0], [0.0], [1.0]])
+    Ad, G1, G2 = foh_discretize(A, B, dt)
+    B0, B1 = (G1 - G2)[:, 0], G2[:, 0]
+    N, c = w.shape
+    drive = B0[:, None, None] * w[None, :-1, :] + B1[:, None, None] * w[None, 1:, :]  # (3, N-1, c)
+    X = np.zeros((N, 3, c))
+    xi = np.zeros((3, c))
+    for k in range(N - 1):
+        xi = Ad @ xi + drive[:, k, :]
+        X[k + 1] = xi
+    X *= lam ** 3
+    return X[:, 0, :], X[:, 1, :], X[:, 2, :]
+
+
+def rls_svf_fit(t, y, u, lam=LAMBDA_SVF):
+    n = y.shape[1]
+    Y = svf(np.hstack([y, u]), lam)
+    yf, dyf, ddyf = (Z[:, :n] for Z in Y)
+    uf = Y[0][:, n:]
+    p = 3 * n + 1
+    n_ic = 3
+    P = p + n_ic * n
+    tt = t - t[0]
+    ic = np.stack([(lam * tt) ** j * np.exp(-lam * tt) for j in range(n_ic)], axis=1)  # (N, 3)
+    R = np.zeros((P, P))
+    r = np.zeros(P)
+    N = t.size
+    for i in range(n):
+        phi = np.zeros((N, P))
+        phi[:, i] = ddyf[:, i]
+        phi[:, n + i] = dyf[:, i]
+        phi[:, 2 * n + i] = yf[:, i] - (yf[:, i - 1] if i > 0 else 0.0)
+        phi[:, 2 * n + i + 1] = yf[:, i] - (yf[:, i + 1] if i + 1 < n else 0.0)
+        phi[:, p + n_ic * i:p + n_ic * (i + 1)] = -ic
+        R += phi.T @ phi
+        r += phi.T @ uf[:, i]
+    d = np.sqrt(np.diag(R))
+    th = np.linalg.solve(R / np.outer(d, d), r / d) / d
+    return th[:p]
+
+
+# ---------------------------------------------------------------- (a) PySINDy
+def sindy_fit(t, y, u, window_length=11):
+    import warnings
+    import pysindy as ps
+    n = y.shape[1]
+    wl = int(window_length) | 1  # odd
+    if wl >= t.size:
+        return None
+
+    def diff():
+        return ps.SmoothedFiniteDifference(smoother_kws={"window_length": wl, "polyorder": 3})
+
+    v = diff()._differentiate(y, t)
+    X = np.hstack([y, v])
+    model = ps.SINDy(optimizer=ps.STLSQ(threshold=0.0, alpha=0.0),
+                     feature_library=ps.PolynomialLibrary(degree=1, include_bias=False),
+                     differentiation_method=diff())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model.fit(X, t=t, u=u)
+    Xi = model.coefficients()  # (2n, 2n + n): features x1..xn, v1..vn, u1..un (degree 1)
+    rows = Xi[n:]               # the v' equations
+    Xx, Xv, Xu = rows[:, :n], rows[:, n:2 * n], rows[:, 2 * n:]
+    m = 1.0 / np.diag(Xu)
+    c = -m * np.diag(Xv)
+    Khat = -m[:, None] * Xx
+    # springs from the tridiagonal entries of Khat
+    Arows, rhs = [], []
+    for i in range(n):
+        row = np.zeros(n + 1)
+        row[i] = row[i + 1] = 1.0
+        Arows.append(row)
+        rhs.append(Khat[i, i])
+        if i + 1 < n:
+            for val in (Khat[i, i + 1], Khat[i + 1, i]):
+                row = np.zeros(n + 1)
+                row[i + 1] = -1.0
+                Arows.append(row)
+                rhs.append(val)
+    k = np.linalg.lstsq(np.array(Arows), np.array(rhs), rcond=None)[0]
+    return np.concatenate([m, c, k])
+
+
+# ---------------------------------------------------------------- (c) output error
+class FOHSim:
+    """Exact FOH simulation of the chain for a recorded force, in the modal
+    basis of Ad (scipy.signal.lfilter per mode)."""
+
+    def __init__(self, t, u):
+        self.t, self.u, self.dt = t, u, float(t[1] - t[0])
+
+    def __call__(self, theta, x0):
+        from scipy.signal import lfilter
+        from msd_casadi.simulate import foh_discretize
+        n = N_DOF
+        M, C, K = chain_matrices(theta)
+        Mi = 1.0 / np.diag(M)
+        A = np.block([[np.zeros((n, n)), np.eye(n)], [-Mi[:, None] * K, -Mi[:, None] * C]])
+        B = np.vstack([np.zeros((n, n)), np.diag(Mi)])
+        Ad, G1, G2 = foh_discretize(A, B, self.dt)
+        drive = self.u[:-1] @ (G1 - G2).T + self.u[1:] @ G2.T  # (N-1, 2n)
+        lam, V = np.linalg.eig(Ad)
+        # one mode of each complex-conjugate pair (the chain is underdamped;
+        # a real mode, if any, is counted once)
+        keep = np.where(lam.imag > 0)[0]
+        real = np.where(lam.imag == 0)[0]
+        Vi = np.linalg.inv(V)
+        N = self.u.shape[0]
+        seq = np.empty((N, 2 * n), dtype=complex)
+        seq[0] = Vi @ x0             # eta_0, then the modal drive
+        seq[1:] = drive @ Vi.T
+        x = np.zeros((N, n))
+        for j, f in [(j, 2.0) for j in keep] + [(j, 1.0) for j in real]:
+            eta = lfilter([1.0], [1.0, -lam[j]], seq[:, j])  # eta_k = lam eta_(k-1) + d_(k-1)
+            x += f * np.outer(eta.real, V[:n, j].real) - f * np.outer(eta.imag, V[:n, j].imag)
+        return x
+
+
+def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale):
+    from scipy.optimize import least_squares
+    sim = FOHSim(t, u)
+    p = theta_start.size
+
+    def unpack(z):
+        return z[:p] * theta_scale, z[p:] * x0_scale
+
+    def res(z):
+        th, x0 = unpack(z)
+        if np.any(th[:N_DOF] <= 0):
+            return np.full(y.size, 1e3)
+        return ((sim(th, x0) - y) / 1e-5).ravel()
+
+    z0 = np.concatenate([theta_start / theta_scale, x0_start / x0_scale])
+    sol = least_squares(res, z0, method="lm", jac="2-point", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                        max_nfev=200 * z0.size)
+    return unpack(sol.x)[0], sol.nfev
+
+
+def oe_start(truth, x0):
+    s = np.random.default_rng(OE_OFFSET_SEED).choice([-1.0, 1.0], truth.size + x0.size)
+    return truth * (1 + OE_OFFSET * s[:truth.size]), x0 * (1 + OE_OFFSET * s[truth.size:])
+
+
+# ---------------------------------------------------------------- the section
+def _try_refine():
+    try:
+        from msd_casadi.refine import refine  # noqa: F401
+        return refine
+    except Exception:  # module absent or failing to import
+        return None
+
+
+def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log=print,
+              methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe"),
+              sindy_grid=SINDY_GRID, oe_seeds=3):
+    """... ``oe_seeds``: scipy's output-error fit, by far the slowest peer
+    (15 s per fit at 2 s), runs on the first ``oe_seeds`` realisations only;
+    it reaches the same accuracy as ``refine`` to two digits there."""
+    import msd_casadi as msd
+    truth = msd.BENCHMARK_THETA
+    seeds = range(1, n_seeds + 1)
+    recs, base = records(windows, sigmas, seeds)
+    model = msd.chain(N_DOF)
+    refine = _try_refine() if "refine" in methods else None
+    th_start, x0_start = oe_start(truth, base.x0)
+    th_scale = truth.copy()
+    x0_scale = np.maximum(np.abs(base.x0), 1e-4)
+    out = {}
+
+    def timed(fn, *a, **kw):
+        t0 = time.perf_counter()
+        r = fn(*a, **kw)
+        return r, time.perf_counter() - t0
+
+    alg_fit(*recs[(windows[0], sigmas[0])][0])  # warm up (model construction), not timed
+    for T in windows:
+        for sig in sigmas:
+            rs = recs[(T, sig)]
+            case = {}
+            ests = {meth: [] for meth in methods}
+            times = {meth: [] for meth in methods}
+            fails = {meth: 0 for meth in methods}
+            alg_th = []
+            for i_rec, (t, y, u) in enumerate(rs):
+                th, w = timed(alg_fit, t, y, u)
+                alg_th.append(th)
+                if "alg" in methods:
+                    times["alg"].append(w)
+                    (ests["alg"].append(th / truth - 1) if th is not None else None)
+                    fails["alg"] += th is None
+                if refine is not None:
+                    try:
+                        th0 = th if th is not None else truth * 1.1
+                        r, w = timed(refine, model, t, y, u, th0, None, sig if sig > 0 else None)
+                        ests["refine"].append(np.asarray(r.theta) / truth - 1)
+                        times["refine"].append(w)
+                    except Exception as exc:  # report, do not crash the benchmark
+                        fails["refine"] += 1
+                        log(f"refine failed: {exc!r}")
+                if "rls" in methods:
+                    th, w = timed(rls_svf_fit, t, y, u)
+                    ests["rls"].append(th / truth - 1)
+                    times["rls"].append(w)
+                if "sindy" in methods:
+                    th, w = timed(sindy_fit, t, y, u, 11)
+                    ests["sindy"].append(th / truth - 1)
+                    times["sindy"].append(w)
+                if "oe" in methods and i_rec < oe_seeds:
+                    (th, nfev), w = timed(oe_fit, t, y, u, th_start, x0_start, th_scale, x0_scale)
+                    ests["oe"].append(th / truth - 1)
+                    times["oe"].append(w)
+            if "sindy_tuned" in methods:  # window chosen by the true error, per case
+                best = None
+                for wl in sindy_grid:
+                    if wl >= rs[0][0].size // 2:
+                        continue
+                    t0 = time.perf_counter()
+                    e = [sindy_fit(t, y, u, wl) / truth - 1 for (t, y, u) in rs]
+                    w = (time.perf_counter() - t0) / len(rs)
+                    score = max(group_rms(e).values())
+                    if best is None or score < best[0]:
+                        best = (score, wl, e, w)
+                ests["sindy_tuned"], times["sindy_tuned"] = best[2], [best[3]]
+                case["sindy_window"] = best[1]
+            for meth in methods:
+                if ests[meth]:
+                    case[meth] = dict(rms=group_rms(ests[meth]), time=float(np.mean(times[meth])),
+                                      n=len(ests[meth]), failed=fails[meth])
+            out[(T, sig)] = case
+            log(f"peers T = {T:g} s, sigma = {sig:g}: " + "; ".join(
+                f"{k} {max(v['rms'].values()):.1e}" for k, v in case.items() if isinstance(v, dict)))
+    return out
+
+
+LABELS = {
+    "alg": "algebraic estimator (am4, nu = 0), estimate at T",
+    "refine": "msd_casadi.refine from the algebraic estimate",
+    "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
+    "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
+    "sindy_tuned": "PySINDy, smoothing window tuned with the truth",
+    "oe": "scipy least_squares LM output error, start +-30 % (first 3 seeds)",
+}
+
+
+def fmt_case(c):
+    r = c["rms"]
+    return f"{r['m']:.1e} / {r['c']:.1e} / {r['k']:.1e}"
+
+
+def peer_figures(tab, results, quick, log=print):
+    """Section g: add rows to the bench table and raw figures to results."""
+    if quick:  # smoke run: one window, two noise levels, 2 seeds, 2 smoothing windows
+        n_seeds, windows, sigmas, grid = 2, (0.5,), (0.0, 1e-5), (11, 81)
+    else:
+        n_seeds, windows, sigmas, grid = 10, (0.2, 0.5, 2.0), (0.0, 1e-5, 1e-4), SINDY_GRID
+    t0 = time.perf_counter()
+    out = run_peers(windows, sigmas, n_seeds, log=log, sindy_grid=grid)
+    total = time.perf_counter() - t0
+    results["peers"] = dict(n_seeds=n_seeds, seconds=total, refine_found=_try_refine() is not None,
+                            cases=[
+        dict(T=T, sigma=s, **{k: v for k, v in c.items()}) for (T, s), c in out.items()])
+    methods = [m for m in LABELS if any(m in c for c in out.values())]
+    for meth in methods:
+        for T in windows:
+            parts, tms = [], []
+            for s in sigmas:
+                c = out[(T, s)].get(meth)
+                if c is None:
+                    parts.append(f"s={s:g}: -")
+                    continue
+                extra = f" (w={out[(T, s)]['sindy_window']})" if meth == "sindy_tuned" else ""
+                parts.append(f"s={s:g}: {fmt_case(c)}{extra}")
+                tms.append(c["time"])
+            tab.add("g", f"{LABELS[meth]}, T = {T:g} s: m / c / k RMS rel. err. "
+                    f"({n_seeds} seeds)", "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit")
+    tab.add("g", "peer comparison wall time (whole section)", f"{total:.0f} s")
+    return out
