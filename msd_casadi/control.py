@@ -76,6 +76,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
+from .estimator import _model_key
 from .model import Model
 
 __all__ = ["Flatness", "Gains", "hurwitz_gains", "gpi_gains", "flat_gains",
@@ -420,8 +421,6 @@ def _ref(ref, n):
 _FN_CACHE: dict = {}
 
 
-def _model_key(model):
-    return "|".join([str(model.M), str(model.C), str(model.K), model.B.tobytes().hex()])
 
 
 def _layout(n, m, q):
