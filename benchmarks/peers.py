@@ -357,7 +357,7 @@ LABELS = {
     "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
     "sindy_tuned": "PySINDy, smoothing window tuned with the truth",
-    "oe": "scipy least_squares LM output error, start +-30 % (first 3 seeds)",
+    "oe": "scipy least_squares LM output error, start +-30 %",
 }
 
 
@@ -390,7 +390,8 @@ def peer_figures(tab, results, quick, log=print):
                 extra = f" (w={out[(T, s)]['sindy_window']})" if meth == "sindy_tuned" else ""
                 parts.append(f"s={s:g}: {fmt_case(c)}{extra}")
                 tms.append(c["time"])
+            runs = max(out[(T, s)][meth]["n"] for s in sigmas if meth in out[(T, s)])
             tab.add("g", f"{LABELS[meth]}, T = {T:g} s: m / c / k RMS rel. err. "
-                    f"({n_seeds} seeds)", "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit")
+                    f"({runs} seeds)", "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit")
     tab.add("g", "peer comparison wall time (whole section)", f"{total:.0f} s")
     return out
