@@ -290,8 +290,9 @@ def cmd_sensitivity(args) -> int:
 
     if args.data is not None and args.dof is not None:
         raise InputError("give either a data file or --dof, not both")
-    if not os.path.isdir(args.out):
-        raise InputError(f"cannot write to {args.out}: no such directory")
+    parent = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(parent):
+        raise InputError(f"cannot write to {args.out}: directory {parent} does not exist")
     if args.noise_y == 0 and args.noise_u == 0:
         raise InputError("--noise-y and --noise-u are both 0: there is nothing to propagate")
     truth = x0 = None
@@ -362,6 +363,7 @@ def cmd_sensitivity(args) -> int:
     if mc is not None and mc.failed:
         print(f"{mc.failed} of {mc.runs} runs never became ready (left out)")
     param = args.param or names[int(np.argmax(pred.rel_std))]
+    os.makedirs(args.out, exist_ok=True)
     fig_path = os.path.join(args.out, "sensitivity.png")
     plot_sensitivity(names, ref, pred.std, None if mc is None else mc.std, crlb,
                      None if mc is None else mc.theta[:, names.index(param)], param,

@@ -271,7 +271,7 @@ def test_cli_sensitivity_on_a_data_file(tmp_path, capsys):
 @pytest.mark.parametrize("argv, msg", [
     (["--dof", "2", "data.csv"], "either"),
     (["--dof", "2", "--window", "0.05", "--param", "q9"], "--param"),
-    (["--dof", "2", "--out", "/nonexistent/dir"], "no such directory"),
+    (["--dof", "2", "--out", "/nonexistent/dir"], "does not exist"),
     (["--dof", "2", "--window", "1e-4"], "shorter"),
     (["missing.csv"], "no such file"),
 ])
