@@ -102,7 +102,6 @@ class _Policy:
     hold: bool
     theta_window: np.ndarray | None = None
     last_good: np.ndarray | None = None
-    t_window_ready: float | None = None
 
     def block(self, theta, ready):
         """Reported estimates and statuses for K consecutive samples of one
@@ -129,7 +128,6 @@ class _Policy:
         if self.theta_window is not None:
             self.last_good = self.theta_window
         self.theta_window = None
-        self.t_window_ready = None
         return self.last_good
 
 

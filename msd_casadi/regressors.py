@@ -184,16 +184,6 @@ class Regressors:
         q = ca.vertcat(*[z[self._index("u", i, 2, nu + 2)] for i in range(m)])
         return a, b, d, q
 
-    def level_order(self):
-        """Indices of z grouped by integration level (level 1 first)."""
-        n, m, L = self.model.n, self.model.n_inputs, self.levels
-        out = []
-        for j in range(1, L + 1):
-            lev = [self._index("x", i, k, j) for i in range(n) for k in range(3)]
-            lev += [self._index("u", i, 2, j) for i in range(m)]
-            out.append(lev)
-        return out
-
     # -- discrete estimator -------------------------------------------------
     def _advance(self, zc, F, xn, un, tau_new, h, weights):
         """Chains at the new sample by a linear multistep rule.
