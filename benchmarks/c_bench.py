@@ -73,12 +73,16 @@ def c_figures(tab, results, quick):
         if missing:
             tab.add("f", "Cortex-M4F", "skipped: install " + " ".join(missing))
             return
-        vec = Path(tmp) / "vec.txt"
         short = msd.benchmark_record(duration=0.05)
-        write_vectors(vec, short.t, short.y, short.u)
         fw = {}
-        for prec in ("float", "double"):
-            mod = generate(dof=6, out_dir=str(Path(tmp) / f"fw_{prec}"), precision=prec)
+        # the default estimator in both precisions, and the plain one (nu = 0,
+        # pure integrators, unweighted) in float for comparison
+        plain = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0)
+        for prec, cfg in (("float", {}), ("double", {}), ("float_plain", plain)):
+            vec = Path(tmp) / f"vec_{prec}.txt"
+            write_vectors(vec, short.t, short.y, short.u, **cfg)
+            mod = generate(dof=6, out_dir=str(Path(tmp) / f"fw_{prec}"),
+                           precision=prec.split("_")[0], **cfg)
             elf = compile_firmware(mod, vec, Path(tmp) / f"fw_{prec}.elf",
                                    tolerance=1e-12 if prec == "double" else 1e30)
             rc, out, figs = run_qemu(elf)
@@ -109,11 +113,16 @@ def c_figures(tab, results, quick):
             state = int(nm.split()[1], 16)
             fw[prec] = dict(rc=rc, instructions=figs, flash=flash, stack=worst_stack, state=state)
         res["firmware"] = fw
-        f, d = fw["float"], fw["double"]
-        tab.add("f", "instructions per update + solve, Cortex-M4F (QEMU -icount), float / double",
+        f, d, fp = fw["float"], fw["double"], fw["float_plain"]
+        tab.add("f", "instructions per update + solve, Cortex-M4F (QEMU -icount), default "
+                "estimator (nu = 1, filters, weight), float / double",
                 f"{f['instructions'].get('mean')} / {d['instructions'].get('mean')} "
                 f"(max {f['instructions'].get('max')} / {d['instructions'].get('max')})",
                 "<= 3000 (float)", (f["instructions"].get("mean") or 1e9) <= 3000)
+        tab.add("f", "instructions per update + solve, Cortex-M4F, plain estimator (nu = 0, "
+                "pure integrators, unweighted), float; flash",
+                f"{fp['instructions'].get('mean')} (max {fp['instructions'].get('max')}); "
+                f"{fp['flash'] / 1024:.1f} KiB", "<= 3000", (fp["instructions"].get("mean") or 1e9) <= 3000)
         tab.add("f", "flash of the estimator (text + data), float / double",
                 f"{f['flash'] / 1024:.1f} / {d['flash'] / 1024:.1f} KiB", "<= 16 KiB (float)",
                 f["flash"] <= 16 * 1024)

@@ -14,7 +14,8 @@ max over masses / dampers / springs; and wall time per fit (mean, this process,
 
 Methods
 -------
-alg    ``AlgebraicEstimator()`` (am4, nu = 0, no window), estimate at T.
+alg    ``AlgebraicEstimator()`` (defaults: nu = 1, filtered chains, weighted rows; no
+       window), estimate at T.
 refine ``msd_casadi.refine.refine`` started from ``alg`` (only if the module
        exists).
 rls    Recursive least squares on the state-variable-filtered chain equation.
@@ -352,7 +353,7 @@ def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log
 
 
 LABELS = {
-    "alg": "algebraic estimator (am4, nu = 0), estimate at T",
+    "alg": "algebraic estimator (defaults: nu = 1, filters 1/(s + 2 pi 10), weight tau^-4), estimate at T",
     "refine": "msd_casadi.refine from the algebraic estimate",
     "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",

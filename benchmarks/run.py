@@ -115,12 +115,13 @@ def fit_child(npz_path: str, backend: str) -> None:
 
     Runs in its own process so that its peak RSS is the batch path's alone."""
     import msd_casadi as msd
+    from msd_casadi.estimator import PLAIN
 
     with np.load(npz_path) as data:
         t, y, u = data["t"], data["y"], data["u"]
     baseline = _rss_mb()
     t0 = time.perf_counter()
-    est = msd.AlgebraicEstimator(backend=backend).fit(t, y, u, record_every=100)
+    est = msd.AlgebraicEstimator(backend=backend, **PLAIN).fit(t, y, u, record_every=100)
     wall = time.perf_counter() - t0
     print(json.dumps(dict(baseline_mb=baseline, vm_hwm_mb=_vm_hwm_mb(), fit_s=wall, theta=est.theta_.tolist(), status=est.status_)))
 
@@ -161,6 +162,7 @@ def main(argv=None):
 
     import casadi as ca
     import msd_casadi as msd
+    from msd_casadi.estimator import PLAIN
     sys.path.insert(0, str(HERE))
     from numpy_reference import fit_reference
 
@@ -222,19 +224,19 @@ def main(argv=None):
             f"{child['fit_s']:.2f} s")
 
     t0 = time.perf_counter()
-    est_cold = msd.AlgebraicEstimator(backend=backend_big).fit(rec.t, rec.y, rec.u, record_every=100)
+    est_cold = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(rec.t, rec.y, rec.u, record_every=100)
     t_cold = time.perf_counter() - t0
     _log(f"fit {backend_big} cold {t_cold:.2f} s")
     warm = []
     for _ in range(1 if quick else 2):
         t0 = time.perf_counter()
-        est_big = msd.AlgebraicEstimator(backend=backend_big).fit(rec.t, rec.y, rec.u,
+        est_big = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(rec.t, rec.y, rec.u,
                                                                    record_every=100)
         warm.append(time.perf_counter() - t0)
     t_warm = min(warm)
     _log(f"fit {backend_big} warm {t_warm:.2f} s")
     t0 = time.perf_counter()
-    est_vm = msd.AlgebraicEstimator(backend="vm").fit(rec.t, rec.y, rec.u, record_every=100)
+    est_vm = msd.AlgebraicEstimator(backend="vm", **PLAIN).fit(rec.t, rec.y, rec.u, record_every=100)
     t_vm = time.perf_counter() - t0
     _log(f"fit vm {t_vm:.2f} s")
     tab.add("b", f"fit(record_every=100), backend={backend_big}, first call (incl. JIT compile)",
@@ -270,7 +272,8 @@ def main(argv=None):
     rec1 = msd.benchmark_record(duration=1.0)
     results["noise_free"] = {}
     for quad in ("am4", "trapezoid"):
-        est = msd.AlgebraicEstimator(quadrature=quad).fit(rec1.t, rec1.y, rec1.u, record_every=100)
+        est = msd.AlgebraicEstimator(quadrature=quad, **PLAIN).fit(rec1.t, rec1.y, rec1.u,
+                                                                    record_every=100)
         th_ref, _ = fit_reference(rec1.t, rec1.y, rec1.u, quadrature=quad)
         agree = float(np.max(np.abs(th_ref / est.theta_ - 1)))
         err = _group_max(_rel_err(est.theta_, truth))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -68,9 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("data", help="CSV with header t,y1..yN,u1..uN, or NPZ with t, y, u")
     i.add_argument("--window", type=_positive(), default=None,
                    help="restart the estimator every S seconds (default: one window)")
-    i.add_argument("--extra-integrations", type=_nonneg(int), default=0, metavar="NU",
-                   help="extra integrations of the identity (default 0)")
-    i.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
+    _estimator_options(i)
     i.add_argument("--min-rcond", type=_positive(), default=1e-6,
                    help="readiness threshold on the conditioning figure (default 1e-6)")
     i.add_argument("--out", default=None, help="write the result as JSON")
@@ -85,8 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--prefix", default="msd", help="prefix of every C symbol (default msd)")
     g.add_argument("--solve-every", type=_positive(int), default=1, metavar="K",
                    help="solve the normal equations every K samples (default 1)")
-    g.add_argument("--extra-integrations", type=_nonneg(int), default=0, metavar="NU")
-    g.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
+    _estimator_options(g)
 
     e = sub.add_parser("sensitivity", help="predicted and Monte Carlo standard deviations of the "
                        "estimate (and the Cramer-Rao bound) for given noise levels")
@@ -106,8 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimation window, s (default 0.5; with data: the whole record)")
     e.add_argument("--dt", type=_positive(), default=1e-4,
                    help="sample time of the benchmark, s (default 1e-4)")
-    e.add_argument("--extra-integrations", type=_nonneg(int), default=0, metavar="NU")
-    e.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
+    _estimator_options(e)
     e.add_argument("--seed", type=_nonneg(int), default=0, help="Monte Carlo seed (default 0)")
     e.add_argument("--param", default=None, metavar="NAME",
                    help="parameter whose Monte Carlo histogram is drawn (default: the "
@@ -217,8 +214,7 @@ def cmd_identify(args) -> int:
     for path in (args.out, args.plot):
         if path is not None:
             _check_dir(path)
-    est = AlgebraicEstimator(window=args.window, extra_integrations=args.extra_integrations,
-                             quadrature=args.quadrature, min_rcond=args.min_rcond)
+    est = AlgebraicEstimator(window=args.window, min_rcond=args.min_rcond, **_estimator_kwargs(args))
     t0 = time.perf_counter()
     est.fit(t, y, u, record_every=max(1, t.size // 20000))
     elapsed = time.perf_counter() - t0
@@ -232,7 +228,7 @@ def cmd_identify(args) -> int:
         return EXIT_NOT_READY
     print(f"{n}-DOF chain, {t.size} samples at dt = {est.dt:.6g} s, "
           f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
-          f"nu = {args.extra_integrations}, {args.quadrature}")
+          f"{_estimator_label(args)}")
     print(format_table(est.model.names, est.theta_, truth))
     print(f"status ok, ready at t = {est.t_ready_:.4g} s, condition {1 / est.rcond_:.3g}, "
           f"{elapsed:.2f} s")
@@ -244,6 +240,41 @@ def cmd_identify(args) -> int:
     return EXIT_OK
 
 
+def _estimator_options(parser):
+    """The estimator's settings, the same for identify, codegen and sensitivity."""
+    from .estimator import DEFAULTS
+
+    parser.add_argument("--extra-integrations", type=_nonneg(int),
+                        default=DEFAULTS["extra_integrations"], metavar="NU",
+                        help="extra integrations of the identity "
+                        f"(default {DEFAULTS['extra_integrations']})")
+    parser.add_argument("--filter-rate", type=_nonneg(), default=DEFAULTS["filter_rate"],
+                        metavar="RAD_S", help="rate l of the chains' low-pass filters 1/(s + l), "
+                        f"rad/s (default {DEFAULTS['filter_rate']:.4g} = 2 pi "
+                        f"{DEFAULTS['filter_rate'] / 2 / math.pi:.3g} Hz; 0: pure integrators)")
+    parser.add_argument("--weight-power", type=_nonneg(), default=DEFAULTS["weight_power"],
+                        metavar="Q", help="weight the normal equations by 1/max(tau/T, 0.1)^Q "
+                        f"(default {DEFAULTS['weight_power']:g}; 0: unweighted)")
+    parser.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
+
+
+def _estimator_kwargs(args) -> dict:
+    return dict(extra_integrations=args.extra_integrations, quadrature=args.quadrature,
+                filter_rate=args.filter_rate, weight_power=args.weight_power)
+
+
+def _experiment_kwargs(args) -> dict:
+    return dict(nu=args.extra_integrations, quadrature=args.quadrature,
+                filter_rate=args.filter_rate, weight_power=args.weight_power)
+
+
+def _estimator_label(args) -> str:
+    filt = (f"filters 1/(s + {args.filter_rate:.4g})" if args.filter_rate > 0
+            else "pure integrators")
+    return (f"nu = {args.extra_integrations}, {filt}, weight power {args.weight_power:g}, "
+            f"{args.quadrature}")
+
+
 # -- codegen ----------------------------------------------------------------------
 def cmd_codegen(args) -> int:
     from .codegen import generate
@@ -252,8 +283,7 @@ def cmd_codegen(args) -> int:
     if not os.path.isdir(parent):
         raise InputError(f"cannot write {args.out}: directory {parent} does not exist")
     mod = generate(dof=args.dof, out_dir=args.out, precision=args.precision, prefix=args.prefix,
-                   solve_every=args.solve_every, extra_integrations=args.extra_integrations,
-                   quadrature=args.quadrature)
+                   solve_every=args.solve_every, **_estimator_kwargs(args))
     sz = mod.sizes
     print(f"{args.dof}-DOF chain estimator, {args.precision}, prefix {args.prefix}, "
           f"hash {mod.digest}: {sz['N_PARAMS']} parameters, {sz['N_Z']} chain states, "
@@ -314,14 +344,13 @@ def cmd_sensitivity(args) -> int:
                 x0 = None
         window = args.window if args.window is not None else float(t[-1] - t[0])
         exp = Experiment(record=(t, y, u), window=window, dt=float(t[1] - t[0]),
-                         noise_y=args.noise_y, noise_u=args.noise_u,
-                         nu=args.extra_integrations, quadrature=args.quadrature, theta=truth)
+                         noise_y=args.noise_y, noise_u=args.noise_u, theta=truth,
+                         **_experiment_kwargs(args))
     else:
         if args.truth is not None:
             raise InputError("--truth goes with a data file")
         exp = Experiment(dof=args.dof or 6, window=args.window or 0.5, dt=args.dt,
-                         noise_y=args.noise_y, noise_u=args.noise_u,
-                         nu=args.extra_integrations, quadrature=args.quadrature)
+                         noise_y=args.noise_y, noise_u=args.noise_u, **_experiment_kwargs(args))
         truth = exp.true_theta()
     exp.check()
     t0 = time.perf_counter()

@@ -33,7 +33,7 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
-from .estimator import _model_key, _regressors
+from .estimator import DEFAULTS, _model_key, _regressors
 from .model import Model, chain
 
 __all__ = ["generate", "GeneratedModule", "kernel_sources"]
@@ -141,7 +141,8 @@ def _float_literals(body: str) -> str:
 
 def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: int | None = None,
              precision: str = "double", prefix: str = "msd", solve_every: int = 1,
-             extra_integrations: int = 0, quadrature: str = "am4",
+             extra_integrations: int | None = None, quadrature: str = "am4",
+             filter_rate: float | None = None, weight_power: float | None = None,
              min_rcond: float = 1e-6, loop_chains: bool | None = None,
              controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
@@ -161,8 +162,9 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     solve_every : int
         Solve the normal equations every K samples (and at window ends);
         the default 1 matches the Python estimator sample for sample.
-    extra_integrations, quadrature :
-        As for :class:`msd_casadi.AlgebraicEstimator`.
+    extra_integrations, quadrature, filter_rate, weight_power :
+        As for :class:`msd_casadi.AlgebraicEstimator` (same defaults,
+        ``msd_casadi.estimator.DEFAULTS``).
     min_rcond : float
         Default readiness threshold (changeable at run time).
     loop_chains : bool, optional
@@ -188,7 +190,21 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                          f"got {prefix!r}")
     if int(solve_every) != solve_every or solve_every < 1:
         raise InputError(f"solve_every must be an integer >= 1, got {solve_every!r}")
-    reg = _regressors(model, int(extra_integrations), quadrature)
+    cfg = dict(DEFAULTS)
+    for key, val in (("extra_integrations", extra_integrations), ("filter_rate", filter_rate),
+                     ("weight_power", weight_power)):
+        if val is not None:
+            cfg[key] = val
+    extra_integrations = cfg["extra_integrations"]
+    if int(extra_integrations) != extra_integrations or extra_integrations < 0:
+        raise InputError(f"extra_integrations must be an integer >= 0, got {extra_integrations!r}")
+    for key in ("filter_rate", "weight_power"):
+        if not (np.isfinite(cfg[key]) and cfg[key] >= 0):
+            raise InputError(f"{key} must be a number >= 0, got {cfg[key]!r}")
+    if quadrature not in ("am4", "trapezoid"):
+        raise InputError(f"quadrature must be 'am4' or 'trapezoid', got {quadrature!r}")
+    reg = _regressors(model, int(extra_integrations), quadrature, float(cfg["filter_rate"]),
+                      float(cfg["weight_power"]))
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
     loop = reg.n_chains > 48 if loop_chains is None else bool(loop_chains)
@@ -211,8 +227,10 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     sizes = dict(N_DOF=model.n, N_INPUTS=model.n_inputs, N_PARAMS=model.n_params, N_Z=reg.n_z,
                  N_CHAINS=reg.n_chains, N_LEVELS=reg.levels,
                  N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
-                 SOLVE_EVERY=int(solve_every))
+                 SOLVE_EVERY=int(solve_every), FILTER_RATE=repr(reg.filter_rate),
+                 WEIGHT_POWER=repr(reg.weight_power), NU=reg.nu)
     description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
+                             f"filter_rate={reg.filter_rate!r}", f"weight_power={reg.weight_power!r}",
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
                              f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
                              f"controller={controller}", f"integrals={integrals}", ctrl_kernels,
@@ -287,6 +305,11 @@ typedef {real} {p}_real;
 #define {P}_N_A {N_A}            /**< nonzeros of the upper triangle of the normal matrix */
 #define {P}_N_START {N_START}         /**< start-up steps of a window */
 #define {P}_SOLVE_EVERY {SOLVE_EVERY}     /**< samples between solves of the normal equations */
+#define {P}_EXTRA_INTEGRATIONS {NU}  /**< nu: the chains have nu + 2 levels */
+/** Rate l (rad/s) of the chains' low-pass filters 1/(s + l) (0: pure integrators) */
+#define {P}_FILTER_RATE {FILTER_RATE}
+/** Power q of the row weight 1/max(tau/T, 0.1)^q of the normal equations (0: none) */
+#define {P}_WEIGHT_POWER {WEIGHT_POWER}
 #define {P}_DEFAULT_MIN_RCOND {min_rcond}
 #define {P}_DESCRIPTION_HASH "{digest}"
 
@@ -512,7 +535,7 @@ static void {p}_solve({p}_estimator_t *e)
 {{
     /* every chain rebuilt from the cubic through the window's first four
      * samples; hist holds the level-1 integrands at t0..t3 */
-    const {p}_real *arg[5];
+    const {p}_real *arg[6];
     {p}_real *res[4];
     int c, k;
     for (c = 0; c < {P}_N_CHAINS; ++c) {{
@@ -520,6 +543,7 @@ static void {p}_solve({p}_estimator_t *e)
             arg[k] = &e->hist[{p}_slot(e, 3 - k)][c * {P}_N_LEVELS];
         }}
         arg[4] = &e->h;
+        arg[5] = &e->T;
         res[0] = &e->z[e->zbank][c * {P}_N_LEVELS];
         for (k = 0; k < 3; ++k) {{
             res[1 + k] = &e->scratch[k][c * {P}_N_LEVELS];
@@ -548,6 +572,7 @@ static void {p}_solve({p}_estimator_t *e)
         arg[3] = u;
         arg[4] = &s;
         arg[5] = &e->h;
+        arg[6] = &e->T;
         {p}_kernel_start(arg, res);
         e->ring = next;
         e->zbank = 1 - e->zbank;
@@ -566,6 +591,7 @@ static void {p}_solve({p}_estimator_t *e)
         arg[{P}_N_HIST + 2] = u;
         arg[{P}_N_HIST + 3] = &s;
         arg[{P}_N_HIST + 4] = &e->h;
+        arg[{P}_N_HIST + 5] = &e->T;
         {p}_kernel_advance(arg, res);
 /*END UNROLL*//*LOOP*/        /* one chain at a time: code size independent of the model size */
         {p}_real g[{P}_N_CHAINS];
@@ -587,6 +613,7 @@ static void {p}_solve({p}_estimator_t *e)
             }}
             arg[{P}_N_HIST + 1] = &g[c];
             arg[{P}_N_HIST + 2] = &e->h;
+            arg[{P}_N_HIST + 3] = &e->T;
             res[0] = e->z[1 - e->zbank] + off;
             res[1] = e->hist[next] + off;
             {p}_kernel_advance_chain(arg, res);

@@ -39,7 +39,14 @@ from .errors import InputError
 from .model import Model, chain
 from .regressors import Regressors
 
-__all__ = ["AlgebraicEstimator", "StepResult", "WindowResult", "NOT_READY", "READY"]
+__all__ = ["AlgebraicEstimator", "StepResult", "WindowResult", "NOT_READY", "READY", "DEFAULTS", "PLAIN"]
+
+#: Defaults of the real-time estimator (Python, batch and generated C); the
+#: study behind them is benchmarks/defaults_study.py (benchmarks/README.md).
+DEFAULTS = dict(extra_integrations=1, filter_rate=2 * np.pi * 10, weight_power=4.0)
+#: The plain estimator of the paper's identity: pure integrators, no extra
+#: integration, unweighted rows (``AlgebraicEstimator(**PLAIN)``).
+PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0)
 
 NOT_READY = 0
 READY = 1
@@ -144,9 +151,23 @@ class AlgebraicEstimator:
     window : float, optional
         Window length T_w (s): restart the chains every T_w.  None: one
         window for the whole record.
-    extra_integrations : int, default 0
-        ``nu``: extra integrations of both sides (more low-pass filtering of
-        noise, slower start).
+    extra_integrations : int, default 1
+        ``nu``: extra integrations (or filters) of both sides; the chains
+        have ``nu + 2`` levels.  With ``nu = 0`` the mass channel contains
+        the raw sample ``tau^2 x``, whose noise biases short windows.
+    filter_rate : float, default 2 pi 10 rad/s
+        Rate l of the chains' low-pass filters ``1/(s + l)`` in place of the
+        integrators ``1/s`` (0: pure integrators, the paper's identity).
+        The identity stays exact (initial conditions still cancel); the
+        chains forget noise at rate l instead of accumulating it, so long
+        windows no longer lose accuracy.  Put l near the lowest frequency of
+        interest of the excitation and response (the benchmark: modes and
+        forcing 3-50 Hz).
+    weight_power : float, default 4
+        Rows enter the normal equations with weight
+        ``1 / max(tau / T, 0.1)^q``: the equation error's variance grows
+        like ``tau^4`` (the ``tau^2`` factors on the noise), so q = 4 is the
+        inverse-variance weighting (0: unweighted).
     quadrature : {"am4", "trapezoid"}, default "am4"
         Discrete update of the integral chains.
     min_rcond : float, default 1e-6
@@ -180,9 +201,12 @@ class AlgebraicEstimator:
     """
 
     def __init__(self, model: Model | None = None, dt: float | None = None,
-                 window: float | None = None, extra_integrations: int = 0,
+                 window: float | None = None,
+                 extra_integrations: int = DEFAULTS["extra_integrations"],
                  quadrature: str = "am4", min_rcond: float = 1e-6,
-                 time_scale: float | None = None, hold: bool = True, backend: str = "auto"):
+                 time_scale: float | None = None, hold: bool = True, backend: str = "auto",
+                 filter_rate: float = DEFAULTS["filter_rate"],
+                 weight_power: float = DEFAULTS["weight_power"]):
         if window is not None and not (np.isfinite(window) and window > 0):
             raise InputError(f"window must be a positive number of seconds, got {window!r}")
         if dt is not None and not (np.isfinite(dt) and dt > 0):
@@ -195,11 +219,17 @@ class AlgebraicEstimator:
             raise InputError(f"backend must be 'auto', 'jit' or 'vm', got {backend!r}")
         if int(extra_integrations) != extra_integrations or extra_integrations < 0:
             raise InputError(f"extra_integrations must be an integer >= 0, got {extra_integrations!r}")
+        if not (np.isfinite(filter_rate) and filter_rate >= 0):
+            raise InputError(f"filter_rate must be a number >= 0 (rad/s), got {filter_rate!r}")
+        if not (np.isfinite(weight_power) and weight_power >= 0):
+            raise InputError(f"weight_power must be a number >= 0, got {weight_power!r}")
         self.model = model
         self.dt = dt
         self.window = window
         self.extra_integrations = int(extra_integrations)
         self.quadrature = quadrature
+        self.filter_rate = float(filter_rate)
+        self.weight_power = float(weight_power)
         self.min_rcond = float(min_rcond)
 
         self.time_scale = time_scale
@@ -213,7 +243,8 @@ class AlgebraicEstimator:
     # -- configuration ------------------------------------------------------
     def _setup(self, model: Model):
         self.model = model
-        self._reg = _regressors(model, self.extra_integrations, self.quadrature)
+        self._reg = _regressors(model, self.extra_integrations, self.quadrature,
+                                self.filter_rate, self.weight_power)
 
     @property
     def regressors(self) -> Regressors:
@@ -512,12 +543,13 @@ def _model_key(model: Model) -> str:
 _REG_CACHE: dict = {}
 
 
-def _regressors(model: Model, nu: int, quadrature: str) -> Regressors:
+def _regressors(model: Model, nu: int, quadrature: str, filter_rate: float = 0.0,
+                weight_power: float = 0.0) -> Regressors:
     """Regressors of a model, built once per model structure and settings."""
-    key = (_model_key(model), nu, quadrature)
+    key = (_model_key(model), nu, quadrature, float(filter_rate), float(weight_power))
     reg = _REG_CACHE.get(key)
     if reg is None:
-        reg = _REG_CACHE[key] = Regressors(model, nu, quadrature)
+        reg = _REG_CACHE[key] = Regressors(model, nu, quadrature, filter_rate, weight_power)
     return reg
 
 

@@ -18,14 +18,33 @@ the identity ``M a(x) + C b(x) + K d(x) = B q(u)`` holds for every
 ``t >= t0`` and is affine in theta, i.e. ``P(t) theta = Q(t)``.  ``nu`` extra
 integrations apply ``I^nu`` to both sides.
 
-The chain state holds ``J[k, j] = I^j(tau^k x)`` for ``k = 0, 1, 2`` and
-``j = 1 .. nu + 2`` for every position, and ``I^j(tau^2 u)`` for every force.
+Stable filters (``filter_rate`` l > 0): every integrator ``1/s`` of the chains
+becomes the low-pass ``1/(s + l)``, i.e. the division by ``s^(nu+2)`` after the
+two ``s``-derivatives becomes ``G(s) = 1/(s + l)^(nu+2)``.  The derivatives
+still remove the initial position and velocity exactly; the chains forget at
+rate l instead of accumulating noise as random walks.  With
+``F^j = 1/(s + l)^j`` applied to a signal, ``L = nu + 2``,
+``sF^L = F^(L-1) - l F^L`` and ``s^2F^L = F^(L-2) - 2 l F^(L-1) + l^2 F^L``:
+
+    a(x) = 2 F^L[x] - 4 sF^L[tau x] + s^2F^L[tau^2 x]
+    b(x) = -2 F^L[tau x] + sF^L[tau^2 x]
+    d(x) = F^L[tau^2 x],     q(u) = F^L[tau^2 u]
+
+(l = 0 gives the integral form above).  A weight ``w(tau)`` of the normal
+equations (``weight_power`` q > 0) uses ``w = 1 / max(sigma, sigma_min)^q``
+with sigma the normalised time below: the variance of a row's equation error
+grows like ``tau^4`` (the ``tau^2`` factors on the noise), so q = 4 is the
+inverse-variance weighting.
+
+The chain state holds ``J[k, j] = I^j(tau^k x)`` (or ``F^j``) for
+``k = 0, 1, 2`` and ``j = 1 .. nu + 2`` for every position, and
+``I^j(tau^2 u)`` for every force.
 
 Time is normalised: chains are integrated in ``sigma = tau / T`` for a time
 scale ``T`` (by default the window length), so all integrals stay O(signal)
 and single precision works.  In normalised time the identity reads
 ``M a / T^2 + C b / T + K d = B q`` with every channel in sigma units; theta
-stays in SI units.
+stays in SI units.  The filter rate in normalised time is ``l T``.
 
 Everything here is a CasADi ``Function`` built from the model's expressions;
 the estimator, the batch path and the generated C all call these.
@@ -66,11 +85,22 @@ class Regressors:
         ``"am4"`` (Adams-Moulton, fourth order, with a cubic start) makes the
         discretisation bias negligible at the same noise gain (interior
         weights are the trapezoid's).
+    filter_rate : float, default 0
+        l (rad/s): every integrator of the chains becomes ``1/(s + l)``
+        (module notes).  0: pure integrators, the identity as derived.
+    weight_power : float, default 0
+        q: the normal equations accumulate ``h w P^T P`` with
+        ``w = 1 / max(sigma, weight_floor)^q`` (sigma = tau / T).
+        0: unweighted.
+    weight_floor : float, default 0.1
+        sigma_min of the weight (keeps ``w <= weight_floor^-q``).
 
     Attributes (all CasADi Functions, named, with named inputs and outputs)
     ----------
-    ode : ``msd_chain_ode(tau, z, x, u) -> dz``
-        Continuous chain dynamics in (normalised) time.
+    ode : ``msd_chain_ode(tau, z, x, u, T) -> dz``
+        Continuous chain dynamics in normalised time (T enters through the
+        filter rate ``l T`` only).
+    channels : ``msd_channels(tau, z, x, u, T) -> a, b, d, q``
     regressor : ``msd_regressor(tau, z, x, u, T) -> P, Q``
         P (n x p) and Q (n x 1) from the chain state at time tau.
     residual : ``msd_residual(tau, z, x, u, T, theta) -> r``
@@ -78,8 +108,8 @@ class Regressors:
     init : ``msd_est_init(x, u) -> S``
         Estimator state at the first sample of a window.
     step : ``msd_est_step(S, x, u, s, h, T) -> S``
-        One sample: chains by quadrature, then ``A += h P^T P``,
-        ``b += h P^T Q``.  ``s`` counts the steps already taken in the window
+        One sample: chains by quadrature, then ``A += h w P^T P``,
+        ``b += h w P^T Q`` (w = 1 unless weighted).  ``s`` counts the steps already taken in the window
         (0 for the step from the window's first sample to its second), ``h``
         is the normalised sample time ``dt / T``.  Valid for
         ``s >= n_start``.
@@ -92,23 +122,33 @@ class Regressors:
     kernels : dict of Functions
         The same estimator split into parts with separate arguments, as the
         generated C calls them: ``init(x, u) -> f0``;
-        ``advance(z, f0.., x, u, s, h) -> z_next, f_next`` (the caller keeps
+        ``advance(z, f0.., x, u, s, h, T) -> z_next, f_next`` (the caller keeps
         the integrand history); ``accumulate(z, A, b, c, x, u, s, h, T) ->
         A_next, b_next, c_next`` (z: chains at the new sample);
-        ``start(z, f0, x, u, s, h)`` for the first ``n_start - 1`` steps and
-        ``rebuild_chain(g0..g3, h)`` applied to every chain at the last
+        ``start(z, f0, x, u, s, h, T)`` for the first ``n_start - 1`` steps and
+        ``rebuild_chain(g0..g3, h, T)`` applied to every chain at the last
         start-up step; ``solve(A, b, c) -> theta, rcond, residual``.  The
         functions above are these kernels composed on one state vector S.
     """
 
-    def __init__(self, model: Model, nu: int = 0, quadrature: str = "am4"):
+    def __init__(self, model: Model, nu: int = 0, quadrature: str = "am4",
+                 filter_rate: float = 0.0, weight_power: float = 0.0, weight_floor: float = 0.1):
         if int(nu) != nu or nu < 0:
             raise ValueError(f"extra integrations nu must be an integer >= 0, got {nu!r}")
         if quadrature not in QUADRATURES:
             raise ValueError(f"quadrature must be one of {sorted(QUADRATURES)}, got {quadrature!r}")
+        if not (np.isfinite(filter_rate) and filter_rate >= 0):
+            raise ValueError(f"filter_rate must be a number >= 0 (rad/s), got {filter_rate!r}")
+        if not (np.isfinite(weight_power) and weight_power >= 0):
+            raise ValueError(f"weight_power must be a number >= 0, got {weight_power!r}")
+        if not (np.isfinite(weight_floor) and 0 < weight_floor <= 1):
+            raise ValueError(f"weight_floor must be in (0, 1], got {weight_floor!r}")
         self.model = model
         self.nu = int(nu)
         self.quadrature = quadrature
+        self.filter_rate = float(filter_rate)
+        self.weight_power = float(weight_power)
+        self.weight_floor = float(weight_floor)
         self._rule, self.n_start = QUADRATURES[quadrature]
         self.depth = len(self._rule) - 1  # integrand samples kept in the state
         n, m, p = model.n, model.n_inputs, model.n_params
@@ -125,13 +165,16 @@ class Regressors:
         self._sym = dict(tau=tau, x=x, u=u, z=z, T=T)
 
         # integrand of every integrator: dz/dtau = f(tau, z, x, u)
+        lam = self._lam(T)
         f = self._integrand(tau, z, x, u)
-        self.ode = ca.Function("msd_chain_ode", [tau, z, x, u], [f],
-                               ["tau", "z", "x", "u"], ["dz"])
+        if lam is not None:
+            f = f - lam * z
+        self.ode = ca.Function("msd_chain_ode", [tau, z, x, u, T], [f],
+                               ["tau", "z", "x", "u", "T"], ["dz"])
 
-        a, b, d, q = self._channels(tau, z, x, u)
-        self.channels = ca.Function("msd_channels", [tau, z, x, u], [a, b, d, q],
-                                    ["tau", "z", "x", "u"], ["a", "b", "d", "q"])
+        a, b, d, q = self._channels(tau, z, x, u, lam)
+        self.channels = ca.Function("msd_channels", [tau, z, x, u, T], [a, b, d, q],
+                                    ["tau", "z", "x", "u", "T"], ["a", "b", "d", "q"])
         theta = model.theta
         r = (ca.mtimes(model.M, a) / T**2 + ca.mtimes(model.C, b) / T
              + ca.mtimes(model.K, d) - ca.mtimes(ca.DM(model.B), q))
@@ -147,6 +190,11 @@ class Regressors:
         self._build_estimator(P, Q)
 
     # -- symbolic structure -------------------------------------------------
+    def _lam(self, T):
+        """Filter rate in normalised time (``l T``), or None without filters
+        (so the unfiltered expressions carry no extra operation)."""
+        return None if self.filter_rate == 0 else self.filter_rate * T
+
     def _index(self, kind, i, k, j):
         """Position in z of ``I^j(tau^k x_i)`` (kind 'x') or ``I^j(tau^2 u_i)``
         (kind 'u'); ``j`` is 1-based."""
@@ -169,23 +217,32 @@ class Regressors:
                 f[self._index("u", i, 2, j)] = z[self._index("u", i, 2, j - 1)]
         return ca.vertcat(*f)
 
-    def _channels(self, tau, z, x, u):
-        """I^nu of the mass, damping, stiffness and force channels."""
-        n, m, nu = self.model.n, self.model.n_inputs, self.nu
+    def _channels(self, tau, z, x, u, lam=None):
+        """Mass, damping, stiffness and force channels (I^nu of the integral
+        form, or the filtered form with rate ``lam`` in normalised time)."""
+        n, m, L = self.model.n, self.model.n_inputs, self.levels
 
         def J(i, k, j):
             if j == 0:
                 return tau**k * x[i]
             return z[self._index("x", i, k, j)]
 
-        a = ca.vertcat(*[J(i, 2, nu) - 4 * J(i, 1, nu + 1) + 2 * J(i, 0, nu + 2) for i in range(n)])
-        b = ca.vertcat(*[J(i, 2, nu + 1) - 2 * J(i, 1, nu + 2) for i in range(n)])
-        d = ca.vertcat(*[J(i, 2, nu + 2) for i in range(n)])
-        q = ca.vertcat(*[z[self._index("u", i, 2, nu + 2)] for i in range(m)])
+        def s1(i, k):  # s F^L
+            return J(i, k, L - 1) if lam is None else J(i, k, L - 1) - lam * J(i, k, L)
+
+        def s2(i, k):  # s^2 F^L
+            if lam is None:
+                return J(i, k, L - 2)
+            return J(i, k, L - 2) - 2 * lam * J(i, k, L - 1) + lam**2 * J(i, k, L)
+
+        a = ca.vertcat(*[s2(i, 2) - 4 * s1(i, 1) + 2 * J(i, 0, L) for i in range(n)])
+        b = ca.vertcat(*[s1(i, 2) - 2 * J(i, 1, L) for i in range(n)])
+        d = ca.vertcat(*[J(i, 2, L) for i in range(n)])
+        q = ca.vertcat(*[z[self._index("u", i, 2, L)] for i in range(m)])
         return a, b, d, q
 
     # -- discrete estimator -------------------------------------------------
-    def _advance(self, zc, F, xn, un, tau_new, h, weights):
+    def _advance(self, zc, F, xn, un, tau_new, h, weights, lam=None):
         """Chains at the new sample by a linear multistep rule.
 
         ``weights[0]`` multiplies the integrand at the new sample,
@@ -193,45 +250,83 @@ class Regressors:
         Returns ``(z_new, f_new)``."""
         L = self.levels
         g = self._integrand(tau_new, zc, xn, un)
+        coef = self._step_coefficients(h, weights, lam)  # shared by every chain
         z_new, f_new = [], []
         for c in range(self.n_chains):
             sl = slice(c * L, (c + 1) * L)
-            z1, f1 = self._advance_chain(zc[sl], [Fr[sl] for Fr in F], g[c * L], h, weights)
+            z1, f1 = self._advance_chain(zc[sl], [Fr[sl] for Fr in F], g[c * L], coef, lam)
             z_new.append(z1)
             f_new.append(f1)
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
 
-    def _advance_chain(self, z, F, g, h, weights):
-        """One chain: its levels in order, the integrand of level j at the new
-        sample being level j-1 at the new sample (``g`` for level 1)."""
-        hist = sum(weights[r] * F[r - 1] for r in range(1, len(weights)))
+    @staticmethod
+    def _step_coefficients(h, weights, lam=None):
+        """Coefficients of one level's update ``z_new = c_z z + sum_r c_r f_r``
+        (f_0 the derivative at the new sample, f_r r samples back).  With a
+        filter the new sample's ``-lam z_new`` is taken implicitly, which
+        scales every coefficient by ``1 / (1 + w_0 h lam)`` (the rule stays
+        A-stable for any ``lam h``)."""
+        if lam is None:
+            return None, [h * w for w in weights]
+        gain = 1 / (1 + weights[0] * h * lam)
+        return gain, [(gain * h) * w for w in weights]
+
+    def _advance_chain(self, z, F, g, coef, lam=None):
+        """One chain: its levels in order, the input of level j at the new
+        sample being level j-1 at the new sample (``g`` for level 1).
+
+        ``F`` holds each level's derivative at past samples (``input - lam z``
+        with a filter); ``coef`` from :meth:`_step_coefficients`."""
+        cz, cw = coef
         z_new, f_new = [], []
         for j in range(self.levels):
             f = g if j == 0 else z_new[j - 1]
-            z_new.append(z[j] + h * (weights[0] * f + hist[j]))
+            zj = z[j] if cz is None else cz * z[j]
+            zj = zj + cw[0] * f
+            for r in range(1, len(cw)):
+                zj = zj + cw[r] * F[r - 1][j]
+            if lam is not None:
+                f = f - lam * zj
+            z_new.append(zj)
             f_new.append(f)
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
 
-    def _rebuild_chain_function(self, h):
+    def _rebuild_chain_function(self, h, T):
         """One chain (all its levels) at the fourth sample of a window, every
-        integral from the cubic through the first four samples (replaces the
-        low-order start).  Inputs: the level-1 integrand at t0..t3.
-        Outputs: the chain at t3 and its integrands at t3, t2, t1."""
+        level from the cubic through its first four samples (replaces the
+        low-order start).  Inputs: the level-1 input at t0..t3.
+        Outputs: the chain at t3 and its derivatives at t3, t2, t1.
+
+        Without a filter each level is the integral of the cubic through its
+        input.  With one, level values z1..z3 at t1..t3 (z0 = 0) solve
+        ``z_i = sum over the first i intervals of the cubic's integral of
+        (input - lam z)``: a 3 x 3 system, the same for every level, solved
+        by Cramer's rule (no square root, no pivoting: its matrix is
+        ``I + lam h / 24 C`` with C the rules' cumulative weights)."""
         L = self.levels
+        lam = self._lam(T)
         g = [ca.SX.sym(f"g{r}") for r in range(4)]
         rules = ((9, 19, -5, 1), (-1, 13, 13, -1), (1, -5, 19, 9))
-        vals = [list(g)]  # integrand samples t0..t3 of each level
+        cum = np.cumsum(np.array(rules, dtype=float), axis=0)  # rows t1..t3, cols t0..t3
+        if lam is not None:
+            Mx = ca.SX.eye(3) + (lam * h / 24) * ca.DM(cum[:, 1:])
+            Minv = _inv3(Mx)
+        vals, ders = [list(g)], []  # input samples t0..t3 of each level
         for _ in range(L):
             gi = vals[-1]
-            acc, cum = ca.SX(0), [ca.SX(0)]
-            for rule in rules:
-                acc = acc + h / 24 * sum(c * gv for c, gv in zip(rule, gi))
-                cum.append(acc)
-            vals.append(cum)  # this level at t0..t3 feeds the next level
+            rhs = [h / 24 * sum(c * gv for c, gv in zip(row, gi)) for row in cum]
+            if lam is None:
+                zi = [ca.SX(0)] + rhs
+                ders.append(gi)
+            else:
+                zi = [ca.SX(0)] + [sum(Minv[r, c] * rhs[c] for c in range(3)) for r in range(3)]
+                ders.append([gv - lam * zv for gv, zv in zip(gi, zi)])
+            vals.append(zi)  # this level at t0..t3 feeds the next level
         z3 = ca.vertcat(*[vals[j + 1][3] for j in range(L)])
-        hist = [ca.vertcat(*[vals[j][r] for j in range(L)]) for r in (3, 2, 1)]
-        return ca.Function("msd_kernel_rebuild_chain", [*g, h], [z3, *hist],
-                           ["g0", "g1", "g2", "g3", "h"], ["z_next", "f0_next", "f1_next", "f2_next"])
+        hist = [ca.vertcat(*[ders[j][r] for j in range(L)]) for r in (3, 2, 1)]
+        return ca.Function("msd_kernel_rebuild_chain", [*g, h, T], [z3, *hist],
+                           ["g0", "g1", "g2", "g3", "h", "T"],
+                           ["z_next", "f0_next", "f1_next", "f2_next"])
 
     def _build_estimator(self, P, Q):
         nz, depth, L = self.n_z, self.depth, self.levels
@@ -247,38 +342,46 @@ class Regressors:
         Anz, bv, cv = ca.SX.sym("A", nnzA), ca.SX.sym("b", p), ca.SX.sym("c")
         xn, un = ca.SX.sym("x", n), ca.SX.sym("u", m)
         sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
+        lam = self._lam(T)
         tau_new = (sidx + 1) * h
         f_names = [f"f{r}" for r in range(depth)]
         kernels = {}
 
-        z_st, f_st = self._advance(zc, F, xn, un, tau_new, h, self._rule)
-        kernels["advance"] = ca.Function("msd_kernel_advance", [zc, *F, xn, un, sidx, h],
-                                         [z_st, f_st], ["z", *f_names, "x", "u", "s", "h"],
+        z_st, f_st = self._advance(zc, F, xn, un, tau_new, h, self._rule, lam)
+        kernels["advance"] = ca.Function("msd_kernel_advance", [zc, *F, xn, un, sidx, h, T],
+                                         [z_st, f_st], ["z", *f_names, "x", "u", "s", "h", "T"],
                                          ["z_next", "f_next"])
         # the same, one chain at a time (for loops in the generated C)
         zl, Fl, g1 = ca.SX.sym("z", L), [ca.SX.sym(f"f{r}", L) for r in range(depth)], ca.SX.sym("g")
         kernels["advance_chain"] = ca.Function(
-            "msd_kernel_advance_chain", [zl, *Fl, g1, h],
-            list(self._advance_chain(zl, Fl, g1, h, self._rule)), ["z", *f_names, "g", "h"],
-            ["z_next", "f_next"])
+            "msd_kernel_advance_chain", [zl, *Fl, g1, h, T],
+            list(self._advance_chain(zl, Fl, g1, self._step_coefficients(h, self._rule, lam), lam)),
+            ["z", *f_names, "g", "h", "T"], ["z_next", "f_next"])
         g_all = self._integrand(tau_new, zc, xn, un)
         kernels["integrand"] = ca.Function(
             "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"])
         # z here is the chains at the new sample (s + 1) h
         Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
+        hw = h * self._weight(tau_new)
+        Pw, Qw = hw * Pn, hw * Qn  # one product per nonzero of P, not of P^T P
         kernels["accumulate"] = ca.Function(
             "msd_kernel_accumulate", [zc, Anz, bv, cv, xn, un, sidx, h, T],
-            [Anz + h * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
-             bv + h * ca.mtimes(Pn.T, Qn), cv + h * ca.sumsqr(Qn)],
+            [Anz + _nz(ca.triu(ca.mtimes(Pw.T, Pn)), self.A_sparsity),
+             bv + ca.mtimes(Pw.T, Qn), cv + ca.dot(Qw, Qn)],
             ["z", "A", "b", "c", "x", "u", "s", "h", "T"], ["A_next", "b_next", "c_next"])
         if self.n_start:
-            # steps 0 and 1 of a window: trapezoidal placeholders, no
-            # accumulation; step 2 rebuilds every chain (rebuild_chain)
-            z_tr, f_tr = self._advance(zc, F[:1], xn, un, tau_new, h, (0.5, 0.5))
-            kernels["start"] = ca.Function("msd_kernel_start", [zc, F[0], xn, un, sidx, h],
-                                           [z_tr, f_tr], ["z", "f0", "x", "u", "s", "h"],
+            # steps 0 and 1 of a window: placeholders, no accumulation; step 2
+            # rebuilds every chain (rebuild_chain).
+            # The rebuild needs only the level-1 inputs at t0..t3 from the
+            # history, and overwrites every chain and derivative: the start-up
+            # steps store the new sample's level-1 inputs and zeros elsewhere.
+            g_new = self._integrand(tau_new, zc, xn, un)
+            f_tr = ca.vertcat(*[g_new[i] if i % L == 0 else ca.SX(0) for i in range(nz)])
+            z_tr = ca.SX.zeros(nz)
+            kernels["start"] = ca.Function("msd_kernel_start", [zc, F[0], xn, un, sidx, h, T],
+                                           [z_tr, f_tr], ["z", "f0", "x", "u", "s", "h", "T"],
                                            ["z_next", "f_next"])
-            kernels["rebuild_chain"] = self._rebuild_chain_function(ca.SX.sym("h"))
+            kernels["rebuild_chain"] = self._rebuild_chain_function(ca.SX.sym("h"), ca.SX.sym("T"))
         # first sample of a window: integrals zero, integrand history f_0
         tau, z = self._sym["tau"], self._sym["z"]
         f0 = ca.substitute(self._integrand(tau, z, xn, un), ca.vertcat(tau, z), ca.DM.zeros(nz + 1))
@@ -301,20 +404,20 @@ class Regressors:
         normal = [S[layout["A"]], S[layout["b"]], S[layout["c"]]]
         ins = [S, xn, un, sidx, h, T]
         in_names = ["S", "x", "u", "s", "h", "T"]
-        z1, f1 = kernels["advance"](zs, *Fs, xn, un, sidx, h)
+        z1, f1 = kernels["advance"](zs, *Fs, xn, un, sidx, h, T)
         nrm = kernels["accumulate"](z1, *normal, xn, un, sidx, h, T)
         S_st = ca.vertcat(z1, f1, *Fs[:-1], *nrm)  # history shifts by one
         self.step = ca.Function("msd_est_step", ins, [S_st], in_names, ["S_next"])
         self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, *kernels["solve"](*nrm)],
                                       in_names, ["S_next", "theta", "rcond", "residual"])
         if self.n_start:
-            z_tr, f_tr = kernels["start"](zs, Fs[0], xn, un, sidx, h)
+            z_tr, f_tr = kernels["start"](zs, Fs[0], xn, un, sidx, h, T)
             S_tr = ca.vertcat(z_tr, f_tr, *Fs[:-1], *normal)
             # rebuild: level-1 integrands at t0..t3 are F2, F1, F0 and f_tr
             z_rb, F_rb = [], [[], [], []]
             for c in range(self.n_chains):
                 g = [Fs[2][c * L], Fs[1][c * L], Fs[0][c * L], f_tr[c * L]]
-                zc_, *hc = kernels["rebuild_chain"](*g, h)
+                zc_, *hc = kernels["rebuild_chain"](*g, h, T)
                 z_rb.append(zc_)
                 for r in range(3):
                     F_rb[r].append(hc[r])
@@ -341,15 +444,35 @@ class Regressors:
         theta = ca.ldl_solve(bv, D, LT, perm)
         # Pivots of the Jacobi-equilibrated matrix diag(A)^-1/2 A diag(A)^-1/2
         # are D_i / A_(p_i p_i): the conditioning figure needs no square root.
+        # The first is 1 exactly and, A being positive definite, no later one
+        # exceeds it (a pivot is a diagonal entry of a Schur complement): the
+        # ratio of smallest to largest pivot is the smallest pivot.
         dA = ca.diag(A)
         rel = [D[i] / dA[perm[i]] for i in range(D.numel())]
-        # a NaN pivot fails `> 0`, so it counts as not positive definite
-        n_bad = sum(ca.if_else(r > 0, 0, 1) for r in rel)
-        rcond = ca.if_else(n_bad == 0, _reduce(rel, "<") / _reduce(rel, ">"), 0)
+        smallest = _reduce(rel, "<")
+        # a NaN pivot fails `> 0` through the sum (the minimum may skip it)
+        total = sum(rel[1:], rel[0])
+        rcond = ca.if_else(smallest > 0, ca.if_else(total > 0, smallest, 0), 0)
         # int |P theta - Q|^2 / int |Q|^2 at the least-squares solution
         J = cv - ca.dot(bv, theta)
         residual = ca.if_else(J > 0, J, 0) / cv
         return theta, rcond, residual
+
+    def _weight(self, sigma):
+        """Weight of the row at normalised time sigma (1 when unweighted)."""
+        q = self.weight_power
+        if q == 0:
+            return 1
+        floor = self.weight_floor
+        sig = ca.if_else(sigma > floor, sigma, floor)
+        if q == int(q):  # integer power by multiplications: no libm in the C
+            pw, base, e = 1, sig, int(q)
+            while e:
+                if e & 1:
+                    pw = pw * base
+                base, e = base * base, e >> 1
+            return 1 / pw
+        return sig ** (-q)
 
     # -- helpers ------------------------------------------------------------
     def normal_matrix(self, S) -> np.ndarray:
@@ -357,6 +480,15 @@ class Regressors:
         S = np.asarray(S, dtype=float).reshape(-1)
         Au = np.array(ca.DM(self.A_sparsity, S[self.layout["A"]]))
         return Au + Au.T - np.diag(np.diag(Au))
+
+
+def _inv3(M):
+    """Inverse of a 3 x 3 SX matrix by its adjugate (branch-free, no libm)."""
+    c = [[M[(r + 1) % 3, (k + 1) % 3] * M[(r + 2) % 3, (k + 2) % 3]
+          - M[(r + 1) % 3, (k + 2) % 3] * M[(r + 2) % 3, (k + 1) % 3] for k in range(3)]
+         for r in range(3)]  # cofactors
+    det = M[0, 0] * c[0][0] + M[0, 1] * c[0][1] + M[0, 2] * c[0][2]
+    return ca.SX(ca.vertcat(*[ca.horzcat(*[c[k][r] / det for k in range(3)]) for r in range(3)]))
 
 
 def _reduce(values, op):

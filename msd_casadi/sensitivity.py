@@ -51,7 +51,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
-from .estimator import _regressors, check_record
+from .estimator import DEFAULTS, _regressors, check_record
 from .model import GROUND, Element, Model, Topology, chain
 from .regressors import Regressors
 
@@ -87,8 +87,9 @@ class Experiment:
         Coloured position noise: first-order autoregressive with this
         correlation between consecutive samples (0: white), stationary with
         standard deviation ``noise_y`` (see :func:`ar1_acf`).
-    nu : int, default 0
-        Extra integrations of the estimator.
+    nu, filter_rate, weight_power :
+        Extra integrations, filter rate (rad/s) and row-weight power of the
+        estimator (defaults: the estimator's, ``msd_casadi.estimator.DEFAULTS``).
     quadrature : {"am4", "trapezoid"}
     quantization : float, default 0
         ADC step q on the positions (m); 0: none.  Predictions treat it as
@@ -121,8 +122,10 @@ class Experiment:
     noise_y: float = 0.0
     noise_u: float = 0.0
     noise_y_rho: float = 0.0
-    nu: int = 0
+    nu: int = DEFAULTS["extra_integrations"]
     quadrature: str = "am4"
+    filter_rate: float = DEFAULTS["filter_rate"]
+    weight_power: float = DEFAULTS["weight_power"]
     quantization: float = 0.0
     seed: int = 0
     theta: object = None
@@ -147,6 +150,10 @@ class Experiment:
             raise InputError(f"noise_y_rho must be in [0, 1), got {self.noise_y_rho!r}")
         if int(self.nu) != self.nu or self.nu < 0:
             raise InputError(f"nu (extra integrations) must be an integer >= 0, got {self.nu!r}")
+        for name in ("filter_rate", "weight_power"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise InputError(f"{name} must be a number >= 0, got {v!r}")
         if self.quadrature not in ("am4", "trapezoid"):
             raise InputError(f"quadrature must be 'am4' or 'trapezoid', got {self.quadrature!r}")
         if self.backend not in ("vm", "jit", "auto"):
@@ -200,7 +207,8 @@ class Experiment:
         return rec.t, rec.x, rec.u
 
     def regressors(self) -> Regressors:
-        return _regressors(self.get_model(), int(self.nu), self.quadrature)
+        return _regressors(self.get_model(), int(self.nu), self.quadrature,
+                           float(self.filter_rate), float(self.weight_power))
 
 
 # -- the estimate as a Function of the record ----------------------------------
@@ -487,7 +495,9 @@ def group_max(names, values) -> dict:
 # -- accuracy assertions for users' tests ---------------------------------------------------
 def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
                     noise_y: float = 0.0, noise_u: float = 0.0, rel_std: dict | None = None,
-                    rel_bias: dict | None = None, nu: int = 0, quadrature: str = "am4",
+                    rel_bias: dict | None = None, nu: int = DEFAULTS["extra_integrations"],
+                    quadrature: str = "am4", filter_rate: float = DEFAULTS["filter_rate"],
+                    weight_power: float = DEFAULTS["weight_power"],
                     quantization: float = 0.0, theta=None, record=None, seed: int = 0,
                     runs: int = 0, mc_seed: int = 0, n_workers: int | None = None):
     """Assert that a configuration meets an accuracy spec; one line in a pytest.
@@ -497,7 +507,7 @@ def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
     model_or_dof : int or Model
         Carriages of the benchmark chain (int), or the model to estimate with
         (then give ``record`` and ``theta``).
-    window, dt, noise_y, noise_u, nu, quadrature, quantization, seed
+    window, dt, noise_y, noise_u, nu, quadrature, filter_rate, weight_power, quantization, seed
         The experiment (see :class:`Experiment`).
     rel_std : dict
         Required relative standard deviation per parameter: keys are
@@ -534,6 +544,7 @@ def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
     if not rel_std and not rel_bias:
         raise InputError("give rel_std and/or rel_bias: e.g. rel_std={'m': 2e-3, 'c': 3e-2, 'k': 2e-3}")
     kw = dict(window=window, dt=dt, noise_y=noise_y, noise_u=noise_u, nu=nu, quadrature=quadrature,
+              filter_rate=filter_rate, weight_power=weight_power,
               quantization=quantization, seed=seed, theta=theta, record=record)
     if isinstance(model_or_dof, Model):
         if record is None:

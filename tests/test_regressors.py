@@ -7,9 +7,14 @@ the model equation, i.e. zero.  (DESIGN.md words this as "the derivative
 vanishes"; the careful statement is this one: r' = I(tau^2 e) with e the
 model residual, so r' is zero only along trajectories.)
 
+With the chains' filters 1/(s + l) the same holds for the filtered
+residual: r = G[tau^2 e] with G = 1/(s + l)^(nu+2), so
+(d/dt + l)^(nu+2) r = tau^2 e, zero along trajectories, and r and its first
+nu + 1 derivatives vanish at the window start.
+
 Numerically: on the exact modal solution of the plant (independent of the
 package: scipy eigendecomposition plus adaptive quadrature of Cauchy's
-formula for the iterated integrals), P theta = Q to round-off.
+formula for the iterated, or filtered, integrals), P theta = Q to round-off.
 """
 
 import math
@@ -27,10 +32,11 @@ def _time_derivative(expr, w, wdot, tau):
     return ca.jtimes(expr, w, wdot) + ca.jacobian(expr, tau)
 
 
-def _symbolic_derivatives(model, nu):
+def _symbolic_derivatives(model, nu, filter_rate=0.0):
     """Residual and its time derivatives along the dynamics, as Functions of
-    (tau, x, v, z, u-derivatives, theta), with T = 1."""
-    reg = Regressors(model, nu=nu)
+    (tau, x, v, z, u-derivatives, theta), with T = 1.  The last output is
+    (d/dt + l)^(nu+2) r (the plain (nu+2)-th derivative when l = 0)."""
+    reg = Regressors(model, nu=nu, filter_rate=filter_rate)
     n, m = model.n, model.n_inputs
     tau = ca.SX.sym("tau")
     x, v = ca.SX.sym("x", n), ca.SX.sym("v", n)
@@ -40,21 +46,23 @@ def _symbolic_derivatives(model, nu):
     theta = model.theta
     vdot = ca.solve(model.M, ca.mtimes(ca.DM(model.B), us[0]) - ca.mtimes(model.C, v)
                     - ca.mtimes(model.K, x))
-    zdot = reg.ode(tau, z, x, us[0])
+    zdot = reg.ode(tau, z, x, us[0], 1.0)
     w = ca.vertcat(x, v, z, *us[:-1])
     wdot = ca.vertcat(v, vdot, zdot, *us[1:])
     r = reg.residual(tau, z, x, us[0], 1.0, theta)
     derivs = [r]
     for _ in range(order):
         derivs.append(_time_derivative(derivs[-1], w, wdot, tau))
+    lam = filter_rate
+    derivs[-1] = sum(math.comb(order, k) * lam ** (order - k) * derivs[k] for k in range(order + 1))
     args = [tau, x, v, z, ca.vertcat(*us), theta]
     return reg, ca.Function("D", args, derivs), tau, x, v, z
 
 
-@pytest.mark.parametrize("nu", [0, 1, 2])
-def test_residual_derivatives_vanish_along_dynamics(nu):
+@pytest.mark.parametrize("nu, filter_rate", [(0, 0.0), (1, 0.0), (2, 0.0), (1, 7.0), (2, 3.0)])
+def test_residual_derivatives_vanish_along_dynamics(nu, filter_rate):
     model = chain(3)
-    reg, D, *_ = _symbolic_derivatives(model, nu)
+    reg, D, *_ = _symbolic_derivatives(model, nu, filter_rate)
     rng = np.random.default_rng(nu)
     for _ in range(5):
         tau = rng.uniform(0.1, 2.0)
@@ -63,7 +71,7 @@ def test_residual_derivatives_vanish_along_dynamics(nu):
         us = rng.standard_normal(3 * (nu + 3))
         theta = rng.uniform(0.5, 2.0, model.n_params)
         out = [np.array(o).ravel() for o in D(tau, x, v, z, us, theta)]
-        # highest derivative: tau^2 * (M v' + C v + K x - B u) = 0 identically
+        # (d/dt + l)^(nu+2) r = tau^2 * (M v' + C v + K x - B u) = 0 identically
         scale = np.abs(out[-2]).max() + 1.0
         assert np.abs(out[-1]).max() < 1e-12 * scale
         # at the window start (tau = 0, all integrals 0) r and its derivatives
@@ -80,10 +88,10 @@ def test_identity_for_a_general_topology():
         Element("spring", 0, 2), Element("damper", 0, GROUND), Element("damper", 1, 2),
     ], inputs=[0, 2])
     model = topo.build()
-    reg, D, *_ = _symbolic_derivatives(model, 0)
+    reg, D, *_ = _symbolic_derivatives(model, 1, 5.0)
     rng = np.random.default_rng(7)
     out = [np.array(o).ravel() for o in D(0.7, rng.standard_normal(3), rng.standard_normal(3),
-                                          rng.standard_normal(reg.n_z), rng.standard_normal(6),
+                                          rng.standard_normal(reg.n_z), rng.standard_normal(8),
                                           rng.uniform(0.5, 2, model.n_params))]
     assert np.abs(out[-1]).max() < 1e-12 * (np.abs(out[-2]).max() + 1)
 
@@ -108,21 +116,22 @@ def _modal_solution(model, theta, x0, v0, force_amp, omega):
     return x, u
 
 
-def _iterated(f, k, j, t):
-    """I^j(tau^k f)(t) by Cauchy's formula, adaptive quadrature."""
-    val, _ = quad(lambda s: (t - s) ** (j - 1) * s ** k * f(s), 0.0, t, epsabs=0, epsrel=1e-12,
-                  limit=200)
+def _iterated(f, k, j, t, lam=0.0):
+    """I^j(tau^k f)(t) by Cauchy's formula, or with lam > 0 the filtered
+    1/(s + lam)^j (kernel (t - s)^(j-1) e^(-lam (t - s)) / (j-1)!), adaptive quadrature."""
+    val, _ = quad(lambda s: (t - s) ** (j - 1) * math.exp(-lam * (t - s)) * s ** k * f(s), 0.0, t,
+                  epsabs=0, epsrel=1e-12, limit=200)
     return val / math.factorial(j - 1)
 
 
 # quad warns when it reaches round-off before 1e-12; the assertion below is
 # the real check of the accuracy
 @pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
-@pytest.mark.parametrize("nu", [0, 1])
-def test_identity_holds_on_exact_solution(nu):
+@pytest.mark.parametrize("nu, lam", [(0, 0.0), (1, 0.0), (1, 40.0)])
+def test_identity_holds_on_exact_solution(nu, lam):
     model = chain(2)
     theta = np.array([1.0, 1.4, 0.8, 1.6, 900.0, 1100.0, 700.0])
-    reg = Regressors(model, nu=nu)
+    reg = Regressors(model, nu=nu, filter_rate=lam)
     x, u = _modal_solution(model, theta, x0=np.array([2e-3, -1e-3]), v0=np.array([0.01, 0.02]),
                            force_amp=np.array([1.0, -0.5]), omega=2 * np.pi * 7.0)
     for t in (0.05, 0.13, 0.3):
@@ -130,10 +139,10 @@ def test_identity_holds_on_exact_solution(nu):
         for i in range(model.n):
             for k in range(3):
                 for j in range(1, nu + 3):
-                    z[reg._index("x", i, k, j)] = _iterated(lambda s: x(s)[i], k, j, t)
+                    z[reg._index("x", i, k, j)] = _iterated(lambda s: x(s)[i], k, j, t, lam)
         for i in range(model.n_inputs):
             for j in range(1, nu + 3):
-                z[reg._index("u", i, 2, j)] = _iterated(lambda s: u(s)[i], 2, j, t)
+                z[reg._index("u", i, 2, j)] = _iterated(lambda s: u(s)[i], 2, j, t, lam)
         P, Q = (np.array(a) for a in reg.regressor(t, z, x(t), u(t), 1.0))
         resid = P @ theta - Q.ravel()
         # quadrature at 1e-12 relative on terms of size |P| |theta|

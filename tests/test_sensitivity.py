@@ -124,11 +124,12 @@ def test_assert_accuracy_is_a_one_line_test(bench_sens):
     # ... and not a tighter one; the message is a table naming the failures
     with pytest.raises(AssertionError) as info:
         msd.assert_accuracy(6, window=0.5, dt=1e-4, noise_y=1e-5,
-                            rel_std={"m": 5e-4, "c": 5e-3, "k": 5e-4, "k4": 1e-4})
+                            rel_std={"m": 5e-4, "c": 3e-3, "k": 5e-4, "k4": 1e-4})
     text = str(info.value)
-    assert "c1" in text.splitlines()[0] and "k4" in text.splitlines()[0]
-    assert "m1" not in text.splitlines()[0]
-    assert "pred. std" in text and "FAIL" in text and text.count("FAIL") == 4  # c1, c2, c4, k4
+    # predicted (default estimator): c2 3.2e-3, c4 5.1e-3, k4 2.1e-4; other dampers <= 1.9e-3
+    assert "c2" in text.splitlines()[0] and "k4" in text.splitlines()[0]
+    assert "m1" not in text.splitlines()[0] and "c1" not in text.splitlines()[0]
+    assert "pred. std" in text and "FAIL" in text and text.count("FAIL") == 3  # c2, c4, k4
     # bias spec on the noise-free estimate (am4 quadrature: ~4e-9 relative)
     msd.assert_accuracy(6, window=0.5, dt=1e-4, noise_y=1e-5, rel_bias={"m": 1e-7, "k": 1e-7, "c": 1e-6})
 
