@@ -25,7 +25,9 @@ Functions (``Regressors.init/start/step``, ``Regressors.regressor``), the
 weighted normal equations are formed in numpy, and readiness is the package's
 own ``kernels["solve"]`` rcond on the weighted normal matrix (ready: rcond >
 1e-6), evaluated every 0.5 ms on the noise-free record.  With w = 1 the
-estimate reproduces ``AlgebraicEstimator().fit`` (checked at start).
+estimate reproduces ``AlgebraicEstimator(**msd.PLAIN).fit`` (checked at start).
+The row "PACKAGE DEFAULT" is ``AlgebraicEstimator()`` itself, which since this
+study has the filtered chains and weights (its recommendation).
 
 The RLS + state-variable-filter peer of section g (benchmarks/peers.py) is
 computed on the same records for comparison.
@@ -300,14 +302,15 @@ def main(argv=None):
     yc = base.x[:NT] + 1e-5 * np.random.default_rng(1).standard_normal((NT, 6))
     P, Q, tau = regressor_rows(0, "am4", yc, base.u[:NT], 0.5)
     th_me = estimate(P, Q, tau, np.ones_like(tau), DT / 0.5)
-    est = msd.AlgebraicEstimator().fit(base.t[:NT], yc, base.u[:NT], record_every=NT)
-    est_T = msd.AlgebraicEstimator(time_scale=0.5).fit(base.t[:NT], yc, base.u[:NT], record_every=NT)
-    print(f"check: w = 1 vs AlgebraicEstimator(time_scale=T).fit: max rel. diff "
+    est = msd.AlgebraicEstimator(**msd.PLAIN).fit(base.t[:NT], yc, base.u[:NT], record_every=NT)
+    est_T = msd.AlgebraicEstimator(time_scale=0.5, **msd.PLAIN).fit(base.t[:NT], yc, base.u[:NT],
+                                                                    record_every=NT)
+    print(f"check: w = 1 vs AlgebraicEstimator(time_scale=T, **PLAIN).fit: max rel. diff "
           f"{np.max(np.abs(th_me / est_T.theta_ - 1)):.1e}; vs default time scale (1 s): "
           f"{np.max(np.abs(th_me / est.theta_ - 1)):.1e}")
 
     # configurations: (label, nu, quad, q, bias-corrected, chain restart period Tc or None)
-    configs = [("nu=0 am4 w=1 (package default)", 0, "am4", 0, False, None),
+    configs = [("nu=0 am4 w=1 (plain estimator, msd.PLAIN)", 0, "am4", 0, False, None),
                ("nu=0 trapezoid w=1", 0, "trapezoid", 0, False, None),
                ("nu=0 am4 w=tau^-2", 0, "am4", 2, False, None),
                ("nu=0 am4 w=tau^-4", 0, "am4", 4, False, None),
@@ -328,10 +331,13 @@ def main(argv=None):
                # prototype (numpy, not in the package): stable filters 1/(s + l)^3
                ("PROTO nu=1 filters 1/(s+l)^3, l=2pi5, w=tau^-4", 1, "sf", 4, False, 2 * np.pi * 5),
                ("PROTO nu=1 filters 1/(s+l)^3, l=2pi10, w=tau^-4", 1, "sf", 4, False, 2 * np.pi * 10),
-               ("PROTO nu=1 filters 1/(s+l)^3, l=2pi10, w=1", 1, "sf", 0, False, 2 * np.pi * 10)]
+               ("PROTO nu=1 filters 1/(s+l)^3, l=2pi10, w=1", 1, "sf", 0, False, 2 * np.pi * 10),
+               # the package's default since the study (AlgebraicEstimator())
+               ("PACKAGE DEFAULT: nu=1, filters 1/(s+2pi10), w=1/max(tau,0.1)^4", 1, "pkg", 4,
+                False, None)]
     if args.quick:
         configs = [c for c in configs if c[0].startswith(("nu=0 am4 w=1 (", "nu=1 am4 w=1"))
-                   or c[5] == 0.1 or c[2] == "sf"]
+                   or c[5] == 0.1 or c[2] in ("sf", "pkg")]
 
     res = {}
     for T in windows:
@@ -343,6 +349,11 @@ def main(argv=None):
                                                        for y in noisy])
             rows = {}
             for (label, nu, quad, q, eiv, Tc) in configs:
+                if quad == "pkg":
+                    errs = [msd.AlgebraicEstimator(time_scale=T).fit(t_, y, u_, record_every=NT)
+                            .theta_ / truth - 1 for y in noisy]
+                    res[(label, T, sig)] = group_rms(errs)
+                    continue
                 if quad == "sf":  # prototype; Tc holds the filter rate l
                     key = ("sf", nu, Tc)
                     if key not in rows:
@@ -370,6 +381,12 @@ def main(argv=None):
     NT = int(round(0.5 / DT)) + 1
     nf = {}
     for (label, nu, quad, q, eiv, Tc) in configs:
+        if quad == "pkg":
+            est = msd.AlgebraicEstimator(time_scale=0.5).fit(base.t[:NT], base.x[:NT],
+                                                             base.u[:NT], record_every=NT)
+            ready[label] = est.t_ready_
+            nf[label] = np.max(np.abs(est.theta_ / truth - 1))
+            continue
         if quad == "sf":
             P, Q, tau = stable_filter_rows(base.x[:NT], base.u[:NT], Tc, nu)
             Nr = int(0.15 / DT)

@@ -7,7 +7,8 @@ generated C are all evaluated from them.
 """
 
 from .errors import InputError, NotReadyError
-from .estimator import NOT_READY, READY, AlgebraicEstimator, StepResult, WindowResult, check_record
+from .estimator import (DEFAULTS, NOT_READY, PLAIN, READY, AlgebraicEstimator, StepResult,
+                        WindowResult, check_record)
 from .examples import BENCHMARK_THETA, benchmark_record, random_chain_theta
 from .io import read_record, write_csv
 from .model import GROUND, Element, Model, Topology, chain
@@ -25,6 +26,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "AlgebraicEstimator", "StepResult", "WindowResult", "READY", "NOT_READY", "check_record",
+    "DEFAULTS", "PLAIN",
     "InputError", "NotReadyError",
     "BENCHMARK_THETA", "benchmark_record", "random_chain_theta",
     "read_record", "write_csv",

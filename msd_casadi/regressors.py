@@ -30,7 +30,16 @@ rate l instead of accumulating noise as random walks.  With
     b(x) = -2 F^L[tau x] + sF^L[tau^2 x]
     d(x) = F^L[tau^2 x],     q(u) = F^L[tau^2 u]
 
-(l = 0 gives the integral form above).  A weight ``w(tau)`` of the normal
+(l = 0 gives the integral form above).  With filters the chains are laid out
+differently: one chain ``F^1 .. F^(L+2)`` of each position ``x_i``, from which
+``F^j[tau x] = tau F^j[x] - j F^(j+1)[x]`` and
+``F^j[tau^2 x] = tau^2 F^j[x] - 2 j tau F^(j+1)[x] + j (j+1) F^(j+2)[x]``
+(the s-derivative of ``1/(s + l)^j``; exact for zero-state filters, and the
+combination obeys the same ODE as the chain it replaces), so every channel is
+``sum_j alpha_j(tau) F^j[x_i]`` with coefficients shared by all carriages:
+L + 2 levels per position instead of 3 L.  (Without filters the integral
+layout keeps one chain per ``tau^k x_i``: there the combination would cancel
+digits.)  A weight ``w(tau)`` of the normal
 equations (``weight_power`` q > 0) uses ``w = 1 / max(sigma, sigma_min)^q``
 with sigma the normalised time below: the variance of a row's equation error
 grows like ``tau^4`` (the ``tau^2`` factors on the noise), so q = 4 is the
@@ -152,10 +161,25 @@ class Regressors:
         self._rule, self.n_start = QUADRATURES[quadrature]
         self.depth = len(self._rule) - 1  # integrand samples kept in the state
         n, m, p = model.n, model.n_inputs, model.n_params
-        L = self.nu + 2  # integration levels per chain
-        self.levels = L
-        self.n_z = 3 * L * n + L * m
-        self.n_chains = 3 * n + m
+        L = self.nu + 2  # order of G(s): integrations (or filters) per channel
+        self.order = L
+        # chains: (kind, signal index, power k of tau in the input, active levels)
+        if self.filter_rate == 0:
+            # integral layout: one chain per tau^k x_i (k = 0, 1, 2) and per tau^2 u_i
+            self.layout_kind = "integral"
+            self.chains = ([("x", i, k, L) for i in range(n) for k in range(3)]
+                           + [("u", i, 2, L) for i in range(m)])
+            self.levels = L
+        else:
+            # filtered layout: one chain per x_i with L + 2 levels; the tau-weighted
+            # filters follow from F^j[tau g] = tau F^j[g] - j F^(j+1)[g]
+            # (d/ds of 1/(s + l)^j), exact for the zero-state filters.  The
+            # force chains filter tau^2 u_i and use L of their L + 2 levels.
+            self.layout_kind = "filtered"
+            self.chains = [("x", i, 0, L + 2) for i in range(n)] + [("u", i, 2, L) for i in range(m)]
+            self.levels = L + 2
+        self.n_chains = len(self.chains)
+        self.n_z = self.n_chains * self.levels
 
         tau = ca.SX.sym("tau")
         x = ca.SX.sym("x", n)
@@ -196,50 +220,75 @@ class Regressors:
         return None if self.filter_rate == 0 else self.filter_rate * T
 
     def _index(self, kind, i, k, j):
-        """Position in z of ``I^j(tau^k x_i)`` (kind 'x') or ``I^j(tau^2 u_i)``
-        (kind 'u'); ``j`` is 1-based."""
-        L = self.levels
-        if kind == "x":
-            return (i * 3 + k) * L + (j - 1)
-        return 3 * L * self.model.n + i * L + (j - 1)
+        """Position in z of level ``j`` (1-based) of the chain filtering
+        ``tau^k x_i`` (kind 'x') or ``tau^2 u_i`` (kind 'u'): ``I^j`` or
+        ``F^j`` of that signal."""
+        for c, (kd, ii, kk, _) in enumerate(self.chains):
+            if kd == kind and ii == i and kk == k:
+                return c * self.levels + (j - 1)
+        raise KeyError(f"no chain for {kind}{i} tau^{k} in the {self.layout_kind} layout")
 
     def _integrand(self, tau, z, x, u):
-        n, m, L = self.model.n, self.model.n_inputs, self.levels
+        L = self.levels
         f = [None] * self.n_z
-        for i in range(n):
-            for k in range(3):
-                f[self._index("x", i, k, 1)] = tau**k * x[i]
-                for j in range(2, L + 1):
-                    f[self._index("x", i, k, j)] = z[self._index("x", i, k, j - 1)]
-        for i in range(m):
-            f[self._index("u", i, 2, 1)] = tau**2 * u[i]
-            for j in range(2, L + 1):
-                f[self._index("u", i, 2, j)] = z[self._index("u", i, 2, j - 1)]
+        for c, (kind, i, k, _) in enumerate(self.chains):
+            sig = x[i] if kind == "x" else u[i]
+            f[c * L] = tau**k * sig
+            for j in range(1, L):
+                f[c * L + j] = z[c * L + j - 1]
         return ca.vertcat(*f)
+
+    def _tau_filtered(self, tau):
+        """Coefficients ``w[k][j]`` with ``F^j[tau^k g] = sum_r w[k][j][r] F^(j+r)[g]``
+        (k = 0, 1, 2; r = 0 .. k): from ``F^j[tau g] = tau F^j[g] - j F^(j+1)[g]``."""
+        return {0: lambda j: [1],
+                1: lambda j: [tau, -j],
+                2: lambda j: [tau**2, -2 * j * tau, j * (j + 1)]}
 
     def _channels(self, tau, z, x, u, lam=None):
         """Mass, damping, stiffness and force channels (I^nu of the integral
         form, or the filtered form with rate ``lam`` in normalised time)."""
-        n, m, L = self.model.n, self.model.n_inputs, self.levels
+        n, m, L = self.model.n, self.model.n_inputs, self.order
+        if self.layout_kind == "integral":
+            def J(i, k, j):
+                if j == 0:
+                    return tau**k * x[i]
+                return z[self._index("x", i, k, j)]
+            forms = [self._channel_forms(lambda k, j, i=i: J(i, k, j), L, lam) for i in range(n)]
+            a, b, d = (ca.vertcat(*[f[r] for f in forms]) for r in range(3))
+        else:
+            # every channel is sum_j alpha_j(tau, lam) F^j[x_i]: the coefficients
+            # come from placeholder symbols once and are shared by all carriages
+            w = self._tau_filtered(tau)
+            fs = ca.SX.sym("F", self.levels + 1)  # F^0 (the sample) .. F^(L+2)
 
-        def J(i, k, j):
-            if j == 0:
-                return tau**k * x[i]
-            return z[self._index("x", i, k, j)]
+            def Jg(k, j):
+                return sum(c * fs[j + r] for r, c in enumerate(w[k](j)))
+            coef = [ca.jacobian(g, fs) for g in self._channel_forms(Jg, L, lam)]
 
-        def s1(i, k):  # s F^L
-            return J(i, k, L - 1) if lam is None else J(i, k, L - 1) - lam * J(i, k, L)
-
-        def s2(i, k):  # s^2 F^L
-            if lam is None:
-                return J(i, k, L - 2)
-            return J(i, k, L - 2) - 2 * lam * J(i, k, L - 1) + lam**2 * J(i, k, L)
-
-        a = ca.vertcat(*[s2(i, 2) - 4 * s1(i, 1) + 2 * J(i, 0, L) for i in range(n)])
-        b = ca.vertcat(*[s1(i, 2) - 2 * J(i, 1, L) for i in range(n)])
-        d = ca.vertcat(*[J(i, 2, L) for i in range(n)])
+            def chan(form, i):
+                c0 = self._index("x", i, 0, 1)
+                vals = [x[i]] + [z[c0 + j] for j in range(self.levels)]
+                terms = [coef[form][j] * vals[j] for j in range(self.levels + 1)
+                         if not (coef[form][j].is_constant() and float(coef[form][j]) == 0)]
+                return sum(terms[1:], terms[0])
+            a, b, d = (ca.vertcat(*[chan(r, i) for i in range(n)]) for r in range(3))
         q = ca.vertcat(*[z[self._index("u", i, 2, L)] for i in range(m)])
         return a, b, d, q
+
+    @staticmethod
+    def _channel_forms(J, L, lam):
+        """(a, b, d) of one carriage from ``J(k, j) = F^j[tau^k x]`` (j = 0:
+        the sample itself), ``L`` the order of G."""
+        def s1(k):  # s F^L
+            return J(k, L - 1) if lam is None else J(k, L - 1) - lam * J(k, L)
+
+        def s2(k):  # s^2 F^L
+            if lam is None:
+                return J(k, L - 2)
+            return J(k, L - 2) - 2 * lam * J(k, L - 1) + lam**2 * J(k, L)
+
+        return (s2(2) - 4 * s1(1) + 2 * J(0, L), s1(2) - 2 * J(1, L), J(2, L))
 
     # -- discrete estimator -------------------------------------------------
     def _advance(self, zc, F, xn, un, tau_new, h, weights, lam=None):
@@ -254,7 +303,8 @@ class Regressors:
         z_new, f_new = [], []
         for c in range(self.n_chains):
             sl = slice(c * L, (c + 1) * L)
-            z1, f1 = self._advance_chain(zc[sl], [Fr[sl] for Fr in F], g[c * L], coef, lam)
+            z1, f1 = self._advance_chain(zc[sl], [Fr[sl] for Fr in F], g[c * L], coef, lam,
+                                         self.chains[c][3])
             z_new.append(z1)
             f_new.append(f1)
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
@@ -271,15 +321,22 @@ class Regressors:
         gain = 1 / (1 + weights[0] * h * lam)
         return gain, [(gain * h) * w for w in weights]
 
-    def _advance_chain(self, z, F, g, coef, lam=None):
+    def _advance_chain(self, z, F, g, coef, lam=None, active=None):
         """One chain: its levels in order, the input of level j at the new
         sample being level j-1 at the new sample (``g`` for level 1).
 
         ``F`` holds each level's derivative at past samples (``input - lam z``
-        with a filter); ``coef`` from :meth:`_step_coefficients`."""
+        with a filter); ``coef`` from :meth:`_step_coefficients`.  Levels
+        above ``active`` (a force chain in the filtered layout) are not
+        read by anything: they are set to zero, no operation."""
         cz, cw = coef
+        active = self.levels if active is None else active
         z_new, f_new = [], []
         for j in range(self.levels):
+            if j >= active:
+                z_new.append(ca.SX(0))
+                f_new.append(ca.SX(0))
+                continue
             f = g if j == 0 else z_new[j - 1]
             zj = z[j] if cz is None else cz * z[j]
             zj = zj + cw[0] * f

@@ -461,16 +461,12 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     assert replay_summary(out)["line"] == replay_summary(host.output("replay_plain"))["line"]
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    # Regression guard of the default estimator (nu = 1, filtered chains, weighted rows):
-    # measured 3,272.  Issue 4's target of 3,000 is reported by `make bench`, where the
-    # plain estimator (nu = 0, pure integrators) meets it; the filters cost 2 flops per
-    # chain level and nu = 1 a third level per chain.
-    assert mean <= 3400
+    assert mean <= 3000                       # measured: 2892 (max 2920), default estimator
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
           f"({fig['stack_path']}), calls {fig['calls']}")
     assert fig["stack_method"] == "callgraph"
-    assert flash <= 16 * 1024                 # measured: 13,600 B
-    assert state + stack <= 4 * 1024          # measured: 2,556 + 504 = 3,060 B
+    assert flash <= 16 * 1024                 # measured: 13,116 B
+    assert state + stack <= 4 * 1024          # measured: 2,988 + 528 = 3,516 B
     assert "__aeabi_d" not in fig["calls"]    # no software double in the float module

@@ -135,14 +135,13 @@ def test_identity_holds_on_exact_solution(nu, lam):
     x, u = _modal_solution(model, theta, x0=np.array([2e-3, -1e-3]), v0=np.array([0.01, 0.02]),
                            force_amp=np.array([1.0, -0.5]), omega=2 * np.pi * 7.0)
     for t in (0.05, 0.13, 0.3):
+        # every chain level from its definition (the filtered layout has one
+        # chain of nu + 4 levels per position and gets tau x, tau^2 x from it)
         z = np.zeros(reg.n_z)
-        for i in range(model.n):
-            for k in range(3):
-                for j in range(1, nu + 3):
-                    z[reg._index("x", i, k, j)] = _iterated(lambda s: x(s)[i], k, j, t, lam)
-        for i in range(model.n_inputs):
-            for j in range(1, nu + 3):
-                z[reg._index("u", i, 2, j)] = _iterated(lambda s: u(s)[i], 2, j, t, lam)
+        for c, (kind, i, k, active) in enumerate(reg.chains):
+            sig = x if kind == "x" else u
+            for j in range(1, active + 1):
+                z[c * reg.levels + j - 1] = _iterated(lambda s: sig(s)[i], k, j, t, lam)
         P, Q = (np.array(a) for a in reg.regressor(t, z, x(t), u(t), 1.0))
         resid = P @ theta - Q.ravel()
         # quadrature at 1e-12 relative on terms of size |P| |theta|
