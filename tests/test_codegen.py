@@ -398,15 +398,17 @@ def test_float_module_within_documented_bound_of_double_on_60s(builds, long_reco
     D = np.array([est_d[k] for k in ends])
     groups = {"masses": slice(0, 6), "dampers": slice(6, 12), "springs": slice(12, 19)}
     # Measured (gcc 12 and clang 14, x86-64, -std=c99), max over the 120
-    # window ends, float C vs double C: masses 3.62e-4, dampers 1.06e-2,
-    # springs 3.92e-4 (vs truth the same to 3 digits: the double estimate is
-    # within 2e-5 of the truth).  Dampers are the least excited parameters.
+    # window ends, float C vs double C, default estimator (filtered chains):
+    # masses 1.28e-4, dampers 1.74e-3, springs 1.11e-4 (vs truth the same to
+    # 2 digits: the double estimate is within 2e-5 of the truth).  Dampers
+    # are the least excited parameters.  (The plain estimator, pure
+    # integrators: 3.6e-4 / 1.06e-2 / 3.9e-4.)
     # The bound is about 3x the measured figure: rounding of the window's
     # accumulation changes with the compiler's operation order (e.g. FMA
     # contraction on other hosts) by amounts of the same size, not by orders
     # of magnitude; a regression in the time normalisation or the windows
     # shows up as 10-1000x.
-    bound = {"masses": 1e-3, "dampers": 3e-2, "springs": 1e-3}
+    bound = {"masses": 4e-4, "dampers": 6e-3, "springs": 4e-4}
     for name, s in groups.items():
         err_fd = float(np.max(np.abs(F[:, s] / D[:, s] - 1)))
         err_truth = float(np.max(np.abs(F[:, s] / BENCHMARK_THETA[s] - 1)))
