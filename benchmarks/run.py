@@ -359,6 +359,11 @@ def main(argv=None):
     peer_figures(tab, results, quick, log=_log)
     _log("peer comparison done")
 
+    # ---- (h) how far to trust the estimate: prediction, Monte Carlo, CRLB --------------------
+    from sens_bench import sensitivity_figures
+    sensitivity_figures(tab, results, quick, log=_log)
+    _log("sensitivity done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())

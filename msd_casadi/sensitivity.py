@@ -460,7 +460,8 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
     if sens is None:
         key = None
         if exp.record is None and exp.model is None:  # the benchmark: Jacobians kept
-            key = (exp.dof, exp.window, exp.dt, exp.nu, exp.quadrature, exp.seed,
+            key = (exp.dof, exp.window, exp.dt, exp.nu, exp.quadrature, exp.filter_rate,
+                   exp.weight_power, exp.seed,
                    None if exp.theta is None else tuple(exp.true_theta()))
             sens = _SENS_CACHE.get(key)
         if sens is None:

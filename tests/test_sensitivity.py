@@ -283,3 +283,13 @@ def test_cli_sensitivity_bad_input(argv, msg, capsys, tmp_path):
     assert rc == EXIT_BAD_INPUT
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and msg in err[0]
+
+
+def test_predictions_for_other_estimator_settings_are_their_own(bench_sens):
+    # the Jacobian cache is keyed by every estimator setting: the plain
+    # estimator's prediction is computed afresh, not the default's reused
+    default = predict(replace(BENCH, noise_y=1e-5))
+    plain = predict(replace(BENCH, noise_y=1e-5, nu=0, filter_rate=0.0, weight_power=0.0))
+    assert default.sensitivity is bench_sens and plain.sensitivity is not bench_sens
+    # the plain estimator is noisier at 0.5 s (about 2x on the dampers, benchmarks/README.md)
+    assert np.max(plain.rel_std[6:12]) > 1.3 * np.max(default.rel_std[6:12])
