@@ -34,7 +34,11 @@ import numpy as np
 from . import __version__
 from .errors import InputError
 from .estimator import _model_key, _regressors
+from .codegen_loops import RowAccumulate, chain_loop_c
 from .model import Model, chain
+
+#: kernels declared by the fixed part of <prefix>_kernels.h
+_CORE_KERNELS = ("init", "start", "rebuild_chain", "advance", "integrand", "accumulate", "solve")
 
 __all__ = ["generate", "GeneratedModule", "kernel_sources"]
 
@@ -143,6 +147,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
              precision: str = "double", prefix: str = "msd", solve_every: int = 1,
              extra_integrations: int = 0, quadrature: str = "am4",
              min_rcond: float = 1e-6, loop_chains: bool | None = None,
+             loop_accumulate: bool = False, chain_block: int = 16,
              controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
@@ -171,6 +176,22 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         code fits the instruction cache; the loop keeps the code size
         independent of the model size.  Default: loop above 48 chains
         (above 12 carriages for the chain).
+    loop_accumulate : bool, optional
+        Update the normal equations in a loop over the rows of the regressor
+        (one small generated kernel per class of identical rows, index
+        tables in the C) instead of one unrolled kernel.  The loop performs
+        the same operations as the unrolled kernel and is used only if it
+        reproduces it bit for bit on random inputs (checked at generation);
+        rows must fall into at most 8 runs of identical rows (the chain: 3).
+        It keeps the code size of the update independent of the model size
+        (the 96-carriage kernels shrink from 612 to 456 KB), but on an x86-64
+        host it is slower than the unrolled kernel at every size measured
+        (96 carriages: 6.8 vs 6.1 us per sample with the solve), so the
+        default is ``False``; ``True`` raises if the structure does not allow
+        it.
+    chain_block : int
+        With ``loop_chains``: chains per call of the generated chain kernel
+        (default 16).
     controller : bool, optional
         Also write ``<prefix>_controller.h/.c``, the GPI controller of
         :func:`msd_casadi.control.gpi_function` with ``integrals`` integrals
@@ -191,10 +212,33 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     reg = _regressors(model, int(extra_integrations), quadrature)
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
-    loop = reg.n_chains > 48 if loop_chains is None else bool(loop_chains)
-    chain_update = ("integrand", "advance_chain") if loop else ("advance",)
-    functions = {k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *chain_update,
-                                             "accumulate", "solve") if k in reg.kernels}
+    large = reg.n_chains > 48
+    loop = large if loop_chains is None else bool(loop_chains)
+    if int(chain_block) != chain_block or chain_block < 1:
+        raise InputError(f"chain_block must be an integer >= 1, got {chain_block!r}")
+    chain_update = ("integrand",) if loop else ("advance",)
+    loop_acc = None
+    if loop_accumulate:
+        loop_acc = RowAccumulate(reg, prefix)
+        if not loop_acc.ok:
+            if loop_accumulate:
+                raise InputError(f"loop_accumulate: not available for this model ({loop_acc.why})")
+            loop_acc = None
+    functions = {k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *chain_update)
+                 if k in reg.kernels}
+    chain_loop = ""
+    if loop:
+        chain_loop, block_kernels = chain_loop_c(reg.kernels["integrand"],
+                                                 reg.kernels["advance_chain"], int(chain_block),
+                                                 reg.n_chains, reg.levels, prefix, prefix.upper())
+        functions.update(block_kernels)
+    if loop_acc is not None:
+        functions.update(loop_acc.functions())
+    else:
+        functions["accumulate"] = reg.kernels["accumulate"]
+    functions["solve"] = reg.kernels["solve"]
+    extra_protos = "".join(f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res);\n"
+                           for k in functions if k not in _CORE_KERNELS)
     ctrl_sizes, ctrl_functions = {}, {}
     if controller is None:
         B = model.B
@@ -215,6 +259,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
                              f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
+                             f"loop_accumulate={loop_acc is not None}", f"chain_block={chain_block}",
                              f"controller={controller}", f"integrals={integrals}", ctrl_kernels,
                              f"casadi={ca.__version__}",
                              f"msd_casadi={__version__}", kernels])
@@ -222,7 +267,10 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     os.makedirs(out_dir, exist_ok=True)
     fmt = dict(p=prefix, P=P, real=real, digest=digest, version=__version__,
                casadi=ca.__version__, names=", ".join(model.names), min_rcond=repr(float(min_rcond)),
-               lit="f" if precision == "float" else "", **sizes, **ctrl_sizes)
+               lit="f" if precision == "float" else "", **sizes, **ctrl_sizes,
+               chain_loop=chain_loop, extra_protos=extra_protos,
+               acc_loop=loop_acc.c_code(prefix, "f" if precision == "float" else "")
+               if loop_acc is not None else "")
     files = {
         f"{prefix}_config.h": _CONFIG_H,
         f"{prefix}_kernels.h": _KERNELS_H,
@@ -239,6 +287,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         if not reg.n_start:
             text = _drop_block(text, "START")
         text = _drop_block(text, "UNROLL" if loop else "LOOP")
+        text = _drop_block(text, "ACCUNROLL" if loop_acc is not None else "ACCLOOP")
         if not controller:
             text = _drop_block(text, "CTRL")
         written.append(_write(out_dir, name, text))
@@ -261,7 +310,7 @@ def _drop_block(text: str, tag: str) -> str:
 
 def _write(out_dir, name, text):
     path = os.path.join(out_dir, name)
-    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|CTRL)\*/", "", text)
+    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|ACCLOOP|ACCUNROLL|CTRL)\*/", "", text)
     with open(path, "w") as fh:
         fh.write(text)
     return path
@@ -312,10 +361,9 @@ void {p}_kernel_init(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_rebuild_chain(const {p}_real **arg, {p}_real **res);
 /*END START*//*UNROLL*/void {p}_kernel_advance(const {p}_real **arg, {p}_real **res);
 /*END UNROLL*//*LOOP*/void {p}_kernel_integrand(const {p}_real **arg, {p}_real **res);
-void {p}_kernel_advance_chain(const {p}_real **arg, {p}_real **res);
-/*END LOOP*/
-void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
-void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
+/*END LOOP*//*ACCUNROLL*/void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
+/*END ACCUNROLL*/void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
+{extra_protos}
 /*CTRL*/void {p}_kernel_gpi_step(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_gpi_transfer(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_ref_segment(const {p}_real **arg, {p}_real **res);
@@ -531,7 +579,7 @@ static void {p}_solve({p}_estimator_t *e)
     }}
 }}
 
-/*END START*/static void {p}_step({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
+/*END START*/{acc_loop}static void {p}_step({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
 {{
     const {p}_real *arg[{P}_N_HIST + 9];   /* the larger of advance and accumulate */
     {p}_real *res[3];
@@ -567,36 +615,13 @@ static void {p}_solve({p}_estimator_t *e)
         arg[{P}_N_HIST + 3] = &s;
         arg[{P}_N_HIST + 4] = &e->h;
         {p}_kernel_advance(arg, res);
-/*END UNROLL*//*LOOP*/        /* one chain at a time: code size independent of the model size */
-        {p}_real g[{P}_N_CHAINS];
-        int c, slot[{P}_N_HIST];
-        for (k = 0; k < {P}_N_HIST; ++k) {{
-            slot[k] = {p}_slot(e, k);
-        }}
-        arg[0] = y;
-        arg[1] = u;
-        arg[2] = &s;
-        arg[3] = &e->h;
-        res[0] = g;
-        {p}_kernel_integrand(arg, res);
-        for (c = 0; c < {P}_N_CHAINS; ++c) {{
-            int off = c * {P}_N_LEVELS;
-            arg[0] = e->z[e->zbank] + off;
-            for (k = 0; k < {P}_N_HIST; ++k) {{
-                arg[1 + k] = e->hist[slot[k]] + off;
-            }}
-            arg[{P}_N_HIST + 1] = &g[c];
-            arg[{P}_N_HIST + 2] = &e->h;
-            res[0] = e->z[1 - e->zbank] + off;
-            res[1] = e->hist[next] + off;
-            {p}_kernel_advance_chain(arg, res);
-        }}
-/*END LOOP*/        e->ring = next;
+/*END UNROLL*//*LOOP*/{chain_loop}/*END LOOP*/        e->ring = next;
         e->zbank = 1 - e->zbank;
         e->steps += 1;
         e->since_solve += 1;
     }}
-    arg[0] = e->z[e->zbank];
+/*ACCLOOP*/    {p}_accumulate(e, e->z[e->zbank], y, u, &s, nb);
+/*END ACCLOOP*//*ACCUNROLL*/    arg[0] = e->z[e->zbank];
     arg[1] = e->A[e->bank];
     arg[2] = e->b[e->bank];
     arg[3] = &e->c[e->bank];
@@ -609,7 +634,7 @@ static void {p}_solve({p}_estimator_t *e)
     res[1] = e->b[nb];
     res[2] = &e->c[nb];
     {p}_kernel_accumulate(arg, res);
-    e->bank = nb;
+/*END ACCUNROLL*/    e->bank = nb;
 }}
 
 int {p}_estimator_init({p}_estimator_t *e, {p}_real dt, {p}_real window)
