@@ -470,3 +470,46 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     assert flash <= 16 * 1024                 # measured: 13,600 B
     assert state + stack <= 4 * 1024          # measured: 2,556 + 504 = 3,060 B
     assert "__aeabi_d" not in fig["calls"]    # no software double in the float module
+
+
+# ------------------------------------------- (f) large models: loop paths
+
+def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
+    """Above 48 chains the chain update runs as a loop over a kernel of
+    ``chain_block`` chains (automatic); ``loop_accumulate=True`` also loops
+    the normal equations over row kernels.  Both do the unrolled kernels'
+    operations, so the double C replays Python bit for bit."""
+    from msd_casadi import benchmark_record, random_chain_theta
+
+    n = 24
+    small = Path(generate(out_dir=str(work / "mod_loop6"), dof=6).directory, "msd_kernels.c")
+    assert "msd_kernel_advance(" in small.read_text()
+    assert "advance_block" not in small.read_text() and "acc_row" not in small.read_text()
+    rec = benchmark_record(duration=0.3, n=n, theta=random_chain_theta(n, seed=n), oversample=1)
+    vec = work / "chain24.txt"
+    write_vectors(vec, rec.t, rec.y, rec.u, model=chain(n), window=0.1)
+    auto = generate(out_dir=str(work / "mod_loop24"), dof=n)
+    rows = generate(out_dir=str(work / "mod_rows24"), dof=n, loop_accumulate=True, chain_block=5)
+    text = Path(auto.directory, "msd_kernels.c").read_text()
+    assert "msd_kernel_advance_block(" in text and "msd_kernel_advance(" not in text
+    assert "msd_kernel_advance_rem(" not in text          # 96 chains: 6 blocks of 16
+    text = Path(rows.directory, "msd_kernels.c").read_text()
+    assert "msd_kernel_advance_rem(" in text                 # 96 = 19 * 5 + 1
+    assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
+    # the loop is checked bit for bit at generation; rows must form few runs
+    from msd_casadi.codegen_loops import RowAccumulate
+    from msd_casadi.estimator import _regressors
+    reg = _regressors(chain(n), 0, "am4")
+    ra = RowAccumulate(reg)
+    assert ra.ok and [r[1:] for r in ra.runs] == [[0, 1], [1, n - 2], [n - 1, 1]]
+    assert not RowAccumulate(reg, max_runs=2).ok
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    for mod in (auto, rows):
+        b = cmake_build(work / f"build_{Path(mod.directory).name}", Path(mod.directory), cc="gcc",
+                        vectors=(vec,))
+        s = replay_summary(b.check("replay"))
+        print(Path(mod.directory).name, s["line"])
+        assert s["mismatches"] == 0 and s["compared"] > 2000
+        assert s["max_rel_err"] <= 1e-12                  # measured: 0 (bit-identical)
+        b.check("fuzz")
+
