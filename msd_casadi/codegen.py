@@ -34,7 +34,7 @@ import numpy as np
 from . import __version__
 from .errors import InputError
 from .estimator import _model_key, _regressors
-from .codegen_loops import RowAccumulate, chain_loop_c
+from .codegen_loops import BlockSolve, RowAccumulate, chain_loop_c
 from .model import Model, chain
 
 #: kernels declared by the fixed part of <prefix>_kernels.h
@@ -148,6 +148,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
              extra_integrations: int = 0, quadrature: str = "am4",
              min_rcond: float = 1e-6, loop_chains: bool | None = None,
              loop_accumulate: bool = False, chain_block: int = 16,
+             loop_solve: bool | None = None,
              controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
@@ -189,6 +190,16 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         (96 carriages: 6.8 vs 6.1 us per sample with the solve), so the
         default is ``False``; ``True`` raises if the structure does not allow
         it.
+    loop_solve : bool, optional
+        Solve the normal equations by loops over block kernels instead of
+        one straight-line kernel: the same operations (CasADi's LDL^T on
+        its ordering, the substitutions, the pivot figure and residual of
+        ``Regressors._solve_expr``) traced ``q`` pivots at a time, blocks
+        with the same trace sharing one generated kernel, index tables in
+        the C.  Needs a periodic structure (the chain: 3 runs of blocks);
+        checked bit for bit against the straight-line kernel at generation.
+        Default: like ``loop_chains`` (above 48 chains), when the structure
+        allows it; ``True`` raises if it does not.
     chain_block : int
         With ``loop_chains``: chains per call of the generated chain kernel
         (default 16).
@@ -236,7 +247,17 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         functions.update(loop_acc.functions())
     else:
         functions["accumulate"] = reg.kernels["accumulate"]
-    functions["solve"] = reg.kernels["solve"]
+    block_solve = None
+    if large if loop_solve is None else loop_solve:
+        block_solve = BlockSolve(reg, prefix)
+        if not block_solve.ok:
+            if loop_solve:
+                raise InputError(f"loop_solve: not available for this model ({block_solve.why})")
+            block_solve = None
+    if block_solve is not None:
+        functions.update(block_solve.functions())
+    else:
+        functions["solve"] = reg.kernels["solve"]
     extra_protos = "".join(f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res);\n"
                            for k in functions if k not in _CORE_KERNELS)
     ctrl_sizes, ctrl_functions = {}, {}
@@ -260,6 +281,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
                              f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
                              f"loop_accumulate={loop_acc is not None}", f"chain_block={chain_block}",
+                             f"loop_solve={block_solve is not None}",
                              f"controller={controller}", f"integrals={integrals}", ctrl_kernels,
                              f"casadi={ca.__version__}",
                              f"msd_casadi={__version__}", kernels])
@@ -270,7 +292,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                lit="f" if precision == "float" else "", **sizes, **ctrl_sizes,
                chain_loop=chain_loop, extra_protos=extra_protos,
                acc_loop=loop_acc.c_code(prefix, "f" if precision == "float" else "")
-               if loop_acc is not None else "")
+               if loop_acc is not None else "",
+               solve_loop=block_solve.c_code(prefix) if block_solve is not None else "")
     files = {
         f"{prefix}_config.h": _CONFIG_H,
         f"{prefix}_kernels.h": _KERNELS_H,
@@ -288,6 +311,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
             text = _drop_block(text, "START")
         text = _drop_block(text, "UNROLL" if loop else "LOOP")
         text = _drop_block(text, "ACCUNROLL" if loop_acc is not None else "ACCLOOP")
+        text = _drop_block(text, "SOLVEUNROLL" if block_solve is not None else "SOLVELOOP")
         if not controller:
             text = _drop_block(text, "CTRL")
         written.append(_write(out_dir, name, text))
@@ -310,7 +334,7 @@ def _drop_block(text: str, tag: str) -> str:
 
 def _write(out_dir, name, text):
     path = os.path.join(out_dir, name)
-    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|ACCLOOP|ACCUNROLL|CTRL)\*/", "", text)
+    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|ACCLOOP|ACCUNROLL|SOLVELOOP|SOLVEUNROLL|CTRL)\*/", "", text)
     with open(path, "w") as fh:
         fh.write(text)
     return path
@@ -362,7 +386,8 @@ void {p}_kernel_rebuild_chain(const {p}_real **arg, {p}_real **res);
 /*END START*//*UNROLL*/void {p}_kernel_advance(const {p}_real **arg, {p}_real **res);
 /*END UNROLL*//*LOOP*/void {p}_kernel_integrand(const {p}_real **arg, {p}_real **res);
 /*END LOOP*//*ACCUNROLL*/void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
-/*END ACCUNROLL*/void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
+/*END ACCUNROLL*//*SOLVEUNROLL*/void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
+/*END SOLVEUNROLL*/
 {extra_protos}
 /*CTRL*/void {p}_kernel_gpi_step(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_gpi_transfer(const {p}_real **arg, {p}_real **res);
@@ -532,12 +557,13 @@ static void {p}_end_window({p}_estimator_t *e)
     e->window_ready = 0;
 }}
 
-static void {p}_solve({p}_estimator_t *e)
+{solve_loop}static void {p}_solve({p}_estimator_t *e)
 {{
-    const {p}_real *arg[3];
-    {p}_real *res[3];
     {p}_real theta[{P}_N_PARAMS];
     {p}_real rcond, residual;
+/*SOLVELOOP*/    {p}_solve_blocks(e->A[e->bank], e->b[e->bank], &e->c[e->bank], theta, &rcond, &residual);
+/*END SOLVELOOP*//*SOLVEUNROLL*/    const {p}_real *arg[3];
+    {p}_real *res[3];
     arg[0] = e->A[e->bank];
     arg[1] = e->b[e->bank];
     arg[2] = &e->c[e->bank];
@@ -545,7 +571,7 @@ static void {p}_solve({p}_estimator_t *e)
     res[1] = &rcond;
     res[2] = &residual;
     {p}_kernel_solve(arg, res);
-    e->rcond = rcond;
+/*END SOLVEUNROLL*/    e->rcond = rcond;
     e->residual = residual;
     e->since_solve = 0;
     if (rcond > e->min_rcond && {p}_all_finite(theta, {P}_N_PARAMS)) {{

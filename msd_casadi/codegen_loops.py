@@ -417,3 +417,408 @@ def chain_loop_c(integrand: ca.Function, advance_chain: ca.Function, B: int, n_c
     if rem:
         lines.append(f"        {p}_kernel_advance_rem(arg, res);")
     return "\n".join(lines) + "\n", kernels
+
+
+# ---------------------------------------------------------------- the solve
+
+class _Ctx:
+    """Values of the solve's arrays while one block is traced: reads of
+    values written outside the block become inputs (fresh symbols, gathered
+    by the C through tables), writes become outputs (scattered)."""
+
+    def __init__(self, arrays, formula=None, numeric=None):
+        self.arrays = arrays
+        self.formula = formula
+        self.numeric = numeric          # global values (straight-line/numeric trace)
+        self.ins = {a: [] for a in arrays}
+        self.syms = {a: [] for a in arrays}
+        self.local = {}
+        self.outs = {}                  # (arr, i) -> value, in order of first write
+        self._fa = {}
+
+    def get(self, arr, i):
+        if (arr, i) in self.local:
+            return self.local[(arr, i)]
+        if self.numeric is not None:
+            return self.numeric[arr][i]
+        s = ca.SX.sym(f"{arr}_{len(self.ins[arr])}")
+        self.ins[arr].append(i)
+        self.syms[arr].append(s)
+        self.local[(arr, i)] = s
+        return s
+
+    def set(self, arr, i, v):
+        self.local[(arr, i)] = v
+        self.outs[(arr, i)] = v
+        if self.numeric is not None:
+            self.numeric[arr][i] = v
+
+    def a_full(self, q):
+        """Nonzero q of the full symmetric A (from the triu nonzeros)."""
+        if q not in self._fa:
+            src, f = self.formula[q]
+            self._fa[q] = f(self.get("A", src))
+        return self._fa[q]
+
+
+class BlockSolve:
+    """``solve`` (LDL^T with CasADi's ordering, ``ldl_solve``, the pivot
+    figure and the residual of :meth:`Regressors._solve_expr`) as loops over
+    small block kernels.
+
+    The operations are those of CasADi's ``casadi_ldl`` / ``casadi_ldl_solve``
+    on the same ordering and of ``_solve_expr``, traced block by block of
+    ``q`` consecutive pivots; blocks with the same traced kernel share one
+    generated kernel, called in a loop with index tables.  The trace is
+    checked against ``reg.kernels["solve"]`` bit for bit on random inputs at
+    generation; if it differs (e.g. ``_solve_expr`` changed), ``ok`` is
+    False and the straight-line kernel is kept.
+    """
+
+    ARRAYS = ("A", "b", "LT", "D", "W", "ST")
+
+    def __init__(self, reg, prefix="msd", max_runs=8, periods=range(1, 9), check=4):
+        self.ok, self.why = False, ""
+        self.reg, self.prefix = reg, prefix
+        sp = reg.A_sparsity
+        p = sp.size1()
+        self.p = p
+        x = ca.SX.sym("A", sp.nnz())
+        Au = ca.SX(sp, x)
+        A = Au + Au.T - ca.diag(ca.diag(Au))
+        D, LT, perm = ca.ldl(A, True)
+        self.perm = [int(v) for v in perm]
+        self.lt_colind = list(LT.sparsity().colind())
+        self.lt_row = list(LT.sparsity().row())
+        self.n_lt = LT.nnz()
+        spA = A.sparsity()
+        self.a_colind, self.a_row = list(spA.colind()), list(spA.row())
+        self.formula = []
+        a1 = ca.SX.sym("a")
+        for q in range(A.nnz()):
+            dep = _deps(A.nz[q], x)
+            if len(dep) != 1:
+                self.why = "full A entry not a function of one triu nonzero"
+                return
+            self.formula.append((dep[0], ca.Function("fa", [a1], [ca.substitute(A.nz[q], x[dep[0]], a1)])))
+        best = None
+        for q in periods:
+            blocks = self._blocks(q)
+            if blocks is None:
+                continue
+            trace = self._trace_blocks(blocks)
+            n_runs = max(len(trace["F"]["runs"]), len(trace["B"]["runs"]))
+            if best is None or n_runs < best[0]:
+                best = (n_runs, q, blocks, trace)
+            if n_runs <= 3:
+                break
+        if best is None or best[0] > max_runs:
+            self.why = "no periodic block structure"
+            return
+        _, self.q, self.blocks, self.trace = best
+        self.tail = self._tail_kernel()
+        self.ok = self._check(check)
+        if not self.ok:
+            self.why = "the block loops do not reproduce solve bit for bit"
+
+    def _blocks(self, q):
+        p = self.p
+        if p < 2 * q:
+            return None
+        starts = list(range(0, (p // q) * q, q))
+        blocks = [list(range(s, min(s + q, p))) for s in starts]
+        blocks[-1] = list(range(starts[-1], p))      # the last block takes the remainder
+        return blocks
+
+    # -- the operations, per column (casadi_ldl, casadi_ldl_trs, _solve_expr)
+    def _forward_column(self, ctx, c, first):
+        ci, row, perm = self.lt_colind, self.lt_row, self.perm
+        pc = perm[c]
+        # sparse copy of column p[c] of A into the column of L' and d
+        col = {self.a_row[k]: k for k in range(self.a_colind[pc], self.a_colind[pc + 1])}
+        lt = {}
+        for k in range(ci[c], ci[c + 1]):
+            r0 = perm[row[k]]
+            lt[k] = ctx.a_full(col[r0]) if r0 in col else ca.SX(0)
+        d = ctx.a_full(col[pc]) if pc in col else ca.SX(0)
+        w = {}
+        for k in range(ci[c], ci[c + 1]):
+            r = row[k]
+            for k2 in range(ci[r], ci[r + 1]):
+                # casadi_ldl's w is zero off the pattern: SX folds x - l * 0 to x
+                lt[k] = lt[k] - ctx.get("LT", k2) * w.get(row[k2], ca.SX(0))
+            w[r] = lt[k]
+            lt[k] = lt[k] / ctx.get("D", r)
+            d = d - w[r] * lt[k]
+        for k in range(ci[c], ci[c + 1]):
+            ctx.set("LT", k, lt[k])
+        ctx.set("D", c, d)
+        # forward substitution (L), then division by d
+        y = ctx.get("b", pc)
+        for k in range(ci[c], ci[c + 1]):
+            y = y - lt[k] * ctx.get("Y", row[k])
+        ctx.set("Y", c, y)
+        ctx.set("W", c, y / d)
+        # pivot of the equilibrated matrix, running count, min and max
+        dA = ctx.a_full(col[pc]) if pc in col else ca.SX(0)
+        rel = d / dA
+        bad = ca.if_else(rel > 0, 0, 1)
+        if first:
+            ctx.set("ST", 0, bad)
+            ctx.set("ST", 1, rel)
+            ctx.set("ST", 2, rel)
+        else:
+            ctx.set("ST", 0, ctx.get("ST", 0) + bad)
+            mn, mx = ctx.get("ST", 1), ctx.get("ST", 2)
+            ctx.set("ST", 1, ca.if_else(rel < mn, rel, mn))
+            ctx.set("ST", 2, ca.if_else(rel > mx, rel, mx))
+
+    def _backward_column(self, ctx, c):
+        ci, row = self.lt_colind, self.lt_row
+        wc = ctx.get("W", c)
+        for k in range(ci[c + 1] - 1, ci[c] - 1, -1):
+            ctx.set("W", row[k], ctx.get("W", row[k]) - ctx.get("LT", k) * wc)
+
+    def _trace_blocks(self, blocks):
+        out = {}
+        for phase in ("F", "B"):
+            seq = list(enumerate(blocks)) if phase == "F" else list(reversed(list(enumerate(blocks))))
+            classes, key_of, runs, members = [], {}, [], []
+            for j, cols in seq:
+                ctx = _Ctx(self.ARRAYS + ("Y",), self.formula)
+                if phase == "F":
+                    for c in cols:
+                        self._forward_column(ctx, c, c == 0)
+                else:
+                    for c in reversed(cols):
+                        self._backward_column(ctx, c)
+                arrs_in = [a for a in ctx.ins if ctx.ins[a]]
+                outs = {}
+                for (a, i), v in ctx.outs.items():
+                    outs.setdefault(a, []).append((i, v))
+                arrs_out = [a for a in ("LT", "D", "Y", "W", "ST") if a in outs]
+                # inputs and outputs in index order (contiguous ranges: pointers)
+                for a in arrs_in:
+                    order = sorted(range(len(ctx.ins[a])), key=lambda t: ctx.ins[a][t])
+                    ctx.ins[a] = [ctx.ins[a][t] for t in order]
+                    ctx.syms[a] = [ctx.syms[a][t] for t in order]
+                for a in outs:
+                    outs[a].sort(key=lambda iv: iv[0])
+                ins = [ca.vertcat(*ctx.syms[a]) for a in arrs_in]
+                res = [ca.vertcat(*[v for _, v in outs[a]]) for a in arrs_out]
+                fn = ca.Function("blk", ins, res, arrs_in, [a + "_next" for a in arrs_out])
+                key = fn.serialize()
+                if key not in key_of:
+                    key_of[key] = len(classes)
+                    classes.append(dict(fn=fn, ins=arrs_in, outs=arrs_out, tin=[], tout=[]))
+                k = key_of[key]
+                C = classes[k]
+                C["tin"].append([ctx.ins[a] for a in arrs_in])
+                C["tout"].append([[i for i, _ in outs[a]] for a in arrs_out])
+                if runs and runs[-1][0] == k:
+                    runs[-1][2] += 1
+                else:
+                    runs.append([k, j, 1, len(C["tin"]) - 1])
+            out[phase] = dict(classes=classes, runs=runs)
+        return out
+
+    def _tail_kernel(self):
+        """theta is W permuted back; residual and rcond from the running
+        figures (as _solve_expr: J = c - b.theta, rcond = min/max if no bad
+        pivot)."""
+        p = self.p
+        b, th, c = ca.SX.sym("b", p), ca.SX.sym("theta", p), ca.SX.sym("c")
+        st = ca.SX.sym("ST", 3)
+        J = c - ca.dot(b, th)
+        residual = ca.if_else(J > 0, J, 0) / c
+        rcond = ca.if_else(st[0] == 0, st[1] / st[2], 0)
+        return J, residual, rcond, (b, th, c, st)
+
+    # -- numeric emulation of the C loops, to check against the kernel -------
+    def _emulate(self, Anz, bv, cv):
+        V = {"A": list(Anz), "b": list(bv), "LT": [None] * self.n_lt, "D": [None] * self.p,
+             "Y": [None] * self.p, "W": [None] * self.p, "ST": [None] * 3}
+        for phase in ("F", "B"):
+            T = self.trace[phase]
+            for k, j, count, start in T["runs"]:
+                C = T["classes"][k]
+                for r in range(start, start + count):
+                    args = [np.array([V[a][i] for i in idx]) for a, idx in zip(C["ins"], C["tin"][r])]
+                    res = C["fn"].call(args)
+                    for a, idx, v in zip(C["outs"], C["tout"][r], res):
+                        for i, x in zip(idx, np.array(v).ravel()):
+                            V[a][i] = float(x)
+        theta = np.zeros(self.p)
+        for i, pi in enumerate(self.perm):
+            theta[pi] = V["W"][i]
+        J, residual, rcond, (b, th, c, st) = self._tail_kernel()
+        f = ca.Function("tail", [b, th, c, st], [rcond, residual])
+        rc, rs = f(bv, theta, cv, np.array(V["ST"]))
+        return theta, float(rc), float(rs)
+
+    def _check(self, trials):
+        rng = np.random.default_rng(7)
+        sp = self.reg.A_sparsity
+        solve = self.reg.kernels["solve"]
+        rows, cols = sp.get_triplet()
+        for t in range(trials):
+            # random SPD matrices on the pattern (and an indefinite one)
+            Aful = np.zeros((self.p, self.p))
+            vals = rng.standard_normal(len(rows)) * 10.0 ** rng.uniform(-3, 3, len(rows))
+            for r_, c_, v in zip(rows, cols, vals):
+                Aful[r_, c_] = Aful[c_, r_] = v
+            if t < trials - 1:
+                Aful += np.diag(np.abs(Aful).sum(1) * rng.uniform(1.0, 3.0, self.p))
+            Anz = np.array([Aful[r_, c_] for r_, c_ in zip(rows, cols)])
+            bv, cv = rng.standard_normal(self.p), float(rng.uniform(1, 10))
+            th_ref, rc_ref, rs_ref = solve(Anz, bv, cv)
+            th, rc, rs = self._emulate(Anz, bv, cv)
+            if not (np.array_equal(np.array(th_ref).ravel(), th) and float(rc_ref) == rc
+                    and float(rs_ref) == rs):
+                return False
+        return True
+
+    # ------------------------------------------------------------ C output
+    def functions(self) -> dict:
+        out = {}
+        for phase in ("F", "B"):
+            for k, C in enumerate(self.trace[phase]["classes"]):
+                fn = C["fn"]
+                out[f"solve_{phase}{k}"] = ca.Function(
+                    f"{self.prefix}_kernel_solve_{phase}{k}", fn.sx_in(), fn.call(fn.sx_in()),
+                    fn.name_in(), fn.name_out())
+        J, residual, rcond, (b, th, c, st) = self._tail_kernel()
+        out["solve_tail"] = ca.Function(f"{self.prefix}_kernel_solve_tail", [b, th, c, st],
+                                        [rcond, residual], ["b", "theta", "c", "ST"],
+                                        ["rcond", "residual"])
+        return out
+
+    def c_code(self, p: str) -> str:
+        """C of ``static void <p>_solve_blocks(A, b, c, theta, rcond, residual)``."""
+        real = f"{p}_real"
+        src = {"A": "A", "b": "b", "LT": "LT", "D": "D", "Y": "Y", "W": "W", "ST": "ST"}
+        width = {}
+        tables, body, used = [], [], set()
+
+        def table(name, rows):
+            if name not in used:
+                used.add(name)
+                tables.append(_c_table(name, rows))
+
+        def buf(kind, a, w):
+            width[(kind, a)] = max(width.get((kind, a), 0), w)
+
+        for phase in ("F", "B"):
+            T = self.trace[phase]
+            for k, j0, count, start in T["runs"]:
+                C = T["classes"][k]
+                fn = C["fn"]
+                lines = [f"    /* {'factor, forward substitution' if phase == 'F' else 'back substitution'}:"
+                         f" {count} block(s) of {self.q} pivots */"]
+                pre, gather, scatter = [], [], []
+                for j, a in enumerate(C["ins"]):
+                    rows = [t[j] for t in C["tin"]][start:start + count]
+                    aff = None if a in C["outs"] else _affine_ranges(rows)
+                    if aff is not None:        # contiguous: point into the array
+                        pre.append((f"arg[{j}]", src[a], aff))
+                    else:
+                        buf("in", a, fn.nnz_in(j))
+                        lines.append(f"    arg[{j}] = in_{a};")
+                        slots = _affine_slots(rows)
+                        if slots is not None:  # unrolled, indices affine in r
+                            gather += [f"        in_{a}[{t}] = {src[a]}[{_affine(i0, st, start)}];"
+                                       for t, (i0, st) in enumerate(slots)]
+                        else:
+                            table(f"{p}_sv{phase}{k}_i{a}", [t[j] for t in C["tin"]])
+                            gather += [f"        for (k = 0; k < {fn.nnz_in(j)}; ++k) {{",
+                                       f"            in_{a}[k] = {src[a]}[{p}_sv{phase}{k}_i{a}[r][k]];",
+                                       "        }"]
+                for j, a in enumerate(C["outs"]):
+                    rows = [t[j] for t in C["tout"]][start:start + count]
+                    aff = _affine_ranges(rows)
+                    if aff is not None:
+                        pre.append((f"res[{j}]", src[a], aff))
+                    else:
+                        buf("out", a, fn.nnz_out(j))
+                        lines.append(f"    res[{j}] = out_{a};")
+                        slots = _affine_slots(rows)
+                        if slots is not None:
+                            scatter += [f"        {src[a]}[{_affine(i0, st, start)}] = out_{a}[{t}];"
+                                        for t, (i0, st) in enumerate(slots)]
+                        else:
+                            table(f"{p}_sv{phase}{k}_o{a}", [t[j] for t in C["tout"]])
+                            scatter += [f"        for (k = 0; k < {fn.nnz_out(j)}; ++k) {{",
+                                        f"            {src[a]}[{p}_sv{phase}{k}_o{a}[r][k]] = out_{a}[k];",
+                                        "        }"]
+                lines.append(f"    for (r = {start}; r < {start + count}; ++r) {{")
+                for ptr, base, (i0, step) in pre:
+                    lines.append(f"        {ptr} = {base} + {i0} + {step} * (r - {start});"
+                                 if step else f"        {ptr} = {base} + {i0};")
+                lines += gather
+                lines.append(f"        {p}_kernel_solve_{phase}{k}(arg, res);")
+                lines += scatter
+                lines.append("    }")
+                body.append("\n".join(lines))
+        tables.append(_c_table(f"{p}_sv_perm", [self.perm]))
+        decl = "".join(f"    {real} {d}_{a}[{w}];\n" for (d, a), w in sorted(width.items()))
+        return ("".join(tables) + f"""
+/* The normal equations solved by loops over block kernels: the operations of
+ * the straight-line solve kernel (CasADi's LDL^T on its ordering, the
+ * substitutions, the pivot figure), {self.q} pivots per block, bit for bit */
+static void {p}_solve_blocks(const {real} *A, const {real} *b, const {real} *c,
+                            {real} *theta, {real} *rcond, {real} *residual)
+{{
+    {real} LT[{self.n_lt}], D[{self.p}], Y[{self.p}], W[{self.p}], ST[3];
+{decl}    const {real} *arg[7];
+    {real} *res[5];
+    int r, k;
+""" + "\n".join(body) + f"""
+    for (k = 0; k < {self.p}; ++k) {{
+        theta[{p}_sv_perm[0][k]] = W[k];
+    }}
+    arg[0] = b;
+    arg[1] = theta;
+    arg[2] = c;
+    arg[3] = ST;
+    res[0] = rcond;
+    res[1] = residual;
+    {p}_kernel_solve_tail(arg, res);
+}}
+""")
+
+
+def _affine_ranges(rows):
+    """``(i0, step)`` if every row is a contiguous range starting at
+    ``i0 + step * r``, else None."""
+    if not rows or not rows[0]:
+        return None
+    for r in rows:
+        if list(r) != list(range(r[0], r[0] + len(r))):
+            return None
+    step = rows[1][0] - rows[0][0] if len(rows) > 1 else 0
+    if any(r[0] != rows[0][0] + step * i for i, r in enumerate(rows)):
+        return None
+    return rows[0][0], step
+
+
+def _affine_slots(rows, max_width=64):
+    """Per slot ``(i0, step)`` with index ``i0 + step * r`` in row r, or None."""
+    if not rows or len(rows[0]) > max_width:
+        return None
+    out = []
+    for t in range(len(rows[0])):
+        col = [r[t] for r in rows]
+        step = col[1] - col[0] if len(col) > 1 else 0
+        if any(v != col[0] + step * i for i, v in enumerate(col)):
+            return None
+        out.append((col[0], step))
+    return out
+
+
+def _affine(i0, step, start):
+    return f"{i0} + {step} * (r - {start})" if step else f"{i0}"
+
+
+def _c_table(name, rows):
+    body = ",\n    ".join("{" + ", ".join(map(str, r)) + "}" for r in rows)
+    return f"static const int {name}[{len(rows)}][{len(rows[0])}] = {{\n    {body}\n}};\n"
