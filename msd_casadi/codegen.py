@@ -230,7 +230,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     chain_update = ("integrand",) if loop else ("advance",)
     loop_acc = None
     if loop_accumulate:
-        loop_acc = RowAccumulate(reg, prefix)
+        loop_acc = RowAccumulate(reg, prefix, fused=True)
         if not loop_acc.ok:
             if loop_accumulate:
                 raise InputError(f"loop_accumulate: not available for this model ({loop_acc.why})")

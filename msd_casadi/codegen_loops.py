@@ -81,7 +81,7 @@ class RowAccumulate:
     """
 
     def __init__(self, reg, prefix: str = "msd", max_runs: int = 8, chunk: int = 16,
-                 check: int = 3):
+                 check: int = 3, fused: bool = False):
         self.ok, self.why = False, ""
         self.reg = reg
         acc = reg.kernels["accumulate"]
@@ -147,7 +147,7 @@ class RowAccumulate:
         n_rows = P.shape[0]
         base = [0, self.n_terms[0], self.n_terms[0] + self.n_terms[1]]
         spA = reg.A_sparsity
-        rows = []
+        rows, self._terms = [], []
         for i in range(n_rows):
             Pi, Qi = P[i, :], Q[i]
             TA = ca.triu(ca.mtimes(Pi.T, Pi))
@@ -166,6 +166,7 @@ class RowAccumulate:
             terms.append(ca.sumsqr(Qi))
             tab.append(base[2])
             texpr = ca.vertcat(*terms)
+            self._terms.append((terms, tab))
             loc = {n: _deps(texpr, sym[n]) for n in ("z", "x", "u")}
             lsym = {n: ca.SX.sym(n, len(loc[n])) for n in loc}
             full = {}
@@ -179,6 +180,17 @@ class RowAccumulate:
             fn = ca.Function("row", [lsym["z"], lsym["x"], lsym["u"], *scal], [lexpr],
                              ["z", "x", "u", *self.scalars], ["t"])
             rows.append((fn.serialize(), ([lsym["z"], lsym["x"], lsym["u"], *scal], lexpr), loc, tab))
+        self.acc = acc
+        self.sym_names = names
+        self.fused = fused
+        if fused:
+            self._build_fused(sym, fin, Gs, scal, prefix, max_runs)
+            if self.why:
+                return
+            self.ok = self._check(check)
+            if not self.ok:
+                self.why = "the fused row loop does not reproduce accumulate bit for bit"
+            return
         # -- classes of identical rows, runs in row order ----------------------
         self.classes, key_of, self.runs = [], {}, []
         for i, (key, (fin_, lexpr), loc, tab) in enumerate(rows):
@@ -246,8 +258,101 @@ class RowAccumulate:
             expr = f * expr
         return a_nz + expr, rest
 
+    # -- fused: every row finishes the entries it is the last to touch --------
+    def _build_fused(self, sym, fin, Gs, scal, prefix, max_runs):
+        nA, nb = self.n_terms[0], self.n_terms[1]
+        where = lambda e: ("A", e) if e < nA else (("b", e - nA) if e < nA + nb else ("c", 0))
+        contrib = {}
+        for i, (terms, tab) in enumerate(self._terms):
+            for e in tab:
+                contrib.setdefault(e, []).append(i)
+        self.classes, key_of, self.runs = [], {}, []
+        for i, (terms, tab) in enumerate(self._terms):
+            ins = {n: [] for n in ("Gin", "A", "b", "c")}
+            in_sym = {n: [] for n in ins}
+            outs = {n: [] for n in ("G", "A_next", "b_next", "c_next")}
+            for t, e in zip(terms, tab):
+                first, last = contrib[e][0] == i, contrib[e][-1] == i
+                if first:
+                    v = t
+                else:
+                    g = ca.SX.sym("g")
+                    ins["Gin"].append(e)
+                    in_sym["Gin"].append(g)
+                    v = g + t
+                if last:
+                    nrm, k = where(e)
+                    a = ca.SX.sym("a")
+                    ins[nrm].append(k)
+                    in_sym[nrm].append(a)
+                    o = ("A", "b", "c").index(nrm)
+                    f = ca.substitute(fin[o][k], ca.vertcat(sym[nrm].nz[k], Gs[o][k]),
+                                      ca.vertcat(a, v))
+                    outs[nrm + "_next"].append((k, f))
+                else:
+                    outs["G"].append((e, v))
+            texpr = ca.vertcat(*[f for n in outs for _, f in outs[n]])
+            loc = {n: _deps(texpr, sym[n]) for n in ("z", "x", "u")}
+            lsym = {n: ca.SX.sym(n, len(loc[n])) for n in loc}
+            full = {}
+            for n in loc:
+                vv = ca.SX.zeros(sym[n].shape)
+                for j, gi in enumerate(loc[n]):
+                    vv[gi] = lsym[n][j]
+                full[n] = vv
+            res = [ca.substitute(ca.vertcat(*[f for _, f in outs[n]]),
+                                 ca.vertcat(sym["z"], sym["x"], sym["u"]),
+                                 ca.vertcat(full["z"], full["x"], full["u"])) for n in outs]
+            in_names = ["z", "x", "u", *ins]
+            fn = ca.Function("row", [lsym["z"], lsym["x"], lsym["u"],
+                                     *[ca.vertcat(*in_sym[n]) for n in ins], *scal],
+                             res, [*in_names, *self.scalars], list(outs))
+            key = fn.serialize()
+            if key not in key_of:
+                key_of[key] = len(self.classes)
+                self.classes.append(dict(fn=ca.Function(f"{prefix}_kernel_acc_row{len(self.classes)}",
+                                                        fn.sx_in(), fn.call(fn.sx_in()),
+                                                        fn.name_in(), fn.name_out()),
+                                         tin=[], tout=[]))
+            c = key_of[key]
+            C = self.classes[c]
+            C["tin"].append([loc["z"], loc["x"], loc["u"], *[ins[n] for n in ins]])
+            C["tout"].append([[e for e, _ in outs[n]] for n in outs])
+            if self.runs and self.runs[-1][0] == c:
+                self.runs[-1][2] += 1
+            else:
+                self.runs.append([c, i, 1])
+        if len(self.runs) > max_runs:
+            self.why = f"{len(self.runs)} runs of row classes (> {max_runs}): no periodic structure"
+            return
+        self.run_start = []
+        seen = [0] * len(self.classes)
+        for c, first, count in self.runs:
+            self.run_start.append(seen[c])
+            seen[c] += count
+        self.n_g = sum(self.n_terms)
+
+    def _emulate_fused(self, vals):
+        V = {"z": vals["z"], "x": vals["x"], "u": vals["u"], "Gin": np.zeros(self.n_g),
+             "A": vals["A"], "b": vals["b"], "c": vals["c"]}
+        out = {"G": V["Gin"], "A_next": np.zeros(self.n_terms[0]),
+               "b_next": np.zeros(self.n_terms[1]), "c_next": np.zeros(1)}
+        scal = [vals[n] for n in self.scalars]
+        for (c, first, count), start in zip(self.runs, self.run_start):
+            C = self.classes[c]
+            fn = C["fn"]
+            for r in range(start, start + count):
+                args = [V[n][idx] if len(idx) else np.zeros(0)
+                        for n, idx in zip(fn.name_in()[:7], C["tin"][r])]
+                res = fn.call([*args, *scal])
+                for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
+                    out[n][idx] = np.array(v).ravel()
+        return [out["A_next"], out["b_next"], out["c_next"]]
+
     def _emulate(self, vals):
         """The loop, evaluated by CasADi and numpy in the C's order."""
+        if self.fused:
+            return self._emulate_fused(vals)
         scal = [vals[n] for n in self.scalars]
         G = np.full(sum(self.n_terms), -0.0)
         for (c, first, count), start in zip(self.runs, self.run_start):
@@ -297,14 +402,92 @@ class RowAccumulate:
         out = {}
         for c, C in enumerate(self.classes):
             out[f"acc_row{c}"] = C["fn"]
+        if self.fused:
+            return out
         for nrm, n_o, ch, kernels in self.finish:
             for size, fn in kernels.items():
                 out[f"acc_fin_{nrm}{size}"] = fn
         return out
 
+    def c_code_fused(self, p: str) -> str:
+        real = f"{p}_real"
+        src = {"z": "z", "x": "y", "u": "u", "Gin": "G", "A": "e->A[e->bank]",
+               "b": "e->b[e->bank]", "c": "(&e->c[e->bank])"}
+        dst = {"G": "G", "A_next": "e->A[nb]", "b_next": "e->b[nb]", "c_next": "(&e->c[nb])"}
+        where = {**SCALAR_ARGS, "s": "sp"}
+        width, tables, body = {}, [], []
+        for (c, first, count), start in zip(self.runs, self.run_start):
+            C = self.classes[c]
+            fn = C["fn"]
+            n_data = len(C["tin"][0])
+            lines = [f"    /* rows {first}..{first + count - 1} of P */"]
+            for j, n in enumerate(fn.name_in()[n_data:]):
+                lines.append(f"    arg[{n_data + j}] = {where[n]};")
+            gather, scatter = [], []
+            for j, n in enumerate(fn.name_in()[:n_data]):
+                w = fn.nnz_in(j)
+                lines.append(f"    arg[{j}] = in{j};")
+                if not w:
+                    continue
+                width[f"in{j}"] = max(width.get(f"in{j}", 0), w)
+                rows = [t[j] for t in C["tin"]][start:start + count]
+                slots = _affine_slots(rows)
+                if slots is not None:
+                    gather += [f"        in{j}[{t}] = {src[n]}[{_affine(i0, st, start)}];"
+                               for t, (i0, st) in enumerate(slots)]
+                else:
+                    name = f"{p}_acc{c}_i{j}"
+                    tables.append(_c_table(name, [t[j] for t in C["tin"]]))
+                    gather += [f"        for (k = 0; k < {w}; ++k) {{",
+                               f"            in{j}[k] = {src[n]}[{name}[r][k]];", "        }"]
+            for j, n in enumerate(fn.name_out()):
+                w = fn.nnz_out(j)
+                lines.append(f"    res[{j}] = out{j};")
+                if not w:
+                    continue
+                width[f"out{j}"] = max(width.get(f"out{j}", 0), w)
+                rows = [t[j] for t in C["tout"]][start:start + count]
+                slots = _affine_slots(rows)
+                if slots is not None:
+                    scatter += [f"        {dst[n]}[{_affine(i0, st, start)}] = out{j}[{t}];"
+                                for t, (i0, st) in enumerate(slots)]
+                else:
+                    name = f"{p}_acc{c}_o{j}"
+                    tables.append(_c_table(name, [t[j] for t in C["tout"]]))
+                    scatter += [f"        for (k = 0; k < {w}; ++k) {{",
+                                f"            {dst[n]}[{name}[r][k]] = out{j}[k];", "        }"]
+            lines.append(f"    for (r = {start}; r < {start + count}; ++r) {{")
+            lines += gather + [f"        {p}_kernel_acc_row{c}(arg, res);"] + scatter + ["    }"]
+            body.append("\n".join(lines))
+        n_in = max(len(C["fn"].name_in()) for C in self.classes)
+        n_out = max(C["fn"].n_out() for C in self.classes)
+        names = sorted(set(f"in{j}" for j in range(7)) | set(f"out{j}" for j in range(4)))
+        decl = "".join(f"    {real} {n}[{width.get(n, 1)}];\n" for n in names)
+        return ("".join(tables) + f"""
+/* A += h P^T P (and b, c) one row of P at a time: each row kernel adds its
+ * terms to the partial sums of the rows before it (in row order, as the
+ * straight-line kernel sums them) and finishes the entries no later row
+ * touches, normal + scale * sum (the same operations, bit for bit) */
+static void {p}_accumulate({p}_estimator_t *e, const {real} *z, const {real} *y,
+                          const {real} *u, const {real} *sp, int nb)
+{{
+    {real} G[{self.n_g}];   /* partial sums carried to the next rows */
+{decl}    const {real} *arg[{n_in}];
+    {real} *res[{n_out}];
+    int r;
+    int k = 0;
+    (void)k;
+    (void)z;
+    (void)y;
+    (void)u;
+    (void)sp;
+""" + "\n".join(body) + "\n}\n")
+
     def c_code(self, p: str, lit: str) -> str:
         """C of ``static void <p>_accumulate(e, z, y, u, s)``: the row loop
         and the finish into the other bank."""
+        if self.fused:
+            return self.c_code_fused(p)
         real = f"{p}_real"
         tables, body = [], []
         n_g = sum(self.n_terms)
@@ -341,7 +524,7 @@ class RowAccumulate:
         fin, off = [], 0
         for nrm, n_o, ch, kernels in self.finish:
             dst = {"A": "e->A[nb]", "b": "e->b[nb]", "c": "&e->c[nb]"}[nrm]
-            src = {"A": "e->A[e->bank]", "b": "e->b[e->bank]", "c": "&e->c[e->bank]"}[nrm]
+            src = {"A": "e->A[e->bank]", "b": "e->b[e->bank]", "c": "(&e->c[e->bank])"}[nrm]
             full = n_o - n_o % ch
             fin.append(f"    for (k = 0; k < {full}; k += {ch}) {{\n"
                        f"        arg[0] = {src} + k;\n        arg[1] = G + {off} + k;\n"
