@@ -83,7 +83,7 @@ class RowAccumulate:
     def __init__(self, reg, prefix: str = "msd", max_runs: int = 8, chunk: int = 16,
                  check: int = 3, fused: bool = False):
         self.ok, self.why = False, ""
-        self.reg = reg
+        self.reg, self.prefix = reg, prefix
         acc = reg.kernels["accumulate"]
         names = acc.name_in()
         need = {"z", "A", "b", "c", "x", "u"}
@@ -403,66 +403,40 @@ class RowAccumulate:
         for c, C in enumerate(self.classes):
             out[f"acc_row{c}"] = C["fn"]
         if self.fused:
-            return out
+            return {f"acc_row{c}": lp.fn for c, lp in enumerate(self._loops())}
         for nrm, n_o, ch, kernels in self.finish:
             for size, fn in kernels.items():
                 out[f"acc_fin_{nrm}{size}"] = fn
         return out
 
+    def _loops(self):
+        if not hasattr(self, "_loop_cache"):
+            where = {**SCALAR_ARGS, "s": "sp"}
+            L = []
+            for c, C in enumerate(self.classes):
+                fn = C["fn"]
+                nd = len(C["tin"][0])
+                ins = [(n, [t[j] for t in C["tin"]]) for j, n in enumerate(fn.name_in()[:nd])]
+                ins += [(None, where[n]) for n in fn.name_in()[nd:]]
+                outs = [(n, [t[j] for t in C["tout"]]) for j, n in enumerate(fn.name_out())]
+                L.append(_Loop(fn, f"{self.prefix}_kernel_acc_row{c}", ins, outs))
+            self._loop_cache = L
+        return self._loop_cache
+
     def c_code_fused(self, p: str) -> str:
         real = f"{p}_real"
         src = {"z": "z", "x": "y", "u": "u", "Gin": "G", "A": "e->A[e->bank]",
-               "b": "e->b[e->bank]", "c": "(&e->c[e->bank])"}
-        dst = {"G": "G", "A_next": "e->A[nb]", "b_next": "e->b[nb]", "c_next": "(&e->c[nb])"}
-        where = {**SCALAR_ARGS, "s": "sp"}
-        width, tables, body = {}, [], []
+               "b": "e->b[e->bank]", "c": "(&e->c[e->bank])", "G": "G", "A_next": "e->A[nb]",
+               "b_next": "e->b[nb]", "c_next": "(&e->c[nb])"}
+        bufs, tables, body = {}, [], []
+        loops = self._loops()
         for (c, first, count), start in zip(self.runs, self.run_start):
-            C = self.classes[c]
-            fn = C["fn"]
-            n_data = len(C["tin"][0])
-            lines = [f"    /* rows {first}..{first + count - 1} of P */"]
-            for j, n in enumerate(fn.name_in()[n_data:]):
-                lines.append(f"    arg[{n_data + j}] = {where[n]};")
-            gather, scatter = [], []
-            for j, n in enumerate(fn.name_in()[:n_data]):
-                w = fn.nnz_in(j)
-                lines.append(f"    arg[{j}] = in{j};")
-                if not w:
-                    continue
-                width[f"in{j}"] = max(width.get(f"in{j}", 0), w)
-                rows = [t[j] for t in C["tin"]][start:start + count]
-                slots = _affine_slots(rows)
-                if slots is not None:
-                    gather += [f"        in{j}[{t}] = {src[n]}[{_affine(i0, st, start)}];"
-                               for t, (i0, st) in enumerate(slots)]
-                else:
-                    name = f"{p}_acc{c}_i{j}"
-                    tables.append(_c_table(name, [t[j] for t in C["tin"]]))
-                    gather += [f"        for (k = 0; k < {w}; ++k) {{",
-                               f"            in{j}[k] = {src[n]}[{name}[r][k]];", "        }"]
-            for j, n in enumerate(fn.name_out()):
-                w = fn.nnz_out(j)
-                lines.append(f"    res[{j}] = out{j};")
-                if not w:
-                    continue
-                width[f"out{j}"] = max(width.get(f"out{j}", 0), w)
-                rows = [t[j] for t in C["tout"]][start:start + count]
-                slots = _affine_slots(rows)
-                if slots is not None:
-                    scatter += [f"        {dst[n]}[{_affine(i0, st, start)}] = out{j}[{t}];"
-                                for t, (i0, st) in enumerate(slots)]
-                else:
-                    name = f"{p}_acc{c}_o{j}"
-                    tables.append(_c_table(name, [t[j] for t in C["tout"]]))
-                    scatter += [f"        for (k = 0; k < {w}; ++k) {{",
-                                f"            {dst[n]}[{name}[r][k]] = out{j}[k];", "        }"]
-            lines.append(f"    for (r = {start}; r < {start + count}; ++r) {{")
-            lines += gather + [f"        {p}_kernel_acc_row{c}(arg, res);"] + scatter + ["    }"]
-            body.append("\n".join(lines))
-        n_in = max(len(C["fn"].name_in()) for C in self.classes)
-        n_out = max(C["fn"].n_out() for C in self.classes)
-        names = sorted(set(f"in{j}" for j in range(7)) | set(f"out{j}" for j in range(4)))
-        decl = "".join(f"    {real} {n}[{width.get(n, 1)}];\n" for n in names)
+            body.append(f"    /* rows {first}..{first + count - 1} of P */")
+            body += loops[c].c_run(p, f"{p}_kernel_acc_row{c}", src, start, count, bufs, tables,
+                                   f"acc{c}_{start}")
+        decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
+        n_arg = max(lp.n_arg for lp in loops)
+        n_res = max(lp.n_res for lp in loops)
         return ("".join(tables) + f"""
 /* A += h P^T P (and b, c) one row of P at a time: each row kernel adds its
  * terms to the partial sums of the rows before it (in row order, as the
@@ -472,10 +446,9 @@ static void {p}_accumulate({p}_estimator_t *e, const {real} *z, const {real} *y,
                           const {real} *u, const {real} *sp, int nb)
 {{
     {real} G[{self.n_g}];   /* partial sums carried to the next rows */
-{decl}    const {real} *arg[{n_in}];
-    {real} *res[{n_out}];
-    int r;
-    int k = 0;
+{decl}    const {real} *arg[{n_arg}];
+    {real} *res[{n_res}];
+    int r, k = 0;
     (void)k;
     (void)z;
     (void)y;
@@ -862,14 +835,19 @@ class BlockSolve:
         return True
 
     # ------------------------------------------------------------ C output
+    def _loops(self):
+        if not hasattr(self, "_loop_cache"):
+            L = {}
+            for phase in ("F", "B"):
+                for k, C in enumerate(self.trace[phase]["classes"]):
+                    ins = [(a, [t[j] for t in C["tin"]]) for j, a in enumerate(C["ins"])]
+                    outs = [(a, [t[j] for t in C["tout"]]) for j, a in enumerate(C["outs"])]
+                    L[(phase, k)] = _Loop(C["fn"], f"{self.prefix}_kernel_solve_{phase}{k}", ins, outs)
+            self._loop_cache = L
+        return self._loop_cache
+
     def functions(self) -> dict:
-        out = {}
-        for phase in ("F", "B"):
-            for k, C in enumerate(self.trace[phase]["classes"]):
-                fn = C["fn"]
-                out[f"solve_{phase}{k}"] = ca.Function(
-                    f"{self.prefix}_kernel_solve_{phase}{k}", fn.sx_in(), fn.call(fn.sx_in()),
-                    fn.name_in(), fn.name_out())
+        out = {f"solve_{ph}{k}": lp.fn for (ph, k), lp in self._loops().items()}
         J, residual, rcond, (b, th, c, st) = self._tail_kernel()
         out["solve_tail"] = ca.Function(f"{self.prefix}_kernel_solve_tail", [b, th, c, st],
                                         [rcond, residual], ["b", "theta", "c", "ST"],
@@ -879,71 +857,25 @@ class BlockSolve:
     def c_code(self, p: str) -> str:
         """C of ``static void <p>_solve_blocks(A, b, c, theta, rcond, residual)``."""
         real = f"{p}_real"
-        src = {"A": "A", "b": "b", "LT": "LT", "D": "D", "Y": "Y", "W": "W", "ST": "ST"}
-        width = {}
-        tables, body, used = [], [], set()
-
-        def table(name, rows):
-            if name not in used:
-                used.add(name)
-                tables.append(_c_table(name, rows))
-
-        def buf(kind, a, w):
-            width[(kind, a)] = max(width.get((kind, a), 0), w)
-
+        src = {a: a for a in ("A", "b", "LT", "D", "Y", "W", "ST")}
+        bufs, tables, body = {}, [], []
+        loops = self._loops()
+        n_arg = max(lp.n_arg for lp in loops.values())
+        n_res = max(lp.n_res for lp in loops.values())
         for phase in ("F", "B"):
             T = self.trace[phase]
             for k, j0, count, start in T["runs"]:
                 C = T["classes"][k]
-                fn = C["fn"]
-                lines = [f"    /* {'factor, forward substitution' if phase == 'F' else 'back substitution'}:"
-                         f" {count} block(s) of {self.q} pivots */"]
-                pre, gather, scatter = [], [], []
-                for j, a in enumerate(C["ins"]):
-                    rows = [t[j] for t in C["tin"]][start:start + count]
-                    aff = None if a in C["outs"] else _affine_ranges(rows)
-                    if aff is not None:        # contiguous: point into the array
-                        pre.append((f"arg[{j}]", src[a], aff))
-                    else:
-                        buf("in", a, fn.nnz_in(j))
-                        lines.append(f"    arg[{j}] = in_{a};")
-                        slots = _affine_slots(rows)
-                        if slots is not None:  # unrolled, indices affine in r
-                            gather += [f"        in_{a}[{t}] = {src[a]}[{_affine(i0, st, start)}];"
-                                       for t, (i0, st) in enumerate(slots)]
-                        else:
-                            table(f"{p}_sv{phase}{k}_i{a}", [t[j] for t in C["tin"]])
-                            gather += [f"        for (k = 0; k < {fn.nnz_in(j)}; ++k) {{",
-                                       f"            in_{a}[k] = {src[a]}[{p}_sv{phase}{k}_i{a}[r][k]];",
-                                       "        }"]
-                for j, a in enumerate(C["outs"]):
-                    rows = [t[j] for t in C["tout"]][start:start + count]
-                    aff = _affine_ranges(rows)
-                    if aff is not None:
-                        pre.append((f"res[{j}]", src[a], aff))
-                    else:
-                        buf("out", a, fn.nnz_out(j))
-                        lines.append(f"    res[{j}] = out_{a};")
-                        slots = _affine_slots(rows)
-                        if slots is not None:
-                            scatter += [f"        {src[a]}[{_affine(i0, st, start)}] = out_{a}[{t}];"
-                                        for t, (i0, st) in enumerate(slots)]
-                        else:
-                            table(f"{p}_sv{phase}{k}_o{a}", [t[j] for t in C["tout"]])
-                            scatter += [f"        for (k = 0; k < {fn.nnz_out(j)}; ++k) {{",
-                                        f"            {src[a]}[{p}_sv{phase}{k}_o{a}[r][k]] = out_{a}[k];",
-                                        "        }"]
-                lines.append(f"    for (r = {start}; r < {start + count}; ++r) {{")
-                for ptr, base, (i0, step) in pre:
-                    lines.append(f"        {ptr} = {base} + {i0} + {step} * (r - {start});"
-                                 if step else f"        {ptr} = {base} + {i0};")
-                lines += gather
-                lines.append(f"        {p}_kernel_solve_{phase}{k}(arg, res);")
-                lines += scatter
-                lines.append("    }")
-                body.append("\n".join(lines))
+                # arrays read and written at the same places go through buffers
+                alias = {a for j, a in enumerate(C["ins"]) if a in C["outs"]
+                         and any(set(ti[j]) & set(to[C["outs"].index(a)])
+                                 for ti, to in zip(C["tin"], C["tout"]))}
+                what = "factor, forward substitution" if phase == "F" else "back substitution"
+                body.append(f"    /* {what}: {count} block(s) of {self.q} pivots */")
+                body += loops[(phase, k)].c_run(p, f"{p}_kernel_solve_{phase}{k}", src, start, count,
+                                                bufs, tables, f"sv{phase}{k}_{start}", alias)
         tables.append(_c_table(f"{p}_sv_perm", [self.perm]))
-        decl = "".join(f"    {real} {d}_{a}[{w}];\n" for (d, a), w in sorted(width.items()))
+        decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
         return ("".join(tables) + f"""
 /* The normal equations solved by loops over block kernels: the operations of
  * the straight-line solve kernel (CasADi's LDL^T on its ordering, the
@@ -952,9 +884,10 @@ static void {p}_solve_blocks(const {real} *A, const {real} *b, const {real} *c,
                             {real} *theta, {real} *rcond, {real} *residual)
 {{
     {real} LT[{self.n_lt}], D[{self.p}], Y[{self.p}], W[{self.p}], ST[3];
-{decl}    const {real} *arg[7];
-    {real} *res[5];
-    int r, k;
+{decl}    const {real} *arg[{max(n_arg, 4)}];
+    {real} *res[{max(n_res, 2)}];
+    int r, k = 0;
+    (void)k;
 """ + "\n".join(body) + f"""
     for (k = 0; k < {self.p}; ++k) {{
         theta[{p}_sv_perm[0][k]] = W[k];
@@ -1005,3 +938,120 @@ def _affine(i0, step, start):
 def _c_table(name, rows):
     body = ",\n    ".join("{" + ", ".join(map(str, r)) + "}" for r in rows)
     return f"static const int {name}[{len(rows)}][{len(rows[0])}] = {{\n    {body}\n}};\n"
+
+
+# ------------------------------------------- loops over kernels, in C
+
+def _segments(rows):
+    """Slot positions split into runs that are contiguous in every row:
+    ``[(t0, length), ...]``."""
+    n = len(rows[0]) if rows else 0
+    segs, t0 = [], 0
+    for t in range(1, n):
+        if any(r[t] != r[t - 1] + 1 for r in rows):
+            segs.append((t0, t - t0))
+            t0 = t
+    if n:
+        segs.append((t0, n - t0))
+    return segs
+
+
+class _Loop:
+    """One class of loop kernels and its C: every array input and output is
+    split into runs contiguous in every call, so that a run whose start is
+    affine in the loop index is passed as a pointer into the array (no copy);
+    other runs go through a local buffer (affine unrolled moves or tables).
+
+    ``ins``/``outs``: lists of ``(array, rows)`` (rows: per call, the array
+    indices of the Function's input/output entries, in order) -- or
+    ``(None, c_expr)`` for a scalar input passed by pointer."""
+
+    def __init__(self, fn: ca.Function, name: str, ins, outs):
+        self.ins, self.outs = ins, outs
+        self.seg_in = [(_segments(r) if a is not None else None) for a, r in ins]
+        self.seg_out = [_segments(r) for a, r in outs]
+        new_in, args, names_in = [], [], []
+        for j, ((a, r), segs) in enumerate(zip(ins, self.seg_in)):
+            if segs is None:
+                s = ca.SX.sym(fn.name_in(j), fn.sparsity_in(j))
+                new_in.append(s)
+                names_in.append(fn.name_in(j))
+                args.append(s)
+                continue
+            parts = []
+            for t0, ln in segs:
+                s = ca.SX.sym(f"{fn.name_in(j)}_{t0}", ln)
+                parts.append(s)
+                new_in.append(s)
+                names_in.append(f"{fn.name_in(j)}_{t0}")
+            args.append(ca.vertcat(*parts) if parts else ca.SX(fn.sparsity_in(j)))
+        res = fn.call(args)
+        new_out, names_out = [], []
+        for j, segs in enumerate(self.seg_out):
+            for t0, ln in segs:
+                new_out.append(res[j][t0:t0 + ln])
+                names_out.append(f"{fn.name_out(j)}_{t0}")
+        self.fn = ca.Function(name, new_in, new_out, names_in, names_out)
+        self.n_arg, self.n_res = len(new_in), len(new_out)
+
+    def c_run(self, p, kernel, src, start, count, bufs, tables, tag, alias=()):
+        """C lines of the calls ``start .. start + count - 1`` of this class."""
+        setup, pre, gather, scatter = [], [], [], []
+        # an array read and written at the same place in one call goes
+        # through buffers (kernel results must not alias its arguments)
+        alias = set(alias)
+        for a_in, r_in in self.ins:
+            for a_out, r_out in self.outs:
+                if a_in is not None and src[a_in] == src[a_out] and any(
+                        set(ri) & set(ro) for ri, ro in zip(r_in, r_out)):
+                    alias |= {a_in, a_out}
+        ia = 0
+        for j, ((a, rows), segs) in enumerate(zip(self.ins, self.seg_in)):
+            if segs is None:
+                setup.append(f"    arg[{ia}] = {rows};")
+                ia += 1
+                continue
+            rows = rows[start:start + count]
+            for t0, ln in segs:
+                aff = _affine_slots([[r[t0]] for r in rows])
+                if aff is not None and a not in alias:
+                    pre.append(f"        arg[{ia}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
+                else:
+                    b = f"in{ia}"
+                    bufs[b] = max(bufs.get(b, 0), ln)
+                    setup.append(f"    arg[{ia}] = {b};")
+                    gather += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
+                                     f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_i{ia}", True)
+                ia += 1
+        ir = 0
+        for j, ((a, rows), segs) in enumerate(zip(self.outs, self.seg_out)):
+            rows = rows[start:start + count]
+            for t0, ln in segs:
+                aff = _affine_slots([[r[t0]] for r in rows])
+                if aff is not None and a not in alias:
+                    pre.append(f"        res[{ir}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
+                else:
+                    b = f"out{ir}"
+                    bufs[b] = max(bufs.get(b, 0), ln)
+                    setup.append(f"    res[{ir}] = {b};")
+                    scatter += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
+                                      f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_o{ir}", False)
+                ir += 1
+        return (setup + [f"    for (r = {start}; r < {start + count}; ++r) {{"] + pre + gather
+                + [f"        {kernel}(arg, res);"] + scatter + ["    }"])
+
+
+def _moves(rows, local, glob, start, p, tables, name, load):
+    """Unrolled affine moves between a local buffer and an array, or a
+    table-driven loop."""
+    slots = _affine_slots(rows)
+    if slots is not None:
+        out = []
+        for t, (i0, st) in enumerate(slots):
+            lo, gl = local.format(t=t), glob.format(i=_affine(i0, st, start))
+            out.append(f"        {lo} = {gl};" if load else f"        {gl} = {lo};")
+        return out
+    tables.append(_c_table(f"{p}_{name}", rows))
+    lo, gl = local.format(t="k"), glob.format(i=f"{p}_{name}[r - {start}][k]")
+    return [f"        for (k = 0; k < {len(rows[0])}; ++k) {{",
+            f"            {lo} = {gl};" if load else f"            {gl} = {lo};", "        }"]
