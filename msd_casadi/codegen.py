@@ -147,8 +147,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
              precision: str = "double", prefix: str = "msd", solve_every: int = 1,
              extra_integrations: int = 0, quadrature: str = "am4",
              min_rcond: float = 1e-6, loop_chains: bool | None = None,
-             loop_accumulate: bool = False, chain_block: int = 16,
-             loop_solve: bool | None = None,
+             loop_accumulate: bool | None = None, chain_block: int = 16,
+             loop_solve: bool | None = None, acc_rows: int = 8,
              controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
@@ -229,8 +229,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         raise InputError(f"chain_block must be an integer >= 1, got {chain_block!r}")
     chain_update = ("integrand",) if loop else ("advance",)
     loop_acc = None
-    if loop_accumulate:
-        loop_acc = RowAccumulate(reg, prefix, fused=True)
+    if reg.n_chains > 192 if loop_accumulate is None else loop_accumulate:
+        loop_acc = RowAccumulate(reg, prefix, fused=True, rows_per_call=acc_rows)
         if not loop_acc.ok:
             if loop_accumulate:
                 raise InputError(f"loop_accumulate: not available for this model ({loop_acc.why})")

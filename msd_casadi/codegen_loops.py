@@ -81,7 +81,7 @@ class RowAccumulate:
     """
 
     def __init__(self, reg, prefix: str = "msd", max_runs: int = 8, chunk: int = 16,
-                 check: int = 3, fused: bool = False):
+                 check: int = 3, fused: bool = False, rows_per_call: int = 1):
         self.ok, self.why = False, ""
         self.reg, self.prefix = reg, prefix
         acc = reg.kernels["accumulate"]
@@ -187,6 +187,10 @@ class RowAccumulate:
             self._build_fused(sym, fin, Gs, scal, prefix, max_runs)
             if self.why:
                 return
+            if rows_per_call > 1:
+                self._block_rows(int(rows_per_call), prefix, max_runs)
+                if self.why:
+                    return
             self.ok = self._check(check)
             if not self.ok:
                 self.why = "the fused row loop does not reproduce accumulate bit for bit"
@@ -332,18 +336,82 @@ class RowAccumulate:
             seen[c] += count
         self.n_g = sum(self.n_terms)
 
+    _ARR = {"z": "z", "x": "x", "u": "u", "Gin": "G", "A": "A", "b": "b", "c": "c",
+            "G": "G", "A_next": "A_next", "b_next": "b_next", "c_next": "c_next"}
+
+    def _block_rows(self, R, prefix, max_runs):
+        """Calls of ``R`` consecutive rows of one class composed into one
+        kernel (the same row kernels, partial sums passed inside)."""
+        classes, key_of, runs = [], {}, []
+        for (c, first, count), start in zip(self.runs, self.run_start):
+            C = self.classes[c]
+            fn = C["fn"]
+            nd = len(C["tin"][0])
+            for b0 in range(0, count, R):
+                rows = range(start + b0, start + min(b0 + R, count))
+                ctx = _Ctx(tuple(set(self._ARR.values())))
+                scal = [ca.SX.sym(n) for n in fn.name_in()[nd:]]
+                for r in rows:
+                    args = [ca.vertcat(*[ctx.get(self._ARR[n], i) for i in idx]) if len(idx)
+                            else ca.SX(fn.sparsity_in(j))
+                            for j, (n, idx) in enumerate(zip(fn.name_in()[:nd], C["tin"][r]))]
+                    res = fn.call([*args, *scal])
+                    for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
+                        for k, i in enumerate(idx):
+                            ctx.set(self._ARR[n], i, v[k])
+                arr_in = [a for a in ("z", "x", "u", "G", "A", "b", "c") if ctx.ins.get(a)]
+                outs = {}
+                for (a, i), v in ctx.outs.items():
+                    outs.setdefault(a, []).append((i, v))
+                arr_out = [a for a in ("G", "A_next", "b_next", "c_next") if a in outs]
+                ins, tin = [], []
+                for a in arr_in:
+                    order = sorted(range(len(ctx.ins[a])), key=lambda t: ctx.ins[a][t])
+                    ins.append(ca.vertcat(*[ctx.syms[a][t] for t in order]))
+                    tin.append([ctx.ins[a][t] for t in order])
+                for a in outs:
+                    outs[a].sort(key=lambda iv: iv[0])
+                f = ca.Function("blk", [*ins, *scal], [ca.vertcat(*[v for _, v in outs[a]]) for a in arr_out],
+                                [*arr_in, *fn.name_in()[nd:]],
+                                [a if a != "G" else "G_out" for a in arr_out])
+                key = f.serialize()
+                if key not in key_of:
+                    key_of[key] = len(classes)
+                    classes.append(dict(fn=f, tin=[], tout=[]))
+                k = key_of[key]
+                classes[k]["tin"].append(tin)
+                classes[k]["tout"].append([[i for i, _ in outs[a]] for a in arr_out])
+                if runs and runs[-1][0] == k:
+                    runs[-1][2] += 1
+                else:
+                    runs.append([k, first + b0, 1])
+        if len(runs) > max_runs:
+            self.why = f"{len(runs)} runs of row blocks (> {max_runs})"
+            return
+        for k, C in enumerate(classes):
+            C["fn"] = ca.Function(f"{prefix}_kernel_acc_row{k}", C["fn"].sx_in(),
+                                  C["fn"].call(C["fn"].sx_in()), C["fn"].name_in(), C["fn"].name_out())
+        self.classes, self.runs = classes, runs
+        self.run_start = []
+        seen = [0] * len(classes)
+        for c, first, count in runs:
+            self.run_start.append(seen[c])
+            seen[c] += count
+
     def _emulate_fused(self, vals):
-        V = {"z": vals["z"], "x": vals["x"], "u": vals["u"], "Gin": np.zeros(self.n_g),
+        G = np.zeros(self.n_g)
+        V = {"z": vals["z"], "x": vals["x"], "u": vals["u"], "Gin": G, "G": G,
              "A": vals["A"], "b": vals["b"], "c": vals["c"]}
-        out = {"G": V["Gin"], "A_next": np.zeros(self.n_terms[0]),
+        out = {"G": G, "G_out": G, "A_next": np.zeros(self.n_terms[0]),
                "b_next": np.zeros(self.n_terms[1]), "c_next": np.zeros(1)}
         scal = [vals[n] for n in self.scalars]
         for (c, first, count), start in zip(self.runs, self.run_start):
             C = self.classes[c]
             fn = C["fn"]
+            nd = len(C["tin"][0])
             for r in range(start, start + count):
                 args = [V[n][idx] if len(idx) else np.zeros(0)
-                        for n, idx in zip(fn.name_in()[:7], C["tin"][r])]
+                        for n, idx in zip(fn.name_in()[:nd], C["tin"][r])]
                 res = fn.call([*args, *scal])
                 for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
                     out[n][idx] = np.array(v).ravel()
@@ -425,8 +493,8 @@ class RowAccumulate:
 
     def c_code_fused(self, p: str) -> str:
         real = f"{p}_real"
-        src = {"z": "z", "x": "y", "u": "u", "Gin": "G", "A": "e->A[e->bank]",
-               "b": "e->b[e->bank]", "c": "(&e->c[e->bank])", "G": "G", "A_next": "e->A[nb]",
+        src = {"z": "z", "x": "y", "u": "u", "Gin": "G", "G": "G", "A": "e->A[e->bank]",
+               "b": "e->b[e->bank]", "c": "(&e->c[e->bank])", "G": "G", "G_out": "G", "A_next": "e->A[nb]",
                "b_next": "e->b[nb]", "c_next": "(&e->c[nb])"}
         bufs, tables, body = {}, [], []
         loops = self._loops()
@@ -633,7 +701,7 @@ class BlockSolve:
 
     ARRAYS = ("A", "b", "LT", "D", "W", "ST")
 
-    def __init__(self, reg, prefix="msd", max_runs=8, periods=range(1, 9), check=4):
+    def __init__(self, reg, prefix="msd", max_runs=8, periods=range(1, 9), check=4, target=18):
         self.ok, self.why = False, ""
         self.reg, self.prefix = reg, prefix
         sp = reg.A_sparsity
@@ -671,6 +739,16 @@ class BlockSolve:
         if best is None or best[0] > max_runs:
             self.why = "no periodic block structure"
             return
+        # blocks of a multiple of the period near ``target`` pivots: fewer
+        # calls (measured on the host, 96 carriages: 6 -> 18 pivots, -7 %)
+        q0 = best[1]
+        q = q0 * max(1, round(target / q0))
+        blocks = self._blocks(q) if q != q0 else None
+        if blocks is not None:
+            trace = self._trace_blocks(blocks)
+            n_runs = max(len(trace["F"]["runs"]), len(trace["B"]["runs"]))
+            if n_runs <= best[0]:
+                best = (n_runs, q, blocks, trace)
         _, self.q, self.blocks, self.trace = best
         self.tail = self._tail_kernel()
         self.ok = self._check(check)
@@ -942,17 +1020,29 @@ def _c_table(name, rows):
 
 # ------------------------------------------- loops over kernels, in C
 
-def _segments(rows):
-    """Slot positions split into runs that are contiguous in every row:
-    ``[(t0, length), ...]``."""
+MIN_RUN = 4  #: shortest contiguous run passed to a loop kernel as a pointer
+
+
+def _segments(rows, min_run=None):
+    """Slot positions split into runs that are contiguous in every row
+    (``min_run`` or more entries: passed as a pointer) and the groups of
+    shorter runs between them (moved through a buffer):
+    ``[(t0, length, contiguous), ...]``."""
+    min_run = MIN_RUN if min_run is None else min_run
     n = len(rows[0]) if rows else 0
-    segs, t0 = [], 0
-    for t in range(1, n):
-        if any(r[t] != r[t - 1] + 1 for r in rows):
-            segs.append((t0, t - t0))
+    runs, t0 = [], 0
+    for t in range(1, n + 1):
+        if t == n or any(r[t] != r[t - 1] + 1 for r in rows):
+            runs.append((t0, t - t0))
             t0 = t
-    if n:
-        segs.append((t0, n - t0))
+    segs = []
+    for t0, ln in runs:
+        if ln >= min_run:
+            segs.append((t0, ln, True))
+        elif segs and not segs[-1][2]:
+            segs[-1] = (segs[-1][0], segs[-1][1] + ln, False)
+        else:
+            segs.append((t0, ln, False))
     return segs
 
 
@@ -979,7 +1069,7 @@ class _Loop:
                 args.append(s)
                 continue
             parts = []
-            for t0, ln in segs:
+            for t0, ln, _ in segs:
                 s = ca.SX.sym(f"{fn.name_in(j)}_{t0}", ln)
                 parts.append(s)
                 new_in.append(s)
@@ -988,7 +1078,7 @@ class _Loop:
         res = fn.call(args)
         new_out, names_out = [], []
         for j, segs in enumerate(self.seg_out):
-            for t0, ln in segs:
+            for t0, ln, _ in segs:
                 new_out.append(res[j][t0:t0 + ln])
                 names_out.append(f"{fn.name_out(j)}_{t0}")
         self.fn = ca.Function(name, new_in, new_out, names_in, names_out)
@@ -1012,8 +1102,8 @@ class _Loop:
                 ia += 1
                 continue
             rows = rows[start:start + count]
-            for t0, ln in segs:
-                aff = _affine_slots([[r[t0]] for r in rows])
+            for t0, ln, contiguous in segs:
+                aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
                 if aff is not None and a not in alias:
                     pre.append(f"        arg[{ia}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
                 else:
@@ -1026,8 +1116,8 @@ class _Loop:
         ir = 0
         for j, ((a, rows), segs) in enumerate(zip(self.outs, self.seg_out)):
             rows = rows[start:start + count]
-            for t0, ln in segs:
-                aff = _affine_slots([[r[t0]] for r in rows])
+            for t0, ln, contiguous in segs:
+                aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
                 if aff is not None and a not in alias:
                     pre.append(f"        res[{ir}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
                 else:
