@@ -22,7 +22,7 @@ from msd_casadi.codegen import generate, write_vectors
 TRACE = REPO_CODEGEN / "tests" / "trace.c"
 
 
-def _trace_ns(mod, rec, tmp, tag, reps=3):
+def _trace_ns(mod, rec, tmp, tag, reps=5):
     """Best-of-reps ns per sample of msd_estimator_update (update + solve)."""
     exe = compile_host(mod, [TRACE], Path(tmp) / f"trace_{tag}")
     raw = Path(tmp) / f"rec_{tag}.bin"

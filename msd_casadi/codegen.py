@@ -179,17 +179,21 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         (above 12 carriages for the chain).
     loop_accumulate : bool, optional
         Update the normal equations in a loop over the rows of the regressor
-        (one small generated kernel per class of identical rows, index
-        tables in the C) instead of one unrolled kernel.  The loop performs
-        the same operations as the unrolled kernel and is used only if it
-        reproduces it bit for bit on random inputs (checked at generation);
-        rows must fall into at most 8 runs of identical rows (the chain: 3).
-        It keeps the code size of the update independent of the model size
-        (the 96-carriage kernels shrink from 612 to 456 KB), but on an x86-64
-        host it is slower than the unrolled kernel at every size measured
-        (96 carriages: 6.8 vs 6.1 us per sample with the solve), so the
-        default is ``False``; ``True`` raises if the structure does not allow
-        it.
+        instead of one unrolled kernel: row kernels derived from the
+        regressor and from the accumulate kernel's own expression (its scale
+        factor), ``acc_rows`` consecutive rows of one class composed per
+        kernel call; each call adds its rows' terms to the partial sums of
+        the rows before (in row order, as the unrolled kernel adds them) and
+        finishes the entries no later row touches.  Arrays are passed as
+        pointers to contiguous runs or through small buffers, with index
+        tables computed here.  Used only if it reproduces the unrolled kernel
+        bit for bit on random inputs (checked at generation) and the rows
+        fall into at most 8 runs of identical rows (the chain: 3).  Default:
+        above 192 chains (above 48 carriages for the chain), where the
+        unrolled kernel no longer fits the instruction cache; ``True`` raises
+        if the structure does not allow it.
+    acc_rows : int
+        With ``loop_accumulate``: rows per kernel call (default 8).
     loop_solve : bool, optional
         Solve the normal equations by loops over block kernels instead of
         one straight-line kernel: the same operations (CasADi's LDL^T on
@@ -198,6 +202,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         with the same trace sharing one generated kernel, index tables in
         the C.  Needs a periodic structure (the chain: 3 runs of blocks);
         checked bit for bit against the straight-line kernel at generation.
+        Blocks are a multiple of the structure's period near 18 pivots.
         Default: like ``loop_chains`` (above 48 chains), when the structure
         allows it; ``True`` raises if it does not.
     chain_block : int
@@ -225,12 +230,13 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     real = "double" if precision == "double" else "float"
     large = reg.n_chains > 48
     loop = large if loop_chains is None else bool(loop_chains)
-    if int(chain_block) != chain_block or chain_block < 1:
-        raise InputError(f"chain_block must be an integer >= 1, got {chain_block!r}")
+    for name, v in (("chain_block", chain_block), ("acc_rows", acc_rows)):
+        if int(v) != v or v < 1:
+            raise InputError(f"{name} must be an integer >= 1, got {v!r}")
     chain_update = ("integrand",) if loop else ("advance",)
     loop_acc = None
     if reg.n_chains > 192 if loop_accumulate is None else loop_accumulate:
-        loop_acc = RowAccumulate(reg, prefix, fused=True, rows_per_call=acc_rows)
+        loop_acc = RowAccumulate(reg, prefix, rows_per_call=int(acc_rows))
         if not loop_acc.ok:
             if loop_accumulate:
                 raise InputError(f"loop_accumulate: not available for this model ({loop_acc.why})")
@@ -281,7 +287,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
                              f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
                              f"loop_accumulate={loop_acc is not None}", f"chain_block={chain_block}",
-                             f"loop_solve={block_solve is not None}",
+                             f"loop_solve={block_solve is not None}", f"acc_rows={acc_rows}",
                              f"controller={controller}", f"integrals={integrals}", ctrl_kernels,
                              f"casadi={ca.__version__}",
                              f"msd_casadi={__version__}", kernels])
@@ -291,7 +297,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                casadi=ca.__version__, names=", ".join(model.names), min_rcond=repr(float(min_rcond)),
                lit="f" if precision == "float" else "", **sizes, **ctrl_sizes,
                chain_loop=chain_loop, extra_protos=extra_protos,
-               acc_loop=loop_acc.c_code(prefix, "f" if precision == "float" else "")
+               acc_loop=loop_acc.c_code(prefix)
                if loop_acc is not None else "",
                solve_loop=block_solve.c_code(prefix) if block_solve is not None else "")
     files = {

@@ -10,18 +10,27 @@ index tables computed here, in Python:
   ``B`` consecutive chains at once (one call per ``B`` chains, not one per
   chain);
 * :class:`RowAccumulate` -- the normal-equation update ``accumulate`` as a
-  loop over the rows of ``P``: a row kernel per class of rows with the same
-  local expression, sums into a work array in the order CasADi's
-  ``mtimes`` adds them, then the final ``A + h (..)`` by a chunk kernel
-  whose scale factor is taken from the accumulate kernel's own expression
-  graph.
+  loop over the rows of ``P``: kernels of a few consecutive rows that add
+  their terms (from ``reg.regressor``) to the partial sums of the rows
+  before, in the order CasADi's ``mtimes`` adds them, and finish
+  ``A + scale * sum`` for the entries no later row touches, the scale
+  factor read from the accumulate kernel's own expression graph;
+* :class:`BlockSolve` -- the solve: the operations of the straight-line
+  ``solve`` kernel (CasADi's ``casadi_ldl`` / ``casadi_ldl_solve`` on its
+  AMD ordering, the pivot figure and residual of ``_solve_expr``) traced a
+  block of pivots at a time; blocks with the same trace share one kernel.
+
+:class:`_Loop` writes the C of such loops: the kernels take contiguous runs
+of the estimator's arrays as pointers, other entries through small buffers.
 
 Every loop form is checked here against the straight-line kernel on random
 inputs and used only when it gives the same numbers **bit for bit** (the
 operations are the same, only their grouping into functions changes); if
 not, :mod:`.codegen` keeps the straight-line kernel.  Nothing here copies the
 model's mathematics: the kernels are the Regressors' Functions and
-expressions, evaluated on local symbols.
+expressions evaluated on local symbols; :class:`BlockSolve` replays the
+order of CasADi's LDL routines and of ``_solve_expr`` and is checked against
+the kernel they produce.
 """
 
 from __future__ import annotations
@@ -69,19 +78,24 @@ def _deps(expr, sym):
 class RowAccumulate:
     """``accumulate`` as a loop over the rows of ``P`` (see the module doc).
 
-    Attributes after construction (``ok`` False: not applicable, keep the
-    straight-line kernel; ``why`` says why):
+    Every output nonzero of the accumulate kernel must read
+    ``normal + f1 * (f2 * (... * S))`` with factors independent of the data
+    (``h`` today, ``h w(s, h, T)`` or so tomorrow) -- read from the kernel's
+    expression graph -- and ``S`` the sum over the rows of ``P`` of their
+    terms (``P_ij P_ik``, ``P_ij Q_i``, ``Q_i^2``, from ``reg.regressor``).
+    Each row kernel adds its terms to the partial sums of the rows before
+    it and finishes the entries no later row touches; ``rows_per_call``
+    consecutive rows of one class are composed into one kernel.
 
-    ``runs``: list of ``(class, first_row, rows)`` in row order;
-    ``classes``: per class a dict with the row kernel ``fn`` (inputs: the
-    row's local z, x, u entries, then the scalars; output: its terms),
-    per-row gather tables ``z``, ``x``, ``u`` and scatter table ``t`` (into
-    the work array ``G`` = [A terms, b terms, c term]);
-    ``finish``: ``(fn, sizes)`` the chunk kernels ``A + scale * G``.
+    ``ok`` False: not applicable, keep the straight-line kernel (``why``
+    says why).  ``runs``: ``(class, first_row, calls)`` in row order;
+    ``classes``: per class the kernel ``fn`` and per call its index tables
+    ``tin``/``tout`` (arrays z, x, u, G, A, b, c / G, A_next, b_next,
+    c_next; G holds partial sums carried to later rows).
     """
 
-    def __init__(self, reg, prefix: str = "msd", max_runs: int = 8, chunk: int = 16,
-                 check: int = 3, fused: bool = False, rows_per_call: int = 1):
+    def __init__(self, reg, prefix: str = "msd", max_runs: int = 8, check: int = 3,
+                 rows_per_call: int = 1):
         self.ok, self.why = False, ""
         self.reg, self.prefix = reg, prefix
         acc = reg.kernels["accumulate"]
@@ -91,64 +105,34 @@ class RowAccumulate:
             self.why = "accumulate kernel has unexpected inputs/outputs"
             return
         self.scalars = [n for n in names if n not in need]
-        if any(n not in SCALAR_ARGS for n in self.scalars):
-            self.why = f"unknown scalar inputs {self.scalars}"
+        if any(n not in SCALAR_ARGS for n in self.scalars) or not {"s", "h", "T"} <= set(names):
+            self.why = f"unexpected scalar inputs {self.scalars}"
             return
         sym = {n: ca.SX.sym(n, acc.sparsity_in(i)) for i, n in enumerate(names)}
         out = acc.call([sym[n] for n in names])
         data = ca.vertcat(sym["z"], sym["x"], sym["u"], sym["A"], sym["b"], sym["c"])
         # -- the final "normal + scale * sum" of every output nonzero --------
-        Gs, fin, sums = [], [], []
+        Gs, fin = [], []
         for o, nrm in zip(out[:3], ("A", "b", "c")):
             g = ca.SX.sym("G" + nrm, o.nnz())
-            f_o, s_o = [], []
+            f_o = []
             for k in range(o.nnz()):
-                node = o.nz[k]
-                r = self._peel(node, sym[nrm].nz[k], data, g[k])
+                r = self._peel(o.nz[k], sym[nrm].nz[k], data, g[k])
                 if r is None:
                     self.why = f"{nrm}_next[{k}] is not {nrm} + scale * sum"
                     return
                 f_o.append(r[0])
-                s_o.append(r[1])
             Gs.append(g)
             fin.append(f_o)
-            sums.append(s_o)
         self.n_terms = [g.nnz() for g in Gs]
-        # chunked finish kernels (one scale per output; chunks of A, b and c)
-        self.finish = []
         scal = [sym[n] for n in self.scalars]
-        for nrm, g, f_o in zip(("A", "b", "c"), Gs, fin):
-            n_o = g.nnz()
-            a_sym = sym[nrm]
-            exprs = [str(ca.substitute(f, ca.vertcat(a_sym.nz[k], g[k]), ca.vertcat(ca.SX.sym("a"), ca.SX.sym("g"))))
-                     for k, f in enumerate(f_o)]
-            if len(set(exprs)) != 1:
-                self.why = f"{nrm}: the scale differs between nonzeros"
-                return
-            # one nonzero's finish, applied to a chunk
-            a1, g1 = ca.SX.sym("a"), ca.SX.sym("g")
-            f1 = ca.Function("f1", [a1, g1, *scal], [ca.substitute(f_o[0], ca.vertcat(a_sym.nz[0], g[0]),
-                                                                  ca.vertcat(a1, g1))])
-            kernels = {}
-            for size in sorted({min(chunk, n_o), n_o % min(chunk, n_o)} - {0}):
-                av, gv = ca.SX.sym(nrm, size), ca.SX.sym("G", size)
-                kernels[size] = ca.Function(
-                    f"{prefix}_kernel_acc_fin_{nrm}{size}", [av, gv, *scal],
-                    [ca.vertcat(*[f1(av[i], gv[i], *scal) for i in range(size)])],
-                    [nrm, "G", *self.scalars], [f"{nrm}_next"])
-            self.finish.append((nrm, n_o, min(chunk, n_o), kernels))
         # -- the row terms, from the regressor ----------------------------------
-        h = sym["h"] if "h" in sym else None
-        s = sym["s"] if "s" in sym else None
-        if h is None or s is None or "T" not in sym:
-            self.why = "accumulate has no s, h, T"
-            return
+        s, h = sym["s"], sym["h"]
         P, Q = reg.regressor((s + 1) * h, sym["z"], sym["x"], sym["u"], sym["T"])
-        n_rows = P.shape[0]
         base = [0, self.n_terms[0], self.n_terms[0] + self.n_terms[1]]
         spA = reg.A_sparsity
-        rows, self._terms = [], []
-        for i in range(n_rows):
+        self._terms = []
+        for i in range(P.shape[0]):
             Pi, Qi = P[i, :], Q[i]
             TA = ca.triu(ca.mtimes(Pi.T, Pi))
             Tb = ca.mtimes(Pi.T, Qi)
@@ -165,69 +149,16 @@ class RowAccumulate:
                 tab.append(base[1] + r_)
             terms.append(ca.sumsqr(Qi))
             tab.append(base[2])
-            texpr = ca.vertcat(*terms)
             self._terms.append((terms, tab))
-            loc = {n: _deps(texpr, sym[n]) for n in ("z", "x", "u")}
-            lsym = {n: ca.SX.sym(n, len(loc[n])) for n in loc}
-            full = {}
-            for n in loc:
-                v = ca.SX.zeros(sym[n].shape)
-                for j, gi in enumerate(loc[n]):
-                    v[gi] = lsym[n][j]
-                full[n] = v
-            lexpr = ca.substitute(texpr, ca.vertcat(sym["z"], sym["x"], sym["u"]),
-                                  ca.vertcat(full["z"], full["x"], full["u"]))
-            fn = ca.Function("row", [lsym["z"], lsym["x"], lsym["u"], *scal], [lexpr],
-                             ["z", "x", "u", *self.scalars], ["t"])
-            rows.append((fn.serialize(), ([lsym["z"], lsym["x"], lsym["u"], *scal], lexpr), loc, tab))
         self.acc = acc
         self.sym_names = names
-        self.fused = fused
-        if fused:
-            self._build_fused(sym, fin, Gs, scal, prefix, max_runs)
+        self._build_rows(sym, fin, Gs, scal, prefix, max_runs)
+        if self.why:
+            return
+        if rows_per_call > 1:
+            self._block_rows(int(rows_per_call), prefix, max_runs)
             if self.why:
                 return
-            if rows_per_call > 1:
-                self._block_rows(int(rows_per_call), prefix, max_runs)
-                if self.why:
-                    return
-            self.ok = self._check(check)
-            if not self.ok:
-                self.why = "the fused row loop does not reproduce accumulate bit for bit"
-            return
-        # -- classes of identical rows, runs in row order ----------------------
-        self.classes, key_of, self.runs = [], {}, []
-        for i, (key, (fin_, lexpr), loc, tab) in enumerate(rows):
-            if key not in key_of:
-                key_of[key] = len(self.classes)
-                cl = len(self.classes)
-                self.classes.append(dict(
-                    fn=ca.Function(f"{prefix}_kernel_acc_row{cl}", fin_, [lexpr],
-                                   ["z", "x", "u", *self.scalars], ["t"]),
-                    z=[], x=[], u=[], t=[]))
-            c = key_of[key]
-            C = self.classes[c]
-            if len(tab) != C["fn"].nnz_out(0):
-                self.why = "rows of one class with different term counts"
-                return
-            for n in ("z", "x", "u"):
-                C[n].append(loc[n])
-            C["t"].append(tab)
-            if self.runs and self.runs[-1][0] == c:
-                self.runs[-1][2] += 1
-            else:
-                self.runs.append([c, i, 1])
-        if len(self.runs) > max_runs:
-            self.why = f"{len(self.runs)} runs of row classes (> {max_runs}): no periodic structure"
-            return
-        # tables per class are indexed by the row's position within the class
-        self.run_start = []
-        seen = [0] * len(self.classes)
-        for c, first, count in self.runs:
-            self.run_start.append(seen[c])
-            seen[c] += count
-        self.acc = acc
-        self.sym_names = names
         self.ok = self._check(check)
         if not self.ok:
             self.why = "the row loop does not reproduce accumulate bit for bit"
@@ -262,8 +193,7 @@ class RowAccumulate:
             expr = f * expr
         return a_nz + expr, rest
 
-    # -- fused: every row finishes the entries it is the last to touch --------
-    def _build_fused(self, sym, fin, Gs, scal, prefix, max_runs):
+    def _build_rows(self, sym, fin, Gs, scal, prefix, max_runs):
         nA, nb = self.n_terms[0], self.n_terms[1]
         where = lambda e: ("A", e) if e < nA else (("b", e - nA) if e < nA + nb else ("c", 0))
         contrib = {}
@@ -398,7 +328,8 @@ class RowAccumulate:
             self.run_start.append(seen[c])
             seen[c] += count
 
-    def _emulate_fused(self, vals):
+    def _emulate(self, vals):
+        """The loop, evaluated by CasADi and numpy in the C's order."""
         G = np.zeros(self.n_g)
         V = {"z": vals["z"], "x": vals["x"], "u": vals["u"], "Gin": G, "G": G,
              "A": vals["A"], "b": vals["b"], "c": vals["c"]}
@@ -416,31 +347,6 @@ class RowAccumulate:
                 for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
                     out[n][idx] = np.array(v).ravel()
         return [out["A_next"], out["b_next"], out["c_next"]]
-
-    def _emulate(self, vals):
-        """The loop, evaluated by CasADi and numpy in the C's order."""
-        if self.fused:
-            return self._emulate_fused(vals)
-        scal = [vals[n] for n in self.scalars]
-        G = np.full(sum(self.n_terms), -0.0)
-        for (c, first, count), start in zip(self.runs, self.run_start):
-            C = self.classes[c]
-            for r in range(start, start + count):
-                t = np.array(C["fn"](vals["z"][C["z"][r]], vals["x"][C["x"][r]],
-                                     vals["u"][C["u"][r]], *scal)).ravel()
-                for k, gi in enumerate(C["t"][r]):
-                    G[gi] = G[gi] + t[k]
-        out, off = [], 0
-        for nrm, n_o, ch, kernels in self.finish:
-            a = vals[nrm]
-            g = G[off:off + n_o]
-            res = []
-            for i0 in range(0, n_o, ch):
-                size = min(ch, n_o - i0)
-                res.append(np.array(kernels[size](a[i0:i0 + size], g[i0:i0 + size], *scal)).ravel())
-            out.append(np.concatenate(res))
-            off += n_o
-        return out
 
     def _check(self, trials):
         rng = np.random.default_rng(12345)
@@ -467,15 +373,7 @@ class RowAccumulate:
     # ------------------------------------------------------------ C output
     def functions(self) -> dict:
         """name -> Function of every kernel the loop calls."""
-        out = {}
-        for c, C in enumerate(self.classes):
-            out[f"acc_row{c}"] = C["fn"]
-        if self.fused:
-            return {f"acc_row{c}": lp.fn for c, lp in enumerate(self._loops())}
-        for nrm, n_o, ch, kernels in self.finish:
-            for size, fn in kernels.items():
-                out[f"acc_fin_{nrm}{size}"] = fn
-        return out
+        return {f"acc_row{c}": lp.fn for c, lp in enumerate(self._loops())}
 
     def _loops(self):
         if not hasattr(self, "_loop_cache"):
@@ -491,7 +389,9 @@ class RowAccumulate:
             self._loop_cache = L
         return self._loop_cache
 
-    def c_code_fused(self, p: str) -> str:
+    def c_code(self, p: str) -> str:
+        """C of ``static void <p>_accumulate(e, z, y, u, s, nb)``: the row
+        loop, from bank ``e->bank`` into bank ``nb``."""
         real = f"{p}_real"
         src = {"z": "z", "x": "y", "u": "u", "Gin": "G", "G": "G", "A": "e->A[e->bank]",
                "b": "e->b[e->bank]", "c": "(&e->c[e->bank])", "G": "G", "G_out": "G", "A_next": "e->A[nb]",
@@ -523,85 +423,6 @@ static void {p}_accumulate({p}_estimator_t *e, const {real} *z, const {real} *y,
     (void)u;
     (void)sp;
 """ + "\n".join(body) + "\n}\n")
-
-    def c_code(self, p: str, lit: str) -> str:
-        """C of ``static void <p>_accumulate(e, z, y, u, s)``: the row loop
-        and the finish into the other bank."""
-        if self.fused:
-            return self.c_code_fused(p)
-        real = f"{p}_real"
-        tables, body = [], []
-        n_g = sum(self.n_terms)
-        max_loc = max(max(C["fn"].nnz_in(j) for j in range(3)) for C in self.classes)
-        max_t = max(C["fn"].nnz_out(0) for C in self.classes)
-        for c, C in enumerate(self.classes):
-            for n in ("z", "x", "u", "t"):
-                tab = C[n]
-                width = len(tab[0])
-                if width == 0:
-                    continue
-                rows = ",\n    ".join("{" + ", ".join(map(str, r)) + "}" for r in tab)
-                tables.append(f"static const int {p}_acc{c}_{n}[{len(tab)}][{width}] = {{\n    {rows}\n}};\n")
-        n_scal = len(self.scalars)
-        where = {**SCALAR_ARGS, "s": "sp"}
-        scal_args = "".join(f"    arg[{3 + j}] = {where[n]};\n" for j, n in enumerate(self.scalars))
-        for (c, first, count), start in zip(self.runs, self.run_start):
-            C = self.classes[c]
-            fn = C["fn"]
-            lines = [f"    /* rows {first}..{first + count - 1} of P */",
-                     f"    for (r = {start}; r < {start + count}; ++r) {{"]
-            for j, (n, src) in enumerate((("z", "z"), ("x", "y"), ("u", "u"))):
-                w = fn.nnz_in(j)
-                if w:
-                    lines.append(f"        for (k = 0; k < {w}; ++k) {{")
-                    lines.append(f"            loc[{j}][k] = {src}[{p}_acc{c}_{n}[r][k]];")
-                    lines.append("        }")
-            lines.append(f"        {p}_kernel_acc_row{c}(arg, res);")
-            lines.append(f"        for (k = 0; k < {fn.nnz_out(0)}; ++k) {{")
-            lines.append(f"            G[{p}_acc{c}_t[r][k]] += t[k];")
-            lines.append("        }")
-            lines.append("    }")
-            body.append("\n".join(lines))
-        fin, off = [], 0
-        for nrm, n_o, ch, kernels in self.finish:
-            dst = {"A": "e->A[nb]", "b": "e->b[nb]", "c": "&e->c[nb]"}[nrm]
-            src = {"A": "e->A[e->bank]", "b": "e->b[e->bank]", "c": "(&e->c[e->bank])"}[nrm]
-            full = n_o - n_o % ch
-            fin.append(f"    for (k = 0; k < {full}; k += {ch}) {{\n"
-                       f"        arg[0] = {src} + k;\n        arg[1] = G + {off} + k;\n"
-                       f"        res[0] = {dst} + k;\n        {p}_kernel_acc_fin_{nrm}{ch}(arg, res);\n    }}")
-            if n_o % ch:
-                rem = n_o % ch
-                fin.append(f"    arg[0] = {src} + {full};\n    arg[1] = G + {off + full};\n"
-                           f"    res[0] = {dst} + {full};\n    {p}_kernel_acc_fin_{nrm}{rem}(arg, res);")
-            off += n_o
-        fin_scal = "".join(f"    arg[{2 + j}] = {where[n]};\n" for j, n in enumerate(self.scalars))
-        return ("".join(tables) + f"""
-/* A += h P^T P (and b, c) one row of P at a time: the row kernels' terms are
- * summed into G in row order, as the straight-line kernel sums them, then
- * the other bank gets normal + scale * G (the same operations, bit for bit) */
-static void {p}_accumulate({p}_estimator_t *e, const {real} *z, const {real} *y,
-                          const {real} *u, const {real} *sp, int nb)
-{{
-    {real} G[{n_g}];
-    {real} loc[3][{max_loc}];
-    {real} t[{max_t}];
-    const {real} *arg[{3 + n_scal}];
-    {real} *res[1];
-    int r, k;
-    (void)z;
-    (void)y;
-    (void)u;
-    (void)sp;
-    for (k = 0; k < {n_g}; ++k) {{
-        G[k] = -0.0{lit};    /* -0 + x is x for every x: G starts as no term */
-    }}
-    arg[0] = loc[0];
-    arg[1] = loc[1];
-    arg[2] = loc[2];
-{scal_args}    res[0] = t;
-""" + "\n".join(body) + "\n" + fin_scal + "\n".join(fin) + "\n}\n")
-
 
 _WRAPPER_ARGS = {"x": "y", "u": "u", **SCALAR_ARGS}
 
@@ -817,7 +638,7 @@ class BlockSolve:
         out = {}
         for phase in ("F", "B"):
             seq = list(enumerate(blocks)) if phase == "F" else list(reversed(list(enumerate(blocks))))
-            classes, key_of, runs, members = [], {}, [], []
+            classes, key_of, runs = [], {}, []
             for j, cols in seq:
                 ctx = _Ctx(self.ARRAYS + ("Y",), self.formula)
                 if phase == "F":
@@ -979,20 +800,6 @@ static void {p}_solve_blocks(const {real} *A, const {real} *b, const {real} *c,
     {p}_kernel_solve_tail(arg, res);
 }}
 """)
-
-
-def _affine_ranges(rows):
-    """``(i0, step)`` if every row is a contiguous range starting at
-    ``i0 + step * r``, else None."""
-    if not rows or not rows[0]:
-        return None
-    for r in rows:
-        if list(r) != list(range(r[0], r[0] + len(r))):
-            return None
-    step = rows[1][0] - rows[0][0] if len(rows) > 1 else 0
-    if any(r[0] != rows[0][0] + step * i for i, r in enumerate(rows)):
-        return None
-    return rows[0][0], step
 
 
 def _affine_slots(rows, max_width=64):

@@ -475,10 +475,11 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
 # ------------------------------------------- (f) large models: loop paths
 
 def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
-    """Above 48 chains the chain update runs as a loop over a kernel of
-    ``chain_block`` chains (automatic); ``loop_accumulate=True`` also loops
-    the normal equations over row kernels.  Both do the unrolled kernels'
-    operations, so the double C replays Python bit for bit."""
+    """Above 48 chains the chain update and the solve run as loops over small
+    kernels (automatic); ``loop_accumulate=True`` also loops the normal
+    equations over row kernels (automatic above 192 chains).  The loops do
+    the unrolled kernels' operations, so the double C replays Python bit for
+    bit."""
     from msd_casadi import benchmark_record, random_chain_theta
 
     n = 24
@@ -493,9 +494,18 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     text = Path(auto.directory, "msd_kernels.c").read_text()
     assert "msd_kernel_advance_block(" in text and "msd_kernel_advance(" not in text
     assert "msd_kernel_advance_rem(" not in text          # 96 chains: 6 blocks of 16
+    assert "msd_kernel_solve_F1(" in text and "msd_kernel_solve(" not in text
+    assert "msd_kernel_accumulate(" in text                 # unrolled up to 192 chains
     text = Path(rows.directory, "msd_kernels.c").read_text()
     assert "msd_kernel_advance_rem(" in text                 # 96 = 19 * 5 + 1
     assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
+    small_text = small.read_text()
+    assert "msd_kernel_solve(" in small_text and "solve_F" not in small_text
+    # the row loop is the default above 192 chains
+    big = generate(out_dir=str(work / "mod_loop49"), dof=49, controller=False)
+    text = Path(big.directory, "msd_kernels.c").read_text()
+    assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
+    assert "msd_kernel_solve_F1(" in text
     # the loop is checked bit for bit at generation; rows must form few runs
     from msd_casadi.codegen_loops import RowAccumulate
     from msd_casadi.estimator import _regressors
@@ -503,6 +513,11 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     ra = RowAccumulate(reg)
     assert ra.ok and [r[1:] for r in ra.runs] == [[0, 1], [1, n - 2], [n - 1, 1]]
     assert not RowAccumulate(reg, max_runs=2).ok
+    blocked = RowAccumulate(reg, rows_per_call=8)   # 22 interior rows: 8 + 8 + 6
+    assert blocked.ok and [r[1:] for r in blocked.runs] == [[0, 1], [1, 2], [17, 1], [23, 1]]
+    from msd_casadi.codegen_loops import BlockSolve
+    bs = BlockSolve(reg)
+    assert bs.ok and bs.q == 18 and len(bs.trace["F"]["runs"]) == 3
     require_tools("cmake", "gcc", packages="cmake gcc")
     for mod in (auto, rows):
         b = cmake_build(work / f"build_{Path(mod.directory).name}", Path(mod.directory), cc="gcc",
