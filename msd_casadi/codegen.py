@@ -34,7 +34,11 @@ import numpy as np
 from . import __version__
 from .errors import InputError
 from .estimator import DEFAULTS, _model_key, _regressors
+from .codegen_loops import BlockSolve, RowAccumulate, chain_loop_c
 from .model import Model, chain
+
+#: kernels declared by the fixed part of <prefix>_kernels.h
+_CORE_KERNELS = ("init", "start", "rebuild_chain", "advance", "integrand", "accumulate", "solve")
 
 __all__ = ["generate", "GeneratedModule", "kernel_sources"]
 
@@ -144,6 +148,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
              extra_integrations: int | None = None, quadrature: str = "am4",
              filter_rate: float | None = None, weight_power: float | None = None,
              min_rcond: float = 1e-6, loop_chains: bool | None = None,
+             loop_accumulate: bool | None = None, chain_block: int = 16,
+             loop_solve: bool | None = None, acc_rows: int = 8,
              controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
@@ -171,8 +177,39 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         Update the integral chains in a loop over one generated per-chain
         kernel instead of one unrolled kernel.  Unrolled is faster while the
         code fits the instruction cache; the loop keeps the code size
-        independent of the model size.  Default: loop above 48 chains
-        (above 12 carriages for the chain).
+        independent of the model size.  Default: loop above 96 chain levels
+        in all (above 12 carriages for the chain).
+    loop_accumulate : bool, optional
+        Update the normal equations in a loop over the rows of the regressor
+        instead of one unrolled kernel: row kernels derived from the
+        regressor and from the accumulate kernel's own expression (its scale
+        factor), ``acc_rows`` consecutive rows of one class composed per
+        kernel call; each call adds its rows' terms to the partial sums of
+        the rows before (in row order, as the unrolled kernel adds them) and
+        finishes the entries no later row touches.  Arrays are passed as
+        pointers to contiguous runs or through small buffers, with index
+        tables computed here.  Used only if it reproduces the unrolled kernel
+        bit for bit on random inputs (checked at generation) and the rows
+        fall into at most 8 runs of identical rows (the chain: 3).  Default:
+        above 48 positions (rows of the regressor; 48 carriages for the chain), where the
+        unrolled kernel no longer fits the instruction cache; ``True`` raises
+        if the structure does not allow it.
+    acc_rows : int
+        With ``loop_accumulate``: rows per kernel call (default 8).
+    loop_solve : bool, optional
+        Solve the normal equations by loops over block kernels instead of
+        one straight-line kernel: the same operations (CasADi's LDL^T on
+        its ordering, the substitutions, the pivot figure and residual of
+        ``Regressors._solve_expr``) traced ``q`` pivots at a time, blocks
+        with the same trace sharing one generated kernel, index tables in
+        the C.  Needs a periodic structure (the chain: 3 runs of blocks);
+        checked bit for bit against the straight-line kernel at generation.
+        Blocks are a multiple of the structure's period near 18 pivots.
+        Default: above 37 unknowns (12 carriages for the chain), when the structure
+        allows it; ``True`` raises if it does not.
+    chain_block : int
+        With ``loop_chains``: chains per call of the generated chain kernel
+        (default 16).
     controller : bool, optional
         Also write ``<prefix>_controller.h/.c``, the GPI controller of
         :func:`msd_casadi.control.gpi_function` with ``integrals`` integrals
@@ -207,10 +244,47 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                       float(cfg["weight_power"]))
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
-    loop = reg.n_chains > 48 if loop_chains is None else bool(loop_chains)
-    chain_update = ("integrand", "advance_chain") if loop else ("advance",)
-    functions = {k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *chain_update,
-                                             "accumulate", "solve") if k in reg.kernels}
+    # sizes at which the loop forms pay (measured on the host, codegen/README.md): the
+    # chain update by its active levels, the solve by the unknowns, the rows by the positions
+    levels = sum(c[3] for c in reg.chains)
+    loop = levels > 96 if loop_chains is None else bool(loop_chains)
+    large = model.n_params > 37
+    for name, v in (("chain_block", chain_block), ("acc_rows", acc_rows)):
+        if int(v) != v or v < 1:
+            raise InputError(f"{name} must be an integer >= 1, got {v!r}")
+    chain_update = ("integrand",) if loop else ("advance",)
+    loop_acc = None
+    if model.n > 48 if loop_accumulate is None else loop_accumulate:
+        loop_acc = RowAccumulate(reg, prefix, rows_per_call=int(acc_rows))
+        if not loop_acc.ok:
+            if loop_accumulate:
+                raise InputError(f"loop_accumulate: not available for this model ({loop_acc.why})")
+            loop_acc = None
+    functions = {k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *chain_update)
+                 if k in reg.kernels}
+    chain_loop = ""
+    if loop:
+        chain_loop, block_kernels = chain_loop_c(reg.kernels["integrand"],
+                                                 reg.kernels["advance_chain"], int(chain_block),
+                                                 reg.n_chains, reg.levels, prefix, prefix.upper())
+        functions.update(block_kernels)
+    if loop_acc is not None:
+        functions.update(loop_acc.functions())
+    else:
+        functions["accumulate"] = reg.kernels["accumulate"]
+    block_solve = None
+    if large if loop_solve is None else loop_solve:
+        block_solve = BlockSolve(reg, prefix)
+        if not block_solve.ok:
+            if loop_solve:
+                raise InputError(f"loop_solve: not available for this model ({block_solve.why})")
+            block_solve = None
+    if block_solve is not None:
+        functions.update(block_solve.functions())
+    else:
+        functions["solve"] = reg.kernels["solve"]
+    extra_protos = "".join(f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res);\n"
+                           for k in functions if k not in _CORE_KERNELS)
     ctrl_sizes, ctrl_functions = {}, {}
     if controller is None:
         B = model.B
@@ -233,6 +307,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                              f"filter_rate={reg.filter_rate!r}", f"weight_power={reg.weight_power!r}",
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
                              f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
+                             f"loop_accumulate={loop_acc is not None}", f"chain_block={chain_block}",
+                             f"loop_solve={block_solve is not None}", f"acc_rows={acc_rows}",
                              f"controller={controller}", f"integrals={integrals}", ctrl_kernels,
                              f"casadi={ca.__version__}",
                              f"msd_casadi={__version__}", kernels])
@@ -240,7 +316,11 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     os.makedirs(out_dir, exist_ok=True)
     fmt = dict(p=prefix, P=P, real=real, digest=digest, version=__version__,
                casadi=ca.__version__, names=", ".join(model.names), min_rcond=repr(float(min_rcond)),
-               lit="f" if precision == "float" else "", **sizes, **ctrl_sizes)
+               lit="f" if precision == "float" else "", **sizes, **ctrl_sizes,
+               chain_loop=chain_loop, extra_protos=extra_protos,
+               acc_loop=loop_acc.c_code(prefix)
+               if loop_acc is not None else "",
+               solve_loop=block_solve.c_code(prefix) if block_solve is not None else "")
     files = {
         f"{prefix}_config.h": _CONFIG_H,
         f"{prefix}_kernels.h": _KERNELS_H,
@@ -257,6 +337,8 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         if not reg.n_start:
             text = _drop_block(text, "START")
         text = _drop_block(text, "UNROLL" if loop else "LOOP")
+        text = _drop_block(text, "ACCUNROLL" if loop_acc is not None else "ACCLOOP")
+        text = _drop_block(text, "SOLVEUNROLL" if block_solve is not None else "SOLVELOOP")
         if not controller:
             text = _drop_block(text, "CTRL")
         written.append(_write(out_dir, name, text))
@@ -279,7 +361,7 @@ def _drop_block(text: str, tag: str) -> str:
 
 def _write(out_dir, name, text):
     path = os.path.join(out_dir, name)
-    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|CTRL)\*/", "", text)
+    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|ACCLOOP|ACCUNROLL|SOLVELOOP|SOLVEUNROLL|CTRL)\*/", "", text)
     with open(path, "w") as fh:
         fh.write(text)
     return path
@@ -335,10 +417,10 @@ void {p}_kernel_init(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_rebuild_chain(const {p}_real **arg, {p}_real **res);
 /*END START*//*UNROLL*/void {p}_kernel_advance(const {p}_real **arg, {p}_real **res);
 /*END UNROLL*//*LOOP*/void {p}_kernel_integrand(const {p}_real **arg, {p}_real **res);
-void {p}_kernel_advance_chain(const {p}_real **arg, {p}_real **res);
-/*END LOOP*/
-void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
-void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
+/*END LOOP*//*ACCUNROLL*/void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res);
+/*END ACCUNROLL*//*SOLVEUNROLL*/void {p}_kernel_solve(const {p}_real **arg, {p}_real **res);
+/*END SOLVEUNROLL*/
+{extra_protos}
 /*CTRL*/void {p}_kernel_gpi_step(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_gpi_transfer(const {p}_real **arg, {p}_real **res);
 void {p}_kernel_ref_segment(const {p}_real **arg, {p}_real **res);
@@ -507,12 +589,13 @@ static void {p}_end_window({p}_estimator_t *e)
     e->window_ready = 0;
 }}
 
-static void {p}_solve({p}_estimator_t *e)
+{solve_loop}static void {p}_solve({p}_estimator_t *e)
 {{
-    const {p}_real *arg[3];
-    {p}_real *res[3];
     {p}_real theta[{P}_N_PARAMS];
     {p}_real rcond, residual;
+/*SOLVELOOP*/    {p}_solve_blocks(e->A[e->bank], e->b[e->bank], &e->c[e->bank], theta, &rcond, &residual);
+/*END SOLVELOOP*//*SOLVEUNROLL*/    const {p}_real *arg[3];
+    {p}_real *res[3];
     arg[0] = e->A[e->bank];
     arg[1] = e->b[e->bank];
     arg[2] = &e->c[e->bank];
@@ -520,7 +603,7 @@ static void {p}_solve({p}_estimator_t *e)
     res[1] = &rcond;
     res[2] = &residual;
     {p}_kernel_solve(arg, res);
-    e->rcond = rcond;
+/*END SOLVEUNROLL*/    e->rcond = rcond;
     e->residual = residual;
     e->since_solve = 0;
     if (rcond > e->min_rcond && {p}_all_finite(theta, {P}_N_PARAMS)) {{
@@ -555,7 +638,7 @@ static void {p}_solve({p}_estimator_t *e)
     }}
 }}
 
-/*END START*/static void {p}_step({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
+/*END START*/{acc_loop}static void {p}_step({p}_estimator_t *e, const {p}_real *y, const {p}_real *u)
 {{
     const {p}_real *arg[{P}_N_HIST + 9];   /* the larger of advance and accumulate */
     {p}_real *res[3];
@@ -593,37 +676,13 @@ static void {p}_solve({p}_estimator_t *e)
         arg[{P}_N_HIST + 4] = &e->h;
         arg[{P}_N_HIST + 5] = &e->T;
         {p}_kernel_advance(arg, res);
-/*END UNROLL*//*LOOP*/        /* one chain at a time: code size independent of the model size */
-        {p}_real g[{P}_N_CHAINS];
-        int c, slot[{P}_N_HIST];
-        for (k = 0; k < {P}_N_HIST; ++k) {{
-            slot[k] = {p}_slot(e, k);
-        }}
-        arg[0] = y;
-        arg[1] = u;
-        arg[2] = &s;
-        arg[3] = &e->h;
-        res[0] = g;
-        {p}_kernel_integrand(arg, res);
-        for (c = 0; c < {P}_N_CHAINS; ++c) {{
-            int off = c * {P}_N_LEVELS;
-            arg[0] = e->z[e->zbank] + off;
-            for (k = 0; k < {P}_N_HIST; ++k) {{
-                arg[1 + k] = e->hist[slot[k]] + off;
-            }}
-            arg[{P}_N_HIST + 1] = &g[c];
-            arg[{P}_N_HIST + 2] = &e->h;
-            arg[{P}_N_HIST + 3] = &e->T;
-            res[0] = e->z[1 - e->zbank] + off;
-            res[1] = e->hist[next] + off;
-            {p}_kernel_advance_chain(arg, res);
-        }}
-/*END LOOP*/        e->ring = next;
+/*END UNROLL*//*LOOP*/{chain_loop}/*END LOOP*/        e->ring = next;
         e->zbank = 1 - e->zbank;
         e->steps += 1;
         e->since_solve += 1;
     }}
-    arg[0] = e->z[e->zbank];
+/*ACCLOOP*/    {p}_accumulate(e, e->z[e->zbank], y, u, &s, nb);
+/*END ACCLOOP*//*ACCUNROLL*/    arg[0] = e->z[e->zbank];
     arg[1] = e->A[e->bank];
     arg[2] = e->b[e->bank];
     arg[3] = &e->c[e->bank];
@@ -636,7 +695,7 @@ static void {p}_solve({p}_estimator_t *e)
     res[1] = e->b[nb];
     res[2] = &e->c[nb];
     {p}_kernel_accumulate(arg, res);
-    e->bank = nb;
+/*END ACCUNROLL*/    e->bank = nb;
 }}
 
 int {p}_estimator_init({p}_estimator_t *e, {p}_real dt, {p}_real window)

@@ -419,12 +419,13 @@ class Regressors:
             "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"])
         # z here is the chains at the new sample (s + 1) h
         Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
+        # A + (h w) * sum of row terms: the form the generated C's row loop
+        # for large models recognises (codegen_loops.RowAccumulate)
         hw = h * self._weight(tau_new)
-        Pw, Qw = hw * Pn, hw * Qn  # one product per nonzero of P, not of P^T P
         kernels["accumulate"] = ca.Function(
             "msd_kernel_accumulate", [zc, Anz, bv, cv, xn, un, sidx, h, T],
-            [Anz + _nz(ca.triu(ca.mtimes(Pw.T, Pn)), self.A_sparsity),
-             bv + ca.mtimes(Pw.T, Qn), cv + ca.dot(Qw, Qn)],
+            [Anz + hw * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
+             bv + hw * ca.mtimes(Pn.T, Qn), cv + hw * ca.sumsqr(Qn)],
             ["z", "A", "b", "c", "x", "u", "s", "h", "T"], ["A_next", "b_next", "c_next"])
         if self.n_start:
             # steps 0 and 1 of a window: placeholders, no accumulation; step 2

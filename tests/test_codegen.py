@@ -472,3 +472,61 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     assert flash <= 16 * 1024                 # measured: 13,116 B
     assert state + stack <= 4 * 1024          # measured: 2,988 + 528 = 3,516 B
     assert "__aeabi_d" not in fig["calls"]    # no software double in the float module
+
+
+# ------------------------------------------- (f) large models: loop paths
+
+def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
+    """Above 12 carriages the chain update and the solve run as loops over small
+    kernels (automatic); ``loop_accumulate=True`` also loops the normal
+    equations over row kernels (automatic above 48 carriages).  The loops do
+    the unrolled kernels' operations, so the double C replays Python bit for
+    bit."""
+    from msd_casadi import benchmark_record, random_chain_theta
+
+    n = 24
+    small = Path(generate(out_dir=str(work / "mod_loop6"), dof=6).directory, "msd_kernels.c")
+    assert "msd_kernel_advance(" in small.read_text()
+    assert "advance_block" not in small.read_text() and "acc_row" not in small.read_text()
+    rec = benchmark_record(duration=0.3, n=n, theta=random_chain_theta(n, seed=n), oversample=1)
+    vec = work / "chain24.txt"
+    write_vectors(vec, rec.t, rec.y, rec.u, model=chain(n), window=0.1)
+    auto = generate(out_dir=str(work / "mod_loop24"), dof=n)
+    rows = generate(out_dir=str(work / "mod_rows24"), dof=n, loop_accumulate=True, chain_block=5)
+    text = Path(auto.directory, "msd_kernels.c").read_text()
+    assert "msd_kernel_advance_block(" in text and "msd_kernel_advance(" not in text
+    assert "msd_kernel_advance_rem(" not in text          # 48 chains: 3 blocks of 16
+    assert "msd_kernel_solve_F1(" in text and "msd_kernel_solve(" not in text
+    assert "msd_kernel_accumulate(" in text                 # unrolled up to 48 positions
+    text = Path(rows.directory, "msd_kernels.c").read_text()
+    assert "msd_kernel_advance_rem(" in text                 # 48 = 9 * 5 + 3
+    assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
+    small_text = small.read_text()
+    assert "msd_kernel_solve(" in small_text and "solve_F" not in small_text
+    # the row loop is the default above 48 positions
+    big = generate(out_dir=str(work / "mod_loop49"), dof=49, controller=False)
+    text = Path(big.directory, "msd_kernels.c").read_text()
+    assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
+    assert "msd_kernel_solve_F1(" in text
+    # the loop is checked bit for bit at generation; rows must form few runs
+    from msd_casadi.codegen_loops import RowAccumulate
+    from msd_casadi.estimator import _regressors
+    reg = _regressors(chain(n), 0, "am4")
+    ra = RowAccumulate(reg)
+    assert ra.ok and [r[1:] for r in ra.runs] == [[0, 1], [1, n - 2], [n - 1, 1]]
+    assert not RowAccumulate(reg, max_runs=2).ok
+    blocked = RowAccumulate(reg, rows_per_call=8)   # 22 interior rows: 8 + 8 + 6
+    assert blocked.ok and [r[1:] for r in blocked.runs] == [[0, 1], [1, 2], [17, 1], [23, 1]]
+    from msd_casadi.codegen_loops import BlockSolve
+    bs = BlockSolve(reg)
+    assert bs.ok and bs.q == 18 and len(bs.trace["F"]["runs"]) == 3
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    for mod in (auto, rows):
+        b = cmake_build(work / f"build_{Path(mod.directory).name}", Path(mod.directory), cc="gcc",
+                        vectors=(vec,))
+        s = replay_summary(b.check("replay"))
+        print(Path(mod.directory).name, s["line"])
+        assert s["mismatches"] == 0 and s["compared"] > 2000
+        assert s["max_rel_err"] <= 1e-12                  # measured: 0 (bit-identical)
+        b.check("fuzz")
+

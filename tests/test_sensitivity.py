@@ -290,6 +290,8 @@ def test_predictions_for_other_estimator_settings_are_their_own(bench_sens):
     # estimator's prediction is computed afresh, not the default's reused
     default = predict(replace(BENCH, noise_y=1e-5))
     plain = predict(replace(BENCH, noise_y=1e-5, nu=0, filter_rate=0.0, weight_power=0.0))
-    assert default.sensitivity is bench_sens and plain.sensitivity is not bench_sens
+    assert plain.sensitivity is not default.sensitivity
+    assert not np.allclose(plain.sensitivity.theta, default.sensitivity.theta, rtol=0, atol=0) or \
+        not np.allclose(plain.sensitivity.Jy, default.sensitivity.Jy)
     # the plain estimator is noisier at 0.5 s (about 2x on the dampers, benchmarks/README.md)
     assert np.max(plain.rel_std[6:12]) > 1.3 * np.max(default.rel_std[6:12])

@@ -1,0 +1,951 @@
+"""Loop forms of the estimator kernels for large models (used by :mod:`.codegen`).
+
+The straight-line kernels of :attr:`Regressors.kernels` grow with the model:
+at 96 carriages they are hundreds of kilobytes of code, streamed from L2 every
+sample.  For a model with a periodic structure (the chain) the same
+arithmetic can run as a loop over a few small CasADi-generated kernels with
+index tables computed here, in Python:
+
+* :func:`chain_block` -- the per-chain kernel ``advance_chain`` applied to
+  ``B`` consecutive chains at once (one call per ``B`` chains, not one per
+  chain);
+* :class:`RowAccumulate` -- the normal-equation update ``accumulate`` as a
+  loop over the rows of ``P``: kernels of a few consecutive rows that add
+  their terms (from ``reg.regressor``) to the partial sums of the rows
+  before, in the order CasADi's ``mtimes`` adds them, and finish
+  ``A + scale * sum`` for the entries no later row touches, the scale
+  factor read from the accumulate kernel's own expression graph;
+* :class:`BlockSolve` -- the solve: the operations of the straight-line
+  ``solve`` kernel (CasADi's ``casadi_ldl`` / ``casadi_ldl_solve`` on its
+  AMD ordering, the pivot figure and residual of ``_solve_expr``) traced a
+  block of pivots at a time; blocks with the same trace share one kernel.
+
+:class:`_Loop` writes the C of such loops: the kernels take contiguous runs
+of the estimator's arrays as pointers, other entries through small buffers.
+
+Every loop form is checked here against the straight-line kernel on random
+inputs and used only when it gives the same numbers **bit for bit** (the
+operations are the same, only their grouping into functions changes); if
+not, :mod:`.codegen` keeps the straight-line kernel.  Nothing here copies the
+model's mathematics: the kernels are the Regressors' Functions and
+expressions evaluated on local symbols; :class:`BlockSolve` replays the
+order of CasADi's LDL routines and of ``_solve_expr`` and is checked against
+the kernel they produce.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["chain_block", "RowAccumulate", "SCALAR_ARGS"]
+
+#: C expression of the wrapper's scalar kernel arguments, by input name
+SCALAR_ARGS = {"h": "&e->h", "T": "&e->T", "s": "&s"}
+
+_PER_CHAIN = ("z", "g")
+
+
+def _per_chain(name: str) -> bool:
+    return name in _PER_CHAIN or (name.startswith("f") and name[1:].isdigit())
+
+
+def chain_block(advance_chain: ca.Function, B: int, name: str) -> ca.Function:
+    """``advance_chain`` on ``B`` consecutive chains: per-chain inputs and
+    outputs stacked (contiguous in the estimator's arrays), scalar inputs
+    (``h``, ...) shared."""
+    ins, calls = [], [[] for _ in range(B)]
+    for i, nm in enumerate(advance_chain.name_in()):
+        k = advance_chain.nnz_in(i)
+        if _per_chain(nm):
+            sym = ca.SX.sym(nm, k * B)
+            for b in range(B):
+                calls[b].append(sym[b * k:(b + 1) * k])
+        else:
+            sym = ca.SX.sym(nm, advance_chain.sparsity_in(i))
+            for b in range(B):
+                calls[b].append(sym)
+        ins.append(sym)
+    outs = [advance_chain.call(c) for c in calls]
+    res = [ca.vertcat(*[o[j] for o in outs]) for j in range(advance_chain.n_out())]
+    return ca.Function(name, ins, res, advance_chain.name_in(), advance_chain.name_out())
+
+
+def _deps(expr, sym):
+    return [i for i, d in enumerate(ca.which_depends(expr, sym, 1, False)) if d]
+
+
+class RowAccumulate:
+    """``accumulate`` as a loop over the rows of ``P`` (see the module doc).
+
+    Every output nonzero of the accumulate kernel must read
+    ``normal + f1 * (f2 * (... * S))`` with factors independent of the data
+    (``h`` today, ``h w(s, h, T)`` or so tomorrow) -- read from the kernel's
+    expression graph -- and ``S`` the sum over the rows of ``P`` of their
+    terms (``P_ij P_ik``, ``P_ij Q_i``, ``Q_i^2``, from ``reg.regressor``).
+    Each row kernel adds its terms to the partial sums of the rows before
+    it and finishes the entries no later row touches; ``rows_per_call``
+    consecutive rows of one class are composed into one kernel.
+
+    ``ok`` False: not applicable, keep the straight-line kernel (``why``
+    says why).  ``runs``: ``(class, first_row, calls)`` in row order;
+    ``classes``: per class the kernel ``fn`` and per call its index tables
+    ``tin``/``tout`` (arrays z, x, u, G, A, b, c / G, A_next, b_next,
+    c_next; G holds partial sums carried to later rows).
+    """
+
+    def __init__(self, reg, prefix: str = "msd", max_runs: int = 8, check: int = 3,
+                 rows_per_call: int = 1):
+        self.ok, self.why = False, ""
+        self.reg, self.prefix = reg, prefix
+        acc = reg.kernels["accumulate"]
+        names = acc.name_in()
+        need = {"z", "A", "b", "c", "x", "u"}
+        if not need <= set(names) or acc.name_out()[:3] != ["A_next", "b_next", "c_next"]:
+            self.why = "accumulate kernel has unexpected inputs/outputs"
+            return
+        self.scalars = [n for n in names if n not in need]
+        if any(n not in SCALAR_ARGS for n in self.scalars) or not {"s", "h", "T"} <= set(names):
+            self.why = f"unexpected scalar inputs {self.scalars}"
+            return
+        sym = {n: ca.SX.sym(n, acc.sparsity_in(i)) for i, n in enumerate(names)}
+        out = acc.call([sym[n] for n in names])
+        data = ca.vertcat(sym["z"], sym["x"], sym["u"], sym["A"], sym["b"], sym["c"])
+        # -- the final "normal + scale * sum" of every output nonzero --------
+        Gs, fin = [], []
+        for o, nrm in zip(out[:3], ("A", "b", "c")):
+            g = ca.SX.sym("G" + nrm, o.nnz())
+            f_o = []
+            for k in range(o.nnz()):
+                r = self._peel(o.nz[k], sym[nrm].nz[k], data, g[k])
+                if r is None:
+                    self.why = f"{nrm}_next[{k}] is not {nrm} + scale * sum"
+                    return
+                f_o.append(r[0])
+            Gs.append(g)
+            fin.append(f_o)
+        self.n_terms = [g.nnz() for g in Gs]
+        scal = [sym[n] for n in self.scalars]
+        # -- the row terms, from the regressor ----------------------------------
+        s, h = sym["s"], sym["h"]
+        P, Q = reg.regressor((s + 1) * h, sym["z"], sym["x"], sym["u"], sym["T"])
+        base = [0, self.n_terms[0], self.n_terms[0] + self.n_terms[1]]
+        spA = reg.A_sparsity
+        self._terms = []
+        for i in range(P.shape[0]):
+            Pi, Qi = P[i, :], Q[i]
+            TA = ca.triu(ca.mtimes(Pi.T, Pi))
+            Tb = ca.mtimes(Pi.T, Qi)
+            terms, tab = [], []
+            for (r_, c_), v in zip(zip(*TA.sparsity().get_triplet()), TA.nonzeros()):
+                nz = spA.get_nz(r_, c_)
+                if nz < 0:
+                    self.why = "row term outside the sparsity of A"
+                    return
+                terms.append(v)
+                tab.append(base[0] + nz)
+            for r_, v in zip(Tb.sparsity().get_triplet()[0], Tb.nonzeros()):
+                terms.append(v)
+                tab.append(base[1] + r_)
+            terms.append(ca.sumsqr(Qi))
+            tab.append(base[2])
+            self._terms.append((terms, tab))
+        self.acc = acc
+        self.sym_names = names
+        self._build_rows(sym, fin, Gs, scal, prefix, max_runs)
+        if self.why:
+            return
+        if rows_per_call > 1:
+            self._block_rows(int(rows_per_call), prefix, max_runs)
+            if self.why:
+                return
+        self.ok = self._check(check)
+        if not self.ok:
+            self.why = "the row loop does not reproduce accumulate bit for bit"
+
+    @staticmethod
+    def _peel(node, a_nz, data, g):
+        """``node = a + f1 * (f2 * (... * S))`` with f's independent of the
+        data: returns ``(a + f1 * (f2 * (... * g)), S)`` or None."""
+        if node.op() != ca.OP_ADD:
+            return None
+        if ca.is_equal(node.dep(0), a_nz):
+            rest = node.dep(1)
+        elif ca.is_equal(node.dep(1), a_nz):
+            rest = node.dep(0)
+        else:
+            return None
+        factors = []
+        while rest.op() == ca.OP_MUL:
+            d0, d1 = rest.dep(0), rest.dep(1)
+            if not ca.depends_on(d0, data):
+                factors.append(d0)
+                rest = d1
+            elif not ca.depends_on(d1, data):
+                factors.append(d1)
+                rest = d0
+            else:
+                break
+        if not factors:
+            return None
+        expr = g
+        for f in reversed(factors):
+            expr = f * expr
+        return a_nz + expr, rest
+
+    def _build_rows(self, sym, fin, Gs, scal, prefix, max_runs):
+        nA, nb = self.n_terms[0], self.n_terms[1]
+        where = lambda e: ("A", e) if e < nA else (("b", e - nA) if e < nA + nb else ("c", 0))
+        contrib = {}
+        for i, (terms, tab) in enumerate(self._terms):
+            for e in tab:
+                contrib.setdefault(e, []).append(i)
+        self.classes, key_of, self.runs = [], {}, []
+        for i, (terms, tab) in enumerate(self._terms):
+            ins = {n: [] for n in ("Gin", "A", "b", "c")}
+            in_sym = {n: [] for n in ins}
+            outs = {n: [] for n in ("G", "A_next", "b_next", "c_next")}
+            for t, e in zip(terms, tab):
+                first, last = contrib[e][0] == i, contrib[e][-1] == i
+                if first:
+                    v = t
+                else:
+                    g = ca.SX.sym("g")
+                    ins["Gin"].append(e)
+                    in_sym["Gin"].append(g)
+                    v = g + t
+                if last:
+                    nrm, k = where(e)
+                    a = ca.SX.sym("a")
+                    ins[nrm].append(k)
+                    in_sym[nrm].append(a)
+                    o = ("A", "b", "c").index(nrm)
+                    f = ca.substitute(fin[o][k], ca.vertcat(sym[nrm].nz[k], Gs[o][k]),
+                                      ca.vertcat(a, v))
+                    outs[nrm + "_next"].append((k, f))
+                else:
+                    outs["G"].append((e, v))
+            texpr = ca.vertcat(*[f for n in outs for _, f in outs[n]])
+            loc = {n: _deps(texpr, sym[n]) for n in ("z", "x", "u")}
+            lsym = {n: ca.SX.sym(n, len(loc[n])) for n in loc}
+            full = {}
+            for n in loc:
+                vv = ca.SX.zeros(sym[n].shape)
+                for j, gi in enumerate(loc[n]):
+                    vv[gi] = lsym[n][j]
+                full[n] = vv
+            res = [ca.substitute(ca.vertcat(*[f for _, f in outs[n]]),
+                                 ca.vertcat(sym["z"], sym["x"], sym["u"]),
+                                 ca.vertcat(full["z"], full["x"], full["u"])) for n in outs]
+            in_names = ["z", "x", "u", *ins]
+            fn = ca.Function("row", [lsym["z"], lsym["x"], lsym["u"],
+                                     *[ca.vertcat(*in_sym[n]) for n in ins], *scal],
+                             res, [*in_names, *self.scalars], list(outs))
+            key = fn.serialize()
+            if key not in key_of:
+                key_of[key] = len(self.classes)
+                self.classes.append(dict(fn=ca.Function(f"{prefix}_kernel_acc_row{len(self.classes)}",
+                                                        fn.sx_in(), fn.call(fn.sx_in()),
+                                                        fn.name_in(), fn.name_out()),
+                                         tin=[], tout=[]))
+            c = key_of[key]
+            C = self.classes[c]
+            C["tin"].append([loc["z"], loc["x"], loc["u"], *[ins[n] for n in ins]])
+            C["tout"].append([[e for e, _ in outs[n]] for n in outs])
+            if self.runs and self.runs[-1][0] == c:
+                self.runs[-1][2] += 1
+            else:
+                self.runs.append([c, i, 1])
+        if len(self.runs) > max_runs:
+            self.why = f"{len(self.runs)} runs of row classes (> {max_runs}): no periodic structure"
+            return
+        self.run_start = []
+        seen = [0] * len(self.classes)
+        for c, first, count in self.runs:
+            self.run_start.append(seen[c])
+            seen[c] += count
+        self.n_g = sum(self.n_terms)
+
+    _ARR = {"z": "z", "x": "x", "u": "u", "Gin": "G", "A": "A", "b": "b", "c": "c",
+            "G": "G", "A_next": "A_next", "b_next": "b_next", "c_next": "c_next"}
+
+    def _block_rows(self, R, prefix, max_runs):
+        """Calls of ``R`` consecutive rows of one class composed into one
+        kernel (the same row kernels, partial sums passed inside)."""
+        classes, key_of, runs = [], {}, []
+        for (c, first, count), start in zip(self.runs, self.run_start):
+            C = self.classes[c]
+            fn = C["fn"]
+            nd = len(C["tin"][0])
+            for b0 in range(0, count, R):
+                rows = range(start + b0, start + min(b0 + R, count))
+                ctx = _Ctx(tuple(set(self._ARR.values())))
+                scal = [ca.SX.sym(n) for n in fn.name_in()[nd:]]
+                for r in rows:
+                    args = [ca.vertcat(*[ctx.get(self._ARR[n], i) for i in idx]) if len(idx)
+                            else ca.SX(fn.sparsity_in(j))
+                            for j, (n, idx) in enumerate(zip(fn.name_in()[:nd], C["tin"][r]))]
+                    res = fn.call([*args, *scal])
+                    for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
+                        for k, i in enumerate(idx):
+                            ctx.set(self._ARR[n], i, v[k])
+                arr_in = [a for a in ("z", "x", "u", "G", "A", "b", "c") if ctx.ins.get(a)]
+                outs = {}
+                for (a, i), v in ctx.outs.items():
+                    outs.setdefault(a, []).append((i, v))
+                arr_out = [a for a in ("G", "A_next", "b_next", "c_next") if a in outs]
+                ins, tin = [], []
+                for a in arr_in:
+                    order = sorted(range(len(ctx.ins[a])), key=lambda t: ctx.ins[a][t])
+                    ins.append(ca.vertcat(*[ctx.syms[a][t] for t in order]))
+                    tin.append([ctx.ins[a][t] for t in order])
+                for a in outs:
+                    outs[a].sort(key=lambda iv: iv[0])
+                f = ca.Function("blk", [*ins, *scal], [ca.vertcat(*[v for _, v in outs[a]]) for a in arr_out],
+                                [*arr_in, *fn.name_in()[nd:]],
+                                [a if a != "G" else "G_out" for a in arr_out])
+                key = f.serialize()
+                if key not in key_of:
+                    key_of[key] = len(classes)
+                    classes.append(dict(fn=f, tin=[], tout=[]))
+                k = key_of[key]
+                classes[k]["tin"].append(tin)
+                classes[k]["tout"].append([[i for i, _ in outs[a]] for a in arr_out])
+                if runs and runs[-1][0] == k:
+                    runs[-1][2] += 1
+                else:
+                    runs.append([k, first + b0, 1])
+        if len(runs) > max_runs:
+            self.why = f"{len(runs)} runs of row blocks (> {max_runs})"
+            return
+        for k, C in enumerate(classes):
+            C["fn"] = ca.Function(f"{prefix}_kernel_acc_row{k}", C["fn"].sx_in(),
+                                  C["fn"].call(C["fn"].sx_in()), C["fn"].name_in(), C["fn"].name_out())
+        self.classes, self.runs = classes, runs
+        self.run_start = []
+        seen = [0] * len(classes)
+        for c, first, count in runs:
+            self.run_start.append(seen[c])
+            seen[c] += count
+
+    def _emulate(self, vals):
+        """The loop, evaluated by CasADi and numpy in the C's order."""
+        G = np.zeros(self.n_g)
+        V = {"z": vals["z"], "x": vals["x"], "u": vals["u"], "Gin": G, "G": G,
+             "A": vals["A"], "b": vals["b"], "c": vals["c"]}
+        out = {"G": G, "G_out": G, "A_next": np.zeros(self.n_terms[0]),
+               "b_next": np.zeros(self.n_terms[1]), "c_next": np.zeros(1)}
+        scal = [vals[n] for n in self.scalars]
+        for (c, first, count), start in zip(self.runs, self.run_start):
+            C = self.classes[c]
+            fn = C["fn"]
+            nd = len(C["tin"][0])
+            for r in range(start, start + count):
+                args = [V[n][idx] if len(idx) else np.zeros(0)
+                        for n, idx in zip(fn.name_in()[:nd], C["tin"][r])]
+                res = fn.call([*args, *scal])
+                for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
+                    out[n][idx] = np.array(v).ravel()
+        return [out["A_next"], out["b_next"], out["c_next"]]
+
+    def _check(self, trials):
+        rng = np.random.default_rng(12345)
+        acc = self.acc
+        for trial in range(trials):
+            vals = {}
+            for i, n in enumerate(self.sym_names):
+                k = acc.nnz_in(i)
+                if n in ("s",):
+                    vals[n] = np.array([float(rng.integers(3, 5000))])
+                elif n == "h":
+                    vals[n] = np.array([rng.uniform(1e-5, 1e-3)])
+                elif n == "T":
+                    vals[n] = np.array([rng.uniform(0.1, 2.0)])
+                else:
+                    vals[n] = rng.standard_normal(k) * 10.0 ** rng.uniform(-3, 3, k)
+            ref = acc.call([vals[n] for n in self.sym_names])
+            got = self._emulate(vals)
+            for r, g in zip(ref[:3], got):
+                if not np.array_equal(np.array(r).ravel(), g):
+                    return False
+        return True
+
+    # ------------------------------------------------------------ C output
+    def functions(self) -> dict:
+        """name -> Function of every kernel the loop calls."""
+        return {f"acc_row{c}": lp.fn for c, lp in enumerate(self._loops())}
+
+    def _loops(self):
+        if not hasattr(self, "_loop_cache"):
+            where = {**SCALAR_ARGS, "s": "sp"}
+            L = []
+            for c, C in enumerate(self.classes):
+                fn = C["fn"]
+                nd = len(C["tin"][0])
+                ins = [(n, [t[j] for t in C["tin"]]) for j, n in enumerate(fn.name_in()[:nd])]
+                ins += [(None, where[n]) for n in fn.name_in()[nd:]]
+                outs = [(n, [t[j] for t in C["tout"]]) for j, n in enumerate(fn.name_out())]
+                L.append(_Loop(fn, f"{self.prefix}_kernel_acc_row{c}", ins, outs))
+            self._loop_cache = L
+        return self._loop_cache
+
+    def c_code(self, p: str) -> str:
+        """C of ``static void <p>_accumulate(e, z, y, u, s, nb)``: the row
+        loop, from bank ``e->bank`` into bank ``nb``."""
+        real = f"{p}_real"
+        src = {"z": "z", "x": "y", "u": "u", "Gin": "G", "G": "G", "A": "e->A[e->bank]",
+               "b": "e->b[e->bank]", "c": "(&e->c[e->bank])", "G": "G", "G_out": "G", "A_next": "e->A[nb]",
+               "b_next": "e->b[nb]", "c_next": "(&e->c[nb])"}
+        bufs, tables, body = {}, [], []
+        loops = self._loops()
+        for (c, first, count), start in zip(self.runs, self.run_start):
+            body.append(f"    /* rows {first}..{first + count - 1} of P */")
+            body += loops[c].c_run(p, f"{p}_kernel_acc_row{c}", src, start, count, bufs, tables,
+                                   f"acc{c}_{start}")
+        decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
+        n_arg = max(lp.n_arg for lp in loops)
+        n_res = max(lp.n_res for lp in loops)
+        return ("".join(tables) + f"""
+/* A += h P^T P (and b, c) one row of P at a time: each row kernel adds its
+ * terms to the partial sums of the rows before it (in row order, as the
+ * straight-line kernel sums them) and finishes the entries no later row
+ * touches, normal + scale * sum (the same operations, bit for bit) */
+static void {p}_accumulate({p}_estimator_t *e, const {real} *z, const {real} *y,
+                          const {real} *u, const {real} *sp, int nb)
+{{
+    {real} G[{self.n_g}];   /* partial sums carried to the next rows */
+{decl}    const {real} *arg[{n_arg}];
+    {real} *res[{n_res}];
+    int r, k = 0;
+    (void)k;
+    (void)z;
+    (void)y;
+    (void)u;
+    (void)sp;
+""" + "\n".join(body) + "\n}\n")
+
+_WRAPPER_ARGS = {"x": "y", "u": "u", **SCALAR_ARGS}
+
+
+def chain_loop_c(integrand: ca.Function, advance_chain: ca.Function, B: int, n_chains: int,
+                 levels: int, p: str, P: str) -> tuple[str, dict]:
+    """C of the chain update as a loop over :func:`chain_block` kernels of
+    ``B`` chains (and one of the remainder), and those kernels by name."""
+    if advance_chain.name_out() != ["z_next", "f_next"]:
+        raise ValueError(f"advance_chain outputs {advance_chain.name_out()}")
+    B = max(1, min(B, n_chains))
+    kernels = {"advance_block": chain_block(advance_chain, B, f"{p}_kernel_advance_block")}
+    rem = n_chains % B
+    if rem:
+        kernels["advance_rem"] = chain_block(advance_chain, rem, f"{p}_kernel_advance_rem")
+    lines = [f"        /* {B} chains per call: code size independent of the model size */",
+             f"        {p}_real g[{P}_N_CHAINS];", "        int c;", "        (void)k;"]
+    for j, nm in enumerate(integrand.name_in()):
+        lines.append(f"        arg[{j}] = {_WRAPPER_ARGS[nm]};")
+    lines += ["        res[0] = g;", f"        {p}_kernel_integrand(arg, res);"]
+    step = {}
+    for j, nm in enumerate(advance_chain.name_in()):
+        if nm == "z":
+            src, step[j] = "e->z[e->zbank]", levels
+        elif nm == "g":
+            src, step[j] = "g", 1
+        elif _per_chain(nm):
+            src, step[j] = f"e->hist[{p}_slot(e, {int(nm[1:])})]", levels
+        else:
+            src = _WRAPPER_ARGS[nm]
+        lines.append(f"        arg[{j}] = {src};")
+    lines += ["        res[0] = e->z[1 - e->zbank];", "        res[1] = e->hist[next];",
+              f"        for (c = 0; c + {B} <= {P}_N_CHAINS; c += {B}) {{",
+              f"            {p}_kernel_advance_block(arg, res);"]
+    lines += [f"            arg[{j}] += {B * s};" for j, s in step.items()]
+    lines += [f"            res[0] += {B * levels};", f"            res[1] += {B * levels};", "        }"]
+    if rem:
+        lines.append(f"        {p}_kernel_advance_rem(arg, res);")
+    return "\n".join(lines) + "\n", kernels
+
+
+# ---------------------------------------------------------------- the solve
+
+class _Ctx:
+    """Values of the solve's arrays while one block is traced: reads of
+    values written outside the block become inputs (fresh symbols, gathered
+    by the C through tables), writes become outputs (scattered)."""
+
+    def __init__(self, arrays, formula=None, numeric=None):
+        self.arrays = arrays
+        self.formula = formula
+        self.numeric = numeric          # global values (straight-line/numeric trace)
+        self.ins = {a: [] for a in arrays}
+        self.syms = {a: [] for a in arrays}
+        self.local = {}
+        self.outs = {}                  # (arr, i) -> value, in order of first write
+        self._fa = {}
+
+    def get(self, arr, i):
+        if (arr, i) in self.local:
+            return self.local[(arr, i)]
+        if self.numeric is not None:
+            return self.numeric[arr][i]
+        s = ca.SX.sym(f"{arr}_{len(self.ins[arr])}")
+        self.ins[arr].append(i)
+        self.syms[arr].append(s)
+        self.local[(arr, i)] = s
+        return s
+
+    def set(self, arr, i, v):
+        self.local[(arr, i)] = v
+        self.outs[(arr, i)] = v
+        if self.numeric is not None:
+            self.numeric[arr][i] = v
+
+    def a_full(self, q):
+        """Nonzero q of the full symmetric A (from the triu nonzeros)."""
+        if q not in self._fa:
+            src, f = self.formula[q]
+            self._fa[q] = f(self.get("A", src))
+        return self._fa[q]
+
+
+class BlockSolve:
+    """``solve`` (LDL^T with CasADi's ordering, ``ldl_solve``, the pivot
+    figure and the residual of :meth:`Regressors._solve_expr`) as loops over
+    small block kernels.
+
+    The operations are those of CasADi's ``casadi_ldl`` / ``casadi_ldl_solve``
+    on the same ordering and of ``_solve_expr``, traced block by block of
+    ``q`` consecutive pivots; blocks with the same traced kernel share one
+    generated kernel, called in a loop with index tables.  The trace is
+    checked against ``reg.kernels["solve"]`` bit for bit on random inputs at
+    generation; if it differs (e.g. ``_solve_expr`` changed), ``ok`` is
+    False and the straight-line kernel is kept.
+    """
+
+    ARRAYS = ("A", "b", "LT", "D", "W", "ST")
+
+    def __init__(self, reg, prefix="msd", max_runs=8, periods=range(1, 9), check=4, target=18):
+        self.ok, self.why = False, ""
+        self.reg, self.prefix = reg, prefix
+        sp = reg.A_sparsity
+        p = sp.size1()
+        self.p = p
+        x = ca.SX.sym("A", sp.nnz())
+        Au = ca.SX(sp, x)
+        A = Au + Au.T - ca.diag(ca.diag(Au))
+        D, LT, perm = ca.ldl(A, True)
+        self.perm = [int(v) for v in perm]
+        self.lt_colind = list(LT.sparsity().colind())
+        self.lt_row = list(LT.sparsity().row())
+        self.n_lt = LT.nnz()
+        spA = A.sparsity()
+        self.a_colind, self.a_row = list(spA.colind()), list(spA.row())
+        self.formula = []
+        a1 = ca.SX.sym("a")
+        for q in range(A.nnz()):
+            dep = _deps(A.nz[q], x)
+            if len(dep) != 1:
+                self.why = "full A entry not a function of one triu nonzero"
+                return
+            self.formula.append((dep[0], ca.Function("fa", [a1], [ca.substitute(A.nz[q], x[dep[0]], a1)])))
+        best = None
+        for q in periods:
+            blocks = self._blocks(q)
+            if blocks is None:
+                continue
+            trace = self._trace_blocks(blocks)
+            n_runs = max(len(trace["F"]["runs"]), len(trace["B"]["runs"]))
+            if best is None or n_runs < best[0]:
+                best = (n_runs, q, blocks, trace)
+            if n_runs <= 3:
+                break
+        if best is None or best[0] > max_runs:
+            self.why = "no periodic block structure"
+            return
+        # blocks of a multiple of the period near ``target`` pivots: fewer
+        # calls (measured on the host, 96 carriages: 6 -> 18 pivots, -7 %)
+        q0 = best[1]
+        q = q0 * max(1, round(target / q0))
+        blocks = self._blocks(q) if q != q0 else None
+        if blocks is not None:
+            trace = self._trace_blocks(blocks)
+            n_runs = max(len(trace["F"]["runs"]), len(trace["B"]["runs"]))
+            if n_runs <= best[0]:
+                best = (n_runs, q, blocks, trace)
+        _, self.q, self.blocks, self.trace = best
+        self.tail = self._tail_kernel()
+        self.ok = self._check(check)
+        if not self.ok:
+            self.why = "the block loops do not reproduce solve bit for bit"
+
+    def _blocks(self, q):
+        p = self.p
+        if p < 2 * q:
+            return None
+        starts = list(range(0, (p // q) * q, q))
+        blocks = [list(range(s, min(s + q, p))) for s in starts]
+        blocks[-1] = list(range(starts[-1], p))      # the last block takes the remainder
+        return blocks
+
+    # -- the operations, per column (casadi_ldl, casadi_ldl_trs, _solve_expr)
+    def _forward_column(self, ctx, c, first):
+        ci, row, perm = self.lt_colind, self.lt_row, self.perm
+        pc = perm[c]
+        # sparse copy of column p[c] of A into the column of L' and d
+        col = {self.a_row[k]: k for k in range(self.a_colind[pc], self.a_colind[pc + 1])}
+        lt = {}
+        for k in range(ci[c], ci[c + 1]):
+            r0 = perm[row[k]]
+            lt[k] = ctx.a_full(col[r0]) if r0 in col else ca.SX(0)
+        d = ctx.a_full(col[pc]) if pc in col else ca.SX(0)
+        w = {}
+        for k in range(ci[c], ci[c + 1]):
+            r = row[k]
+            for k2 in range(ci[r], ci[r + 1]):
+                # casadi_ldl's w is zero off the pattern: SX folds x - l * 0 to x
+                lt[k] = lt[k] - ctx.get("LT", k2) * w.get(row[k2], ca.SX(0))
+            w[r] = lt[k]
+            lt[k] = lt[k] / ctx.get("D", r)
+            d = d - w[r] * lt[k]
+        for k in range(ci[c], ci[c + 1]):
+            ctx.set("LT", k, lt[k])
+        ctx.set("D", c, d)
+        # forward substitution (L), then division by d
+        y = ctx.get("b", pc)
+        for k in range(ci[c], ci[c + 1]):
+            y = y - lt[k] * ctx.get("Y", row[k])
+        ctx.set("Y", c, y)
+        ctx.set("W", c, y / d)
+        # pivot of the equilibrated matrix: running sum (the NaN guard) and minimum
+        dA = ctx.a_full(col[pc]) if pc in col else ca.SX(0)
+        rel = d / dA
+        if first:
+            ctx.set("ST", 0, rel)
+            ctx.set("ST", 1, rel)
+        else:
+            ctx.set("ST", 0, ctx.get("ST", 0) + rel)
+            mn = ctx.get("ST", 1)
+            ctx.set("ST", 1, ca.if_else(rel < mn, rel, mn))
+
+    def _backward_column(self, ctx, c):
+        ci, row = self.lt_colind, self.lt_row
+        wc = ctx.get("W", c)
+        for k in range(ci[c + 1] - 1, ci[c] - 1, -1):
+            ctx.set("W", row[k], ctx.get("W", row[k]) - ctx.get("LT", k) * wc)
+
+    def _trace_blocks(self, blocks):
+        out = {}
+        for phase in ("F", "B"):
+            seq = list(enumerate(blocks)) if phase == "F" else list(reversed(list(enumerate(blocks))))
+            classes, key_of, runs = [], {}, []
+            for j, cols in seq:
+                ctx = _Ctx(self.ARRAYS + ("Y",), self.formula)
+                if phase == "F":
+                    for c in cols:
+                        self._forward_column(ctx, c, c == 0)
+                else:
+                    for c in reversed(cols):
+                        self._backward_column(ctx, c)
+                arrs_in = [a for a in ctx.ins if ctx.ins[a]]
+                outs = {}
+                for (a, i), v in ctx.outs.items():
+                    outs.setdefault(a, []).append((i, v))
+                arrs_out = [a for a in ("LT", "D", "Y", "W", "ST") if a in outs]
+                # inputs and outputs in index order (contiguous ranges: pointers)
+                for a in arrs_in:
+                    order = sorted(range(len(ctx.ins[a])), key=lambda t: ctx.ins[a][t])
+                    ctx.ins[a] = [ctx.ins[a][t] for t in order]
+                    ctx.syms[a] = [ctx.syms[a][t] for t in order]
+                for a in outs:
+                    outs[a].sort(key=lambda iv: iv[0])
+                ins = [ca.vertcat(*ctx.syms[a]) for a in arrs_in]
+                res = [ca.vertcat(*[v for _, v in outs[a]]) for a in arrs_out]
+                fn = ca.Function("blk", ins, res, arrs_in, [a + "_next" for a in arrs_out])
+                key = fn.serialize()
+                if key not in key_of:
+                    key_of[key] = len(classes)
+                    classes.append(dict(fn=fn, ins=arrs_in, outs=arrs_out, tin=[], tout=[]))
+                k = key_of[key]
+                C = classes[k]
+                C["tin"].append([ctx.ins[a] for a in arrs_in])
+                C["tout"].append([[i for i, _ in outs[a]] for a in arrs_out])
+                if runs and runs[-1][0] == k:
+                    runs[-1][2] += 1
+                else:
+                    runs.append([k, j, 1, len(C["tin"]) - 1])
+            out[phase] = dict(classes=classes, runs=runs)
+        return out
+
+    def _tail_kernel(self):
+        """theta is W permuted back; residual and rcond from the running
+        figures (as _solve_expr: J = c - b.theta, rcond = the smallest pivot
+        if it and the pivots' sum are positive)."""
+        p = self.p
+        b, th, c = ca.SX.sym("b", p), ca.SX.sym("theta", p), ca.SX.sym("c")
+        st = ca.SX.sym("ST", 2)
+        J = c - ca.dot(b, th)
+        residual = ca.if_else(J > 0, J, 0) / c
+        rcond = ca.if_else(st[1] > 0, ca.if_else(st[0] > 0, st[1], 0), 0)
+        return J, residual, rcond, (b, th, c, st)
+
+    # -- numeric emulation of the C loops, to check against the kernel -------
+    def _emulate(self, Anz, bv, cv):
+        V = {"A": list(Anz), "b": list(bv), "LT": [None] * self.n_lt, "D": [None] * self.p,
+             "Y": [None] * self.p, "W": [None] * self.p, "ST": [None] * 2}
+        for phase in ("F", "B"):
+            T = self.trace[phase]
+            for k, j, count, start in T["runs"]:
+                C = T["classes"][k]
+                for r in range(start, start + count):
+                    args = [np.array([V[a][i] for i in idx]) for a, idx in zip(C["ins"], C["tin"][r])]
+                    res = C["fn"].call(args)
+                    for a, idx, v in zip(C["outs"], C["tout"][r], res):
+                        for i, x in zip(idx, np.array(v).ravel()):
+                            V[a][i] = float(x)
+        theta = np.zeros(self.p)
+        for i, pi in enumerate(self.perm):
+            theta[pi] = V["W"][i]
+        J, residual, rcond, (b, th, c, st) = self._tail_kernel()
+        f = ca.Function("tail", [b, th, c, st], [rcond, residual])
+        rc, rs = f(bv, theta, cv, np.array(V["ST"]))
+        return theta, float(rc), float(rs)
+
+    def _check(self, trials):
+        rng = np.random.default_rng(7)
+        sp = self.reg.A_sparsity
+        solve = self.reg.kernels["solve"]
+        rows, cols = sp.get_triplet()
+        for t in range(trials):
+            # random SPD matrices on the pattern (and an indefinite one)
+            Aful = np.zeros((self.p, self.p))
+            vals = rng.standard_normal(len(rows)) * 10.0 ** rng.uniform(-3, 3, len(rows))
+            for r_, c_, v in zip(rows, cols, vals):
+                Aful[r_, c_] = Aful[c_, r_] = v
+            if t < trials - 1:
+                Aful += np.diag(np.abs(Aful).sum(1) * rng.uniform(1.0, 3.0, self.p))
+            Anz = np.array([Aful[r_, c_] for r_, c_ in zip(rows, cols)])
+            bv, cv = rng.standard_normal(self.p), float(rng.uniform(1, 10))
+            th_ref, rc_ref, rs_ref = solve(Anz, bv, cv)
+            th, rc, rs = self._emulate(Anz, bv, cv)
+            if not (np.array_equal(np.array(th_ref).ravel(), th) and float(rc_ref) == rc
+                    and float(rs_ref) == rs):
+                return False
+        return True
+
+    # ------------------------------------------------------------ C output
+    def _loops(self):
+        if not hasattr(self, "_loop_cache"):
+            L = {}
+            for phase in ("F", "B"):
+                for k, C in enumerate(self.trace[phase]["classes"]):
+                    ins = [(a, [t[j] for t in C["tin"]]) for j, a in enumerate(C["ins"])]
+                    outs = [(a, [t[j] for t in C["tout"]]) for j, a in enumerate(C["outs"])]
+                    L[(phase, k)] = _Loop(C["fn"], f"{self.prefix}_kernel_solve_{phase}{k}", ins, outs)
+            self._loop_cache = L
+        return self._loop_cache
+
+    def functions(self) -> dict:
+        out = {f"solve_{ph}{k}": lp.fn for (ph, k), lp in self._loops().items()}
+        J, residual, rcond, (b, th, c, st) = self._tail_kernel()
+        out["solve_tail"] = ca.Function(f"{self.prefix}_kernel_solve_tail", [b, th, c, st],
+                                        [rcond, residual], ["b", "theta", "c", "ST"],
+                                        ["rcond", "residual"])
+        return out
+
+    def c_code(self, p: str) -> str:
+        """C of ``static void <p>_solve_blocks(A, b, c, theta, rcond, residual)``."""
+        real = f"{p}_real"
+        src = {a: a for a in ("A", "b", "LT", "D", "Y", "W", "ST")}
+        bufs, tables, body = {}, [], []
+        loops = self._loops()
+        n_arg = max(lp.n_arg for lp in loops.values())
+        n_res = max(lp.n_res for lp in loops.values())
+        for phase in ("F", "B"):
+            T = self.trace[phase]
+            for k, j0, count, start in T["runs"]:
+                C = T["classes"][k]
+                # arrays read and written at the same places go through buffers
+                alias = {a for j, a in enumerate(C["ins"]) if a in C["outs"]
+                         and any(set(ti[j]) & set(to[C["outs"].index(a)])
+                                 for ti, to in zip(C["tin"], C["tout"]))}
+                what = "factor, forward substitution" if phase == "F" else "back substitution"
+                body.append(f"    /* {what}: {count} block(s) of {self.q} pivots */")
+                body += loops[(phase, k)].c_run(p, f"{p}_kernel_solve_{phase}{k}", src, start, count,
+                                                bufs, tables, f"sv{phase}{k}_{start}", alias)
+        tables.append(_c_table(f"{p}_sv_perm", [self.perm]))
+        decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
+        return ("".join(tables) + f"""
+/* The normal equations solved by loops over block kernels: the operations of
+ * the straight-line solve kernel (CasADi's LDL^T on its ordering, the
+ * substitutions, the pivot figure), {self.q} pivots per block, bit for bit */
+static void {p}_solve_blocks(const {real} *A, const {real} *b, const {real} *c,
+                            {real} *theta, {real} *rcond, {real} *residual)
+{{
+    {real} LT[{self.n_lt}], D[{self.p}], Y[{self.p}], W[{self.p}], ST[2];
+{decl}    const {real} *arg[{max(n_arg, 4)}];
+    {real} *res[{max(n_res, 2)}];
+    int r, k = 0;
+    (void)k;
+""" + "\n".join(body) + f"""
+    for (k = 0; k < {self.p}; ++k) {{
+        theta[{p}_sv_perm[0][k]] = W[k];
+    }}
+    arg[0] = b;
+    arg[1] = theta;
+    arg[2] = c;
+    arg[3] = ST;
+    res[0] = rcond;
+    res[1] = residual;
+    {p}_kernel_solve_tail(arg, res);
+}}
+""")
+
+
+def _affine_slots(rows, max_width=64):
+    """Per slot ``(i0, step)`` with index ``i0 + step * r`` in row r, or None."""
+    if not rows or len(rows[0]) > max_width:
+        return None
+    out = []
+    for t in range(len(rows[0])):
+        col = [r[t] for r in rows]
+        step = col[1] - col[0] if len(col) > 1 else 0
+        if any(v != col[0] + step * i for i, v in enumerate(col)):
+            return None
+        out.append((col[0], step))
+    return out
+
+
+def _affine(i0, step, start):
+    return f"{i0} + {step} * (r - {start})" if step else f"{i0}"
+
+
+def _c_table(name, rows):
+    body = ",\n    ".join("{" + ", ".join(map(str, r)) + "}" for r in rows)
+    return f"static const int {name}[{len(rows)}][{len(rows[0])}] = {{\n    {body}\n}};\n"
+
+
+# ------------------------------------------- loops over kernels, in C
+
+MIN_RUN = 4  #: shortest contiguous run passed to a loop kernel as a pointer
+
+
+def _segments(rows, min_run=None):
+    """Slot positions split into runs that are contiguous in every row
+    (``min_run`` or more entries: passed as a pointer) and the groups of
+    shorter runs between them (moved through a buffer):
+    ``[(t0, length, contiguous), ...]``."""
+    min_run = MIN_RUN if min_run is None else min_run
+    n = len(rows[0]) if rows else 0
+    runs, t0 = [], 0
+    for t in range(1, n + 1):
+        if t == n or any(r[t] != r[t - 1] + 1 for r in rows):
+            runs.append((t0, t - t0))
+            t0 = t
+    segs = []
+    for t0, ln in runs:
+        if ln >= min_run:
+            segs.append((t0, ln, True))
+        elif segs and not segs[-1][2]:
+            segs[-1] = (segs[-1][0], segs[-1][1] + ln, False)
+        else:
+            segs.append((t0, ln, False))
+    return segs
+
+
+class _Loop:
+    """One class of loop kernels and its C: every array input and output is
+    split into runs contiguous in every call, so that a run whose start is
+    affine in the loop index is passed as a pointer into the array (no copy);
+    other runs go through a local buffer (affine unrolled moves or tables).
+
+    ``ins``/``outs``: lists of ``(array, rows)`` (rows: per call, the array
+    indices of the Function's input/output entries, in order) -- or
+    ``(None, c_expr)`` for a scalar input passed by pointer."""
+
+    def __init__(self, fn: ca.Function, name: str, ins, outs):
+        self.ins, self.outs = ins, outs
+        self.seg_in = [(_segments(r) if a is not None else None) for a, r in ins]
+        self.seg_out = [_segments(r) for a, r in outs]
+        new_in, args, names_in = [], [], []
+        for j, ((a, r), segs) in enumerate(zip(ins, self.seg_in)):
+            if segs is None:
+                s = ca.SX.sym(fn.name_in(j), fn.sparsity_in(j))
+                new_in.append(s)
+                names_in.append(fn.name_in(j))
+                args.append(s)
+                continue
+            parts = []
+            for t0, ln, _ in segs:
+                s = ca.SX.sym(f"{fn.name_in(j)}_{t0}", ln)
+                parts.append(s)
+                new_in.append(s)
+                names_in.append(f"{fn.name_in(j)}_{t0}")
+            args.append(ca.vertcat(*parts) if parts else ca.SX(fn.sparsity_in(j)))
+        res = fn.call(args)
+        new_out, names_out = [], []
+        for j, segs in enumerate(self.seg_out):
+            for t0, ln, _ in segs:
+                new_out.append(res[j][t0:t0 + ln])
+                names_out.append(f"{fn.name_out(j)}_{t0}")
+        self.fn = ca.Function(name, new_in, new_out, names_in, names_out)
+        self.n_arg, self.n_res = len(new_in), len(new_out)
+
+    def c_run(self, p, kernel, src, start, count, bufs, tables, tag, alias=()):
+        """C lines of the calls ``start .. start + count - 1`` of this class."""
+        setup, pre, gather, scatter = [], [], [], []
+        # an array read and written at the same place in one call goes
+        # through buffers (kernel results must not alias its arguments)
+        alias = set(alias)
+        for a_in, r_in in self.ins:
+            for a_out, r_out in self.outs:
+                if a_in is not None and src[a_in] == src[a_out] and any(
+                        set(ri) & set(ro) for ri, ro in zip(r_in, r_out)):
+                    alias |= {a_in, a_out}
+        ia = 0
+        for j, ((a, rows), segs) in enumerate(zip(self.ins, self.seg_in)):
+            if segs is None:
+                setup.append(f"    arg[{ia}] = {rows};")
+                ia += 1
+                continue
+            rows = rows[start:start + count]
+            for t0, ln, contiguous in segs:
+                aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
+                if aff is not None and a not in alias:
+                    pre.append(f"        arg[{ia}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
+                else:
+                    b = f"in{ia}"
+                    bufs[b] = max(bufs.get(b, 0), ln)
+                    setup.append(f"    arg[{ia}] = {b};")
+                    gather += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
+                                     f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_i{ia}", True)
+                ia += 1
+        ir = 0
+        for j, ((a, rows), segs) in enumerate(zip(self.outs, self.seg_out)):
+            rows = rows[start:start + count]
+            for t0, ln, contiguous in segs:
+                aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
+                if aff is not None and a not in alias:
+                    pre.append(f"        res[{ir}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
+                else:
+                    b = f"out{ir}"
+                    bufs[b] = max(bufs.get(b, 0), ln)
+                    setup.append(f"    res[{ir}] = {b};")
+                    scatter += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
+                                      f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_o{ir}", False)
+                ir += 1
+        return (setup + [f"    for (r = {start}; r < {start + count}; ++r) {{"] + pre + gather
+                + [f"        {kernel}(arg, res);"] + scatter + ["    }"])
+
+
+def _moves(rows, local, glob, start, p, tables, name, load):
+    """Unrolled affine moves between a local buffer and an array, or a
+    table-driven loop."""
+    slots = _affine_slots(rows)
+    if slots is not None:
+        out = []
+        for t, (i0, st) in enumerate(slots):
+            lo, gl = local.format(t=t), glob.format(i=_affine(i0, st, start))
+            out.append(f"        {lo} = {gl};" if load else f"        {gl} = {lo};")
+        return out
+    tables.append(_c_table(f"{p}_{name}", rows))
+    lo, gl = local.format(t="k"), glob.format(i=f"{p}_{name}[r - {start}][k]")
+    return [f"        for (k = 0; k < {len(rows[0])}; ++k) {{",
+            f"            {lo} = {gl};" if load else f"            {gl} = {lo};", "        }"]
