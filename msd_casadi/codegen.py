@@ -468,8 +468,7 @@ typedef struct {{
     {p}_real b[2][{P}_N_PARAMS];           /* right-hand side */
     {p}_real c[2];                         /* integral of |Q|^2 */
     {p}_real hist[{P}_N_HIST + 1][{P}_N_Z];  /* integrand history, a ring */
-/*START*/    {p}_real scratch[3][{P}_N_Z];          /* history out of the start-up rebuild */
-/*END START*/    {p}_real theta_window[{P}_N_PARAMS];   /* current window's latest ready estimate */
+    {p}_real theta_buf[2][{P}_N_PARAMS];   /* current window's latest ready estimate: [tw] */
     {p}_real theta_last[{P}_N_PARAMS];     /* last completed window's estimate */
     {p}_real rcond;                        /* conditioning figure at the last solve */
     {p}_real residual;                     /* relative fit residual at the last solve */
@@ -478,7 +477,7 @@ typedef struct {{
     long steps;                            /* steps taken in the current window */
     long since_solve;
     long samples;                          /* samples accepted since reset */
-    int bank, zbank, ring;                 /* banks of A/b/c and of z; f_n in hist[ring] */
+    int bank, zbank, ring, tw;             /* banks of A/b/c, z, theta_buf; f_n in hist[ring] */
     int started, restart_pending, window_ready, have_last, hold, solve_every;
 }} {p}_estimator_t;
 
@@ -512,6 +511,13 @@ int {p}_estimator_parameters(const {p}_estimator_t *e, {p}_real theta[{P}_N_PARA
 /** Conditioning figure of the current window's normal matrix (0 if none). */
 {p}_real {p}_estimator_rcond(const {p}_estimator_t *e);
 
+/** Relative fit residual at the last solve (at a window's end: of the window
+ *  just closed), int |P theta - Q|^2 / int |Q|^2 (1 before any solve):
+ *  about the noise level on a good model, large when the model misses an
+ *  element (a damage or model-change indicator).  Meaningful when that
+ *  solve gave an estimate. */
+{p}_real {p}_estimator_residual(const {p}_estimator_t *e);
+
 #endif /* {P}_ESTIMATOR_H */
 """
 
@@ -520,15 +526,17 @@ _ESTIMATOR_C = _BANNER + """#include "{p}_estimator.h"
 
 #include <math.h>   /* isfinite: a macro, no libm call */
 
+/* 1 if every v[i] is finite: an Inf or NaN makes the sum non-finite, and the
+ * scale 2^-100 keeps any sum of finite values far from overflow (one test
+ * instead of one per value, no branch in the loop) */
 static int {p}_all_finite(const {p}_real *v, int n)
 {{
+    {p}_real sum = 0.0{lit};
     int i;
     for (i = 0; i < n; ++i) {{
-        if (!isfinite(v[i])) {{
-            return 0;
-        }}
+        sum += v[i] * 7.8886090522101181e-31{lit};
     }}
-    return 1;
+    return isfinite(sum) ? 1 : 0;
 }}
 
 static void {p}_zero({p}_real *v, int n)
@@ -562,6 +570,7 @@ static void {p}_begin_window({p}_estimator_t *e, const {p}_real *y, const {p}_re
     e->bank = 0;
     e->zbank = 0;
     e->ring = 0;
+    e->tw = 0;
     {p}_zero(e->z[0], {P}_N_Z);
     {p}_zero(e->A[0], {P}_N_A);
     {p}_zero(e->b[0], {P}_N_PARAMS);
@@ -576,14 +585,13 @@ static void {p}_begin_window({p}_estimator_t *e, const {p}_real *y, const {p}_re
     e->steps = 0;
     e->since_solve = 0;
     e->window_ready = 0;
-    e->rcond = 0.0{lit};
-    e->residual = 1.0{lit};
+    e->rcond = 0.0{lit};   /* the residual stays the last solve's (a closed window's) */
 }}
 
 static void {p}_end_window({p}_estimator_t *e)
 {{
     if (e->window_ready) {{
-        {p}_copy(e->theta_last, e->theta_window, {P}_N_PARAMS);
+        {p}_copy(e->theta_last, e->theta_buf[e->tw], {P}_N_PARAMS);
         e->have_last = 1;
     }}
     e->window_ready = 0;
@@ -591,7 +599,7 @@ static void {p}_end_window({p}_estimator_t *e)
 
 {solve_loop}static void {p}_solve({p}_estimator_t *e)
 {{
-    {p}_real theta[{P}_N_PARAMS];
+    {p}_real *theta = e->theta_buf[1 - e->tw];  /* becomes the estimate if ready */
     {p}_real rcond, residual;
 /*SOLVELOOP*/    {p}_solve_blocks(e->A[e->bank], e->b[e->bank], &e->c[e->bank], theta, &rcond, &residual);
 /*END SOLVELOOP*//*SOLVEUNROLL*/    const {p}_real *arg[3];
@@ -607,7 +615,7 @@ static void {p}_end_window({p}_estimator_t *e)
     e->residual = residual;
     e->since_solve = 0;
     if (rcond > e->min_rcond && {p}_all_finite(theta, {P}_N_PARAMS)) {{
-        {p}_copy(e->theta_window, theta, {P}_N_PARAMS);
+        e->tw = 1 - e->tw;
         e->window_ready = 1;
     }}
 }}
@@ -617,24 +625,24 @@ static void {p}_end_window({p}_estimator_t *e)
 /*START*/static void {p}_rebuild({p}_estimator_t *e)
 {{
     /* every chain rebuilt from the cubic through the window's first four
-     * samples; hist holds the level-1 integrands at t0..t3 */
+     * samples; hist holds the level-1 inputs at t0..t3 (copied first: the
+     * chain's rebuilt history overwrites them in place) */
     const {p}_real *arg[6];
     {p}_real *res[4];
+    {p}_real g[4];
     int c, k;
     for (c = 0; c < {P}_N_CHAINS; ++c) {{
         for (k = 0; k < 4; ++k) {{
-            arg[k] = &e->hist[{p}_slot(e, 3 - k)][c * {P}_N_LEVELS];
+            g[k] = e->hist[{p}_slot(e, 3 - k)][c * {P}_N_LEVELS];
+            arg[k] = &g[k];
         }}
         arg[4] = &e->h;
         arg[5] = &e->T;
         res[0] = &e->z[e->zbank][c * {P}_N_LEVELS];
         for (k = 0; k < 3; ++k) {{
-            res[1 + k] = &e->scratch[k][c * {P}_N_LEVELS];
+            res[1 + k] = &e->hist[{p}_slot(e, k)][c * {P}_N_LEVELS];
         }}
         {p}_kernel_rebuild_chain(arg, res);
-    }}
-    for (k = 0; k < 3; ++k) {{
-        {p}_copy(e->hist[{p}_slot(e, k)], e->scratch[k], {P}_N_Z);
     }}
 }}
 
@@ -732,6 +740,7 @@ void {p}_estimator_reset({p}_estimator_t *e)
     }}
     e->started = 0;
     e->restart_pending = 0;
+    e->tw = 0;
     e->window_ready = 0;
     e->have_last = 0;
     e->samples = 0;
@@ -807,7 +816,7 @@ int {p}_estimator_parameters(const {p}_estimator_t *e, {p}_real theta[{P}_N_PARA
     if (e->have_last && (e->hold || !e->window_ready)) {{
         src = e->theta_last;
     }} else if (e->window_ready) {{
-        src = e->theta_window;
+        src = e->theta_buf[e->tw];
     }} else {{
         return {P}_NOT_READY;
     }}
@@ -818,6 +827,11 @@ int {p}_estimator_parameters(const {p}_estimator_t *e, {p}_real theta[{P}_N_PARA
 {p}_real {p}_estimator_rcond(const {p}_estimator_t *e)
 {{
     return e == 0 ? 0.0{lit} : e->rcond;
+}}
+
+{p}_real {p}_estimator_residual(const {p}_estimator_t *e)
+{{
+    return e == 0 ? 1.0{lit} : e->residual;
 }}
 """
 

@@ -376,14 +376,33 @@ def long_record(work):
     return path
 
 
-def _trace(build: Build, record: Path):
+def _trace(build: Build, record: Path, residuals=None):
     out = run([build.dir / "trace", record, WINDOW_END_STEPS, 1e-4, 0.5]).stdout
     est = {}
     for line in out.splitlines():
-        k, status, *theta = line.split()
+        k, status, resid, *theta = line.split()
+        if residuals is not None:
+            residuals[int(k)] = float.fromhex(resid)
         if int(status) == 0 and theta:
             est[int(k)] = np.array([float.fromhex(v) for v in theta])
     return est
+
+
+def test_residual_accessor_equals_python_at_window_ends(builds, long_record):
+    # msd_estimator_residual: the fit residual of the last solve, here of each
+    # 0.5 s window just closed; the double module equals the Python history
+    from msd_casadi import AlgebraicEstimator
+    b_d = host_build(builds, "gcc", "double")
+    res_c = {}
+    _trace(b_d, long_record, res_c)
+    raw = np.fromfile(long_record, dtype=np.float64).reshape(-1, 12)[:50001]
+    t = np.arange(raw.shape[0]) * 1e-4
+    est = AlgebraicEstimator(window=0.5).fit(t, raw[:, :6], raw[:, 6:], record_every=1)
+    ends = list(range(WINDOW_END_STEPS, 50001, WINDOW_END_STEPS))
+    py = est.history_["residual"][ends]
+    c = np.array([res_c[k] for k in ends])
+    assert np.all(np.isfinite(py)) and np.all(py < 1e-6)     # exact data: round-off level
+    np.testing.assert_allclose(c, py, rtol=1e-9, atol=0)
 
 
 def test_float_module_within_documented_bound_of_double_on_60s(builds, long_record):

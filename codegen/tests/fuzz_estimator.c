@@ -141,11 +141,15 @@ static void fz_check_report(void)
         fz_fail("parameters() accepted a NULL pointer");
     }
     (void)msd_estimator_rcond(&fz.e);
+    (void)msd_estimator_residual(&fz.e);
     if (!fz_unchanged()) {
-        fz_fail("rcond() or parameters(NULL) modified the estimator");
+        fz_fail("rcond(), residual() or parameters(NULL) modified the estimator");
     }
     if (msd_estimator_rcond(NULL) != (msd_real)0.0) {
         fz_fail("rcond(NULL) is not 0");
+    }
+    if (msd_estimator_residual(NULL) != (msd_real)1.0) {
+        fz_fail("residual(NULL) is not 1");
     }
 }
 

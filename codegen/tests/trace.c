@@ -4,7 +4,7 @@
  *   trace SAMPLES K DT WINDOW
  *
  * SAMPLES: a binary file of doubles, N_DOF positions then N_INPUTS forces
- * per sample.  Output lines: "k status theta_1 .. theta_p".  Used by the
+ * per sample.  Output lines: "k status residual theta_1 .. theta_p".  Used by the
  * tests to measure the float module's error on long records, and by the
  * benchmarks to time the update. */
 #define _POSIX_C_SOURCE 199309L
@@ -25,7 +25,7 @@ static void report(long k, int status, const msd_estimator_t *est)
 {
     msd_real theta[MSD_N_PARAMS];
     int i;
-    printf("%ld %d", k, status);
+    printf("%ld %d %a", k, status, (double)msd_estimator_residual(est));
     if (msd_estimator_parameters(est, theta) == MSD_OK) {
         for (i = 0; i < MSD_N_PARAMS; ++i) {
             printf(" %a", (double)theta[i]);
