@@ -482,14 +482,14 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     assert replay_summary(out)["line"] == replay_summary(host.output("replay_plain"))["line"]
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean <= 3000                       # measured: 2892 (max 2920), default estimator
+    assert mean <= 3000                       # measured: 2832 (max 2840), default estimator
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
           f"({fig['stack_path']}), calls {fig['calls']}")
     assert fig["stack_method"] == "callgraph"
-    assert flash <= 16 * 1024                 # measured: 13,116 B
-    assert state + stack <= 4 * 1024          # measured: 2,988 + 528 = 3,516 B
+    assert flash <= 16 * 1024                 # measured: 13,384 B
+    assert state + stack <= 4 * 1024          # measured: 2,348 + 504 = 2,852 B
     assert "__aeabi_d" not in fig["calls"]    # no software double in the float module
 
 
