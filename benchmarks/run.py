@@ -216,7 +216,7 @@ def main(argv=None):
     _log(f"memory child: peak {peak:.0f} MB (VmHWM {child['vm_hwm_mb']:.0f} MB), "
          f"baseline {child['baseline_mb']:.0f} MB")
     big = not quick
-    tab.add("b", f"fit() peak RSS, fresh process, {N} samples, backend={backend_big}",
+    tab.add("b", f"fit() peak RSS, fresh process, {N} samples, plain estimator, backend={backend_big}",
             f"{peak:.0f} MB (baseline after loading the record {child['baseline_mb']:.0f} MB, "
             f"so fit adds {peak - child['baseline_mb']:.0f} MB; VmHWM {child['vm_hwm_mb']:.0f} MB)",
             "< 500 MB" if big else "", (peak < 500) if big else None)
@@ -239,13 +239,23 @@ def main(argv=None):
     est_vm = msd.AlgebraicEstimator(backend="vm", **PLAIN).fit(rec.t, rec.y, rec.u, record_every=100)
     t_vm = time.perf_counter() - t0
     _log(f"fit vm {t_vm:.2f} s")
-    tab.add("b", f"fit(record_every=100), backend={backend_big}, first call (incl. JIT compile)",
-            f"{t_cold:.2f} s", "< 3 s" if big else "", (t_cold < 3) if big else None)
-    tab.add("b", f"fit(record_every=100), backend={backend_big}, compiled (best of {len(warm)})",
-            f"{t_warm:.2f} s = {1e6 * t_warm / N:.2f} us/sample", "< 3 s" if big else "",
-            (t_warm < 3) if big else None)
-    tab.add("b", "fit(record_every=100), backend=vm",
+    tab.add("b", f"fit(record_every=100), plain estimator, backend={backend_big}, first call (incl. JIT "
+            "compile)", f"{t_cold:.2f} s", "< 3 s" if big else "", (t_cold < 3) if big else None)
+    tab.add("b", f"fit(record_every=100), plain estimator, backend={backend_big}, compiled (best of "
+            f"{len(warm)})", f"{t_warm:.2f} s = {1e6 * t_warm / N:.2f} us/sample",
+            "< 3 s" if big else "", (t_warm < 3) if big else None)
+    tab.add("b", "fit(record_every=100), plain estimator, backend=vm",
             f"{t_vm:.2f} s = {1e6 * t_vm / N:.2f} us/sample")
+    # the default estimator (filtered chains) on the same record: compile once, then time
+    msd.AlgebraicEstimator(backend=backend_big).fit(rec.t[:300000], rec.y[:300000],
+                                                    rec.u[:300000], record_every=100)
+    t0 = time.perf_counter()
+    msd.AlgebraicEstimator(backend=backend_big).fit(rec.t, rec.y, rec.u, record_every=100)
+    t_def = time.perf_counter() - t0
+    tab.add("b", f"fit(record_every=100), default estimator, backend={backend_big}, compiled",
+            f"{t_def:.2f} s = {1e6 * t_def / N:.2f} us/sample", "< 3 s" if big else "",
+            (t_def < 3) if big else None)
+    results["batch_default_s"] = t_def
     same_vm = float(np.max(np.abs(est_vm.theta_ / est_big.theta_ - 1)))
     results["batch"] = dict(N=N, backend=backend_big, cold_s=t_cold, warm_s=warm, vm_s=t_vm,
                             jit_vs_vm_rel=same_vm, err=_group_max(_rel_err(est_big.theta_, truth)))
@@ -261,9 +271,10 @@ def main(argv=None):
     _log(f"numpy reference {t_ref:.2f} s, agreement {agree_big:.1e}")
     tab.add("c", f"numpy reference (vectorised, chunked), same {N} samples (best of {len(ref_times)})",
             f"{t_ref:.2f} s = {1e6 * t_ref / N:.2f} us/sample")
-    tab.add("c", "ratio batch path / numpy reference (compiled; first call; vm)",
+    tab.add("c", "ratio batch path (plain estimator) / numpy reference (compiled; first call; vm)",
             f"{t_warm / t_ref:.2f}; {t_cold / t_ref:.2f}; {t_vm / t_ref:.2f}")
-    tab.add("c", f"agreement package vs reference, {duration:g} s record (am4, max rel.)",
+    tab.add("c", f"agreement package (plain estimator) vs reference, {duration:g} s record (am4, "
+            "max rel.)",
             f"{agree_big:.1e} (jit vs vm: {same_vm:.1e})", "~1e-9", agree_big < 1e-9)
     results["reference_big"] = dict(seconds=ref_times, agreement=agree_big, cond=cond_ref)
     del rec, est_cold, est_big, est_vm
@@ -280,13 +291,23 @@ def main(argv=None):
         worst = max(err.values())
         tr = est.t_ready_
         results["noise_free"][quad] = dict(err=err, t_ready=tr, agreement=agree)
-        tab.add("d", f"noise-free max rel. error at t = 1 s, {quad}",
+        tab.add("d", f"noise-free max rel. error at t = 1 s, plain estimator, {quad}",
                 ", ".join(f"{g} {v:.1e}" for g, v in err.items()), "<= 1e-5", worst <= 1e-5)
-        tab.add("d", f"noise-free ready time, {quad}",
+        tab.add("d", f"noise-free ready time, plain estimator, {quad}",
                 "never" if tr is None else f"{1e3 * tr:.1f} ms", "well before 0.1 s",
                 tr is not None and tr < 0.05)
-        tab.add("c", f"agreement package vs reference, 1 s record ({quad}, max rel.)",
+        tab.add("c", f"agreement package (plain estimator) vs reference, 1 s record ({quad}, max rel.)",
                 f"{agree:.1e}", "~1e-9", agree < 1e-9)
+
+    est = msd.AlgebraicEstimator().fit(rec1.t, rec1.y, rec1.u, record_every=100)
+    err = _group_max(_rel_err(est.theta_, truth))
+    results["noise_free"]["default"] = dict(err=err, t_ready=est.t_ready_)
+    tab.add("d", "noise-free max rel. error at t = 1 s, default estimator (nu = 1, filtered, "
+            "weighted)", ", ".join(f"{g} {v:.1e}" for g, v in err.items()), "<= 1e-5",
+            max(err.values()) <= 1e-5)
+    tab.add("d", "noise-free ready time, default estimator",
+            "never" if est.t_ready_ is None else f"{1e3 * est.t_ready_:.1f} ms",
+            "well before 0.1 s", est.t_ready_ is not None and est.t_ready_ < 0.05)
 
     # ---- (a) streaming cost per sample ----------------------------------------------------
     n_stream, n_rep = (500, 1) if quick else (2000, 3)
@@ -300,7 +321,8 @@ def main(argv=None):
         per_sample.append((time.perf_counter() - t0) / n_stream)
     t_stream = min(per_sample)
     results["streaming"] = dict(samples=n_stream, seconds_per_sample=per_sample, ready=res.ready)
-    tab.add("a", f"streaming update(y, u) in Python, {n_stream} samples (best of {n_rep})",
+    tab.add("a", f"streaming update(y, u) in Python, default estimator, {n_stream} samples (best of "
+            f"{n_rep})",
             f"{1e6 * t_stream:.0f} us/sample = {t_stream / DT:.2f} x the {1e6 * DT:.0f} us "
             "sample time")
     _log(f"streaming {1e6 * t_stream:.0f} us/sample")
