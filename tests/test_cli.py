@@ -5,7 +5,9 @@ import sys
 import numpy as np
 import pytest
 
+import msd_casadi as msd
 from msd_casadi.cli import EXIT_BAD_INPUT, EXIT_NOT_READY, main
+from msd_casadi.errors import InputError
 from msd_casadi.io import read_record, write_csv
 
 
@@ -147,3 +149,45 @@ def test_codegen_command_rejects_bad_prefix(tmp_path, capsys):
     assert main(["codegen", "--dof", "3", "--out", str(tmp_path / "m"), "--prefix", "9x"]) == EXIT_BAD_INPUT
     assert "prefix" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
+
+
+def test_identify_estimator_options_select_the_plain_estimator(sim_csv, tmp_path, capsys):
+    # --extra-integrations 0 --filter-rate 0 --weight-power 0 is msd.PLAIN; the default differs
+    t, y, u = read_record(sim_csv)
+    noisy = tmp_path / "noisy.npz"
+    np.savez(noisy, t=t, y=y + 1e-5 * np.random.default_rng(3).standard_normal(y.shape), u=u)
+    outs = {}
+    for name, opts in (("plain", ["--extra-integrations", "0", "--filter-rate", "0",
+                                  "--weight-power", "0"]), ("default", [])):
+        out = tmp_path / f"{name}.json"
+        assert main(["identify", str(noisy), "--out", str(out), *opts]) == 0
+        outs[name] = json.loads(out.read_text())["parameters"]
+        printed = capsys.readouterr().out
+        assert ("pure integrators" in printed) == (name == "plain")
+    with np.load(noisy) as d:
+        ref = msd.AlgebraicEstimator(**msd.PLAIN).fit(d["t"], d["y"], d["u"]).theta_
+    got = np.concatenate([outs["plain"][k] for k in "mck"])
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
+    assert not np.allclose(np.concatenate([outs["default"][k] for k in "mck"]), ref, rtol=1e-9)
+
+
+def test_estimator_options_refuse_negative_values(tmp_path, capsys):
+    for opt in ("--filter-rate", "--weight-power"):
+        with pytest.raises(SystemExit) as exc:
+            main(["identify", "x.csv", opt, "-1"])
+        assert exc.value.code == EXIT_BAD_INPUT
+    # and the API names the problem
+    with pytest.raises(InputError, match="filter_rate"):
+        msd.AlgebraicEstimator(filter_rate=-1.0)
+    with pytest.raises(InputError, match="weight_power"):
+        msd.AlgebraicEstimator(weight_power=float("nan"))
+
+
+def test_codegen_command_writes_the_estimator_settings(tmp_path, capsys):
+    out = tmp_path / "mod"
+    assert main(["codegen", "--dof", "2", "--out", str(out), "--extra-integrations", "2",
+                 "--filter-rate", "50", "--weight-power", "3"]) == 0
+    config = (out / "msd_config.h").read_text()
+    assert "#define MSD_EXTRA_INTEGRATIONS 2" in config
+    assert "#define MSD_FILTER_RATE 50.0" in config and "#define MSD_WEIGHT_POWER 3.0" in config
+    assert "#define MSD_N_LEVELS 6" in config   # filtered layout: nu + 4 levels per position
