@@ -271,7 +271,7 @@ def _try_refine():
 
 
 def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log=print,
-              methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe"),
+              methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe", "oe_same"),
               sindy_grid=SINDY_GRID, oe_seeds=3):
     """... ``oe_seeds``: scipy's output-error fit, by far the slowest peer
     (15 s per fit at 2 s), runs on the first ``oe_seeds`` realisations only;
@@ -329,6 +329,13 @@ def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log
                     (th, nfev), w = timed(oe_fit, t, y, u, th_start, x0_start, th_scale, x0_scale)
                     ests["oe"].append(th / truth - 1)
                     times["oe"].append(w)
+                # scipy from refine's own start (the algebraic estimate and the least-squares
+                # initial state for it): the like-for-like speed comparison with refine
+                if "oe_same" in methods and i_rec < oe_seeds and sig > 0 and alg_th[-1] is not None:
+                    x0_alg = msd.initial_state(model, t, y, u, alg_th[-1])
+                    (th, nfev), w = timed(oe_fit, t, y, u, alg_th[-1], x0_alg, th_scale, x0_scale)
+                    ests["oe_same"].append(th / truth - 1)
+                    times["oe_same"].append(w)
             if "sindy_tuned" in methods:  # window chosen by the true error, per case
                 best = None
                 for wl in sindy_grid:
@@ -359,6 +366,7 @@ LABELS = {
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
     "sindy_tuned": "PySINDy, smoothing window tuned with the truth",
     "oe": "scipy least_squares LM output error, start +-30 %",
+    "oe_same": "scipy least_squares LM output error, from refine's start (algebraic estimate)",
 }
 
 
@@ -394,5 +402,20 @@ def peer_figures(tab, results, quick, log=print):
             runs = max(out[(T, s)][meth]["n"] for s in sigmas if meth in out[(T, s)])
             tab.add("g", f"{LABELS[meth]}, T = {T:g} s: m / c / k RMS rel. err. "
                     f"({runs} seeds)", "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit")
+    # refine's speed against scipy's output-error fit on the same records (noisy ones)
+    for other, what in (("oe", "started +-30 % off"), ("oe_same", "from refine's start")):
+        ratios = []
+        for T in windows:
+            t_r = [out[(T, s)]["refine"]["time"] for s in sigmas
+                   if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]]
+            t_o = [out[(T, s)][other]["time"] for s in sigmas
+                   if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]]
+            if t_r:
+                ratios.append((T, np.mean(t_o) / np.mean(t_r)))
+        if ratios:
+            lo = min(r for _, r in ratios)
+            tab.add("g", f"speed-up of refine over scipy's output-error fit {what}, T = "
+                    + " / ".join(f"{T:g}" for T, _ in ratios) + " s (noisy records)",
+                    " / ".join(f"{r:.0f}x" for _, r in ratios), ">= 10x", None if quick else lo >= 10)
     tab.add("g", "peer comparison wall time (whole section)", f"{total:.0f} s")
     return out
