@@ -77,7 +77,7 @@ def c_figures(tab, results, quick):
         fw = {}
         # the default estimator in both precisions, and the plain one (nu = 0,
         # pure integrators, unweighted) in float for comparison
-        plain = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0)
+        plain = msd.PLAIN
         for prec, cfg in (("float", {}), ("double", {}), ("float_plain", plain)):
             vec = Path(tmp) / f"vec_{prec}.txt"
             write_vectors(vec, short.t, short.y, short.u, **cfg)

@@ -30,13 +30,18 @@ GROUPS = {"m": slice(0, 6), "c": slice(6, 12), "k": slice(12, 19)}
 
 
 # -- helpers ------------------------------------------------------------------
-def _rss_mb() -> float:
-    """Current resident set size of this process, MB (Linux)."""
+def _proc_status_mb(field: str) -> float:
+    """A memory field of /proc/self/status (kB there), MB; NaN if absent (not Linux)."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def _rss_mb() -> float:
+    """Current resident set size of this process, MB (Linux)."""
+    return _proc_status_mb("VmRSS")
 
 
 def _maxrss_mb(who) -> float:
@@ -103,11 +108,7 @@ class Table:
 # -- the memory-measuring children ----------------------------------------------------
 def _vm_hwm_mb() -> float:
     """Peak RSS of this process's address space since exec (VmHWM), MB."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+    return _proc_status_mb("VmHWM")
 
 
 def fit_child(npz_path: str, backend: str) -> None:

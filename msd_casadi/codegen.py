@@ -33,7 +33,7 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
-from .estimator import DEFAULTS, _model_key, _regressors
+from .estimator import DEFAULTS, _model_key, _regressors, check_settings
 from .codegen_loops import BlockSolve, RowAccumulate, chain_loop_c
 from .model import Model, chain
 
@@ -233,13 +233,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         if val is not None:
             cfg[key] = val
     extra_integrations = cfg["extra_integrations"]
-    if int(extra_integrations) != extra_integrations or extra_integrations < 0:
-        raise InputError(f"extra_integrations must be an integer >= 0, got {extra_integrations!r}")
-    for key in ("filter_rate", "weight_power"):
-        if not (np.isfinite(cfg[key]) and cfg[key] >= 0):
-            raise InputError(f"{key} must be a number >= 0, got {cfg[key]!r}")
-    if quadrature not in ("am4", "trapezoid"):
-        raise InputError(f"quadrature must be 'am4' or 'trapezoid', got {quadrature!r}")
+    check_settings(extra_integrations, quadrature, cfg["filter_rate"], cfg["weight_power"])
     reg = _regressors(model, int(extra_integrations), quadrature, float(cfg["filter_rate"]),
                       float(cfg["weight_power"]))
     P = prefix.upper()
@@ -570,7 +564,6 @@ static void {p}_begin_window({p}_estimator_t *e, const {p}_real *y, const {p}_re
     e->bank = 0;
     e->zbank = 0;
     e->ring = 0;
-    e->tw = 0;
     {p}_zero(e->z[0], {P}_N_Z);
     {p}_zero(e->A[0], {P}_N_A);
     {p}_zero(e->b[0], {P}_N_PARAMS);

@@ -899,38 +899,34 @@ class _Loop:
                 if a_in is not None and src[a_in] == src[a_out] and any(
                         set(ri) & set(ro) for ri, ro in zip(r_in, r_out)):
                     alias |= {a_in, a_out}
-        ia = 0
-        for j, ((a, rows), segs) in enumerate(zip(self.ins, self.seg_in)):
-            if segs is None:
-                setup.append(f"    arg[{ia}] = {rows};")
-                ia += 1
-                continue
-            rows = rows[start:start + count]
-            for t0, ln, contiguous in segs:
-                aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
-                if aff is not None and a not in alias:
-                    pre.append(f"        arg[{ia}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
-                else:
-                    b = f"in{ia}"
-                    bufs[b] = max(bufs.get(b, 0), ln)
-                    setup.append(f"    arg[{ia}] = {b};")
-                    gather += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
-                                     f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_i{ia}", True)
-                ia += 1
-        ir = 0
-        for j, ((a, rows), segs) in enumerate(zip(self.outs, self.seg_out)):
-            rows = rows[start:start + count]
-            for t0, ln, contiguous in segs:
-                aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
-                if aff is not None and a not in alias:
-                    pre.append(f"        res[{ir}] = {src[a]} + {_affine(aff[0][0], aff[0][1], start)};")
-                else:
-                    b = f"out{ir}"
-                    bufs[b] = max(bufs.get(b, 0), ln)
-                    setup.append(f"    res[{ir}] = {b};")
-                    scatter += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
-                                      f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_o{ir}", False)
-                ir += 1
+        def bind(vec, items, segments, load):
+            """Pointers ``vec[k]`` (arg or res) of the call: into the arrays where
+            the run is affine in r and free of aliasing, else through a buffer
+            filled (load) or emptied after the call; returns those moves."""
+            buf, tab = ("in", "i") if load else ("out", "o")
+            moves, k = [], 0
+            for (a, rows), segs in zip(items, segments):
+                if segs is None:  # a fixed pointer (scalar inputs)
+                    setup.append(f"    {vec}[{k}] = {rows};")
+                    k += 1
+                    continue
+                rows = rows[start:start + count]
+                for t0, ln, contiguous in segs:
+                    aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
+                    if aff is not None and a not in alias:
+                        pre.append(f"        {vec}[{k}] = {src[a]} + "
+                                   f"{_affine(aff[0][0], aff[0][1], start)};")
+                    else:
+                        b = f"{buf}{k}"
+                        bufs[b] = max(bufs.get(b, 0), ln)
+                        setup.append(f"    {vec}[{k}] = {b};")
+                        moves += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
+                                        f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_{tab}{k}", load)
+                    k += 1
+            return moves
+
+        gather += bind("arg", self.ins, self.seg_in, True)
+        scatter += bind("res", self.outs, self.seg_out, False)
         return (setup + [f"    for (r = {start}; r < {start + count}; ++r) {{"] + pre + gather
                 + [f"        {kernel}(arg, res);"] + scatter + ["    }"])
 

@@ -51,6 +51,25 @@ PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0)
 NOT_READY = 0
 READY = 1
 
+def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
+                   nu_name: str = "extra_integrations"):
+    """Validate the estimator's settings (AlgebraicEstimator, the generated C,
+    the sensitivity experiments); raises :class:`InputError` naming the
+    problem."""
+    def number(v):
+        return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                and bool(np.isfinite(v)))
+    if not (number(extra_integrations) and int(extra_integrations) == extra_integrations
+            and extra_integrations >= 0):
+        raise InputError(f"{nu_name} must be an integer >= 0, got {extra_integrations!r}")
+    if quadrature not in ("am4", "trapezoid"):
+        raise InputError(f"quadrature must be 'am4' or 'trapezoid', got {quadrature!r}")
+    if not (number(filter_rate) and filter_rate >= 0):
+        raise InputError(f"filter_rate must be a number >= 0 (rad/s), got {filter_rate!r}")
+    if not (number(weight_power) and weight_power >= 0):
+        raise InputError(f"weight_power must be a number >= 0, got {weight_power!r}")
+
+
 #: Relative tolerance on the sample spacing of a record.
 UNIFORM_TIME_RTOL = 1e-6
 #: Samples per call of the compiled batch function.
@@ -217,12 +236,7 @@ class AlgebraicEstimator:
             raise InputError(f"time_scale must be positive, got {time_scale!r}")
         if backend not in ("auto", "jit", "vm"):
             raise InputError(f"backend must be 'auto', 'jit' or 'vm', got {backend!r}")
-        if int(extra_integrations) != extra_integrations or extra_integrations < 0:
-            raise InputError(f"extra_integrations must be an integer >= 0, got {extra_integrations!r}")
-        if not (np.isfinite(filter_rate) and filter_rate >= 0):
-            raise InputError(f"filter_rate must be a number >= 0 (rad/s), got {filter_rate!r}")
-        if not (np.isfinite(weight_power) and weight_power >= 0):
-            raise InputError(f"weight_power must be a number >= 0, got {weight_power!r}")
+        check_settings(extra_integrations, quadrature, filter_rate, weight_power)
         self.model = model
         self.dt = dt
         self.window = window

@@ -507,7 +507,7 @@ class Regressors:
         # ratio of smallest to largest pivot is the smallest pivot.
         dA = ca.diag(A)
         rel = [D[i] / dA[perm[i]] for i in range(D.numel())]
-        smallest = _reduce(rel, "<")
+        smallest = _minimum(rel)
         # a NaN pivot fails `> 0` through the sum (the minimum may skip it)
         total = sum(rel[1:], rel[0])
         rcond = ca.if_else(smallest > 0, ca.if_else(total > 0, smallest, 0), 0)
@@ -549,12 +549,12 @@ def _inv3(M):
     return ca.SX(ca.vertcat(*[ca.horzcat(*[c[k][r] / det for k in range(3)]) for r in range(3)]))
 
 
-def _reduce(values, op):
-    """Minimum ("<") or maximum (">") of SX scalars with comparisons only,
-    so the generated C needs no libm."""
+def _minimum(values):
+    """Minimum of SX scalars with comparisons only, so the generated C needs
+    no libm."""
     out = values[0]
     for v in values[1:]:
-        out = ca.if_else(v < out, v, out) if op == "<" else ca.if_else(v > out, v, out)
+        out = ca.if_else(v < out, v, out)
     return out
 
 

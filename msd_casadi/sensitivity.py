@@ -51,7 +51,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
-from .estimator import DEFAULTS, _regressors, check_record
+from .estimator import DEFAULTS, _regressors, check_record, check_settings
 from .model import GROUND, Element, Model, Topology, chain
 from .regressors import Regressors
 
@@ -148,14 +148,8 @@ class Experiment:
                 raise InputError(f"{name} must be a number >= 0, got {v!r}")
         if not (isinstance(self.noise_y_rho, (int, float, np.floating)) and 0 <= self.noise_y_rho < 1):
             raise InputError(f"noise_y_rho must be in [0, 1), got {self.noise_y_rho!r}")
-        if int(self.nu) != self.nu or self.nu < 0:
-            raise InputError(f"nu (extra integrations) must be an integer >= 0, got {self.nu!r}")
-        for name in ("filter_rate", "weight_power"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
-                raise InputError(f"{name} must be a number >= 0, got {v!r}")
-        if self.quadrature not in ("am4", "trapezoid"):
-            raise InputError(f"quadrature must be 'am4' or 'trapezoid', got {self.quadrature!r}")
+        check_settings(self.nu, self.quadrature, self.filter_rate, self.weight_power,
+                       nu_name="nu (extra integrations)")
         if self.backend not in ("vm", "jit", "auto"):
             raise InputError(f"backend must be 'vm', 'jit' or 'auto', got {self.backend!r}")
         if self.record is None:
