@@ -57,8 +57,7 @@ def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
     the sensitivity experiments); raises :class:`InputError` naming the
     problem."""
     def number(v):
-        return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
-                and bool(np.isfinite(v)))
+        return isinstance(v, (int, float, np.integer, np.floating)) and bool(np.isfinite(v))
     if not (number(extra_integrations) and int(extra_integrations) == extra_integrations
             and extra_integrations >= 0):
         raise InputError(f"{nu_name} must be an integer >= 0, got {extra_integrations!r}")
