@@ -37,22 +37,23 @@ import numpy as np
 
 from .errors import InputError
 from .model import Model, chain
-from .regressors import Regressors
+from .regressors import MODULATIONS, Regressors
 
 __all__ = ["AlgebraicEstimator", "StepResult", "WindowResult", "NOT_READY", "READY", "DEFAULTS", "PLAIN"]
 
 #: Defaults of the real-time estimator (Python, batch and generated C); the
 #: study behind them is benchmarks/defaults_study.py (benchmarks/README.md).
-DEFAULTS = dict(extra_integrations=1, filter_rate=2 * np.pi * 10, weight_power=4.0)
+DEFAULTS = dict(extra_integrations=1, filter_rate=2 * np.pi * 10, weight_power=0.0,
+                modulation="exp")
 #: The plain estimator of the paper's identity: pure integrators, no extra
 #: integration, unweighted rows (``AlgebraicEstimator(**PLAIN)``).
-PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0)
+PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0, modulation="tau2")
 
 NOT_READY = 0
 READY = 1
 
 def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
-                   nu_name: str = "extra_integrations"):
+                   modulation="tau2", nu_name: str = "extra_integrations"):
     """Validate the estimator's settings (AlgebraicEstimator, the generated C,
     the sensitivity experiments); raises :class:`InputError` naming the
     problem."""
@@ -67,6 +68,11 @@ def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
         raise InputError(f"filter_rate must be a number >= 0 (rad/s), got {filter_rate!r}")
     if not (number(weight_power) and weight_power >= 0):
         raise InputError(f"weight_power must be a number >= 0, got {weight_power!r}")
+    if modulation not in MODULATIONS:
+        raise InputError(f"modulation must be one of {', '.join(map(repr, MODULATIONS))}, "
+                         f"got {modulation!r}")
+    if modulation == "exp" and filter_rate == 0:
+        raise InputError("modulation 'exp' takes its rate from the filters: it needs filter_rate > 0")
 
 
 #: Relative tolerance on the sample spacing of a record.
@@ -224,7 +230,8 @@ class AlgebraicEstimator:
                  quadrature: str = "am4", min_rcond: float = 1e-6,
                  time_scale: float | None = None, hold: bool = True, backend: str = "auto",
                  filter_rate: float = DEFAULTS["filter_rate"],
-                 weight_power: float = DEFAULTS["weight_power"]):
+                 weight_power: float = DEFAULTS["weight_power"],
+                 modulation: str = DEFAULTS["modulation"]):
         if window is not None and not (np.isfinite(window) and window > 0):
             raise InputError(f"window must be a positive number of seconds, got {window!r}")
         if dt is not None and not (np.isfinite(dt) and dt > 0):
@@ -235,7 +242,7 @@ class AlgebraicEstimator:
             raise InputError(f"time_scale must be positive, got {time_scale!r}")
         if backend not in ("auto", "jit", "vm"):
             raise InputError(f"backend must be 'auto', 'jit' or 'vm', got {backend!r}")
-        check_settings(extra_integrations, quadrature, filter_rate, weight_power)
+        check_settings(extra_integrations, quadrature, filter_rate, weight_power, modulation)
         self.model = model
         self.dt = dt
         self.window = window
@@ -243,6 +250,7 @@ class AlgebraicEstimator:
         self.quadrature = quadrature
         self.filter_rate = float(filter_rate)
         self.weight_power = float(weight_power)
+        self.modulation = modulation
         self.min_rcond = float(min_rcond)
 
         self.time_scale = time_scale
@@ -257,7 +265,7 @@ class AlgebraicEstimator:
     def _setup(self, model: Model):
         self.model = model
         self._reg = _regressors(model, self.extra_integrations, self.quadrature,
-                                self.filter_rate, self.weight_power)
+                                self.filter_rate, self.weight_power, self.modulation)
 
     @property
     def regressors(self) -> Regressors:
@@ -557,12 +565,13 @@ _REG_CACHE: dict = {}
 
 
 def _regressors(model: Model, nu: int, quadrature: str, filter_rate: float = 0.0,
-                weight_power: float = 0.0) -> Regressors:
+                weight_power: float = 0.0, modulation: str = "tau2") -> Regressors:
     """Regressors of a model, built once per model structure and settings."""
-    key = (_model_key(model), nu, quadrature, float(filter_rate), float(weight_power))
+    key = (_model_key(model), nu, quadrature, float(filter_rate), float(weight_power), modulation)
     reg = _REG_CACHE.get(key)
     if reg is None:
-        reg = _REG_CACHE[key] = Regressors(model, nu, quadrature, filter_rate, weight_power)
+        reg = _REG_CACHE[key] = Regressors(model, nu, quadrature, filter_rate, weight_power,
+                                           modulation=modulation)
     return reg
 
 

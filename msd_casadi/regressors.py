@@ -66,7 +66,12 @@ import numpy as np
 
 from .model import Model
 
-__all__ = ["Regressors", "QUADRATURES"]
+__all__ = ["Regressors", "QUADRATURES", "MODULATIONS"]
+
+#: Modulating functions phi(tau) (phi(0) = phi'(0) = 0 removes the initial
+#: position and velocity): the paper's tau^2, or 1 - (1 + l tau) e^(-l tau)
+#: with l the filter rate (module notes).
+MODULATIONS = ("tau2", "exp")
 
 #: Quadrature of the chains: weights applied to the integrand at samples
 #: n+1, n, n-1, n-2, and the number of start-up steps of a window.  The
@@ -141,7 +146,8 @@ class Regressors:
     """
 
     def __init__(self, model: Model, nu: int = 0, quadrature: str = "am4",
-                 filter_rate: float = 0.0, weight_power: float = 0.0, weight_floor: float = 0.1):
+                 filter_rate: float = 0.0, weight_power: float = 0.0, weight_floor: float = 0.1,
+                 modulation: str = "tau2"):
         if int(nu) != nu or nu < 0:
             raise ValueError(f"extra integrations nu must be an integer >= 0, got {nu!r}")
         if quadrature not in QUADRATURES:
@@ -152,12 +158,17 @@ class Regressors:
             raise ValueError(f"weight_power must be a number >= 0, got {weight_power!r}")
         if not (np.isfinite(weight_floor) and 0 < weight_floor <= 1):
             raise ValueError(f"weight_floor must be in (0, 1], got {weight_floor!r}")
+        if modulation not in MODULATIONS:
+            raise ValueError(f"modulation must be one of {sorted(MODULATIONS)}, got {modulation!r}")
+        if modulation == "exp" and filter_rate == 0:
+            raise ValueError("modulation 'exp' needs filter_rate > 0 (its rate is the filter rate)")
         self.model = model
         self.nu = int(nu)
         self.quadrature = quadrature
         self.filter_rate = float(filter_rate)
         self.weight_power = float(weight_power)
         self.weight_floor = float(weight_floor)
+        self.modulation = modulation
         self._rule, self.n_start = QUADRATURES[quadrature]
         self.depth = len(self._rule) - 1  # integrand samples kept in the state
         n, m, p = model.n, model.n_inputs, model.n_params
@@ -170,6 +181,14 @@ class Regressors:
             self.chains = ([("x", i, k, L) for i in range(n) for k in range(3)]
                            + [("u", i, 2, L) for i in range(m)])
             self.levels = L
+        elif modulation == "exp":
+            # modulated layout: per position a chain of x_i (L levels) and one of
+            # E x_i (L + 1 levels; F^j[tau E x] from F^j and F^(j+1)), per force
+            # one chain of phi u_i (L levels)
+            self.layout_kind = "modulated"
+            self.chains = ([("x", i, 0, L) for i in range(n)] + [("x", i, "e", L + 1) for i in range(n)]
+                           + [("u", i, "phi", L) for i in range(m)])
+            self.levels = L + 1
         else:
             # filtered layout: one chain per x_i with L + 2 levels; the tau-weighted
             # filters follow from F^j[tau g] = tau F^j[g] - j F^(j+1)[g]
@@ -190,7 +209,7 @@ class Regressors:
 
         # integrand of every integrator: dz/dtau = f(tau, z, x, u)
         lam = self._lam(T)
-        f = self._integrand(tau, z, x, u)
+        f = self._integrand(tau, z, x, u, lam)
         if lam is not None:
             f = f - lam * z
         self.ode = ca.Function("msd_chain_ode", [tau, z, x, u, T], [f],
@@ -228,12 +247,24 @@ class Regressors:
                 return c * self.levels + (j - 1)
         raise KeyError(f"no chain for {kind}{i} tau^{k} in the {self.layout_kind} layout")
 
-    def _integrand(self, tau, z, x, u):
+    def _modulator(self, tau, lam):
+        """Factors of the chain inputs at tau: ``{k: tau^k}``, and with the
+        exponential modulation ``"e"``: ``E = exp(-lam tau)`` and ``"phi"``:
+        ``phi = 1 - (1 + lam tau) E``."""
+        out = {k: tau**k for k in range(3)}
+        if self.modulation == "exp":
+            E = ca.exp(-lam * tau)
+            out["e"] = E
+            out["phi"] = 1 - (1 + lam * tau) * E
+        return out
+
+    def _integrand(self, tau, z, x, u, lam=None):
         L = self.levels
         f = [None] * self.n_z
+        fac = self._modulator(tau, lam)
         for c, (kind, i, k, _) in enumerate(self.chains):
             sig = x[i] if kind == "x" else u[i]
-            f[c * L] = tau**k * sig
+            f[c * L] = fac[k] * sig
             for j in range(1, L):
                 f[c * L + j] = z[c * L + j - 1]
         return ca.vertcat(*f)
@@ -256,6 +287,28 @@ class Regressors:
                 return z[self._index("x", i, k, j)]
             forms = [self._channel_forms(lambda k, j, i=i: J(i, k, j), L, lam) for i in range(n)]
             a, b, d = (ca.vertcat(*[f[r] for f in forms]) for r in range(3))
+        elif self.layout_kind == "modulated":
+            # F^j[phi^(r) x] from the chains of x and of E x: phi = 1 - (1 + lam tau) E,
+            # phi' = lam^2 tau E, phi'' = lam^2 (1 - lam tau) E, and
+            # F^j[tau E x] = tau F^j[E x] - j F^(j+1)[E x]
+            fx = ca.SX.sym("Fx", L + 1)      # F^0 (the sample) .. F^L of x
+            fe = ca.SX.sym("Fe", L + 2)      # F^0 .. F^(L+1) of E x
+
+            def Jphi(r, j):
+                Fe, Fte = fe[j], tau * fe[j] - j * fe[j + 1]
+                return (fx[j] - Fe - lam * Fte, lam**2 * Fte, lam**2 * Fe - lam**3 * Fte)[r]
+            syms = ca.vertcat(fx, fe)
+            coef = [ca.jacobian(g, syms) for g in self._modulated_forms(Jphi, L, lam)]
+            E = self._modulator(tau, lam)["e"]
+
+            def chan(form, i):
+                cx, ce = self._index("x", i, 0, 1), self._index("x", i, "e", 1)
+                vals = ([x[i]] + [z[cx + j] for j in range(L)]
+                        + [E * x[i]] + [z[ce + j] for j in range(L + 1)])
+                terms = [coef[form][j] * vals[j] for j in range(len(vals))
+                         if not (coef[form][j].is_constant() and float(coef[form][j]) == 0)]
+                return sum(terms[1:], terms[0])
+            a, b, d = (ca.vertcat(*[chan(r, i) for i in range(n)]) for r in range(3))
         else:
             # every channel is sum_j alpha_j(tau, lam) F^j[x_i]: the coefficients
             # come from placeholder symbols once and are shared by all carriages
@@ -273,7 +326,8 @@ class Regressors:
                          if not (coef[form][j].is_constant() and float(coef[form][j]) == 0)]
                 return sum(terms[1:], terms[0])
             a, b, d = (ca.vertcat(*[chan(r, i) for i in range(n)]) for r in range(3))
-        q = ca.vertcat(*[z[self._index("u", i, 2, L)] for i in range(m)])
+        q = ca.vertcat(*[z[self._index("u", i, 2 if self.modulation == "tau2" else "phi", L)]
+                         for i in range(m)])
         return a, b, d, q
 
     @staticmethod
@@ -290,6 +344,21 @@ class Regressors:
 
         return (s2(2) - 4 * s1(1) + 2 * J(0, L), s1(2) - 2 * J(1, L), J(2, L))
 
+    @staticmethod
+    def _modulated_forms(Jphi, L, lam):
+        """(a, b, d) of one carriage from ``Jphi(r, j) = F^j[phi^(r) x]``:
+        ``phi x'' = (phi x)'' - 2 (phi' x)' + phi'' x`` and
+        ``phi x' = (phi x)' - phi' x``, whose Laplace transforms carry no
+        initial condition when ``phi(0) = phi'(0) = 0``.  (phi = tau^2 gives
+        :meth:`_channel_forms`.)"""
+        def s1(r):  # s F^L [phi^(r) x]
+            return Jphi(r, L - 1) - lam * Jphi(r, L)
+
+        def s2(r):  # s^2 F^L [phi^(r) x]
+            return Jphi(r, L - 2) - 2 * lam * Jphi(r, L - 1) + lam**2 * Jphi(r, L)
+
+        return (s2(0) - 2 * s1(1) + Jphi(2, L), s1(0) - Jphi(1, L), Jphi(0, L))
+
     # -- discrete estimator -------------------------------------------------
     def _advance(self, zc, F, xn, un, tau_new, h, weights, lam=None):
         """Chains at the new sample by a linear multistep rule.
@@ -298,7 +367,7 @@ class Regressors:
         ``weights[r]`` the one r samples back (held in ``F[r-1]``).
         Returns ``(z_new, f_new)``."""
         L = self.levels
-        g = self._integrand(tau_new, zc, xn, un)
+        g = self._integrand(tau_new, zc, xn, un, lam)
         coef = self._step_coefficients(h, weights, lam)  # shared by every chain
         z_new, f_new = [], []
         for c in range(self.n_chains):
@@ -414,9 +483,14 @@ class Regressors:
             "msd_kernel_advance_chain", [zl, *Fl, g1, h, T],
             list(self._advance_chain(zl, Fl, g1, self._step_coefficients(h, self._rule, lam), lam)),
             ["z", *f_names, "g", "h", "T"], ["z_next", "f_next"])
-        g_all = self._integrand(tau_new, zc, xn, un)
-        kernels["integrand"] = ca.Function(
-            "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"])
+        g_all = self._integrand(tau_new, zc, xn, un, lam)
+        if self.modulation == "tau2":
+            kernels["integrand"] = ca.Function(
+                "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"])
+        else:  # the modulation's rate is l T
+            kernels["integrand"] = ca.Function(
+                "msd_kernel_integrand", [xn, un, sidx, h, T], [g_all[::L]],
+                ["x", "u", "s", "h", "T"], ["g"])
         # z here is the chains at the new sample (s + 1) h
         Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
         # A + (h w) * sum of row terms: the form the generated C's row loop
@@ -433,7 +507,7 @@ class Regressors:
             # The rebuild needs only the level-1 inputs at t0..t3 from the
             # history, and overwrites every chain and derivative: the start-up
             # steps store the new sample's level-1 inputs and zeros elsewhere.
-            g_new = self._integrand(tau_new, zc, xn, un)
+            g_new = self._integrand(tau_new, zc, xn, un, lam)
             f_tr = ca.vertcat(*[g_new[i] if i % L == 0 else ca.SX(0) for i in range(nz)])
             z_tr = ca.SX.zeros(nz)
             kernels["start"] = ca.Function("msd_kernel_start", [zc, F[0], xn, un, sidx, h, T],
@@ -442,7 +516,9 @@ class Regressors:
             kernels["rebuild_chain"] = self._rebuild_chain_function(ca.SX.sym("h"), ca.SX.sym("T"))
         # first sample of a window: integrals zero, integrand history f_0
         tau, z = self._sym["tau"], self._sym["z"]
-        f0 = ca.substitute(self._integrand(tau, z, xn, un), ca.vertcat(tau, z), ca.DM.zeros(nz + 1))
+        # (E = 1 and phi = 0 at tau = 0 whatever T: substitute T = 1)
+        f0 = ca.substitute(self._integrand(tau, z, xn, un, self._lam(T)), ca.vertcat(tau, z, T),
+                           ca.vertcat(ca.DM.zeros(nz + 1), 1))
         kernels["init"] = ca.Function("msd_kernel_init", [xn, un], [f0], ["x", "u"], ["f0"])
         kernels["solve"] = ca.Function("msd_kernel_solve", [Anz, bv, cv],
                                        list(self._solve_expr(Anz, bv, cv)), ["A", "b", "c"],
