@@ -21,7 +21,8 @@ REPO_CODEGEN = Path(__file__).resolve().parents[1] / "codegen"
 STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror"]
 
 #: Cortex-M4F with the single-precision FPU, hard-float ABI.
-M4F_FLAGS = ["-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
+M4F_FLAGS = ["-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard",
+             "-ffp-contract=fast"]  # fused multiply-add (VFMA.F32): see codegen/README.md
 
 QEMU_CMD = ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none",
             "-serial", "none", "-semihosting-config", "enable=on,target=native",

@@ -255,24 +255,31 @@ def _estimator_options(parser):
     parser.add_argument("--weight-power", type=_nonneg(), default=DEFAULTS["weight_power"],
                         metavar="Q", help="weight the normal equations by 1/max(tau/T, 0.1)^Q "
                         f"(default {DEFAULTS['weight_power']:g}; 0: unweighted)")
+    parser.add_argument("--modulation", choices=["auto", "exp", "tau2"],
+                        default=DEFAULTS["modulation"],
+                        help="function phi(tau) that removes the initial conditions: exp = "
+                        "1 - (1 + l tau) e^(-l tau), tau2 = the paper's tau^2 (default auto: "
+                        "exp with filters, tau2 without)")
     parser.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
 
 
 def _estimator_kwargs(args) -> dict:
     return dict(extra_integrations=args.extra_integrations, quadrature=args.quadrature,
-                filter_rate=args.filter_rate, weight_power=args.weight_power)
+                filter_rate=args.filter_rate, weight_power=args.weight_power,
+                modulation=args.modulation)
 
 
 def _experiment_kwargs(args) -> dict:
     return dict(nu=args.extra_integrations, quadrature=args.quadrature,
-                filter_rate=args.filter_rate, weight_power=args.weight_power)
+                filter_rate=args.filter_rate, weight_power=args.weight_power,
+                modulation=args.modulation)
 
 
 def _estimator_label(args) -> str:
     filt = (f"filters 1/(s + {args.filter_rate:.4g})" if args.filter_rate > 0
             else "pure integrators")
     return (f"nu = {args.extra_integrations}, {filt}, weight power {args.weight_power:g}, "
-            f"{args.quadrature}")
+            f"modulation {args.modulation}, {args.quadrature}")
 
 
 # -- codegen ----------------------------------------------------------------------

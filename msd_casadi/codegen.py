@@ -147,7 +147,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
              precision: str = "double", prefix: str = "msd", solve_every: int = 1,
              extra_integrations: int | None = None, quadrature: str = "am4",
              filter_rate: float | None = None, weight_power: float | None = None,
-             min_rcond: float = 1e-6, loop_chains: bool | None = None,
+             modulation: str | None = None, min_rcond: float = 1e-6, loop_chains: bool | None = None,
              loop_accumulate: bool | None = None, chain_block: int = 16,
              loop_solve: bool | None = None, acc_rows: int = 8,
              controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
@@ -168,7 +168,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     solve_every : int
         Solve the normal equations every K samples (and at window ends);
         the default 1 matches the Python estimator sample for sample.
-    extra_integrations, quadrature, filter_rate, weight_power :
+    extra_integrations, quadrature, filter_rate, weight_power, modulation :
         As for :class:`msd_casadi.AlgebraicEstimator` (same defaults,
         ``msd_casadi.estimator.DEFAULTS``).
     min_rcond : float
@@ -229,13 +229,14 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         raise InputError(f"solve_every must be an integer >= 1, got {solve_every!r}")
     cfg = dict(DEFAULTS)
     for key, val in (("extra_integrations", extra_integrations), ("filter_rate", filter_rate),
-                     ("weight_power", weight_power)):
+                     ("weight_power", weight_power), ("modulation", modulation)):
         if val is not None:
             cfg[key] = val
     extra_integrations = cfg["extra_integrations"]
-    check_settings(extra_integrations, quadrature, cfg["filter_rate"], cfg["weight_power"])
+    check_settings(extra_integrations, quadrature, cfg["filter_rate"], cfg["weight_power"],
+                   cfg["modulation"])
     reg = _regressors(model, int(extra_integrations), quadrature, float(cfg["filter_rate"]),
-                      float(cfg["weight_power"]))
+                      float(cfg["weight_power"]), cfg["modulation"])
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
     # sizes at which the loop forms pay (measured on the host, codegen/README.md): the
@@ -296,9 +297,10 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                  N_CHAINS=reg.n_chains, N_LEVELS=reg.levels,
                  N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
                  SOLVE_EVERY=int(solve_every), FILTER_RATE=repr(reg.filter_rate),
-                 WEIGHT_POWER=repr(reg.weight_power), NU=reg.nu)
+                 WEIGHT_POWER=repr(reg.weight_power), NU=reg.nu, MODULATION=reg.modulation)
     description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
                              f"filter_rate={reg.filter_rate!r}", f"weight_power={reg.weight_power!r}",
+                             f"modulation={reg.modulation}",
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
                              f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
                              f"loop_accumulate={loop_acc is not None}", f"chain_block={chain_block}",
@@ -386,6 +388,9 @@ typedef {real} {p}_real;
 #define {P}_FILTER_RATE {FILTER_RATE}
 /** Power q of the row weight 1/max(tau/T, 0.1)^q of the normal equations (0: none) */
 #define {P}_WEIGHT_POWER {WEIGHT_POWER}
+/** Modulating function phi(tau) that removes the initial conditions:
+    "tau2" (the paper's tau^2) or "exp" (1 - (1 + l tau) e^(-l tau)) */
+#define {P}_MODULATION "{MODULATION}"
 #define {P}_DEFAULT_MIN_RCOND {min_rcond}
 #define {P}_DESCRIPTION_HASH "{digest}"
 

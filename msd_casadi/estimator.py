@@ -44,7 +44,7 @@ __all__ = ["AlgebraicEstimator", "StepResult", "WindowResult", "NOT_READY", "REA
 #: Defaults of the real-time estimator (Python, batch and generated C); the
 #: study behind them is benchmarks/defaults_study.py (benchmarks/README.md).
 DEFAULTS = dict(extra_integrations=1, filter_rate=2 * np.pi * 10, weight_power=0.0,
-                modulation="exp")
+                modulation="auto")
 #: The plain estimator of the paper's identity: pure integrators, no extra
 #: integration, unweighted rows (``AlgebraicEstimator(**PLAIN)``).
 PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0, modulation="tau2")
@@ -68,8 +68,8 @@ def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
         raise InputError(f"filter_rate must be a number >= 0 (rad/s), got {filter_rate!r}")
     if not (number(weight_power) and weight_power >= 0):
         raise InputError(f"weight_power must be a number >= 0, got {weight_power!r}")
-    if modulation not in MODULATIONS:
-        raise InputError(f"modulation must be one of {', '.join(map(repr, MODULATIONS))}, "
+    if modulation not in ("auto",) + MODULATIONS:
+        raise InputError(f"modulation must be 'auto' or one of {', '.join(map(repr, MODULATIONS))}, "
                          f"got {modulation!r}")
     if modulation == "exp" and filter_rate == 0:
         raise InputError("modulation 'exp' takes its rate from the filters: it needs filter_rate > 0")
@@ -187,11 +187,19 @@ class AlgebraicEstimator:
         windows no longer lose accuracy.  Put l near the lowest frequency of
         interest of the excitation and response (the benchmark: modes and
         forcing 3-50 Hz).
-    weight_power : float, default 4
+    modulation : {"auto", "exp", "tau2"}, default "auto"
+        The function phi(tau) every row of the model is multiplied by before
+        filtering; phi(0) = phi'(0) = 0 is what removes the unknown initial
+        position and velocity.  ``"tau2"``: the paper's tau^2 (two
+        s-derivatives).  ``"exp"``: ``1 - (1 + l tau) e^(-l tau)`` with l the
+        filter rate, which rises to 1 within a few 1/l and then weights every
+        later sample equally; tau^2 keeps discounting the start of the
+        window.  ``"auto"``: exp with filters, tau2 without.
+    weight_power : float, default 0
         Rows enter the normal equations with weight
-        ``1 / max(tau / T, 0.1)^q``: the equation error's variance grows
-        like ``tau^4`` (the ``tau^2`` factors on the noise), so q = 4 is the
-        inverse-variance weighting (0: unweighted).
+        ``1 / max(tau / T, 0.1)^q`` (0: unweighted).  With tau^2 modulation
+        the equation error's variance grows like ``tau^4``, so q = 4 is the
+        inverse-variance weighting; the exp modulation needs none.
     quadrature : {"am4", "trapezoid"}, default "am4"
         Discrete update of the integral chains.
     min_rcond : float, default 1e-6
@@ -566,7 +574,10 @@ _REG_CACHE: dict = {}
 
 def _regressors(model: Model, nu: int, quadrature: str, filter_rate: float = 0.0,
                 weight_power: float = 0.0, modulation: str = "tau2") -> Regressors:
-    """Regressors of a model, built once per model structure and settings."""
+    """Regressors of a model, built once per model structure and settings
+    (modulation "auto": "exp" with filters, "tau2" without)."""
+    if modulation == "auto":
+        modulation = "exp" if filter_rate > 0 else "tau2"
     key = (_model_key(model), nu, quadrature, float(filter_rate), float(weight_power), modulation)
     reg = _REG_CACHE.get(key)
     if reg is None:

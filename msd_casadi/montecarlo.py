@@ -283,7 +283,8 @@ def _run_chunk(config: Experiment, seed: int, indices):
     model = config.get_model()
     est = AlgebraicEstimator(model, window=config.window, extra_integrations=config.nu,
                              quadrature=config.quadrature, backend=config.backend,
-                             filter_rate=config.filter_rate, weight_power=config.weight_power)
+                             filter_rate=config.filter_rate, weight_power=config.weight_power,
+                             modulation=config.modulation)
     p = model.n_params
     truth = config.true_theta()
     out = np.full((len(indices), p), np.nan)

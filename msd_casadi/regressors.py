@@ -61,6 +61,8 @@ the estimator, the batch path and the generated C all call these.
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -253,7 +255,7 @@ class Regressors:
         ``phi = 1 - (1 + lam tau) E``."""
         out = {k: tau**k for k in range(3)}
         if self.modulation == "exp":
-            E = ca.exp(-lam * tau)
+            E = _exp_neg(lam * tau)
             out["e"] = E
             out["phi"] = 1 - (1 + lam * tau) * E
         return out
@@ -623,6 +625,26 @@ def _inv3(M):
          for r in range(3)]  # cofactors
     det = M[0, 0] * c[0][0] + M[0, 1] * c[0][1] + M[0, 2] * c[0][2]
     return ca.SX(ca.vertcat(*[ca.horzcat(*[c[k][r] / det for k in range(3)]) for r in range(3)]))
+
+
+#: e^(-y) is 0 to double precision (relative to 1, the size of phi) above this
+_EXP_CUT = 40.0
+
+
+def _exp_neg(y):
+    """``exp(-y)`` for ``y >= 0`` in operations the generated C has without
+    libm, the same in Python and C (so they agree to the bit): the Taylor
+    polynomial of degree 15 of ``exp(-y / 64)`` (remainder below 3e-17 for
+    ``y <= 40``), squared six times; 0 above ``y = 40`` (exp(-40) = 4e-18).
+    Squaring multiplies the rounding error by 64: a few ulp in double, a few
+    1e-6 in float, where it is far below the float estimator's own error."""
+    yc = ca.if_else(y < _EXP_CUT, y, _EXP_CUT) / 64
+    p = 1 / math.factorial(15)
+    for k in range(14, -1, -1):  # Horner: sum_k (-yc)^k / k!
+        p = 1 / math.factorial(k) - yc * p
+    for _ in range(6):
+        p = p * p
+    return ca.if_else(y < _EXP_CUT, p, 0)
 
 
 def _minimum(values):

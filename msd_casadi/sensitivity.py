@@ -87,9 +87,9 @@ class Experiment:
         Coloured position noise: first-order autoregressive with this
         correlation between consecutive samples (0: white), stationary with
         standard deviation ``noise_y`` (see :func:`ar1_acf`).
-    nu, filter_rate, weight_power :
-        Extra integrations, filter rate (rad/s) and row-weight power of the
-        estimator (defaults: the estimator's, ``msd_casadi.estimator.DEFAULTS``).
+    nu, filter_rate, weight_power, modulation :
+        Extra integrations, filter rate (rad/s), row-weight power and
+        modulating function of the estimator (defaults: the estimator's, ``msd_casadi.estimator.DEFAULTS``).
     quadrature : {"am4", "trapezoid"}
     quantization : float, default 0
         ADC step q on the positions (m); 0: none.  Predictions treat it as
@@ -126,6 +126,7 @@ class Experiment:
     quadrature: str = "am4"
     filter_rate: float = DEFAULTS["filter_rate"]
     weight_power: float = DEFAULTS["weight_power"]
+    modulation: str = DEFAULTS["modulation"]
     quantization: float = 0.0
     seed: int = 0
     theta: object = None
@@ -149,7 +150,7 @@ class Experiment:
         if not (isinstance(self.noise_y_rho, (int, float, np.floating)) and 0 <= self.noise_y_rho < 1):
             raise InputError(f"noise_y_rho must be in [0, 1), got {self.noise_y_rho!r}")
         check_settings(self.nu, self.quadrature, self.filter_rate, self.weight_power,
-                       nu_name="nu (extra integrations)")
+                       self.modulation, nu_name="nu (extra integrations)")
         if self.backend not in ("vm", "jit", "auto"):
             raise InputError(f"backend must be 'vm', 'jit' or 'auto', got {self.backend!r}")
         if self.record is None:
@@ -202,7 +203,7 @@ class Experiment:
 
     def regressors(self) -> Regressors:
         return _regressors(self.get_model(), int(self.nu), self.quadrature,
-                           float(self.filter_rate), float(self.weight_power))
+                           float(self.filter_rate), float(self.weight_power), self.modulation)
 
 
 # -- the estimate as a Function of the record ----------------------------------
@@ -455,7 +456,7 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
         key = None
         if exp.record is None and exp.model is None:  # the benchmark: Jacobians kept
             key = (exp.dof, exp.window, exp.dt, exp.nu, exp.quadrature, exp.filter_rate,
-                   exp.weight_power, exp.seed,
+                   exp.weight_power, exp.modulation, exp.seed,
                    None if exp.theta is None else tuple(exp.true_theta()))
             sens = _SENS_CACHE.get(key)
         if sens is None:
@@ -493,6 +494,7 @@ def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
                     rel_bias: dict | None = None, nu: int = DEFAULTS["extra_integrations"],
                     quadrature: str = "am4", filter_rate: float = DEFAULTS["filter_rate"],
                     weight_power: float = DEFAULTS["weight_power"],
+                    modulation: str = DEFAULTS["modulation"],
                     quantization: float = 0.0, theta=None, record=None, seed: int = 0,
                     runs: int = 0, mc_seed: int = 0, n_workers: int | None = None):
     """Assert that a configuration meets an accuracy spec; one line in a pytest.
@@ -502,7 +504,8 @@ def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
     model_or_dof : int or Model
         Carriages of the benchmark chain (int), or the model to estimate with
         (then give ``record`` and ``theta``).
-    window, dt, noise_y, noise_u, nu, quadrature, filter_rate, weight_power, quantization, seed
+    window, dt, noise_y, noise_u, nu, quadrature, filter_rate, weight_power, modulation,
+    quantization, seed
         The experiment (see :class:`Experiment`).
     rel_std : dict
         Required relative standard deviation per parameter: keys are
@@ -539,7 +542,7 @@ def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
     if not rel_std and not rel_bias:
         raise InputError("give rel_std and/or rel_bias: e.g. rel_std={'m': 2e-3, 'c': 3e-2, 'k': 2e-3}")
     kw = dict(window=window, dt=dt, noise_y=noise_y, noise_u=noise_u, nu=nu, quadrature=quadrature,
-              filter_rate=filter_rate, weight_power=weight_power,
+              filter_rate=filter_rate, weight_power=weight_power, modulation=modulation,
               quantization=quantization, seed=seed, theta=theta, record=record)
     if isinstance(model_or_dof, Model):
         if record is None:

@@ -190,4 +190,6 @@ def test_codegen_command_writes_the_estimator_settings(tmp_path, capsys):
     config = (out / "msd_config.h").read_text()
     assert "#define MSD_EXTRA_INTEGRATIONS 2" in config
     assert "#define MSD_FILTER_RATE 50.0" in config and "#define MSD_WEIGHT_POWER 3.0" in config
-    assert "#define MSD_N_LEVELS 6" in config   # filtered layout: nu + 4 levels per position
+    # modulated layout (the default with filters): chains of x (nu + 2 levels)
+    # and of e^(-l tau) x (nu + 3), stored with nu + 3 levels
+    assert "#define MSD_N_LEVELS 5" in config and '#define MSD_MODULATION "exp"' in config

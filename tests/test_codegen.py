@@ -476,13 +476,22 @@ def test_firmware_double_is_bit_identical_to_python(firmware):
 def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     b = firmware("float")
     out = b.check("fw_replay")
-    # the float firmware prints what the host float build prints on the same
-    # vectors: the same statuses and estimates, to the last bit
+    # The float firmware is built with FMA contraction (VFMA.F32) and the host
+    # float build is not, so they round differently: they must agree with
+    # Python's double estimates equally well, not to the bit.  Measured on the
+    # 1 s vectors (no window, time scale 1 s): status differences from Python
+    # 235 (firmware) vs 236 (host), out of 10001, all at the readiness
+    # threshold; largest relative difference 20 vs 32, at the first ready
+    # samples where the float estimate is ill conditioned.  (Without
+    # -ffp-contract=fast the two are bit-identical.)
     host = host_build(builds, "gcc", "float")
-    assert replay_summary(out)["line"] == replay_summary(host.output("replay_plain"))["line"]
+    fw_s, host_s = replay_summary(out), replay_summary(host.output("replay_plain"))
+    assert fw_s["samples"] == host_s["samples"] == 10001
+    assert abs(fw_s["mismatches"] - host_s["mismatches"]) <= 0.02 * host_s["mismatches"] + 2
+    assert fw_s["max_rel_err"] <= 3 * host_s["max_rel_err"]
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean <= 3000                       # measured: 2832 (max 2840), default estimator
+    assert mean <= 3000                       # measured: 2667 (max 2720), default estimator
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
@@ -514,11 +523,12 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     rows = generate(out_dir=str(work / "mod_rows24"), dof=n, loop_accumulate=True, chain_block=5)
     text = Path(auto.directory, "msd_kernels.c").read_text()
     assert "msd_kernel_advance_block(" in text and "msd_kernel_advance(" not in text
-    assert "msd_kernel_advance_rem(" not in text          # 48 chains: 3 blocks of 16
+    # 72 chains (x, e^(-l tau) x and the force of each carriage): 4 blocks of 16 + 8
+    assert "msd_kernel_advance_rem(" in text
     assert "msd_kernel_solve_F1(" in text and "msd_kernel_solve(" not in text
     assert "msd_kernel_accumulate(" in text                 # unrolled up to 48 positions
     text = Path(rows.directory, "msd_kernels.c").read_text()
-    assert "msd_kernel_advance_rem(" in text                 # 48 = 9 * 5 + 3
+    assert "msd_kernel_advance_rem(" in text                 # 72 = 14 * 5 + 2
     assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
     small_text = small.read_text()
     assert "msd_kernel_solve(" in small_text and "solve_F" not in small_text

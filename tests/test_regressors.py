@@ -32,11 +32,11 @@ def _time_derivative(expr, w, wdot, tau):
     return ca.jtimes(expr, w, wdot) + ca.jacobian(expr, tau)
 
 
-def _symbolic_derivatives(model, nu, filter_rate=0.0):
+def _symbolic_derivatives(model, nu, filter_rate=0.0, modulation="tau2"):
     """Residual and its time derivatives along the dynamics, as Functions of
     (tau, x, v, z, u-derivatives, theta), with T = 1.  The last output is
     (d/dt + l)^(nu+2) r (the plain (nu+2)-th derivative when l = 0)."""
-    reg = Regressors(model, nu=nu, filter_rate=filter_rate)
+    reg = Regressors(model, nu=nu, filter_rate=filter_rate, modulation=modulation)
     n, m = model.n, model.n_inputs
     tau = ca.SX.sym("tau")
     x, v = ca.SX.sym("x", n), ca.SX.sym("v", n)
@@ -59,10 +59,14 @@ def _symbolic_derivatives(model, nu, filter_rate=0.0):
     return reg, ca.Function("D", args, derivs), tau, x, v, z
 
 
-@pytest.mark.parametrize("nu, filter_rate", [(0, 0.0), (1, 0.0), (2, 0.0), (1, 7.0), (2, 3.0)])
-def test_residual_derivatives_vanish_along_dynamics(nu, filter_rate):
+@pytest.mark.parametrize("nu, filter_rate, modulation",
+                         [(0, 0.0, "tau2"), (1, 0.0, "tau2"), (2, 0.0, "tau2"), (1, 7.0, "tau2"),
+                          (2, 3.0, "tau2"), (0, 7.0, "exp"), (1, 7.0, "exp"), (2, 3.0, "exp")])
+def test_residual_derivatives_vanish_along_dynamics(nu, filter_rate, modulation):
+    """(d/dt + l)^(nu+2) r = phi(tau) e along the dynamics, for tau^2 and the
+    exponential modulating function 1 - (1 + l tau) e^(-l tau)."""
     model = chain(3)
-    reg, D, *_ = _symbolic_derivatives(model, nu, filter_rate)
+    reg, D, *_ = _symbolic_derivatives(model, nu, filter_rate, modulation)
     rng = np.random.default_rng(nu)
     for _ in range(5):
         tau = rng.uniform(0.1, 2.0)
@@ -77,8 +81,10 @@ def test_residual_derivatives_vanish_along_dynamics(nu, filter_rate):
         # at the window start (tau = 0, all integrals 0) r and its derivatives
         # below the highest vanish whatever the position and velocity
         start = [np.array(o).ravel() for o in D(0.0, x, v, np.zeros(reg.n_z), us, theta)]
-        for o in start[:-1]:
-            assert np.abs(o).max() < 1e-14
+        # (round-off: the k-th derivative sums terms carrying up to l^k, which
+        # cancel exactly in exact arithmetic)
+        for k, o in enumerate(start[:-1]):
+            assert np.abs(o).max() < 1e-14 * (1 + filter_rate) ** k
 
 
 def test_identity_for_a_general_topology():
@@ -116,10 +122,22 @@ def _modal_solution(model, theta, x0, v0, force_amp, omega):
     return x, u
 
 
+def _factor(k, lam):
+    """The chain input's factor: tau^k, e^(-lam tau) ("e") or
+    phi = 1 - (1 + lam tau) e^(-lam tau) ("phi"), written out independently."""
+    if k == "e":
+        return lambda s: math.exp(-lam * s)
+    if k == "phi":
+        return lambda s: 1.0 - (1.0 + lam * s) * math.exp(-lam * s)
+    return lambda s: s ** k
+
+
 def _iterated(f, k, j, t, lam=0.0):
-    """I^j(tau^k f)(t) by Cauchy's formula, or with lam > 0 the filtered
-    1/(s + lam)^j (kernel (t - s)^(j-1) e^(-lam (t - s)) / (j-1)!), adaptive quadrature."""
-    val, _ = quad(lambda s: (t - s) ** (j - 1) * math.exp(-lam * (t - s)) * s ** k * f(s), 0.0, t,
+    """I^j(w f)(t) by Cauchy's formula (w = _factor(k)), or with lam > 0 the
+    filtered 1/(s + lam)^j (kernel (t - s)^(j-1) e^(-lam (t - s)) / (j-1)!),
+    adaptive quadrature."""
+    w = _factor(k, lam)
+    val, _ = quad(lambda s: (t - s) ** (j - 1) * math.exp(-lam * (t - s)) * w(s) * f(s), 0.0, t,
                   epsabs=0, epsrel=1e-12, limit=200)
     return val / math.factorial(j - 1)
 
@@ -127,11 +145,13 @@ def _iterated(f, k, j, t, lam=0.0):
 # quad warns when it reaches round-off before 1e-12; the assertion below is
 # the real check of the accuracy
 @pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
-@pytest.mark.parametrize("nu, lam", [(0, 0.0), (1, 0.0), (1, 40.0)])
-def test_identity_holds_on_exact_solution(nu, lam):
+@pytest.mark.parametrize("nu, lam, modulation", [(0, 0.0, "tau2"), (1, 0.0, "tau2"),
+                                                 (1, 40.0, "tau2"), (1, 40.0, "exp"),
+                                                 (2, 25.0, "exp")])
+def test_identity_holds_on_exact_solution(nu, lam, modulation):
     model = chain(2)
     theta = np.array([1.0, 1.4, 0.8, 1.6, 900.0, 1100.0, 700.0])
-    reg = Regressors(model, nu=nu, filter_rate=lam)
+    reg = Regressors(model, nu=nu, filter_rate=lam, modulation=modulation)
     x, u = _modal_solution(model, theta, x0=np.array([2e-3, -1e-3]), v0=np.array([0.01, 0.02]),
                            force_amp=np.array([1.0, -0.5]), omega=2 * np.pi * 7.0)
     for t in (0.05, 0.13, 0.3):

@@ -19,7 +19,9 @@ set(CMAKE_ASM_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}gcc")
 # linker script are given: check the compiler with a static library.
 set(CMAKE_TRY_COMPILE_TARGET_TYPE STATIC_LIBRARY)
 
-set(MSD_CPU_FLAGS "-mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard")
+# -ffp-contract=fast: a*b + c as one VFMA.F32 (the float build; the FPU has no
+# double, so the software double build is unchanged and stays bit-identical)
+set(MSD_CPU_FLAGS "-mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard -ffp-contract=fast")
 set(CMAKE_C_FLAGS_INIT "${MSD_CPU_FLAGS}")
 
 # Programs (qemu-system-arm) from the host; headers and libraries only
