@@ -115,7 +115,7 @@ def c_figures(tab, results, quick):
         res["firmware"] = fw
         f, d, fp = fw["float"], fw["double"], fw["float_plain"]
         tab.add("f", "instructions per update + solve, Cortex-M4F (QEMU -icount), default "
-                "estimator (nu = 1, filters, weight), float / double",
+                "estimator (nu = 1, filters, exp modulation; FMA), float / double",
                 f"{f['instructions'].get('mean')} / {d['instructions'].get('mean')} "
                 f"(max {f['instructions'].get('max')} / {d['instructions'].get('max')})",
                 "<= 3000 (float)", (f["instructions"].get("mean") or 1e9) <= 3000)

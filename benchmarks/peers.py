@@ -14,7 +14,7 @@ max over masses / dampers / springs; and wall time per fit (mean, this process,
 
 Methods
 -------
-alg    ``AlgebraicEstimator()`` (defaults: nu = 1, filtered chains, weighted rows; no
+alg    ``AlgebraicEstimator()`` (defaults: nu = 1, filtered chains, exp modulation; no
        window), estimate at T.
 refine ``msd_casadi.refine.refine`` started from ``alg`` (only if the module
        exists).

@@ -304,7 +304,7 @@ def main(argv=None):
     err = _group_max(_rel_err(est.theta_, truth))
     results["noise_free"]["default"] = dict(err=err, t_ready=est.t_ready_)
     tab.add("d", "noise-free max rel. error at t = 1 s, default estimator (nu = 1, filtered, "
-            "weighted)", ", ".join(f"{g} {v:.1e}" for g, v in err.items()), "<= 1e-5",
+            "exp modulation)", ", ".join(f"{g} {v:.1e}" for g, v in err.items()), "<= 1e-5",
             max(err.values()) <= 1e-5)
     tab.add("d", "noise-free ready time, default estimator",
             "never" if est.t_ready_ is None else f"{1e3 * est.t_ready_:.1f} ms",

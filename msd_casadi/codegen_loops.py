@@ -43,7 +43,7 @@ __all__ = ["chain_block", "RowAccumulate", "SCALAR_ARGS"]
 #: C expression of the wrapper's scalar kernel arguments, by input name
 SCALAR_ARGS = {"h": "&e->h", "T": "&e->T", "s": "&s"}
 
-_PER_CHAIN = ("z", "g")
+_PER_CHAIN = ("z", "g", "keep")
 
 
 def _per_chain(name: str) -> bool:
@@ -438,17 +438,25 @@ def chain_loop_c(integrand: ca.Function, advance_chain: ca.Function, B: int, n_c
     rem = n_chains % B
     if rem:
         kernels["advance_rem"] = chain_block(advance_chain, rem, f"{p}_kernel_advance_rem")
+    # the integrand kernel gives every chain's level-1 input g (and, with the
+    # exponential modulation, its flush factor keep); the block kernels read
+    # both with stride 1
+    per_chain = integrand.name_out()
+    if per_chain not in (["g"], ["g", "keep"]):
+        raise ValueError(f"integrand outputs {per_chain}")
     lines = [f"        /* {B} chains per call: code size independent of the model size */",
-             f"        {p}_real g[{P}_N_CHAINS];", "        int c;", "        (void)k;"]
+             *[f"        {p}_real {nm}[{P}_N_CHAINS];" for nm in per_chain],
+             "        int c;", "        (void)k;"]
     for j, nm in enumerate(integrand.name_in()):
         lines.append(f"        arg[{j}] = {_WRAPPER_ARGS[nm]};")
-    lines += ["        res[0] = g;", f"        {p}_kernel_integrand(arg, res);"]
+    lines += [f"        res[{j}] = {nm};" for j, nm in enumerate(per_chain)]
+    lines += [f"        {p}_kernel_integrand(arg, res);"]
     step = {}
     for j, nm in enumerate(advance_chain.name_in()):
         if nm == "z":
             src, step[j] = "e->z[e->zbank]", levels
-        elif nm == "g":
-            src, step[j] = "g", 1
+        elif nm in per_chain:
+            src, step[j] = nm, 1
         elif _per_chain(nm):
             src, step[j] = f"e->hist[{p}_slot(e, {int(nm[1:])})]", levels
         else:

@@ -370,12 +370,13 @@ class Regressors:
         Returns ``(z_new, f_new)``."""
         L = self.levels
         g = self._integrand(tau_new, zc, xn, un, lam)
+        keep = self._keep(tau_new, lam)
         coef = self._step_coefficients(h, weights, lam)  # shared by every chain
         z_new, f_new = [], []
         for c in range(self.n_chains):
             sl = slice(c * L, (c + 1) * L)
             z1, f1 = self._advance_chain(zc[sl], [Fr[sl] for Fr in F], g[c * L], coef, lam,
-                                         self.chains[c][3])
+                                         self.chains[c][3], keep[c])
             z_new.append(z1)
             f_new.append(f1)
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
@@ -392,7 +393,18 @@ class Regressors:
         gain = 1 / (1 + weights[0] * h * lam)
         return gain, [(gain * h) * w for w in weights]
 
-    def _advance_chain(self, z, F, g, coef, lam=None, active=None):
+    def _keep(self, tau, lam):
+        """Per chain: 1, or for the chains of ``E x`` a factor that becomes 0
+        once ``lam tau`` passes ``_FLUSH`` (their input is 0 from
+        ``_EXP_CUT`` on and what is left decays like ``e^(-lam tau)``: below
+        1e-26 of the signal at the flush, and left alone it would sink into
+        subnormal numbers, which x86 computes 10-100x slower)."""
+        if self.modulation != "exp":
+            return [None] * self.n_chains
+        flag = ca.if_else(lam * tau < _FLUSH, 1, 0)
+        return [flag if k == "e" else None for (_, _, k, _) in self.chains]
+
+    def _advance_chain(self, z, F, g, coef, lam=None, active=None, keep=None):
         """One chain: its levels in order, the input of level j at the new
         sample being level j-1 at the new sample (``g`` for level 1).
 
@@ -415,6 +427,8 @@ class Regressors:
                 zj = zj + cw[r] * F[r - 1][j]
             if lam is not None:
                 f = f - lam * zj
+            if keep is not None:  # (x * 1 is x: the loop kernel's keep = 1 changes no bit)
+                zj, f = zj * keep, f * keep
             z_new.append(zj)
             f_new.append(f)
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
@@ -481,18 +495,27 @@ class Regressors:
                                          ["z_next", "f_next"])
         # the same, one chain at a time (for loops in the generated C)
         zl, Fl, g1 = ca.SX.sym("z", L), [ca.SX.sym(f"f{r}", L) for r in range(depth)], ca.SX.sym("g")
-        kernels["advance_chain"] = ca.Function(
-            "msd_kernel_advance_chain", [zl, *Fl, g1, h, T],
-            list(self._advance_chain(zl, Fl, g1, self._step_coefficients(h, self._rule, lam), lam)),
-            ["z", *f_names, "g", "h", "T"], ["z_next", "f_next"])
+        coef_l = self._step_coefficients(h, self._rule, lam)
+        if self.modulation == "exp":  # the per-chain flush factor of _keep as an input
+            kp = ca.SX.sym("keep")
+            kernels["advance_chain"] = ca.Function(
+                "msd_kernel_advance_chain", [zl, *Fl, g1, kp, h, T],
+                list(self._advance_chain(zl, Fl, g1, coef_l, lam, keep=kp)),
+                ["z", *f_names, "g", "keep", "h", "T"], ["z_next", "f_next"])
+        else:
+            kernels["advance_chain"] = ca.Function(
+                "msd_kernel_advance_chain", [zl, *Fl, g1, h, T],
+                list(self._advance_chain(zl, Fl, g1, coef_l, lam)),
+                ["z", *f_names, "g", "h", "T"], ["z_next", "f_next"])
         g_all = self._integrand(tau_new, zc, xn, un, lam)
         if self.modulation == "tau2":
             kernels["integrand"] = ca.Function(
                 "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"])
-        else:  # the modulation's rate is l T
+        else:  # the modulation's rate is l T; keep: the flush factor of every chain
+            keep = ca.vertcat(*[1 if k is None else k for k in self._keep(tau_new, lam)])
             kernels["integrand"] = ca.Function(
-                "msd_kernel_integrand", [xn, un, sidx, h, T], [g_all[::L]],
-                ["x", "u", "s", "h", "T"], ["g"])
+                "msd_kernel_integrand", [xn, un, sidx, h, T], [g_all[::L], keep],
+                ["x", "u", "s", "h", "T"], ["g", "keep"])
         # z here is the chains at the new sample (s + 1) h
         Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
         # A + (h w) * sum of row terms: the form the generated C's row loop
@@ -629,6 +652,8 @@ def _inv3(M):
 
 #: e^(-y) is 0 to double precision (relative to 1, the size of phi) above this
 _EXP_CUT = 40.0
+#: lam tau above which the chains of E x are set to 0 (``Regressors._keep``)
+_FLUSH = 80.0
 
 
 def _exp_neg(y):

@@ -497,8 +497,8 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     print(f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
           f"({fig['stack_path']}), calls {fig['calls']}")
     assert fig["stack_method"] == "callgraph"
-    assert flash <= 16 * 1024                 # measured: 13,384 B
-    assert state + stack <= 4 * 1024          # measured: 2,348 + 504 = 2,852 B
+    assert flash <= 16 * 1024                 # measured: 13.1 KiB
+    assert state + stack <= 4 * 1024          # measured: 2,636 + 496 = 3,132 B
     assert "__aeabi_d" not in fig["calls"]    # no software double in the float module
 
 

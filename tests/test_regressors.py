@@ -190,3 +190,32 @@ def test_normal_matrix_cost_grows_linearly():
         counts[n] = (reg.A_sparsity.nnz(), reg.solve.n_instructions())
     assert counts[24][0] <= 4.5 * counts[6][0]
     assert counts[24][1] <= 4.5 * counts[6][1]
+
+
+def test_exponential_chains_are_flushed_not_left_to_go_subnormal():
+    """With the exponential modulation the chains of e^(-l tau) x get no input
+    after l tau = 40 and decay like e^(-l tau); from l tau = 80 (contributions
+    below 1e-26 of the signal) they are set to exactly 0, so a long single
+    window never computes with subnormal numbers (10-100x slower on x86)."""
+    from msd_casadi import benchmark_record
+    model = chain(6)
+    lam = 2 * np.pi * 10
+    reg = Regressors(model, nu=1, filter_rate=lam, modulation="exp")
+    rec = benchmark_record(duration=2.0, oversample=1)      # l tau reaches 126
+    h, T = rec.dt / 1.0, 1.0
+    S = np.array(reg.init(rec.y[0], rec.u[0])).ravel()
+    for s in range(reg.n_start):
+        S = np.array(reg.start(S, rec.y[s + 1], rec.u[s + 1], s, h, T)).ravel()
+    K = rec.t.size - 1 - reg.n_start
+    s_idx = np.arange(reg.n_start, reg.n_start + K, dtype=float)[None, :]
+    S_all = np.array(reg.step.mapaccum(K)(S, rec.y[reg.n_start + 1:].T, rec.u[reg.n_start + 1:].T,
+                                          s_idx, np.full((1, K), h), np.full((1, K), T)))
+    e_rows = [c * reg.levels + j for c, (_, _, k, _) in enumerate(reg.chains) if k == "e"
+              for j in range(reg.levels)]
+    z = S_all[reg.layout["z"]]
+    flushed = lam * (s_idx.ravel() + 1) * h >= 80
+    assert flushed.any() and not flushed[0]
+    assert np.all(z[np.ix_(e_rows, np.flatnonzero(flushed))] == 0)
+    assert np.any(z[np.ix_(e_rows, np.flatnonzero(~flushed))] != 0)
+    nonzero = np.abs(S_all[S_all != 0])
+    assert nonzero.min() > np.finfo(float).tiny            # no subnormal number anywhere
