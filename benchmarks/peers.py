@@ -353,6 +353,8 @@ def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log
                 if ests[meth]:
                     case[meth] = dict(rms=group_rms(ests[meth]), time=float(np.mean(times[meth])),
                                       n=len(ests[meth]), failed=fails[meth])
+                    if meth in ("alg", "rls"):  # per-seed errors for the paired ratio
+                        case[meth]["errs"] = np.asarray(ests[meth]).tolist()
             out[(T, sig)] = case
             log(f"peers T = {T:g} s, sigma = {sig:g}: " + "; ".join(
                 f"{k} {max(v['rms'].values()):.1e}" for k, v in case.items() if isinstance(v, dict)))
@@ -360,7 +362,7 @@ def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log
 
 
 LABELS = {
-    "alg": "algebraic estimator (defaults: nu = 1, filters 1/(s + 2 pi 10), weight tau^-4), estimate at T",
+    "alg": "algebraic estimator (defaults: nu = 1, filters 1/(s + 2 pi 10), phi = 1 - (1 + l tau) e^(-l tau)), estimate at T",
     "refine": "msd_casadi.refine from the algebraic estimate",
     "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
@@ -417,5 +419,38 @@ def peer_figures(tab, results, quick, log=print):
             tab.add("g", f"speed-up of refine over scipy's output-error fit {what}, T = "
                     + " / ".join(f"{T:g}" for T, _ in ratios) + " s (noisy records)",
                     " / ".join(f"{r:.0f}x" for _, r in ratios), ">= 10x", None if quick else lo >= 10)
+    # the real-time estimator against the RLS peer: the ratio of RMS errors on the same
+    # records, and its spread over the seeds (paired bootstrap)
+    worst = None
+    for T in windows:
+        for s in sigmas:
+            c = out[(T, s)]
+            if s == 0 or "alg" not in c or "rls" not in c:
+                continue
+            r, sd = ratio_with_spread(c["alg"]["errs"], c["rls"]["errs"])
+            c["alg_over_rls"] = dict(ratio=r, bootstrap_std=sd)
+            tab.add("g", f"RMS error ratio algebraic / RLS peer, T = {T:g} s, sigma = {s:g} m "
+                    f"(max over m, c, k; {c['alg']['n']} seeds)", f"{r:.3f} (bootstrap std {sd:.3f})")
+            worst = (r, sd, T, s) if worst is None or r - 2 * sd > worst[0] - 2 * worst[1] else worst
+    if worst is not None:
+        r, sd, T, s = worst
+        tab.add("g", "real-time estimator no worse than the RLS peer at every window and noise level "
+                "(worst case: ratio - 2 bootstrap std)", f"{r - 2 * sd:.3f} (T = {T:g} s, sigma = {s:g} m)",
+                "<= 1", None if quick else r - 2 * sd <= 1)
     tab.add("g", "peer comparison wall time (whole section)", f"{total:.0f} s")
     return out
+
+
+def ratio_with_spread(errs_a, errs_b, n_boot=2000, seed=0):
+    """max over m / c / k of RMS(a) / RMS(b) (``group_rms``) on paired
+    realisations, and its standard deviation over a paired bootstrap of the
+    realisations."""
+    a, b = np.asarray(errs_a), np.asarray(errs_b)
+
+    def ratio(ia):
+        ra, rb = group_rms(a[ia]), group_rms(b[ia])
+        return max(ra[g] / rb[g] for g in GROUPS)
+    n = a.shape[0]
+    rng = np.random.default_rng(seed)
+    boots = [ratio(rng.integers(0, n, n)) for _ in range(n_boot)]
+    return ratio(np.arange(n)), float(np.std(boots))
