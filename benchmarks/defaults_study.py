@@ -26,8 +26,10 @@ weighted normal equations are formed in numpy, and readiness is the package's
 own ``kernels["solve"]`` rcond on the weighted normal matrix (ready: rcond >
 1e-6), evaluated every 0.5 ms on the noise-free record.  With w = 1 the
 estimate reproduces ``AlgebraicEstimator(**msd.PLAIN).fit`` (checked at start).
-The row "PACKAGE DEFAULT" is ``AlgebraicEstimator()`` itself, which since this
-study has the filtered chains and weights (its recommendation).
+The row "PACKAGE DEFAULT" is ``AlgebraicEstimator()`` itself (since session 3:
+filtered chains and the exponential modulating function, benchmarks/modulation_study.py);
+"PACKAGE tau^2" is the default this study recommended (filtered chains, tau^2,
+weighted rows).
 
 The RLS + state-variable-filter peer of section g (benchmarks/peers.py) is
 computed on the same records for comparison.
@@ -309,7 +311,8 @@ def main(argv=None):
           f"{np.max(np.abs(th_me / est_T.theta_ - 1)):.1e}; vs default time scale (1 s): "
           f"{np.max(np.abs(th_me / est.theta_ - 1)):.1e}")
 
-    # configurations: (label, nu, quad, q, bias-corrected, chain restart period Tc or None)
+    # configurations: (label, nu, quad, q, bias-corrected, chain restart period Tc or None;
+    # for quad "pkg" the AlgebraicEstimator keyword arguments)
     configs = [("nu=0 am4 w=1 (plain estimator, msd.PLAIN)", 0, "am4", 0, False, None),
                ("nu=0 trapezoid w=1", 0, "trapezoid", 0, False, None),
                ("nu=0 am4 w=tau^-2", 0, "am4", 2, False, None),
@@ -332,9 +335,12 @@ def main(argv=None):
                ("PROTO nu=1 filters 1/(s+l)^3, l=2pi5, w=tau^-4", 1, "sf", 4, False, 2 * np.pi * 5),
                ("PROTO nu=1 filters 1/(s+l)^3, l=2pi10, w=tau^-4", 1, "sf", 4, False, 2 * np.pi * 10),
                ("PROTO nu=1 filters 1/(s+l)^3, l=2pi10, w=1", 1, "sf", 0, False, 2 * np.pi * 10),
-               # the package's default since the study (AlgebraicEstimator())
-               ("PACKAGE DEFAULT: nu=1, filters 1/(s+2pi10), w=1/max(tau,0.1)^4", 1, "pkg", 4,
-                False, None)]
+               # the package (AlgebraicEstimator(**Tc)): the default after this study,
+               # and the default since session 3 (exponential modulating function)
+               ("PACKAGE tau^2: nu=1, filters 1/(s+2pi10), w=1/max(tau,0.1)^4", 1, "pkg", 4,
+                False, {"modulation": "tau2", "weight_power": 4.0}),
+               ("PACKAGE DEFAULT: nu=1, filters 1/(s+2pi10), phi=1-(1+l tau)e^(-l tau)", 1, "pkg",
+                0, False, {})]
     if args.quick:
         configs = [c for c in configs if c[0].startswith(("nu=0 am4 w=1 (", "nu=1 am4 w=1"))
                    or c[5] == 0.1 or c[2] in ("sf", "pkg")]
@@ -350,7 +356,7 @@ def main(argv=None):
             rows = {}
             for (label, nu, quad, q, eiv, Tc) in configs:
                 if quad == "pkg":
-                    errs = [msd.AlgebraicEstimator(time_scale=T).fit(t_, y, u_, record_every=NT)
+                    errs = [msd.AlgebraicEstimator(time_scale=T, **Tc).fit(t_, y, u_, record_every=NT)
                             .theta_ / truth - 1 for y in noisy]
                     res[(label, T, sig)] = group_rms(errs)
                     continue
@@ -382,7 +388,7 @@ def main(argv=None):
     nf = {}
     for (label, nu, quad, q, eiv, Tc) in configs:
         if quad == "pkg":
-            est = msd.AlgebraicEstimator(time_scale=0.5).fit(base.t[:NT], base.x[:NT],
+            est = msd.AlgebraicEstimator(time_scale=0.5, **Tc).fit(base.t[:NT], base.x[:NT],
                                                              base.u[:NT], record_every=NT)
             ready[label] = est.t_ready_
             nf[label] = np.max(np.abs(est.theta_ / truth - 1))

@@ -416,12 +416,13 @@ def test_float_module_within_documented_bound_of_double_on_60s(builds, long_reco
     F = np.array([est_f[k] for k in ends])
     D = np.array([est_d[k] for k in ends])
     groups = {"masses": slice(0, 6), "dampers": slice(6, 12), "springs": slice(12, 19)}
-    # Measured (gcc 12 and clang 14, x86-64, -std=c99), max over the 120
-    # window ends, float C vs double C, default estimator (filtered chains):
-    # masses 1.28e-4, dampers 1.74e-3, springs 1.11e-4 (vs truth the same to
+    # Measured (gcc 12, x86-64, -std=c99), max over the 120 window ends, float
+    # C vs double C, default estimator (filtered chains, exp modulation):
+    # masses 1.04e-4, dampers 9.4e-4, springs 1.27e-4 (vs truth the same to
     # 2 digits: the double estimate is within 2e-5 of the truth).  Dampers
-    # are the least excited parameters.  (The plain estimator, pure
-    # integrators: 3.6e-4 / 1.06e-2 / 3.9e-4.)
+    # are the least excited parameters.  (The tau^2 default before it:
+    # 1.28e-4 / 1.74e-3 / 1.11e-4; the plain estimator, pure integrators:
+    # 3.6e-4 / 1.06e-2 / 3.9e-4.)
     # The bound is about 3x the measured figure: rounding of the window's
     # accumulation changes with the compiler's operation order (e.g. FMA
     # contraction on other hosts) by amounts of the same size, not by orders
@@ -480,25 +481,26 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     # float build is not, so they round differently: they must agree with
     # Python's double estimates equally well, not to the bit.  Measured on the
     # 1 s vectors (no window, time scale 1 s): status differences from Python
-    # 235 (firmware) vs 236 (host), out of 10001, all at the readiness
-    # threshold; largest relative difference 20 vs 32, at the first ready
-    # samples where the float estimate is ill conditioned.  (Without
+    # 235 (firmware) vs 236 (host) out of 10001 samples; largest relative
+    # difference 20 vs 32 (the float estimate right after readiness, still
+    # ill conditioned, dominates it).  (Without
     # -ffp-contract=fast the two are bit-identical.)
     host = host_build(builds, "gcc", "float")
     fw_s, host_s = replay_summary(out), replay_summary(host.output("replay_plain"))
+    print(f"float firmware: {fw_s['line']}\nfloat host:     {host_s['line']}")
     assert fw_s["samples"] == host_s["samples"] == 10001
     assert abs(fw_s["mismatches"] - host_s["mismatches"]) <= 0.02 * host_s["mismatches"] + 2
     assert fw_s["max_rel_err"] <= 3 * host_s["max_rel_err"]
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean <= 3000                       # measured: 2667 (max 2720), default estimator
+    assert mean <= 3000                       # measured: 2760 (max 2800), default estimator
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
           f"({fig['stack_path']}), calls {fig['calls']}")
     assert fig["stack_method"] == "callgraph"
-    assert flash <= 16 * 1024                 # measured: 13.1 KiB
-    assert state + stack <= 4 * 1024          # measured: 2,636 + 496 = 3,132 B
+    assert flash <= 16 * 1024                 # measured: 14.3 KiB
+    assert state + stack <= 4 * 1024          # measured: 2,636 + 544 = 3,180 B
     assert "__aeabi_d" not in fig["calls"]    # no software double in the float module
 
 
