@@ -193,3 +193,11 @@ def test_codegen_command_writes_the_estimator_settings(tmp_path, capsys):
     # modulated layout (the default with filters): chains of x (nu + 2 levels)
     # and of e^(-l tau) x (nu + 3), stored with nu + 3 levels
     assert "#define MSD_N_LEVELS 5" in config and '#define MSD_MODULATION "exp"' in config
+    out2 = tmp_path / "mod_tau2"
+    assert main(["codegen", "--dof", "2", "--out", str(out2), "--modulation", "tau2"]) == 0
+    config = (out2 / "msd_config.h").read_text()
+    # the filtered tau^2 layout: one chain of nu + 4 levels per position
+    assert "#define MSD_N_LEVELS 5" in config and '#define MSD_MODULATION "tau2"' in config
+    assert main(["codegen", "--dof", "2", "--out", str(out2), "--modulation", "exp",
+                 "--filter-rate", "0"]) == 2
+    assert "filter_rate > 0" in capsys.readouterr().err

@@ -209,6 +209,25 @@ def test_settings_validated():
     t = np.arange(100) * 1e-3
     with pytest.raises(InputError, match="window .* samples"):
         AlgebraicEstimator(window=2e-3).fit(t, np.zeros((100, 2)), np.zeros((100, 2)))
+    with pytest.raises(InputError, match="modulation must be 'auto' or one of"):
+        AlgebraicEstimator(modulation="tau3")
+    with pytest.raises(InputError, match="modulation 'exp' .* filter_rate > 0"):
+        AlgebraicEstimator(modulation="exp", filter_rate=0.0)
+
+
+def test_modulation_auto_follows_the_filters():
+    """'auto' (the default) is the exponential modulating function with filters
+    and the paper's tau^2 without; both stay exact on noise-free data."""
+    rec = benchmark_record(duration=0.5)
+    for cfg, layout in (({}, "modulated"), ({"filter_rate": 0.0}, "integral"),
+                        ({"modulation": "tau2"}, "filtered")):
+        est = AlgebraicEstimator(**cfg).fit(rec.t, rec.x, rec.u, record_every=rec.t.size)
+        assert est.regressors.layout_kind == layout
+        assert est.regressors.modulation == ("exp" if layout == "modulated" else "tau2")
+        # noise-free at 0.5 s (time scale 1 s): measured 6.8e-8 (exp), 4.8e-8 (nu = 1
+        # integrators), 6.9e-8 (filtered tau^2); the quadrature error, bounded 4x above
+        assert np.max(np.abs(est.theta_ / BENCHMARK_THETA - 1)) < 3e-7
+        assert est.t_ready_ < 0.05
 
 
 def test_jit_backend_matches_vm(bench_1s):
