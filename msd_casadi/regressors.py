@@ -45,6 +45,24 @@ with sigma the normalised time below: the variance of a row's equation error
 grows like ``tau^4`` (the ``tau^2`` factors on the noise), so q = 4 is the
 inverse-variance weighting.
 
+Modulating function (``modulation="exp"``, filters only).  Multiplying by
+tau^2 is one way to remove the initial conditions: any ``phi(tau)`` with
+``phi(0) = phi'(0) = 0`` does it, since ``phi x'' = (phi x)'' - 2 (phi' x)' +
+phi'' x`` and ``phi x' = (phi x)' - phi' x`` have no initial value in their
+Laplace transforms:
+
+    a = s^2 G[phi x] - 2 s G[phi' x] + G[phi'' x],   b = s G[phi x] - G[phi' x],
+    d = G[phi x],   q = G[phi u]
+
+(phi = tau^2 gives the channels above).  tau^2 keeps discounting the start of
+the window; ``phi = 1 - (1 + lam tau) E``, ``E = e^(-lam tau)``, rises to 1
+within a few ``1/lam`` (lam the filter rate), with ``phi' = lam^2 tau E`` and
+``phi'' = lam^2 (1 - lam tau) E``.  The modulated layout has per position a
+chain of ``x`` (L levels) and one of ``E x`` (L + 1 levels, for
+``F^j[tau E x] = tau F^j[E x] - j F^(j+1)[E x]``), per force one chain of
+``phi u``.  E is computed without libm (:func:`_exp_neg`); the ``E x`` chains
+are set to 0 once ``lam tau > 80`` (:meth:`Regressors._keep`).
+
 The chain state holds ``J[k, j] = I^j(tau^k x)`` (or ``F^j``) for
 ``k = 0, 1, 2`` and ``j = 1 .. nu + 2`` for every position, and
 ``I^j(tau^2 u)`` for every force.
@@ -110,6 +128,10 @@ class Regressors:
         0: unweighted.
     weight_floor : float, default 0.1
         sigma_min of the weight (keeps ``w <= weight_floor^-q``).
+    modulation : {"tau2", "exp"}, default "tau2"
+        The function multiplying the model: the paper's tau^2, or
+        ``1 - (1 + l tau) e^(-l tau)`` at the filter rate (module notes;
+        needs ``filter_rate > 0``).
 
     Attributes (all CasADi Functions, named, with named inputs and outputs)
     ----------
