@@ -325,14 +325,12 @@ class Regressors:
             coef = [ca.jacobian(g, syms) for g in self._modulated_forms(Jphi, L, lam)]
             E = self._modulator(tau, lam)["e"]
 
-            def chan(form, i):
+            def vals(i):
                 cx, ce = self._index("x", i, 0, 1), self._index("x", i, "e", 1)
-                vals = ([x[i]] + [z[cx + j] for j in range(L)]
+                return ([x[i]] + [z[cx + j] for j in range(L)]
                         + [E * x[i]] + [z[ce + j] for j in range(L + 1)])
-                terms = [coef[form][j] * vals[j] for j in range(len(vals))
-                         if not (coef[form][j].is_constant() and float(coef[form][j]) == 0)]
-                return sum(terms[1:], terms[0])
-            a, b, d = (ca.vertcat(*[chan(r, i) for i in range(n)]) for r in range(3))
+            a, b, d = (ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)])
+                       for r in range(3))
         else:
             # every channel is sum_j alpha_j(tau, lam) F^j[x_i]: the coefficients
             # come from placeholder symbols once and are shared by all carriages
@@ -343,42 +341,37 @@ class Regressors:
                 return sum(c * fs[j + r] for r, c in enumerate(w[k](j)))
             coef = [ca.jacobian(g, fs) for g in self._channel_forms(Jg, L, lam)]
 
-            def chan(form, i):
+            def vals(i):
                 c0 = self._index("x", i, 0, 1)
-                vals = [x[i]] + [z[c0 + j] for j in range(self.levels)]
-                terms = [coef[form][j] * vals[j] for j in range(self.levels + 1)
-                         if not (coef[form][j].is_constant() and float(coef[form][j]) == 0)]
-                return sum(terms[1:], terms[0])
-            a, b, d = (ca.vertcat(*[chan(r, i) for i in range(n)]) for r in range(3))
+                return [x[i]] + [z[c0 + j] for j in range(self.levels)]
+            a, b, d = (ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)])
+                       for r in range(3))
         q = ca.vertcat(*[z[self._index("u", i, 2 if self.modulation == "tau2" else "phi", L)]
                          for i in range(m)])
         return a, b, d, q
 
     @staticmethod
     def _channel_forms(J, L, lam):
-        """(a, b, d) of one carriage from ``J(k, j) = F^j[tau^k x]`` (j = 0:
-        the sample itself), ``L`` the order of G."""
-        def s1(k):  # s F^L
-            return J(k, L - 1) if lam is None else J(k, L - 1) - lam * J(k, L)
-
-        def s2(k):  # s^2 F^L
-            if lam is None:
-                return J(k, L - 2)
-            return J(k, L - 2) - 2 * lam * J(k, L - 1) + lam**2 * J(k, L)
-
-        return (s2(2) - 4 * s1(1) + 2 * J(0, L), s1(2) - 2 * J(1, L), J(2, L))
+        """(a, b, d) of one carriage for the paper's tau^2 from
+        ``J(k, j) = F^j[tau^k x]`` (j = 0: the sample itself): phi = tau^2,
+        phi' = 2 tau, phi'' = 2 in :meth:`_modulated_forms` (the factors 2 are
+        exact in floating point)."""
+        return Regressors._modulated_forms(lambda r, j: (J(2, j), 2 * J(1, j), 2 * J(0, j))[r],
+                                           L, lam)
 
     @staticmethod
     def _modulated_forms(Jphi, L, lam):
-        """(a, b, d) of one carriage from ``Jphi(r, j) = F^j[phi^(r) x]``:
+        """(a, b, d) of one carriage from ``Jphi(r, j) = F^j[phi^(r) x]``
+        (or ``I^j`` when ``lam`` is None), ``L`` the order of G:
         ``phi x'' = (phi x)'' - 2 (phi' x)' + phi'' x`` and
         ``phi x' = (phi x)' - phi' x``, whose Laplace transforms carry no
-        initial condition when ``phi(0) = phi'(0) = 0``.  (phi = tau^2 gives
-        :meth:`_channel_forms`.)"""
+        initial condition when ``phi(0) = phi'(0) = 0``."""
         def s1(r):  # s F^L [phi^(r) x]
-            return Jphi(r, L - 1) - lam * Jphi(r, L)
+            return Jphi(r, L - 1) if lam is None else Jphi(r, L - 1) - lam * Jphi(r, L)
 
         def s2(r):  # s^2 F^L [phi^(r) x]
+            if lam is None:
+                return Jphi(r, L - 2)
             return Jphi(r, L - 2) - 2 * lam * Jphi(r, L - 1) + lam**2 * Jphi(r, L)
 
         return (s2(0) - 2 * s1(1) + Jphi(2, L), s1(0) - Jphi(1, L), Jphi(0, L))
@@ -692,6 +685,15 @@ def _exp_neg(y):
     for _ in range(6):
         p = p * p
     return ca.if_else(y < _EXP_CUT, p, 0)
+
+
+def _combine(coef, vals):
+    """``sum_j coef[j] vals[j]`` without the structurally zero coefficients
+    (``coef``: a row of shared channel coefficients, ``vals``: one carriage's
+    sample and chain levels)."""
+    terms = [coef[j] * vals[j] for j in range(len(vals))
+             if not (coef[j].is_constant() and float(coef[j]) == 0)]
+    return sum(terms[1:], terms[0])
 
 
 def _minimum(values):
