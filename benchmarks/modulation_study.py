@@ -40,20 +40,9 @@ def modulated_fit(t, y, u, a, lam=peers.LAMBDA_SVF):
     W = np.hstack([phi[:, None] * yf, phi1[:, None] * yf, phi2[:, None] * yf, phi[:, None] * uf])
     G, sG, s2G = (Z[::UP] for Z in peers.svf(W, lam, DT / UP))
     X0, X1, X2, U0 = (slice(k * n, (k + 1) * n) for k in range(4))
-    ach = s2G[:, X0] - 2 * sG[:, X1] + G[:, X2]
-    bch = sG[:, X0] - G[:, X1]
-    dch = G[:, X0]
-    p = 3 * n + 1
-    R, r = np.zeros((p, p)), np.zeros(p)
-    for i in range(n):
-        P = np.zeros((t.size, p))
-        P[:, i], P[:, n + i] = ach[:, i], bch[:, i]
-        P[:, 2 * n + i] = dch[:, i] - (dch[:, i - 1] if i > 0 else 0)
-        P[:, 2 * n + i + 1] = dch[:, i] - (dch[:, i + 1] if i + 1 < n else 0)
-        R += P.T @ P
-        r += P.T @ G[:, U0][:, i]
-    d = np.sqrt(np.diag(R))
-    return np.linalg.solve(R / np.outer(d, d), r / d) / d
+    return peers.chain_least_squares(s2G[:, X0] - 2 * sG[:, X1] + G[:, X2],   # mass channel
+                                     sG[:, X0] - G[:, X1],                     # damping
+                                     G[:, X0], G[:, U0])                       # spring, force
 
 
 def main(argv):

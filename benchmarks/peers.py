@@ -131,31 +131,41 @@ def svf(w, lam=LAMBDA_SVF, dt=DT):
     return X[:, 0, :], X[:, 1, :], X[:, 2, :]
 
 
+def chain_least_squares(acc, vel, pos, force, extra=None):
+    """Least squares of the chain's rows
+    ``m_i acc_i + c_i vel_i + k_i (pos_i - pos_i-1) + k_i+1 (pos_i - pos_i+1)
+    [+ extra g_i] = force_i`` over the samples (all (N, n); ``extra`` (N, e):
+    e regressors of their own per row, e.g. initial-condition terms), solved
+    with Jacobi scaling; returns the 3 n + 1 chain parameters."""
+    N, n = acc.shape
+    p = 3 * n + 1
+    e = 0 if extra is None else extra.shape[1]
+    P = p + e * n
+    R = np.zeros((P, P))
+    r = np.zeros(P)
+    for i in range(n):
+        phi = np.zeros((N, P))
+        phi[:, i] = acc[:, i]
+        phi[:, n + i] = vel[:, i]
+        phi[:, 2 * n + i] = pos[:, i] - (pos[:, i - 1] if i > 0 else 0.0)
+        phi[:, 2 * n + i + 1] = pos[:, i] - (pos[:, i + 1] if i + 1 < n else 0.0)
+        if e:
+            phi[:, p + e * i:p + e * (i + 1)] = extra
+        R += phi.T @ phi
+        r += phi.T @ force[:, i]
+    d = np.sqrt(np.diag(R))
+    th = np.linalg.solve(R / np.outer(d, d), r / d) / d
+    return th[:p]
+
+
 def rls_svf_fit(t, y, u, lam=LAMBDA_SVF):
     n = y.shape[1]
     Y = svf(np.hstack([y, u]), lam)
     yf, dyf, ddyf = (Z[:, :n] for Z in Y)
     uf = Y[0][:, n:]
-    p = 3 * n + 1
-    n_ic = 3
-    P = p + n_ic * n
     tt = t - t[0]
-    ic = np.stack([(lam * tt) ** j * np.exp(-lam * tt) for j in range(n_ic)], axis=1)  # (N, 3)
-    R = np.zeros((P, P))
-    r = np.zeros(P)
-    N = t.size
-    for i in range(n):
-        phi = np.zeros((N, P))
-        phi[:, i] = ddyf[:, i]
-        phi[:, n + i] = dyf[:, i]
-        phi[:, 2 * n + i] = yf[:, i] - (yf[:, i - 1] if i > 0 else 0.0)
-        phi[:, 2 * n + i + 1] = yf[:, i] - (yf[:, i + 1] if i + 1 < n else 0.0)
-        phi[:, p + n_ic * i:p + n_ic * (i + 1)] = -ic
-        R += phi.T @ phi
-        r += phi.T @ uf[:, i]
-    d = np.sqrt(np.diag(R))
-    th = np.linalg.solve(R / np.outer(d, d), r / d) / d
-    return th[:p]
+    ic = np.stack([(lam * tt) ** j * np.exp(-lam * tt) for j in range(3)], axis=1)  # (N, 3)
+    return chain_least_squares(ddyf, dyf, yf, uf, extra=-ic)
 
 
 # ---------------------------------------------------------------- (a) PySINDy

@@ -456,7 +456,7 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
         key = None
         if exp.record is None and exp.model is None:  # the benchmark: Jacobians kept
             key = (exp.dof, exp.window, exp.dt, exp.nu, exp.quadrature, exp.filter_rate,
-                   exp.weight_power, exp.modulation, exp.seed,
+                   exp.weight_power, exp.regressors().modulation, exp.seed,  # "auto" resolved
                    None if exp.theta is None else tuple(exp.true_theta()))
             sens = _SENS_CACHE.get(key)
         if sens is None:
