@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import msd_casadi as msd
-from msd_casadi.cbuild import (M4F_FLAGS, REPO_CODEGEN, compile_firmware, compile_host,
+from msd_casadi.codegen import (M4F_FLAGS, REPO_CODEGEN, compile_firmware, compile_host,
                                run_qemu, toolchain_missing)
 from msd_casadi.codegen import generate, write_vectors
 

@@ -62,7 +62,7 @@ _REG = {}
 
 def regressors(nu, quad):
     import msd_casadi as msd
-    from msd_casadi.regressors import Regressors
+    from msd_casadi.identification import Regressors
     key = (nu, quad)
     if key not in _REG:
         reg = Regressors(msd.chain(6), nu, quad)

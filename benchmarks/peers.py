@@ -16,7 +16,7 @@ Methods
 -------
 alg    ``AlgebraicEstimator()`` (defaults: nu = 1, filtered chains, exp modulation; no
        window), estimate at T.
-refine ``msd_casadi.refine.refine`` started from ``alg`` (only if the module
+refine ``msd_casadi.analysis.refine`` started from ``alg`` (only if the module
        exists).
 rls    Recursive least squares on the state-variable-filtered chain equation.
        F(s) = l^3 / (s + l)^3, l = 2 pi 10 rad/s, on every position and force
@@ -47,7 +47,7 @@ oe     ``scipy.optimize.least_squares`` (method "lm", finite-difference
        parameters and the 12 initial states, started at truth * (1 + 0.3 s_j),
        s_j = +-1 drawn once from default_rng(2026) (the same offsets for every
        record).  The simulation is the exact first-order hold of the recorded
-       force (``msd_casadi.simulate.foh_discretize``), propagated in the modal
+       force (``msd_casadi.plant.foh_discretize``), propagated in the modal
        basis of Ad with ``scipy.signal.lfilter`` (vectorised; equal to the
        state-by-state recursion to ~1e-12).  Parameters are scaled to O(1).
 """
@@ -115,7 +115,7 @@ def svf(w, lam=LAMBDA_SVF, dt=DT):
     """Filter the columns of w (N, c) through 1/(s + lam)^3 in controllable
     form, exact FOH, zero initial state; returns lam^3 * [xi1, xi2, xi3], i.e.
     F w, s F w, s^2 F w (each (N, c))."""
-    from msd_casadi.simulate import foh_discretize
+    from msd_casadi.plant import foh_discretize
     A = np.array([[0, 1, 0], [0, 0, 1], [-lam ** 3, -3 * lam ** 2, -3 * lam]], dtype=float)
     B = np.array([[0.0], [0.0], [1.0]])
     Ad, G1, G2 = foh_discretize(A, B, dt)
@@ -221,7 +221,7 @@ class FOHSim:
 
     def __call__(self, theta, x0):
         from scipy.signal import lfilter
-        from msd_casadi.simulate import foh_discretize
+        from msd_casadi.plant import foh_discretize
         n = N_DOF
         M, C, K = chain_matrices(theta)
         Mi = 1.0 / np.diag(M)
@@ -274,7 +274,7 @@ def oe_start(truth, x0):
 # ---------------------------------------------------------------- the section
 def _try_refine():
     try:
-        from msd_casadi.refine import refine  # noqa: F401
+        from msd_casadi.analysis import refine  # noqa: F401
         return refine
     except Exception:  # module absent or failing to import
         return None
@@ -373,7 +373,7 @@ def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log
 
 LABELS = {
     "alg": "algebraic estimator (defaults: nu = 1, filters 1/(s + 2 pi 10), phi = 1 - (1 + l tau) e^(-l tau)), estimate at T",
-    "refine": "msd_casadi.refine from the algebraic estimate",
+    "refine": "msd_casadi.analysis from the algebraic estimate",
     "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
     "sindy_tuned": "PySINDy, smoothing window tuned with the truth",

@@ -116,7 +116,7 @@ def fit_child(npz_path: str, backend: str) -> None:
 
     Runs in its own process so that its peak RSS is the batch path's alone."""
     import msd_casadi as msd
-    from msd_casadi.estimator import PLAIN
+    from msd_casadi.identification import PLAIN
 
     with np.load(npz_path) as data:
         t, y, u = data["t"], data["y"], data["u"]
@@ -163,7 +163,7 @@ def main(argv=None):
 
     import casadi as ca
     import msd_casadi as msd
-    from msd_casadi.estimator import PLAIN
+    from msd_casadi.identification import PLAIN
     sys.path.insert(0, str(HERE))
     from numpy_reference import fit_reference
 

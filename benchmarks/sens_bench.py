@@ -7,7 +7,7 @@ estimator:
   estimate) against the Monte Carlo std of 200 runs, at sigma = 1e-5 and
   1e-4 m (target: every parameter within +-20 %), and the Monte Carlo bias at
   1e-4 m (second order in sigma, not predicted);
-* the Cramer-Rao bound of the output-error experiment (``msd_casadi.crlb``)
+* the Cramer-Rao bound of the output-error experiment (``msd_casadi.analysis``)
   and the efficiency of the real-time estimate (CRLB std / Monte Carlo std);
 * wall time of 1e4 Monte Carlo runs on all local cores (target: < 5 min).
 
@@ -29,9 +29,9 @@ def _groups(values, fmt="{:.2f}"):
 
 def sensitivity_figures(tab, results, quick, log=print):
     import msd_casadi as msd
-    from msd_casadi.crlb import crlb
-    from msd_casadi.montecarlo import monte_carlo
-    from msd_casadi.sensitivity import Experiment, predict
+    from msd_casadi.analysis import crlb
+    from msd_casadi.analysis import monte_carlo
+    from msd_casadi.analysis import Experiment, predict
 
     res = results.setdefault("sensitivity", {})
     runs = 20 if quick else 200

@@ -4,45 +4,41 @@ in multi-DOF vibrating systems from position measurements, built on CasADi.
 The model, the integral-chain regressors and the estimator are CasADi
 expressions built once; the streaming estimator, the batch path and the
 generated C are all evaluated from them.
+
+Subpackages, in the order of the data flow: :mod:`~msd_casadi.model`,
+:mod:`~msd_casadi.plant`, :mod:`~msd_casadi.identification`,
+:mod:`~msd_casadi.control`, :mod:`~msd_casadi.analysis`,
+:mod:`~msd_casadi.codegen` (imported on demand).
 """
 
+from ._version import __version__
+from .analysis import (Experiment, MonteCarloResult, OutputErrorModel, Prediction, RefineResult,
+                       WindowSensitivity, assert_accuracy, crlb, group_max, initial_state,
+                       monte_carlo, predict, refine, window_sensitivity)
+from .control import (ClosedLoopResult, Flatness, FlatnessController, Gains, GPIController,
+                      SwitchSettings, closed_loop_poles, flat_gains, gpi_gains, hurwitz_gains,
+                      simulate_closed_loop, tracking_rms)
 from .errors import InputError, NotReadyError
-from .estimator import (DEFAULTS, NOT_READY, PLAIN, READY, AlgebraicEstimator, StepResult,
-                        WindowResult, check_record)
-from .examples import BENCHMARK_THETA, benchmark_record, random_chain_theta
-from .io import read_record, write_csv
+from .identification import (DEFAULTS, NOT_READY, PLAIN, READY, AlgebraicEstimator, Regressors,
+                             StepResult, WindowResult)
+from .io import check_record, read_record, write_csv
 from .model import GROUND, Element, Model, Topology, chain
-from .closedloop import ClosedLoopResult, SwitchSettings, simulate_closed_loop, tracking_rms
-from .control import (FlatnessController, Flatness, Gains, GPIController, closed_loop_poles,
-                      flat_gains, gpi_gains, hurwitz_gains)
-from .reference import Multisine, Reference, Segment
-from .regressors import Regressors
-from .simulate import Record, foh_discretize, multisine, simulate
-from .sensitivity import (Experiment, Prediction, WindowSensitivity, assert_accuracy, predict,
-                          window_sensitivity)
-from .montecarlo import MonteCarloResult, monte_carlo
-
-__version__ = "0.1.0"
+from .plant import (BENCHMARK_THETA, Multisine, Record, Reference, Segment, benchmark_record,
+                    foh_discretize, multisine, random_chain_theta, simulate)
 
 __all__ = [
-    "AlgebraicEstimator", "StepResult", "WindowResult", "READY", "NOT_READY", "check_record",
-    "DEFAULTS", "PLAIN",
+    "__version__",
+    "Experiment", "MonteCarloResult", "OutputErrorModel", "Prediction", "RefineResult",
+    "WindowSensitivity", "assert_accuracy", "crlb", "group_max", "initial_state", "monte_carlo",
+    "predict", "refine", "window_sensitivity",
+    "ClosedLoopResult", "Flatness", "FlatnessController", "Gains", "GPIController",
+    "SwitchSettings", "closed_loop_poles", "flat_gains", "gpi_gains", "hurwitz_gains",
+    "simulate_closed_loop", "tracking_rms",
     "InputError", "NotReadyError",
-    "BENCHMARK_THETA", "benchmark_record", "random_chain_theta",
-    "read_record", "write_csv",
+    "DEFAULTS", "NOT_READY", "PLAIN", "READY", "AlgebraicEstimator", "Regressors", "StepResult",
+    "WindowResult",
+    "check_record", "read_record", "write_csv",
     "GROUND", "Element", "Model", "Topology", "chain",
-    "Regressors",
-    "Flatness", "FlatnessController", "GPIController", "Gains", "closed_loop_poles",
-    "flat_gains", "gpi_gains", "hurwitz_gains",
-    "Multisine", "Reference", "Segment",
-    "ClosedLoopResult", "SwitchSettings", "simulate_closed_loop", "tracking_rms",
-    "Record", "foh_discretize", "multisine", "simulate",
-    "Experiment", "Prediction", "WindowSensitivity", "assert_accuracy", "predict",
-    "window_sensitivity", "MonteCarloResult", "monte_carlo",
+    "BENCHMARK_THETA", "Multisine", "Record", "Reference", "Segment", "benchmark_record",
+    "foh_discretize", "multisine", "random_chain_theta", "simulate",
 ]
-
-# sensitivity of the estimates: Cramer-Rao bound and output-error refinement
-from .crlb import OutputErrorModel, crlb, group_max  # noqa: E402
-from .refine import RefineResult, initial_state, refine  # noqa: E402
-
-__all__ += ["OutputErrorModel", "crlb", "group_max", "RefineResult", "initial_state", "refine"]

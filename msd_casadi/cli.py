@@ -141,7 +141,7 @@ def _params_path(csv_path):
 
 
 def cmd_simulate(args) -> int:
-    from .examples import benchmark_record, random_chain_theta
+    from .plant import benchmark_record, random_chain_theta
     from .io import write_csv, write_json
     from .model import chain
 
@@ -187,7 +187,7 @@ def _load_truth(path, names):
 
 def format_table(names, theta, truth=None) -> str:
     """A readable table of estimates (and errors against the truth)."""
-    from .plots import unit_of
+    from .model import unit_of
 
     head = f"{'parameter':<16}{'estimate':>14}"
     if truth is not None:
@@ -204,7 +204,7 @@ def format_table(names, theta, truth=None) -> str:
 
 
 def cmd_identify(args) -> int:
-    from .estimator import AlgebraicEstimator
+    from .identification import AlgebraicEstimator
     from .io import read_record, write_json
 
     t, y, u = read_record(args.data)
@@ -242,7 +242,7 @@ def cmd_identify(args) -> int:
 
 def _estimator_options(parser):
     """The estimator's settings, the same for identify, codegen and sensitivity."""
-    from .estimator import DEFAULTS
+    from .identification import DEFAULTS
 
     parser.add_argument("--extra-integrations", type=_nonneg(int),
                         default=DEFAULTS["extra_integrations"], metavar="NU",
@@ -302,10 +302,10 @@ def cmd_codegen(args) -> int:
 
 # -- sensitivity ------------------------------------------------------------------
 def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
-    """CRLB standard deviations from msd_casadi.crlb if that module exists
+    """CRLB standard deviations from msd_casadi.analysis if that module exists
     (None otherwise, or when the experiment lacks what it needs)."""
     try:
-        from .crlb import crlb
+        from .analysis import crlb
     except ImportError:
         return None
     if theta is None or x0 is None or (noise_y <= 0 and noise_u <= 0):
@@ -321,9 +321,9 @@ def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
 
 def cmd_sensitivity(args) -> int:
     from .io import read_record, write_json
-    from .montecarlo import monte_carlo
-    from .plots import unit_of
-    from .sensitivity import Experiment, plot_sensitivity, predict
+    from .analysis import Experiment, monte_carlo, predict
+    from .model import unit_of
+    from .plots import plot_sensitivity
 
     if args.data is not None and args.dof is not None:
         raise InputError("give either a data file or --dof, not both")
@@ -372,7 +372,7 @@ def cmd_sensitivity(args) -> int:
                          scheduler=args.scheduler, progress=True)
     t_c, _, u_c = exp.clean_record()
     if x0 is None and args.data is None:
-        from .examples import benchmark_record
+        from .plant import benchmark_record
         x0 = benchmark_record(duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=exp.dof,
                               theta=truth).x0
     crlb = _crlb_std(exp.get_model(), truth, t_c, u_c, x0, exp.noise_y, exp.noise_u)
@@ -421,7 +421,7 @@ def cmd_sensitivity(args) -> int:
 
 def _print_tables(exp) -> dict:
     """The sensitivity tables of an experiment (markdown), returned for the JSON."""
-    from .sensitivity import format_sensitivity_table, sensitivity_table, unmodelled_spring
+    from .analysis import format_sensitivity_table, sensitivity_table, unmodelled_spring
 
     sig = exp.noise_y if exp.noise_y > 0 else 1e-5
     out = {}

@@ -52,11 +52,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .closedloop import SwitchSettings, simulate_closed_loop
-from .control import closed_loop_poles, gpi_gains
-from .examples import BENCHMARK_THETA
-from .model import chain
-from .reference import Multisine, Reference
+from .control import SwitchSettings, closed_loop_poles, gpi_gains, simulate_closed_loop
+from .model import chain, unit_of
+from .plant import BENCHMARK_THETA, Multisine, Reference
 
 __all__ = ["CASE", "NOMINAL_FACTORS", "RATIO_LIMIT", "DemoCase", "run", "print_report",
            "write_figures", "figure_positions", "figure_errors", "figure_forces",
@@ -213,7 +211,6 @@ def print_report(out: dict, file=None) -> None:
     S = out["summary"]
     case = out["case"]
     idn, trk, sw = S["identification"], S["tracking"], S["switch"]
-    from .plots import unit_of
 
     pr = lambda *a: print(*a, file=file)  # noqa: E731
     pr("msd_casadi demo: 6-DOF MIMO chain, GPI output feedback with on-line algebraic "
@@ -339,7 +336,6 @@ def figure_estimates(out: dict):
     dashed, nominal dotted) and the largest relative error of each kind."""
     from matplotlib.figure import Figure
 
-    from .plots import unit_of
 
     ad, model, theta = out["results"]["adaptive"], out["model"], out["theta"]
     th_nom, case = out["theta_nominal"], out["case"]

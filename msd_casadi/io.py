@@ -10,9 +10,11 @@ import re
 import numpy as np
 
 from .errors import InputError
-from .estimator import check_record
 
-__all__ = ["read_record", "write_csv", "write_json"]
+__all__ = ["read_record", "write_csv", "write_json", "check_record", "UNIFORM_TIME_RTOL"]
+
+#: Relative tolerance on the sample spacing of a record.
+UNIFORM_TIME_RTOL = 1e-6
 
 
 def read_record(path):
@@ -109,3 +111,40 @@ def write_json(path, obj):
         json.dump(obj, fh, indent=2, allow_nan=False)
         fh.write("\n")
     os.replace(tmp, path)
+
+
+def check_record(t, y, u):
+    """Validate a record; returns float arrays ``t (N,), y (N, n), u (N, m)``
+    and the sample time, or raises :class:`InputError` naming the problem."""
+    try:
+        t = np.asarray(t, dtype=float)
+        y = np.asarray(y, dtype=float)
+        u = np.asarray(u, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"t, y and u must be numeric arrays ({exc})") from None
+    if t.ndim != 1:
+        raise InputError(f"t must be one-dimensional, got shape {t.shape}")
+    y = y[:, None] if y.ndim == 1 else y
+    u = u[:, None] if u.ndim == 1 else u
+    if y.ndim != 2 or u.ndim != 2:
+        raise InputError(f"y and u must be (N, n) arrays, got shapes {y.shape} and {u.shape}")
+    if y.shape[0] != t.size or u.shape[0] != t.size:
+        raise InputError(f"t has {t.size} samples but y has {y.shape[0]} and u has {u.shape[0]}")
+    if t.size < 8:
+        raise InputError(f"too few samples: {t.size} (at least 8 are needed)")
+    for name, arr in (("t", t), ("y", y), ("u", u)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise InputError(f"{name} contains NaN or Inf (first at sample {row})")
+    d = np.diff(t)
+    if np.any(d <= 0):
+        row = int(np.argmax(d <= 0)) + 1
+        raise InputError(f"time is not strictly increasing (at sample {row}: t = {t[row]!r})")
+    dt = (t[-1] - t[0]) / (t.size - 1)
+    dev = np.max(np.abs(d - dt))
+    if dev > UNIFORM_TIME_RTOL * dt:
+        row = int(np.argmax(np.abs(d - dt))) + 1
+        raise InputError(f"time is not uniformly sampled: step at sample {row} is {d[row - 1]!r} s, "
+                         f"mean {dt!r} s (tolerance {UNIFORM_TIME_RTOL:g} relative)")
+    return t, y, u, float(dt)

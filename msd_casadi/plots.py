@@ -4,14 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_estimates", "UNITS"]
+from .model import UNITS, unit_of
 
-#: Units of the parameters by the first letter of their names.
-UNITS = {"m": "kg", "c": "N s/m", "k": "N/m"}
-
-
-def unit_of(name: str) -> str:
-    return UNITS.get(name[:1], "SI")
+__all__ = ["plot_estimates", "plot_sensitivity", "UNITS", "unit_of"]
 
 
 def plot_estimates(estimator, truth=None, path=None, title=None):
@@ -58,5 +53,64 @@ def plot_estimates(estimator, truth=None, path=None, title=None):
     fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=120)
+        plt.close(fig)
+    return fig
+
+
+def plot_sensitivity(names, value, pred_std, mc_std=None, crlb_std=None, samples=None,
+                     param=None, centre=None, path=None, runs=0):
+    """Relative standard deviation per parameter (predicted; Monte Carlo with
+    its 95 % interval; Cramer-Rao bound) and a histogram of one parameter's
+    Monte Carlo estimates against the predicted normal density.  Returns the
+    Figure (saved to ``path`` if given)."""
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+
+    value = np.abs(np.asarray(value, dtype=float))
+    x = np.arange(len(names))
+    fig, (ax, axh) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [2.2, 1]})
+    ax.semilogy(x - 0.12, pred_std / value, "o", color="C0", label="predicted (CasADi AD)")
+    if mc_std is not None:
+        rel = mc_std / value
+        half = 1.96 / np.sqrt(2.0 * max(runs - 1, 1))  # relative standard error of a std
+        ax.errorbar(x + 0.12, rel, yerr=[rel * (1 - 1 / (1 + half)), rel * half], fmt="s",
+                    color="C1", ms=4, capsize=2, label=f"Monte Carlo ({runs} runs, 95 %)")
+    if crlb_std is not None:
+        ax.semilogy(x, np.asarray(crlb_std) / value, "_", color="k", ms=14, mew=2,
+                    label="Cramer-Rao bound")
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=60, fontsize=8)
+    ax.set_xlabel("parameter")
+    ax.set_ylabel("relative standard deviation [-]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title("Standard deviation of the estimate")
+    if param is not None:
+        j = list(names).index(param)
+        unit = unit_of(param)
+        if samples is not None:
+            s = np.asarray(samples, dtype=float)
+            s = s[np.isfinite(s)]
+            axh.hist(s, bins=max(10, int(np.sqrt(s.size))), density=True, color="C1", alpha=0.6,
+                     label="Monte Carlo")
+        c = centre if centre is not None else value[j]
+        sd = pred_std[j]
+        g = np.linspace(c - 4 * sd, c + 4 * sd, 200)
+        axh.plot(g, np.exp(-0.5 * ((g - c) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)), color="C0",
+                 label="predicted normal")
+        axh.set_xlabel(f"{param} [{unit}]")
+        axh.set_ylabel(f"density [1/({unit})]")
+        axh.legend(fontsize=8)
+        axh.grid(alpha=0.3)
+        axh.set_title(f"Estimates of {param}")
+    else:
+        axh.set_axis_off()
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
         plt.close(fig)
     return fig

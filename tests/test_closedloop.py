@@ -9,7 +9,7 @@ import scipy.signal
 import msd_casadi as msd
 from msd_casadi import (BENCHMARK_THETA, InputError, Multisine, Reference, SwitchSettings, chain,
                         closed_loop_poles, gpi_gains, simulate_closed_loop)
-from msd_casadi.closedloop import zoh_discretize
+from msd_casadi.control import zoh_discretize
 from msd_casadi.demo import NOMINAL_FACTORS, RATIO_LIMIT, run
 
 

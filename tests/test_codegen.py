@@ -540,15 +540,15 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
     assert "msd_kernel_solve_F1(" in text
     # the loop is checked bit for bit at generation; rows must form few runs
-    from msd_casadi.codegen_loops import RowAccumulate
-    from msd_casadi.estimator import _regressors
+    from msd_casadi.codegen import RowAccumulate
+    from msd_casadi.identification import _regressors
     reg = _regressors(chain(n), 0, "am4")
     ra = RowAccumulate(reg)
     assert ra.ok and [r[1:] for r in ra.runs] == [[0, 1], [1, n - 2], [n - 1, 1]]
     assert not RowAccumulate(reg, max_runs=2).ok
     blocked = RowAccumulate(reg, rows_per_call=8)   # 22 interior rows: 8 + 8 + 6
     assert blocked.ok and [r[1:] for r in blocked.runs] == [[0, 1], [1, 2], [17, 1], [23, 1]]
-    from msd_casadi.codegen_loops import BlockSolve
+    from msd_casadi.codegen import BlockSolve
     bs = BlockSolve(reg)
     assert bs.ok and bs.q == 18 and len(bs.trace["F"]["runs"]) == 3
     require_tools("cmake", "gcc", packages="cmake gcc")

@@ -1,7 +1,7 @@
 """The GPI controller as generated C against its CasADi Functions.
 
 The vectors come from msd_casadi.control's Functions driven by the
-independent Python reference (msd_casadi.reference.Reference); the C side
+independent Python reference (msd_casadi.plant.Reference); the C side
 evaluates its reference with the generated segment kernel.  Double must
 agree to round-off (it is bit for bit today).
 """
@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 import msd_casadi as msd
-from msd_casadi.cbuild import REPO_CODEGEN, STRICT_FLAGS, compile_host, host_compiler
+from msd_casadi.codegen import REPO_CODEGEN, STRICT_FLAGS, compile_host, host_compiler
 from msd_casadi.codegen import generate
-from msd_casadi.codegen_controller import reference_segment_function, write_controller_vectors
+from msd_casadi.codegen import reference_segment_function, write_controller_vectors
 from msd_casadi.control import gpi_gains
-from msd_casadi.reference import Reference, psi
+from msd_casadi.plant import Reference, psi
 
 REPLAY = REPO_CODEGEN / "tests" / "controller_replay.c"
 
@@ -71,7 +71,7 @@ def test_reference_kernel_is_the_python_polynomial():
     # Horner (kernel) and numpy's polyval sum the same coefficients in a
     # different order: they agree to round-off of the terms, whose size is
     # the sum of |coefficients| of each derivative (~7e3, 4e4, 2e5).
-    from msd_casadi.reference import PSI
+    from msd_casadi.plant import PSI
     f = reference_segment_function()
     d, T = 2e-3, 0.5
     coef = [PSI, np.polynomial.polynomial.polyder(PSI), np.polynomial.polynomial.polyder(PSI, 2)]

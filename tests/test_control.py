@@ -10,9 +10,9 @@ import msd_casadi as msd
 from msd_casadi import (BENCHMARK_THETA, GROUND, Element, Flatness, FlatnessController,
                         GPIController, InputError, Multisine, Reference, Topology, chain,
                         closed_loop_poles, flat_gains, gpi_gains, hurwitz_gains, simulate)
-from msd_casadi.closedloop import simulate_closed_loop, zoh_discretize
+from msd_casadi.control import simulate_closed_loop, zoh_discretize
 from msd_casadi.control import MAX_POLE_DT, gpi_function, gpi_transfer_function
-from msd_casadi.reference import PSI_PEAK_RATE, psi
+from msd_casadi.plant import PSI_PEAK_RATE, psi
 
 
 def general_topology():
@@ -37,7 +37,7 @@ def smooth_reference(n, T=0.6):
 
 # -- references ----------------------------------------------------------------------
 def test_psi_is_rest_to_rest_with_four_vanishing_derivatives():
-    from msd_casadi.reference import PSI
+    from msd_casadi.plant import PSI
     P = np.polynomial.Polynomial(PSI)
     assert P(0.0) == 0.0 and P(1.0) == 1.0
     for j in range(1, 5):  # the polynomial itself: integer arithmetic, exactly zero

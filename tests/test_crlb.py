@@ -1,12 +1,12 @@
 """Cramer-Rao bound: against an independent Fisher matrix built in numpy from
-finite differences of the exact simulation (msd_casadi.simulate)."""
+finite differences of the exact simulation (msd_casadi.plant)."""
 
 import numpy as np
 import pytest
 
 import msd_casadi as msd
 from msd_casadi import InputError
-from msd_casadi.crlb import OutputErrorModel, crlb, group_max
+from msd_casadi.analysis import OutputErrorModel, crlb, group_max
 
 
 def fd_jacobian(model, theta, t, u, x0, rel=1e-4):

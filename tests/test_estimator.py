@@ -231,8 +231,8 @@ def test_modulation_auto_follows_the_filters():
 
 
 def test_jit_backend_matches_vm(bench_1s):
-    from msd_casadi.estimator import _compiler
-    if _compiler() is None:
+    from msd_casadi.toolchain import c_compiler
+    if c_compiler() is None:
         pytest.skip("no C compiler: install gcc or clang to test the compiled batch path")
     a = AlgebraicEstimator(backend="vm").fit(bench_1s.t, bench_1s.y, bench_1s.u)
     b = AlgebraicEstimator(backend="jit").fit(bench_1s.t, bench_1s.y, bench_1s.u)

@@ -6,7 +6,7 @@ import pytest
 
 import msd_casadi as msd
 from msd_casadi import InputError
-from msd_casadi.crlb import OutputErrorModel
+from msd_casadi.analysis import OutputErrorModel
 
 SIGMA = 1e-5  # m
 RUNS = 30

@@ -23,8 +23,8 @@ import pytest
 import msd_casadi as msd
 from msd_casadi.cli import EXIT_BAD_INPUT, main
 from msd_casadi.errors import InputError
-from msd_casadi.montecarlo import monte_carlo, run_seed
-from msd_casadi.sensitivity import (Experiment, ar1_acf, predict, unmodelled_spring,
+from msd_casadi.analysis import monte_carlo, run_seed
+from msd_casadi.analysis import (Experiment, ar1_acf, predict, unmodelled_spring,
                                     window_estimate_function, window_sensitivity)
 
 RUNS = 200
@@ -164,8 +164,8 @@ def test_monte_carlo_is_reproducible_whatever_the_workers():
     other = monte_carlo(exp, runs=10, seed=6, n_workers=1, progress=False)
     assert not np.array_equal(other.theta, one.theta)
     # the JIT-compiled estimator gives the same numbers as CasADi's VM
-    from msd_casadi.estimator import _compiler
-    if _compiler() is not None:
+    from msd_casadi.toolchain import c_compiler
+    if c_compiler() is not None:
         jit = monte_carlo(replace(exp, backend="jit"), runs=3, seed=5, n_workers=1, progress=False)
         np.testing.assert_array_equal(jit.theta, one.theta[:3])
     assert run_seed(5, 3).generate_state(2).tolist() == \

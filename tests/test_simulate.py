@@ -4,7 +4,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm as scipy_expm
 
 from msd_casadi import benchmark_record, chain, multisine, simulate
-from msd_casadi.simulate import expm
+from msd_casadi.plant import expm
 
 
 def test_expm_matches_scipy():

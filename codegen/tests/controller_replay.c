@@ -1,5 +1,5 @@
 /* Replay of controller vectors exported from Python
- * (msd_casadi.codegen_controller.write_controller_vectors): the same
+ * (msd_casadi.codegen.write_controller_vectors): the same
  * positions, reference segments, gains and parameter switch through
  * msd_controller_update(); compares the forces.  At one sample a NaN
  * position is fed first: it must return MSD_BAD_INPUT and change nothing.

@@ -2,7 +2,7 @@
 
 Kernels: ``msd_gpi_step`` and ``msd_gpi_transfer`` of
 :mod:`msd_casadi.control`, and one rest-to-rest reference segment whose
-polynomial is :data:`msd_casadi.reference.PSI` (the same coefficients the
+polynomial is :data:`msd_casadi.plant.PSI` (the same coefficients the
 Python reference evaluates).  The wrapper keeps the controller state, the
 parameters, the gains and up to ``MAX_SEGMENTS`` reference segments per
 channel in a caller-owned ``<prefix>_controller_t``.
@@ -13,8 +13,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .control import gpi_function, gpi_transfer_function
-from .reference import PSI
+from ..control import gpi_function, gpi_transfer_function
+from ..plant import PSI
 
 MAX_SEGMENTS = 8
 
@@ -328,7 +328,7 @@ int {p}_controller_update({p}_controller_t *c, {p}_real t, const {p}_real y[{P}_
 def write_controller_vectors(path, model, gains, theta0, reference, t, y, *, theta_new=None,
                              k_switch: int = -1, integrals: int = 1):
     """Run the controller's CasADi Functions over positions ``y`` (N, n) at
-    times ``t`` with a :class:`msd_casadi.reference.Reference` and write what
+    times ``t`` with a :class:`msd_casadi.plant.Reference` and write what
     ``codegen/tests/controller_replay.c`` needs, as exact hexadecimal floats.
     ``theta_new`` replaces ``theta0`` (bumplessly) at sample ``k_switch``.
     Returns the forces (N, m)."""

@@ -46,11 +46,11 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .errors import InputError
-from .model import Model
-from .simulate import foh_discretize
+from ..errors import InputError
+from ..model import Model
+from ..plant import foh_discretize
 
-__all__ = ["OutputErrorModel", "crlb", "group_max"]
+__all__ = ["OutputErrorModel", "crlb"]
 
 
 def _state_space_expressions(model: Model):
@@ -301,14 +301,3 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     std = np.sqrt(np.diag(cov))
     return dict(std=std, cov=cov, rel_std=std / np.abs(th), fisher=F, cov_full=cov_full,
                 names=list(model.names), names_full=oe.names, sigma=sigma)
-
-
-def group_max(model: Model, values) -> dict:
-    """Maximum of ``values`` (p,) over each parameter group (first letter of
-    the name: ``m``, ``c``, ``k``), e.g. ``group_max(model, b["rel_std"])``."""
-    values = np.asarray(values, dtype=float).reshape(-1)
-    out: dict[str, float] = {}
-    for name, v in zip(model.names, values):
-        key = name[0] if name[0] in "mck" else name
-        out[key] = max(out.get(key, -np.inf), float(v))
-    return out

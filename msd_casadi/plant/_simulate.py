@@ -1,4 +1,4 @@
-"""Exact sampled simulation of the linear model, and the built-in excitation.
+"""Exact sampled simulation of the linear model.
 
 The force record is taken as piecewise linear between samples (first-order
 hold), and the state is propagated with the exact matrix-exponential
@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .model import Model
+from ..errors import InputError
+from ..model import Model
 
-__all__ = ["expm", "foh_discretize", "simulate", "multisine", "Record"]
+__all__ = ["expm", "foh_discretize", "simulate", "Record"]
 
 
 def expm(A: np.ndarray) -> np.ndarray:
@@ -23,7 +24,7 @@ def expm(A: np.ndarray) -> np.ndarray:
     matrices of this package."""
     A = np.asarray(A, dtype=float)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"expm needs a square matrix, got shape {A.shape}")
+        raise InputError(f"expm needs a square matrix, got shape {A.shape}")
     b = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
          129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
          40840800.0, 960960.0, 16380.0, 182.0, 1.0)
@@ -115,31 +116,31 @@ def simulate(model: Model, theta, t, u, x0=None, noise_y: float = 0.0, noise_u: 
     t = np.asarray(t, dtype=float).reshape(-1)
     n, m = model.n, model.n_inputs
     if t.size < 2:
-        raise ValueError("simulate needs at least two sample times")
+        raise InputError("simulate needs at least two sample times")
     dt = t[1] - t[0]
     if not np.allclose(np.diff(t), dt, rtol=1e-9, atol=0):
-        raise ValueError("simulate needs uniformly spaced sample times")
+        raise InputError("simulate needs uniformly spaced sample times")
     r = int(oversample)
     if r < 1 or r != oversample:
-        raise ValueError(f"oversample must be an integer >= 1, got {oversample!r}")
+        raise InputError(f"oversample must be an integer >= 1, got {oversample!r}")
     if callable(u):
         t_fine = t[0] + np.arange((t.size - 1) * r + 1) * (dt / r)
         u_fine = np.asarray(u(t_fine), dtype=float).reshape(t_fine.size, -1)
         u = u_fine[::r]
     else:
         if r != 1:
-            raise ValueError("oversample > 1 needs the force as a function of time")
+            raise InputError("oversample > 1 needs the force as a function of time")
         u = np.asarray(u, dtype=float)
         if u.ndim == 1:
             u = u[:, None]
         u_fine = u
     if u.shape != (t.size, m):
-        raise ValueError(f"u has shape {u.shape}, expected {(t.size, m)}")
+        raise InputError(f"u has shape {u.shape}, expected {(t.size, m)}")
     A, B, _, _ = model.state_space(th)
     Ad, G1, G2 = foh_discretize(A, B, dt / r)
     xs = np.zeros(2 * n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
     if xs.size != 2 * n:
-        raise ValueError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
+        raise InputError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
     X = _propagate(Ad, G1, G2, xs, u_fine)[::r]
     x = X[:, :n]
     rng = np.random.default_rng(seed)
@@ -157,19 +158,3 @@ def _propagate(Ad, G1, G2, x0, u):
     for k in range(u.shape[0] - 1):
         X[k + 1] = X[k] @ AdT + drive[k]
     return X
-
-
-def multisine(t, n_channels: int, n_sines: int = 5, f_min: float = 0.5, f_max: float = 20.0,
-              amplitude: float = 1.0, seed: int | None = 0) -> np.ndarray:
-    """Sum of ``n_sines`` sines per channel, log-spaced in [f_min, f_max] Hz,
-    each of the given amplitude with seeded random phases.  Returns (N, n_channels)."""
-    if n_sines < 1 or not 0 < f_min <= f_max:
-        raise ValueError("multisine needs n_sines >= 1 and 0 < f_min <= f_max")
-    t = np.asarray(t, dtype=float).reshape(-1)
-    freqs = np.geomspace(f_min, f_max, n_sines)
-    rng = np.random.default_rng(seed)
-    phases = rng.uniform(0.0, 2 * np.pi, size=(n_channels, n_sines))
-    out = np.zeros((t.size, n_channels))
-    for j, f in enumerate(freqs):  # one sine at a time: memory N x n_channels
-        out += np.sin(2 * np.pi * f * t[:, None] + phases[None, :, j])
-    return amplitude * out

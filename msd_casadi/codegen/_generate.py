@@ -7,7 +7,7 @@
     order, the content hash of the description.
 ``<prefix>_kernels.h/.c``
     The estimator kernels (``init``, ``start``, ``step``, ``solve`` of
-    :attr:`msd_casadi.regressors.Regressors.kernels`) as CasADi's code
+    :attr:`msd_casadi.identification.Regressors.kernels`) as CasADi's code
     generator writes them, with the generator's run-time scaffolding
     (metadata queries, null-pointer guards, helper functions) removed and
     every symbol prefixed.
@@ -31,11 +31,12 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from . import __version__
-from .errors import InputError
-from .estimator import DEFAULTS, _model_key, _regressors, check_settings
-from .codegen_loops import BlockSolve, RowAccumulate, chain_loop_c
-from .model import Model, chain
+from .._version import __version__
+from ..errors import InputError
+from ..identification import DEFAULTS, _regressors, check_settings
+from ..model import Model, chain
+from ._controller import CONTROLLER_C, CONTROLLER_H, controller_kernels, controller_sizes
+from ._loops import BlockSolve, RowAccumulate, chain_loop_c
 
 #: kernels declared by the fixed part of <prefix>_kernels.h
 _CORE_KERNELS = ("init", "start", "rebuild_chain", "advance", "integrand", "accumulate", "solve")
@@ -170,7 +171,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         the default 1 matches the Python estimator sample for sample.
     extra_integrations, quadrature, filter_rate, weight_power, modulation :
         As for :class:`msd_casadi.AlgebraicEstimator` (same defaults,
-        ``msd_casadi.estimator.DEFAULTS``).
+        ``msd_casadi.identification.DEFAULTS``).
     min_rcond : float
         Default readiness threshold (changeable at run time).
     loop_chains : bool, optional
@@ -285,7 +286,6 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         B = model.B
         controller = B.shape[0] == B.shape[1] and abs(np.linalg.det(B)) > 1e-12
     if controller:
-        from .codegen_controller import controller_kernels, controller_sizes
         try:
             ctrl_functions = controller_kernels(model, integrals)
         except InputError as exc:
@@ -298,7 +298,7 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
                  N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
                  SOLVE_EVERY=int(solve_every), FILTER_RATE=repr(reg.filter_rate),
                  WEIGHT_POWER=repr(reg.weight_power), NU=reg.nu, MODULATION=reg.modulation)
-    description = "\n".join([_model_key(model), f"nu={extra_integrations}", f"quadrature={quadrature}",
+    description = "\n".join([model.key(), f"nu={extra_integrations}", f"quadrature={quadrature}",
                              f"filter_rate={reg.filter_rate!r}", f"weight_power={reg.weight_power!r}",
                              f"modulation={reg.modulation}",
                              f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
@@ -325,7 +325,6 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     }
     written = []
     if controller:
-        from .codegen_controller import CONTROLLER_C, CONTROLLER_H
         files[f"{prefix}_controller.h"] = _BANNER + CONTROLLER_H
         files[f"{prefix}_controller.c"] = _BANNER + CONTROLLER_C
     for name, template in files.items():
@@ -428,7 +427,7 @@ void {p}_kernel_ref_segment(const {p}_real **arg, {p}_real **res);
 """
 
 _KERNELS_C_HEAD = _BANNER + """/* Kernels of the estimator (and controller), written by CasADi's code
- * generator from the Functions of msd_casadi.regressors.Regressors.kernels
+ * generator from the Functions of msd_casadi.identification.Regressors.kernels
  * (and msd_casadi.control). */
 #include "{p}_kernels.h"
 
@@ -839,9 +838,7 @@ def write_vectors(path, t, y, u, window: float | None = None, min_rcond: float =
     """Run the Python estimator over a record and write what the C replay
     test needs: the samples and, per sample, the status and reported
     estimate, as exact hexadecimal floats.  Returns the reported estimates."""
-    import numpy as np
-
-    from .estimator import READY, AlgebraicEstimator
+    from ..identification import READY, AlgebraicEstimator
 
     est = AlgebraicEstimator(window=window, min_rcond=min_rcond, hold=hold, **estimator_kw)
     est.fit(t, y, u)

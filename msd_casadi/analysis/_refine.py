@@ -7,7 +7,7 @@ Minimises, over the parameters *and* the initial state ``w = [theta, z0]``,
 where ``x_k`` are the exact sampled positions of the model driven by the
 recorded force taken linear between samples (first-order hold).  The
 Jacobian is exact: the CasADi-differentiated state matrices carried through
-the augmented matrix exponential of :class:`~msd_casadi.crlb.OutputErrorModel`
+the augmented matrix exponential of :class:`~msd_casadi.analysis.OutputErrorModel`
 (no finite differences).  Gauss-Newton (with step halving) or
 Levenberg-Marquardt, on Jacobi-scaled normal equations.
 
@@ -20,7 +20,7 @@ Predicted standard deviation: ``sigma^2 (J^T J)^-1`` at the solution, the
 theta-block (the initial state is a nuisance parameter); ``sigma`` is
 ``noise_y`` when given, otherwise estimated from the residual,
 ``sigma^2 = |r|^2 / (N n - p - 2n)``.  For an efficient estimator this is
-the Cramer-Rao bound of :func:`~msd_casadi.crlb.crlb`.
+the Cramer-Rao bound of :func:`~msd_casadi.analysis.crlb`.
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .crlb import OutputErrorModel, _inverse_scaled, _powers
-from .errors import InputError
-from .model import Model
+from ..errors import InputError
+from ..model import Model
+from ._crlb import OutputErrorModel, _inverse_scaled, _powers
 
 __all__ = ["RefineResult", "refine", "initial_state"]
 

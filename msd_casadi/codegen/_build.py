@@ -11,11 +11,13 @@ import shutil
 import subprocess
 from pathlib import Path
 
+from ..toolchain import c_compiler
+
 __all__ = ["REPO_CODEGEN", "STRICT_FLAGS", "M4F_FLAGS", "host_compiler", "compile_host",
            "compile_firmware", "run_qemu", "toolchain_missing"]
 
 #: The repository's codegen/ folder (test programs, firmware start-up).
-REPO_CODEGEN = Path(__file__).resolve().parents[1] / "codegen"
+REPO_CODEGEN = Path(__file__).resolve().parents[2] / "codegen"
 
 #: Flags every generated file must build with, without extra -Wno- flags.
 STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror"]
@@ -31,10 +33,7 @@ QEMU_CMD = ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "no
 
 def host_compiler() -> str | None:
     """Path of the host C compiler ($CC, cc, gcc or clang), or None."""
-    for cc in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if cc and shutil.which(cc):
-            return shutil.which(cc)
-    return None
+    return c_compiler()
 
 
 def toolchain_missing() -> list[str]:

@@ -84,7 +84,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from .model import Model
+from ..model import Model
 
 __all__ = ["Regressors", "QUADRATURES", "MODULATIONS"]
 

@@ -1,7 +1,7 @@
 """The on-line algebraic estimator: streaming and batch, from the same Functions.
 
 The estimator accumulates the integral normal equations of the identity
-``P(t) theta = Q(t)`` (see :mod:`msd_casadi.regressors`)
+``P(t) theta = Q(t)`` (see :mod:`msd_casadi.identification`)
 
     A(t) = int_{t0}^{t} P^T P,   b(t) = int_{t0}^{t} P^T Q,   A theta = b
 
@@ -25,19 +25,18 @@ window's estimate replaces the old one as soon as it is ready.
 
 from __future__ import annotations
 
-import functools
-import os
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from .errors import InputError
-from .model import Model, chain
-from .regressors import MODULATIONS, Regressors
+from ..errors import InputError
+from ..io import check_record
+from ..model import Model, chain
+from ..toolchain import c_compiler
+from ._batch import BLOCK, BlockRunner, block_function
+from ._regressors import MODULATIONS, Regressors
 
 __all__ = ["AlgebraicEstimator", "StepResult", "WindowResult", "NOT_READY", "READY", "DEFAULTS", "PLAIN"]
 
@@ -75,10 +74,6 @@ def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
         raise InputError("modulation 'exp' takes its rate from the filters: it needs filter_rate > 0")
 
 
-#: Relative tolerance on the sample spacing of a record.
-UNIFORM_TIME_RTOL = 1e-6
-#: Samples per call of the compiled batch function.
-BLOCK = 1024
 
 
 @dataclass(frozen=True)
@@ -343,7 +338,7 @@ class AlgebraicEstimator:
         p = self.model.n_params
         st = self._stream
         if st is None:
-            runner = _BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
+            runner = BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
             st = self._stream = dict(k=0, s=0, window=0, S=None, restart=False, runner=runner,
                                      policy=_Policy(p, self.hold), W=self._window_steps(self.dt),
                                      t_start=0.0)
@@ -430,7 +425,7 @@ class AlgebraicEstimator:
         keep[-1] = True
         kept_theta = np.full((int(keep.sum()), p), np.nan)
         kept_pos = np.cumsum(keep) - 1
-        runner = _BlockRunner(self._block_function(N), reg, y.shape[1], u.shape[1])
+        runner = BlockRunner(self._block_function(N), reg, y.shape[1], u.shape[1])
         windows = []
         starts = list(range(0, N - 1, W)) if W is not None else [0]
         # sample 0 of the record: nothing yet
@@ -498,12 +493,12 @@ class AlgebraicEstimator:
     def _block_function(self, N):
         reg = self.regressors
         use_jit = self.backend == "jit" or (self.backend == "auto" and N > 200_000)
-        if use_jit and _compiler() is None:
+        if use_jit and c_compiler() is None:
             if self.backend == "jit":
                 warnings.warn("no C compiler found: batch evaluation falls back to CasADi's VM",
                               RuntimeWarning, stacklevel=3)
             use_jit = False
-        return _block(reg, BLOCK, use_jit)
+        return block_function(reg, BLOCK, use_jit)
 
     # -- results -------------------------------------------------------------------
     def result(self) -> dict:
@@ -527,48 +522,6 @@ class AlgebraicEstimator:
         }
 
 
-def check_record(t, y, u):
-    """Validate a record; returns float arrays ``t (N,), y (N, n), u (N, m)``
-    and the sample time, or raises :class:`InputError` naming the problem."""
-    try:
-        t = np.asarray(t, dtype=float)
-        y = np.asarray(y, dtype=float)
-        u = np.asarray(u, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"t, y and u must be numeric arrays ({exc})") from None
-    if t.ndim != 1:
-        raise InputError(f"t must be one-dimensional, got shape {t.shape}")
-    y = y[:, None] if y.ndim == 1 else y
-    u = u[:, None] if u.ndim == 1 else u
-    if y.ndim != 2 or u.ndim != 2:
-        raise InputError(f"y and u must be (N, n) arrays, got shapes {y.shape} and {u.shape}")
-    if y.shape[0] != t.size or u.shape[0] != t.size:
-        raise InputError(f"t has {t.size} samples but y has {y.shape[0]} and u has {u.shape[0]}")
-    if t.size < 8:
-        raise InputError(f"too few samples: {t.size} (at least 8 are needed)")
-    for name, arr in (("t", t), ("y", y), ("u", u)):
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            row = int(np.argwhere(bad)[0][0])
-            raise InputError(f"{name} contains NaN or Inf (first at sample {row})")
-    d = np.diff(t)
-    if np.any(d <= 0):
-        row = int(np.argmax(d <= 0)) + 1
-        raise InputError(f"time is not strictly increasing (at sample {row}: t = {t[row]!r})")
-    dt = (t[-1] - t[0]) / (t.size - 1)
-    dev = np.max(np.abs(d - dt))
-    if dev > UNIFORM_TIME_RTOL * dt:
-        row = int(np.argmax(np.abs(d - dt))) + 1
-        raise InputError(f"time is not uniformly sampled: step at sample {row} is {d[row - 1]!r} s, "
-                         f"mean {dt!r} s (tolerance {UNIFORM_TIME_RTOL:g} relative)")
-    return t, y, u, float(dt)
-
-
-def _model_key(model: Model) -> str:
-    return "|".join([str(model.M), str(model.C), str(model.K), model.B.tobytes().hex(),
-                     ",".join(model.names)])
-
-
 _REG_CACHE: dict = {}
 
 
@@ -578,96 +531,9 @@ def _regressors(model: Model, nu: int, quadrature: str, filter_rate: float = 0.0
     (modulation "auto": "exp" with filters, "tau2" without)."""
     if modulation == "auto":
         modulation = "exp" if filter_rate > 0 else "tau2"
-    key = (_model_key(model), nu, quadrature, float(filter_rate), float(weight_power), modulation)
+    key = (model.key(), nu, quadrature, float(filter_rate), float(weight_power), modulation)
     reg = _REG_CACHE.get(key)
     if reg is None:
         reg = _REG_CACHE[key] = Regressors(model, nu, quadrature, filter_rate, weight_power,
                                            modulation=modulation)
     return reg
-
-
-_BLOCK_CACHE: dict = {}
-
-
-class _BlockRunner:
-    """Evaluates a block Function through CasADi's buffer interface: inputs
-    and outputs are numpy arrays passed without conversion (a (K, n) row-major
-    block of samples is the (n, K) column-major matrix CasADi expects)."""
-
-    def __init__(self, fn, reg, n, m, block=BLOCK):
-        K, p = block, reg.model.n_params
-        self.K = K
-        self.S = np.zeros(reg.n_state)
-        self.X, self.U = np.zeros((K, n)), np.zeros((K, m))
-        self.s, self.h, self.T = np.zeros(K), np.zeros(1), np.zeros(1)
-        self.S_next = np.zeros(reg.n_state)
-        self.theta, self.rcond, self.resid = np.zeros((K, p)), np.zeros(K), np.zeros(K)
-        self.buf, self._eval = fn.buffer()
-        for i, a in enumerate((self.S, self.X, self.U, self.s, self.h, self.T)):
-            self.buf.set_arg(i, memoryview(a))
-        for i, r in enumerate((self.S_next, self.theta, self.rcond, self.resid)):
-            self.buf.set_res(i, memoryview(r))
-
-    def __call__(self, S, y, u, s0, h, T):
-        """Steps s0, s0 + 1, ... over the samples y, u (at most K of them);
-        returns the state after the last one and per-sample theta, rcond,
-        residual (copies)."""
-        K = y.shape[0]
-        self.S[:] = S
-        self.X[:K], self.U[:K] = y, u
-        if K < self.K:  # padding: harmless samples whose outputs are dropped
-            self.X[K:] = 0.0
-            self.U[K:] = 0.0
-        self.s[:] = np.arange(s0, s0 + self.K)
-        self.h[0], self.T[0] = h, T
-        self._eval()
-        return (self.S_next.copy(), self.theta[:K].copy(), self.rcond[:K].copy(),
-                self.resid[:K].copy())
-
-
-def _block(reg: Regressors, K: int, jit: bool):
-    """``K`` samples of ``step_solve`` as one Function:
-    ``(S, X[n x K], U[m x K], s[1 x K], h, T) -> (S_K, theta[p x K], rcond[1 x K],
-    residual[1 x K])``."""
-    key = (id(reg), K, jit)
-    fn = _BLOCK_CACHE.get(key)
-    if fn is not None:
-        return fn
-    n, m = reg.model.n, reg.model.n_inputs
-    S = ca.MX.sym("S", reg.n_state)
-    X, U = ca.MX.sym("X", n, K), ca.MX.sym("U", m, K)
-    s, h, T = ca.MX.sym("s", 1, K), ca.MX.sym("h"), ca.MX.sym("T")
-    S_all, th, rc, rs = reg.step_solve.mapaccum(K)(S, X, U, s, ca.repmat(h, 1, K),
-                                                   ca.repmat(T, 1, K))
-    opts = {}
-    if jit:
-        tmp = _jit_dir()
-        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True,
-                "jit_name": f"msd_block{K}",
-                "jit_options": {"compiler": _compiler(), "flags": ["-O2"], "verbose": False,
-                                "directory": tmp}}
-    try:
-        fn = ca.Function(f"msd_est_block{K}", [S, X, U, s, h, T], [S_all[:, -1], th, rc, rs],
-                         ["S", "X", "U", "s", "h", "T"], ["S_next", "theta", "rcond", "residual"],
-                         opts)
-    except RuntimeError as exc:  # compiler present but failing: use the VM
-        warnings.warn(f"JIT compilation failed, using CasADi's VM ({exc})", RuntimeWarning)
-        return _block(reg, K, False)
-    _BLOCK_CACHE[key] = fn
-    return fn
-
-
-@functools.lru_cache(maxsize=1)
-def _jit_dir():
-    """A private folder for the just-in-time compiler's files (never the
-    working directory)."""
-    return tempfile.mkdtemp(prefix="msd_casadi_jit_")
-
-
-@functools.lru_cache(maxsize=1)
-def _compiler():
-    for cc in ("cc", "gcc", "clang"):
-        path = shutil.which(cc)
-        if path:
-            return path
-    return None

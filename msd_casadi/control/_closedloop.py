@@ -76,13 +76,13 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .control import (GPIController, Gains, _check_theta, _model_key, gpi_function,
-                      gpi_transfer_function)
-from .errors import InputError
-from .estimator import AlgebraicEstimator
-from .model import Model
-from .reference import Reference, psi
-from .simulate import foh_discretize
+from ..errors import InputError
+from ..identification import AlgebraicEstimator
+from ..model import Model
+from ..plant import Reference, foh_discretize, psi
+from ._common import _check_theta
+from ._gains import Gains
+from ._gpi import GPIController, gpi_function, gpi_transfer_function
 
 __all__ = ["SwitchSettings", "ClosedLoopResult", "simulate_closed_loop", "zoh_discretize",
            "tracking_rms", "max_force_step"]
@@ -92,7 +92,7 @@ def zoh_discretize(A, B, dt):
     """Exact zero-order-hold discretisation ``x_{k+1} = Ad x_k + Bd u_k``.
 
     Returns ``(Ad, Bd)`` (``Bd = int_0^dt e^{A s} ds B``; the first-order-hold
-    matrices of :func:`msd_casadi.simulate.foh_discretize` without the slope term).
+    matrices of :func:`msd_casadi.plant.foh_discretize` without the slope term).
     """
     Ad, G1, _ = foh_discretize(np.asarray(A, dtype=float), np.asarray(B, dtype=float), dt)
     return Ad, G1
@@ -260,7 +260,7 @@ def _loop_function(model: Model, q: int, Ad, Bd, K: int, transfer: bool) -> ca.F
     forces); ``bump`` (1 x K) is 1 where the parameters change from
     ``theta_prev``; the gains ``k`` and ``h`` are shared.
     """
-    key = (_model_key(model), q, Ad.tobytes(), Bd.tobytes(), K, transfer)
+    key = (model.key(), q, Ad.tobytes(), Bd.tobytes(), K, transfer)
     fn = _LOOP_CACHE.get(key)
     if fn is not None:
         return fn
@@ -337,7 +337,7 @@ def simulate_closed_loop(model: Model, theta, reference: Reference, gains: Gains
         Known additive force: ``excitation(t) -> (N, m)`` for the sample
         times, or an (N, m) array; added to the controller's force and
         included in its velocity reconstruction.  (A high-gain loop rejects
-        most of a force excitation; a :class:`~msd_casadi.reference.Multisine`
+        most of a force excitation; a :class:`~msd_casadi.plant.Multisine`
         added to the reference moves the carriages by design instead.)
     estimator_options : dict, optional
         Keyword arguments of :class:`~msd_casadi.AlgebraicEstimator` (default

@@ -37,7 +37,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["PSI", "psi", "Segment", "Reference", "Multisine", "MAX_ORDER", "PSI_PEAK_RATE"]
 

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import chain
-from .simulate import Record, multisine, simulate
+from ..errors import InputError
+from ..model import chain
+from ._excitation import multisine
+from ._simulate import Record, simulate
 
 __all__ = ["BENCHMARK_THETA", "benchmark_theta", "benchmark_record", "random_chain_theta"]
 
@@ -23,7 +25,7 @@ INITIAL_VELOCITY_STD = 1e-2  # m/s
 def benchmark_theta(n: int = 6) -> np.ndarray:
     """True parameters ``[m, c, k]`` of the benchmark chain (n = 6 only)."""
     if n != 6:
-        raise ValueError("the benchmark case has 6 DOF; use random_chain_theta for other n")
+        raise InputError("the benchmark case has 6 DOF; use random_chain_theta for other n")
     return BENCHMARK_THETA.copy()
 
 
@@ -48,7 +50,7 @@ def benchmark_record(duration: float = 1.0, dt: float = 1e-4, noise_y: float = 0
     first-order hold on a grid ``oversample`` times finer than ``dt``.
     """
     if duration <= 0 or dt <= 0 or duration < 2 * dt:
-        raise ValueError(f"need duration >= 2 dt > 0, got duration={duration}, dt={dt}")
+        raise InputError(f"need duration >= 2 dt > 0, got duration={duration}, dt={dt}")
     model = chain(n)
     th = benchmark_theta(n) if theta is None else np.asarray(theta, dtype=float)
     N = int(round(duration / dt)) + 1

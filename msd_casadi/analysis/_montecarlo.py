@@ -11,20 +11,23 @@ cores or on a Dask cluster, in whatever order the runs complete.
 
 Every run estimates with :class:`~msd_casadi.AlgebraicEstimator`'s batch
 ``fit`` (one window of the experiment's length), the very estimator the
-predictions of :mod:`msd_casadi.sensitivity` differentiate.
+predictions of :mod:`msd_casadi.analysis` differentiate.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from .errors import InputError
-from .sensitivity import Experiment
+from ..errors import InputError
+from ..identification import AlgebraicEstimator
+from ..toolchain import c_compiler
+from ._experiment import Experiment
 
 __all__ = ["monte_carlo", "MonteCarloResult", "run_seed"]
 
@@ -195,10 +198,7 @@ def _resolve_backend(config, runs, workers):
     their estimates agree bit for bit, see tests/test_sensitivity.py.)"""
     if config.backend != "auto":
         return config
-    from dataclasses import replace
-
-    from .estimator import _compiler
-    jit = _compiler() is not None and runs / workers >= JIT_MIN_RUNS_PER_WORKER
+    jit = c_compiler() is not None and runs / workers >= JIT_MIN_RUNS_PER_WORKER
     return replace(config, backend="jit" if jit else "vm")
 
 
@@ -243,11 +243,6 @@ _CLEAN: dict = {}
 def _config_key(config: Experiment) -> str:
     """What the clean record depends on (a digest of a given record's bytes,
     since the repr of an array elides its middle)."""
-    import hashlib
-    from dataclasses import fields
-
-    from .estimator import _model_key
-
     parts = []
     for f in fields(config):
         v = getattr(config, f.name)
@@ -259,7 +254,7 @@ def _config_key(config: Experiment) -> str:
                 h.update(a.tobytes())
             v = h.hexdigest()
         elif f.name == "model" and v is not None:
-            v = _model_key(v)
+            v = v.key()
         elif f.name == "theta" and v is not None:
             v = np.asarray(v, dtype=float).tobytes().hex()
         parts.append(f"{f.name}={v!r}")
@@ -277,8 +272,6 @@ def _clean(config: Experiment):
 
 def _run_chunk(config: Experiment, seed: int, indices):
     """Estimates of runs ``indices``: ``(indices, theta (k, p), truths (k, p) or None)``."""
-    from .estimator import AlgebraicEstimator
-
     t, x, u = _clean(config)
     model = config.get_model()
     est = AlgebraicEstimator(model, window=config.window, extra_integrations=config.nu,

@@ -1,0 +1,331 @@
+"""Predicted error bars of the algebraic estimate, by CasADi's automatic differentiation.
+
+The estimate over one window of ``N`` samples is a smooth function of the
+record, ``theta_hat = E(y_0..y_{N-1}, u_0..u_{N-1})``: ``Regressors.init`` on
+the first sample, ``Regressors.start`` for the first ``n_start`` steps,
+``Regressors.step`` for the others (one ``mapaccum`` node of the SX step in an
+MX graph) and ``Regressors.solve``.  These are the very Functions the
+streaming estimator, the batch ``fit`` and the generated C evaluate, so
+``E`` reproduces ``AlgebraicEstimator(window=T).fit`` bit for bit; there is
+no second copy of the estimator's maths.
+
+Linearising ``E`` about a noise-free record gives the Jacobians
+``Jy = d theta / d y`` (p x N n) and ``Ju = d theta / d u`` (p x N m), one
+reverse (adjoint) sweep per parameter.  For additive noise independent
+between channels, with autocorrelation ``R`` per channel,
+
+    Cov(theta_hat) ~= sum_channels J_c R J_c^T
+                    = sigma_y^2 Jy Jy^T + sigma_u^2 Ju Ju^T     (white noise),
+
+and for a small systematic perturbation of the record (an unmodelled
+element, a sensor offset) the bias is ``Jy dy + Ju du`` to first order.
+Coloured noise is handled by convolving the rows of ``J_c`` with the
+autocorrelation (FFT), never forming the N x N Toeplitz matrix.
+
+Accuracy of the linearisation: ``theta_hat = A^-1 b`` with ``A`` and ``b``
+quadratic in the record, so the first-order covariance holds while the noise
+is small against the motion; the tests check it against Monte Carlo
+(:mod:`msd_casadi.analysis`) at sigma = 1e-5 m and 1e-4 m on the 6-DOF
+benchmark.  Quantisation with step ``q`` is modelled as white noise of
+variance ``q^2 / 12`` (see :func:`quantization_table` for when that holds).
+
+Measured on the 6-DOF benchmark, one 0.5 s window at h = 1e-4 s (5001
+samples): the 19 reverse sweeps take about 2.4 s; Monte Carlo std / predicted
+std over 200 runs is 0.89-1.11 for every parameter at sigma_y = 1e-5 m and
+1e-4 m (AR(1) noise with rho = 0.9 and force noise alike).  The std scales
+with sigma, but at 1e-4 m the estimate also has a second-order
+(errors-in-variables) bias the linearisation cannot show: the masses come out
+0.3-0.55 % low, about twice their std (0.6e-4 % at 1e-5 m: quadratic in
+sigma).  The white model of quantisation matches a Monte Carlo of real
+quantisation (random grid offsets) within a factor 0.65-1.8 per parameter
+(group maxima within 30 %) for q <= 1e-5 m; at q = 1e-4 m, the size of the
+motion, it underestimates by up to 2.8x.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from ..errors import InputError
+from ..identification import Regressors
+from ..io import check_record
+from ..model import unit_of
+from ._experiment import Experiment
+
+__all__ = ["WindowSensitivity", "Prediction", "window_estimate_function", "window_sensitivity",
+           "predict", "ar1_acf"]
+
+
+# -- the estimate as a Function of the record ----------------------------------
+_FN_CACHE: dict = {}
+
+
+def window_estimate_function(reg: Regressors, N: int) -> ca.Function:
+    """The estimate at the end of a window of ``N`` samples as one Function.
+
+    ``msd_window_estimate(Y[n x N], U[m x N], h, T) -> theta[p], rcond, residual``
+    with ``h = dt / T`` and ``T`` the time normalisation (the window length
+    in :class:`AlgebraicEstimator`).  An MX graph: ``init`` on the first
+    sample, ``start`` for the first ``n_start`` steps, then ``step`` over the
+    remaining ``N - 1 - n_start`` samples as one ``mapaccum`` node, then
+    ``solve``; reverse-mode derivatives cost one sweep per output.
+    """
+    N = int(N)
+    if N < reg.n_start + 3:
+        raise InputError(f"a window needs at least {reg.n_start + 3} samples, got {N}")
+    key = (id(reg), N)
+    fn = _FN_CACHE.get(key)
+    if fn is not None:
+        return fn
+    n, m = reg.model.n, reg.model.n_inputs
+    Y, U = ca.MX.sym("Y", n, N), ca.MX.sym("U", m, N)
+    h, T = ca.MX.sym("h"), ca.MX.sym("T")
+    S = reg.init(Y[:, 0], U[:, 0])
+    for s in range(reg.n_start):
+        S = reg.start(S, Y[:, s + 1], U[:, s + 1], s, h, T)
+    K = N - 1 - reg.n_start
+    s_idx = ca.DM(np.arange(reg.n_start, reg.n_start + K, dtype=float)).T
+    S_all = reg.step.mapaccum(K)(S, Y[:, reg.n_start + 1:], U[:, reg.n_start + 1:], s_idx,
+                                  ca.repmat(h, 1, K), ca.repmat(T, 1, K))
+    theta, rcond, resid = reg.solve(S_all[:, -1])
+    fn = ca.Function("msd_window_estimate", [Y, U, h, T], [theta, rcond, resid],
+                     ["Y", "U", "h", "T"], ["theta", "rcond", "residual"])
+    _FN_CACHE[key] = fn
+    return fn
+
+
+@dataclass
+class WindowSensitivity:
+    """The estimate over one window and its Jacobians with respect to the record.
+
+    Attributes
+    ----------
+    theta : numpy.ndarray (p,)
+        Estimate on the record itself (the linearisation point).
+    Jy : numpy.ndarray (p, N, n)
+        ``d theta / d y[k, i]`` (SI: parameter unit per m).
+    Ju : numpy.ndarray (p, N, m)
+        ``d theta / d u[k, i]`` (parameter unit per N).
+    names : list of str
+    dt, T : float
+        Sample time and time normalisation (s).
+    seconds : float
+        Wall time of the Jacobians.
+    """
+
+    theta: np.ndarray
+    Jy: np.ndarray
+    Ju: np.ndarray
+    names: list
+    dt: float
+    T: float
+    rcond: float
+    seconds: float = 0.0
+
+    @property
+    def n_samples(self) -> int:
+        return self.Jy.shape[1]
+
+    def covariance(self, noise_y=0.0, noise_u=0.0, acf_y=None, acf_u=None) -> np.ndarray:
+        """Predicted covariance (p x p) of the estimate for additive noise
+        independent between channels.
+
+        Parameters
+        ----------
+        noise_y, noise_u : float
+            Standard deviations of white noise on every position (m) and
+            force (N) sample.
+        acf_y, acf_u : array_like, optional
+            Autocorrelation ``r[0], r[1], ...`` (m^2 or N^2 at lags 0, 1, ...
+            samples; zero beyond) of coloured noise on every position /
+            force channel, used instead of ``noise_y`` / ``noise_u``.  See
+            :func:`ar1_acf`.
+        """
+        cov = np.zeros((self.theta.size,) * 2)
+        for J, sigma, acf in ((self.Jy, noise_y, acf_y), (self.Ju, noise_u, acf_u)):
+            if acf is not None:
+                cov += _coloured(J, _check_acf(acf))
+            else:
+                sigma = _check_sigma(sigma)
+                if sigma > 0:
+                    Jf = J.reshape(J.shape[0], -1)
+                    cov += sigma**2 * (Jf @ Jf.T)
+        return cov
+
+    def std(self, noise_y=0.0, noise_u=0.0, acf_y=None, acf_u=None) -> np.ndarray:
+        """Predicted standard deviation of every parameter (SI units)."""
+        return np.sqrt(np.diag(self.covariance(noise_y, noise_u, acf_y, acf_u)))
+
+    def first_order(self, dy=None, du=None) -> np.ndarray:
+        """First-order change of the estimate for a change ``dy`` (N, n) of
+        the positions and ``du`` (N, m) of the forces."""
+        out = np.zeros(self.theta.size)
+        for J, d in ((self.Jy, dy), (self.Ju, du)):
+            if d is not None:
+                d = np.asarray(d, dtype=float)
+                if d.shape != J.shape[1:]:
+                    raise InputError(f"perturbation has shape {d.shape}, expected {J.shape[1:]}")
+                out += np.tensordot(J, d, axes=([1, 2], [0, 1]))
+        return out
+
+
+def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> WindowSensitivity:
+    """Estimate and Jacobians over the whole record ``t, y, u`` as one window.
+
+    ``T`` is the time normalisation (default: the record's length, as
+    :class:`AlgebraicEstimator` with ``window`` = that length).
+    """
+    t, y, u, dt = check_record(t, y, u)
+    N = t.size
+    if T is None:
+        T = (N - 1) * dt
+    fn = window_estimate_function(reg, N)
+    p = reg.model.n_params
+    t0 = time.perf_counter()
+    args = [y.T, u.T, dt / T, T]
+    theta, rcond, _ = fn(*args)
+    theta = np.array(theta).ravel()
+    if not np.all(np.isfinite(theta)):
+        raise InputError("the estimate on this record is not finite: the window does not excite "
+                         "every parameter")
+    rev = fn.reverse(1)
+    zeros = [ca.DM.zeros(1, 1), ca.DM.zeros(1, 1)]
+    Jy = np.empty((p, N, reg.model.n))
+    Ju = np.empty((p, N, reg.model.n_inputs))
+    for j in range(p):
+        seed = np.zeros(p)
+        seed[j] = 1.0
+        out = rev(*args, theta, rcond, 0.0, seed, *zeros)
+        Jy[j] = np.array(out[0]).T
+        Ju[j] = np.array(out[1]).T
+    return WindowSensitivity(theta=theta, Jy=Jy, Ju=Ju, names=list(reg.model.names), dt=dt,
+                             T=float(T), rcond=float(rcond), seconds=time.perf_counter() - t0)
+
+
+# -- coloured noise ------------------------------------------------------------------
+def ar1_acf(sigma: float, rho: float, n_lags: int | None = None) -> np.ndarray:
+    """Autocorrelation of a stationary AR(1) noise ``e_k = rho e_{k-1} + w_k``
+    of standard deviation ``sigma``: ``sigma^2 rho^|l|``, truncated where it
+    falls below 1e-12 of ``sigma^2`` (or at ``n_lags``)."""
+    if not 0 <= rho < 1:
+        raise InputError(f"rho must be in [0, 1), got {rho!r}")
+    if n_lags is None:
+        n_lags = 1 if rho == 0 else int(np.ceil(np.log(1e-12) / np.log(rho))) + 1
+    return sigma**2 * rho ** np.arange(n_lags)
+
+
+def _check_sigma(sigma):
+    if not (np.isscalar(sigma) and np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"noise standard deviation must be a number >= 0, got {sigma!r}")
+    return float(sigma)
+
+
+def _check_acf(acf):
+    r = np.asarray(acf, dtype=float).reshape(-1)
+    if r.size == 0 or not np.all(np.isfinite(r)) or r[0] < 0 or np.any(np.abs(r) > r[0] * (1 + 1e-12)):
+        raise InputError("an autocorrelation needs finite values with r[0] >= |r[l]|")
+    return r
+
+
+def _coloured(J, r):
+    """sum over channels c of J_c R J_c^T with R the symmetric Toeplitz
+    matrix of ``r``, by FFT convolution of the rows of J_c with r."""
+    p, N, nch = J.shape
+    L = min(r.size, N)
+    kern = np.concatenate([r[L - 1:0:-1], r[:L]])  # lags -(L-1) .. L-1
+    nfft = 1 << int(np.ceil(np.log2(N + kern.size - 1)))
+    Kf = np.fft.rfft(kern, nfft)
+    cov = np.zeros((p, p))
+    for c in range(nch):
+        Jc = J[:, :, c]
+        JR = np.fft.irfft(np.fft.rfft(Jc, nfft, axis=1) * Kf, nfft, axis=1)[:, L - 1:L - 1 + N]
+        cov += JR @ Jc.T
+    return 0.5 * (cov + cov.T)
+
+
+# -- prediction for an Experiment -------------------------------------------------------
+@dataclass
+class Prediction:
+    """Predicted accuracy of one :class:`Experiment`.
+
+    ``theta`` is the noise-free estimate, ``bias`` its error against the
+    true parameters (the quadrature's, or an unmodelled element's), ``std``
+    the predicted standard deviation from the noise (and quantisation);
+    ``rel_*`` are relative to the true parameters (to the estimate when the
+    truth is unknown).
+    """
+
+    names: list
+    truth: np.ndarray | None
+    theta: np.ndarray
+    std: np.ndarray
+    cov: np.ndarray
+    sensitivity: WindowSensitivity = field(repr=False)
+
+    @property
+    def reference(self):
+        return self.truth if self.truth is not None else self.theta
+
+    @property
+    def bias(self):
+        return self.theta - self.truth if self.truth is not None else np.zeros_like(self.theta)
+
+    @property
+    def rel_std(self):
+        return self.std / np.abs(self.reference)
+
+    @property
+    def rel_bias(self):
+        return self.bias / np.abs(self.reference)
+
+    @property
+    def rel_rms(self):
+        """Predicted relative RMS error, sqrt(bias^2 + std^2) / |theta|."""
+        return np.hypot(self.bias, self.std) / np.abs(self.reference)
+
+    def table(self) -> str:
+        head = f"{'parameter':<16}{'estimate':>13}{'bias':>11}{'pred. std':>11}{'rel. std':>10}"
+        lines = [head, "-" * len(head)]
+        for j, nm in enumerate(self.names):
+            lines.append(f"{nm + ' [' + unit_of(nm) + ']':<16}{self.theta[j]:>13.6g}"
+                         f"{self.bias[j]:>11.2e}{self.std[j]:>11.2e}{self.rel_std[j]:>10.2e}")
+        return "\n".join(lines)
+
+
+_SENS_CACHE: dict = {}
+
+
+def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Prediction:
+    """Predicted bias and standard deviation of every parameter for an
+    :class:`Experiment` (white or AR(1) noise on the positions, white noise
+    on the forces, quantisation as white noise of variance q^2 / 12).  Pass ``sens`` to reuse Jacobians
+    already computed for the same record and estimator settings."""
+    exp = experiment.check()
+    if sens is None:
+        key = None
+        if exp.record is None and exp.model is None:  # the benchmark: Jacobians kept
+            key = (exp.dof, exp.window, exp.dt, exp.nu, exp.quadrature, exp.filter_rate,
+                   exp.weight_power, exp.regressors().modulation, exp.seed,  # "auto" resolved
+                   None if exp.theta is None else tuple(exp.true_theta()))
+            sens = _SENS_CACHE.get(key)
+        if sens is None:
+            t, y, u = exp.clean_record()
+            sens = window_sensitivity(exp.regressors(), t, y, u, T=exp.window)
+            if key is not None:
+                if len(_SENS_CACHE) >= 4:
+                    _SENS_CACHE.pop(next(iter(_SENS_CACHE)))
+                _SENS_CACHE[key] = sens
+    var_q = exp.quantization**2 / 12.0
+    if exp.noise_y_rho > 0 and exp.noise_y > 0:
+        acf = ar1_acf(exp.noise_y, exp.noise_y_rho)
+        acf[0] += var_q
+        cov = sens.covariance(noise_u=exp.noise_u, acf_y=acf)
+    else:
+        cov = sens.covariance(np.sqrt(exp.noise_y**2 + var_q), exp.noise_u)
+    truth = exp.true_theta()
+    return Prediction(names=sens.names, truth=truth, theta=sens.theta,
+                      std=np.sqrt(np.diag(cov)), cov=cov, sensitivity=sens)

@@ -1,0 +1,98 @@
+"""Batch evaluation of the estimator: blocks of samples through one CasADi
+Function (``mapaccum`` of the per-sample step), evaluated by CasADi's virtual
+machine or compiled just in time."""
+
+from __future__ import annotations
+
+import functools
+import tempfile
+import warnings
+
+import casadi as ca
+import numpy as np
+
+from ..toolchain import c_compiler
+from ._regressors import Regressors
+
+__all__ = ["BLOCK", "BlockRunner", "block_function"]
+
+#: Samples per call of the compiled batch function.
+BLOCK = 1024
+
+
+_BLOCK_CACHE: dict = {}
+
+
+class BlockRunner:
+    """Evaluates a block Function through CasADi's buffer interface: inputs
+    and outputs are numpy arrays passed without conversion (a (K, n) row-major
+    block of samples is the (n, K) column-major matrix CasADi expects)."""
+
+    def __init__(self, fn, reg, n, m, block=BLOCK):
+        K, p = block, reg.model.n_params
+        self.K = K
+        self.S = np.zeros(reg.n_state)
+        self.X, self.U = np.zeros((K, n)), np.zeros((K, m))
+        self.s, self.h, self.T = np.zeros(K), np.zeros(1), np.zeros(1)
+        self.S_next = np.zeros(reg.n_state)
+        self.theta, self.rcond, self.resid = np.zeros((K, p)), np.zeros(K), np.zeros(K)
+        self.buf, self._eval = fn.buffer()
+        for i, a in enumerate((self.S, self.X, self.U, self.s, self.h, self.T)):
+            self.buf.set_arg(i, memoryview(a))
+        for i, r in enumerate((self.S_next, self.theta, self.rcond, self.resid)):
+            self.buf.set_res(i, memoryview(r))
+
+    def __call__(self, S, y, u, s0, h, T):
+        """Steps s0, s0 + 1, ... over the samples y, u (at most K of them);
+        returns the state after the last one and per-sample theta, rcond,
+        residual (copies)."""
+        K = y.shape[0]
+        self.S[:] = S
+        self.X[:K], self.U[:K] = y, u
+        if K < self.K:  # padding: harmless samples whose outputs are dropped
+            self.X[K:] = 0.0
+            self.U[K:] = 0.0
+        self.s[:] = np.arange(s0, s0 + self.K)
+        self.h[0], self.T[0] = h, T
+        self._eval()
+        return (self.S_next.copy(), self.theta[:K].copy(), self.rcond[:K].copy(),
+                self.resid[:K].copy())
+
+
+def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
+    """``K`` samples of ``step_solve`` as one Function:
+    ``(S, X[n x K], U[m x K], s[1 x K], h, T) -> (S_K, theta[p x K], rcond[1 x K],
+    residual[1 x K])``."""
+    key = (id(reg), K, jit)
+    fn = _BLOCK_CACHE.get(key)
+    if fn is not None:
+        return fn
+    n, m = reg.model.n, reg.model.n_inputs
+    S = ca.MX.sym("S", reg.n_state)
+    X, U = ca.MX.sym("X", n, K), ca.MX.sym("U", m, K)
+    s, h, T = ca.MX.sym("s", 1, K), ca.MX.sym("h"), ca.MX.sym("T")
+    S_all, th, rc, rs = reg.step_solve.mapaccum(K)(S, X, U, s, ca.repmat(h, 1, K),
+                                                   ca.repmat(T, 1, K))
+    opts = {}
+    if jit:
+        tmp = _jit_dir()
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True,
+                "jit_name": f"msd_block{K}",
+                "jit_options": {"compiler": c_compiler(), "flags": ["-O2"], "verbose": False,
+                                "directory": tmp}}
+    try:
+        fn = ca.Function(f"msd_est_block{K}", [S, X, U, s, h, T], [S_all[:, -1], th, rc, rs],
+                         ["S", "X", "U", "s", "h", "T"], ["S_next", "theta", "rcond", "residual"],
+                         opts)
+    except RuntimeError as exc:  # compiler present but failing: use the VM
+        warnings.warn(f"JIT compilation failed, using CasADi's VM ({exc})", RuntimeWarning)
+        return block_function(reg, K, False)
+    _BLOCK_CACHE[key] = fn
+    return fn
+
+
+@functools.lru_cache(maxsize=1)
+def _jit_dir():
+    """A private folder for the just-in-time compiler's files (never the
+    working directory)."""
+    return tempfile.mkdtemp(prefix="msd_casadi_jit_")

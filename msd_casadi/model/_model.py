@@ -1,0 +1,160 @@
+"""Symbolic models of lumped mass-spring-damper systems.
+
+A :class:`Model` holds CasADi expressions for the inertia, damping and
+stiffness matrices of a linear mechanical system
+
+    M(theta) x'' + C(theta) x' + K(theta) x = B u,
+
+which are symmetric and affine in the unknown parameters ``theta`` (known
+elements contribute constant terms).  Everything else in the package (the
+integral-chain regressors, the estimator, the simulator and, later, the
+generated C) is derived from these expressions.
+
+Two ways to build one:
+
+* :func:`chain` -- the n-carriage chain of the seed paper (eq. (1)): masses
+  ``m1..mn``, dampers ``c1..cn`` to ground and springs ``k1..k(n+1)``, with
+  ``k1`` and ``k(n+1)`` to ground and one force on every carriage.
+* :class:`Topology` -- any graph of springs and dampers between two carriages
+  or between a carriage and ground, each element known or unknown, with the
+  forces entering through a chosen set of carriages (or a matrix ``B``).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from ..errors import InputError
+from ._kinds import parameter_kind
+
+__all__ = ["Model"]
+
+
+class Model:
+    """A linear mechanical model ``M x'' + C x' + K x = B u``, affine in theta.
+
+    Attributes
+    ----------
+    theta : casadi.SX
+        Column of unknown parameters (``p`` entries).
+    M, C, K : casadi.SX
+        n x n symmetric matrices, affine in ``theta``.
+    B : numpy.ndarray
+        n x n_u input matrix.
+    names : list of str
+        Parameter names, in the order of ``theta``.
+    """
+
+    def __init__(self, theta, M, C, K, B, names):
+        self.theta = theta
+        self.M = ca.SX(M)
+        self.C = ca.SX(C)
+        self.K = ca.SX(K)
+        self.B = np.atleast_2d(np.asarray(B, dtype=float))
+        self.names = list(names)
+        self.kind = "general"
+        self._key: str | None = None
+        n = self.M.shape[0]
+        if len(self.names) != theta.numel():
+            raise InputError(f"{len(self.names)} names for {theta.numel()} parameters")
+        for label, mat in (("M", self.M), ("C", self.C), ("K", self.K)):
+            if mat.shape != (n, n):
+                raise InputError(f"{label} is {mat.shape}, expected {(n, n)}")
+            if not ca.is_equal(ca.simplify(mat - mat.T), ca.SX.zeros(n, n), 3) and \
+                    not _numerically_zero(mat - mat.T, theta):
+                raise InputError(f"{label}(theta) is not symmetric")
+            jac = ca.jacobian(ca.vec(mat), theta)
+            if ca.depends_on(jac, theta):
+                raise InputError(f"{label}(theta) is not affine in theta")
+        if self.B.shape[0] != n:
+            raise InputError(f"B has {self.B.shape[0]} rows, expected {n}")
+        self._matrices = ca.Function("msd_matrices", [theta], [self.M, self.C, self.K],
+                                     ["theta"], ["M", "C", "K"])
+
+    # -- sizes -------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        """Number of degrees of freedom (positions)."""
+        return self.M.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        """Number of force inputs."""
+        return self.B.shape[1]
+
+    @property
+    def n_params(self) -> int:
+        """Number of unknown parameters ``p``."""
+        return self.theta.numel()
+
+    def key(self) -> str:
+        """Stable text key of the model's structure: the expressions of M, C,
+        K, the input matrix and the parameter names.  Two models with the same
+        key give the same regressors, kernels and generated C; it keys every
+        cache of derived Functions and enters the C content hash."""
+        if self._key is None:
+            self._key = "|".join([str(self.M), str(self.C), str(self.K), self.B.tobytes().hex(),
+                                  ",".join(self.names)])
+        return self._key
+
+    # -- numeric evaluation -------------------------------------------------
+    def check_theta(self, theta) -> np.ndarray:
+        """Return ``theta`` as a float vector of length p, or raise InputError."""
+        th = np.asarray(theta, dtype=float).reshape(-1)
+        if th.size != self.n_params:
+            raise InputError(f"theta has {th.size} entries, the model has {self.n_params} "
+                             f"parameters {self.names}")
+        if not np.all(np.isfinite(th)):
+            raise InputError("theta contains NaN or Inf")
+        return th
+
+    def matrices(self, theta):
+        """Numeric ``(M, C, K)`` at a parameter value."""
+        th = self.check_theta(theta)
+        return tuple(np.array(m) for m in self._matrices(th))
+
+    def state_space(self, theta):
+        """Continuous state-space form with state ``[x, x']`` and output ``x``.
+
+        Returns ``(A, B, C, D)`` as numpy arrays; raises InputError if M(theta)
+        is singular.
+        """
+        M, Cd, K = self.matrices(theta)
+        n = self.n
+        if np.linalg.cond(M) > 1e12:
+            raise InputError("M(theta) is singular: check that every mass is positive")
+        Minv_K = np.linalg.solve(M, K)
+        Minv_C = np.linalg.solve(M, Cd)
+        Minv_B = np.linalg.solve(M, self.B)
+        A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv_K, -Minv_C]])
+        Bs = np.vstack([np.zeros((n, self.n_inputs)), Minv_B])
+        Cs = np.hstack([np.eye(n), np.zeros((n, n))])
+        Ds = np.zeros((n, self.n_inputs))
+        return A, Bs, Cs, Ds
+
+    def natural_frequencies(self, theta) -> np.ndarray:
+        """Undamped natural frequencies in rad/s, ascending."""
+        M, _, K = self.matrices(theta)
+        w2 = np.linalg.eigvals(np.linalg.solve(M, K)).real
+        return np.sqrt(np.sort(np.clip(w2, 0.0, None)))
+
+    def split(self, theta) -> dict:
+        """Split a parameter vector into ``{"m": [...], "c": [...], "k": [...]}``
+        by the first letter of each name (other names go under their own key)."""
+        th = self.check_theta(theta)
+        out: dict[str, list[float]] = {}
+        for name, v in zip(self.names, th):
+            out.setdefault(parameter_kind(name), []).append(float(v))
+        return out
+
+    def __repr__(self):
+        return (f"Model(kind={self.kind!r}, n={self.n}, n_inputs={self.n_inputs}, "
+                f"params={self.names})")
+
+
+def _numerically_zero(expr, theta) -> bool:
+    f = ca.Function("f", [theta], [expr])
+    rng = np.random.default_rng(0)
+    return all(np.allclose(np.array(f(rng.standard_normal(theta.numel()))), 0.0)
+               for _ in range(3))

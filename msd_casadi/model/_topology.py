@@ -1,0 +1,139 @@
+"""Topologies: any graph of springs and dampers on n carriages, and the
+chain of the seed paper."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import casadi as ca
+import numpy as np
+
+from ..errors import InputError
+from ._elements import GROUND, Element
+from ._model import Model
+
+__all__ = ["Topology", "chain"]
+
+
+@dataclass
+class Topology:
+    """Description of a lumped mechanical network on ``n`` carriages.
+
+    Parameters
+    ----------
+    n : int
+        Number of carriages (degrees of freedom).
+    masses : sequence of (float or None), optional
+        One entry per carriage: a known mass in kg or ``None`` if unknown.
+        Default: all unknown.
+    elements : list of Element
+        Springs and dampers.
+    inputs : sequence of int, optional
+        Carriages on which a force acts (one input each, in this order).
+        Default: one force on every carriage.  Ignored if ``B`` is given.
+    B : array_like, optional
+        Input matrix (n x n_inputs), overrides ``inputs``.
+    mass_names : sequence of str, optional
+        Parameter names of the masses (default ``m1..mn``).
+    """
+
+    n: int
+    masses: Sequence[float | None] | None = None
+    elements: list[Element] = field(default_factory=list)
+    inputs: Sequence[int] | None = None
+    B: np.ndarray | None = None
+    mass_names: Sequence[str] | None = None
+
+    def build(self) -> "Model":
+        """Return the symbolic :class:`Model` of this topology."""
+        n = int(self.n)
+        if n < 1:
+            raise InputError(f"a topology needs at least one carriage, got n={self.n}")
+        masses = list(self.masses) if self.masses is not None else [None] * n
+        if len(masses) != n:
+            raise InputError(f"masses has {len(masses)} entries for {n} carriages")
+        mnames = list(self.mass_names) if self.mass_names is not None else [f"m{i + 1}" for i in range(n)]
+        if len(mnames) != n:
+            raise InputError(f"mass_names has {len(mnames)} entries for {n} carriages")
+        for e in self.elements:
+            for end in (e.a, e.b):
+                if end != GROUND and not 0 <= end < n:
+                    raise InputError(f"{e.kind} {e.name or ''} refers to carriage {end}, "
+                                     f"valid are 0..{n - 1} or GROUND")
+
+        # Unknown parameters, ordered masses, dampers, springs (the chain's
+        # documented order m1..mn, c1..cn, k1..k(n+1) is a special case).
+        names: list[str] = []
+        symbols: dict[int, ca.SX] = {}
+
+        def new_symbol(name):
+            if name in names:
+                raise InputError(f"parameter name {name!r} is used twice")
+            names.append(name)
+            return name
+
+        unknown_masses = [i for i in range(n) if masses[i] is None]
+        for i in unknown_masses:
+            new_symbol(mnames[i])
+        ordered = ([e for e in self.elements if e.kind == "damper"]
+                   + [e for e in self.elements if e.kind == "spring"])
+        counters = {"damper": 0, "spring": 0}
+        element_names = {}
+        for e in ordered:
+            counters[e.kind] += 1
+            if e.value is None:
+                default = ("c" if e.kind == "damper" else "k") + str(counters[e.kind])
+                element_names[id(e)] = new_symbol(e.name or default)
+        theta = ca.SX.sym("theta", len(names))
+        sym_of = {nm: theta[j] for j, nm in enumerate(names)}
+
+        M = ca.SX.zeros(n, n)
+        for i in range(n):
+            M[i, i] = sym_of[mnames[i]] if masses[i] is None else float(masses[i])
+        Cm = ca.SX.zeros(n, n)
+        Km = ca.SX.zeros(n, n)
+        for e in ordered:
+            val = sym_of[element_names[id(e)]] if e.value is None else float(e.value)
+            target = Cm if e.kind == "damper" else Km
+            ends = [end for end in (e.a, e.b) if end != GROUND]
+            for i in ends:
+                target[i, i] += val
+            if len(ends) == 2:
+                i, j = ends
+                target[i, j] -= val
+                target[j, i] -= val
+
+        if self.B is not None:
+            B = np.atleast_2d(np.asarray(self.B, dtype=float))
+            if B.shape[0] != n:
+                raise InputError(f"B has {B.shape[0]} rows for {n} carriages")
+        else:
+            inputs = list(self.inputs) if self.inputs is not None else list(range(n))
+            B = np.zeros((n, len(inputs)))
+            for col, i in enumerate(inputs):
+                if not 0 <= i < n:
+                    raise InputError(f"input on carriage {i}, valid are 0..{n - 1}")
+                B[i, col] = 1.0
+        return Model(theta, M, Cm, Km, B, names)
+
+
+def chain(n: int) -> "Model":
+    """The n-carriage chain of the seed paper, eq. (1).
+
+    ``m_i x_i'' + c_i x_i' + k_i (x_i - x_{i-1}) + k_{i+1} (x_i - x_{i+1}) = u_i``
+    with ``x_0 = x_{n+1} = 0``: every damper goes to ground, ``k1`` and
+    ``k(n+1)`` go to ground.  Parameters ``[m1..mn, c1..cn, k1..k(n+1)]``,
+    ``p = 3n + 1``; one force on every carriage (``B = I``).
+    """
+    if int(n) != n or n < 1:
+        raise InputError(f"the chain needs an integer number of carriages >= 1, got {n!r}")
+    n = int(n)
+    elements = [Element("damper", i, GROUND, name=f"c{i + 1}") for i in range(n)]
+    for i in range(n + 1):
+        a = i - 1 if i >= 1 else GROUND
+        b = i if i < n else GROUND
+        elements.append(Element("spring", a, b, name=f"k{i + 1}"))
+    model = Topology(n, elements=elements).build()
+    model.kind = "chain"
+    return model
