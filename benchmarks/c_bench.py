@@ -15,9 +15,16 @@ from pathlib import Path
 import numpy as np
 
 import msd_casadi as msd
-from msd_casadi.codegen import (M4F_FLAGS, REPO_CODEGEN, compile_firmware, compile_host,
-                               run_qemu, toolchain_missing)
-from msd_casadi.codegen import generate, write_vectors
+from msd_casadi.codegen import (
+    M4F_FLAGS,
+    REPO_CODEGEN,
+    compile_firmware,
+    compile_host,
+    generate,
+    run_qemu,
+    toolchain_missing,
+    write_vectors,
+)
 
 TRACE = REPO_CODEGEN / "tests" / "trace.c"
 
@@ -29,8 +36,12 @@ def _trace_ns(mod, rec, tmp, tag, reps=5):
     np.hstack([rec.y, rec.u]).astype("<f8").tofile(raw)
     best = np.inf
     for _ in range(reps):
-        out = subprocess.run([str(exe), str(raw), str(10 ** 9), repr(rec.dt), "0.5"],
-                             capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [str(exe), str(raw), str(10**9), repr(rec.dt), "0.5"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         best = min(best, float(re.search(r"per_sample_ns ([\d.]+)", out.stderr).group(1)))
     return best
 
@@ -45,28 +56,42 @@ def c_figures(tab, results, quick):
         cost = {}
         for n in sizes:
             theta = None if n == 6 else msd.random_chain_theta(n, seed=n)
-            rec = msd.benchmark_record(duration=0.5 if quick else 2.0, n=n, theta=theta,
-                                       oversample=1)
+            rec = msd.benchmark_record(
+                duration=0.5 if quick else 2.0, n=n, theta=theta, oversample=1
+            )
             mod = generate(dof=n, out_dir=str(Path(tmp) / f"mod{n}"))
             cost[n] = _trace_ns(mod, rec, tmp, f"n{n}")
         res["host_ns_per_sample"] = cost
-        tab.add("e", "C update + solve per sample, host, double, n = "
-                + "/".join(map(str, sizes)), " / ".join(f"{cost[n]:.0f}" for n in sizes) + " ns",
-                "<= 1 us at n = 6", cost[6] <= 1000)
+        tab.add(
+            "e",
+            "C update + solve per sample, host, double, n = " + "/".join(map(str, sizes)),
+            " / ".join(f"{cost[n]:.0f}" for n in sizes) + " ns",
+            "<= 1 us at n = 6",
+            cost[6] <= 1000,
+        )
         if 96 in cost:
             r = cost[96] / cost[6]
-            tab.add("e", "C cost(96) / cost(6) (n ratio 16; operation count ratio 16)",
-                    f"{r:.1f}", "<= 20", r <= 20)
+            tab.add(
+                "e",
+                "C cost(96) / cost(6) (n ratio 16; operation count ratio 16)",
+                f"{r:.1f}",
+                "<= 20",
+                r <= 20,
+            )
         # the same record through the Python batch path, per sample
         rec6 = msd.benchmark_record(duration=2.0, oversample=1)
         est = msd.AlgebraicEstimator(window=0.5, backend="jit")
         est.fit(rec6.t, rec6.y, rec6.u)  # compile once
         import time
+
         t0 = time.perf_counter()
         est.fit(rec6.t, rec6.y, rec6.u, record_every=100)
         py_ns = 1e9 * (time.perf_counter() - t0) / rec6.t.size
-        tab.add("e", "ratio Python batch (compiled) / generated C, 6-DOF, per sample",
-                f"{py_ns / cost[6]:.1f} ({py_ns:.0f} ns vs {cost[6]:.0f} ns)")
+        tab.add(
+            "e",
+            "ratio Python batch (compiled) / generated C, 6-DOF, per sample",
+            f"{py_ns / cost[6]:.1f} ({py_ns:.0f} ns vs {cost[6]:.0f} ns)",
+        )
         res["python_batch_ns"] = py_ns
 
         missing = toolchain_missing()
@@ -81,21 +106,42 @@ def c_figures(tab, results, quick):
         for prec, cfg in (("float", {}), ("double", {}), ("float_plain", plain)):
             vec = Path(tmp) / f"vec_{prec}.txt"
             write_vectors(vec, short.t, short.y, short.u, **cfg)
-            mod = generate(dof=6, out_dir=str(Path(tmp) / f"fw_{prec}"),
-                           precision=prec.split("_")[0], **cfg)
-            elf = compile_firmware(mod, vec, Path(tmp) / f"fw_{prec}.elf",
-                                   tolerance=1e-12 if prec == "double" else 1e30)
+            mod = generate(
+                dof=6, out_dir=str(Path(tmp) / f"fw_{prec}"), precision=prec.split("_")[0], **cfg
+            )
+            elf = compile_firmware(
+                mod,
+                vec,
+                Path(tmp) / f"fw_{prec}.elf",
+                tolerance=1e-12 if prec == "double" else 1e30,
+            )
             rc, out, figs = run_qemu(elf)
             objs = []
             for src in [x for x in mod.sources if "_controller" not in Path(x).name]:
                 obj = Path(tmp) / f"{prec}_{Path(src).stem}.o"
-                subprocess.run(["arm-none-eabi-gcc", *M4F_FLAGS, "-std=c99", "-O2",
-                                "-ffunction-sections", "-fdata-sections", "-fstack-usage",
-                                "-I", mod.directory, "-c", src, "-o", str(obj)], check=True)
+                subprocess.run(
+                    [
+                        "arm-none-eabi-gcc",
+                        *M4F_FLAGS,
+                        "-std=c99",
+                        "-O2",
+                        "-ffunction-sections",
+                        "-fdata-sections",
+                        "-fstack-usage",
+                        "-I",
+                        mod.directory,
+                        "-c",
+                        src,
+                        "-o",
+                        str(obj),
+                    ],
+                    check=True,
+                )
                 objs.append(obj)
-            size = subprocess.run(["arm-none-eabi-size", *map(str, objs)], capture_output=True,
-                                  text=True, check=True).stdout.splitlines()[1:]
-            flash = sum(int(l.split()[0]) + int(l.split()[1]) for l in size)
+            size = subprocess.run(
+                ["arm-none-eabi-size", *map(str, objs)], capture_output=True, text=True, check=True
+            ).stdout.splitlines()[1:]
+            flash = sum(int(row.split()[0]) + int(row.split()[1]) for row in size)
             stack = {}
             for obj in objs:
                 for line in obj.with_suffix(".su").read_text().splitlines():
@@ -105,32 +151,73 @@ def c_figures(tab, results, quick):
             worst_stack = stack.get("msd_estimator_update", 0) + kernels
             probe = Path(tmp) / f"probe_{prec}.c"
             probe.write_text('#include "msd_estimator.h"\nmsd_estimator_t msd_probe;\n')
-            subprocess.run(["arm-none-eabi-gcc", *M4F_FLAGS, "-std=c99", "-fno-common", "-I",
-                            mod.directory, "-c", str(probe), "-o", str(probe.with_suffix(".o"))],
-                           check=True)
-            nm = subprocess.run(["arm-none-eabi-nm", "-S", str(probe.with_suffix(".o"))],
-                                capture_output=True, text=True, check=True).stdout
+            subprocess.run(
+                [
+                    "arm-none-eabi-gcc",
+                    *M4F_FLAGS,
+                    "-std=c99",
+                    "-fno-common",
+                    "-I",
+                    mod.directory,
+                    "-c",
+                    str(probe),
+                    "-o",
+                    str(probe.with_suffix(".o")),
+                ],
+                check=True,
+            )
+            nm = subprocess.run(
+                ["arm-none-eabi-nm", "-S", str(probe.with_suffix(".o"))],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
             state = int(nm.split()[1], 16)
             fw[prec] = dict(rc=rc, instructions=figs, flash=flash, stack=worst_stack, state=state)
         res["firmware"] = fw
         f, d, fp = fw["float"], fw["double"], fw["float_plain"]
-        tab.add("f", "instructions per update + solve, Cortex-M4F (QEMU -icount), default "
-                "estimator (nu = 1, filters, exp modulation; FMA), float / double",
-                f"{f['instructions'].get('mean')} / {d['instructions'].get('mean')} "
-                f"(max {f['instructions'].get('max')} / {d['instructions'].get('max')})",
-                "<= 3000 (float)", (f["instructions"].get("mean") or 1e9) <= 3000)
-        tab.add("f", "instructions per update + solve, Cortex-M4F, plain estimator (nu = 0, "
-                "pure integrators, unweighted), float; flash",
-                f"{fp['instructions'].get('mean')} (max {fp['instructions'].get('max')}); "
-                f"{fp['flash'] / 1024:.1f} KiB", "<= 3000", (fp["instructions"].get("mean") or 1e9) <= 3000)
-        tab.add("f", "flash of the estimator (text + data), float / double",
-                f"{f['flash'] / 1024:.1f} / {d['flash'] / 1024:.1f} KiB", "<= 16 KiB (float)",
-                f["flash"] <= 16 * 1024)
-        tab.add("f", "worst stack of one update (update frame + largest kernel), float / double",
-                f"{f['stack']} / {d['stack']} B")
+        tab.add(
+            "f",
+            "instructions per update + solve, Cortex-M4F (QEMU -icount), default "
+            "estimator (nu = 1, filters, exp modulation; FMA), float / double",
+            f"{f['instructions'].get('mean')} / {d['instructions'].get('mean')} "
+            f"(max {f['instructions'].get('max')} / {d['instructions'].get('max')})",
+            "<= 3000 (float)",
+            (f["instructions"].get("mean") or 1e9) <= 3000,
+        )
+        tab.add(
+            "f",
+            "instructions per update + solve, Cortex-M4F, plain estimator (nu = 0, "
+            "pure integrators, unweighted), float; flash",
+            f"{fp['instructions'].get('mean')} (max {fp['instructions'].get('max')}); "
+            f"{fp['flash'] / 1024:.1f} KiB",
+            "<= 3000",
+            (fp["instructions"].get("mean") or 1e9) <= 3000,
+        )
+        tab.add(
+            "f",
+            "flash of the estimator (text + data), float / double",
+            f"{f['flash'] / 1024:.1f} / {d['flash'] / 1024:.1f} KiB",
+            "<= 16 KiB (float)",
+            f["flash"] <= 16 * 1024,
+        )
+        tab.add(
+            "f",
+            "worst stack of one update (update frame + largest kernel), float / double",
+            f"{f['stack']} / {d['stack']} B",
+        )
         ram = f["state"] + f["stack"]
-        tab.add("f", "RAM: sizeof(msd_estimator_t) + worst stack, float / double",
-                f"{f['state']} + {f['stack']} = {ram} B / {d['state'] + d['stack']} B",
-                "<= 4 KiB (float)", ram <= 4096)
-        tab.add("f", "double on Cortex-M4F replays Python bit for bit", "yes" if d["rc"] == 0
-                else "NO", "exit 0", d["rc"] == 0)
+        tab.add(
+            "f",
+            "RAM: sizeof(msd_estimator_t) + worst stack, float / double",
+            f"{f['state']} + {f['stack']} = {ram} B / {d['state'] + d['stack']} B",
+            "<= 4 KiB (float)",
+            ram <= 4096,
+        )
+        tab.add(
+            "f",
+            "double on Cortex-M4F replays Python bit for bit",
+            "yes" if d["rc"] == 0 else "NO",
+            "exit 0",
+            d["rc"] == 0,
+        )

@@ -21,10 +21,8 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-
-import msd_casadi as msd
 import peers
+from scipy.interpolate import CubicSpline
 
 DT = 1e-4
 UP = 8
@@ -40,9 +38,12 @@ def modulated_fit(t, y, u, a, lam=peers.LAMBDA_SVF):
     W = np.hstack([phi[:, None] * yf, phi1[:, None] * yf, phi2[:, None] * yf, phi[:, None] * uf])
     G, sG, s2G = (Z[::UP] for Z in peers.svf(W, lam, DT / UP))
     X0, X1, X2, U0 = (slice(k * n, (k + 1) * n) for k in range(4))
-    return peers.chain_least_squares(s2G[:, X0] - 2 * sG[:, X1] + G[:, X2],   # mass channel
-                                     sG[:, X0] - G[:, X1],                     # damping
-                                     G[:, X0], G[:, U0])                       # spring, force
+    return peers.chain_least_squares(
+        s2G[:, X0] - 2 * sG[:, X1] + G[:, X2],  # mass channel
+        sG[:, X0] - G[:, X1],  # damping
+        G[:, X0],
+        G[:, U0],
+    )  # spring, force
 
 
 def main(argv):

@@ -42,10 +42,17 @@ import numpy as np
 
 __all__ = ["integrate", "chain_normal_equations", "solve", "fit_reference"]
 
-AM4 = np.array([9.0, 19.0, -5.0, 1.0]) / 24.0          # new, n, n-1, n-2
-CUBIC_START = np.array([[9.0, 19.0, -5.0, 1.0],         # int_{t0}^{t1} of the cubic
-                        [-1.0, 13.0, 13.0, -1.0],       # int_{t1}^{t2}
-                        [1.0, -5.0, 19.0, 9.0]]) / 24.0  # int_{t2}^{t3}
+AM4 = np.array([9.0, 19.0, -5.0, 1.0]) / 24.0  # new, n, n-1, n-2
+CUBIC_START = (
+    np.array(
+        [
+            [9.0, 19.0, -5.0, 1.0],  # int_{t0}^{t1} of the cubic
+            [-1.0, 13.0, 13.0, -1.0],  # int_{t1}^{t2}
+            [1.0, -5.0, 19.0, 9.0],
+        ]
+    )
+    / 24.0
+)  # int_{t2}^{t3}
 FIRST_ACCUMULATED = {"am4": 3, "trapezoid": 1}
 
 
@@ -86,9 +93,9 @@ def _am4(ge, out):
     """``out[j] = w0 ge[j+3] + w1 ge[j+2] + w2 ge[j+1] + w3 ge[j]`` (without h)."""
     K = out.shape[0]
     tmp = np.empty_like(out)
-    np.multiply(ge[3:3 + K], AM4[0], out=out)
+    np.multiply(ge[3 : 3 + K], AM4[0], out=out)
     for w, lag in zip(AM4[1:], (1, 2, 3)):
-        np.multiply(ge[3 - lag:3 - lag + K], w, out=tmp)
+        np.multiply(ge[3 - lag : 3 - lag + K], w, out=tmp)
         out += tmp
 
 
@@ -98,8 +105,7 @@ def _trapezoid(ge, out, h):
     out *= 0.5 * h
 
 
-def chain_normal_equations(t, y, u, T: float = 1.0, quadrature: str = "am4",
-                           chunk: int = 1 << 14):
+def chain_normal_equations(t, y, u, T: float = 1.0, quadrature: str = "am4", chunk: int = 1 << 14):
     """Normal matrix ``A`` (p x p) and vector ``b`` (p,) of the chain at the
     last sample of the record (one window from the first sample).
 
@@ -119,7 +125,7 @@ def chain_normal_equations(t, y, u, T: float = 1.0, quadrature: str = "am4",
     h = dt / T
     k0 = FIRST_ACCUMULATED[quadrature]
     G = np.zeros((n, 4, 4))  # per carriage: sum_k v v^T over the 4 nonzeros v of its row
-    g = np.zeros((n, 4))     # per carriage: sum_k v q
+    g = np.zeros((n, 4))  # per carriage: sum_k v q
     carry1 = carry2 = None
     for s in range(0, N, chunk):
         e = min(s + chunk, N)
@@ -129,20 +135,20 @@ def chain_normal_equations(t, y, u, T: float = 1.0, quadrature: str = "am4",
         tau2 = tau * tau
         # level-1 integrands of the chains: x, tau x, tau^2 x, tau^2 u  -> (K, 4, n)
         f = np.stack([y[s:e], tau * y[s:e], tau2 * y[s:e], tau2 * u[s:e]], axis=1)
-        I1, carry1 = integrate(f, h, quadrature, carry1)   # I(.)
+        I1, carry1 = integrate(f, h, quadrature, carry1)  # I(.)
         I2, carry2 = integrate(I1, h, quadrature, carry2)  # I^2(.)
         if s == 0:
             f, I1, I2 = f[k0:], I1[k0:], I2[k0:]  # accumulation starts at sample k0
-        d = I2[:, 2]                                                   # I^2(tau^2 x)
+        d = I2[:, 2]  # I^2(tau^2 x)
         # the four nonzeros of each row of P, at columns m_i, c_i, k_i, k_{i+1}
         V = np.empty(d.shape + (4,))
         V[..., 0] = (f[:, 2] - 4.0 * I1[:, 1] + 2.0 * I2[:, 0]) / T**2  # a(x) / T^2
-        V[..., 1] = (I1[:, 2] - 2.0 * I2[:, 1]) / T                     # b(x) / T
+        V[..., 1] = (I1[:, 2] - 2.0 * I2[:, 1]) / T  # b(x) / T
         V[..., 2] = d
-        V[:, 1:, 2] -= d[:, :-1]                                        # d_i - d_{i-1}
+        V[:, 1:, 2] -= d[:, :-1]  # d_i - d_{i-1}
         V[..., 3] = d
-        V[:, :-1, 3] -= d[:, 1:]                                        # d_i - d_{i+1}
-        q = I2[:, 3]                                                    # I^2(tau^2 u) = Q
+        V[:, :-1, 3] -= d[:, 1:]  # d_i - d_{i+1}
+        q = I2[:, 3]  # I^2(tau^2 u) = Q
         G += np.einsum("kia,kib->iab", V, V)
         g += np.einsum("kia,ki->ia", V, q)
         if e == N:

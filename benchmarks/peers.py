@@ -71,13 +71,13 @@ OE_OFFSET_SEED = 2026
 def group_rms(errs):
     """RMS over realisations of each parameter's relative error, max per group."""
     e = np.asarray(errs, dtype=float)
-    rms = np.sqrt(np.mean(e ** 2, axis=0))
+    rms = np.sqrt(np.mean(e**2, axis=0))
     return {g: float(np.max(rms[s])) for g, s in GROUPS.items()}
 
 
 def chain_matrices(theta, n=N_DOF):
     """M, C, K of the chain (numpy, by hand; same convention as msd.chain)."""
-    m, c, k = theta[:n], theta[n:2 * n], theta[2 * n:]
+    m, c, k = theta[:n], theta[n : 2 * n], theta[2 * n :]
     K = np.zeros((n, n))
     for i in range(n):
         K[i, i] = k[i] + k[i + 1]
@@ -89,6 +89,7 @@ def chain_matrices(theta, n=N_DOF):
 def records(windows, sigmas, seeds):
     """{(T, sigma): [(t, y, u), ...]} and the noise-free base record."""
     import msd_casadi as msd
+
     base = msd.benchmark_record(duration=max(windows))
     out = {}
     for T in windows:
@@ -98,14 +99,17 @@ def records(windows, sigmas, seeds):
             if sig == 0:
                 out[(T, sig)] = [(t, x.copy(), u)]
             else:
-                out[(T, sig)] = [(t, x + sig * np.random.default_rng(s).standard_normal(x.shape), u)
-                                 for s in seeds]
+                out[(T, sig)] = [
+                    (t, x + sig * np.random.default_rng(s).standard_normal(x.shape), u)
+                    for s in seeds
+                ]
     return out, base
 
 
 # ---------------------------------------------------------------- (0) this project
 def alg_fit(t, y, u, **kw):
     import msd_casadi as msd
+
     est = msd.AlgebraicEstimator(**kw).fit(t, y, u, record_every=max(1, t.size))
     return est.theta_ if est.status_ == "ok" else None
 
@@ -116,7 +120,8 @@ def svf(w, lam=LAMBDA_SVF, dt=DT):
     form, exact FOH, zero initial state; returns lam^3 * [xi1, xi2, xi3], i.e.
     F w, s F w, s^2 F w (each (N, c))."""
     from msd_casadi.plant import foh_discretize
-    A = np.array([[0, 1, 0], [0, 0, 1], [-lam ** 3, -3 * lam ** 2, -3 * lam]], dtype=float)
+
+    A = np.array([[0, 1, 0], [0, 0, 1], [-(lam**3), -3 * lam**2, -3 * lam]], dtype=float)
     B = np.array([[0.0], [0.0], [1.0]])
     Ad, G1, G2 = foh_discretize(A, B, dt)
     B0, B1 = (G1 - G2)[:, 0], G2[:, 0]
@@ -127,7 +132,7 @@ def svf(w, lam=LAMBDA_SVF, dt=DT):
     for k in range(N - 1):
         xi = Ad @ xi + drive[:, k, :]
         X[k + 1] = xi
-    X *= lam ** 3
+    X *= lam**3
     return X[:, 0, :], X[:, 1, :], X[:, 2, :]
 
 
@@ -150,7 +155,7 @@ def chain_least_squares(acc, vel, pos, force, extra=None):
         phi[:, 2 * n + i] = pos[:, i] - (pos[:, i - 1] if i > 0 else 0.0)
         phi[:, 2 * n + i + 1] = pos[:, i] - (pos[:, i + 1] if i + 1 < n else 0.0)
         if e:
-            phi[:, p + e * i:p + e * (i + 1)] = extra
+            phi[:, p + e * i : p + e * (i + 1)] = extra
         R += phi.T @ phi
         r += phi.T @ force[:, i]
     d = np.sqrt(np.diag(R))
@@ -171,7 +176,9 @@ def rls_svf_fit(t, y, u, lam=LAMBDA_SVF):
 # ---------------------------------------------------------------- (a) PySINDy
 def sindy_fit(t, y, u, window_length=11):
     import warnings
+
     import pysindy as ps
+
     n = y.shape[1]
     wl = int(window_length) | 1  # odd
     if wl >= t.size:
@@ -182,15 +189,17 @@ def sindy_fit(t, y, u, window_length=11):
 
     v = diff()._differentiate(y, t)
     X = np.hstack([y, v])
-    model = ps.SINDy(optimizer=ps.STLSQ(threshold=0.0, alpha=0.0),
-                     feature_library=ps.PolynomialLibrary(degree=1, include_bias=False),
-                     differentiation_method=diff())
+    model = ps.SINDy(
+        optimizer=ps.STLSQ(threshold=0.0, alpha=0.0),
+        feature_library=ps.PolynomialLibrary(degree=1, include_bias=False),
+        differentiation_method=diff(),
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model.fit(X, t=t, u=u)
     Xi = model.coefficients()  # (2n, 2n + n): features x1..xn, v1..vn, u1..un (degree 1)
-    rows = Xi[n:]               # the v' equations
-    Xx, Xv, Xu = rows[:, :n], rows[:, n:2 * n], rows[:, 2 * n:]
+    rows = Xi[n:]  # the v' equations
+    Xx, Xv, Xu = rows[:, :n], rows[:, n : 2 * n], rows[:, 2 * n :]
     m = 1.0 / np.diag(Xu)
     c = -m * np.diag(Xv)
     Khat = -m[:, None] * Xx
@@ -221,7 +230,9 @@ class FOHSim:
 
     def __call__(self, theta, x0):
         from scipy.signal import lfilter
+
         from msd_casadi.plant import foh_discretize
+
         n = N_DOF
         M, C, K = chain_matrices(theta)
         Mi = 1.0 / np.diag(M)
@@ -237,7 +248,7 @@ class FOHSim:
         Vi = np.linalg.inv(V)
         N = self.u.shape[0]
         seq = np.empty((N, 2 * n), dtype=complex)
-        seq[0] = Vi @ x0             # eta_0, then the modal drive
+        seq[0] = Vi @ x0  # eta_0, then the modal drive
         seq[1:] = drive @ Vi.T
         x = np.zeros((N, n))
         for j, f in [(j, 2.0) for j in keep] + [(j, 1.0) for j in real]:
@@ -248,6 +259,7 @@ class FOHSim:
 
 def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale):
     from scipy.optimize import least_squares
+
     sim = FOHSim(t, u)
     p = theta_start.size
 
@@ -261,32 +273,48 @@ def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale):
         return ((sim(th, x0) - y) / 1e-5).ravel()
 
     z0 = np.concatenate([theta_start / theta_scale, x0_start / x0_scale])
-    sol = least_squares(res, z0, method="lm", jac="2-point", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                        max_nfev=200 * z0.size)
+    sol = least_squares(
+        res,
+        z0,
+        method="lm",
+        jac="2-point",
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
+        max_nfev=200 * z0.size,
+    )
     return unpack(sol.x)[0], sol.nfev
 
 
 def oe_start(truth, x0):
     s = np.random.default_rng(OE_OFFSET_SEED).choice([-1.0, 1.0], truth.size + x0.size)
-    return truth * (1 + OE_OFFSET * s[:truth.size]), x0 * (1 + OE_OFFSET * s[truth.size:])
+    return truth * (1 + OE_OFFSET * s[: truth.size]), x0 * (1 + OE_OFFSET * s[truth.size :])
 
 
 # ---------------------------------------------------------------- the section
 def _try_refine():
     try:
         from msd_casadi.analysis import refine  # noqa: F401
+
         return refine
     except Exception:  # module absent or failing to import
         return None
 
 
-def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log=print,
-              methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe", "oe_same"),
-              sindy_grid=SINDY_GRID, oe_seeds=3):
+def run_peers(
+    windows=(0.2, 0.5, 2.0),
+    sigmas=(0.0, 1e-5, 1e-4),
+    n_seeds=10,
+    log=print,
+    methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe", "oe_same"),
+    sindy_grid=SINDY_GRID,
+    oe_seeds=3,
+):
     """... ``oe_seeds``: scipy's output-error fit, by far the slowest peer
     (15 s per fit at 2 s), runs on the first ``oe_seeds`` realisations only;
     it reaches the same accuracy as ``refine`` to two digits there."""
     import msd_casadi as msd
+
     truth = msd.BENCHMARK_THETA
     seeds = range(1, n_seeds + 1)
     recs, base = records(windows, sigmas, seeds)
@@ -309,7 +337,7 @@ def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log
             case = {}
             ests = {meth: [] for meth in methods}
             times = {meth: [] for meth in methods}
-            fails = {meth: 0 for meth in methods}
+            fails = dict.fromkeys(methods, 0)
             alg_th = []
             for i_rec, (t, y, u) in enumerate(rs):
                 th, w = timed(alg_fit, t, y, u)
@@ -361,13 +389,23 @@ def run_peers(windows=(0.2, 0.5, 2.0), sigmas=(0.0, 1e-5, 1e-4), n_seeds=10, log
                 case["sindy_window"] = best[1]
             for meth in methods:
                 if ests[meth]:
-                    case[meth] = dict(rms=group_rms(ests[meth]), time=float(np.mean(times[meth])),
-                                      n=len(ests[meth]), failed=fails[meth])
+                    case[meth] = dict(
+                        rms=group_rms(ests[meth]),
+                        time=float(np.mean(times[meth])),
+                        n=len(ests[meth]),
+                        failed=fails[meth],
+                    )
                     if meth in ("alg", "rls"):  # per-seed errors for the paired ratio
                         case[meth]["errs"] = np.asarray(ests[meth]).tolist()
             out[(T, sig)] = case
-            log(f"peers T = {T:g} s, sigma = {sig:g}: " + "; ".join(
-                f"{k} {max(v['rms'].values()):.1e}" for k, v in case.items() if isinstance(v, dict)))
+            log(
+                f"peers T = {T:g} s, sigma = {sig:g}: "
+                + "; ".join(
+                    f"{k} {max(v['rms'].values()):.1e}"
+                    for k, v in case.items()
+                    if isinstance(v, dict)
+                )
+            )
     return out
 
 
@@ -396,9 +434,12 @@ def peer_figures(tab, results, quick, log=print):
     t0 = time.perf_counter()
     out = run_peers(windows, sigmas, n_seeds, log=log, sindy_grid=grid)
     total = time.perf_counter() - t0
-    results["peers"] = dict(n_seeds=n_seeds, seconds=total, refine_found=_try_refine() is not None,
-                            cases=[
-        dict(T=T, sigma=s, **{k: v for k, v in c.items()}) for (T, s), c in out.items()])
+    results["peers"] = dict(
+        n_seeds=n_seeds,
+        seconds=total,
+        refine_found=_try_refine() is not None,
+        cases=[dict(T=T, sigma=s, **dict(c.items())) for (T, s), c in out.items()],
+    )
     methods = [m for m in LABELS if any(m in c for c in out.values())]
     for meth in methods:
         for T in windows:
@@ -412,23 +453,38 @@ def peer_figures(tab, results, quick, log=print):
                 parts.append(f"s={s:g}: {fmt_case(c)}{extra}")
                 tms.append(c["time"])
             runs = max(out[(T, s)][meth]["n"] for s in sigmas if meth in out[(T, s)])
-            tab.add("g", f"{LABELS[meth]}, T = {T:g} s: m / c / k RMS rel. err. "
-                    f"({runs} seeds)", "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit")
+            tab.add(
+                "g",
+                f"{LABELS[meth]}, T = {T:g} s: m / c / k RMS rel. err. ({runs} seeds)",
+                "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit",
+            )
     # refine's speed against scipy's output-error fit on the same records (noisy ones)
     for other, what in (("oe", "started +-30 % off"), ("oe_same", "from refine's start")):
         ratios = []
         for T in windows:
-            t_r = [out[(T, s)]["refine"]["time"] for s in sigmas
-                   if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]]
-            t_o = [out[(T, s)][other]["time"] for s in sigmas
-                   if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]]
+            t_r = [
+                out[(T, s)]["refine"]["time"]
+                for s in sigmas
+                if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]
+            ]
+            t_o = [
+                out[(T, s)][other]["time"]
+                for s in sigmas
+                if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]
+            ]
             if t_r:
                 ratios.append((T, np.mean(t_o) / np.mean(t_r)))
         if ratios:
             lo = min(r for _, r in ratios)
-            tab.add("g", f"speed-up of refine over scipy's output-error fit {what}, T = "
-                    + " / ".join(f"{T:g}" for T, _ in ratios) + " s (noisy records)",
-                    " / ".join(f"{r:.0f}x" for _, r in ratios), ">= 10x", None if quick else lo >= 10)
+            tab.add(
+                "g",
+                f"speed-up of refine over scipy's output-error fit {what}, T = "
+                + " / ".join(f"{T:g}" for T, _ in ratios)
+                + " s (noisy records)",
+                " / ".join(f"{r:.0f}x" for _, r in ratios),
+                ">= 10x",
+                None if quick else lo >= 10,
+            )
     # the real-time estimator against the RLS peer: the ratio of RMS errors on the same
     # records, and its spread over the seeds (paired bootstrap)
     worst = None
@@ -439,14 +495,25 @@ def peer_figures(tab, results, quick, log=print):
                 continue
             r, sd = ratio_with_spread(c["alg"]["errs"], c["rls"]["errs"])
             c["alg_over_rls"] = dict(ratio=r, bootstrap_std=sd)
-            tab.add("g", f"RMS error ratio algebraic / RLS peer, T = {T:g} s, sigma = {s:g} m "
-                    f"(max over m, c, k; {c['alg']['n']} seeds)", f"{r:.3f} (bootstrap std {sd:.3f})")
-            worst = (r, sd, T, s) if worst is None or r - 2 * sd > worst[0] - 2 * worst[1] else worst
+            tab.add(
+                "g",
+                f"RMS error ratio algebraic / RLS peer, T = {T:g} s, sigma = {s:g} m "
+                f"(max over m, c, k; {c['alg']['n']} seeds)",
+                f"{r:.3f} (bootstrap std {sd:.3f})",
+            )
+            worst = (
+                (r, sd, T, s) if worst is None or r - 2 * sd > worst[0] - 2 * worst[1] else worst
+            )
     if worst is not None:
         r, sd, T, s = worst
-        tab.add("g", "real-time estimator no worse than the RLS peer at every window and noise level "
-                "(worst case: ratio - 2 bootstrap std)", f"{r - 2 * sd:.3f} (T = {T:g} s, sigma = {s:g} m)",
-                "<= 1", None if quick else r - 2 * sd <= 1)
+        tab.add(
+            "g",
+            "real-time estimator no worse than the RLS peer at every window and noise level "
+            "(worst case: ratio - 2 bootstrap std)",
+            f"{r - 2 * sd:.3f} (T = {T:g} s, sigma = {s:g} m)",
+            "<= 1",
+            None if quick else r - 2 * sd <= 1,
+        )
     tab.add("g", "peer comparison wall time (whole section)", f"{total:.0f} s")
     return out
 
@@ -460,6 +527,7 @@ def ratio_with_spread(errs_a, errs_b, n_boot=2000, seed=0):
     def ratio(ia):
         ra, rb = group_rms(a[ia]), group_rms(b[ia])
         return max(ra[g] / rb[g] for g in GROUPS)
+
     n = a.shape[0]
     rng = np.random.default_rng(seed)
     boots = [ratio(rng.integers(0, n, n)) for _ in range(n_boot)]

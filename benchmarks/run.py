@@ -61,10 +61,20 @@ def _cpu_model() -> str:
 
 def _git_state() -> str:
     try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, text=True,
-                             capture_output=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "msd_casadi"], cwd=HERE,
-                               text=True, capture_output=True, check=True).stdout.strip()
+        rev = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=HERE,
+            text=True,
+            capture_output=True,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "msd_casadi"],
+            cwd=HERE,
+            text=True,
+            capture_output=True,
+            check=True,
+        ).stdout.strip()
         return rev + (" (msd_casadi/ has uncommitted changes)" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -99,7 +109,10 @@ class Table:
     def render(self) -> str:
         head = ("", "figure", "value", "target", "")
         widths = [max(len(str(r[i])) for r in self.rows + [head]) for i in range(5)]
-        line = lambda r: "| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |"
+
+        def line(r):
+            return "| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |"
+
         out = [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
         out += [line(r) for r in sorted(self.rows, key=lambda r: r[0])]  # stable: by section
         return "\n".join(out)
@@ -124,7 +137,17 @@ def fit_child(npz_path: str, backend: str) -> None:
     t0 = time.perf_counter()
     est = msd.AlgebraicEstimator(backend=backend, **PLAIN).fit(t, y, u, record_every=100)
     wall = time.perf_counter() - t0
-    print(json.dumps(dict(baseline_mb=baseline, vm_hwm_mb=_vm_hwm_mb(), fit_s=wall, theta=est.theta_.tolist(), status=est.status_)))
+    print(
+        json.dumps(
+            dict(
+                baseline_mb=baseline,
+                vm_hwm_mb=_vm_hwm_mb(),
+                fit_s=wall,
+                theta=est.theta_.tolist(),
+                status=est.status_,
+            )
+        )
+    )
 
 
 def peak_of(cmd) -> None:
@@ -148,8 +171,11 @@ def peak_of(cmd) -> None:
 # -- the benchmark ---------------------------------------------------------------------
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fast smoke run (figures not comparable "
-                    "with the targets)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="fast smoke run (figures not comparable with the targets)",
+    )
     ap.add_argument("--out", default="bench_out", help="folder for bench.json (default bench_out)")
     ap.add_argument("--_fit-child", nargs=2, metavar=("NPZ", "BACKEND"), help=argparse.SUPPRESS)
     ap.add_argument("--_peak-of", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
@@ -162,8 +188,10 @@ def main(argv=None):
         return 0
 
     import casadi as ca
+
     import msd_casadi as msd
     from msd_casadi.identification import PLAIN
+
     sys.path.insert(0, str(HERE))
     from numpy_reference import fit_reference
 
@@ -198,68 +226,112 @@ def main(argv=None):
     N = rec.t.size
     sim_peak = _maxrss_mb(resource.RUSAGE_SELF)
     _log(f"simulated {duration:g} s ({N} samples) in {t_sim:.1f} s")
-    tab.add("b", f"simulate benchmark_record(duration={duration:g}, oversample=1) ({N} samples)",
-            f"{t_sim:.1f} s, peak RSS {sim_peak:.0f} MB (this process)")
+    tab.add(
+        "b",
+        f"simulate benchmark_record(duration={duration:g}, oversample=1) ({N} samples)",
+        f"{t_sim:.1f} s, peak RSS {sim_peak:.0f} MB (this process)",
+    )
     results["simulate"] = dict(duration=duration, N=N, seconds=t_sim, peak_rss_mb=sim_peak)
 
     with tempfile.TemporaryDirectory() as tmp:
         npz = os.path.join(tmp, "record.npz")
         np.savez(npz, t=rec.t, y=rec.y, u=rec.u)
         me = [sys.executable, str(Path(__file__).resolve())]
-        proc = subprocess.run(me + ["--_peak-of"] + me + ["--_fit-child", npz, backend_big],
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            me + ["--_peak-of"] + me + ["--_fit-child", npz, backend_big],
+            capture_output=True,
+            text=True,
+        )
         if proc.returncode != 0:
             raise RuntimeError(f"fit child failed:\n{proc.stderr}")
         child = json.loads(proc.stdout.strip().splitlines()[-1])
     child.pop("theta")
     results["memory_child"] = child
     peak = child["peak_rusage_children_mb"]
-    _log(f"memory child: peak {peak:.0f} MB (VmHWM {child['vm_hwm_mb']:.0f} MB), "
-         f"baseline {child['baseline_mb']:.0f} MB")
+    _log(
+        f"memory child: peak {peak:.0f} MB (VmHWM {child['vm_hwm_mb']:.0f} MB), "
+        f"baseline {child['baseline_mb']:.0f} MB"
+    )
     big = not quick
-    tab.add("b", f"fit() peak RSS, fresh process, {N} samples, plain estimator, backend={backend_big}",
-            f"{peak:.0f} MB (baseline after loading the record {child['baseline_mb']:.0f} MB, "
-            f"so fit adds {peak - child['baseline_mb']:.0f} MB; VmHWM {child['vm_hwm_mb']:.0f} MB)",
-            "< 500 MB" if big else "", (peak < 500) if big else None)
-    tab.add("b", "fit() wall time in that fresh process (incl. JIT compile)",
-            f"{child['fit_s']:.2f} s")
+    tab.add(
+        "b",
+        f"fit() peak RSS, fresh process, {N} samples, plain estimator, backend={backend_big}",
+        f"{peak:.0f} MB (baseline after loading the record {child['baseline_mb']:.0f} MB, "
+        f"so fit adds {peak - child['baseline_mb']:.0f} MB; VmHWM {child['vm_hwm_mb']:.0f} MB)",
+        "< 500 MB" if big else "",
+        (peak < 500) if big else None,
+    )
+    tab.add(
+        "b", "fit() wall time in that fresh process (incl. JIT compile)", f"{child['fit_s']:.2f} s"
+    )
 
     t0 = time.perf_counter()
-    est_cold = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(rec.t, rec.y, rec.u, record_every=100)
+    est_cold = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(
+        rec.t, rec.y, rec.u, record_every=100
+    )
     t_cold = time.perf_counter() - t0
     _log(f"fit {backend_big} cold {t_cold:.2f} s")
     warm = []
     for _ in range(1 if quick else 2):
         t0 = time.perf_counter()
-        est_big = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(rec.t, rec.y, rec.u,
-                                                                   record_every=100)
+        est_big = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(
+            rec.t, rec.y, rec.u, record_every=100
+        )
         warm.append(time.perf_counter() - t0)
     t_warm = min(warm)
     _log(f"fit {backend_big} warm {t_warm:.2f} s")
     t0 = time.perf_counter()
-    est_vm = msd.AlgebraicEstimator(backend="vm", **PLAIN).fit(rec.t, rec.y, rec.u, record_every=100)
+    est_vm = msd.AlgebraicEstimator(backend="vm", **PLAIN).fit(
+        rec.t, rec.y, rec.u, record_every=100
+    )
     t_vm = time.perf_counter() - t0
     _log(f"fit vm {t_vm:.2f} s")
-    tab.add("b", f"fit(record_every=100), plain estimator, backend={backend_big}, first call (incl. JIT "
-            "compile)", f"{t_cold:.2f} s", "< 3 s" if big else "", (t_cold < 3) if big else None)
-    tab.add("b", f"fit(record_every=100), plain estimator, backend={backend_big}, compiled (best of "
-            f"{len(warm)})", f"{t_warm:.2f} s = {1e6 * t_warm / N:.2f} us/sample",
-            "< 3 s" if big else "", (t_warm < 3) if big else None)
-    tab.add("b", "fit(record_every=100), plain estimator, backend=vm",
-            f"{t_vm:.2f} s = {1e6 * t_vm / N:.2f} us/sample")
+    tab.add(
+        "b",
+        f"fit(record_every=100), plain estimator, backend={backend_big}, first call (incl. JIT "
+        "compile)",
+        f"{t_cold:.2f} s",
+        "< 3 s" if big else "",
+        (t_cold < 3) if big else None,
+    )
+    tab.add(
+        "b",
+        f"fit(record_every=100), plain estimator, backend={backend_big}, compiled (best of "
+        f"{len(warm)})",
+        f"{t_warm:.2f} s = {1e6 * t_warm / N:.2f} us/sample",
+        "< 3 s" if big else "",
+        (t_warm < 3) if big else None,
+    )
+    tab.add(
+        "b",
+        "fit(record_every=100), plain estimator, backend=vm",
+        f"{t_vm:.2f} s = {1e6 * t_vm / N:.2f} us/sample",
+    )
     # the default estimator (filtered chains) on the same record: compile once, then time
-    msd.AlgebraicEstimator(backend=backend_big).fit(rec.t[:300000], rec.y[:300000],
-                                                    rec.u[:300000], record_every=100)
+    msd.AlgebraicEstimator(backend=backend_big).fit(
+        rec.t[:300000], rec.y[:300000], rec.u[:300000], record_every=100
+    )
     t0 = time.perf_counter()
     msd.AlgebraicEstimator(backend=backend_big).fit(rec.t, rec.y, rec.u, record_every=100)
     t_def = time.perf_counter() - t0
-    tab.add("b", f"fit(record_every=100), default estimator, backend={backend_big}, compiled",
-            f"{t_def:.2f} s = {1e6 * t_def / N:.2f} us/sample", "< 3 s" if big else "",
-            (t_def < 3) if big else None)
+    tab.add(
+        "b",
+        f"fit(record_every=100), default estimator, backend={backend_big}, compiled",
+        f"{t_def:.2f} s = {1e6 * t_def / N:.2f} us/sample",
+        "< 3 s" if big else "",
+        (t_def < 3) if big else None,
+    )
     results["batch_default_s"] = t_def
     same_vm = float(np.max(np.abs(est_vm.theta_ / est_big.theta_ - 1)))
-    results["batch"] = dict(N=N, backend=backend_big, cold_s=t_cold, warm_s=warm, vm_s=t_vm,
-                            jit_vs_vm_rel=same_vm, err=_group_max(_rel_err(est_big.theta_, truth)))
+    results["batch"] = dict(
+        N=N,
+        backend=backend_big,
+        cold_s=t_cold,
+        warm_s=warm,
+        vm_s=t_vm,
+        jit_vs_vm_rel=same_vm,
+        err=_group_max(_rel_err(est_big.theta_, truth)),
+    )
 
     # ---- (c) numpy reference on the same record ---------------------------------------
     ref_times = []
@@ -270,13 +342,23 @@ def main(argv=None):
     t_ref = min(ref_times)
     agree_big = float(np.max(np.abs(th_ref / est_big.theta_ - 1)))
     _log(f"numpy reference {t_ref:.2f} s, agreement {agree_big:.1e}")
-    tab.add("c", f"numpy reference (vectorised, chunked), same {N} samples (best of {len(ref_times)})",
-            f"{t_ref:.2f} s = {1e6 * t_ref / N:.2f} us/sample")
-    tab.add("c", "ratio batch path (plain estimator) / numpy reference (compiled; first call; vm)",
-            f"{t_warm / t_ref:.2f}; {t_cold / t_ref:.2f}; {t_vm / t_ref:.2f}")
-    tab.add("c", f"agreement package (plain estimator) vs reference, {duration:g} s record (am4, "
-            "max rel.)",
-            f"{agree_big:.1e} (jit vs vm: {same_vm:.1e})", "~1e-9", agree_big < 1e-9)
+    tab.add(
+        "c",
+        f"numpy reference (vectorised, chunked), same {N} samples (best of {len(ref_times)})",
+        f"{t_ref:.2f} s = {1e6 * t_ref / N:.2f} us/sample",
+    )
+    tab.add(
+        "c",
+        "ratio batch path (plain estimator) / numpy reference (compiled; first call; vm)",
+        f"{t_warm / t_ref:.2f}; {t_cold / t_ref:.2f}; {t_vm / t_ref:.2f}",
+    )
+    tab.add(
+        "c",
+        f"agreement package (plain estimator) vs reference, {duration:g} s record (am4, max rel.)",
+        f"{agree_big:.1e} (jit vs vm: {same_vm:.1e})",
+        "~1e-9",
+        agree_big < 1e-9,
+    )
     results["reference_big"] = dict(seconds=ref_times, agreement=agree_big, cond=cond_ref)
     del rec, est_cold, est_big, est_vm
 
@@ -284,31 +366,55 @@ def main(argv=None):
     rec1 = msd.benchmark_record(duration=1.0)
     results["noise_free"] = {}
     for quad in ("am4", "trapezoid"):
-        est = msd.AlgebraicEstimator(quadrature=quad, **PLAIN).fit(rec1.t, rec1.y, rec1.u,
-                                                                    record_every=100)
+        est = msd.AlgebraicEstimator(quadrature=quad, **PLAIN).fit(
+            rec1.t, rec1.y, rec1.u, record_every=100
+        )
         th_ref, _ = fit_reference(rec1.t, rec1.y, rec1.u, quadrature=quad)
         agree = float(np.max(np.abs(th_ref / est.theta_ - 1)))
         err = _group_max(_rel_err(est.theta_, truth))
         worst = max(err.values())
         tr = est.t_ready_
         results["noise_free"][quad] = dict(err=err, t_ready=tr, agreement=agree)
-        tab.add("d", f"noise-free max rel. error at t = 1 s, plain estimator, {quad}",
-                ", ".join(f"{g} {v:.1e}" for g, v in err.items()), "<= 1e-5", worst <= 1e-5)
-        tab.add("d", f"noise-free ready time, plain estimator, {quad}",
-                "never" if tr is None else f"{1e3 * tr:.1f} ms", "well before 0.1 s",
-                tr is not None and tr < 0.05)
-        tab.add("c", f"agreement package (plain estimator) vs reference, 1 s record ({quad}, max rel.)",
-                f"{agree:.1e}", "~1e-9", agree < 1e-9)
+        tab.add(
+            "d",
+            f"noise-free max rel. error at t = 1 s, plain estimator, {quad}",
+            ", ".join(f"{g} {v:.1e}" for g, v in err.items()),
+            "<= 1e-5",
+            worst <= 1e-5,
+        )
+        tab.add(
+            "d",
+            f"noise-free ready time, plain estimator, {quad}",
+            "never" if tr is None else f"{1e3 * tr:.1f} ms",
+            "well before 0.1 s",
+            tr is not None and tr < 0.05,
+        )
+        tab.add(
+            "c",
+            f"agreement package (plain estimator) vs reference, 1 s record ({quad}, max rel.)",
+            f"{agree:.1e}",
+            "~1e-9",
+            agree < 1e-9,
+        )
 
     est = msd.AlgebraicEstimator().fit(rec1.t, rec1.y, rec1.u, record_every=100)
     err = _group_max(_rel_err(est.theta_, truth))
     results["noise_free"]["default"] = dict(err=err, t_ready=est.t_ready_)
-    tab.add("d", "noise-free max rel. error at t = 1 s, default estimator (nu = 1, filtered, "
-            "exp modulation)", ", ".join(f"{g} {v:.1e}" for g, v in err.items()), "<= 1e-5",
-            max(err.values()) <= 1e-5)
-    tab.add("d", "noise-free ready time, default estimator",
-            "never" if est.t_ready_ is None else f"{1e3 * est.t_ready_:.1f} ms",
-            "well before 0.1 s", est.t_ready_ is not None and est.t_ready_ < 0.05)
+    tab.add(
+        "d",
+        "noise-free max rel. error at t = 1 s, default estimator (nu = 1, filtered, "
+        "exp modulation)",
+        ", ".join(f"{g} {v:.1e}" for g, v in err.items()),
+        "<= 1e-5",
+        max(err.values()) <= 1e-5,
+    )
+    tab.add(
+        "d",
+        "noise-free ready time, default estimator",
+        "never" if est.t_ready_ is None else f"{1e3 * est.t_ready_:.1f} ms",
+        "well before 0.1 s",
+        est.t_ready_ is not None and est.t_ready_ < 0.05,
+    )
 
     # ---- (a) streaming cost per sample ----------------------------------------------------
     n_stream, n_rep = (500, 1) if quick else (2000, 3)
@@ -322,10 +428,12 @@ def main(argv=None):
         per_sample.append((time.perf_counter() - t0) / n_stream)
     t_stream = min(per_sample)
     results["streaming"] = dict(samples=n_stream, seconds_per_sample=per_sample, ready=res.ready)
-    tab.add("a", f"streaming update(y, u) in Python, default estimator, {n_stream} samples (best of "
-            f"{n_rep})",
-            f"{1e6 * t_stream:.0f} us/sample = {t_stream / DT:.2f} x the {1e6 * DT:.0f} us "
-            "sample time")
+    tab.add(
+        "a",
+        f"streaming update(y, u) in Python, default estimator, {n_stream} samples (best of "
+        f"{n_rep})",
+        f"{1e6 * t_stream:.0f} us/sample = {t_stream / DT:.2f} x the {1e6 * DT:.0f} us sample time",
+    )
     _log(f"streaming {1e6 * t_stream:.0f} us/sample")
 
     # ---- (d) noise: RMS relative error over realisations ---------------------------------
@@ -338,9 +446,14 @@ def main(argv=None):
     # and build the noisy records that way (one simulation instead of 120).
     Nc = int(round(windows[0] / DT)) + 1
     chk = msd.benchmark_record(duration=windows[0], noise_y=sigmas[0], noise_seed=seeds[0])
-    fast_ok = (np.array_equal(chk.t, base.t[:Nc]) and np.array_equal(chk.u, base.u[:Nc])
-               and np.array_equal(chk.y, base.x[:Nc] + sigmas[0] *
-                                  np.random.default_rng(seeds[0]).standard_normal((Nc, 6))))
+    fast_ok = (
+        np.array_equal(chk.t, base.t[:Nc])
+        and np.array_equal(chk.u, base.u[:Nc])
+        and np.array_equal(
+            chk.y,
+            base.x[:Nc] + sigmas[0] * np.random.default_rng(seeds[0]).standard_normal((Nc, 6)),
+        )
+    )
     results["noise"] = dict(seeds=list(seeds), prefix_shortcut=bool(fast_ok), cases=[])
     for T in windows:
         NT = int(round(T / DT)) + 1
@@ -358,32 +471,42 @@ def main(argv=None):
                     not_ready += 1
                     continue
                 errs.append(_rel_err(est.theta_, truth))
-            rms = (_group_max(np.sqrt(np.mean(np.square(errs), axis=0))) if errs
-                   else {g: float("nan") for g in GROUPS})
+            rms = (
+                _group_max(np.sqrt(np.mean(np.square(errs), axis=0)))
+                if errs
+                else {g: float("nan") for g in GROUPS}
+            )
             results["noise"]["cases"].append(dict(T=T, sigma=sig, rms=rms, not_ready=not_ready))
             target, ok = "", None
             if T == 0.5 and sig == 1e-5:
                 target = "m, k <= 0.2 %; c <= 3 %"
-                ok = (not_ready == 0 and rms["m"] <= 2e-3 and rms["k"] <= 2e-3
-                      and rms["c"] <= 3e-2)
+                ok = not_ready == 0 and rms["m"] <= 2e-3 and rms["k"] <= 2e-3 and rms["c"] <= 3e-2
                 ok = ok if not quick else None
             nr = f"; {not_ready} of {len(seeds)} not ready" if not_ready else ""
-            tab.add("d", f"RMS rel. error, T = {T:g} s, sigma = {sig:g} m ({len(seeds)} seeds)",
-                    _pct(rms) + nr, target, ok)
+            tab.add(
+                "d",
+                f"RMS rel. error, T = {T:g} s, sigma = {sig:g} m ({len(seeds)} seeds)",
+                _pct(rms) + nr,
+                target,
+                ok,
+            )
         _log(f"noise study T = {T:g} s done")
 
     # ---- (e, f) the generated C: host cost against n, Cortex-M4F ----------------------------
     from c_bench import c_figures
+
     c_figures(tab, results, quick)
     _log("generated C done")
 
     # ---- (g) peer comparison on the same records (peers.py; bench extras: scipy, pysindy) --------
     from peers import peer_figures
+
     peer_figures(tab, results, quick, log=_log)
     _log("peer comparison done")
 
     # ---- (h) how far to trust the estimate: prediction, Monte Carlo, CRLB --------------------
     from sens_bench import sensitivity_figures
+
     sensitivity_figures(tab, results, quick, log=_log)
     _log("sensitivity done")
 

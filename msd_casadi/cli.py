@@ -31,6 +31,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _number(kind=float, strict=True):
     """argparse type: a finite number > 0 (strict) or >= 0."""
+
     def conv(text):
         try:
             v = kind(text)
@@ -39,6 +40,7 @@ def _number(kind=float, strict=True):
         if not np.isfinite(v) or v < 0 or (strict and v == 0):
             raise argparse.ArgumentTypeError(f"{text!r} must be {'positive' if strict else '>= 0'}")
         return v
+
     return conv
 
 
@@ -51,8 +53,11 @@ def _nonneg(kind=float):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="msd-casadi", description="Algebraic identification of mass-spring-damper "
-                "systems from positions and forces.")
+    p = _Parser(
+        prog="msd-casadi",
+        description="Algebraic identification of mass-spring-damper "
+        "systems from positions and forces.",
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     s = sub.add_parser("simulate", help="simulate the chain under the built-in multisine")
@@ -62,64 +67,129 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dt", type=_positive(), default=1e-4, help="sample time, s (default 1e-4)")
     s.add_argument("--noise-y", type=_nonneg(), default=0.0, help="position noise std, m")
     s.add_argument("--noise-u", type=_nonneg(), default=0.0, help="force noise std, N")
-    s.add_argument("--seed", type=_nonneg(int), default=0, help="seed of excitation, "
-                   "initial state, noise (and parameters when dof != 6)")
+    s.add_argument(
+        "--seed",
+        type=_nonneg(int),
+        default=0,
+        help="seed of excitation, initial state, noise (and parameters when dof != 6)",
+    )
 
     i = sub.add_parser("identify", help="estimate m, c, k of a chain from a record")
     i.add_argument("data", help="CSV with header t,y1..yN,u1..uN, or NPZ with t, y, u")
-    i.add_argument("--window", type=_positive(), default=None,
-                   help="restart the estimator every S seconds (default: one window)")
+    i.add_argument(
+        "--window",
+        type=_positive(),
+        default=None,
+        help="restart the estimator every S seconds (default: one window)",
+    )
     _estimator_options(i)
-    i.add_argument("--min-rcond", type=_positive(), default=1e-6,
-                   help="readiness threshold on the conditioning figure (default 1e-6)")
+    i.add_argument(
+        "--min-rcond",
+        type=_positive(),
+        default=1e-6,
+        help="readiness threshold on the conditioning figure (default 1e-6)",
+    )
     i.add_argument("--out", default=None, help="write the result as JSON")
     i.add_argument("--plot", default=None, help="write a PNG of the estimates against time")
-    i.add_argument("--truth", default=None, help="JSON of true parameters (as written by "
-                   "simulate) to print relative errors")
+    i.add_argument(
+        "--truth",
+        default=None,
+        help="JSON of true parameters (as written by simulate) to print relative errors",
+    )
 
     g = sub.add_parser("codegen", help="write the estimator as static-memory C for firmware")
     g.add_argument("--dof", type=_positive(int), required=True, help="carriages of the chain")
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--precision", choices=["double", "float"], default="double")
     g.add_argument("--prefix", default="msd", help="prefix of every C symbol (default msd)")
-    g.add_argument("--solve-every", type=_positive(int), default=1, metavar="K",
-                   help="solve the normal equations every K samples (default 1)")
+    g.add_argument(
+        "--solve-every",
+        type=_positive(int),
+        default=1,
+        metavar="K",
+        help="solve the normal equations every K samples (default 1)",
+    )
     _estimator_options(g)
 
-    e = sub.add_parser("sensitivity", help="predicted and Monte Carlo standard deviations of the "
-                       "estimate (and the Cramer-Rao bound) for given noise levels")
-    e.add_argument("data", nargs="?", default=None, help="noise-free record (CSV t,y1..yN,u1..uN "
-                   "or NPZ) to linearise about; default: the built-in benchmark (--dof)")
-    e.add_argument("--dof", type=_positive(int), default=None,
-                   help="carriages of the built-in benchmark chain (default 6)")
+    e = sub.add_parser(
+        "sensitivity",
+        help="predicted and Monte Carlo standard deviations of the "
+        "estimate (and the Cramer-Rao bound) for given noise levels",
+    )
+    e.add_argument(
+        "data",
+        nargs="?",
+        default=None,
+        help="noise-free record (CSV t,y1..yN,u1..uN "
+        "or NPZ) to linearise about; default: the built-in benchmark (--dof)",
+    )
+    e.add_argument(
+        "--dof",
+        type=_positive(int),
+        default=None,
+        help="carriages of the built-in benchmark chain (default 6)",
+    )
     e.add_argument("--noise-y", type=_nonneg(), required=True, help="position noise std, m")
     e.add_argument("--noise-u", type=_nonneg(), default=0.0, help="force noise std, N")
-    e.add_argument("--runs", type=_nonneg(int), default=200,
-                   help="Monte Carlo realisations (default 200; 0: prediction only)")
-    e.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run the Monte Carlo on this Dask scheduler (tcp://host:8786)")
-    e.add_argument("--workers", type=_positive(int), default=None,
-                   help="local processes (default: every core)")
-    e.add_argument("--window", type=_positive(), default=None,
-                   help="estimation window, s (default 0.5; with data: the whole record)")
-    e.add_argument("--dt", type=_positive(), default=1e-4,
-                   help="sample time of the benchmark, s (default 1e-4)")
+    e.add_argument(
+        "--runs",
+        type=_nonneg(int),
+        default=200,
+        help="Monte Carlo realisations (default 200; 0: prediction only)",
+    )
+    e.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run the Monte Carlo on this Dask scheduler (tcp://host:8786)",
+    )
+    e.add_argument(
+        "--workers", type=_positive(int), default=None, help="local processes (default: every core)"
+    )
+    e.add_argument(
+        "--window",
+        type=_positive(),
+        default=None,
+        help="estimation window, s (default 0.5; with data: the whole record)",
+    )
+    e.add_argument(
+        "--dt",
+        type=_positive(),
+        default=1e-4,
+        help="sample time of the benchmark, s (default 1e-4)",
+    )
     _estimator_options(e)
     e.add_argument("--seed", type=_nonneg(int), default=0, help="Monte Carlo seed (default 0)")
-    e.add_argument("--param", default=None, metavar="NAME",
-                   help="parameter whose Monte Carlo histogram is drawn (default: the "
-                   "least accurate one)")
-    e.add_argument("--truth", default=None, help="JSON of true parameters and x0 (as written by "
-                   "simulate; default data.params.json beside the data if present)")
-    e.add_argument("--tables", action="store_true",
-                   help="also print how the predicted bias and std change with the sample "
-                   "time, window, extra integrations, ADC step and (benchmark only) an unmodelled "
-                   "spring between carriages 2 and 4 (one Jacobian per row)")
-    e.add_argument("--out", default=".", help="directory for sensitivity.png and "
-                   "sensitivity.json (default: the current one)")
+    e.add_argument(
+        "--param",
+        default=None,
+        metavar="NAME",
+        help="parameter whose Monte Carlo histogram is drawn (default: the least accurate one)",
+    )
+    e.add_argument(
+        "--truth",
+        default=None,
+        help="JSON of true parameters and x0 (as written by "
+        "simulate; default data.params.json beside the data if present)",
+    )
+    e.add_argument(
+        "--tables",
+        action="store_true",
+        help="also print how the predicted bias and std change with the sample "
+        "time, window, extra integrations, ADC step and (benchmark only) an unmodelled "
+        "spring between carriages 2 and 4 (one Jacobian per row)",
+    )
+    e.add_argument(
+        "--out",
+        default=".",
+        help="directory for sensitivity.png and sensitivity.json (default: the current one)",
+    )
 
-    d = sub.add_parser("demo", help="the paper's 6-DOF case: GPI tracking control with on-line "
-                       "identification (true, nominal and adaptive-like runs)")
+    d = sub.add_parser(
+        "demo",
+        help="the paper's 6-DOF case: GPI tracking control with on-line "
+        "identification (true, nominal and adaptive-like runs)",
+    )
     d.add_argument("--out", default=None, help="directory for the PNG figures and summary.json")
     return p
 
@@ -127,8 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"simulate": cmd_simulate, "identify": cmd_identify, "codegen": cmd_codegen,
-                "sensitivity": cmd_sensitivity, "demo": cmd_demo}[args.command](args)
+        return {
+            "simulate": cmd_simulate,
+            "identify": cmd_identify,
+            "codegen": cmd_codegen,
+            "sensitivity": cmd_sensitivity,
+            "demo": cmd_demo,
+        }[args.command](args)
     except InputError as exc:
         print(f"msd-casadi {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -141,25 +216,40 @@ def _params_path(csv_path):
 
 
 def cmd_simulate(args) -> int:
-    from .plant import benchmark_record, random_chain_theta
     from .io import write_csv, write_json
     from .model import chain
+    from .plant import benchmark_record, random_chain_theta
 
     n = args.dof
     if args.duration < 8 * args.dt:
         raise InputError(f"--duration {args.duration} s is shorter than 8 samples of {args.dt} s")
     theta = None if n == 6 else random_chain_theta(n, seed=args.seed)
-    rec = benchmark_record(duration=args.duration, dt=args.dt, noise_y=args.noise_y,
-                           noise_u=args.noise_u, seed=args.seed, n=n, theta=theta)
+    rec = benchmark_record(
+        duration=args.duration,
+        dt=args.dt,
+        noise_y=args.noise_y,
+        noise_u=args.noise_u,
+        seed=args.seed,
+        n=n,
+        theta=theta,
+    )
     _check_dir(args.out)
     write_csv(args.out, rec.t, rec.y, rec.u)
     model = chain(n)
-    write_json(_params_path(args.out), {
-        "parameters": model.split(rec.theta), "names": model.names,
-        "dt": args.dt, "duration": args.duration, "noise_y": args.noise_y,
-        "noise_u": args.noise_u, "seed": args.seed, "x0": rec.x0.tolist(),
-        "excitation": "five unit sines per force, log-spaced 0.5-20 Hz, seeded phases",
-    })
+    write_json(
+        _params_path(args.out),
+        {
+            "parameters": model.split(rec.theta),
+            "names": model.names,
+            "dt": args.dt,
+            "duration": args.duration,
+            "noise_y": args.noise_y,
+            "noise_u": args.noise_u,
+            "seed": args.seed,
+            "x0": rec.x0.tolist(),
+            "excitation": "five unit sines per force, log-spaced 0.5-20 Hz, seeded phases",
+        },
+    )
     print(f"wrote {args.out} ({rec.t.size} samples, {n} DOF) and {_params_path(args.out)}")
     return EXIT_OK
 
@@ -209,31 +299,42 @@ def cmd_identify(args) -> int:
 
     t, y, u = read_record(args.data)
     if y.shape[1] != u.shape[1]:
-        raise InputError(f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
-                         "columns; the chain needs one force per carriage")
+        raise InputError(
+            f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
+            "columns; the chain needs one force per carriage"
+        )
     for path in (args.out, args.plot):
         if path is not None:
             _check_dir(path)
-    est = AlgebraicEstimator(window=args.window, min_rcond=args.min_rcond, **_estimator_kwargs(args))
+    est = AlgebraicEstimator(
+        window=args.window, min_rcond=args.min_rcond, **_estimator_kwargs(args)
+    )
     t0 = time.perf_counter()
     est.fit(t, y, u, record_every=max(1, t.size // 20000))
     elapsed = time.perf_counter() - t0
     truth = _load_truth(args.truth, est.model.names) if args.truth else None
     n = y.shape[1]
     if est.status_ != "ok":
-        print(f"status: not_ready: the normal matrix never became well conditioned "
-              f"(rcond {est.rcond_:.2e} <= {args.min_rcond:g} after {t[-1] - t[0]:.4g} s): "
-              "the forces do not excite every parameter; use a richer or longer excitation",
-              file=sys.stderr)
+        print(
+            f"status: not_ready: the normal matrix never became well conditioned "
+            f"(rcond {est.rcond_:.2e} <= {args.min_rcond:g} after {t[-1] - t[0]:.4g} s): "
+            "the forces do not excite every parameter; use a richer or longer excitation",
+            file=sys.stderr,
+        )
         return EXIT_NOT_READY
-    print(f"{n}-DOF chain, {t.size} samples at dt = {est.dt:.6g} s, "
-          f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
-          f"{_estimator_label(args)}")
+    print(
+        f"{n}-DOF chain, {t.size} samples at dt = {est.dt:.6g} s, "
+        f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
+        f"{_estimator_label(args)}"
+    )
     print(format_table(est.model.names, est.theta_, truth))
-    print(f"status ok, ready at t = {est.t_ready_:.4g} s, condition {1 / est.rcond_:.3g}, "
-          f"{elapsed:.2f} s")
+    print(
+        f"status ok, ready at t = {est.t_ready_:.4g} s, condition {1 / est.rcond_:.3g}, "
+        f"{elapsed:.2f} s"
+    )
     if args.plot:
         from .plots import plot_estimates
+
         plot_estimates(est, truth=truth, path=args.plot)
     if args.out:
         write_json(args.out, est.result())
@@ -244,42 +345,67 @@ def _estimator_options(parser):
     """The estimator's settings, the same for identify, codegen and sensitivity."""
     from .identification import DEFAULTS
 
-    parser.add_argument("--extra-integrations", type=_nonneg(int),
-                        default=DEFAULTS["extra_integrations"], metavar="NU",
-                        help="extra integrations of the identity "
-                        f"(default {DEFAULTS['extra_integrations']})")
-    parser.add_argument("--filter-rate", type=_nonneg(), default=DEFAULTS["filter_rate"],
-                        metavar="RAD_S", help="rate l of the chains' low-pass filters 1/(s + l), "
-                        f"rad/s (default {DEFAULTS['filter_rate']:.4g} = 2 pi "
-                        f"{DEFAULTS['filter_rate'] / 2 / math.pi:.3g} Hz; 0: pure integrators)")
-    parser.add_argument("--weight-power", type=_nonneg(), default=DEFAULTS["weight_power"],
-                        metavar="Q", help="weight the normal equations by 1/max(tau/T, 0.1)^Q "
-                        f"(default {DEFAULTS['weight_power']:g}; 0: unweighted)")
-    parser.add_argument("--modulation", choices=["auto", "exp", "tau2"],
-                        default=DEFAULTS["modulation"],
-                        help="function phi(tau) that removes the initial conditions: exp = "
-                        "1 - (1 + l tau) e^(-l tau), tau2 = the paper's tau^2 (default auto: "
-                        "exp with filters, tau2 without)")
+    parser.add_argument(
+        "--extra-integrations",
+        type=_nonneg(int),
+        default=DEFAULTS["extra_integrations"],
+        metavar="NU",
+        help=f"extra integrations of the identity (default {DEFAULTS['extra_integrations']})",
+    )
+    parser.add_argument(
+        "--filter-rate",
+        type=_nonneg(),
+        default=DEFAULTS["filter_rate"],
+        metavar="RAD_S",
+        help="rate l of the chains' low-pass filters 1/(s + l), "
+        f"rad/s (default {DEFAULTS['filter_rate']:.4g} = 2 pi "
+        f"{DEFAULTS['filter_rate'] / 2 / math.pi:.3g} Hz; 0: pure integrators)",
+    )
+    parser.add_argument(
+        "--weight-power",
+        type=_nonneg(),
+        default=DEFAULTS["weight_power"],
+        metavar="Q",
+        help="weight the normal equations by 1/max(tau/T, 0.1)^Q "
+        f"(default {DEFAULTS['weight_power']:g}; 0: unweighted)",
+    )
+    parser.add_argument(
+        "--modulation",
+        choices=["auto", "exp", "tau2"],
+        default=DEFAULTS["modulation"],
+        help="function phi(tau) that removes the initial conditions: exp = "
+        "1 - (1 + l tau) e^(-l tau), tau2 = the paper's tau^2 (default auto: "
+        "exp with filters, tau2 without)",
+    )
     parser.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
 
 
 def _estimator_kwargs(args) -> dict:
-    return dict(extra_integrations=args.extra_integrations, quadrature=args.quadrature,
-                filter_rate=args.filter_rate, weight_power=args.weight_power,
-                modulation=args.modulation)
+    return dict(
+        extra_integrations=args.extra_integrations,
+        quadrature=args.quadrature,
+        filter_rate=args.filter_rate,
+        weight_power=args.weight_power,
+        modulation=args.modulation,
+    )
 
 
 def _experiment_kwargs(args) -> dict:
-    return dict(nu=args.extra_integrations, quadrature=args.quadrature,
-                filter_rate=args.filter_rate, weight_power=args.weight_power,
-                modulation=args.modulation)
+    return dict(
+        nu=args.extra_integrations,
+        quadrature=args.quadrature,
+        filter_rate=args.filter_rate,
+        weight_power=args.weight_power,
+        modulation=args.modulation,
+    )
 
 
 def _estimator_label(args) -> str:
-    filt = (f"filters 1/(s + {args.filter_rate:.4g})" if args.filter_rate > 0
-            else "pure integrators")
-    return (f"nu = {args.extra_integrations}, {filt}, weight power {args.weight_power:g}, "
-            f"modulation {args.modulation}, {args.quadrature}")
+    filt = f"filters 1/(s + {args.filter_rate:.4g})" if args.filter_rate > 0 else "pure integrators"
+    return (
+        f"nu = {args.extra_integrations}, {filt}, weight power {args.weight_power:g}, "
+        f"modulation {args.modulation}, {args.quadrature}"
+    )
 
 
 # -- codegen ----------------------------------------------------------------------
@@ -289,12 +415,20 @@ def cmd_codegen(args) -> int:
     parent = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(parent):
         raise InputError(f"cannot write {args.out}: directory {parent} does not exist")
-    mod = generate(dof=args.dof, out_dir=args.out, precision=args.precision, prefix=args.prefix,
-                   solve_every=args.solve_every, **_estimator_kwargs(args))
+    mod = generate(
+        dof=args.dof,
+        out_dir=args.out,
+        precision=args.precision,
+        prefix=args.prefix,
+        solve_every=args.solve_every,
+        **_estimator_kwargs(args),
+    )
     sz = mod.sizes
-    print(f"{args.dof}-DOF chain estimator, {args.precision}, prefix {args.prefix}, "
-          f"hash {mod.digest}: {sz['N_PARAMS']} parameters, {sz['N_Z']} chain states, "
-          f"{sz['N_A']} normal-matrix nonzeros")
+    print(
+        f"{args.dof}-DOF chain estimator, {args.precision}, prefix {args.prefix}, "
+        f"hash {mod.digest}: {sz['N_PARAMS']} parameters, {sz['N_Z']} chain states, "
+        f"{sz['N_A']} normal-matrix nonzeros"
+    )
     for path in mod.files:
         print(f"  {path}")
     return EXIT_OK
@@ -313,15 +447,17 @@ def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
     try:
         res = crlb(model, theta, t, u, x0, noise_y, noise_u=noise_u)
     except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:  # InputError included
-        print(f"msd-casadi sensitivity: no Cramer-Rao bound for this experiment ({exc})",
-              file=sys.stderr)
+        print(
+            f"msd-casadi sensitivity: no Cramer-Rao bound for this experiment ({exc})",
+            file=sys.stderr,
+        )
         return None
     return np.asarray(res["std"], dtype=float).reshape(-1)
 
 
 def cmd_sensitivity(args) -> int:
-    from .io import read_record, write_json
     from .analysis import Experiment, monte_carlo, predict
+    from .io import read_record, write_json
     from .model import unit_of
     from .plots import plot_sensitivity
 
@@ -336,12 +472,16 @@ def cmd_sensitivity(args) -> int:
     if args.data is not None:
         t, y, u = read_record(args.data)
         if y.shape[1] != u.shape[1]:
-            raise InputError(f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
-                             "columns; the chain needs one force per carriage")
+            raise InputError(
+                f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
+                "columns; the chain needs one force per carriage"
+            )
         from .model import chain
+
         names = chain(y.shape[1]).names
-        tpath = args.truth or (_params_path(args.data)
-                               if os.path.isfile(_params_path(args.data)) else None)
+        tpath = args.truth or (
+            _params_path(args.data) if os.path.isfile(_params_path(args.data)) else None
+        )
         if tpath is not None:
             truth = _load_truth(tpath, names)
             try:
@@ -350,14 +490,26 @@ def cmd_sensitivity(args) -> int:
             except (OSError, ValueError):
                 x0 = None
         window = args.window if args.window is not None else float(t[-1] - t[0])
-        exp = Experiment(record=(t, y, u), window=window, dt=float(t[1] - t[0]),
-                         noise_y=args.noise_y, noise_u=args.noise_u, theta=truth,
-                         **_experiment_kwargs(args))
+        exp = Experiment(
+            record=(t, y, u),
+            window=window,
+            dt=float(t[1] - t[0]),
+            noise_y=args.noise_y,
+            noise_u=args.noise_u,
+            theta=truth,
+            **_experiment_kwargs(args),
+        )
     else:
         if args.truth is not None:
             raise InputError("--truth goes with a data file")
-        exp = Experiment(dof=args.dof or 6, window=args.window or 0.5, dt=args.dt,
-                         noise_y=args.noise_y, noise_u=args.noise_u, **_experiment_kwargs(args))
+        exp = Experiment(
+            dof=args.dof or 6,
+            window=args.window or 0.5,
+            dt=args.dt,
+            noise_y=args.noise_y,
+            noise_u=args.noise_u,
+            **_experiment_kwargs(args),
+        )
         truth = exp.true_theta()
     exp.check()
     t0 = time.perf_counter()
@@ -368,22 +520,39 @@ def cmd_sensitivity(args) -> int:
         raise InputError(f"--param {args.param!r} is not a parameter ({', '.join(names)})")
     mc = None
     if args.runs > 0:
-        mc = monte_carlo(exp, runs=args.runs, seed=args.seed, n_workers=args.workers,
-                         scheduler=args.scheduler, progress=True)
+        mc = monte_carlo(
+            exp,
+            runs=args.runs,
+            seed=args.seed,
+            n_workers=args.workers,
+            scheduler=args.scheduler,
+            progress=True,
+        )
     t_c, _, u_c = exp.clean_record()
     if x0 is None and args.data is None:
         from .plant import benchmark_record
-        x0 = benchmark_record(duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=exp.dof,
-                              theta=truth).x0
+
+        x0 = benchmark_record(
+            duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=exp.dof, theta=truth
+        ).x0
     crlb = _crlb_std(exp.get_model(), truth, t_c, u_c, x0, exp.noise_y, exp.noise_u)
     ref = np.abs(pred.reference)
 
-    print(f"{len(names)} parameters, window {exp.window:g} s at dt = {exp.dt:g} s, "
-          f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu = {exp.nu}; "
-          f"prediction {t_pred:.2f} s" + (f", {mc.runs} Monte Carlo runs {mc.seconds:.1f} s "
-                                          f"on {mc.n_workers} worker{'s' if mc.n_workers != 1 else ''}" if mc else ""))
-    head = (f"{'parameter':<16}{'value':>12}{'pred. std':>11}{'MC std':>11}{'CRLB std':>11}"
-            f"{'pred. rel':>11}{'MC rel':>10}{'MC/pred':>9}{'MC bias':>10}")
+    print(
+        f"{len(names)} parameters, window {exp.window:g} s at dt = {exp.dt:g} s, "
+        f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu = {exp.nu}; "
+        f"prediction {t_pred:.2f} s"
+        + (
+            f", {mc.runs} Monte Carlo runs {mc.seconds:.1f} s "
+            f"on {mc.n_workers} worker{'s' if mc.n_workers != 1 else ''}"
+            if mc
+            else ""
+        )
+    )
+    head = (
+        f"{'parameter':<16}{'value':>12}{'pred. std':>11}{'MC std':>11}{'CRLB std':>11}"
+        f"{'pred. rel':>11}{'MC rel':>10}{'MC/pred':>9}{'MC bias':>10}"
+    )
     lines = [head, "-" * len(head)]
     for j, nm in enumerate(names):
         mcs = f"{mc.std[j]:.3e}" if mc else "-"
@@ -391,26 +560,45 @@ def cmd_sensitivity(args) -> int:
         mcr = f"{mc.std[j] / ref[j]:.2e}" if mc else "-"
         ratio = f"{mc.std[j] / pred.std[j]:.3f}" if mc and pred.std[j] > 0 else "-"
         bias = f"{mc.mean[j] / ref[j] - 1:.2e}" if mc else "-"
-        lines.append(f"{nm + ' [' + unit_of(nm) + ']':<16}{ref[j]:>12.6g}{pred.std[j]:>11.3e}"
-                     f"{mcs:>11}{cr:>11}{pred.rel_std[j]:>11.2e}{mcr:>10}{ratio:>9}{bias:>10}")
+        lines.append(
+            f"{nm + ' [' + unit_of(nm) + ']':<16}{ref[j]:>12.6g}{pred.std[j]:>11.3e}"
+            f"{mcs:>11}{cr:>11}{pred.rel_std[j]:>11.2e}{mcr:>10}{ratio:>9}{bias:>10}"
+        )
     print("\n".join(lines))
-    print("MC bias: relative mean error of the Monte Carlo estimates; the predicted std is a "
-          "linearisation, trust it while |MC bias| stays well below the relative std")
+    print(
+        "MC bias: relative mean error of the Monte Carlo estimates; the predicted std is a "
+        "linearisation, trust it while |MC bias| stays well below the relative std"
+    )
     if mc is not None and mc.failed:
         print(f"{mc.failed} of {mc.runs} runs never became ready (left out)")
     param = args.param or names[int(np.argmax(pred.rel_std))]
     os.makedirs(args.out, exist_ok=True)
     fig_path = os.path.join(args.out, "sensitivity.png")
-    plot_sensitivity(names, ref, pred.std, None if mc is None else mc.std, crlb,
-                     None if mc is None else mc.theta[:, names.index(param)], param,
-                     pred.theta[names.index(param)], path=fig_path,
-                     runs=0 if mc is None else mc.runs)
+    plot_sensitivity(
+        names,
+        ref,
+        pred.std,
+        None if mc is None else mc.std,
+        crlb,
+        None if mc is None else mc.theta[:, names.index(param)],
+        param,
+        pred.theta[names.index(param)],
+        path=fig_path,
+        runs=0 if mc is None else mc.runs,
+    )
     summary = {
-        "names": names, "value": ref.tolist(), "predicted_std": pred.std.tolist(),
+        "names": names,
+        "value": ref.tolist(),
+        "predicted_std": pred.std.tolist(),
         "mc_std": None if mc is None else mc.std.tolist(),
         "crlb_std": None if crlb is None else crlb.tolist(),
-        "window": exp.window, "dt": exp.dt, "noise_y": exp.noise_y, "noise_u": exp.noise_u,
-        "nu": exp.nu, "runs": 0 if mc is None else mc.runs, "seed": args.seed,
+        "window": exp.window,
+        "dt": exp.dt,
+        "noise_y": exp.noise_y,
+        "noise_u": exp.noise_u,
+        "nu": exp.nu,
+        "runs": 0 if mc is None else mc.runs,
+        "seed": args.seed,
     }
     if args.tables:
         summary["tables"] = _print_tables(exp)
@@ -430,10 +618,13 @@ def _print_tables(exp) -> dict:
         specs.append(("dt", "dt [s]", [exp.dt / 2, exp.dt, 2 * exp.dt, 5 * exp.dt]))
         specs.append(("window", "window [s]", [exp.window * f for f in (0.4, 1.0, 2.0, 4.0)]))
     specs.append(("nu", "nu", [0, 1, 2]))
-    specs.append(("quantization", "ADC step q [m] (as white noise q^2/12)",
-                  [sig / 10, sig, 10 * sig]))
-    print("\nrelative bias of the noise-free estimate and predicted relative std "
-          "(max over masses / dampers / springs)")
+    specs.append(
+        ("quantization", "ADC step q [m] (as white noise q^2/12)", [sig / 10, sig, 10 * sig])
+    )
+    print(
+        "\nrelative bias of the noise-free estimate and predicted relative std "
+        "(max over masses / dampers / springs)"
+    )
     for vary, label, values in specs:
         rows = sensitivity_table(exp, vary, values)
         text = format_sensitivity_table(rows, label)
@@ -442,8 +633,10 @@ def _print_tables(exp) -> dict:
     if exp.record is None and exp.dof >= 4:
         rows = unmodelled_spring(exp, [1.0, 10.0, 100.0])
         text = format_sensitivity_table(rows, "unmodelled k 2-4 [N/m]")
-        print("\nbias from an unmodelled spring between carriages 2 and 4 (actual, and its "
-              "first-order prediction through the Jacobian)\n" + text)
+        print(
+            "\nbias from an unmodelled spring between carriages 2 and 4 (actual, and its "
+            "first-order prediction through the Jacobian)\n" + text
+        )
         out["unmodelled_spring"] = text
     return out
 

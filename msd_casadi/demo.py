@@ -56,14 +56,45 @@ from .control import SwitchSettings, closed_loop_poles, gpi_gains, simulate_clos
 from .model import chain, unit_of
 from .plant import BENCHMARK_THETA, Multisine, Reference
 
-__all__ = ["CASE", "NOMINAL_FACTORS", "RATIO_LIMIT", "DemoCase", "run", "print_report",
-           "write_figures", "figure_positions", "figure_errors", "figure_forces",
-           "figure_estimates", "main"]
+__all__ = [
+    "CASE",
+    "NOMINAL_FACTORS",
+    "RATIO_LIMIT",
+    "DemoCase",
+    "run",
+    "print_report",
+    "write_figures",
+    "figure_positions",
+    "figure_errors",
+    "figure_forces",
+    "figure_estimates",
+    "main",
+]
 
 #: Nominal / true for every parameter: masses, dampers, springs off by 20-50 %.
-NOMINAL_FACTORS = np.array([1.3, 0.8, 1.25, 0.75, 1.2, 0.7,
-                            0.6, 1.5, 0.7, 1.4, 0.5, 1.6,
-                            0.75, 1.25, 0.8, 1.2, 0.7, 1.3, 0.8])
+NOMINAL_FACTORS = np.array(
+    [
+        1.3,
+        0.8,
+        1.25,
+        0.75,
+        1.2,
+        0.7,
+        0.6,
+        1.5,
+        0.7,
+        1.4,
+        0.5,
+        1.6,
+        0.75,
+        1.25,
+        0.8,
+        1.2,
+        0.7,
+        1.3,
+        0.8,
+    ]
+)
 
 #: Tracking-error ratio (adaptive-like / true parameters) the demo must reach.
 RATIO_LIMIT = 1.2
@@ -97,24 +128,45 @@ class DemoCase:
     @property
     def switch(self) -> SwitchSettings:
         """Switching criterion and blend of the adaptive-like run."""
-        return SwitchSettings(check_every=0.01, span=self.settle_span, tol=self.settle_tol,
-                              t_min=self.t_switch_min, blend=self.blend)
+        return SwitchSettings(
+            check_every=0.01,
+            span=self.settle_span,
+            tol=self.settle_tol,
+            t_min=self.t_switch_min,
+            blend=self.blend,
+        )
 
     def reference(self) -> Reference:
         """Identification multisine on [0, t_identify], then three moves per channel."""
         T0 = self.t_moves
         a = np.asarray(self.move_amplitudes)
-        segs = [[(T0 + 0.04 * i, T0 + 0.4 + 0.04 * i, a[i]),
-                 (T0 + 0.8 + 0.03 * i, T0 + 1.1 + 0.03 * i, -0.5 * a[i]),
-                 (T0 + 1.5 + 0.05 * i, T0 + 1.9 + 0.05 * i, 0.0)] for i in range(6)]
-        exc = Multisine(self.excitation_amplitude,
-                        np.geomspace(*self.excitation_band, self.excitation_sines),
-                        0.0, self.t_identify, self.excitation_ramp, 6, seed=7)
+        segs = [
+            [
+                (T0 + 0.04 * i, T0 + 0.4 + 0.04 * i, a[i]),
+                (T0 + 0.8 + 0.03 * i, T0 + 1.1 + 0.03 * i, -0.5 * a[i]),
+                (T0 + 1.5 + 0.05 * i, T0 + 1.9 + 0.05 * i, 0.0),
+            ]
+            for i in range(6)
+        ]
+        exc = Multisine(
+            self.excitation_amplitude,
+            np.geomspace(*self.excitation_band, self.excitation_sines),
+            0.0,
+            self.t_identify,
+            self.excitation_ramp,
+            6,
+            seed=7,
+        )
         return Reference(np.zeros(6), segs, excitation=exc)
 
     def gains(self):
-        return gpi_gains(zeta=self.zeta, omega_n=self.omega_n, real_pole=self.real_pole, n=6,
-                         integrals=self.integrals)
+        return gpi_gains(
+            zeta=self.zeta,
+            omega_n=self.omega_n,
+            real_pole=self.real_pole,
+            n=6,
+            integrals=self.integrals,
+        )
 
 
 #: The demo's case.
@@ -140,12 +192,22 @@ def run(case: DemoCase = CASE) -> dict:
     common = dict(dt=case.dt, noise_y=case.noise_y, noise_u=case.noise_u, seed=case.seed)
     results = {
         "true": simulate_closed_loop(model, theta, ref, g, case.duration, **common),
-        "nominal": simulate_closed_loop(model, theta, ref, g, case.duration,
-                                        theta_control=theta_nom, **common),
-        "adaptive": simulate_closed_loop(model, theta, ref, g, case.duration,
-                                         theta_control=theta_nom, adaptive=True,
-                                         switch=case.switch, identify_until=case.t_identify,
-                                         record_every=20, **common),
+        "nominal": simulate_closed_loop(
+            model, theta, ref, g, case.duration, theta_control=theta_nom, **common
+        ),
+        "adaptive": simulate_closed_loop(
+            model,
+            theta,
+            ref,
+            g,
+            case.duration,
+            theta_control=theta_nom,
+            adaptive=True,
+            switch=case.switch,
+            identify_until=case.t_identify,
+            record_every=20,
+            **common,
+        ),
     }
     elapsed = time.perf_counter() - t0
     ad = results["adaptive"]
@@ -163,10 +225,15 @@ def run(case: DemoCase = CASE) -> dict:
         "case": _jsonable(asdict(case)),
         "status": "ok" if ok else "not_switched",
         "identification": {
-            "t_ready": ad.t_ready, "t_settled": ad.t_settled, "t_identified": ad.t_identified,
+            "t_ready": ad.t_ready,
+            "t_settled": ad.t_settled,
+            "t_identified": ad.t_identified,
             "t_switch": ad.t_switch,
-            "names": model.names, "true": theta.tolist(), "nominal": theta_nom.tolist(),
-            "identified": th_id.tolist(), "relative_error": rel.tolist(),
+            "names": model.names,
+            "true": theta.tolist(),
+            "nominal": theta_nom.tolist(),
+            "identified": th_id.tolist(),
+            "relative_error": rel.tolist(),
             "max_relative_error": {k: float(np.max(np.abs(rel[idx]))) for k, idx in groups.items()},
         },
         "tracking": {
@@ -179,18 +246,28 @@ def run(case: DemoCase = CASE) -> dict:
             "within_limit": bool(rms["adaptive"] / rms["true"] <= RATIO_LIMIT),
         },
         "switch": {
-            "bumpless": case.switch.bumpless, "blend": case.blend,
+            "bumpless": case.switch.bumpless,
+            "blend": case.blend,
             "force_step_caused_by_switch": ad.switch_step,
             "force_step_immediate_switch_without_transfer": ad.du_naive,
             "max_force_step_around_switch": steps,
             "window": list(win),
         },
-        "nominal_closed_loop_slowest_pole": [float(nominal_poles[0].real),
-                                             float(nominal_poles[0].imag)],
+        "nominal_closed_loop_slowest_pole": [
+            float(nominal_poles[0].real),
+            float(nominal_poles[0].imag),
+        ],
         "runtime_s": elapsed,
     }
-    return dict(results=results, summary=summary, model=model, theta=theta,
-                theta_nominal=theta_nom, case=case, reference=ref)
+    return dict(
+        results=results,
+        summary=summary,
+        model=model,
+        theta=theta,
+        theta_nominal=theta_nom,
+        case=case,
+        reference=ref,
+    )
 
 
 def _jsonable(obj):
@@ -213,42 +290,62 @@ def print_report(out: dict, file=None) -> None:
     idn, trk, sw = S["identification"], S["tracking"], S["switch"]
 
     pr = lambda *a: print(*a, file=file)  # noqa: E731
-    pr("msd_casadi demo: 6-DOF MIMO chain, GPI output feedback with on-line algebraic "
-       "identification")
-    pr(f"h = {case.dt:g} s, position noise {case.noise_y:g} m, force noise {case.noise_u:g} N "
-       f"(seed {case.seed}); poles (s + {case.real_pole:g})^{case.integrals} "
-       f"(s^2 + {2 * case.zeta * case.omega_n:g} s + {case.omega_n:g}^2), "
-       f"{case.integrals} integral(s) of the error\n")
+    pr(
+        "msd_casadi demo: 6-DOF MIMO chain, GPI output feedback with on-line algebraic "
+        "identification"
+    )
+    pr(
+        f"h = {case.dt:g} s, position noise {case.noise_y:g} m, force noise {case.noise_u:g} N "
+        f"(seed {case.seed}); poles (s + {case.real_pole:g})^{case.integrals} "
+        f"(s^2 + {2 * case.zeta * case.omega_n:g} s + {case.omega_n:g}^2), "
+        f"{case.integrals} integral(s) of the error\n"
+    )
     head = f"{'parameter':<14}{'true':>11}{'nominal':>11}{'identified':>12}{'rel. error':>12}"
     pr(head)
     pr("-" * len(head))
     for j, name in enumerate(idn["names"]):
-        pr(f"{name + ' [' + unit_of(name) + ']':<14}{idn['true'][j]:>11.6g}{idn['nominal'][j]:>11.6g}"
-           f"{idn['identified'][j]:>12.6g}{idn['relative_error'][j]:>12.2e}")
+        pr(
+            f"{name + ' [' + unit_of(name) + ']':<14}{idn['true'][j]:>11.6g}{idn['nominal'][j]:>11.6g}"
+            f"{idn['identified'][j]:>12.6g}{idn['relative_error'][j]:>12.2e}"
+        )
     mre = idn["max_relative_error"]
-    pr(f"max relative error of the identified parameters: masses {mre['m']:.2e}, dampers "
-       f"{mre['c']:.2e}, springs {mre['k']:.2e}")
+    pr(
+        f"max relative error of the identified parameters: masses {mre['m']:.2e}, dampers "
+        f"{mre['c']:.2e}, springs {mre['k']:.2e}"
+    )
     fmt = lambda v: "never" if v is None else f"{v:.4g} s"  # noqa: E731
-    pr(f"estimate ready at t = {fmt(idn['t_ready'])}, first settled at {fmt(idn['t_settled'])}, "
-       f"estimate used from t = {fmt(idn['t_identified'])}, switch at {fmt(idn['t_switch'])}\n")
-    pr(f"tracking-error RMS over t = {trk['window'][0]:.4g} .. {trk['window'][1]:.4g} s "
-       "(after the switch), same noise:")
+    pr(
+        f"estimate ready at t = {fmt(idn['t_ready'])}, first settled at {fmt(idn['t_settled'])}, "
+        f"estimate used from t = {fmt(idn['t_identified'])}, switch at {fmt(idn['t_switch'])}\n"
+    )
+    pr(
+        f"tracking-error RMS over t = {trk['window'][0]:.4g} .. {trk['window'][1]:.4g} s "
+        "(after the switch), same noise:"
+    )
     pr(f"{'run':<22}{'RMS [m]':>12}{'ratio':>9}{'RMS moves [m]':>16}{'ratio':>9}")
     labels = {"true": "true parameters", "nominal": "nominal only", "adaptive": "adaptive-like"}
     for k, lab in labels.items():
-        pr(f"{lab:<22}{trk['rms_after_switch'][k]:>12.3e}{trk['ratio_to_true'][k]:>9.3f}"
-           f"{trk['rms_moves'][k]:>16.3e}{trk['ratio_moves'][k]:>9.3f}")
+        pr(
+            f"{lab:<22}{trk['rms_after_switch'][k]:>12.3e}{trk['ratio_to_true'][k]:>9.3f}"
+            f"{trk['rms_moves'][k]:>16.3e}{trk['ratio_moves'][k]:>9.3f}"
+        )
     verdict = "within" if trk["within_limit"] else "NOT within"
-    pr(f"adaptive-like / true = {trk['ratio_to_true']['adaptive']:.3f}: {verdict} the "
-       f"{trk['limit']:g}x limit (nominal only: {trk['ratio_to_true']['nominal']:.1f}x)\n")
+    pr(
+        f"adaptive-like / true = {trk['ratio_to_true']['adaptive']:.3f}: {verdict} the "
+        f"{trk['limit']:g}x limit (nominal only: {trk['ratio_to_true']['nominal']:.1f}x)\n"
+    )
     if sw["force_step_caused_by_switch"] is not None:
         st = sw["max_force_step_around_switch"]
-        pr(f"switch: bumpless transfer, parameters blended over {sw['blend'] * 1e3:g} ms; force "
-           f"step caused by the switch {sw['force_step_caused_by_switch']:.1e} N (an immediate "
-           f"switch without transfer: {sw['force_step_immediate_switch_without_transfer']:.3g} N)")
-        pr(f"largest sample-to-sample force change around the switch (noise included): "
-           f"adaptive-like {st['adaptive']:.3g} N, true parameters {st['true']:.3g} N, "
-           f"nominal {st['nominal']:.3g} N")
+        pr(
+            f"switch: bumpless transfer, parameters blended over {sw['blend'] * 1e3:g} ms; force "
+            f"step caused by the switch {sw['force_step_caused_by_switch']:.1e} N (an immediate "
+            f"switch without transfer: {sw['force_step_immediate_switch_without_transfer']:.3g} N)"
+        )
+        pr(
+            f"largest sample-to-sample force change around the switch (noise included): "
+            f"adaptive-like {st['adaptive']:.3g} N, true parameters {st['true']:.3g} N, "
+            f"nominal {st['nominal']:.3g} N"
+        )
     pr(f"closed loops simulated in {S['runtime_s']:.1f} s")
 
 
@@ -288,9 +385,11 @@ def figure_errors(out: dict):
     res, case = out["results"], out["case"]
     fig = Figure(figsize=(10, 4.5))
     ax = fig.subplots()
-    for key, label, col in (("nominal", "nominal only", "tab:orange"),
-                            ("adaptive", "adaptive-like (= nominal before the switch)", "tab:blue"),
-                            ("true", "true parameters", "k")):
+    for key, label, col in (
+        ("nominal", "nominal only", "tab:orange"),
+        ("adaptive", "adaptive-like (= nominal before the switch)", "tab:blue"),
+        ("true", "true parameters", "k"),
+    ):
         r = res[key]
         ax.semilogy(r.t, np.sqrt(np.mean(r.e**2, axis=1)), color=col, lw=0.6, label=label)
     ax.set_xlabel("time [s]")
@@ -322,8 +421,10 @@ def figure_forces(out: dict):
         for i in range(ad.u.shape[1]):
             axes[1].plot(t[sel], ad.u[sel, i], lw=0.7)
         axes[1].axvspan(t_s, t_s + case.blend, color="tab:red", alpha=0.1)
-        axes[1].set_title(f"Around the switch (shaded: {case.blend * 1e3:g} ms blend; an "
-                          f"immediate switch without transfer would step by {ad.du_naive:.3g} N)")
+        axes[1].set_title(
+            f"Around the switch (shaded: {case.blend * 1e3:g} ms blend; an "
+            f"immediate switch without transfer would step by {ad.du_naive:.3g} N)"
+        )
     axes[1].set_xlabel("time [s]")
     axes[1].set_ylabel("commanded force [N]")
     axes[1].grid(alpha=0.3)
@@ -336,7 +437,6 @@ def figure_estimates(out: dict):
     dashed, nominal dotted) and the largest relative error of each kind."""
     from matplotlib.figure import Figure
 
-
     ad, model, theta = out["results"]["adaptive"], out["model"], out["theta"]
     th_nom, case = out["theta_nominal"], out["case"]
     sel = ad.t_theta <= case.t_identify + 1e-12
@@ -348,7 +448,7 @@ def figure_estimates(out: dict):
     for ax, key in zip(axes, "mck"):
         idx = [j for j, nm in enumerate(names) if nm[0] == key]
         for j in idx:
-            line, = ax.plot(tt, E[:, j], lw=0.9, label=names[j])
+            (line,) = ax.plot(tt, E[:, j], lw=0.9, label=names[j])
             ax.axhline(theta[j], color=line.get_color(), ls="--", lw=0.8)
             ax.axhline(th_nom[j], color=line.get_color(), ls=":", lw=0.6)
         lo = min(theta[idx].min(), th_nom[idx].min())
@@ -375,8 +475,12 @@ def figure_estimates(out: dict):
 
 
 #: File name -> figure builder.
-FIGURES = {"positions.png": figure_positions, "tracking_errors.png": figure_errors,
-           "forces.png": figure_forces, "estimates.png": figure_estimates}
+FIGURES = {
+    "positions.png": figure_positions,
+    "tracking_errors.png": figure_errors,
+    "forces.png": figure_forces,
+    "estimates.png": figure_estimates,
+}
 
 
 def write_figures(out: dict, directory: str) -> list:
@@ -401,8 +505,12 @@ def main(out_dir: str | None = None, case: DemoCase = CASE) -> int:
         out["summary"]["total_runtime_s"] = time.perf_counter() - t0
         with open(os.path.join(out_dir, "summary.json"), "w") as fh:
             json.dump(out["summary"], fh, indent=2)
-        print("wrote " + ", ".join(os.path.basename(p) for p in paths) + " and summary.json in "
-              + out_dir)
+        print(
+            "wrote "
+            + ", ".join(os.path.basename(p) for p in paths)
+            + " and summary.json in "
+            + out_dir
+        )
     print(f"demo finished in {time.perf_counter() - t0:.1f} s")
     return 0
 

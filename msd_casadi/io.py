@@ -41,8 +41,10 @@ def _read_npz(path):
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in ("t", "y", "u") if k not in data.files]
             if missing:
-                raise InputError(f"{path}: missing array(s) {', '.join(missing)} "
-                                 f"(found {', '.join(data.files) or 'none'}); expected t, y, u")
+                raise InputError(
+                    f"{path}: missing array(s) {', '.join(missing)} "
+                    f"(found {', '.join(data.files) or 'none'}); expected t, y, u"
+                )
             return data["t"], data["y"], data["u"]
     except InputError:
         raise
@@ -70,13 +72,16 @@ def _read_csv(path):
             data[i - 2] = [float(c) for c in row]
         except ValueError:
             raise InputError(f"{path} line {i}: non-numeric value") from None
-    return data[:, 0], data[:, 1:1 + n], data[:, 1 + n:1 + n + m]
+    return data[:, 0], data[:, 1 : 1 + n], data[:, 1 + n : 1 + n + m]
 
 
 def _parse_header(header, path):
     if not header or header[0] != "t":
-        raise InputError(f"{path}: the first column must be 't', got {header[0]!r}" if header
-                         else f"{path}: empty header")
+        raise InputError(
+            f"{path}: the first column must be 't', got {header[0]!r}"
+            if header
+            else f"{path}: empty header"
+        )
     ys, us = [], []
     for name in header[1:]:
         mt = re.fullmatch(r"([yu])(\d+)", name)
@@ -87,9 +92,13 @@ def _parse_header(header, path):
         raise InputError(f"{path}: no position columns y1..yN")
     if not us:
         raise InputError(f"{path}: no force columns u1..uM")
-    if header[1:] != [f"y{i}" for i in range(1, len(ys) + 1)] + [f"u{i}" for i in range(1, len(us) + 1)]:
-        raise InputError(f"{path}: columns must be t,y1..y{len(ys)},u1..u{len(us)} in order, "
-                         f"got {','.join(header)}")
+    if header[1:] != [f"y{i}" for i in range(1, len(ys) + 1)] + [
+        f"u{i}" for i in range(1, len(us) + 1)
+    ]:
+        raise InputError(
+            f"{path}: columns must be t,y1..y{len(ys)},u1..u{len(us)} in order, "
+            f"got {','.join(header)}"
+        )
     return len(ys), len(us)
 
 
@@ -97,7 +106,9 @@ def write_csv(path, t, y, u):
     """Write a record as CSV ``t,y1..yN,u1..uM`` with full double precision."""
     y = np.atleast_2d(np.asarray(y))
     u = np.atleast_2d(np.asarray(u))
-    header = ["t"] + [f"y{i + 1}" for i in range(y.shape[1])] + [f"u{i + 1}" for i in range(u.shape[1])]
+    header = (
+        ["t"] + [f"y{i + 1}" for i in range(y.shape[1])] + [f"u{i + 1}" for i in range(u.shape[1])]
+    )
     data = np.column_stack([t, y, u])
     tmp = f"{path}.tmp"
     np.savetxt(tmp, data, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
@@ -145,6 +156,8 @@ def check_record(t, y, u):
     dev = np.max(np.abs(d - dt))
     if dev > UNIFORM_TIME_RTOL * dt:
         row = int(np.argmax(np.abs(d - dt))) + 1
-        raise InputError(f"time is not uniformly sampled: step at sample {row} is {d[row - 1]!r} s, "
-                         f"mean {dt!r} s (tolerance {UNIFORM_TIME_RTOL:g} relative)")
+        raise InputError(
+            f"time is not uniformly sampled: step at sample {row} is {d[row - 1]!r} s, "
+            f"mean {dt!r} s (tolerance {UNIFORM_TIME_RTOL:g} relative)"
+        )
     return t, y, u, float(dt)

@@ -30,7 +30,7 @@ def plot_estimates(estimator, truth=None, path=None, title=None):
     labels = {"m": "mass", "c": "damping", "k": "stiffness", "other": "parameter"}
     for ax, (key, idx) in zip(axes, groups):
         for i in idx:
-            line, = ax.plot(H["t_theta"], H["theta"][:, i], lw=1.0, label=names[i])
+            (line,) = ax.plot(H["t_theta"], H["theta"][:, i], lw=1.0, label=names[i])
             if truth is not None:
                 ax.axhline(truth[i], color=line.get_color(), ls="--", lw=0.8)
         if truth is not None:
@@ -57,8 +57,18 @@ def plot_estimates(estimator, truth=None, path=None, title=None):
     return fig
 
 
-def plot_sensitivity(names, value, pred_std, mc_std=None, crlb_std=None, samples=None,
-                     param=None, centre=None, path=None, runs=0):
+def plot_sensitivity(
+    names,
+    value,
+    pred_std,
+    mc_std=None,
+    crlb_std=None,
+    samples=None,
+    param=None,
+    centre=None,
+    path=None,
+    runs=0,
+):
     """Relative standard deviation per parameter (predicted; Monte Carlo with
     its 95 % interval; Cramer-Rao bound) and a histogram of one parameter's
     Monte Carlo estimates against the predicted normal density.  Returns the
@@ -69,7 +79,6 @@ def plot_sensitivity(names, value, pred_std, mc_std=None, crlb_std=None, samples
         matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-
     value = np.abs(np.asarray(value, dtype=float))
     x = np.arange(len(names))
     fig, (ax, axh) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [2.2, 1]})
@@ -77,11 +86,20 @@ def plot_sensitivity(names, value, pred_std, mc_std=None, crlb_std=None, samples
     if mc_std is not None:
         rel = mc_std / value
         half = 1.96 / np.sqrt(2.0 * max(runs - 1, 1))  # relative standard error of a std
-        ax.errorbar(x + 0.12, rel, yerr=[rel * (1 - 1 / (1 + half)), rel * half], fmt="s",
-                    color="C1", ms=4, capsize=2, label=f"Monte Carlo ({runs} runs, 95 %)")
+        ax.errorbar(
+            x + 0.12,
+            rel,
+            yerr=[rel * (1 - 1 / (1 + half)), rel * half],
+            fmt="s",
+            color="C1",
+            ms=4,
+            capsize=2,
+            label=f"Monte Carlo ({runs} runs, 95 %)",
+        )
     if crlb_std is not None:
-        ax.semilogy(x, np.asarray(crlb_std) / value, "_", color="k", ms=14, mew=2,
-                    label="Cramer-Rao bound")
+        ax.semilogy(
+            x, np.asarray(crlb_std) / value, "_", color="k", ms=14, mew=2, label="Cramer-Rao bound"
+        )
     ax.set_xticks(x)
     ax.set_xticklabels(names, rotation=60, fontsize=8)
     ax.set_xlabel("parameter")
@@ -95,13 +113,23 @@ def plot_sensitivity(names, value, pred_std, mc_std=None, crlb_std=None, samples
         if samples is not None:
             s = np.asarray(samples, dtype=float)
             s = s[np.isfinite(s)]
-            axh.hist(s, bins=max(10, int(np.sqrt(s.size))), density=True, color="C1", alpha=0.6,
-                     label="Monte Carlo")
+            axh.hist(
+                s,
+                bins=max(10, int(np.sqrt(s.size))),
+                density=True,
+                color="C1",
+                alpha=0.6,
+                label="Monte Carlo",
+            )
         c = centre if centre is not None else value[j]
         sd = pred_std[j]
         g = np.linspace(c - 4 * sd, c + 4 * sd, 200)
-        axh.plot(g, np.exp(-0.5 * ((g - c) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)), color="C0",
-                 label="predicted normal")
+        axh.plot(
+            g,
+            np.exp(-0.5 * ((g - c) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)),
+            color="C0",
+            label="predicted normal",
+        )
         axh.set_xlabel(f"{param} [{unit}]")
         axh.set_ylabel(f"density [1/({unit})]")
         axh.legend(fontsize=8)

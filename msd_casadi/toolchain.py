@@ -9,7 +9,7 @@ import shutil
 __all__ = ["c_compiler"]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _which(name: str) -> str | None:
     return shutil.which(name)
 

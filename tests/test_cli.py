@@ -14,7 +14,10 @@ from msd_casadi.io import read_record, write_csv
 @pytest.fixture(scope="module")
 def sim_csv(tmp_path_factory):
     path = tmp_path_factory.mktemp("sim") / "data.csv"
-    assert main(["simulate", "--dof", "3", "--out", str(path), "--duration", "0.5", "--seed", "2"]) == 0
+    assert (
+        main(["simulate", "--dof", "3", "--out", str(path), "--duration", "0.5", "--seed", "2"])
+        == 0
+    )
     return path
 
 
@@ -29,8 +32,16 @@ def test_simulate_writes_csv_and_params(sim_csv):
 
 def test_identify_recovers_parameters_and_writes_json(sim_csv, tmp_path, capsys):
     out = tmp_path / "result.json"
-    rc = main(["identify", str(sim_csv), "--out", str(out), "--truth",
-               str(sim_csv.with_suffix(".params.json"))])
+    rc = main(
+        [
+            "identify",
+            str(sim_csv),
+            "--out",
+            str(out),
+            "--truth",
+            str(sim_csv.with_suffix(".params.json")),
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "m1 [kg]" in text and "k4 [N/m]" in text and "rel. error" in text
@@ -46,8 +57,21 @@ def test_identify_reads_npz_and_windows(tmp_path, sim_csv):
     npz = tmp_path / "data.npz"
     np.savez(npz, t=t, y=y, u=u)
     out = tmp_path / "r.json"
-    assert main(["identify", str(npz), "--window", "0.25", "--extra-integrations", "1",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "identify",
+                str(npz),
+                "--window",
+                "0.25",
+                "--extra-integrations",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     res = json.loads(out.read_text())
     assert len(res["windows"]) == 2 and all(w["ready"] for w in res["windows"])
 
@@ -62,22 +86,33 @@ def _good_rows(n=20, dt=1e-3, cols=4):
     return "\n".join(",".join([f"{k * dt!r}"] + ["0.5"] * cols) for k in range(n))
 
 
-@pytest.mark.parametrize("name, text, message", [
-    ("cols.csv", "t,y1,y2,u1,u2\n" + _good_rows(cols=3), "4 columns, the header has 5"),
-    ("names.csv", "t,x1,u1\n" + _good_rows(cols=2), "unexpected column 'x1'"),
-    ("order.csv", "t,u1,y1\n" + _good_rows(cols=2), "in order"),
-    ("time.csv", "time,y1,u1\n" + _good_rows(cols=2), "first column must be 't'"),
-    ("nan.csv", "t,y1,u1\n" + _good_rows(cols=2).replace("0.5", "nan", 1), "contains NaN"),
-    ("short.csv", "t,y1,u1\n" + _good_rows(n=5, cols=2), "too few samples"),
-    ("text.csv", "t,y1,u1\n" + _good_rows(cols=2).replace("0.5", "abc", 1), "non-numeric"),
-    ("mismatch.csv", "t,y1,y2,u1\n" + _good_rows(cols=3), "2 position columns but 1 force"),
-    ("jitter.csv", "t,y1,u1\n" + "\n".join(f"{k * 1e-3 + (2e-5 if k == 7 else 0)!r},0,0"
-                                         for k in range(20)), "not uniformly sampled.*tolerance"),
-    ("back.csv", "t,y1,u1\n" + "\n".join(f"{(k if k != 7 else 5) * 1e-3!r},0,0" for k in range(20)),
-     "not strictly increasing"),
-])
+@pytest.mark.parametrize(
+    "name, text, message",
+    [
+        ("cols.csv", "t,y1,y2,u1,u2\n" + _good_rows(cols=3), "4 columns, the header has 5"),
+        ("names.csv", "t,x1,u1\n" + _good_rows(cols=2), "unexpected column 'x1'"),
+        ("order.csv", "t,u1,y1\n" + _good_rows(cols=2), "in order"),
+        ("time.csv", "time,y1,u1\n" + _good_rows(cols=2), "first column must be 't'"),
+        ("nan.csv", "t,y1,u1\n" + _good_rows(cols=2).replace("0.5", "nan", 1), "contains NaN"),
+        ("short.csv", "t,y1,u1\n" + _good_rows(n=5, cols=2), "too few samples"),
+        ("text.csv", "t,y1,u1\n" + _good_rows(cols=2).replace("0.5", "abc", 1), "non-numeric"),
+        ("mismatch.csv", "t,y1,y2,u1\n" + _good_rows(cols=3), "2 position columns but 1 force"),
+        (
+            "jitter.csv",
+            "t,y1,u1\n"
+            + "\n".join(f"{k * 1e-3 + (2e-5 if k == 7 else 0)!r},0,0" for k in range(20)),
+            "not uniformly sampled.*tolerance",
+        ),
+        (
+            "back.csv",
+            "t,y1,u1\n" + "\n".join(f"{(k if k != 7 else 5) * 1e-3!r},0,0" for k in range(20)),
+            "not strictly increasing",
+        ),
+    ],
+)
 def test_identify_bad_input_one_line_no_output(tmp_path, capsys, name, text, message):
     import re
+
     path = _bad(tmp_path, name, text)
     out = tmp_path / "out.json"
     rc = main(["identify", str(path), "--out", str(out)])
@@ -117,8 +152,12 @@ def test_bad_options_exit_2(tmp_path, capsys):
 
 
 def test_console_script_runs_demo(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "msd_casadi.cli", "demo", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "msd_casadi.cli", "demo", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "max relative error" in proc.stdout and "adaptive-like" in proc.stdout
     for name in ("estimates.png", "positions.png", "tracking_errors.png", "forces.png"):
@@ -134,19 +173,33 @@ def test_console_script_runs_demo(tmp_path):
 
 def test_codegen_command_writes_module(tmp_path, capsys):
     out = tmp_path / "mod"
-    assert main(["codegen", "--dof", "3", "--out", str(out), "--precision", "float",
-                 "--prefix", "vib"]) == 0
+    assert (
+        main(
+            ["codegen", "--dof", "3", "--out", str(out), "--precision", "float", "--prefix", "vib"]
+        )
+        == 0
+    )
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["vib_config.h", "vib_controller.c", "vib_controller.h",
-                     "vib_controller_kernels.c", "vib_estimator.c", "vib_estimator.h",
-                     "vib_kernels.c", "vib_kernels.h"]
+    assert names == [
+        "vib_config.h",
+        "vib_controller.c",
+        "vib_controller.h",
+        "vib_controller_kernels.c",
+        "vib_estimator.c",
+        "vib_estimator.h",
+        "vib_kernels.c",
+        "vib_kernels.h",
+    ]
     config = (out / "vib_config.h").read_text()
     assert "typedef float vib_real;" in config and "#define VIB_N_PARAMS 10" in config
     assert "m1, m2, m3, c1, c2, c3, k1, k2, k3, k4" in config
 
 
 def test_codegen_command_rejects_bad_prefix(tmp_path, capsys):
-    assert main(["codegen", "--dof", "3", "--out", str(tmp_path / "m"), "--prefix", "9x"]) == EXIT_BAD_INPUT
+    assert (
+        main(["codegen", "--dof", "3", "--out", str(tmp_path / "m"), "--prefix", "9x"])
+        == EXIT_BAD_INPUT
+    )
     assert "prefix" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
 
@@ -157,8 +210,10 @@ def test_identify_estimator_options_select_the_plain_estimator(sim_csv, tmp_path
     noisy = tmp_path / "noisy.npz"
     np.savez(noisy, t=t, y=y + 1e-5 * np.random.default_rng(3).standard_normal(y.shape), u=u)
     outs = {}
-    for name, opts in (("plain", ["--extra-integrations", "0", "--filter-rate", "0",
-                                  "--weight-power", "0"]), ("default", [])):
+    for name, opts in (
+        ("plain", ["--extra-integrations", "0", "--filter-rate", "0", "--weight-power", "0"]),
+        ("default", []),
+    ):
         out = tmp_path / f"{name}.json"
         assert main(["identify", str(noisy), "--out", str(out), *opts]) == 0
         outs[name] = json.loads(out.read_text())["parameters"]
@@ -185,8 +240,24 @@ def test_estimator_options_refuse_negative_values(tmp_path, capsys):
 
 def test_codegen_command_writes_the_estimator_settings(tmp_path, capsys):
     out = tmp_path / "mod"
-    assert main(["codegen", "--dof", "2", "--out", str(out), "--extra-integrations", "2",
-                 "--filter-rate", "50", "--weight-power", "3"]) == 0
+    assert (
+        main(
+            [
+                "codegen",
+                "--dof",
+                "2",
+                "--out",
+                str(out),
+                "--extra-integrations",
+                "2",
+                "--filter-rate",
+                "50",
+                "--weight-power",
+                "3",
+            ]
+        )
+        == 0
+    )
     config = (out / "msd_config.h").read_text()
     assert "#define MSD_EXTRA_INTEGRATIONS 2" in config
     assert "#define MSD_FILTER_RATE 50.0" in config and "#define MSD_WEIGHT_POWER 3.0" in config
@@ -198,6 +269,20 @@ def test_codegen_command_writes_the_estimator_settings(tmp_path, capsys):
     config = (out2 / "msd_config.h").read_text()
     # the filtered tau^2 layout: one chain of nu + 4 levels per position
     assert "#define MSD_N_LEVELS 5" in config and '#define MSD_MODULATION "tau2"' in config
-    assert main(["codegen", "--dof", "2", "--out", str(out2), "--modulation", "exp",
-                 "--filter-rate", "0"]) == 2
+    assert (
+        main(
+            [
+                "codegen",
+                "--dof",
+                "2",
+                "--out",
+                str(out2),
+                "--modulation",
+                "exp",
+                "--filter-rate",
+                "0",
+            ]
+        )
+        == 2
+    )
     assert "filter_rate > 0" in capsys.readouterr().err

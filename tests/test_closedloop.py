@@ -7,8 +7,17 @@ import pytest
 import scipy.signal
 
 import msd_casadi as msd
-from msd_casadi import (BENCHMARK_THETA, InputError, Multisine, Reference, SwitchSettings, chain,
-                        closed_loop_poles, gpi_gains, simulate_closed_loop)
+from msd_casadi import (
+    BENCHMARK_THETA,
+    InputError,
+    Multisine,
+    Reference,
+    SwitchSettings,
+    chain,
+    closed_loop_poles,
+    gpi_gains,
+    simulate_closed_loop,
+)
 from msd_casadi.control import zoh_discretize
 from msd_casadi.demo import NOMINAL_FACTORS, RATIO_LIMIT, run
 
@@ -63,7 +72,9 @@ def test_nominal_decay_follows_the_predicted_slowest_pole():
     g = gpi_gains(zeta=1, omega_n=50, real_pole=50, n=6)
     slowest = closed_loop_poles(model, theta, theta * NOMINAL_FACTORS, g)[0]
     assert slowest.imag == 0 and slowest.real < 0
-    ref = Reference(np.zeros(6), [[(0.0, 0.2, 0.01 * (-1) ** i), (0.2, 0.4, 0.0)] for i in range(6)])
+    ref = Reference(
+        np.zeros(6), [[(0.0, 0.2, 0.01 * (-1) ** i), (0.2, 0.4, 0.0)] for i in range(6)]
+    )
     r = simulate_closed_loop(model, theta, ref, g, 1.2, theta_control=theta * NOMINAL_FACTORS)
     en = np.linalg.norm(r.e, axis=1)
     k1, k2 = int(0.7 / 1e-4), int(1.2 / 1e-4)
@@ -76,9 +87,21 @@ def test_nominal_decay_follows_the_predicted_slowest_pole():
 def small_adaptive():
     model, theta, ref, g, nominal = small_case()
     sw = SwitchSettings(span=0.05, tol=0.05, t_min=0.4, blend=0.03)
-    res = simulate_closed_loop(model, theta, ref, g, 0.9, theta_control=nominal, adaptive=True,
-                               switch=sw, identify_until=0.3, noise_y=1e-5, noise_u=0.01, seed=1,
-                               record_every=1)
+    res = simulate_closed_loop(
+        model,
+        theta,
+        ref,
+        g,
+        0.9,
+        theta_control=nominal,
+        adaptive=True,
+        switch=sw,
+        identify_until=0.3,
+        noise_y=1e-5,
+        noise_u=0.01,
+        seed=1,
+        record_every=1,
+    )
     return res, theta, nominal, sw
 
 
@@ -88,10 +111,13 @@ def test_switch_waits_for_ready_settled_and_t_min(small_adaptive):
     assert res.t_ready < res.t_settled <= res.t_identified <= 0.3 + 1e-12
     assert sw.t_min <= res.t_switch < sw.t_min + sw.check_every + 1e-12
     before = res.t_theta < res.t_switch
-    np.testing.assert_array_equal(res.theta_control[before], np.broadcast_to(nominal, (before.sum(), 7)))
+    np.testing.assert_array_equal(
+        res.theta_control[before], np.broadcast_to(nominal, (before.sum(), 7))
+    )
     after = res.t_theta >= res.t_switch + sw.blend
-    np.testing.assert_allclose(res.theta_control[after], np.broadcast_to(res.theta_identified,
-                                                                         (after.sum(), 7)))
+    np.testing.assert_allclose(
+        res.theta_control[after], np.broadcast_to(res.theta_identified, (after.sum(), 7))
+    )
     assert np.abs(res.theta_identified / theta - 1).max() < 0.05
     # the estimator stopped at the end of the identification phase
     assert np.all(np.isnan(res.theta_estimate[res.t_theta > 0.3 + 1e-9]))
@@ -99,15 +125,27 @@ def test_switch_waits_for_ready_settled_and_t_min(small_adaptive):
 
 def test_switch_is_bumpless(small_adaptive):
     res, *_ = small_adaptive
-    assert res.du_naive > 0.1           # what an immediate switch would have done, N
-    assert res.switch_step < 1e-9       # the transfer leaves no force step (round-off only)
+    assert res.du_naive > 0.1  # what an immediate switch would have done, N
+    assert res.switch_step < 1e-9  # the transfer leaves no force step (round-off only)
 
 
 def test_switch_without_transfer_steps_the_force():
     model, theta, ref, g, nominal = small_case()
     sw = SwitchSettings(span=0.05, tol=0.05, t_min=0.4, blend=0.0, bumpless=False)
-    res = simulate_closed_loop(model, theta, ref, g, 0.45, theta_control=nominal, adaptive=True,
-                               switch=sw, identify_until=0.3, noise_y=1e-5, noise_u=0.01, seed=1)
+    res = simulate_closed_loop(
+        model,
+        theta,
+        ref,
+        g,
+        0.45,
+        theta_control=nominal,
+        adaptive=True,
+        switch=sw,
+        identify_until=0.3,
+        noise_y=1e-5,
+        noise_u=0.01,
+        seed=1,
+    )
     assert res.switch_step == pytest.approx(res.du_naive, rel=1e-6)
     assert res.switch_step > 0.1
 
@@ -115,10 +153,23 @@ def test_switch_without_transfer_steps_the_force():
 def test_no_switch_when_never_settled():
     model, theta, ref, g, nominal = small_case()
     sw = SwitchSettings(span=0.05, tol=1e-9, t_min=0.1)
-    res = simulate_closed_loop(model, theta, ref, g, 0.4, theta_control=nominal, adaptive=True,
-                               switch=sw, identify_until=0.3, noise_y=1e-5, seed=1)
+    res = simulate_closed_loop(
+        model,
+        theta,
+        ref,
+        g,
+        0.4,
+        theta_control=nominal,
+        adaptive=True,
+        switch=sw,
+        identify_until=0.3,
+        noise_y=1e-5,
+        seed=1,
+    )
     assert res.t_ready is not None and res.t_switch is None and res.theta_identified is None
-    np.testing.assert_array_equal(res.theta_control, np.broadcast_to(nominal, res.theta_control.shape))
+    np.testing.assert_array_equal(
+        res.theta_control, np.broadcast_to(nominal, res.theta_control.shape)
+    )
 
 
 def test_bad_input_is_refused():
@@ -130,8 +181,9 @@ def test_bad_input_is_refused():
     with pytest.raises(InputError, match="excitation must be finite"):
         simulate_closed_loop(model, theta, ref, g, 0.1, excitation=np.zeros((5, 2)))
     with pytest.raises(InputError, match="excitation must be finite"):
-        simulate_closed_loop(model, theta, ref, g, 0.1,
-                             excitation=lambda t: np.full((t.size, 2), np.nan))
+        simulate_closed_loop(
+            model, theta, ref, g, 0.1, excitation=lambda t: np.full((t.size, 2), np.nan)
+        )
     with pytest.raises(InputError, match="3 channels, the model 2"):
         simulate_closed_loop(model, theta, Reference(np.zeros(3), [[], [], []]), g, 0.1)
     bad = nominal.copy()

@@ -32,10 +32,11 @@ ROOT = Path(__file__).resolve().parents[1]
 CODEGEN = ROOT / "codegen"
 TOOLCHAIN = CODEGEN / "cmake" / "arm-none-eabi-cortex-m4f.cmake"
 FIRMWARE_PACKAGES = "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm"
-WINDOW_END_STEPS = 5000            # 0.5 s windows at 10 kHz in the long-record test
+WINDOW_END_STEPS = 5000  # 0.5 s windows at 10 kHz in the long-record test
 
 
 # ------------------------------------------------------------------ tools
+
 
 def require(ok: bool, what: str, packages: str):
     """Skip (fail when ``CI`` is set) unless ``ok``."""
@@ -53,11 +54,14 @@ def require_tools(*tools: str, packages: str):
 
 
 def run(args, cwd=None, timeout=600, check=True) -> subprocess.CompletedProcess:
-    p = subprocess.run([str(a) for a in args], cwd=cwd, capture_output=True, text=True,
-                       timeout=timeout)
+    p = subprocess.run(
+        [str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=timeout
+    )
     if check and p.returncode != 0:
-        raise AssertionError(f"{' '.join(map(str, args))} exited {p.returncode}\n"
-                             f"{p.stdout[-6000:]}\n{p.stderr[-6000:]}")
+        raise AssertionError(
+            f"{' '.join(map(str, args))} exited {p.returncode}\n"
+            f"{p.stdout[-6000:]}\n{p.stderr[-6000:]}"
+        )
     return p
 
 
@@ -70,28 +74,44 @@ def require_clang_runtimes():
     if "clang" not in _probed:
         with tempfile.TemporaryDirectory() as tmp:
             src = Path(tmp, "probe.c")
-            src.write_text("int LLVMFuzzerTestOneInput(const unsigned char *d, unsigned long n);\n"
-                           "int LLVMFuzzerTestOneInput(const unsigned char *d, unsigned long n)\n"
-                           "{ (void)d; (void)n; return 0; }\n")
-            p = run(["clang", "-fsanitize=fuzzer,address,undefined", src, "-o", Path(tmp, "probe")],
-                    check=False)
+            src.write_text(
+                "int LLVMFuzzerTestOneInput(const unsigned char *d, unsigned long n);\n"
+                "int LLVMFuzzerTestOneInput(const unsigned char *d, unsigned long n)\n"
+                "{ (void)d; (void)n; return 0; }\n"
+            )
+            p = run(
+                ["clang", "-fsanitize=fuzzer,address,undefined", src, "-o", Path(tmp, "probe")],
+                check=False,
+            )
         _probed["clang"] = p.returncode == 0
-    require(_probed["clang"], "clang cannot link -fsanitize=fuzzer,address,undefined",
-            "clang libclang-rt-dev (the clang runtime package, e.g. libclang-rt-14-dev)")
+    require(
+        _probed["clang"],
+        "clang cannot link -fsanitize=fuzzer,address,undefined",
+        "clang libclang-rt-dev (the clang runtime package, e.g. libclang-rt-14-dev)",
+    )
 
 
 def require_firmware_tools():
     require_tools("cmake", packages="cmake")
-    require_tools("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm",
-                  "qemu-system-arm", packages=FIRMWARE_PACKAGES)
+    require_tools(
+        "arm-none-eabi-gcc",
+        "arm-none-eabi-size",
+        "arm-none-eabi-nm",
+        "qemu-system-arm",
+        packages=FIRMWARE_PACKAGES,
+    )
     if "newlib" not in _probed:
         p = run(["arm-none-eabi-gcc", "-print-file-name=rdimon.specs"], check=False)
         _probed["newlib"] = os.path.isabs(p.stdout.strip())
-    require(_probed["newlib"], "newlib (nano.specs, rdimon.specs) not found for arm-none-eabi-gcc",
-            FIRMWARE_PACKAGES)
+    require(
+        _probed["newlib"],
+        "newlib (nano.specs, rdimon.specs) not found for arm-none-eabi-gcc",
+        FIRMWARE_PACKAGES,
+    )
 
 
 # ------------------------------------------------------------ CMake builds
+
 
 @dataclass
 class Build:
@@ -128,8 +148,9 @@ def _ctest(build_dir: Path) -> Build:
     return Build(build_dir, tests, p.stdout)
 
 
-def cmake_build(build_dir: Path, module: Path, *, cc: str | None = None, firmware=False,
-                vectors=(), **options) -> Build:
+def cmake_build(
+    build_dir: Path, module: Path, *, cc: str | None = None, firmware=False, vectors=(), **options
+) -> Build:
     args = ["cmake", "-S", CODEGEN, "-B", build_dir, f"-DMSD_MODULE_DIR={module}"]
     if firmware:
         args.append(f"-DCMAKE_TOOLCHAIN_FILE={TOOLCHAIN}")
@@ -145,6 +166,7 @@ def cmake_build(build_dir: Path, module: Path, *, cc: str | None = None, firmwar
 
 # ----------------------------------------------------- session fixtures
 
+
 @pytest.fixture(scope="session")
 def work(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("codegen")
@@ -153,8 +175,10 @@ def work(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def modules(work):
     """The 6-DOF modules, prefix msd: {'double': GeneratedModule, 'float': ...}."""
-    return {p: generate(out_dir=str(work / f"mod_{p}"), dof=6, precision=p, prefix="msd")
-            for p in ("double", "float")}
+    return {
+        p: generate(out_dir=str(work / f"mod_{p}"), dof=6, precision=p, prefix="msd")
+        for p in ("double", "float")
+    }
 
 
 @pytest.fixture(scope="session")
@@ -176,8 +200,9 @@ def builds(work, modules, vectors):
         if key not in cache:
             require_tools("cmake", packages="cmake")
             kw.setdefault("vectors", (vectors["plain"], vectors["window"]))
-            cache[key] = cmake_build(work / f"build_{key}", Path(modules[precision].directory),
-                                     **kw)
+            cache[key] = cmake_build(
+                work / f"build_{key}", Path(modules[precision].directory), **kw
+            )
         return cache[key]
 
     return get
@@ -198,8 +223,13 @@ def host_build(builds, cc: str, precision: str, sanitize=False) -> Build:
 def replay_summary(out: str) -> dict:
     m = re.search(r"samples (\d+) compared (\d+) status_mismatches (\d+) max_rel_err (\S+)", out)
     assert m, f"no replay summary in:\n{out}"
-    return dict(samples=int(m.group(1)), compared=int(m.group(2)),
-                mismatches=int(m.group(3)), max_rel_err=float(m.group(4)), line=m.group(0))
+    return dict(
+        samples=int(m.group(1)),
+        compared=int(m.group(2)),
+        mismatches=int(m.group(3)),
+        max_rel_err=float(m.group(4)),
+        line=m.group(0),
+    )
 
 
 def report_figures(out: str) -> dict:
@@ -210,6 +240,7 @@ def report_figures(out: str) -> dict:
 
 # ------------------------------------------------------- (a) host builds
 
+
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 def test_host_double_replays_python_bit_for_bit(builds, cc):
     b = host_build(builds, cc, "double")
@@ -217,12 +248,13 @@ def test_host_double_replays_python_bit_for_bit(builds, cc):
         s = replay_summary(b.check(name))
         assert s["samples"] == 10001 and s["compared"] > 9000
         assert s["mismatches"] == 0
-        assert s["max_rel_err"] <= 1e-12      # measured: 0 (bit-identical) with gcc and clang
+        assert s["max_rel_err"] <= 1e-12  # measured: 0 (bit-identical) with gcc and clang
     assert "all checks passed" in b.check("fuzz")
     b.check("symbols")
 
 
 # --------------------------------------------------------- (b) sanitizers
+
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("precision", ["double", "float"])
@@ -243,6 +275,7 @@ def test_sanitized_build_replays_and_survives_fuzzing(builds, cc, precision):
 
 # ------------------------------------------- (c) the generated files
 
+
 def _all_text(directory) -> dict:
     return {p.name: p.read_bytes() for p in sorted(Path(directory).iterdir())}
 
@@ -257,8 +290,9 @@ def test_regeneration_is_byte_identical_and_carries_the_digest(work, modules):
         for name, data in first.items():
             text = data.decode()
             assert mod.digest in text, f"{name} does not carry the description hash"
-            assert not re.search(r"\b\d{4}-\d{2}-\d{2}\b|\b\d{1,2}:\d{2}:\d{2}\b|__DATE__|__TIME__",
-                                 text), f"{name} looks time-stamped"
+            assert not re.search(
+                r"\b\d{4}-\d{2}-\d{2}\b|\b\d{1,2}:\d{2}:\d{2}\b|__DATE__|__TIME__", text
+            ), f"{name} looks time-stamped"
     assert modules["double"].digest != modules["float"].digest
 
 
@@ -271,13 +305,19 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
     require_tools("gcc", "nm", packages="gcc binutils")
     abc = generate(out_dir=str(work / "mod_abc"), dof=6, prefix="abc")
     assert sorted(Path(f).name for f in abc.files) == [
-        "abc_config.h", "abc_controller.c", "abc_controller.h", "abc_controller_kernels.c",
+        "abc_config.h",
+        "abc_controller.c",
+        "abc_controller.h",
+        "abc_controller_kernels.c",
         "abc_estimator.c",
-        "abc_estimator.h", "abc_kernels.c", "abc_kernels.h"]
+        "abc_estimator.h",
+        "abc_kernels.c",
+        "abc_kernels.h",
+    ]
     require_tools("cmake", packages="cmake")
     b = cmake_build(work / "build_abc", Path(abc.directory), cc="gcc")
     b.check("symbols")
-    assert sorted(b.tests) == ["symbols"]     # the C test programs are written for msd_
+    assert sorted(b.tests) == ["symbols"]  # the C test programs are written for msd_
     lib = b.dir / "libabc_module.a"
     syms = _defined_symbols("nm", lib)
     glob = [name for kind, name in syms if kind in "TDBRCGSVW"]
@@ -291,11 +331,27 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
         '#include "abc_estimator.h"\n#include "msd_estimator.h"\n'
         "int main(void)\n{\n    static abc_estimator_t a;\n    static msd_estimator_t m;\n"
         "    return abc_estimator_init(&a, 1e-4, 0.1) != ABC_OK\n"
-        "        || msd_estimator_init(&m, 1e-4, 0.1) != MSD_OK;\n}\n")
+        "        || msd_estimator_init(&m, 1e-4, 0.1) != MSD_OK;\n}\n"
+    )
     exe = work / "two_modules"
-    run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", f"-I{abc.directory}",
-         f"-I{modules['double'].directory}", main, lib, msd.dir / "libmsd_module.a", "-lm",
-         "-o", exe])
+    run(
+        [
+            "gcc",
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Wpedantic",
+            "-Werror",
+            f"-I{abc.directory}",
+            f"-I{modules['double'].directory}",
+            main,
+            lib,
+            msd.dir / "libmsd_module.a",
+            "-lm",
+            "-o",
+            exe,
+        ]
+    )
     run([exe])
 
 
@@ -318,18 +374,42 @@ def test_no_error_directive_in_any_generated_file(work, modules):
         config = next(Path(directory).glob("*_config.h")).read_text()
         extra = ["-Wdouble-promotion"] if "typedef float" in config else []
         for src in sorted(Path(directory).glob("*.c")):
-            run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", *extra, "-O1",
-                 "-c", src, "-o", os.devnull])
+            run(
+                [
+                    "gcc",
+                    "-std=c99",
+                    "-Wall",
+                    "-Wextra",
+                    "-Wpedantic",
+                    "-Werror",
+                    *extra,
+                    "-O1",
+                    "-c",
+                    src,
+                    "-o",
+                    os.devnull,
+                ]
+            )
 
 
 def _topology():
     """Three carriages, a triangle of springs, a known mass, a known damper
     and a known spring, forces on two carriages only."""
-    return Topology(3, masses=[None, 2.0, None], inputs=[0, 2], elements=[
-        Element("spring", GROUND, 0), Element("damper", GROUND, 0),
-        Element("spring", 0, 1), Element("damper", 0, 1, value=0.3),
-        Element("spring", 1, 2), Element("spring", 0, 2, value=400.0),
-        Element("damper", 2, GROUND), Element("spring", 2, GROUND)]).build()
+    return Topology(
+        3,
+        masses=[None, 2.0, None],
+        inputs=[0, 2],
+        elements=[
+            Element("spring", GROUND, 0),
+            Element("damper", GROUND, 0),
+            Element("spring", 0, 1),
+            Element("damper", 0, 1, value=0.3),
+            Element("spring", 1, 2),
+            Element("spring", 0, 2, value=400.0),
+            Element("damper", 2, GROUND),
+            Element("spring", 2, GROUND),
+        ],
+    ).build()
 
 
 def test_trapezoid_module_compiles_and_replays(builds, work, bench_1s):
@@ -364,13 +444,13 @@ def test_non_chain_topology_compiles_and_replays(work):
 
 # ------------------------------------------- (d) float on a long record
 
+
 @pytest.fixture(scope="session")
 def long_record(work):
     """60 s at 10 kHz of the 6-DOF benchmark chain (multisine forces), as the
     binary trace.c reads: per sample 6 positions then 6 forces, doubles."""
     t = np.arange(600001) * 1e-4
-    rec = simulate(chain(6), BENCHMARK_THETA, t, lambda tt: multisine(tt, 6, seed=0),
-                   oversample=1)
+    rec = simulate(chain(6), BENCHMARK_THETA, t, lambda tt: multisine(tt, 6, seed=0), oversample=1)
     path = work / "long.bin"
     np.ascontiguousarray(np.hstack([rec.y, rec.u]), dtype=np.float64).tofile(path)
     return path
@@ -392,6 +472,7 @@ def test_residual_accessor_equals_python_at_window_ends(builds, long_record):
     # msd_estimator_residual: the fit residual of the last solve, here of each
     # 0.5 s window just closed; the double module equals the Python history
     from msd_casadi import AlgebraicEstimator
+
     b_d = host_build(builds, "gcc", "double")
     res_c = {}
     _trace(b_d, long_record, res_c)
@@ -401,7 +482,7 @@ def test_residual_accessor_equals_python_at_window_ends(builds, long_record):
     ends = list(range(WINDOW_END_STEPS, 50001, WINDOW_END_STEPS))
     py = est.history_["residual"][ends]
     c = np.array([res_c[k] for k in ends])
-    assert np.all(np.isfinite(py)) and np.all(py < 1e-6)     # exact data: round-off level
+    assert np.all(np.isfinite(py)) and np.all(py < 1e-6)  # exact data: round-off level
     np.testing.assert_allclose(c, py, rtol=1e-9, atol=0)
 
 
@@ -411,7 +492,7 @@ def test_float_module_within_documented_bound_of_double_on_60s(builds, long_reco
     flags = (b_f.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
     assert "-Wdouble-promotion" in flags and "-Werror" in flags and "-std=c99" in flags
     est_f, est_d = _trace(b_f, long_record), _trace(b_d, long_record)
-    ends = list(range(WINDOW_END_STEPS, 600001, WINDOW_END_STEPS))     # 120 windows of 0.5 s
+    ends = list(range(WINDOW_END_STEPS, 600001, WINDOW_END_STEPS))  # 120 windows of 0.5 s
     assert all(k in est_f and k in est_d for k in ends)
     F = np.array([est_f[k] for k in ends])
     D = np.array([est_d[k] for k in ends])
@@ -441,17 +522,21 @@ def test_float_module_within_documented_bound_of_double_on_60s(builds, long_reco
 
 # ---------------------------------------------------- (e) firmware, QEMU
 
+
 @pytest.fixture(scope="session")
 def firmware(builds, vectors):
     """Cortex-M4F builds, both precisions, replaying the plain 1 s vectors
     (update + solve every sample: the steady-state instruction count)."""
+
     def get(precision):
         require_firmware_tools()
         opts = {}
-        if precision == "float":      # issue 4: 6-DOF float in 16 KiB flash, 4 KiB RAM
+        if precision == "float":  # issue 4: 6-DOF float in 16 KiB flash, 4 KiB RAM
             opts = {"MSD_FLASH_LIMIT": 16384, "MSD_RAM_LIMIT": 4096}
-        return builds(f"fw_{precision}", precision, firmware=True, vectors=(vectors["plain"],),
-                      **opts)
+        return builds(
+            f"fw_{precision}", precision, firmware=True, vectors=(vectors["plain"],), **opts
+        )
+
     return get
 
 
@@ -466,10 +551,10 @@ def test_firmware_double_is_bit_identical_to_python(firmware):
     out = b.check("fw_replay")
     s = replay_summary(out)
     assert s["samples"] == 10001 and s["mismatches"] == 0
-    assert s["max_rel_err"] <= 1e-12          # measured: 0 (software double, -std=c99)
+    assert s["max_rel_err"] <= 1e-12  # measured: 0 (software double, -std=c99)
     mean, most = _instructions(out)
     print(f"double on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean > 10_000                      # software double: measured ~112,700
+    assert mean > 10_000  # software double: measured ~112,700
     fig = report_figures(b.check("firmware_report"))
     print(f"double module: flash {fig['flash']} B, state {fig['state']} B, stack {fig['stack']} B")
 
@@ -493,18 +578,21 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     assert fw_s["max_rel_err"] <= 3 * host_s["max_rel_err"]
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean <= 3000                       # measured: 2760 (max 2800), default estimator
+    assert mean <= 3000  # measured: 2760 (max 2800), default estimator
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
-    print(f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
-          f"({fig['stack_path']}), calls {fig['calls']}")
+    print(
+        f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
+        f"({fig['stack_path']}), calls {fig['calls']}"
+    )
     assert fig["stack_method"] == "callgraph"
-    assert flash <= 16 * 1024                 # measured: 14.3 KiB
-    assert state + stack <= 4 * 1024          # measured: 2,636 + 544 = 3,180 B
-    assert "__aeabi_d" not in fig["calls"]    # no software double in the float module
+    assert flash <= 16 * 1024  # measured: 14.3 KiB
+    assert state + stack <= 4 * 1024  # measured: 2,636 + 544 = 3,180 B
+    assert "__aeabi_d" not in fig["calls"]  # no software double in the float module
 
 
 # ------------------------------------------- (f) large models: loop paths
+
 
 def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     """Above 12 carriages the chain update and the solve run as loops over small
@@ -528,9 +616,9 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     # 72 chains (x, e^(-l tau) x and the force of each carriage): 4 blocks of 16 + 8
     assert "msd_kernel_advance_rem(" in text
     assert "msd_kernel_solve_F1(" in text and "msd_kernel_solve(" not in text
-    assert "msd_kernel_accumulate(" in text                 # unrolled up to 48 positions
+    assert "msd_kernel_accumulate(" in text  # unrolled up to 48 positions
     text = Path(rows.directory, "msd_kernels.c").read_text()
-    assert "msd_kernel_advance_rem(" in text                 # 72 = 14 * 5 + 2
+    assert "msd_kernel_advance_rem(" in text  # 72 = 14 * 5 + 2
     assert "msd_kernel_acc_row1(" in text and "msd_kernel_accumulate(" not in text
     small_text = small.read_text()
     assert "msd_kernel_solve(" in small_text and "solve_F" not in small_text
@@ -542,22 +630,27 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     # the loop is checked bit for bit at generation; rows must form few runs
     from msd_casadi.codegen import RowAccumulate
     from msd_casadi.identification import _regressors
+
     reg = _regressors(chain(n), 0, "am4")
     ra = RowAccumulate(reg)
     assert ra.ok and [r[1:] for r in ra.runs] == [[0, 1], [1, n - 2], [n - 1, 1]]
     assert not RowAccumulate(reg, max_runs=2).ok
-    blocked = RowAccumulate(reg, rows_per_call=8)   # 22 interior rows: 8 + 8 + 6
+    blocked = RowAccumulate(reg, rows_per_call=8)  # 22 interior rows: 8 + 8 + 6
     assert blocked.ok and [r[1:] for r in blocked.runs] == [[0, 1], [1, 2], [17, 1], [23, 1]]
     from msd_casadi.codegen import BlockSolve
+
     bs = BlockSolve(reg)
     assert bs.ok and bs.q == 18 and len(bs.trace["F"]["runs"]) == 3
     require_tools("cmake", "gcc", packages="cmake gcc")
     for mod in (auto, rows):
-        b = cmake_build(work / f"build_{Path(mod.directory).name}", Path(mod.directory), cc="gcc",
-                        vectors=(vec,))
+        b = cmake_build(
+            work / f"build_{Path(mod.directory).name}",
+            Path(mod.directory),
+            cc="gcc",
+            vectors=(vec,),
+        )
         s = replay_summary(b.check("replay"))
         print(Path(mod.directory).name, s["line"])
         assert s["mismatches"] == 0 and s["compared"] > 2000
-        assert s["max_rel_err"] <= 1e-12                  # measured: 0 (bit-identical)
+        assert s["max_rel_err"] <= 1e-12  # measured: 0 (bit-identical)
         b.check("fuzz")
-

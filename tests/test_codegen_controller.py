@@ -14,9 +14,15 @@ import numpy as np
 import pytest
 
 import msd_casadi as msd
-from msd_casadi.codegen import REPO_CODEGEN, STRICT_FLAGS, compile_host, host_compiler
-from msd_casadi.codegen import generate
-from msd_casadi.codegen import reference_segment_function, write_controller_vectors
+from msd_casadi.codegen import (
+    REPO_CODEGEN,
+    STRICT_FLAGS,
+    compile_host,
+    generate,
+    host_compiler,
+    reference_segment_function,
+    write_controller_vectors,
+)
 from msd_casadi.control import gpi_gains
 from msd_casadi.plant import Reference, psi
 
@@ -32,8 +38,17 @@ def vectors(tmp_path_factory):
     ref = Reference(np.zeros(6), [[(0.01, 0.05, 1e-3), (0.06, 0.09, -5e-4)]] * 6)
     rec = msd.benchmark_record(duration=0.1)
     path = tmp / "ctrl_vectors.txt"
-    U = write_controller_vectors(path, msd.chain(6), gains.k, 1.2 * msd.BENCHMARK_THETA, ref,
-                                 rec.t, rec.y, theta_new=msd.BENCHMARK_THETA, k_switch=400)
+    U = write_controller_vectors(
+        path,
+        msd.chain(6),
+        gains.k,
+        1.2 * msd.BENCHMARK_THETA,
+        ref,
+        rec.t,
+        rec.y,
+        theta_new=msd.BENCHMARK_THETA,
+        k_switch=400,
+    )
     assert np.all(np.isfinite(U)) and np.abs(U).max() > 1.0  # a real force record
     return tmp, path
 
@@ -56,8 +71,12 @@ def test_controller_float_module_has_no_double_arithmetic(vectors):
     src = [s for s in mod.sources if "controller" in s]
     assert len(src) == 2
     cc = host_compiler()
-    subprocess.run([cc, *STRICT_FLAGS, "-Wdouble-promotion", "-O2", "-I", mod.directory, "-c",
-                    *src], check=True, cwd=tmp, capture_output=True)
+    subprocess.run(
+        [cc, *STRICT_FLAGS, "-Wdouble-promotion", "-O2", "-I", mod.directory, "-c", *src],
+        check=True,
+        cwd=tmp,
+        capture_output=True,
+    )
     exe = compile_host(mod, [REPLAY], tmp / "replay_f")
     # float against the double Functions: measured 5.4e-3 of |u| + 1 N on this
     # 0.1 s record.  The velocity reconstruction subtracts growing integrals of
@@ -72,6 +91,7 @@ def test_reference_kernel_is_the_python_polynomial():
     # different order: they agree to round-off of the terms, whose size is
     # the sum of |coefficients| of each derivative (~7e3, 4e4, 2e5).
     from msd_casadi.plant import PSI
+
     f = reference_segment_function()
     d, T = 2e-3, 0.5
     coef = [PSI, np.polynomial.polynomial.polyder(PSI), np.polynomial.polynomial.polyder(PSI, 2)]
@@ -84,8 +104,9 @@ def test_reference_kernel_is_the_python_polynomial():
 
 
 def test_controller_not_generated_for_non_flat_models(tmp_path):
-    topo = msd.Topology(2, elements=[msd.Element("spring", msd.GROUND, 0),
-                                     msd.Element("spring", 0, 1)], inputs=[0])
+    topo = msd.Topology(
+        2, elements=[msd.Element("spring", msd.GROUND, 0), msd.Element("spring", 0, 1)], inputs=[0]
+    )
     mod = generate(topo.build(), out_dir=str(tmp_path / "m"))
     assert not any("controller" in Path(f).name for f in mod.files)
     with pytest.raises(msd.InputError, match="no controller"):

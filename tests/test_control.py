@@ -7,21 +7,50 @@ import pytest
 import scipy.linalg as sla
 
 import msd_casadi as msd
-from msd_casadi import (BENCHMARK_THETA, GROUND, Element, Flatness, FlatnessController,
-                        GPIController, InputError, Multisine, Reference, Topology, chain,
-                        closed_loop_poles, flat_gains, gpi_gains, hurwitz_gains, simulate)
-from msd_casadi.control import simulate_closed_loop, zoh_discretize
-from msd_casadi.control import MAX_POLE_DT, gpi_function, gpi_transfer_function
+from msd_casadi import (
+    BENCHMARK_THETA,
+    GROUND,
+    Element,
+    Flatness,
+    FlatnessController,
+    GPIController,
+    InputError,
+    Multisine,
+    Reference,
+    Topology,
+    chain,
+    closed_loop_poles,
+    flat_gains,
+    gpi_gains,
+    hurwitz_gains,
+    simulate,
+)
+from msd_casadi.control import (
+    MAX_POLE_DT,
+    gpi_function,
+    gpi_transfer_function,
+    simulate_closed_loop,
+    zoh_discretize,
+)
 from msd_casadi.plant import PSI_PEAK_RATE, psi
 
 
 def general_topology():
     """Three carriages, springs and dampers between carriages and to ground,
     one known spring, forces through a non-diagonal (invertible) B."""
-    topo = Topology(3, elements=[
-        Element("spring", GROUND, 0), Element("spring", 0, 1), Element("spring", 1, 2, value=800.0),
-        Element("spring", 0, 2), Element("damper", GROUND, 0), Element("damper", 0, 1),
-        Element("damper", 2, GROUND)], B=np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.2, 0.0, 1.0]]))
+    topo = Topology(
+        3,
+        elements=[
+            Element("spring", GROUND, 0),
+            Element("spring", 0, 1),
+            Element("spring", 1, 2, value=800.0),
+            Element("spring", 0, 2),
+            Element("damper", GROUND, 0),
+            Element("damper", 0, 1),
+            Element("damper", 2, GROUND),
+        ],
+        B=np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.2, 0.0, 1.0]]),
+    )
     model = topo.build()
     theta = np.array([1.0, 1.5, 0.8] + [1.0, 0.5, 2.0] + [900.0, 1100.0, 600.0])
     assert model.n_params == theta.size
@@ -30,14 +59,19 @@ def general_topology():
 
 def smooth_reference(n, T=0.6):
     """Two rest-to-rest segments per channel, different on every channel."""
-    return Reference(np.linspace(0.0, 1e-3, n), [
-        [(0.02 + 0.01 * i, 0.25 + 0.02 * i, 5e-3 * (i + 1)), (0.3 + 0.01 * i, T - 0.05, -2e-3)]
-        for i in range(n)])
+    return Reference(
+        np.linspace(0.0, 1e-3, n),
+        [
+            [(0.02 + 0.01 * i, 0.25 + 0.02 * i, 5e-3 * (i + 1)), (0.3 + 0.01 * i, T - 0.05, -2e-3)]
+            for i in range(n)
+        ],
+    )
 
 
 # -- references ----------------------------------------------------------------------
 def test_psi_is_rest_to_rest_with_four_vanishing_derivatives():
     from msd_casadi.plant import PSI
+
     P = np.polynomial.Polynomial(PSI)
     assert P(0.0) == 0.0 and P(1.0) == 1.0
     for j in range(1, 5):  # the polynomial itself: integer arithmetic, exactly zero
@@ -54,7 +88,7 @@ def test_psi_is_rest_to_rest_with_four_vanishing_derivatives():
     # independent closed form of the first derivative: 1260 s^4 (1 - s)^5
     s = np.linspace(0, 1, 101)
     # (the monomial form cancels terms of size ~1e4 near s = 1: absolute error ~1e-12)
-    np.testing.assert_allclose(psi(s, 1), 1260 * s**4 * (1 - s)**5, rtol=1e-12, atol=1e-11)
+    np.testing.assert_allclose(psi(s, 1), 1260 * s**4 * (1 - s) ** 5, rtol=1e-12, atol=1e-11)
     assert float(psi(4 / 9, 1)) == pytest.approx(PSI_PEAK_RATE, rel=1e-13)
     assert psi(s, 1).max() <= PSI_PEAK_RATE * (1 + 1e-14)
 
@@ -64,8 +98,10 @@ def test_reference_derivatives_match_finite_differences():
     ref.excitation = Multisine([1e-3, 2e-3, 0.5e-3], [1.0, 3.0, 7.0], 0.1, 0.5, 0.05, 3, seed=1)
     # away from the break points, where the fifth derivative jumps and central
     # differences of the fourth order lose their accuracy
-    breaks = np.array([b for chan in ref.segments for sg in chan for b in (sg.t_start, sg.t_end)]
-                      + [0.1, 0.15, 0.45, 0.5])
+    breaks = np.array(
+        [b for chan in ref.segments for sg in chan for b in (sg.t_start, sg.t_end)]
+        + [0.1, 0.15, 0.45, 0.5]
+    )
     t = np.linspace(0.0, 0.7, 1401)
     t = t[np.abs(t[:, None] - breaks[None, :]).min(axis=1) > 1e-4]
     d = 1e-6
@@ -81,10 +117,11 @@ def test_reference_segments_chain_and_rest():
     ref = Reference([0.0, 1.0], [[(0.0, 1.0, 2.0), (1.5, 2.0, -1.0)], []])
     Y = ref.evaluate([0.0, 0.5, 1.0, 1.25, 1.75, 2.0, 3.0])
     half = 19.9375 / 32  # psi(1/2) by hand: (252 - 525 + 450 - 196.875 + 43.75 - 3.9375) / 2^5
-    np.testing.assert_allclose(Y[0, :, 0], [0.0, 2 * half, 2.0, 2.0, 2.0 - 3 * half, -1.0, -1.0],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        Y[0, :, 0], [0.0, 2 * half, 2.0, 2.0, 2.0 - 3 * half, -1.0, -1.0], atol=1e-12
+    )
     np.testing.assert_allclose(Y[0, :, 1], 1.0)
-    assert np.all(Y[1:, [0, 2, 3, 5, 6], :] == 0.0)   # at rest at the segment ends and between
+    assert np.all(Y[1:, [0, 2, 3, 5, 6], :] == 0.0)  # at rest at the segment ends and between
     assert ref.t_end == 2.0
     assert ref(0.5).shape == (3, 2)
 
@@ -127,15 +164,18 @@ def test_gains_from_zeta_omega_and_real_pole():
     np.testing.assert_allclose(g3.k[:, 1], [2.0, 4.0, 3.0])
 
 
-@pytest.mark.parametrize("poles, message", [
-    ([-1.0, -2.0, 3.0], "not in the open left half plane"),
-    ([-1.0, 0.0, -2.0], "not in the open left half plane"),
-    ([-1.0, 1j, -1j], "not in the open left half plane"),
-    ([-1.0, -1.0 + 2j, -1.0 + 2j], "no conjugate"),
-    ([-1.0, -1.0 + 2j, -3.0], "no conjugate"),
-    ([-1.0, -2.0], "expected 3 poles"),
-    ([-1.0, np.nan, -2.0], "NaN"),
-])
+@pytest.mark.parametrize(
+    "poles, message",
+    [
+        ([-1.0, -2.0, 3.0], "not in the open left half plane"),
+        ([-1.0, 0.0, -2.0], "not in the open left half plane"),
+        ([-1.0, 1j, -1j], "not in the open left half plane"),
+        ([-1.0, -1.0 + 2j, -1.0 + 2j], "no conjugate"),
+        ([-1.0, -1.0 + 2j, -3.0], "no conjugate"),
+        ([-1.0, -2.0], "expected 3 poles"),
+        ([-1.0, np.nan, -2.0], "NaN"),
+    ],
+)
 def test_gains_refuse_unstable_or_unpaired_poles(poles, message):
     with pytest.raises(InputError, match=message):
         gpi_gains(poles, n=2)
@@ -159,8 +199,9 @@ def test_gains_refuse_bad_zeta_omega_and_fast_poles():
 # -- flatness -------------------------------------------------------------------------
 @pytest.mark.parametrize("case", ["chain", "general"])
 def test_flatness_forward_inverts_reverse(case):
-    model, theta = (chain(4), msd.random_chain_theta(4, seed=3)) if case == "chain" \
-        else general_topology()
+    model, theta = (
+        (chain(4), msd.random_chain_theta(4, seed=3)) if case == "chain" else general_topology()
+    )
     flat = Flatness(model)
     rng = np.random.default_rng(0)
     y, dy, ddy = (rng.standard_normal(model.n) for _ in range(3))
@@ -171,7 +212,7 @@ def test_flatness_forward_inverts_reverse(case):
     # independent check of eq. (3) on the chain: u_i by hand
     if case == "chain":
         n = model.n
-        m, c, k = theta[:n], theta[n:2 * n], theta[2 * n:]
+        m, c, k = theta[:n], theta[n : 2 * n], theta[2 * n :]
         yp = np.r_[0.0, y, 0.0]
         hand = m * ddy + c * dy + k[:n] * (y - yp[:n]) + k[1:] * (y - yp[2:])
         np.testing.assert_allclose(np.array(u).ravel(), hand, rtol=1e-12)
@@ -186,8 +227,14 @@ def test_flatness_input_reproduces_reference_on_exact_plant(case):
     t = np.arange(6001) * h
 
     def run(oversample):
-        rec = simulate(model, theta, t, lambda tt: flat.inputs(theta, ref.evaluate(tt)),
-                       x0=flat.states(ref.evaluate(0.0)), oversample=oversample)
+        rec = simulate(
+            model,
+            theta,
+            t,
+            lambda tt: flat.inputs(theta, ref.evaluate(tt)),
+            x0=flat.states(ref.evaluate(0.0)),
+            oversample=oversample,
+        )
         return np.abs(rec.x - ref.evaluate(t, 0)[0]).max()
 
     amp = np.abs(ref.evaluate(t, 0)[0]).max()
@@ -202,13 +249,15 @@ def test_flatness_input_reproduces_reference_on_exact_plant(case):
 
 
 def test_non_flat_topology_refused():
-    model = Topology(2, elements=[Element("spring", GROUND, 0), Element("spring", 0, 1)],
-                     inputs=[0]).build()
+    model = Topology(
+        2, elements=[Element("spring", GROUND, 0), Element("spring", 0, 1)], inputs=[0]
+    ).build()
     with pytest.raises(InputError, match="square and invertible"):
         Flatness(model)
     with pytest.raises(InputError, match="square and invertible"):
-        GPIController(model, gpi_gains(zeta=1, omega_n=10, real_pole=10, n=2), 1e-4,
-                      np.ones(model.n_params))
+        GPIController(
+            model, gpi_gains(zeta=1, omega_n=10, real_pole=10, n=2), 1e-4, np.ones(model.n_params)
+        )
 
 
 # -- GPI controller ---------------------------------------------------------------------
@@ -244,8 +293,9 @@ def _hold_bound(gains, h):
 def _gpi_exact_error(h, integrals=1, case="chain"):
     model, theta = (chain(6), BENCHMARK_THETA) if case == "chain" else general_topology()
     n, q = model.n, integrals
-    g = gpi_gains(poles=[[-40.0 - 10 * i] * q + [-30 + 20j, -30 - 20j] for i in range(n)], n=n,
-                  integrals=q)
+    g = gpi_gains(
+        poles=[[-40.0 - 10 * i] * q + [-30 + 20j, -30 - 20j] for i in range(n)], n=n, integrals=q
+    )
     ref = Reference(np.zeros(n), [[(0.05, 0.25, 0.01 * (i + 1))] for i in range(n)])
     x0 = np.r_[np.linspace(-1e-3, 1e-3, n), np.linspace(5e-3, -5e-3, n)]
     res = simulate_closed_loop(model, theta, ref, g, 0.4, dt=h, x0=x0)
@@ -280,7 +330,7 @@ def test_gpi_rejects_the_reconstruction_offset():
     fed with the same offset velocity does not (steady error -k1 delta / k0)."""
     model, theta = chain(3), msd.random_chain_theta(3, seed=1)
     h, T = 1e-4, 0.8
-    v0 = np.array([0.05, -0.03, 0.02])             # m/s, unknown to the controller
+    v0 = np.array([0.05, -0.03, 0.02])  # m/s, unknown to the controller
     x0 = np.r_[np.zeros(3), v0]
     ref = Reference(np.zeros(3), [[(0.1, 0.4, 0.01)], [], [(0.2, 0.5, -0.005)]])
     g = gpi_gains(zeta=0.9, omega_n=40, real_pole=30, n=3)
@@ -356,8 +406,9 @@ def test_gpi_with_noise_tracks_to_within_noise():
 # -- bad input --------------------------------------------------------------------------
 @pytest.fixture
 def gpi6():
-    return GPIController(chain(6), gpi_gains(zeta=1, omega_n=50, real_pole=50, n=6), 1e-4,
-                         BENCHMARK_THETA)
+    return GPIController(
+        chain(6), gpi_gains(zeta=1, omega_n=50, real_pole=50, n=6), 1e-4, BENCHMARK_THETA
+    )
 
 
 def test_gpi_bad_input_raises_and_keeps_state(gpi6):
@@ -416,13 +467,23 @@ def test_bumpless_transfer_gives_the_old_force(gpi6):
     old = gpi6.force(y, ref)
     new_theta = BENCHMARK_THETA * 1.2
     tr = gpi_transfer_function(chain(6))
-    xi_new, du, st = tr(gpi6.state, y, ref[0], ref[1], ref[2], np.zeros(6), BENCHMARK_THETA,
-                        new_theta, gpi6.gains.k, 1e-4)
+    xi_new, du, st = tr(
+        gpi6.state,
+        y,
+        ref[0],
+        ref[1],
+        ref[2],
+        np.zeros(6),
+        BENCHMARK_THETA,
+        new_theta,
+        gpi6.gains.k,
+        1e-4,
+    )
     assert int(st) == 1
     naive = gpi6.function(gpi6.state, y, *ref, np.zeros(6), new_theta, gpi6.gains.k, 1e-4)[0]
     np.testing.assert_allclose(np.array(du).ravel(), np.array(naive).ravel() - old, rtol=1e-12)
     assert np.abs(np.array(du)).max() > 1e-3
-    u = gpi6.update(y, ref, theta=new_theta)            # bumpless by default
+    u = gpi6.update(y, ref, theta=new_theta)  # bumpless by default
     np.testing.assert_allclose(u, old, rtol=1e-10, atol=1e-12)
 
 
@@ -438,6 +499,10 @@ def test_closed_loop_poles_are_the_requested_ones():
     # the simulated nominal loop decays at the same rate
     fac = np.ones(19)
     fac[12:] = 0.7
-    p = closed_loop_poles(model, BENCHMARK_THETA, BENCHMARK_THETA * fac,
-                          gpi_gains(zeta=1, omega_n=50, real_pole=50, n=6))
+    p = closed_loop_poles(
+        model,
+        BENCHMARK_THETA,
+        BENCHMARK_THETA * fac,
+        gpi_gains(zeta=1, omega_n=50, real_pole=50, n=6),
+    )
     assert p[0].real < 0

@@ -21,8 +21,10 @@ def fd_jacobian(model, theta, t, u, x0, rel=1e-4):
         tp, tm = theta.copy(), theta.copy()
         tp[j] += h
         tm[j] -= h
-        cols.append((msd.simulate(model, tp, t, u, x0=x0).x
-                     - msd.simulate(model, tm, t, u, x0=x0).x) / (2 * h))
+        cols.append(
+            (msd.simulate(model, tp, t, u, x0=x0).x - msd.simulate(model, tm, t, u, x0=x0).x)
+            / (2 * h)
+        )
     zero_u = np.zeros_like(u)
     for i in range(2 * model.n):
         e = np.zeros(2 * model.n)
@@ -33,7 +35,7 @@ def fd_jacobian(model, theta, t, u, x0, rel=1e-4):
 
 def fisher_crlb(S, sigma, p):
     J = S.reshape(-1, S.shape[2])
-    F = J.T @ J / sigma ** 2
+    F = J.T @ J / sigma**2
     cov = np.linalg.inv(F)
     return np.sqrt(np.diag(cov)[:p]), F
 
@@ -76,10 +78,18 @@ def test_crlb_general_topology_agrees_with_finite_differences():
     """A non-chain network: a known coupling spring, an unknown coupling damper,
     one force on the second carriage only."""
     E = msd.Element
-    topo = msd.Topology(2, masses=[None, 1.5], elements=[
-        E("spring", msd.GROUND, 0, name="k1"), E("spring", 0, 1, value=800.0),
-        E("spring", 1, msd.GROUND, name="k3"), E("damper", 0, 1, name="c12"),
-        E("damper", 1, msd.GROUND, name="c2")], inputs=[1])
+    topo = msd.Topology(
+        2,
+        masses=[None, 1.5],
+        elements=[
+            E("spring", msd.GROUND, 0, name="k1"),
+            E("spring", 0, 1, value=800.0),
+            E("spring", 1, msd.GROUND, name="k3"),
+            E("damper", 0, 1, name="c12"),
+            E("damper", 1, msd.GROUND, name="c2"),
+        ],
+        inputs=[1],
+    )
     model = topo.build()
     theta = np.array([0.8, 1.2, 2.0, 900.0, 1100.0])  # m1, c12, c2, k1, k3
     assert model.names == ["m1", "c12", "c2", "k1", "k3"]
@@ -95,6 +105,7 @@ def test_crlb_general_topology_agrees_with_finite_differences():
 def test_crlb_full_inertia_matrix_agrees_with_finite_differences():
     """A Model built by hand with a coupled (non-diagonal) inertia matrix."""
     import casadi as ca
+
     th = ca.SX.sym("theta", 4)  # m1, m2, c, k
     M = ca.vertcat(ca.horzcat(th[0], 0.1), ca.horzcat(0.1, th[1]))
     C = ca.vertcat(ca.horzcat(th[2], 0), ca.horzcat(0, 0.5))

@@ -1,10 +1,19 @@
 import numpy as np
 import pytest
-
-from msd_casadi import (BENCHMARK_THETA, GROUND, NOT_READY, READY, AlgebraicEstimator, Element,
-                        InputError, Topology, benchmark_record, random_chain_theta, simulate)
-
 from conftest import max_rel
+
+from msd_casadi import (
+    BENCHMARK_THETA,
+    GROUND,
+    NOT_READY,
+    AlgebraicEstimator,
+    Element,
+    InputError,
+    Topology,
+    benchmark_record,
+    random_chain_theta,
+    simulate,
+)
 
 
 def test_noise_free_benchmark_accurate_and_ready_early(bench_1s):
@@ -66,28 +75,48 @@ def test_trapezoid_bias_is_second_order_am4_smaller(bench_1s):
     short = benchmark_record(duration=0.1)
     errs = {}
     for quad in ("trapezoid", "am4"):
-        errs[quad] = max_rel(AlgebraicEstimator(quadrature=quad).fit(short.t, short.y, short.u).theta_,
-                             BENCHMARK_THETA)
+        errs[quad] = max_rel(
+            AlgebraicEstimator(quadrature=quad).fit(short.t, short.y, short.u).theta_,
+            BENCHMARK_THETA,
+        )
     coarse = benchmark_record(duration=0.1, dt=2e-4)
-    e2 = max_rel(AlgebraicEstimator(quadrature="trapezoid").fit(coarse.t, coarse.y, coarse.u).theta_,
-                 BENCHMARK_THETA)
+    e2 = max_rel(
+        AlgebraicEstimator(quadrature="trapezoid").fit(coarse.t, coarse.y, coarse.u).theta_,
+        BENCHMARK_THETA,
+    )
     assert 3.0 < e2 / errs["trapezoid"] < 5.0  # O(h^2): halving h divides the bias by ~4
     assert errs["am4"] < errs["trapezoid"] / 50
 
 
 def test_general_topology_identified():
-    topo = Topology(3, elements=[
-        Element("spring", GROUND, 0), Element("spring", 0, 1), Element("spring", 1, 2, value=800.0),
-        Element("spring", 2, GROUND), Element("damper", 0, GROUND), Element("damper", 0, 1),
-        Element("damper", 2, GROUND, value=1.5),
-    ], masses=[None, 1.2, None], inputs=[0, 2])
+    topo = Topology(
+        3,
+        elements=[
+            Element("spring", GROUND, 0),
+            Element("spring", 0, 1),
+            Element("spring", 1, 2, value=800.0),
+            Element("spring", 2, GROUND),
+            Element("damper", 0, GROUND),
+            Element("damper", 0, 1),
+            Element("damper", 2, GROUND, value=1.5),
+        ],
+        masses=[None, 1.2, None],
+        inputs=[0, 2],
+    )
     model = topo.build()
     assert model.names == ["m1", "m3", "c1", "c2", "k1", "k2", "k4"]
     theta = np.array([1.1, 0.9, 2.0, 0.7, 1000.0, 1300.0, 600.0])
     t = np.arange(10001) * 1e-4
     from msd_casadi import multisine
-    rec = simulate(model, theta, t, lambda tt: multisine(tt, 2, seed=4), oversample=8,
-                   x0=np.array([1e-3, 0, -1e-3, 0, 0.01, 0]))
+
+    rec = simulate(
+        model,
+        theta,
+        t,
+        lambda tt: multisine(tt, 2, seed=4),
+        oversample=8,
+        x0=np.array([1e-3, 0, -1e-3, 0, 0.01, 0]),
+    )
     est = AlgebraicEstimator(model=model).fit(rec.t, rec.y, rec.u)
     assert est.status_ == "ok"
     assert max_rel(est.theta_, theta) < 1e-5
@@ -109,7 +138,9 @@ def test_streaming_equals_batch(window):
     np.testing.assert_array_equal(np.isnan(th), np.isnan(batch.history_["theta"]))
     np.testing.assert_allclose(th, batch.history_["theta"], rtol=1e-13, equal_nan=True)
     np.testing.assert_array_equal([r.status for r in res], batch.history_["status"])
-    np.testing.assert_allclose([r.rcond for r in res], batch.history_["rcond"], rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(
+        [r.rcond for r in res], batch.history_["rcond"], rtol=1e-12, atol=1e-300
+    )
 
 
 def test_windows_hold_last_estimate_while_new_fills(bench_1s):
@@ -122,7 +153,9 @@ def test_windows_hold_last_estimate_while_new_fills(bench_1s):
     # completed window's, while the current one fills
     for a in range(1, 4):
         sel = (t >= a * W - 1e-9) & (t < (a + 1) * W - 1e-9)
-        np.testing.assert_array_equal(th[sel], np.broadcast_to(est.windows_[a - 1].theta, th[sel].shape))
+        np.testing.assert_array_equal(
+            th[sel], np.broadcast_to(est.windows_[a - 1].theta, th[sel].shape)
+        )
     # every window alone reaches the noise-free accuracy
     for w in est.windows_:
         assert max_rel(w.theta, BENCHMARK_THETA) < 1e-5
@@ -156,6 +189,7 @@ def test_unexciting_static_force_is_not_ready():
     # a constant force on a system at rest from t = 0 gives a step response;
     # with one carriage never moving (no force, no coupling) its mass cannot be found
     from msd_casadi import chain
+
     model = chain(2)
     theta = np.array([1.0, 1.0, 1.0, 1.0, 100.0, 0.0, 100.0])  # k2 = 0 decouples the carriages
     t = np.arange(3000) * 1e-4
@@ -184,16 +218,27 @@ def test_bad_sample_rejected_and_state_unchanged():
     np.testing.assert_array_equal(ra[-1].theta, rb.theta)
 
 
-@pytest.mark.parametrize("t, y, u, message", [
-    (np.arange(5) * 1e-3, np.zeros((5, 2)), np.zeros((5, 2)), "too few samples"),
-    (np.r_[0.0, 1e-3, 3e-3, np.arange(3, 20) * 1e-3], np.zeros((20, 2)), np.zeros((20, 2)),
-     "not strictly increasing|uniformly"),
-    (np.r_[0.0, 2e-3, 1e-3, np.arange(3, 20) * 1e-3], np.zeros((20, 2)), np.zeros((20, 2)),
-     "not strictly increasing"),
-    (np.arange(20) * 1e-3, np.zeros((19, 2)), np.zeros((20, 2)), "20 samples but y has 19"),
-    (np.arange(20) * 1e-3, np.full((20, 2), np.nan), np.zeros((20, 2)), "y contains NaN"),
-    (np.arange(20) * 1e-3, np.zeros((20, 2)), np.zeros((20, 3)), "one force per carriage"),
-])
+@pytest.mark.parametrize(
+    "t, y, u, message",
+    [
+        (np.arange(5) * 1e-3, np.zeros((5, 2)), np.zeros((5, 2)), "too few samples"),
+        (
+            np.r_[0.0, 1e-3, 3e-3, np.arange(3, 20) * 1e-3],
+            np.zeros((20, 2)),
+            np.zeros((20, 2)),
+            "not strictly increasing|uniformly",
+        ),
+        (
+            np.r_[0.0, 2e-3, 1e-3, np.arange(3, 20) * 1e-3],
+            np.zeros((20, 2)),
+            np.zeros((20, 2)),
+            "not strictly increasing",
+        ),
+        (np.arange(20) * 1e-3, np.zeros((19, 2)), np.zeros((20, 2)), "20 samples but y has 19"),
+        (np.arange(20) * 1e-3, np.full((20, 2), np.nan), np.zeros((20, 2)), "y contains NaN"),
+        (np.arange(20) * 1e-3, np.zeros((20, 2)), np.zeros((20, 3)), "one force per carriage"),
+    ],
+)
 def test_fit_rejects_bad_records(t, y, u, message):
     with pytest.raises(InputError, match=message):
         AlgebraicEstimator().fit(t, y, u)
@@ -219,8 +264,11 @@ def test_modulation_auto_follows_the_filters():
     """'auto' (the default) is the exponential modulating function with filters
     and the paper's tau^2 without; both stay exact on noise-free data."""
     rec = benchmark_record(duration=0.5)
-    for cfg, layout in (({}, "modulated"), ({"filter_rate": 0.0}, "integral"),
-                        ({"modulation": "tau2"}, "filtered")):
+    for cfg, layout in (
+        ({}, "modulated"),
+        ({"filter_rate": 0.0}, "integral"),
+        ({"modulation": "tau2"}, "filtered"),
+    ):
         est = AlgebraicEstimator(**cfg).fit(rec.t, rec.x, rec.u, record_every=rec.t.size)
         assert est.regressors.layout_kind == layout
         assert est.regressors.modulation == ("exp" if layout == "modulated" else "tau2")
@@ -232,6 +280,7 @@ def test_modulation_auto_follows_the_filters():
 
 def test_jit_backend_matches_vm(bench_1s):
     from msd_casadi.toolchain import c_compiler
+
     if c_compiler() is None:
         pytest.skip("no C compiler: install gcc or clang to test the compiled batch path")
     a = AlgebraicEstimator(backend="vm").fit(bench_1s.t, bench_1s.y, bench_1s.u)

@@ -21,11 +21,16 @@ def test_chain_matrices_match_paper_equations():
 
 
 def test_topology_known_and_unknown_elements():
-    topo = Topology(2, masses=[None, 2.0], elements=[
-        Element("spring", GROUND, 0, name="ka"),
-        Element("spring", 0, 1, value=50.0),
-        Element("damper", 0, 1, name="cab"),
-    ], inputs=[1])
+    topo = Topology(
+        2,
+        masses=[None, 2.0],
+        elements=[
+            Element("spring", GROUND, 0, name="ka"),
+            Element("spring", 0, 1, value=50.0),
+            Element("damper", 0, 1, name="cab"),
+        ],
+        inputs=[1],
+    )
     model = topo.build()
     assert model.names == ["m1", "cab", "ka"]
     M, C, K = model.matrices([3.0, 0.5, 100.0])
@@ -35,13 +40,20 @@ def test_topology_known_and_unknown_elements():
     np.testing.assert_array_equal(model.B, [[0.0], [1.0]])
 
 
-@pytest.mark.parametrize("bad, message", [
-    (dict(n=2, elements=[Element("spring", 0, 5)]), "carriage 5"),
-    (dict(n=2, masses=[1.0]), "masses has 1"),
-    (dict(n=2, inputs=[3]), "input on carriage 3"),
-    (dict(n=2, elements=[Element("spring", 0, 1, name="k"), Element("damper", 0, 1, name="k")]),
-     "used twice"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (dict(n=2, elements=[Element("spring", 0, 5)]), "carriage 5"),
+        (dict(n=2, masses=[1.0]), "masses has 1"),
+        (dict(n=2, inputs=[3]), "input on carriage 3"),
+        (
+            dict(
+                n=2, elements=[Element("spring", 0, 1, name="k"), Element("damper", 0, 1, name="k")]
+            ),
+            "used twice",
+        ),
+    ],
+)
 def test_topology_rejects_bad_descriptions(bad, message):
     with pytest.raises(ValueError, match=message):
         Topology(**bad).build()

@@ -46,11 +46,20 @@ def kernel_dir(tmp_path_factory) -> Path:
 @pytest.fixture
 def kernel_env(kernel_dir, tmp_path, monkeypatch):
     """Environment of the test process, inherited by the kernel it starts."""
-    monkeypatch.setenv("JUPYTER_PATH", os.pathsep.join(
-        [str(kernel_dir)] + ([os.environ["JUPYTER_PATH"]] if os.environ.get("JUPYTER_PATH") else [])))
+    monkeypatch.setenv(
+        "JUPYTER_PATH",
+        os.pathsep.join(
+            [str(kernel_dir)]
+            + ([os.environ["JUPYTER_PATH"]] if os.environ.get("JUPYTER_PATH") else [])
+        ),
+    )
     # the package under test is this checkout, whatever else is installed
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-        [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
+    monkeypatch.setenv(
+        "PYTHONPATH",
+        os.pathsep.join(
+            [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])
+        ),
+    )
     monkeypatch.setenv("IPYTHONDIR", str(tmp_path / "ipython"))
     monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path / "mpl"))
     monkeypatch.setenv("PYDEVD_DISABLE_FILE_VALIDATION", "1")  # debugpy's frozen-modules warning
@@ -66,12 +75,21 @@ def test_notebook_executes(path, tmp_path, kernel_env):
     copy = work / path.name
     shutil.copy2(path, copy)
     nb = nbformat.read(copy, as_version=4)
-    client = NotebookClient(nb, kernel_name=KERNEL_NAME, timeout=CELL_TIMEOUT,
-                            allow_errors=False, resources={"metadata": {"path": str(work)}})
+    client = NotebookClient(
+        nb,
+        kernel_name=KERNEL_NAME,
+        timeout=CELL_TIMEOUT,
+        allow_errors=False,
+        resources={"metadata": {"path": str(work)}},
+    )
     client.execute()  # raises CellExecutionError on the first failing cell
-    errors = [(i, out.get("ename"), out.get("evalue"))
-              for i, cell in enumerate(nb.cells) if cell.cell_type == "code"
-              for out in cell.get("outputs", []) if out.get("output_type") == "error"]
+    errors = [
+        (i, out.get("ename"), out.get("evalue"))
+        for i, cell in enumerate(nb.cells)
+        if cell.cell_type == "code"
+        for out in cell.get("outputs", [])
+        if out.get("output_type") == "error"
+    ]
     assert not errors, f"{path.name}: cells with errors {errors}"
 
 
@@ -80,6 +98,12 @@ def test_notebook_saved_without_outputs(path):
     """Notebooks are committed with outputs cleared (the test above executes them)."""
     nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
-    dirty = [i for i, cell in enumerate(nb.cells) if cell.cell_type == "code"
-             and (cell.get("outputs") or cell.get("execution_count") is not None)]
-    assert not dirty, f"{path.name}: code cells {dirty} have saved outputs; clear them before committing"
+    dirty = [
+        i
+        for i, cell in enumerate(nb.cells)
+        if cell.cell_type == "code"
+        and (cell.get("outputs") or cell.get("execution_count") is not None)
+    ]
+    assert not dirty, (
+        f"{path.name}: code cells {dirty} have saved outputs; clear them before committing"
+    )

@@ -44,8 +44,9 @@ def _symbolic_derivatives(model, nu, filter_rate=0.0, modulation="tau2"):
     order = nu + 2
     us = [ca.SX.sym(f"u{j}", m) for j in range(order + 1)]  # u and its derivatives
     theta = model.theta
-    vdot = ca.solve(model.M, ca.mtimes(ca.DM(model.B), us[0]) - ca.mtimes(model.C, v)
-                    - ca.mtimes(model.K, x))
+    vdot = ca.solve(
+        model.M, ca.mtimes(ca.DM(model.B), us[0]) - ca.mtimes(model.C, v) - ca.mtimes(model.K, x)
+    )
     zdot = reg.ode(tau, z, x, us[0], 1.0)
     w = ca.vertcat(x, v, z, *us[:-1])
     wdot = ca.vertcat(v, vdot, zdot, *us[1:])
@@ -59,9 +60,19 @@ def _symbolic_derivatives(model, nu, filter_rate=0.0, modulation="tau2"):
     return reg, ca.Function("D", args, derivs), tau, x, v, z
 
 
-@pytest.mark.parametrize("nu, filter_rate, modulation",
-                         [(0, 0.0, "tau2"), (1, 0.0, "tau2"), (2, 0.0, "tau2"), (1, 7.0, "tau2"),
-                          (2, 3.0, "tau2"), (0, 7.0, "exp"), (1, 7.0, "exp"), (2, 3.0, "exp")])
+@pytest.mark.parametrize(
+    "nu, filter_rate, modulation",
+    [
+        (0, 0.0, "tau2"),
+        (1, 0.0, "tau2"),
+        (2, 0.0, "tau2"),
+        (1, 7.0, "tau2"),
+        (2, 3.0, "tau2"),
+        (0, 7.0, "exp"),
+        (1, 7.0, "exp"),
+        (2, 3.0, "exp"),
+    ],
+)
 def test_residual_derivatives_vanish_along_dynamics(nu, filter_rate, modulation):
     """(d/dt + l)^(nu+2) r = phi(tau) e along the dynamics, for tau^2 and the
     exponential modulating function 1 - (1 + l tau) e^(-l tau)."""
@@ -89,16 +100,32 @@ def test_residual_derivatives_vanish_along_dynamics(nu, filter_rate, modulation)
 
 def test_identity_for_a_general_topology():
     # springs and a damper between carriages, one known spring, one input
-    topo = Topology(3, elements=[
-        Element("spring", GROUND, 0), Element("spring", 0, 1), Element("spring", 1, 2, value=400.0),
-        Element("spring", 0, 2), Element("damper", 0, GROUND), Element("damper", 1, 2),
-    ], inputs=[0, 2])
+    topo = Topology(
+        3,
+        elements=[
+            Element("spring", GROUND, 0),
+            Element("spring", 0, 1),
+            Element("spring", 1, 2, value=400.0),
+            Element("spring", 0, 2),
+            Element("damper", 0, GROUND),
+            Element("damper", 1, 2),
+        ],
+        inputs=[0, 2],
+    )
     model = topo.build()
     reg, D, *_ = _symbolic_derivatives(model, 1, 5.0)
     rng = np.random.default_rng(7)
-    out = [np.array(o).ravel() for o in D(0.7, rng.standard_normal(3), rng.standard_normal(3),
-                                          rng.standard_normal(reg.n_z), rng.standard_normal(8),
-                                          rng.uniform(0.5, 2, model.n_params))]
+    out = [
+        np.array(o).ravel()
+        for o in D(
+            0.7,
+            rng.standard_normal(3),
+            rng.standard_normal(3),
+            rng.standard_normal(reg.n_z),
+            rng.standard_normal(8),
+            rng.uniform(0.5, 2, model.n_params),
+        )
+    ]
     assert np.abs(out[-1]).max() < 1e-12 * (np.abs(out[-2]).max() + 1)
 
 
@@ -108,7 +135,7 @@ def _modal_solution(model, theta, x0, v0, force_amp, omega):
     M, C, K = model.matrices(theta)
     n = model.n
     Bf = model.B @ force_amp
-    H = np.linalg.solve(K - omega ** 2 * M + 1j * omega * C, Bf)  # x_p = Im(H e^{i w t})
+    H = np.linalg.solve(K - omega**2 * M + 1j * omega * C, Bf)  # x_p = Im(H e^{i w t})
     xp0, vp0 = np.imag(H), np.real(H) * omega
     A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
     lam, V = eig(A)
@@ -119,6 +146,7 @@ def _modal_solution(model, theta, x0, v0, force_amp, omega):
 
     def u(t):
         return force_amp * np.sin(omega * t)
+
     return x, u
 
 
@@ -129,7 +157,7 @@ def _factor(k, lam):
         return lambda s: math.exp(-lam * s)
     if k == "phi":
         return lambda s: 1.0 - (1.0 + lam * s) * math.exp(-lam * s)
-    return lambda s: s ** k
+    return lambda s: s**k
 
 
 def _iterated(f, k, j, t, lam=0.0):
@@ -137,23 +165,36 @@ def _iterated(f, k, j, t, lam=0.0):
     filtered 1/(s + lam)^j (kernel (t - s)^(j-1) e^(-lam (t - s)) / (j-1)!),
     adaptive quadrature."""
     w = _factor(k, lam)
-    val, _ = quad(lambda s: (t - s) ** (j - 1) * math.exp(-lam * (t - s)) * w(s) * f(s), 0.0, t,
-                  epsabs=0, epsrel=1e-12, limit=200)
+    val, _ = quad(
+        lambda s: (t - s) ** (j - 1) * math.exp(-lam * (t - s)) * w(s) * f(s),
+        0.0,
+        t,
+        epsabs=0,
+        epsrel=1e-12,
+        limit=200,
+    )
     return val / math.factorial(j - 1)
 
 
 # quad warns when it reaches round-off before 1e-12; the assertion below is
 # the real check of the accuracy
 @pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
-@pytest.mark.parametrize("nu, lam, modulation", [(0, 0.0, "tau2"), (1, 0.0, "tau2"),
-                                                 (1, 40.0, "tau2"), (1, 40.0, "exp"),
-                                                 (2, 25.0, "exp")])
+@pytest.mark.parametrize(
+    "nu, lam, modulation",
+    [(0, 0.0, "tau2"), (1, 0.0, "tau2"), (1, 40.0, "tau2"), (1, 40.0, "exp"), (2, 25.0, "exp")],
+)
 def test_identity_holds_on_exact_solution(nu, lam, modulation):
     model = chain(2)
     theta = np.array([1.0, 1.4, 0.8, 1.6, 900.0, 1100.0, 700.0])
     reg = Regressors(model, nu=nu, filter_rate=lam, modulation=modulation)
-    x, u = _modal_solution(model, theta, x0=np.array([2e-3, -1e-3]), v0=np.array([0.01, 0.02]),
-                           force_amp=np.array([1.0, -0.5]), omega=2 * np.pi * 7.0)
+    x, u = _modal_solution(
+        model,
+        theta,
+        x0=np.array([2e-3, -1e-3]),
+        v0=np.array([0.01, 0.02]),
+        force_amp=np.array([1.0, -0.5]),
+        omega=2 * np.pi * 7.0,
+    )
     for t in (0.05, 0.13, 0.3):
         # every chain level from its definition (the filtered layout has one
         # chain of nu + 4 levels per position and gets tau x, tau^2 x from it)
@@ -161,7 +202,9 @@ def test_identity_holds_on_exact_solution(nu, lam, modulation):
         for c, (kind, i, k, active) in enumerate(reg.chains):
             sig = x if kind == "x" else u
             for j in range(1, active + 1):
-                z[c * reg.levels + j - 1] = _iterated(lambda s: sig(s)[i], k, j, t, lam)
+                z[c * reg.levels + j - 1] = _iterated(
+                    lambda s, sig=sig, i=i: sig(s)[i], k, j, t, lam
+                )
         P, Q = (np.array(a) for a in reg.regressor(t, z, x(t), u(t), 1.0))
         resid = P @ theta - Q.ravel()
         # quadrature at 1e-12 relative on terms of size |P| |theta|
@@ -172,8 +215,15 @@ def test_regressor_sparsity_of_chain_row():
     # DESIGN.md: row i of P has exactly four nonzeros: m_i, c_i, k_i, k_{i+1}
     model = chain(4)
     reg = Regressors(model)
-    P, _ = reg.regressor.call([ca.SX.sym("tau"), ca.SX.sym("z", reg.n_z), ca.SX.sym("x", 4),
-                               ca.SX.sym("u", 4), ca.SX.sym("T")])
+    P, _ = reg.regressor.call(
+        [
+            ca.SX.sym("tau"),
+            ca.SX.sym("z", reg.n_z),
+            ca.SX.sym("x", 4),
+            ca.SX.sym("u", 4),
+            ca.SX.sym("T"),
+        ]
+    )
     sp = P.sparsity()
     n = 4
     for i in range(n):
@@ -198,24 +248,37 @@ def test_exponential_chains_are_flushed_not_left_to_go_subnormal():
     below 1e-26 of the signal) they are set to exactly 0, so a long single
     window never computes with subnormal numbers (10-100x slower on x86)."""
     from msd_casadi import benchmark_record
+
     model = chain(6)
     lam = 2 * np.pi * 10
     reg = Regressors(model, nu=1, filter_rate=lam, modulation="exp")
-    rec = benchmark_record(duration=2.0, oversample=1)      # l tau reaches 126
+    rec = benchmark_record(duration=2.0, oversample=1)  # l tau reaches 126
     h, T = rec.dt / 1.0, 1.0
     S = np.array(reg.init(rec.y[0], rec.u[0])).ravel()
     for s in range(reg.n_start):
         S = np.array(reg.start(S, rec.y[s + 1], rec.u[s + 1], s, h, T)).ravel()
     K = rec.t.size - 1 - reg.n_start
     s_idx = np.arange(reg.n_start, reg.n_start + K, dtype=float)[None, :]
-    S_all = np.array(reg.step.mapaccum(K)(S, rec.y[reg.n_start + 1:].T, rec.u[reg.n_start + 1:].T,
-                                          s_idx, np.full((1, K), h), np.full((1, K), T)))
-    e_rows = [c * reg.levels + j for c, (_, _, k, _) in enumerate(reg.chains) if k == "e"
-              for j in range(reg.levels)]
+    S_all = np.array(
+        reg.step.mapaccum(K)(
+            S,
+            rec.y[reg.n_start + 1 :].T,
+            rec.u[reg.n_start + 1 :].T,
+            s_idx,
+            np.full((1, K), h),
+            np.full((1, K), T),
+        )
+    )
+    e_rows = [
+        c * reg.levels + j
+        for c, (_, _, k, _) in enumerate(reg.chains)
+        if k == "e"
+        for j in range(reg.levels)
+    ]
     z = S_all[reg.layout["z"]]
     flushed = lam * (s_idx.ravel() + 1) * h >= 80
     assert flushed.any() and not flushed[0]
     assert np.all(z[np.ix_(e_rows, np.flatnonzero(flushed))] == 0)
     assert np.any(z[np.ix_(e_rows, np.flatnonzero(~flushed))] != 0)
     nonzero = np.abs(S_all[S_all != 0])
-    assert nonzero.min() > np.finfo(float).tiny            # no subnormal number anywhere
+    assert nonzero.min() > np.finfo(float).tiny  # no subnormal number anywhere

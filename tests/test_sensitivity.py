@@ -21,11 +21,18 @@ import numpy as np
 import pytest
 
 import msd_casadi as msd
+from msd_casadi.analysis import (
+    Experiment,
+    ar1_acf,
+    monte_carlo,
+    predict,
+    run_seed,
+    unmodelled_spring,
+    window_estimate_function,
+    window_sensitivity,
+)
 from msd_casadi.cli import EXIT_BAD_INPUT, main
 from msd_casadi.errors import InputError
-from msd_casadi.analysis import monte_carlo, run_seed
-from msd_casadi.analysis import (Experiment, ar1_acf, predict, unmodelled_spring,
-                                    window_estimate_function, window_sensitivity)
 
 RUNS = 200
 BENCH = Experiment(window=0.5, dt=1e-4)  # the 6-DOF benchmark, one 0.5 s window
@@ -64,8 +71,13 @@ def test_jacobians_match_central_differences():
     def theta(yy, uu):
         return np.array(fn(yy.T, uu.T, h, T)[0]).ravel()
 
-    for (k, i), which in (((0, 0), "y"), ((100, 1), "y"), ((200, 0), "y"), ((3, 1), "u"),
-                          ((150, 0), "u")):
+    for (k, i), which in (
+        ((0, 0), "y"),
+        ((100, 1), "y"),
+        ((200, 0), "y"),
+        ((3, 1), "u"),
+        ((150, 0), "u"),
+    ):
         J = sens.Jy if which == "y" else sens.Ju
         step = 1e-7 if which == "y" else 1e-5
         e = np.zeros_like(y)
@@ -85,10 +97,15 @@ def test_coloured_noise_by_fft_equals_the_toeplitz_product(small_sens):
     N = sens.n_samples
     R = toeplitz(np.concatenate([r, np.zeros(max(0, N - r.size))])[:N])
     ref = sum(sens.Jy[:, :, c] @ R @ sens.Jy[:, :, c].T for c in range(sens.Jy.shape[2]))
-    np.testing.assert_allclose(sens.covariance(acf_y=r), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(
+        sens.covariance(acf_y=r), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max()
+    )
     # white noise is the one-lag autocorrelation
-    np.testing.assert_allclose(sens.covariance(acf_y=[1e-10], acf_u=[4e-4]),
-                               sens.covariance(noise_y=1e-5, noise_u=2e-2), rtol=1e-12)
+    np.testing.assert_allclose(
+        sens.covariance(acf_y=[1e-10], acf_u=[4e-4]),
+        sens.covariance(noise_y=1e-5, noise_u=2e-2),
+        rtol=1e-12,
+    )
 
 
 @pytest.mark.slow
@@ -102,8 +119,11 @@ def test_predicted_std_within_20_percent_of_monte_carlo(bench_sens, sigma):
     bad = {nm: round(float(r), 3) for nm, r in zip(pred.names, ratio) if not 0.8 <= r <= 1.2}
     assert not bad, f"MC std / predicted std outside [0.8, 1.2]: {bad}"
     # and the std scales with sigma: the prediction is linear in the noise level
-    np.testing.assert_allclose(pred.std, sigma / 1e-5 * predict(
-        Experiment(window=0.5, dt=1e-4, noise_y=1e-5), bench_sens).std, rtol=1e-12)
+    np.testing.assert_allclose(
+        pred.std,
+        sigma / 1e-5 * predict(Experiment(window=0.5, dt=1e-4, noise_y=1e-5), bench_sens).std,
+        rtol=1e-12,
+    )
 
 
 def test_coloured_noise_prediction_against_monte_carlo():
@@ -119,26 +139,41 @@ def test_coloured_noise_prediction_against_monte_carlo():
 
 def test_assert_accuracy_is_a_one_line_test(bench_sens):
     # the worked example: the benchmark at 10 um meets this spec ...
-    msd.assert_accuracy(6, window=0.5, dt=1e-4, noise_y=1e-5,
-                        rel_std={"m": 5e-4, "c": 1e-2, "k": 5e-4})
+    msd.assert_accuracy(
+        6, window=0.5, dt=1e-4, noise_y=1e-5, rel_std={"m": 5e-4, "c": 1e-2, "k": 5e-4}
+    )
     # ... and not a tighter one; the message is a table naming the failures
     with pytest.raises(AssertionError) as info:
-        msd.assert_accuracy(6, window=0.5, dt=1e-4, noise_y=1e-5,
-                            rel_std={"m": 5e-4, "c": 3e-3, "k": 5e-4, "k4": 1e-4})
+        msd.assert_accuracy(
+            6,
+            window=0.5,
+            dt=1e-4,
+            noise_y=1e-5,
+            rel_std={"m": 5e-4, "c": 3e-3, "k": 5e-4, "k4": 1e-4},
+        )
     text = str(info.value)
     # predicted (default estimator): c2 3.2e-3, c4 5.1e-3, k4 2.1e-4; other dampers <= 1.9e-3
     assert "c2" in text.splitlines()[0] and "k4" in text.splitlines()[0]
     assert "m1" not in text.splitlines()[0] and "c1" not in text.splitlines()[0]
     assert "pred. std" in text and "FAIL" in text and text.count("FAIL") == 3  # c2, c4, k4
     # bias spec on the noise-free estimate (am4 quadrature: ~4e-9 relative)
-    msd.assert_accuracy(6, window=0.5, dt=1e-4, noise_y=1e-5, rel_bias={"m": 1e-7, "k": 1e-7, "c": 1e-6})
+    msd.assert_accuracy(
+        6, window=0.5, dt=1e-4, noise_y=1e-5, rel_bias={"m": 1e-7, "k": 1e-7, "c": 1e-6}
+    )
 
 
 def test_assert_accuracy_with_own_model_record_and_monte_carlo():
     t, y, u = SMALL.clean_record()
-    pred = msd.assert_accuracy(msd.chain(2), record=(t, y, u), theta=SMALL.true_theta(),
-                               window=0.05, noise_y=1e-7, rel_std={"m": 1e-2, "c": 1.0, "k": 3e-2},
-                               runs=8, n_workers=1)
+    pred = msd.assert_accuracy(
+        msd.chain(2),
+        record=(t, y, u),
+        theta=SMALL.true_theta(),
+        window=0.05,
+        noise_y=1e-7,
+        rel_std={"m": 1e-2, "c": 1.0, "k": 3e-2},
+        runs=8,
+        n_workers=1,
+    )
     assert pred.monte_carlo.runs == 8 and np.all(pred.monte_carlo.rel_rms < 1.0)
 
 
@@ -165,18 +200,22 @@ def test_monte_carlo_is_reproducible_whatever_the_workers():
     assert not np.array_equal(other.theta, one.theta)
     # the JIT-compiled estimator gives the same numbers as CasADi's VM
     from msd_casadi.toolchain import c_compiler
+
     if c_compiler() is not None:
         jit = monte_carlo(replace(exp, backend="jit"), runs=3, seed=5, n_workers=1, progress=False)
         np.testing.assert_array_equal(jit.theta, one.theta[:3])
-    assert run_seed(5, 3).generate_state(2).tolist() == \
-        np.random.SeedSequence(5).spawn(4)[3].generate_state(2).tolist()
+    assert (
+        run_seed(5, 3).generate_state(2).tolist()
+        == np.random.SeedSequence(5).spawn(4)[3].generate_state(2).tolist()
+    )
 
 
 @pytest.fixture(scope="module")
 def dask_cluster():
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
         yield cluster
 
 
@@ -189,8 +228,9 @@ def test_monte_carlo_on_a_dask_local_cluster_matches_the_local_run(dask_cluster,
     assert "8/8 runs" in capsys.readouterr().err
     with distributed.Client(dask_cluster) as client:
         by_client = monte_carlo(exp, runs=8, seed=2, scheduler=client, progress=False)
-    by_address = monte_carlo(exp, runs=8, seed=2, scheduler=dask_cluster.scheduler_address,
-                             progress=False)
+    by_address = monte_carlo(
+        exp, runs=8, seed=2, scheduler=dask_cluster.scheduler_address, progress=False
+    )
     np.testing.assert_array_equal(by_client.theta, local.theta)
     np.testing.assert_array_equal(by_address.theta, local.theta)
     np.testing.assert_array_equal(by_client.truths, local.truths)
@@ -199,8 +239,21 @@ def test_monte_carlo_on_a_dask_local_cluster_matches_the_local_run(dask_cluster,
 
 @pytest.mark.slow
 def test_cli_sensitivity_on_a_dask_cluster(dask_cluster, tmp_path, capsys):
-    args = ["sensitivity", "--dof", "2", "--window", "0.05", "--noise-y", "1e-6", "--runs", "6",
-            "--seed", "4", "--out", str(tmp_path)]
+    args = [
+        "sensitivity",
+        "--dof",
+        "2",
+        "--window",
+        "0.05",
+        "--noise-y",
+        "1e-6",
+        "--runs",
+        "6",
+        "--seed",
+        "4",
+        "--out",
+        str(tmp_path),
+    ]
     assert main(args + ["--scheduler", dask_cluster.scheduler_address]) == 0
     on_dask = json.loads((tmp_path / "sensitivity.json").read_text())["mc_std"]
     assert main(args + ["--workers", "1"]) == 0
@@ -210,14 +263,22 @@ def test_cli_sensitivity_on_a_dask_cluster(dask_cluster, tmp_path, capsys):
 
 def test_monte_carlo_bad_input(monkeypatch):
     exp = Experiment(dof=2, window=0.05, noise_y=1e-5)
-    for kw, msg in ((dict(runs=0), "runs"), (dict(runs=2.5), "runs"), (dict(runs=2, seed=-1), "seed"),
-                    (dict(runs=2, n_workers=0), "n_workers")):
+    for kw, msg in (
+        (dict(runs=0), "runs"),
+        (dict(runs=2.5), "runs"),
+        (dict(runs=2, seed=-1), "seed"),
+        (dict(runs=2, n_workers=0), "n_workers"),
+    ):
         with pytest.raises(InputError, match=msg):
             monte_carlo(exp, progress=False, **kw)
     with pytest.raises(InputError, match="Experiment"):
         monte_carlo({"noise_y": 1e-5}, runs=2)
-    for bad, msg in ((dict(noise_y=-1.0), "noise_y"), (dict(window=1e-4), "shorter"),
-                     (dict(nu=-1), "nu"), (dict(quadrature="rk4"), "quadrature")):
+    for bad, msg in (
+        (dict(noise_y=-1.0), "noise_y"),
+        (dict(window=1e-4), "shorter"),
+        (dict(nu=-1), "nu"),
+        (dict(quadrature="rk4"), "quadrature"),
+    ):
         with pytest.raises(InputError, match=msg):
             monte_carlo(Experiment(dof=2, **{"window": 0.05, **bad}), runs=2)
     monkeypatch.setitem(__import__("sys").modules, "distributed", None)
@@ -237,8 +298,25 @@ def test_unmodelled_spring_bias_and_its_first_order_prediction(bench_sens):
 
 
 def test_cli_sensitivity_prints_table_and_writes_figure(tmp_path, capsys):
-    rc = main(["sensitivity", "--dof", "2", "--window", "0.05", "--noise-y", "1e-6",
-               "--runs", "6", "--workers", "1", "--param", "k2", "--out", str(tmp_path)])
+    rc = main(
+        [
+            "sensitivity",
+            "--dof",
+            "2",
+            "--window",
+            "0.05",
+            "--noise-y",
+            "1e-6",
+            "--runs",
+            "6",
+            "--workers",
+            "1",
+            "--param",
+            "k2",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr()
     assert "pred. std" in out.out and "MC std" in out.out and "CRLB std" in out.out
@@ -249,11 +327,31 @@ def test_cli_sensitivity_prints_table_and_writes_figure(tmp_path, capsys):
 
 
 def test_cli_sensitivity_tables(tmp_path, capsys):
-    rc = main(["sensitivity", "--dof", "4", "--window", "0.05", "--noise-y", "1e-6", "--runs", "0",
-               "--tables", "--out", str(tmp_path)])
+    rc = main(
+        [
+            "sensitivity",
+            "--dof",
+            "4",
+            "--window",
+            "0.05",
+            "--noise-y",
+            "1e-6",
+            "--runs",
+            "0",
+            "--tables",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
-    for head in ("| dt [s] |", "| window [s] |", "| nu |", "| ADC step q [m]", "| unmodelled k 2-4"):
+    for head in (
+        "| dt [s] |",
+        "| window [s] |",
+        "| nu |",
+        "| ADC step q [m]",
+        "| unmodelled k 2-4",
+    ):
         assert head in text
     tables = json.loads((tmp_path / "sensitivity.json").read_text())["tables"]
     assert set(tables) == {"dt", "window", "nu", "quantization", "unmodelled_spring"}
@@ -269,17 +367,22 @@ def test_cli_sensitivity_on_a_data_file(tmp_path, capsys):
     assert " - " in line  # no Monte Carlo column without runs
 
 
-@pytest.mark.parametrize("argv, msg", [
-    (["--dof", "2", "data.csv"], "either"),
-    (["--dof", "2", "--window", "0.05", "--param", "q9"], "--param"),
-    (["--dof", "2", "--out", "/nonexistent/dir"], "does not exist"),
-    (["--dof", "2", "--window", "1e-4"], "shorter"),
-    (["missing.csv"], "no such file"),
-])
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["--dof", "2", "data.csv"], "either"),
+        (["--dof", "2", "--window", "0.05", "--param", "q9"], "--param"),
+        (["--dof", "2", "--out", "/nonexistent/dir"], "does not exist"),
+        (["--dof", "2", "--window", "1e-4"], "shorter"),
+        (["missing.csv"], "no such file"),
+    ],
+)
 def test_cli_sensitivity_bad_input(argv, msg, capsys, tmp_path):
     argv = [a if a != "data.csv" else str(tmp_path / "data.csv") for a in argv]
-    rc = main(["sensitivity", "--noise-y", "1e-5", "--runs", "0", *argv]
-              + ([] if "--out" in argv else ["--out", str(tmp_path)]))
+    rc = main(
+        ["sensitivity", "--noise-y", "1e-5", "--runs", "0", *argv]
+        + ([] if "--out" in argv else ["--out", str(tmp_path)])
+    )
     assert rc == EXIT_BAD_INPUT
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and msg in err[0]
@@ -291,7 +394,8 @@ def test_predictions_for_other_estimator_settings_are_their_own(bench_sens):
     default = predict(replace(BENCH, noise_y=1e-5))
     plain = predict(replace(BENCH, noise_y=1e-5, nu=0, filter_rate=0.0, weight_power=0.0))
     assert plain.sensitivity is not default.sensitivity
-    assert not np.allclose(plain.sensitivity.theta, default.sensitivity.theta, rtol=0, atol=0) or \
-        not np.allclose(plain.sensitivity.Jy, default.sensitivity.Jy)
+    assert not np.allclose(
+        plain.sensitivity.theta, default.sensitivity.theta, rtol=0, atol=0
+    ) or not np.allclose(plain.sensitivity.Jy, default.sensitivity.Jy)
     # the plain estimator is noisier at 0.5 s (about 2x on the dampers, benchmarks/README.md)
     assert np.max(plain.rel_std[6:12]) > 1.3 * np.max(default.rel_std[6:12])

@@ -11,7 +11,9 @@ def test_expm_matches_scipy():
     rng = np.random.default_rng(1)
     for scale in (1e-3, 1.0, 30.0):
         A = scale * rng.standard_normal((7, 7))
-        np.testing.assert_allclose(expm(A), scipy_expm(A), rtol=1e-12, atol=1e-12 * np.abs(scipy_expm(A)).max())
+        np.testing.assert_allclose(
+            expm(A), scipy_expm(A), rtol=1e-12, atol=1e-12 * np.abs(scipy_expm(A)).max()
+        )
 
 
 def test_simulation_matches_ode_solver_for_linear_force():
@@ -24,8 +26,15 @@ def test_simulation_matches_ode_solver_for_linear_force():
     x0 = np.array([1e-3, -2e-3, 0.5e-3, 0.0, 1e-2, -1e-2])
     rec = simulate(model, th, t, u, x0=x0)
     A, B, _, _ = model.state_space(th)
-    sol = solve_ivp(lambda tt, x: A @ x + B @ np.array([1.0, 2 * tt, -3 * tt + 1]), (0, 0.2), x0,
-                    t_eval=t, rtol=1e-12, atol=1e-15, method="DOP853")
+    sol = solve_ivp(
+        lambda tt, x: A @ x + B @ np.array([1.0, 2 * tt, -3 * tt + 1]),
+        (0, 0.2),
+        x0,
+        t_eval=t,
+        rtol=1e-12,
+        atol=1e-15,
+        method="DOP853",
+    )
     np.testing.assert_allclose(rec.x, sol.y[:3].T, atol=1e-12)
 
 
@@ -43,7 +52,7 @@ def test_multisine_band_and_amplitude():
     u = multisine(t, 2, seed=0)
     assert u.shape == (t.size, 2)
     # five unit sines: RMS sqrt(5/2); the band 0.5-20 Hz holds all the power
-    assert abs(np.sqrt(np.mean(u ** 2)) / np.sqrt(2.5) - 1) < 0.05
+    assert abs(np.sqrt(np.mean(u**2)) / np.sqrt(2.5) - 1) < 0.05
     spec = np.abs(np.fft.rfft(u[:, 0])) ** 2
     f = np.fft.rfftfreq(t.size, 1e-3)
     assert spec[(f > 0.4) & (f < 21)].sum() / spec.sum() > 0.99

@@ -8,13 +8,41 @@ from ._experiment import Experiment
 from ._groups import group_max
 from ._montecarlo import MonteCarloResult, monte_carlo, run_seed
 from ._refine import RefineResult, initial_state, refine
-from ._sensitivity import (Prediction, WindowSensitivity, ar1_acf, predict,
-                           window_estimate_function, window_sensitivity)
-from ._tables import (format_sensitivity_table, quantization_table, sensitivity_table,
-                      unmodelled_spring)
+from ._sensitivity import (
+    Prediction,
+    WindowSensitivity,
+    ar1_acf,
+    predict,
+    window_estimate_function,
+    window_sensitivity,
+)
+from ._tables import (
+    format_sensitivity_table,
+    quantization_table,
+    sensitivity_table,
+    unmodelled_spring,
+)
 
-__all__ = ["assert_accuracy", "OutputErrorModel", "crlb", "Experiment", "group_max",
-           "MonteCarloResult", "monte_carlo", "run_seed", "RefineResult", "initial_state",
-           "refine", "Prediction", "WindowSensitivity", "ar1_acf", "predict",
-           "window_estimate_function", "window_sensitivity", "format_sensitivity_table",
-           "quantization_table", "sensitivity_table", "unmodelled_spring"]
+__all__ = [
+    "assert_accuracy",
+    "OutputErrorModel",
+    "crlb",
+    "Experiment",
+    "group_max",
+    "MonteCarloResult",
+    "monte_carlo",
+    "run_seed",
+    "RefineResult",
+    "initial_state",
+    "refine",
+    "Prediction",
+    "WindowSensitivity",
+    "ar1_acf",
+    "predict",
+    "window_estimate_function",
+    "window_sensitivity",
+    "format_sensitivity_table",
+    "quantization_table",
+    "sensitivity_table",
+    "unmodelled_spring",
+]

@@ -14,14 +14,28 @@ from ._sensitivity import predict
 __all__ = ["assert_accuracy"]
 
 
-def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
-                    noise_y: float = 0.0, noise_u: float = 0.0, rel_std: dict | None = None,
-                    rel_bias: dict | None = None, nu: int = DEFAULTS["extra_integrations"],
-                    quadrature: str = "am4", filter_rate: float = DEFAULTS["filter_rate"],
-                    weight_power: float = DEFAULTS["weight_power"],
-                    modulation: str = DEFAULTS["modulation"],
-                    quantization: float = 0.0, theta=None, record=None, seed: int = 0,
-                    runs: int = 0, mc_seed: int = 0, n_workers: int | None = None):
+def assert_accuracy(
+    model_or_dof=6,
+    *,
+    window: float = 0.5,
+    dt: float = 1e-4,
+    noise_y: float = 0.0,
+    noise_u: float = 0.0,
+    rel_std: dict | None = None,
+    rel_bias: dict | None = None,
+    nu: int = DEFAULTS["extra_integrations"],
+    quadrature: str = "am4",
+    filter_rate: float = DEFAULTS["filter_rate"],
+    weight_power: float = DEFAULTS["weight_power"],
+    modulation: str = DEFAULTS["modulation"],
+    quantization: float = 0.0,
+    theta=None,
+    record=None,
+    seed: int = 0,
+    runs: int = 0,
+    mc_seed: int = 0,
+    n_workers: int | None = None,
+):
     """Assert that a configuration meets an accuracy spec; one line in a pytest.
 
     Parameters
@@ -65,10 +79,24 @@ def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
     ...                         rel_std={"m": 2e-3, "c": 3e-2, "k": 2e-3})
     """
     if not rel_std and not rel_bias:
-        raise InputError("give rel_std and/or rel_bias: e.g. rel_std={'m': 2e-3, 'c': 3e-2, 'k': 2e-3}")
-    kw = dict(window=window, dt=dt, noise_y=noise_y, noise_u=noise_u, nu=nu, quadrature=quadrature,
-              filter_rate=filter_rate, weight_power=weight_power, modulation=modulation,
-              quantization=quantization, seed=seed, theta=theta, record=record)
+        raise InputError(
+            "give rel_std and/or rel_bias: e.g. rel_std={'m': 2e-3, 'c': 3e-2, 'k': 2e-3}"
+        )
+    kw = dict(
+        window=window,
+        dt=dt,
+        noise_y=noise_y,
+        noise_u=noise_u,
+        nu=nu,
+        quadrature=quadrature,
+        filter_rate=filter_rate,
+        weight_power=weight_power,
+        modulation=modulation,
+        quantization=quantization,
+        seed=seed,
+        theta=theta,
+        record=record,
+    )
     if isinstance(model_or_dof, Model):
         if record is None:
             raise InputError("with a Model, give record=(t, y, u) of its noise-free experiment")
@@ -114,7 +142,8 @@ def assert_accuracy(model_or_dof=6, *, window: float = 0.5, dt: float = 1e-4,
         raise AssertionError(
             f"accuracy spec not met for {', '.join(fails)} (window {exp.window:g} s, dt {exp.dt:g} s, "
             f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu {exp.nu}; relative "
-            "figures)\n" + "\n".join(lines))
+            "figures)\n" + "\n".join(lines)
+        )
     return pred
 
 
@@ -126,8 +155,10 @@ def _spec(spec, names, label):
     known = set(names) | {nm[0] for nm in names}
     for key, v in spec.items():
         if key not in known:
-            raise InputError(f"{label} key {key!r} is neither a parameter name nor a kind "
-                             f"({', '.join(sorted({nm[0] for nm in names}))})")
+            raise InputError(
+                f"{label} key {key!r} is neither a parameter name nor a kind "
+                f"({', '.join(sorted({nm[0] for nm in names}))})"
+            )
         if not (np.isscalar(v) and np.isfinite(v) and v > 0):
             raise InputError(f"{label}[{key!r}] must be a positive number, got {v!r}")
     return np.array([spec.get(nm, spec.get(nm[0], np.inf)) for nm in names], dtype=float)

@@ -112,8 +112,9 @@ class OutputErrorModel:
         JB = ca.jacobian(ca.vec(B), th)
         dA = ca.horzcat(*[ca.reshape(JA[:, j], A.shape[0], A.shape[1]) for j in range(p)])
         dB = ca.horzcat(*[ca.reshape(JB[:, j], B.shape[0], B.shape[1]) for j in range(p)])
-        self.matrices = ca.Function("msd_state_matrices", [th], [A, B, dA, dB],
-                                    ["theta"], ["A", "B", "dA", "dB"])
+        self.matrices = ca.Function(
+            "msd_state_matrices", [th], [A, B, dA, dB], ["theta"], ["A", "B", "dA", "dB"]
+        )
         self._du = np.diff(u, axis=0)
 
     # sizes
@@ -129,8 +130,11 @@ class OutputErrorModel:
     @property
     def names(self) -> list[str]:
         n = self.model.n
-        return (list(self.model.names) + [f"x{i + 1}(0)" for i in range(n)]
-                + [f"v{i + 1}(0)" for i in range(n)])
+        return (
+            list(self.model.names)
+            + [f"x{i + 1}(0)" for i in range(n)]
+            + [f"v{i + 1}(0)" for i in range(n)]
+        )
 
     def discretize(self, theta, sensitivities: bool = True):
         """Exact FOH matrices ``Ad, G1, G2`` and, for every parameter, the
@@ -139,8 +143,9 @@ class OutputErrorModel:
         A, B, dA, dB = (np.array(v) for v in self.matrices(th))
         nx, m, p = self.n_x, self.model.n_inputs, self.model.n_params
         if np.linalg.cond(A) > 1e14 or not np.all(np.isfinite(A)):
-            raise InputError("the state matrix is singular or not finite at this theta "
-                             "(non-positive mass?)")
+            raise InputError(
+                "the state matrix is singular or not finite at this theta (non-positive mass?)"
+            )
         Ad, G1, G2 = foh_discretize(A, B, self.dt)
         if not sensitivities:
             return Ad, G1, G2
@@ -153,8 +158,8 @@ class OutputErrorModel:
         Z[nx:, nx:] = A
         Bz[:nx] = B
         for j in range(p):
-            Z[nx:, :nx] = dA[:, j * nx:(j + 1) * nx]
-            Bz[nx:] = dB[:, j * m:(j + 1) * m]
+            Z[nx:, :nx] = dA[:, j * nx : (j + 1) * nx]
+            Bz[nx:] = dB[:, j * m : (j + 1) * m]
             E, H1, H2 = foh_discretize(Z, Bz, self.dt)
             Phi[j], Gam1[j], Gam2[j] = E[nx:, :nx], H1[nx:], H2[nx:]
         return Ad, G1, G2, Phi, Gam1, Gam2
@@ -167,7 +172,7 @@ class OutputErrorModel:
 
     def outputs(self, theta, x0) -> np.ndarray:
         """Positions ``y_k`` (N, n)."""
-        return self.states(theta, x0)[:, :self.model.n]
+        return self.states(theta, x0)[:, : self.model.n]
 
     def sensitivities(self, theta, x0):
         """Outputs ``y`` (N, n) and their exact Jacobian ``S`` (N, n, p + 2n)
@@ -222,7 +227,7 @@ def _powers(Ad, N):
     filled, Q = 1, Ad  # Q = Ad^filled
     while filled < N:
         m = min(filled, N - filled)
-        np.matmul(P[:m], Q, out=P[filled:filled + m])
+        np.matmul(P[:m], Q, out=P[filled : filled + m])
         filled += m
         Q = Q @ Q
     return P
@@ -232,14 +237,18 @@ def _inverse_scaled(F):
     """Inverse of a symmetric positive-definite matrix after Jacobi scaling."""
     d = np.sqrt(np.diag(F))
     if np.any(~(d > 0)):
-        raise ValueError("the Fisher information is singular: an unknown is not identifiable "
-                         "from this experiment")
+        raise ValueError(
+            "the Fisher information is singular: an unknown is not identifiable "
+            "from this experiment"
+        )
     Fs = F / np.outer(d, d)
     try:
         L = np.linalg.cholesky(Fs)
     except np.linalg.LinAlgError as exc:
-        raise ValueError("the Fisher information is not positive definite: the parameters "
-                         "are not identifiable from this experiment") from exc
+        raise ValueError(
+            "the Fisher information is not positive definite: the parameters "
+            "are not identifiable from this experiment"
+        ) from exc
     Li = np.linalg.solve(L, np.eye(F.shape[0]))
     return (Li.T @ Li) / np.outer(d, d)
 
@@ -293,11 +302,19 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     _, S = oe.sensitivities(th, x0)
     sigma = np.full(model.n, float(noise_y))
     if noise_u > 0:
-        sigma = np.sqrt(noise_y ** 2 + noise_u ** 2 * oe.impulse_energy(th))
+        sigma = np.sqrt(noise_y**2 + noise_u**2 * oe.impulse_energy(th))
     F = sum(S[:, i, :].T @ S[:, i, :] / sigma[i] ** 2 for i in range(model.n))
     cov_full = _inverse_scaled(F)
     p = model.n_params
     cov = cov_full[:p, :p]
     std = np.sqrt(np.diag(cov))
-    return dict(std=std, cov=cov, rel_std=std / np.abs(th), fisher=F, cov_full=cov_full,
-                names=list(model.names), names_full=oe.names, sigma=sigma)
+    return dict(
+        std=std,
+        cov=cov,
+        rel_std=std / np.abs(th),
+        fisher=F,
+        cov_full=cov_full,
+        names=list(model.names),
+        names_full=oe.names,
+        sigma=sigma,
+    )

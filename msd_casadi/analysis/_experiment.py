@@ -88,7 +88,7 @@ class Experiment:
     model: object = None
     backend: str = "auto"
 
-    def check(self) -> "Experiment":
+    def check(self) -> Experiment:
         """Validate the fields; raises :class:`InputError` naming the problem."""
         if int(self.dof) != self.dof or self.dof < 1:
             raise InputError(f"dof must be an integer >= 1, got {self.dof!r}")
@@ -100,10 +100,18 @@ class Experiment:
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"{name} must be a number >= 0, got {v!r}")
-        if not (isinstance(self.noise_y_rho, (int, float, np.floating)) and 0 <= self.noise_y_rho < 1):
+        if not (
+            isinstance(self.noise_y_rho, (int, float, np.floating)) and 0 <= self.noise_y_rho < 1
+        ):
             raise InputError(f"noise_y_rho must be in [0, 1), got {self.noise_y_rho!r}")
-        check_settings(self.nu, self.quadrature, self.filter_rate, self.weight_power,
-                       self.modulation, nu_name="nu (extra integrations)")
+        check_settings(
+            self.nu,
+            self.quadrature,
+            self.filter_rate,
+            self.weight_power,
+            self.modulation,
+            nu_name="nu (extra integrations)",
+        )
         if self.backend not in ("vm", "jit", "auto"):
             raise InputError(f"backend must be 'vm', 'jit' or 'auto', got {self.backend!r}")
         if self.record is None:
@@ -129,7 +137,11 @@ class Experiment:
             return np.asarray(self.theta, dtype=float).reshape(-1)
         if self.record is not None:
             return None
-        return BENCHMARK_THETA.copy() if self.dof == 6 else random_chain_theta(int(self.dof), self.seed)
+        return (
+            BENCHMARK_THETA.copy()
+            if self.dof == 6
+            else random_chain_theta(int(self.dof), self.seed)
+        )
 
     def window_steps(self) -> int:
         return int(round(self.window / self.dt))
@@ -142,16 +154,28 @@ class Experiment:
             t, y, u, dt = check_record(*self.record)
             W = int(round(self.window / dt))
             if W + 1 > t.size:
-                raise InputError(f"window {self.window} s is longer than the record "
-                                 f"({t[-1] - t[0]:.6g} s)")
+                raise InputError(
+                    f"window {self.window} s is longer than the record ({t[-1] - t[0]:.6g} s)"
+                )
             if W < 8:
                 raise InputError(f"window {self.window} s is only {W} samples of {dt} s")
-            return t[:W + 1] - t[0], y[:W + 1], u[:W + 1]
+            return t[: W + 1] - t[0], y[: W + 1], u[: W + 1]
         th = self.true_theta() if theta is None else np.asarray(theta, dtype=float)
-        rec = benchmark_record(duration=self.window_steps() * self.dt, dt=self.dt,
-                               seed=self.seed, n=int(self.dof), theta=th)
+        rec = benchmark_record(
+            duration=self.window_steps() * self.dt,
+            dt=self.dt,
+            seed=self.seed,
+            n=int(self.dof),
+            theta=th,
+        )
         return rec.t, rec.x, rec.u
 
     def regressors(self) -> Regressors:
-        return _regressors(self.get_model(), int(self.nu), self.quadrature,
-                           float(self.filter_rate), float(self.weight_power), self.modulation)
+        return _regressors(
+            self.get_model(),
+            int(self.nu),
+            self.quadrature,
+            float(self.filter_rate),
+            float(self.weight_power),
+            self.modulation,
+        )

@@ -105,8 +105,14 @@ def run_seed(seed: int, i: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(int(seed), spawn_key=(int(i),))
 
 
-def monte_carlo(config: Experiment, runs: int, seed: int = 0, n_workers: int | None = None,
-                scheduler=None, progress: bool = True) -> MonteCarloResult:
+def monte_carlo(
+    config: Experiment,
+    runs: int,
+    seed: int = 0,
+    n_workers: int | None = None,
+    scheduler=None,
+    progress: bool = True,
+) -> MonteCarloResult:
     """Monte Carlo of the estimate over noise realisations.
 
     Parameters
@@ -181,9 +187,15 @@ def monte_carlo(config: Experiment, runs: int, seed: int = 0, n_workers: int | N
                     collect(*fut.result())
     if bar is not None:
         bar.close()
-    return MonteCarloResult(names=list(model.names), truth=config.true_theta(), theta=theta,
-                            truths=truths, seconds=time.perf_counter() - t0, n_workers=workers,
-                            seed=seed)
+    return MonteCarloResult(
+        names=list(model.names),
+        truth=config.true_theta(),
+        theta=theta,
+        truths=truths,
+        seconds=time.perf_counter() - t0,
+        n_workers=workers,
+        seed=seed,
+    )
 
 
 #: Runs per worker from which "auto" compiles the estimator (about 1.5 s of
@@ -213,8 +225,9 @@ def _run_dask(config, seed, runs, scheduler, collect):
     try:
         from distributed import Client, as_completed
     except ImportError:
-        raise InputError("Monte Carlo on a Dask cluster needs dask.distributed: "
-                         "pip install 'msd_casadi[dask]'") from None
+        raise InputError(
+            "Monte Carlo on a Dask cluster needs dask.distributed: pip install 'msd_casadi[dask]'"
+        ) from None
     own = not isinstance(scheduler, Client)
     if own:
         try:
@@ -226,8 +239,9 @@ def _run_dask(config, seed, runs, scheduler, collect):
     try:
         workers = max(1, len(client.scheduler_info().get("workers", {})))
         chunks = _chunks(runs, workers)
-        futs = client.map(_run_chunk, [config] * len(chunks), [seed] * len(chunks), chunks,
-                          pure=False)
+        futs = client.map(
+            _run_chunk, [config] * len(chunks), [seed] * len(chunks), chunks, pure=False
+        )
         for fut in as_completed(futs):
             collect(*fut.result())
     finally:
@@ -274,10 +288,16 @@ def _run_chunk(config: Experiment, seed: int, indices):
     """Estimates of runs ``indices``: ``(indices, theta (k, p), truths (k, p) or None)``."""
     t, x, u = _clean(config)
     model = config.get_model()
-    est = AlgebraicEstimator(model, window=config.window, extra_integrations=config.nu,
-                             quadrature=config.quadrature, backend=config.backend,
-                             filter_rate=config.filter_rate, weight_power=config.weight_power,
-                             modulation=config.modulation)
+    est = AlgebraicEstimator(
+        model,
+        window=config.window,
+        extra_integrations=config.nu,
+        quadrature=config.quadrature,
+        backend=config.backend,
+        filter_rate=config.filter_rate,
+        weight_power=config.weight_power,
+        modulation=config.modulation,
+    )
     p = model.n_params
     truth = config.true_theta()
     out = np.full((len(indices), p), np.nan)
@@ -337,8 +357,10 @@ class _Progress:
         fill = int(round(frac * self.width))
         el = time.perf_counter() - self.t0
         eta = f", {el / frac - el:.0f} s left" if 0 < frac < 1 else ""
-        self.stream.write(f"\rMonte Carlo [{'#' * fill}{'.' * (self.width - fill)}] "
-                          f"{self.done}/{self.total} runs, {el:.1f} s{eta}   ")
+        self.stream.write(
+            f"\rMonte Carlo [{'#' * fill}{'.' * (self.width - fill)}] "
+            f"{self.done}/{self.total} runs, {el:.1f} s{eta}   "
+        )
         self.stream.flush()
 
     def close(self):

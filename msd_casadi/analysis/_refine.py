@@ -109,16 +109,27 @@ def initial_state(model: Model, t, y, u, theta, oe: OutputErrorModel | None = No
     t, y, u = _check(model, t, y, u)
     oe = oe or OutputErrorModel(model, t, u)
     Ad, G1, G2 = oe.discretize(theta, sensitivities=False)
-    forced = oe.states(theta, np.zeros(oe.n_x), (Ad, G1, G2))[:, :model.n]
-    O = _powers(Ad, t.size)[:, :model.n, :]
-    H = sum(O[:, i, :].T @ O[:, i, :] for i in range(model.n))
-    g = np.einsum("kri,kr->i", O, y - forced)
+    forced = oe.states(theta, np.zeros(oe.n_x), (Ad, G1, G2))[:, : model.n]
+    Obs = _powers(Ad, t.size)[:, : model.n, :]
+    H = sum(Obs[:, i, :].T @ Obs[:, i, :] for i in range(model.n))
+    g = np.einsum("kri,kr->i", Obs, y - forced)
     return _inverse_scaled(H) @ g
 
 
-def refine(model: Model, t, y, u, theta0, x0=None, noise_y: float | None = None,
-           method: str = "gn", max_iter: int = 30, tol: float = 1e-10,
-           stat_tol: float = 0.1, lm_lambda: float = 1e-3) -> RefineResult:
+def refine(
+    model: Model,
+    t,
+    y,
+    u,
+    theta0,
+    x0=None,
+    noise_y: float | None = None,
+    method: str = "gn",
+    max_iter: int = 30,
+    tol: float = 1e-10,
+    stat_tol: float = 0.1,
+    lm_lambda: float = 1e-3,
+) -> RefineResult:
     """Output-error Gauss-Newton / Levenberg-Marquardt fit over a window.
 
     Parameters
@@ -177,8 +188,11 @@ def refine(model: Model, t, y, u, theta0, x0=None, noise_y: float | None = None,
     t, y, u = _check(model, t, y, u)
     oe = OutputErrorModel(model, t, u)
     th = model.check_theta(theta0).copy()
-    z0 = initial_state(model, t, y, u, th, oe) if x0 is None else \
-        np.asarray(x0, dtype=float).reshape(-1).copy()
+    z0 = (
+        initial_state(model, t, y, u, th, oe)
+        if x0 is None
+        else np.asarray(x0, dtype=float).reshape(-1).copy()
+    )
     if z0.size != oe.n_x:
         raise InputError(f"x0 has {z0.size} entries, expected {oe.n_x}")
     p = model.n_params
@@ -206,8 +220,10 @@ def refine(model: Model, t, y, u, theta0, x0=None, noise_y: float | None = None,
 
     dof = y.size - oe.n_w
     if dof <= 0:
-        raise InputError(f"{t.size} samples of {model.n} positions cannot determine "
-                         f"{oe.n_w} unknowns (parameters and initial state)")
+        raise InputError(
+            f"{t.size} samples of {model.n} positions cannot determine "
+            f"{oe.n_w} unknowns (parameters and initial state)"
+        )
     cost, H, g = evaluate(w)
     if H is None:
         raise InputError("the model cannot be simulated at theta0")
@@ -215,7 +231,7 @@ def refine(model: Model, t, y, u, theta0, x0=None, noise_y: float | None = None,
     lam = float(lm_lambda)
     converged = False
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (it: the iterations made, after the loop)
         d = np.sqrt(np.diag(H))
         d[d == 0] = 1.0
         Hs = H / np.outer(d, d)
@@ -228,8 +244,8 @@ def refine(model: Model, t, y, u, theta0, x0=None, noise_y: float | None = None,
             step = alpha * np.linalg.solve(Hs + damping * np.eye(Hs.shape[0]), gs) / d
             small = np.linalg.norm(step * d) <= tol * max(np.linalg.norm(ws), 1e-300)
             # the step's length in units of the predicted std of the unknowns
-            var = noise_y ** 2 if noise_y is not None else 2.0 * cost / max(dof, 1)
-            flat = float(step @ H @ step) <= stat_tol ** 2 * var
+            var = noise_y**2 if noise_y is not None else 2.0 * cost / max(dof, 1)
+            flat = float(step @ H @ step) <= stat_tol**2 * var
             if small or flat:
                 # the step no longer changes the estimate: take it, no new Jacobian
                 w = w + step
@@ -260,9 +276,19 @@ def refine(model: Model, t, y, u, theta0, x0=None, noise_y: float | None = None,
             lam = max(lam / 3.0, 1e-12)
 
     sigma = float(noise_y) if noise_y is not None else float(np.sqrt(2.0 * cost / max(dof, 1)))
-    cov_full = _inverse_scaled(H) * sigma ** 2
+    cov_full = _inverse_scaled(H) * sigma**2
     cov = cov_full[:p, :p]
-    return RefineResult(theta=w[:p].copy(), x0=w[p:].copy(), std=np.sqrt(np.diag(cov)),
-                        cov=cov, sigma=sigma, cost=cost, iterations=it, converged=converged,
-                        method=method, n_jacobian=n_jac[0], names=list(model.names),
-                        history=history)
+    return RefineResult(
+        theta=w[:p].copy(),
+        x0=w[p:].copy(),
+        std=np.sqrt(np.diag(cov)),
+        cov=cov,
+        sigma=sigma,
+        cost=cost,
+        iterations=it,
+        converged=converged,
+        method=method,
+        n_jacobian=n_jac[0],
+        names=list(model.names),
+        history=history,
+    )

@@ -56,8 +56,14 @@ from ..io import check_record
 from ..model import unit_of
 from ._experiment import Experiment
 
-__all__ = ["WindowSensitivity", "Prediction", "window_estimate_function", "window_sensitivity",
-           "predict", "ar1_acf"]
+__all__ = [
+    "WindowSensitivity",
+    "Prediction",
+    "window_estimate_function",
+    "window_sensitivity",
+    "predict",
+    "ar1_acf",
+]
 
 
 # -- the estimate as a Function of the record ----------------------------------
@@ -89,11 +95,22 @@ def window_estimate_function(reg: Regressors, N: int) -> ca.Function:
         S = reg.start(S, Y[:, s + 1], U[:, s + 1], s, h, T)
     K = N - 1 - reg.n_start
     s_idx = ca.DM(np.arange(reg.n_start, reg.n_start + K, dtype=float)).T
-    S_all = reg.step.mapaccum(K)(S, Y[:, reg.n_start + 1:], U[:, reg.n_start + 1:], s_idx,
-                                  ca.repmat(h, 1, K), ca.repmat(T, 1, K))
+    S_all = reg.step.mapaccum(K)(
+        S,
+        Y[:, reg.n_start + 1 :],
+        U[:, reg.n_start + 1 :],
+        s_idx,
+        ca.repmat(h, 1, K),
+        ca.repmat(T, 1, K),
+    )
     theta, rcond, resid = reg.solve(S_all[:, -1])
-    fn = ca.Function("msd_window_estimate", [Y, U, h, T], [theta, rcond, resid],
-                     ["Y", "U", "h", "T"], ["theta", "rcond", "residual"])
+    fn = ca.Function(
+        "msd_window_estimate",
+        [Y, U, h, T],
+        [theta, rcond, resid],
+        ["Y", "U", "h", "T"],
+        ["theta", "rcond", "residual"],
+    )
     _FN_CACHE[key] = fn
     return fn
 
@@ -190,8 +207,9 @@ def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> Wind
     theta, rcond, _ = fn(*args)
     theta = np.array(theta).ravel()
     if not np.all(np.isfinite(theta)):
-        raise InputError("the estimate on this record is not finite: the window does not excite "
-                         "every parameter")
+        raise InputError(
+            "the estimate on this record is not finite: the window does not excite every parameter"
+        )
     rev = fn.reverse(1)
     zeros = [ca.DM.zeros(1, 1), ca.DM.zeros(1, 1)]
     Jy = np.empty((p, N, reg.model.n))
@@ -202,8 +220,16 @@ def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> Wind
         out = rev(*args, theta, rcond, 0.0, seed, *zeros)
         Jy[j] = np.array(out[0]).T
         Ju[j] = np.array(out[1]).T
-    return WindowSensitivity(theta=theta, Jy=Jy, Ju=Ju, names=list(reg.model.names), dt=dt,
-                             T=float(T), rcond=float(rcond), seconds=time.perf_counter() - t0)
+    return WindowSensitivity(
+        theta=theta,
+        Jy=Jy,
+        Ju=Ju,
+        names=list(reg.model.names),
+        dt=dt,
+        T=float(T),
+        rcond=float(rcond),
+        seconds=time.perf_counter() - t0,
+    )
 
 
 # -- coloured noise ------------------------------------------------------------------
@@ -226,7 +252,12 @@ def _check_sigma(sigma):
 
 def _check_acf(acf):
     r = np.asarray(acf, dtype=float).reshape(-1)
-    if r.size == 0 or not np.all(np.isfinite(r)) or r[0] < 0 or np.any(np.abs(r) > r[0] * (1 + 1e-12)):
+    if (
+        r.size == 0
+        or not np.all(np.isfinite(r))
+        or r[0] < 0
+        or np.any(np.abs(r) > r[0] * (1 + 1e-12))
+    ):
         raise InputError("an autocorrelation needs finite values with r[0] >= |r[l]|")
     return r
 
@@ -236,13 +267,13 @@ def _coloured(J, r):
     matrix of ``r``, by FFT convolution of the rows of J_c with r."""
     p, N, nch = J.shape
     L = min(r.size, N)
-    kern = np.concatenate([r[L - 1:0:-1], r[:L]])  # lags -(L-1) .. L-1
+    kern = np.concatenate([r[L - 1 : 0 : -1], r[:L]])  # lags -(L-1) .. L-1
     nfft = 1 << int(np.ceil(np.log2(N + kern.size - 1)))
     Kf = np.fft.rfft(kern, nfft)
     cov = np.zeros((p, p))
     for c in range(nch):
         Jc = J[:, :, c]
-        JR = np.fft.irfft(np.fft.rfft(Jc, nfft, axis=1) * Kf, nfft, axis=1)[:, L - 1:L - 1 + N]
+        JR = np.fft.irfft(np.fft.rfft(Jc, nfft, axis=1) * Kf, nfft, axis=1)[:, L - 1 : L - 1 + N]
         cov += JR @ Jc.T
     return 0.5 * (cov + cov.T)
 
@@ -291,8 +322,10 @@ class Prediction:
         head = f"{'parameter':<16}{'estimate':>13}{'bias':>11}{'pred. std':>11}{'rel. std':>10}"
         lines = [head, "-" * len(head)]
         for j, nm in enumerate(self.names):
-            lines.append(f"{nm + ' [' + unit_of(nm) + ']':<16}{self.theta[j]:>13.6g}"
-                         f"{self.bias[j]:>11.2e}{self.std[j]:>11.2e}{self.rel_std[j]:>10.2e}")
+            lines.append(
+                f"{nm + ' [' + unit_of(nm) + ']':<16}{self.theta[j]:>13.6g}"
+                f"{self.bias[j]:>11.2e}{self.std[j]:>11.2e}{self.rel_std[j]:>10.2e}"
+            )
         return "\n".join(lines)
 
 
@@ -308,9 +341,18 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
     if sens is None:
         key = None
         if exp.record is None and exp.model is None:  # the benchmark: Jacobians kept
-            key = (exp.dof, exp.window, exp.dt, exp.nu, exp.quadrature, exp.filter_rate,
-                   exp.weight_power, exp.regressors().modulation, exp.seed,  # "auto" resolved
-                   None if exp.theta is None else tuple(exp.true_theta()))
+            key = (
+                exp.dof,
+                exp.window,
+                exp.dt,
+                exp.nu,
+                exp.quadrature,
+                exp.filter_rate,
+                exp.weight_power,
+                exp.regressors().modulation,
+                exp.seed,  # "auto" resolved
+                None if exp.theta is None else tuple(exp.true_theta()),
+            )
             sens = _SENS_CACHE.get(key)
         if sens is None:
             t, y, u = exp.clean_record()
@@ -327,5 +369,11 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
     else:
         cov = sens.covariance(np.sqrt(exp.noise_y**2 + var_q), exp.noise_u)
     truth = exp.true_theta()
-    return Prediction(names=sens.names, truth=truth, theta=sens.theta,
-                      std=np.sqrt(np.diag(cov)), cov=cov, sensitivity=sens)
+    return Prediction(
+        names=sens.names,
+        truth=truth,
+        theta=sens.theta,
+        std=np.sqrt(np.diag(cov)),
+        cov=cov,
+        sensitivity=sens,
+    )

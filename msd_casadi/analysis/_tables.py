@@ -11,13 +11,17 @@ import numpy as np
 from ..errors import InputError
 from ..model import GROUND, Element, Topology
 from ..plant import benchmark_record, multisine, simulate
+from ._experiment import Experiment
 from ._groups import group_max
 from ._montecarlo import monte_carlo
 from ._sensitivity import predict, window_estimate_function, window_sensitivity
-from ._experiment import Experiment
 
-__all__ = ["sensitivity_table", "format_sensitivity_table", "quantization_table",
-           "unmodelled_spring"]
+__all__ = [
+    "sensitivity_table",
+    "format_sensitivity_table",
+    "quantization_table",
+    "unmodelled_spring",
+]
 
 
 def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
@@ -37,9 +41,14 @@ def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
         t0 = time.perf_counter()
         pred = predict(exp, cache.get(key))
         cache[key] = pred.sensitivity
-        rows.append(dict(value=v, rel_bias=group_max(pred.names, pred.rel_bias),
-                         rel_std=group_max(pred.names, pred.rel_std),
-                         seconds=time.perf_counter() - t0))
+        rows.append(
+            dict(
+                value=v,
+                rel_bias=group_max(pred.names, pred.rel_bias),
+                rel_std=group_max(pred.names, pred.rel_std),
+                seconds=time.perf_counter() - t0,
+            )
+        )
     return rows
 
 
@@ -47,8 +56,13 @@ def format_sensitivity_table(rows, label: str) -> str:
     """Markdown table of :func:`sensitivity_table` (or of the other tables)."""
     keys = [k for k in ("m", "c", "k") if k in rows[0]["rel_bias"]]
     groups = [c for c in ("rel_bias", "rel_std", "mc_std", "mc_rms", "first_order") if c in rows[0]]
-    title = {"rel_bias": "bias", "rel_std": "std", "mc_std": "MC std", "mc_rms": "MC rms",
-             "first_order": "1st-order bias"}
+    title = {
+        "rel_bias": "bias",
+        "rel_std": "std",
+        "mc_std": "MC std",
+        "mc_rms": "MC rms",
+        "first_order": "1st-order bias",
+    }
     cols = [f"{title[c]} {k}" for c in groups for k in keys]
     if "residual" in rows[0]:
         cols.append("fit residual")
@@ -61,8 +75,9 @@ def format_sensitivity_table(rows, label: str) -> str:
     return "\n".join(lines)
 
 
-def quantization_table(experiment: Experiment, steps, runs: int = 50, seed: int = 0,
-                       n_workers: int | None = None) -> list[dict]:
+def quantization_table(
+    experiment: Experiment, steps, runs: int = 50, seed: int = 0, n_workers: int | None = None
+) -> list[dict]:
     """ADC quantisation of the positions: predicted std with the white-noise
     model (variance q^2 / 12) against a Monte Carlo of actual quantisation
     (random grid offset per run and channel, plus the experiment's own
@@ -77,11 +92,16 @@ def quantization_table(experiment: Experiment, steps, runs: int = 50, seed: int 
         pred = predict(exp, sens)
         sens = pred.sensitivity
         mc = monte_carlo(exp, runs=runs, seed=seed, n_workers=n_workers, progress=False)
-        rows.append(dict(value=q, rel_bias=group_max(pred.names, pred.rel_bias),
-                         rel_std=group_max(pred.names, pred.rel_std),
-                         mc_std=group_max(pred.names, mc.std / np.abs(pred.reference)),
-                         mc_rms=group_max(pred.names, mc.rel_rms),
-                         ratio=mc.std / pred.std))
+        rows.append(
+            dict(
+                value=q,
+                rel_bias=group_max(pred.names, pred.rel_bias),
+                rel_std=group_max(pred.names, pred.rel_std),
+                mc_std=group_max(pred.names, mc.std / np.abs(pred.reference)),
+                mc_rms=group_max(pred.names, mc.rel_rms),
+                ratio=mc.std / pred.std,
+            )
+        )
     return rows
 
 
@@ -114,16 +134,26 @@ def unmodelled_spring(experiment: Experiment, k_extra, between=(1, 3)) -> list[d
     names = sens.names
     for k in k_extra:
         elements = [Element("damper", i, GROUND, name=f"c{i + 1}") for i in range(n)]
-        elements += [Element("spring", i - 1 if i >= 1 else GROUND, i if i < n else GROUND,
-                             name=f"k{i + 1}") for i in range(n + 1)]
+        elements += [
+            Element("spring", i - 1 if i >= 1 else GROUND, i if i < n else GROUND, name=f"k{i + 1}")
+            for i in range(n + 1)
+        ]
         elements.append(Element("spring", a, b, value=float(k)))
         plant = Topology(n, elements=elements).build()
-        rec = simulate(plant, truth, t, lambda tt: multisine(tt, n, seed=exp.seed), x0=x0,
-                       oversample=8)
+        rec = simulate(
+            plant, truth, t, lambda tt: multisine(tt, n, seed=exp.seed), x0=x0, oversample=8
+        )
         th, _, resid = fn(rec.x.T, u.T, exp.dt / exp.window, exp.window)
         th = np.array(th).ravel()
         fo = sens.theta + sens.first_order(dy=rec.x - y0)
-        rows.append(dict(value=float(k), rel_bias=group_max(names, th / truth - 1),
-                         first_order=group_max(names, fo / truth - 1),
-                         residual=float(resid), theta=th, theta_first_order=fo))
+        rows.append(
+            dict(
+                value=float(k),
+                rel_bias=group_max(names, th / truth - 1),
+                first_order=group_max(names, fo / truth - 1),
+                residual=float(resid),
+                theta=th,
+                theta_first_order=fo,
+            )
+        )
     return rows

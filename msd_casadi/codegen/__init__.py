@@ -1,15 +1,43 @@
 """Static-memory C for firmware, generated from the estimator's (and the
 controller's) CasADi Functions, and the helpers that build and run it."""
 
-from ._build import (M4F_FLAGS, REPO_CODEGEN, STRICT_FLAGS, compile_firmware, compile_host,
-                     host_compiler, run_qemu, toolchain_missing)
-from ._controller import (controller_kernels, controller_sizes, reference_segment_function,
-                          write_controller_vectors)
+from ._build import (
+    M4F_FLAGS,
+    REPO_CODEGEN,
+    STRICT_FLAGS,
+    compile_firmware,
+    compile_host,
+    host_compiler,
+    run_qemu,
+    toolchain_missing,
+)
+from ._controller import (
+    controller_kernels,
+    controller_sizes,
+    reference_segment_function,
+    write_controller_vectors,
+)
 from ._generate import GeneratedModule, generate, kernel_sources, write_vectors
 from ._loops import BlockSolve, RowAccumulate, chain_block
 
-__all__ = ["M4F_FLAGS", "REPO_CODEGEN", "STRICT_FLAGS", "compile_firmware", "compile_host",
-           "host_compiler", "run_qemu", "toolchain_missing", "controller_kernels",
-           "controller_sizes", "reference_segment_function", "write_controller_vectors",
-           "GeneratedModule", "generate", "kernel_sources", "write_vectors", "BlockSolve",
-           "RowAccumulate", "chain_block"]
+__all__ = [
+    "M4F_FLAGS",
+    "REPO_CODEGEN",
+    "STRICT_FLAGS",
+    "compile_firmware",
+    "compile_host",
+    "host_compiler",
+    "run_qemu",
+    "toolchain_missing",
+    "controller_kernels",
+    "controller_sizes",
+    "reference_segment_function",
+    "write_controller_vectors",
+    "GeneratedModule",
+    "generate",
+    "kernel_sources",
+    "write_vectors",
+    "BlockSolve",
+    "RowAccumulate",
+    "chain_block",
+]

@@ -36,23 +36,35 @@ def reference_segment_function() -> ca.Function:
         for a in c[::-1]:
             acc = acc * s + float(a)
         return acc
+
     r = d * ca.if_else(s >= 1, 1, ca.if_else(inside, horner(coef[0]), 0))
     dr = d * ca.if_else(inside, horner(coef[1]), 0) / T
     ddr = d * ca.if_else(inside, horner(coef[2]), 0) / (T * T)
-    return ca.Function("msd_kernel_ref_segment", [t, t0, t1, d], [r, dr, ddr],
-                       ["t", "t_start", "t_end", "delta"], ["r", "dr", "ddr"])
+    return ca.Function(
+        "msd_kernel_ref_segment",
+        [t, t0, t1, d],
+        [r, dr, ddr],
+        ["t", "t_start", "t_end", "delta"],
+        ["r", "dr", "ddr"],
+    )
 
 
 def controller_kernels(model, integrals: int = 1) -> dict:
-    return {"gpi_step": gpi_function(model, integrals),
-            "gpi_transfer": gpi_transfer_function(model, integrals),
-            "ref_segment": reference_segment_function()}
+    return {
+        "gpi_step": gpi_function(model, integrals),
+        "gpi_transfer": gpi_transfer_function(model, integrals),
+        "ref_segment": reference_segment_function(),
+    }
 
 
 def controller_sizes(model, integrals: int = 1) -> dict:
     step = gpi_function(model, integrals)
-    return dict(CTRL_N_XI=step.nnz_in(0), CTRL_ORDER=integrals + 2,
-                CTRL_N_GAINS=step.nnz_in(7), MAX_SEGMENTS=MAX_SEGMENTS)
+    return dict(
+        CTRL_N_XI=step.nnz_in(0),
+        CTRL_ORDER=integrals + 2,
+        CTRL_N_GAINS=step.nnz_in(7),
+        MAX_SEGMENTS=MAX_SEGMENTS,
+    )
 
 
 CONTROLLER_H = """#ifndef {P}_CONTROLLER_H
@@ -325,8 +337,19 @@ int {p}_controller_update({p}_controller_t *c, {p}_real t, const {p}_real y[{P}_
 """
 
 
-def write_controller_vectors(path, model, gains, theta0, reference, t, y, *, theta_new=None,
-                             k_switch: int = -1, integrals: int = 1):
+def write_controller_vectors(
+    path,
+    model,
+    gains,
+    theta0,
+    reference,
+    t,
+    y,
+    *,
+    theta_new=None,
+    k_switch: int = -1,
+    integrals: int = 1,
+):
     """Run the controller's CasADi Functions over positions ``y`` (N, n) at
     times ``t`` with a :class:`msd_casadi.plant.Reference` and write what
     ``codegen/tests/controller_replay.c`` needs, as exact hexadecimal floats.
@@ -352,9 +375,14 @@ def write_controller_vectors(path, model, gains, theta0, reference, t, y, *, the
         U[k] = np.array(out[0]).ravel()
         xi = np.array(out[1]).ravel()
     segs = [(i, s) for i, chan in enumerate(reference.segments) for s in chan]
-    hx = lambda v: float(v).hex()
+
+    def hx(v):
+        return float(v).hex()
+
     with open(path, "w") as fh:
-        fh.write(f"msd-ctrl-vectors 1 {len(t)} {n} {m} {p} {integrals + 2} {len(segs)} {k_switch}\n")
+        fh.write(
+            f"msd-ctrl-vectors 1 {len(t)} {n} {m} {p} {integrals + 2} {len(segs)} {k_switch}\n"
+        )
         fh.write(hx(h) + "\n")
         fh.write(" ".join(hx(v) for v in K.T.ravel()) + "\n")  # gains[i * order + j] = K[j, i]
         fh.write(" ".join(hx(v) for v in np.asarray(theta0, dtype=float)) + "\n")

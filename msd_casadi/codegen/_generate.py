@@ -81,8 +81,10 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
         cwd = os.getcwd()
         os.chdir(tmp)
         try:
-            cg = ca.CodeGenerator("kernels.c", {"casadi_real": f"{prefix}_real",
-                                                "with_export": False, "with_header": False})
+            cg = ca.CodeGenerator(
+                "kernels.c",
+                {"casadi_real": f"{prefix}_real", "with_export": False, "with_header": False},
+            )
             for k in names:
                 cg.add(functions[k])
             cg.generate()
@@ -91,13 +93,18 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
             os.chdir(cwd)
     bodies = {}
     by_name = {fn.name(): k for k, fn in functions.items()}
-    for m in re.finditer(r"/\* (\w+):.*?\*/\nstatic int casadi_f(\d+)\(const casadi_real\*\* arg, "
-                         r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n\}\n",
-                         text, re.S):
+    for m in re.finditer(
+        r"/\* (\w+):.*?\*/\nstatic int casadi_f(\d+)\(const casadi_real\*\* arg, "
+        r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n\}\n",
+        text,
+        re.S,
+    ):
         if m.group(1) in by_name:
             bodies[by_name[m.group(1)]] = m.group(3)
     if sorted(bodies) != sorted(names):
-        raise RuntimeError(f"unexpected CasADi code generator output: found kernels {sorted(bodies)}")
+        raise RuntimeError(
+            f"unexpected CasADi code generator output: found kernels {sorted(bodies)}"
+        )
     out = []
     helpers = set()
     for k in names:
@@ -111,24 +118,32 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
         body = re.sub(r"\bcasadi_(sq|fabs)\(", rf"{prefix}_\1(", body)
         body = re.sub(r"\bcasadi_nan\b", f"(({prefix}_real)NAN)", body)  # math.h macro
         if re.search(r"\b(iw|w|mem)\b", body):
-            raise RuntimeError(f"kernel {k} uses CasADi work arrays; the wrapper does not provide them")
+            raise RuntimeError(
+                f"kernel {k} uses CasADi work arrays; the wrapper does not provide them"
+            )
         if re.search(r"\bcasadi_|arg\[\d+\]\?|res\[\d+\]!=0", body):
             raise RuntimeError(f"kernel {k} still references CasADi run-time code")
         if precision == "float":
             body = _float_literals(body)
         fn = functions[k]
         sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
-        doc = (f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
-               f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */")
+        doc = (
+            f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
+            f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */"
+        )
         out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
     unknown = helpers - {"sq", "fabs"}
     if unknown:
-        raise RuntimeError(f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide")
+        raise RuntimeError(
+            f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide"
+        )
     head = ""
     if "sq" in helpers:
         head += f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n"
     if "fabs" in helpers:  # no libm
-        head += f"static {prefix}_real {prefix}_fabs({prefix}_real x) {{ return x < 0 ? -x : x; }}\n"
+        head += (
+            f"static {prefix}_real {prefix}_fabs({prefix}_real x) {{ return x < 0 ? -x : x; }}\n"
+        )
     head += "\n" if head else ""
     return head + "\n".join(out)
 
@@ -139,19 +154,35 @@ _FLOAT_LIT = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(
 def _float_literals(body: str) -> str:
     """Suffix floating-point literals with ``f`` (no double arithmetic);
     magnitudes beyond the float range become the largest float."""
+
     def fix(m):
         return (m.group(1) if float(m.group(1)) < 3.4e38 else "3.40282347e+38") + "f"
+
     return _FLOAT_LIT.sub(fix, body)
 
 
-def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: int | None = None,
-             precision: str = "double", prefix: str = "msd", solve_every: int = 1,
-             extra_integrations: int | None = None, quadrature: str = "am4",
-             filter_rate: float | None = None, weight_power: float | None = None,
-             modulation: str | None = None, min_rcond: float = 1e-6, loop_chains: bool | None = None,
-             loop_accumulate: bool | None = None, chain_block: int = 16,
-             loop_solve: bool | None = None, acc_rows: int = 8,
-             controller: bool | None = None, integrals: int = 1) -> GeneratedModule:
+def generate(
+    model: Model | None = None,
+    out_dir: str = "msd_module",
+    *,
+    dof: int | None = None,
+    precision: str = "double",
+    prefix: str = "msd",
+    solve_every: int = 1,
+    extra_integrations: int | None = None,
+    quadrature: str = "am4",
+    filter_rate: float | None = None,
+    weight_power: float | None = None,
+    modulation: str | None = None,
+    min_rcond: float = 1e-6,
+    loop_chains: bool | None = None,
+    loop_accumulate: bool | None = None,
+    chain_block: int = 16,
+    loop_solve: bool | None = None,
+    acc_rows: int = 8,
+    controller: bool | None = None,
+    integrals: int = 1,
+) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
 
@@ -224,20 +255,32 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     if precision not in ("double", "float"):
         raise InputError(f"precision must be 'double' or 'float', got {precision!r}")
     if not _PREFIX_RE.fullmatch(prefix or ""):
-        raise InputError(f"prefix must be a lower-case C identifier of at most 16 characters, "
-                         f"got {prefix!r}")
+        raise InputError(
+            f"prefix must be a lower-case C identifier of at most 16 characters, got {prefix!r}"
+        )
     if int(solve_every) != solve_every or solve_every < 1:
         raise InputError(f"solve_every must be an integer >= 1, got {solve_every!r}")
     cfg = dict(DEFAULTS)
-    for key, val in (("extra_integrations", extra_integrations), ("filter_rate", filter_rate),
-                     ("weight_power", weight_power), ("modulation", modulation)):
+    for key, val in (
+        ("extra_integrations", extra_integrations),
+        ("filter_rate", filter_rate),
+        ("weight_power", weight_power),
+        ("modulation", modulation),
+    ):
         if val is not None:
             cfg[key] = val
     extra_integrations = cfg["extra_integrations"]
-    check_settings(extra_integrations, quadrature, cfg["filter_rate"], cfg["weight_power"],
-                   cfg["modulation"])
-    reg = _regressors(model, int(extra_integrations), quadrature, float(cfg["filter_rate"]),
-                      float(cfg["weight_power"]), cfg["modulation"])
+    check_settings(
+        extra_integrations, quadrature, cfg["filter_rate"], cfg["weight_power"], cfg["modulation"]
+    )
+    reg = _regressors(
+        model,
+        int(extra_integrations),
+        quadrature,
+        float(cfg["filter_rate"]),
+        float(cfg["weight_power"]),
+        cfg["modulation"],
+    )
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
     # sizes at which the loop forms pay (measured on the host, codegen/README.md): the
@@ -256,13 +299,22 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
             if loop_accumulate:
                 raise InputError(f"loop_accumulate: not available for this model ({loop_acc.why})")
             loop_acc = None
-    functions = {k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *chain_update)
-                 if k in reg.kernels}
+    functions = {
+        k: reg.kernels[k]
+        for k in ("init", "start", "rebuild_chain", *chain_update)
+        if k in reg.kernels
+    }
     chain_loop = ""
     if loop:
-        chain_loop, block_kernels = chain_loop_c(reg.kernels["integrand"],
-                                                 reg.kernels["advance_chain"], int(chain_block),
-                                                 reg.n_chains, reg.levels, prefix, prefix.upper())
+        chain_loop, block_kernels = chain_loop_c(
+            reg.kernels["integrand"],
+            reg.kernels["advance_chain"],
+            int(chain_block),
+            reg.n_chains,
+            reg.levels,
+            prefix,
+            prefix.upper(),
+        )
         functions.update(block_kernels)
     if loop_acc is not None:
         functions.update(loop_acc.functions())
@@ -279,8 +331,11 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         functions.update(block_solve.functions())
     else:
         functions["solve"] = reg.kernels["solve"]
-    extra_protos = "".join(f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res);\n"
-                           for k in functions if k not in _CORE_KERNELS)
+    extra_protos = "".join(
+        f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res);\n"
+        for k in functions
+        if k not in _CORE_KERNELS
+    )
     ctrl_sizes, ctrl_functions = {}, {}
     if controller is None:
         B = model.B
@@ -289,34 +344,72 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
         try:
             ctrl_functions = controller_kernels(model, integrals)
         except InputError as exc:
-            raise InputError(f"no controller for this model ({exc}); use controller=False") from None
+            raise InputError(
+                f"no controller for this model ({exc}); use controller=False"
+            ) from None
         ctrl_sizes = controller_sizes(model, integrals)
     kernels = kernel_sources(functions, prefix, precision)
     ctrl_kernels = kernel_sources(ctrl_functions, prefix, precision) if controller else ""
-    sizes = dict(N_DOF=model.n, N_INPUTS=model.n_inputs, N_PARAMS=model.n_params, N_Z=reg.n_z,
-                 N_CHAINS=reg.n_chains, N_LEVELS=reg.levels,
-                 N_HIST=reg.depth, N_A=reg.A_sparsity.nnz(), N_START=reg.n_start,
-                 SOLVE_EVERY=int(solve_every), FILTER_RATE=repr(reg.filter_rate),
-                 WEIGHT_POWER=repr(reg.weight_power), NU=reg.nu, MODULATION=reg.modulation)
-    description = "\n".join([model.key(), f"nu={extra_integrations}", f"quadrature={quadrature}",
-                             f"filter_rate={reg.filter_rate!r}", f"weight_power={reg.weight_power!r}",
-                             f"modulation={reg.modulation}",
-                             f"precision={precision}", f"prefix={prefix}", f"solve_every={solve_every}",
-                             f"min_rcond={min_rcond!r}", f"loop_chains={loop}",
-                             f"loop_accumulate={loop_acc is not None}", f"chain_block={chain_block}",
-                             f"loop_solve={block_solve is not None}", f"acc_rows={acc_rows}",
-                             f"controller={controller}", f"integrals={integrals}", ctrl_kernels,
-                             f"casadi={ca.__version__}",
-                             f"msd_casadi={__version__}", kernels])
+    sizes = dict(
+        N_DOF=model.n,
+        N_INPUTS=model.n_inputs,
+        N_PARAMS=model.n_params,
+        N_Z=reg.n_z,
+        N_CHAINS=reg.n_chains,
+        N_LEVELS=reg.levels,
+        N_HIST=reg.depth,
+        N_A=reg.A_sparsity.nnz(),
+        N_START=reg.n_start,
+        SOLVE_EVERY=int(solve_every),
+        FILTER_RATE=repr(reg.filter_rate),
+        WEIGHT_POWER=repr(reg.weight_power),
+        NU=reg.nu,
+        MODULATION=reg.modulation,
+    )
+    description = "\n".join(
+        [
+            model.key(),
+            f"nu={extra_integrations}",
+            f"quadrature={quadrature}",
+            f"filter_rate={reg.filter_rate!r}",
+            f"weight_power={reg.weight_power!r}",
+            f"modulation={reg.modulation}",
+            f"precision={precision}",
+            f"prefix={prefix}",
+            f"solve_every={solve_every}",
+            f"min_rcond={min_rcond!r}",
+            f"loop_chains={loop}",
+            f"loop_accumulate={loop_acc is not None}",
+            f"chain_block={chain_block}",
+            f"loop_solve={block_solve is not None}",
+            f"acc_rows={acc_rows}",
+            f"controller={controller}",
+            f"integrals={integrals}",
+            ctrl_kernels,
+            f"casadi={ca.__version__}",
+            f"msd_casadi={__version__}",
+            kernels,
+        ]
+    )
     digest = hashlib.sha256(description.encode()).hexdigest()[:16]
     os.makedirs(out_dir, exist_ok=True)
-    fmt = dict(p=prefix, P=P, real=real, digest=digest, version=__version__,
-               casadi=ca.__version__, names=", ".join(model.names), min_rcond=repr(float(min_rcond)),
-               lit="f" if precision == "float" else "", **sizes, **ctrl_sizes,
-               chain_loop=chain_loop, extra_protos=extra_protos,
-               acc_loop=loop_acc.c_code(prefix)
-               if loop_acc is not None else "",
-               solve_loop=block_solve.c_code(prefix) if block_solve is not None else "")
+    fmt = dict(
+        p=prefix,
+        P=P,
+        real=real,
+        digest=digest,
+        version=__version__,
+        casadi=ca.__version__,
+        names=", ".join(model.names),
+        min_rcond=repr(float(min_rcond)),
+        lit="f" if precision == "float" else "",
+        **sizes,
+        **ctrl_sizes,
+        chain_loop=chain_loop,
+        extra_protos=extra_protos,
+        acc_loop=loop_acc.c_code(prefix) if loop_acc is not None else "",
+        solve_loop=block_solve.c_code(prefix) if block_solve is not None else "",
+    )
     files = {
         f"{prefix}_config.h": _CONFIG_H,
         f"{prefix}_kernels.h": _KERNELS_H,
@@ -342,9 +435,15 @@ def generate(model: Model | None = None, out_dir: str = "msd_module", *, dof: in
     if controller:  # a file of its own: the estimator's size stays measurable alone
         kc = _KERNELS_C_HEAD.format(**fmt) + ctrl_kernels
         written.append(_write(out_dir, f"{prefix}_controller_kernels.c", kc))
-    return GeneratedModule(directory=os.path.abspath(out_dir), prefix=prefix, precision=precision,
-                           files=written, digest=digest, sizes=sizes,
-                           functions={**functions, **ctrl_functions})
+    return GeneratedModule(
+        directory=os.path.abspath(out_dir),
+        prefix=prefix,
+        precision=precision,
+        files=written,
+        digest=digest,
+        sizes=sizes,
+        functions={**functions, **ctrl_functions},
+    )
 
 
 def _drop_block(text: str, tag: str) -> str:
@@ -356,7 +455,9 @@ def _drop_block(text: str, tag: str) -> str:
 
 def _write(out_dir, name, text):
     path = os.path.join(out_dir, name)
-    text = re.sub(r"/\*(END )?(START|LOOP|UNROLL|ACCLOOP|ACCUNROLL|SOLVELOOP|SOLVEUNROLL|CTRL)\*/", "", text)
+    text = re.sub(
+        r"/\*(END )?(START|LOOP|UNROLL|ACCLOOP|ACCUNROLL|SOLVELOOP|SOLVEUNROLL|CTRL)\*/", "", text
+    )
     with open(path, "w") as fh:
         fh.write(text)
     return path
@@ -366,7 +467,9 @@ _BANNER = """/* Generated by msd_casadi {version} (CasADi {casadi}) -- do not ed
  * Description hash {digest}: regenerating the same description gives this same file. */
 """
 
-_CONFIG_H = _BANNER + """#ifndef {P}_CONFIG_H
+_CONFIG_H = (
+    _BANNER
+    + """#ifndef {P}_CONFIG_H
 #define {P}_CONFIG_H
 
 /** Real type of the module ({real} precision). */
@@ -402,8 +505,11 @@ typedef {real} {p}_real;
 
 #endif /* {P}_CONFIG_H */
 """
+)
 
-_KERNELS_H = _BANNER + """#ifndef {P}_KERNELS_H
+_KERNELS_H = (
+    _BANNER
+    + """#ifndef {P}_KERNELS_H
 #define {P}_KERNELS_H
 
 #include "{p}_config.h"
@@ -425,8 +531,11 @@ void {p}_kernel_ref_segment(const {p}_real **arg, {p}_real **res);
 /*END CTRL*/
 #endif /* {P}_KERNELS_H */
 """
+)
 
-_KERNELS_C_HEAD = _BANNER + """/* Kernels of the estimator (and controller), written by CasADi's code
+_KERNELS_C_HEAD = (
+    _BANNER
+    + """/* Kernels of the estimator (and controller), written by CasADi's code
  * generator from the Functions of msd_casadi.identification.Regressors.kernels
  * (and msd_casadi.control). */
 #include "{p}_kernels.h"
@@ -434,8 +543,11 @@ _KERNELS_C_HEAD = _BANNER + """/* Kernels of the estimator (and controller), wri
 #include <math.h>   /* NAN: a macro, no libm call */
 
 """
+)
 
-_ESTIMATOR_H = _BANNER + """#ifndef {P}_ESTIMATOR_H
+_ESTIMATOR_H = (
+    _BANNER
+    + """#ifndef {P}_ESTIMATOR_H
 #define {P}_ESTIMATOR_H
 
 /*
@@ -518,8 +630,11 @@ int {p}_estimator_parameters(const {p}_estimator_t *e, {p}_real theta[{P}_N_PARA
 
 #endif /* {P}_ESTIMATOR_H */
 """
+)
 
-_ESTIMATOR_C = _BANNER + """#include "{p}_estimator.h"
+_ESTIMATOR_C = (
+    _BANNER
+    + """#include "{p}_estimator.h"
 #include "{p}_kernels.h"
 
 #include <math.h>   /* isfinite: a macro, no libm call */
@@ -831,10 +946,19 @@ int {p}_estimator_parameters(const {p}_estimator_t *e, {p}_real theta[{P}_N_PARA
     return e == 0 ? 1.0{lit} : e->residual;
 }}
 """
+)
 
 
-def write_vectors(path, t, y, u, window: float | None = None, min_rcond: float = 1e-6,
-                  hold: bool = True, **estimator_kw) -> "np.ndarray":
+def write_vectors(
+    path,
+    t,
+    y,
+    u,
+    window: float | None = None,
+    min_rcond: float = 1e-6,
+    hold: bool = True,
+    **estimator_kw,
+) -> np.ndarray:
     """Run the Python estimator over a record and write what the C replay
     test needs: the samples and, per sample, the status and reported
     estimate, as exact hexadecimal floats.  Returns the reported estimates."""
@@ -846,11 +970,17 @@ def write_vectors(path, t, y, u, window: float | None = None, min_rcond: float =
     dt = est.dt
     with open(path, "w") as fh:
         fh.write(f"msd-vectors 1 {t.size} {y.shape[1]} {u.shape[1]} {est.model.n_params}\n")
-        fh.write(f"{float(dt).hex()} {float(window or 0.0).hex()} {float(min_rcond).hex()} "
-                 f"{int(hold)} 1\n")
+        fh.write(
+            f"{float(dt).hex()} {float(window or 0.0).hex()} {float(min_rcond).hex()} "
+            f"{int(hold)} 1\n"
+        )
         for k in range(t.size):
             st = 0 if H["status"][k] == READY else 1
             th = " ".join("nan" if not np.isfinite(v) else float(v).hex() for v in H["theta"][k])
-            fh.write(" ".join(float(v).hex() for v in y[k]) + " "
-                     + " ".join(float(v).hex() for v in u[k]) + f" {st} {th}\n")
+            fh.write(
+                " ".join(float(v).hex() for v in y[k])
+                + " "
+                + " ".join(float(v).hex() for v in u[k])
+                + f" {st} {th}\n"
+            )
     return H["theta"]

@@ -60,7 +60,7 @@ def chain_block(advance_chain: ca.Function, B: int, name: str) -> ca.Function:
         if _per_chain(nm):
             sym = ca.SX.sym(nm, k * B)
             for b in range(B):
-                calls[b].append(sym[b * k:(b + 1) * k])
+                calls[b].append(sym[b * k : (b + 1) * k])
         else:
             sym = ca.SX.sym(nm, advance_chain.sparsity_in(i))
             for b in range(B):
@@ -94,8 +94,9 @@ class RowAccumulate:
     c_next; G holds partial sums carried to later rows).
     """
 
-    def __init__(self, reg, prefix: str = "msd", max_runs: int = 8, check: int = 3,
-                 rows_per_call: int = 1):
+    def __init__(
+        self, reg, prefix: str = "msd", max_runs: int = 8, check: int = 3, rows_per_call: int = 1
+    ):
         self.ok, self.why = False, ""
         self.reg, self.prefix = reg, prefix
         acc = reg.kernels["accumulate"]
@@ -195,9 +196,12 @@ class RowAccumulate:
 
     def _build_rows(self, sym, fin, Gs, scal, prefix, max_runs):
         nA, nb = self.n_terms[0], self.n_terms[1]
-        where = lambda e: ("A", e) if e < nA else (("b", e - nA) if e < nA + nb else ("c", 0))
+
+        def where(e):
+            return ("A", e) if e < nA else (("b", e - nA) if e < nA + nb else ("c", 0))
+
         contrib = {}
-        for i, (terms, tab) in enumerate(self._terms):
+        for i, (_, tab) in enumerate(self._terms):
             for e in tab:
                 contrib.setdefault(e, []).append(i)
         self.classes, key_of, self.runs = [], {}, []
@@ -220,8 +224,9 @@ class RowAccumulate:
                     ins[nrm].append(k)
                     in_sym[nrm].append(a)
                     o = ("A", "b", "c").index(nrm)
-                    f = ca.substitute(fin[o][k], ca.vertcat(sym[nrm].nz[k], Gs[o][k]),
-                                      ca.vertcat(a, v))
+                    f = ca.substitute(
+                        fin[o][k], ca.vertcat(sym[nrm].nz[k], Gs[o][k]), ca.vertcat(a, v)
+                    )
                     outs[nrm + "_next"].append((k, f))
                 else:
                     outs["G"].append((e, v))
@@ -234,20 +239,38 @@ class RowAccumulate:
                 for j, gi in enumerate(loc[n]):
                     vv[gi] = lsym[n][j]
                 full[n] = vv
-            res = [ca.substitute(ca.vertcat(*[f for _, f in outs[n]]),
-                                 ca.vertcat(sym["z"], sym["x"], sym["u"]),
-                                 ca.vertcat(full["z"], full["x"], full["u"])) for n in outs]
+            res = [
+                ca.substitute(
+                    ca.vertcat(*[f for _, f in outs[n]]),
+                    ca.vertcat(sym["z"], sym["x"], sym["u"]),
+                    ca.vertcat(full["z"], full["x"], full["u"]),
+                )
+                for n in outs
+            ]
             in_names = ["z", "x", "u", *ins]
-            fn = ca.Function("row", [lsym["z"], lsym["x"], lsym["u"],
-                                     *[ca.vertcat(*in_sym[n]) for n in ins], *scal],
-                             res, [*in_names, *self.scalars], list(outs))
+            fn = ca.Function(
+                "row",
+                [lsym["z"], lsym["x"], lsym["u"], *[ca.vertcat(*in_sym[n]) for n in ins], *scal],
+                res,
+                [*in_names, *self.scalars],
+                list(outs),
+            )
             key = fn.serialize()
             if key not in key_of:
                 key_of[key] = len(self.classes)
-                self.classes.append(dict(fn=ca.Function(f"{prefix}_kernel_acc_row{len(self.classes)}",
-                                                        fn.sx_in(), fn.call(fn.sx_in()),
-                                                        fn.name_in(), fn.name_out()),
-                                         tin=[], tout=[]))
+                self.classes.append(
+                    dict(
+                        fn=ca.Function(
+                            f"{prefix}_kernel_acc_row{len(self.classes)}",
+                            fn.sx_in(),
+                            fn.call(fn.sx_in()),
+                            fn.name_in(),
+                            fn.name_out(),
+                        ),
+                        tin=[],
+                        tout=[],
+                    )
+                )
             c = key_of[key]
             C = self.classes[c]
             C["tin"].append([loc["z"], loc["x"], loc["u"], *[ins[n] for n in ins]])
@@ -261,13 +284,24 @@ class RowAccumulate:
             return
         self.run_start = []
         seen = [0] * len(self.classes)
-        for c, first, count in self.runs:
+        for c, _, count in self.runs:
             self.run_start.append(seen[c])
             seen[c] += count
         self.n_g = sum(self.n_terms)
 
-    _ARR = {"z": "z", "x": "x", "u": "u", "Gin": "G", "A": "A", "b": "b", "c": "c",
-            "G": "G", "A_next": "A_next", "b_next": "b_next", "c_next": "c_next"}
+    _ARR = {
+        "z": "z",
+        "x": "x",
+        "u": "u",
+        "Gin": "G",
+        "A": "A",
+        "b": "b",
+        "c": "c",
+        "G": "G",
+        "A_next": "A_next",
+        "b_next": "b_next",
+        "c_next": "c_next",
+    }
 
     def _block_rows(self, R, prefix, max_runs):
         """Calls of ``R`` consecutive rows of one class composed into one
@@ -282,9 +316,12 @@ class RowAccumulate:
                 ctx = _Ctx(tuple(set(self._ARR.values())))
                 scal = [ca.SX.sym(n) for n in fn.name_in()[nd:]]
                 for r in rows:
-                    args = [ca.vertcat(*[ctx.get(self._ARR[n], i) for i in idx]) if len(idx)
-                            else ca.SX(fn.sparsity_in(j))
-                            for j, (n, idx) in enumerate(zip(fn.name_in()[:nd], C["tin"][r]))]
+                    args = [
+                        ca.vertcat(*[ctx.get(self._ARR[n], i) for i in idx])
+                        if len(idx)
+                        else ca.SX(fn.sparsity_in(j))
+                        for j, (n, idx) in enumerate(zip(fn.name_in()[:nd], C["tin"][r]))
+                    ]
                     res = fn.call([*args, *scal])
                     for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
                         for k, i in enumerate(idx):
@@ -301,9 +338,13 @@ class RowAccumulate:
                     tin.append([ctx.ins[a][t] for t in order])
                 for a in outs:
                     outs[a].sort(key=lambda iv: iv[0])
-                f = ca.Function("blk", [*ins, *scal], [ca.vertcat(*[v for _, v in outs[a]]) for a in arr_out],
-                                [*arr_in, *fn.name_in()[nd:]],
-                                [a if a != "G" else "G_out" for a in arr_out])
+                f = ca.Function(
+                    "blk",
+                    [*ins, *scal],
+                    [ca.vertcat(*[v for _, v in outs[a]]) for a in arr_out],
+                    [*arr_in, *fn.name_in()[nd:]],
+                    [a if a != "G" else "G_out" for a in arr_out],
+                )
                 key = f.serialize()
                 if key not in key_of:
                     key_of[key] = len(classes)
@@ -319,30 +360,50 @@ class RowAccumulate:
             self.why = f"{len(runs)} runs of row blocks (> {max_runs})"
             return
         for k, C in enumerate(classes):
-            C["fn"] = ca.Function(f"{prefix}_kernel_acc_row{k}", C["fn"].sx_in(),
-                                  C["fn"].call(C["fn"].sx_in()), C["fn"].name_in(), C["fn"].name_out())
+            C["fn"] = ca.Function(
+                f"{prefix}_kernel_acc_row{k}",
+                C["fn"].sx_in(),
+                C["fn"].call(C["fn"].sx_in()),
+                C["fn"].name_in(),
+                C["fn"].name_out(),
+            )
         self.classes, self.runs = classes, runs
         self.run_start = []
         seen = [0] * len(classes)
-        for c, first, count in runs:
+        for c, _, count in runs:
             self.run_start.append(seen[c])
             seen[c] += count
 
     def _emulate(self, vals):
         """The loop, evaluated by CasADi and numpy in the C's order."""
         G = np.zeros(self.n_g)
-        V = {"z": vals["z"], "x": vals["x"], "u": vals["u"], "Gin": G, "G": G,
-             "A": vals["A"], "b": vals["b"], "c": vals["c"]}
-        out = {"G": G, "G_out": G, "A_next": np.zeros(self.n_terms[0]),
-               "b_next": np.zeros(self.n_terms[1]), "c_next": np.zeros(1)}
+        V = {
+            "z": vals["z"],
+            "x": vals["x"],
+            "u": vals["u"],
+            "Gin": G,
+            "G": G,
+            "A": vals["A"],
+            "b": vals["b"],
+            "c": vals["c"],
+        }
+        out = {
+            "G": G,
+            "G_out": G,
+            "A_next": np.zeros(self.n_terms[0]),
+            "b_next": np.zeros(self.n_terms[1]),
+            "c_next": np.zeros(1),
+        }
         scal = [vals[n] for n in self.scalars]
-        for (c, first, count), start in zip(self.runs, self.run_start):
+        for (c, _first, count), start in zip(self.runs, self.run_start):
             C = self.classes[c]
             fn = C["fn"]
             nd = len(C["tin"][0])
             for r in range(start, start + count):
-                args = [V[n][idx] if len(idx) else np.zeros(0)
-                        for n, idx in zip(fn.name_in()[:nd], C["tin"][r])]
+                args = [
+                    V[n][idx] if len(idx) else np.zeros(0)
+                    for n, idx in zip(fn.name_in()[:nd], C["tin"][r])
+                ]
                 res = fn.call([*args, *scal])
                 for n, idx, v in zip(fn.name_out(), C["tout"][r], res):
                     out[n][idx] = np.array(v).ravel()
@@ -351,7 +412,7 @@ class RowAccumulate:
     def _check(self, trials):
         rng = np.random.default_rng(12345)
         acc = self.acc
-        for trial in range(trials):
+        for _trial in range(trials):
             vals = {}
             for i, n in enumerate(self.sym_names):
                 k = acc.nnz_in(i)
@@ -393,19 +454,33 @@ class RowAccumulate:
         """C of ``static void <p>_accumulate(e, z, y, u, s, nb)``: the row
         loop, from bank ``e->bank`` into bank ``nb``."""
         real = f"{p}_real"
-        src = {"z": "z", "x": "y", "u": "u", "Gin": "G", "G": "G", "A": "e->A[e->bank]",
-               "b": "e->b[e->bank]", "c": "(&e->c[e->bank])", "G": "G", "G_out": "G", "A_next": "e->A[nb]",
-               "b_next": "e->b[nb]", "c_next": "(&e->c[nb])"}
+        src = {
+            "z": "z",
+            "x": "y",
+            "u": "u",
+            "Gin": "G",
+            "G": "G",
+            "A": "e->A[e->bank]",
+            "b": "e->b[e->bank]",
+            "c": "(&e->c[e->bank])",
+            "G_out": "G",
+            "A_next": "e->A[nb]",
+            "b_next": "e->b[nb]",
+            "c_next": "(&e->c[nb])",
+        }
         bufs, tables, body = {}, [], []
         loops = self._loops()
         for (c, first, count), start in zip(self.runs, self.run_start):
             body.append(f"    /* rows {first}..{first + count - 1} of P */")
-            body += loops[c].c_run(p, f"{p}_kernel_acc_row{c}", src, start, count, bufs, tables,
-                                   f"acc{c}_{start}")
+            body += loops[c].c_run(
+                p, f"{p}_kernel_acc_row{c}", src, start, count, bufs, tables, f"acc{c}_{start}"
+            )
         decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
         n_arg = max(lp.n_arg for lp in loops)
         n_res = max(lp.n_res for lp in loops)
-        return ("".join(tables) + f"""
+        return (
+            "".join(tables)
+            + f"""
 /* A += h P^T P (and b, c) one row of P at a time: each row kernel adds its
  * terms to the partial sums of the rows before it (in row order, as the
  * straight-line kernel sums them) and finishes the entries no later row
@@ -422,13 +497,24 @@ static void {p}_accumulate({p}_estimator_t *e, const {real} *z, const {real} *y,
     (void)y;
     (void)u;
     (void)sp;
-""" + "\n".join(body) + "\n}\n")
+"""
+            + "\n".join(body)
+            + "\n}\n"
+        )
+
 
 _WRAPPER_ARGS = {"x": "y", "u": "u", **SCALAR_ARGS}
 
 
-def chain_loop_c(integrand: ca.Function, advance_chain: ca.Function, B: int, n_chains: int,
-                 levels: int, p: str, P: str) -> tuple[str, dict]:
+def chain_loop_c(
+    integrand: ca.Function,
+    advance_chain: ca.Function,
+    B: int,
+    n_chains: int,
+    levels: int,
+    p: str,
+    P: str,
+) -> tuple[str, dict]:
     """C of the chain update as a loop over :func:`chain_block` kernels of
     ``B`` chains (and one of the remainder), and those kernels by name."""
     if advance_chain.name_out() != ["z_next", "f_next"]:
@@ -444,9 +530,12 @@ def chain_loop_c(integrand: ca.Function, advance_chain: ca.Function, B: int, n_c
     per_chain = integrand.name_out()
     if per_chain not in (["g"], ["g", "keep"]):
         raise ValueError(f"integrand outputs {per_chain}")
-    lines = [f"        /* {B} chains per call: code size independent of the model size */",
-             *[f"        {p}_real {nm}[{P}_N_CHAINS];" for nm in per_chain],
-             "        int c;", "        (void)k;"]
+    lines = [
+        f"        /* {B} chains per call: code size independent of the model size */",
+        *[f"        {p}_real {nm}[{P}_N_CHAINS];" for nm in per_chain],
+        "        int c;",
+        "        (void)k;",
+    ]
     for j, nm in enumerate(integrand.name_in()):
         lines.append(f"        arg[{j}] = {_WRAPPER_ARGS[nm]};")
     lines += [f"        res[{j}] = {nm};" for j, nm in enumerate(per_chain)]
@@ -462,17 +551,25 @@ def chain_loop_c(integrand: ca.Function, advance_chain: ca.Function, B: int, n_c
         else:
             src = _WRAPPER_ARGS[nm]
         lines.append(f"        arg[{j}] = {src};")
-    lines += ["        res[0] = e->z[1 - e->zbank];", "        res[1] = e->hist[next];",
-              f"        for (c = 0; c + {B} <= {P}_N_CHAINS; c += {B}) {{",
-              f"            {p}_kernel_advance_block(arg, res);"]
+    lines += [
+        "        res[0] = e->z[1 - e->zbank];",
+        "        res[1] = e->hist[next];",
+        f"        for (c = 0; c + {B} <= {P}_N_CHAINS; c += {B}) {{",
+        f"            {p}_kernel_advance_block(arg, res);",
+    ]
     lines += [f"            arg[{j}] += {B * s};" for j, s in step.items()]
-    lines += [f"            res[0] += {B * levels};", f"            res[1] += {B * levels};", "        }"]
+    lines += [
+        f"            res[0] += {B * levels};",
+        f"            res[1] += {B * levels};",
+        "        }",
+    ]
     if rem:
         lines.append(f"        {p}_kernel_advance_rem(arg, res);")
     return "\n".join(lines) + "\n", kernels
 
 
 # ---------------------------------------------------------------- the solve
+
 
 class _Ctx:
     """Values of the solve's arrays while one block is traced: reads of
@@ -482,11 +579,11 @@ class _Ctx:
     def __init__(self, arrays, formula=None, numeric=None):
         self.arrays = arrays
         self.formula = formula
-        self.numeric = numeric          # global values (straight-line/numeric trace)
+        self.numeric = numeric  # global values (straight-line/numeric trace)
         self.ins = {a: [] for a in arrays}
         self.syms = {a: [] for a in arrays}
         self.local = {}
-        self.outs = {}                  # (arr, i) -> value, in order of first write
+        self.outs = {}  # (arr, i) -> value, in order of first write
         self._fa = {}
 
     def get(self, arr, i):
@@ -553,7 +650,9 @@ class BlockSolve:
             if len(dep) != 1:
                 self.why = "full A entry not a function of one triu nonzero"
                 return
-            self.formula.append((dep[0], ca.Function("fa", [a1], [ca.substitute(A.nz[q], x[dep[0]], a1)])))
+            self.formula.append(
+                (dep[0], ca.Function("fa", [a1], [ca.substitute(A.nz[q], x[dep[0]], a1)]))
+            )
         best = None
         for q in periods:
             blocks = self._blocks(q)
@@ -590,7 +689,7 @@ class BlockSolve:
             return None
         starts = list(range(0, (p // q) * q, q))
         blocks = [list(range(s, min(s + q, p))) for s in starts]
-        blocks[-1] = list(range(starts[-1], p))      # the last block takes the remainder
+        blocks[-1] = list(range(starts[-1], p))  # the last block takes the remainder
         return blocks
 
     # -- the operations, per column (casadi_ldl, casadi_ldl_trs, _solve_expr)
@@ -642,7 +741,9 @@ class BlockSolve:
     def _trace_blocks(self, blocks):
         out = {}
         for phase in ("F", "B"):
-            seq = list(enumerate(blocks)) if phase == "F" else list(reversed(list(enumerate(blocks))))
+            seq = (
+                list(enumerate(blocks)) if phase == "F" else list(reversed(list(enumerate(blocks))))
+            )
             classes, key_of, runs = [], {}, []
             for j, cols in seq:
                 ctx = _Ctx(self.ARRAYS + ("Y",), self.formula)
@@ -696,14 +797,23 @@ class BlockSolve:
 
     # -- numeric emulation of the C loops, to check against the kernel -------
     def _emulate(self, Anz, bv, cv):
-        V = {"A": list(Anz), "b": list(bv), "LT": [None] * self.n_lt, "D": [None] * self.p,
-             "Y": [None] * self.p, "W": [None] * self.p, "ST": [None] * 2}
+        V = {
+            "A": list(Anz),
+            "b": list(bv),
+            "LT": [None] * self.n_lt,
+            "D": [None] * self.p,
+            "Y": [None] * self.p,
+            "W": [None] * self.p,
+            "ST": [None] * 2,
+        }
         for phase in ("F", "B"):
             T = self.trace[phase]
-            for k, j, count, start in T["runs"]:
+            for k, _j, count, start in T["runs"]:
                 C = T["classes"][k]
                 for r in range(start, start + count):
-                    args = [np.array([V[a][i] for i in idx]) for a, idx in zip(C["ins"], C["tin"][r])]
+                    args = [
+                        np.array([V[a][i] for i in idx]) for a, idx in zip(C["ins"], C["tin"][r])
+                    ]
                     res = C["fn"].call(args)
                     for a, idx, v in zip(C["outs"], C["tout"][r], res):
                         for i, x in zip(idx, np.array(v).ravel()):
@@ -733,8 +843,11 @@ class BlockSolve:
             bv, cv = rng.standard_normal(self.p), float(rng.uniform(1, 10))
             th_ref, rc_ref, rs_ref = solve(Anz, bv, cv)
             th, rc, rs = self._emulate(Anz, bv, cv)
-            if not (np.array_equal(np.array(th_ref).ravel(), th) and float(rc_ref) == rc
-                    and float(rs_ref) == rs):
+            if not (
+                np.array_equal(np.array(th_ref).ravel(), th)
+                and float(rc_ref) == rc
+                and float(rs_ref) == rs
+            ):
                 return False
         return True
 
@@ -746,16 +859,22 @@ class BlockSolve:
                 for k, C in enumerate(self.trace[phase]["classes"]):
                     ins = [(a, [t[j] for t in C["tin"]]) for j, a in enumerate(C["ins"])]
                     outs = [(a, [t[j] for t in C["tout"]]) for j, a in enumerate(C["outs"])]
-                    L[(phase, k)] = _Loop(C["fn"], f"{self.prefix}_kernel_solve_{phase}{k}", ins, outs)
+                    L[(phase, k)] = _Loop(
+                        C["fn"], f"{self.prefix}_kernel_solve_{phase}{k}", ins, outs
+                    )
             self._loop_cache = L
         return self._loop_cache
 
     def functions(self) -> dict:
         out = {f"solve_{ph}{k}": lp.fn for (ph, k), lp in self._loops().items()}
         J, residual, rcond, (b, th, c, st) = self._tail_kernel()
-        out["solve_tail"] = ca.Function(f"{self.prefix}_kernel_solve_tail", [b, th, c, st],
-                                        [rcond, residual], ["b", "theta", "c", "ST"],
-                                        ["rcond", "residual"])
+        out["solve_tail"] = ca.Function(
+            f"{self.prefix}_kernel_solve_tail",
+            [b, th, c, st],
+            [rcond, residual],
+            ["b", "theta", "c", "ST"],
+            ["rcond", "residual"],
+        )
         return out
 
     def c_code(self, p: str) -> str:
@@ -768,19 +887,36 @@ class BlockSolve:
         n_res = max(lp.n_res for lp in loops.values())
         for phase in ("F", "B"):
             T = self.trace[phase]
-            for k, j0, count, start in T["runs"]:
+            for k, _j0, count, start in T["runs"]:
                 C = T["classes"][k]
                 # arrays read and written at the same places go through buffers
-                alias = {a for j, a in enumerate(C["ins"]) if a in C["outs"]
-                         and any(set(ti[j]) & set(to[C["outs"].index(a)])
-                                 for ti, to in zip(C["tin"], C["tout"]))}
+                alias = {
+                    a
+                    for j, a in enumerate(C["ins"])
+                    if a in C["outs"]
+                    and any(
+                        set(ti[j]) & set(to[C["outs"].index(a)])
+                        for ti, to in zip(C["tin"], C["tout"])
+                    )
+                }
                 what = "factor, forward substitution" if phase == "F" else "back substitution"
                 body.append(f"    /* {what}: {count} block(s) of {self.q} pivots */")
-                body += loops[(phase, k)].c_run(p, f"{p}_kernel_solve_{phase}{k}", src, start, count,
-                                                bufs, tables, f"sv{phase}{k}_{start}", alias)
+                body += loops[(phase, k)].c_run(
+                    p,
+                    f"{p}_kernel_solve_{phase}{k}",
+                    src,
+                    start,
+                    count,
+                    bufs,
+                    tables,
+                    f"sv{phase}{k}_{start}",
+                    alias,
+                )
         tables.append(_c_table(f"{p}_sv_perm", [self.perm]))
         decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
-        return ("".join(tables) + f"""
+        return (
+            "".join(tables)
+            + f"""
 /* The normal equations solved by loops over block kernels: the operations of
  * the straight-line solve kernel (CasADi's LDL^T on its ordering, the
  * substitutions, the pivot figure), {self.q} pivots per block, bit for bit */
@@ -792,7 +928,9 @@ static void {p}_solve_blocks(const {real} *A, const {real} *b, const {real} *c,
     {real} *res[{max(n_res, 2)}];
     int r, k = 0;
     (void)k;
-""" + "\n".join(body) + f"""
+"""
+            + "\n".join(body)
+            + f"""
     for (k = 0; k < {self.p}; ++k) {{
         theta[{p}_sv_perm[0][k]] = W[k];
     }}
@@ -804,7 +942,8 @@ static void {p}_solve_blocks(const {real} *A, const {real} *b, const {real} *c,
     res[1] = residual;
     {p}_kernel_solve_tail(arg, res);
 }}
-""")
+"""
+        )
 
 
 def _affine_slots(rows, max_width=64):
@@ -873,7 +1012,7 @@ class _Loop:
         self.seg_in = [(_segments(r) if a is not None else None) for a, r in ins]
         self.seg_out = [_segments(r) for a, r in outs]
         new_in, args, names_in = [], [], []
-        for j, ((a, r), segs) in enumerate(zip(ins, self.seg_in)):
+        for j, ((_a, _r), segs) in enumerate(zip(ins, self.seg_in)):
             if segs is None:
                 s = ca.SX.sym(fn.name_in(j), fn.sparsity_in(j))
                 new_in.append(s)
@@ -891,7 +1030,7 @@ class _Loop:
         new_out, names_out = [], []
         for j, segs in enumerate(self.seg_out):
             for t0, ln, _ in segs:
-                new_out.append(res[j][t0:t0 + ln])
+                new_out.append(res[j][t0 : t0 + ln])
                 names_out.append(f"{fn.name_out(j)}_{t0}")
         self.fn = ca.Function(name, new_in, new_out, names_in, names_out)
         self.n_arg, self.n_res = len(new_in), len(new_out)
@@ -904,9 +1043,13 @@ class _Loop:
         alias = set(alias)
         for a_in, r_in in self.ins:
             for a_out, r_out in self.outs:
-                if a_in is not None and src[a_in] == src[a_out] and any(
-                        set(ri) & set(ro) for ri, ro in zip(r_in, r_out)):
+                if (
+                    a_in is not None
+                    and src[a_in] == src[a_out]
+                    and any(set(ri) & set(ro) for ri, ro in zip(r_in, r_out))
+                ):
                     alias |= {a_in, a_out}
+
         def bind(vec, items, segments, load):
             """Pointers ``vec[k]`` (arg or res) of the call: into the arrays where
             the run is affine in r and free of aliasing, else through a buffer
@@ -918,25 +1061,42 @@ class _Loop:
                     setup.append(f"    {vec}[{k}] = {rows};")
                     k += 1
                     continue
-                rows = rows[start:start + count]
+                rows = rows[start : start + count]
                 for t0, ln, contiguous in segs:
                     aff = _affine_slots([[r[t0]] for r in rows]) if contiguous else None
                     if aff is not None and a not in alias:
-                        pre.append(f"        {vec}[{k}] = {src[a]} + "
-                                   f"{_affine(aff[0][0], aff[0][1], start)};")
+                        pre.append(
+                            f"        {vec}[{k}] = {src[a]} + "
+                            f"{_affine(aff[0][0], aff[0][1], start)};"
+                        )
                     else:
                         b = f"{buf}{k}"
                         bufs[b] = max(bufs.get(b, 0), ln)
                         setup.append(f"    {vec}[{k}] = {b};")
-                        moves += _moves([r[t0:t0 + ln] for r in rows], f"{b}[{{t}}]",
-                                        f"{src[a]}[{{i}}]", start, p, tables, f"{tag}_{tab}{k}", load)
+                        moves += _moves(
+                            [r[t0 : t0 + ln] for r in rows],
+                            f"{b}[{{t}}]",
+                            f"{src[a]}[{{i}}]",
+                            start,
+                            p,
+                            tables,
+                            f"{tag}_{tab}{k}",
+                            load,
+                        )
                     k += 1
             return moves
 
         gather += bind("arg", self.ins, self.seg_in, True)
         scatter += bind("res", self.outs, self.seg_out, False)
-        return (setup + [f"    for (r = {start}; r < {start + count}; ++r) {{"] + pre + gather
-                + [f"        {kernel}(arg, res);"] + scatter + ["    }"])
+        return (
+            setup
+            + [f"    for (r = {start}; r < {start + count}; ++r) {{"]
+            + pre
+            + gather
+            + [f"        {kernel}(arg, res);"]
+            + scatter
+            + ["    }"]
+        )
 
 
 def _moves(rows, local, glob, start, p, tables, name, load):
@@ -951,5 +1111,8 @@ def _moves(rows, local, glob, start, p, tables, name, load):
         return out
     tables.append(_c_table(f"{p}_{name}", rows))
     lo, gl = local.format(t="k"), glob.format(i=f"{p}_{name}[r - {start}][k]")
-    return [f"        for (k = 0; k < {len(rows[0])}; ++k) {{",
-            f"            {lo} = {gl};" if load else f"            {gl} = {lo};", "        }"]
+    return [
+        f"        for (k = 0; k < {len(rows[0])}; ++k) {{",
+        f"            {lo} = {gl};" if load else f"            {gl} = {lo};",
+        "        }",
+    ]

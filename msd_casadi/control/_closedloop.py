@@ -84,8 +84,14 @@ from ._common import _check_theta
 from ._gains import Gains
 from ._gpi import GPIController, gpi_function, gpi_transfer_function
 
-__all__ = ["SwitchSettings", "ClosedLoopResult", "simulate_closed_loop", "zoh_discretize",
-           "tracking_rms", "max_force_step"]
+__all__ = [
+    "SwitchSettings",
+    "ClosedLoopResult",
+    "simulate_closed_loop",
+    "zoh_discretize",
+    "tracking_rms",
+    "max_force_step",
+]
 
 
 def zoh_discretize(A, B, dt):
@@ -243,7 +249,6 @@ def tracking_rms(t, e, t_from=0.0, t_to=None) -> float:
     return float(np.sqrt(np.mean(np.square(np.asarray(e)[sel]))))
 
 
-
 _LOOP_CACHE: dict = {}
 
 
@@ -276,18 +281,35 @@ def _loop_function(model: Model, q: int, Ad, Bd, K: int, transfer: bool) -> ca.F
     y = xp[:n] + ny
     ok_t = 1
     if transfer:
-        xi_t, _, ok_t = gpi_transfer_function(model, q)(xi, y, r, dr, ddr, u_ext, th_prev, th,
-                                                        k, h)
+        xi_t, _, ok_t = gpi_transfer_function(model, q)(xi, y, r, dr, ddr, u_ext, th_prev, th, k, h)
         xi_use = ca.if_else(bump, xi_t, xi)
     else:
         xi_use = xi
     u, xi_n, _, _, ok = gpi(xi_use, y, r, dr, ddr, u_ext, th, k, h)
     xp_n = ca.mtimes(ca.DM(Ad), xp) + ca.mtimes(ca.DM(Bd), u + nu)
     ins = [xp, xi, ny, nu, r, dr, ddr, u_ext, th_prev, th, bump, k, h]
-    names = ["xp", "xi", "ny", "nu", "r", "dr", "ddr", "u_ext", "theta_prev", "theta", "bump",
-             "k", "h"]
-    step = ca.Function("msd_loop_step", ins, [xp_n, xi_n, y, u, ok * ok_t], names,
-                       ["xp_next", "xi_next", "y", "u", "status"])
+    names = [
+        "xp",
+        "xi",
+        "ny",
+        "nu",
+        "r",
+        "dr",
+        "ddr",
+        "u_ext",
+        "theta_prev",
+        "theta",
+        "bump",
+        "k",
+        "h",
+    ]
+    step = ca.Function(
+        "msd_loop_step",
+        ins,
+        [xp_n, xi_n, y, u, ok * ok_t],
+        names,
+        ["xp_next", "xi_next", "y", "u", "status"],
+    )
     fn = step.mapaccum(f"msd_loop_{K}", K, 2)
     if len(_LOOP_CACHE) > 64:
         _LOOP_CACHE.clear()
@@ -295,14 +317,27 @@ def _loop_function(model: Model, q: int, Ad, Bd, K: int, transfer: bool) -> ca.F
     return fn
 
 
-def simulate_closed_loop(model: Model, theta, reference: Reference, gains: Gains,
-                         duration: float, *, dt: float = 1e-4, theta_control=None,
-                         adaptive: bool = False, x0=None, noise_y: float = 0.0,
-                         noise_u: float = 0.0, seed: int = 0, excitation=None,
-                         estimator_options: dict | None = None,
-                         switch: SwitchSettings | None = None, identify_after_switch: bool = False,
-                         identify_until: float | None = None,
-                         record_every: int = 10) -> ClosedLoopResult:
+def simulate_closed_loop(
+    model: Model,
+    theta,
+    reference: Reference,
+    gains: Gains,
+    duration: float,
+    *,
+    dt: float = 1e-4,
+    theta_control=None,
+    adaptive: bool = False,
+    x0=None,
+    noise_y: float = 0.0,
+    noise_u: float = 0.0,
+    seed: int = 0,
+    excitation=None,
+    estimator_options: dict | None = None,
+    switch: SwitchSettings | None = None,
+    identify_after_switch: bool = False,
+    identify_until: float | None = None,
+    record_every: int = 10,
+) -> ClosedLoopResult:
     """Run the sampled closed loop.
 
     Parameters
@@ -406,7 +441,7 @@ def simulate_closed_loop(model: Model, theta, reference: Reference, gains: Gains
     X = np.empty((N, 2 * n))
     Y = np.empty((N, n))
     U = np.empty((N, m))
-    TH = np.empty((N, p))           # parameters used at every sample
+    TH = np.empty((N, p))  # parameters used at every sample
     XI_in = np.empty((N, xi.size))  # controller state before every sample (before any transfer)
     TH_e = np.full((N, p), np.nan) if adaptive else None
 
@@ -442,17 +477,29 @@ def simulate_closed_loop(model: Model, theta, reference: Reference, gains: Gains
         TH_prev = np.vstack([th_last[None, :], TH[ks][:-1]])
         bump = np.any(TH[ks] != TH_prev, axis=1).astype(float)
         f = _loop_function(model, ctrl.integrals, Ad, Bd, K, bool(sw.bumpless and bump.any()))
-        xp_n, xi_n, yb, ub, ok = f(xp, xi, Ny[ks].T, Nu[ks].T, R[0, ks].T, R[1, ks].T,
-                                   R[2, ks].T, U_ext[ks].T, TH_prev.T, TH[ks].T, bump[None, :],
-                                   kg, dt)
+        xp_n, xi_n, yb, ub, ok = f(
+            xp,
+            xi,
+            Ny[ks].T,
+            Nu[ks].T,
+            R[0, ks].T,
+            R[1, ks].T,
+            R[2, ks].T,
+            U_ext[ks].T,
+            TH_prev.T,
+            TH[ks].T,
+            bump[None, :],
+            kg,
+            dt,
+        )
         if not np.all(np.array(ok) == 1):
             bad = int(ks[int(np.argmin(np.array(ok).ravel()))])
             raise InputError(f"non-finite controller input at t = {t[bad]:g} s; no force computed")
         xp_n, xi_n = np.array(xp_n), np.array(xi_n)
         X[k_a] = xp
-        X[k_a + 1:k_a + K] = xp_n[:, :K - 1].T
+        X[k_a + 1 : k_a + K] = xp_n[:, : K - 1].T
         XI_in[k_a] = xi
-        XI_in[k_a + 1:k_a + K] = xi_n[:, :K - 1].T
+        XI_in[k_a + 1 : k_a + K] = xi_n[:, : K - 1].T
         Y[ks], U[ks] = np.array(yb).T, np.array(ub).T
         xp, xi = xp_n[:, -1], xi_n[:, -1]
         th_last = TH[ks[-1]].copy()
@@ -494,29 +541,62 @@ def simulate_closed_loop(model: Model, theta, reference: Reference, gains: Gains
         # force step caused by the parameter change at each blend sample: the
         # previous sample's parameters from the same (untransferred) state
         kb = np.arange(k_switch, min(N, k_switch + n_blend))
-        u_old = np.array(gpi.map(kb.size)(XI_in[kb].T, Y[kb].T, R[0, kb].T, R[1, kb].T,
-                                          R[2, kb].T, U_ext[kb].T, TH[kb - 1].T,
-                                          kg, dt)[0]).T
+        u_old = np.array(
+            gpi.map(kb.size)(
+                XI_in[kb].T,
+                Y[kb].T,
+                R[0, kb].T,
+                R[1, kb].T,
+                R[2, kb].T,
+                U_ext[kb].T,
+                TH[kb - 1].T,
+                kg,
+                dt,
+            )[0]
+        ).T
         switch_step = float(np.max(np.abs(U[kb] - u_old)))
         ks_ = k_switch
-        u_id = np.array(gpi(XI_in[ks_], Y[ks_], R[0, ks_], R[1, ks_], R[2, ks_], U_ext[ks_], th_id,
-                            kg, dt)[0]).ravel()
+        u_id = np.array(
+            gpi(XI_in[ks_], Y[ks_], R[0, ks_], R[1, ks_], R[2, ks_], U_ext[ks_], th_id, kg, dt)[0]
+        ).ravel()
         du_naive = float(np.max(np.abs(u_id - u_old[0])))
         step_max = max_force_step(t, U, t[k_switch - 1], t[kb[-1]] + 0.05)
 
     rec = np.unique(np.r_[np.arange(0, N, record_every), N - 1])
-    settings = dict(dt=dt, duration=float(t[-1]), noise_y=noise_y, noise_u=noise_u, seed=seed,
-                    adaptive=adaptive, gains=gains.k.tolist(), excitation=excitation is not None,
-                    theta_control_initial=th_nom.tolist(),
-                    switch=dict(vars(sw)) if adaptive else None,
-                    estimator=dict(estimator_options or {}, window=est.window) if adaptive else None)
+    settings = dict(
+        dt=dt,
+        duration=float(t[-1]),
+        noise_y=noise_y,
+        noise_u=noise_u,
+        seed=seed,
+        adaptive=adaptive,
+        gains=gains.k.tolist(),
+        excitation=excitation is not None,
+        theta_control_initial=th_nom.tolist(),
+        switch=dict(vars(sw)) if adaptive else None,
+        estimator=dict(estimator_options or {}, window=est.window) if adaptive else None,
+    )
     return ClosedLoopResult(
-        t=t, x=X, y=Y, u=U, u_applied=U + Nu, ref=R, e=X[:, :n] - R[0], t_theta=t[rec],
-        theta_control=TH[rec], theta_estimate=None if TH_e is None else TH_e[rec],
-        t_ready=t_ready, t_settled=t_settled,
-        t_switch=None if k_switch is None else float(t[k_switch]), t_identified=t_ident,
+        t=t,
+        x=X,
+        y=Y,
+        u=U,
+        u_applied=U + Nu,
+        ref=R,
+        e=X[:, :n] - R[0],
+        t_theta=t[rec],
+        theta_control=TH[rec],
+        theta_estimate=None if TH_e is None else TH_e[rec],
+        t_ready=t_ready,
+        t_settled=t_settled,
+        t_switch=None if k_switch is None else float(t[k_switch]),
+        t_identified=t_ident,
         theta_identified=th_id,
-        du_naive=du_naive, switch_step=switch_step, force_step_max=step_max, settings=settings)
+        du_naive=du_naive,
+        switch_step=switch_step,
+        force_step_max=step_max,
+        settings=settings,
+    )
 
 
 def _physical(model, theta) -> bool:

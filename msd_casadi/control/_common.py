@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import casadi as ca
 import numpy as np
 
@@ -10,7 +9,6 @@ from ..errors import InputError
 from ..model import Model
 
 __all__ = ["MAX_POLE_DT"]
-
 
 
 #: Largest accepted ``|pole| * h`` (fastest closed-loop pole times the sample
@@ -35,8 +33,10 @@ def _check_flat(model: Model) -> np.ndarray:
     n, m = model.n, model.n_inputs
     B = model.B
     if m != n or np.linalg.matrix_rank(B) < n or np.linalg.cond(B) > 1e12:
-        raise InputError(f"the positions are flat outputs only when B is square and invertible; "
-                         f"this model has B of shape {B.shape} and rank {np.linalg.matrix_rank(B)}")
+        raise InputError(
+            f"the positions are flat outputs only when B is square and invertible; "
+            f"this model has B of shape {B.shape} and rank {np.linalg.matrix_rank(B)}"
+        )
     return np.linalg.inv(B)
 
 
@@ -49,8 +49,9 @@ def _check_theta(model: Model, theta) -> np.ndarray:
     except (TypeError, ValueError):
         raise InputError("theta must be a numeric vector") from None
     if th.size != model.n_params:
-        raise InputError(f"theta has {th.size} entries, the model has {model.n_params} "
-                         f"parameters {model.names}")
+        raise InputError(
+            f"theta has {th.size} entries, the model has {model.n_params} parameters {model.names}"
+        )
     if not np.all(np.isfinite(th)):
         raise InputError("theta contains NaN or Inf")
     M = model.matrices(th)[0]
@@ -77,8 +78,9 @@ def _ref(ref, n):
     except (TypeError, ValueError):
         raise InputError("ref must be a numeric array") from None
     if R.ndim != 2 or R.shape[0] < 3 or R.shape[1] != n:
-        raise InputError(f"ref must be (>=3, {n}): reference and its first two derivatives, "
-                         f"got shape {R.shape}")
+        raise InputError(
+            f"ref must be (>=3, {n}): reference and its first two derivatives, got shape {R.shape}"
+        )
     if not np.all(np.isfinite(R[:3])):
         raise InputError("ref contains NaN or Inf; no force computed")
     return R[:3]

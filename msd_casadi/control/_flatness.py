@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-
 import casadi as ca
 import numpy as np
 
@@ -53,15 +52,29 @@ class Flatness:
         self.model = model
         n, th = model.n, model.theta
         y, dy, ddy = ca.SX.sym("y", n), ca.SX.sym("dy", n), ca.SX.sym("ddy", n)
-        u = ca.mtimes(ca.DM(self.Binv), ca.mtimes(model.M, ddy) + ca.mtimes(model.C, dy)
-                      + ca.mtimes(model.K, y))
-        self.reverse = ca.Function("msd_flat_reverse", [th, y, dy, ddy], [ca.vertcat(y, dy), u],
-                                   ["theta", "y", "dy", "ddy"], ["x", "u"])
+        u = ca.mtimes(
+            ca.DM(self.Binv),
+            ca.mtimes(model.M, ddy) + ca.mtimes(model.C, dy) + ca.mtimes(model.K, y),
+        )
+        self.reverse = ca.Function(
+            "msd_flat_reverse",
+            [th, y, dy, ddy],
+            [ca.vertcat(y, dy), u],
+            ["theta", "y", "dy", "ddy"],
+            ["x", "u"],
+        )
         x, uu = ca.SX.sym("x", 2 * n), ca.SX.sym("u", model.n_inputs)
-        acc = ca.solve(model.M, ca.mtimes(ca.DM(model.B), uu) - ca.mtimes(model.C, x[n:])
-                       - ca.mtimes(model.K, x[:n]))
-        self.forward = ca.Function("msd_flat_forward", [th, x, uu], [x[:n], x[n:], acc],
-                                   ["theta", "x", "u"], ["y", "dy", "ddy"])
+        acc = ca.solve(
+            model.M,
+            ca.mtimes(ca.DM(model.B), uu) - ca.mtimes(model.C, x[n:]) - ca.mtimes(model.K, x[:n]),
+        )
+        self.forward = ca.Function(
+            "msd_flat_forward",
+            [th, x, uu],
+            [x[:n], x[n:], acc],
+            ["theta", "x", "u"],
+            ["y", "dy", "ddy"],
+        )
 
     def inputs(self, theta, Y) -> np.ndarray:
         """Inputs along a flat-output trajectory.
@@ -81,8 +94,9 @@ class Flatness:
         th = _check_theta(self.model, theta)
         Y = np.asarray(Y, dtype=float)
         if Y.ndim != 3 or Y.shape[0] < 3 or Y.shape[2] != self.model.n:
-            raise InputError(f"Y must be (>=3, N, {self.model.n}) (derivatives 0..2), "
-                             f"got shape {Y.shape}")
+            raise InputError(
+                f"Y must be (>=3, N, {self.model.n}) (derivatives 0..2), got shape {Y.shape}"
+            )
         N = Y.shape[1]
         f = self.reverse.map(N)
         _, u = f(th, Y[0].T, Y[1].T, Y[2].T)
@@ -122,9 +136,13 @@ def flat_function(model: Model) -> ca.Function:
     ok = _finite(y, dy, r, dr, ddr, th, ca.vec(k))
     v = ddr - k[1, :].T * (dy - dr) - k[0, :].T * (y - r)
     u = ca.mtimes(Binv, ca.mtimes(model.M, v) + ca.mtimes(model.C, dy) + ca.mtimes(model.K, y))
-    fn = ca.Function("msd_flat_step", [y, dy, r, dr, ddr, th, k],
-                     [ca.if_else(ok, u, ca.DM.nan(model.n_inputs)), ok],
-                     ["y", "dy", "r", "dr", "ddr", "theta", "k"], ["u", "status"])
+    fn = ca.Function(
+        "msd_flat_step",
+        [y, dy, r, dr, ddr, th, k],
+        [ca.if_else(ok, u, ca.DM.nan(model.n_inputs)), ok],
+        ["y", "dy", "r", "dr", "ddr", "theta", "k"],
+        ["u", "status"],
+    )
     _FN_CACHE[key] = fn
     return fn
 

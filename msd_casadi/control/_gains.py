@@ -73,16 +73,19 @@ def hurwitz_gains(poles, order: int, n: int) -> Gains:
     if P.ndim == 1:
         P = np.broadcast_to(P, (n, P.size))
     if P.ndim != 2 or P.shape != (n, order):
-        raise InputError(f"expected {order} poles (or {n} rows of {order}), got shape "
-                         f"{np.shape(poles)}")
+        raise InputError(
+            f"expected {order} poles (or {n} rows of {order}), got shape {np.shape(poles)}"
+        )
     if not np.all(np.isfinite(P)):
         raise InputError("poles contain NaN or Inf")
     k = np.zeros((order, n))
     for i, row in enumerate(P):
         for pole in row:
             if pole.real >= 0:
-                raise InputError(f"pole {pole:g} of channel {i + 1} is not in the open left half "
-                                 "plane: the closed loop would be unstable")
+                raise InputError(
+                    f"pole {pole:g} of channel {i + 1} is not in the open left half "
+                    "plane: the closed loop would be unstable"
+                )
         _check_conjugates(row, i)
         coeffs = np.poly(row)  # s^order + ... , highest first
         if np.max(np.abs(coeffs.imag)) > 1e-9 * np.max(np.abs(coeffs)):
@@ -97,8 +100,10 @@ def _check_conjugates(row, i):
         p = left.pop(0)
         match = [j for j, q in enumerate(left) if abs(q - np.conj(p)) <= 1e-9 * max(1.0, abs(p))]
         if not match:
-            raise InputError(f"complex pole {p:g} of channel {i + 1} has no conjugate "
-                             f"{np.conj(p):g}: the gains would not be real")
+            raise InputError(
+                f"complex pole {p:g} of channel {i + 1} has no conjugate "
+                f"{np.conj(p):g}: the gains would not be real"
+            )
         left.pop(match[0])
 
 
@@ -113,8 +118,9 @@ def _pair(zeta, omega_n):
     return [-zeta * omega_n + omega_n * root, -zeta * omega_n - omega_n * root]
 
 
-def gpi_gains(poles=None, *, zeta=None, omega_n=None, real_pole=None, n: int,
-              integrals: int = 1) -> Gains:
+def gpi_gains(
+    poles=None, *, zeta=None, omega_n=None, real_pole=None, n: int, integrals: int = 1
+) -> Gains:
     """Gains of the GPI controller: ``(s + p)^q (s^2 + 2 zeta omega_n s + omega_n^2)``.
 
     Parameters
@@ -185,12 +191,16 @@ def _check_gains(gains: Gains, order: int, n: int, dt: float | None):
     if not isinstance(gains, Gains):
         raise InputError("gains must be a Gains object (see gpi_gains, flat_gains)")
     if gains.order != order or gains.n != n:
-        raise InputError(f"gains are of order {gains.order} for {gains.n} channels; this "
-                         f"controller needs order {order} for {n} channels")
+        raise InputError(
+            f"gains are of order {gains.order} for {gains.n} channels; this "
+            f"controller needs order {order} for {n} channels"
+        )
     if dt is not None and gains.fastest * dt > MAX_POLE_DT:
-        raise InputError(f"the fastest closed-loop pole, {gains.fastest:.4g} rad/s, is too fast for "
-                         f"the sample time {dt:g} s (|pole| dt = {gains.fastest * dt:.3g} > "
-                         f"{MAX_POLE_DT}); sample faster or choose slower poles")
+        raise InputError(
+            f"the fastest closed-loop pole, {gains.fastest:.4g} rad/s, is too fast for "
+            f"the sample time {dt:g} s (|pole| dt = {gains.fastest * dt:.3g} > "
+            f"{MAX_POLE_DT}); sample faster or choose slower poles"
+        )
 
 
 def closed_loop_poles(model: Model, theta_plant, theta_control, gains: Gains) -> np.ndarray:

@@ -70,7 +70,6 @@ vector length or unphysical parameters into :class:`~msd_casadi.errors.InputErro
 
 from __future__ import annotations
 
-
 import casadi as ca
 import numpy as np
 
@@ -91,8 +90,16 @@ def _layout(n, m, q):
     for sz in sizes:
         off.append(off[-1] + sz)
     sl = [slice(a, b) for a, b in zip(off[:-1], off[1:])]
-    return dict(Su=sl[0], Sy=sl[1], Se=sl[2:2 + q], y_last=sl[2 + q], e_last=sl[3 + q],
-                y_init=sl[4 + q], started=sl[5 + q], size=off[-1])
+    return dict(
+        Su=sl[0],
+        Sy=sl[1],
+        Se=sl[2 : 2 + q],
+        y_last=sl[2 + q],
+        e_last=sl[3 + q],
+        y_init=sl[4 + q],
+        started=sl[5 + q],
+        size=off[-1],
+    )
 
 
 def gpi_function(model: Model, integrals: int = 1) -> ca.Function:
@@ -151,10 +158,13 @@ def gpi_function(model: Model, integrals: int = 1) -> ca.Function:
         w = w - kr[q - 1 - j] * Se_n[j]
     u = ca.mtimes(Binv, ca.mtimes(M, w) + ca.mtimes(C, v_hat) + ca.mtimes(K, y)) + u_ext
     xi_next = ca.vertcat(Su + h * u, Sy_n, *Se_n, y, e, y0, 1)
-    fn = ca.Function("msd_gpi_step", [xi, y, r, dr, ddr, u_ext, th, k, h],
-                     [ca.if_else(ok, u, ca.DM.nan(m)), ca.if_else(ok, xi_next, xi), v_hat, e, ok],
-                     ["xi", "y", "r", "dr", "ddr", "u_ext", "theta", "k", "h"],
-                     ["u", "xi_next", "v_hat", "e", "status"])
+    fn = ca.Function(
+        "msd_gpi_step",
+        [xi, y, r, dr, ddr, u_ext, th, k, h],
+        [ca.if_else(ok, u, ca.DM.nan(m)), ca.if_else(ok, xi_next, xi), v_hat, e, ok],
+        ["xi", "y", "r", "dr", "ddr", "u_ext", "theta", "k", "h"],
+        ["u", "xi_next", "v_hat", "e", "status"],
+    )
     _FN_CACHE[key] = fn
     return fn
 
@@ -200,12 +210,15 @@ def gpi_transfer_function(model: Model, integrals: int = 1) -> ca.Function:
     du = u_new - u_old
     shift = ca.solve(M_new, ca.mtimes(ca.DM(model.B), du)) / k[0, :].T
     inner = L["Se"][-1]
-    xi_new = ca.vertcat(xi[:inner.start], xi[inner] + shift, xi[inner.stop:])
+    xi_new = ca.vertcat(xi[: inner.start], xi[inner] + shift, xi[inner.stop :])
     ok = ok_old * ok_new * _finite(shift)
-    fn = ca.Function("msd_gpi_transfer", [xi, y, r, dr, ddr, u_ext, th_old, th_new, k, h],
-                     [ca.if_else(ok, xi_new, xi), du, ok],
-                     ["xi", "y", "r", "dr", "ddr", "u_ext", "theta_old", "theta_new", "k", "h"],
-                     ["xi_new", "du_naive", "status"])
+    fn = ca.Function(
+        "msd_gpi_transfer",
+        [xi, y, r, dr, ddr, u_ext, th_old, th_new, k, h],
+        [ca.if_else(ok, xi_new, xi), du, ok],
+        ["xi", "y", "r", "dr", "ddr", "u_ext", "theta_old", "theta_new", "k", "h"],
+        ["xi_new", "du_naive", "status"],
+    )
     _FN_CACHE[key] = fn
     return fn
 

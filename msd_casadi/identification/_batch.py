@@ -55,8 +55,12 @@ class BlockRunner:
         self.s[:] = np.arange(s0, s0 + self.K)
         self.h[0], self.T[0] = h, T
         self._eval()
-        return (self.S_next.copy(), self.theta[:K].copy(), self.rcond[:K].copy(),
-                self.resid[:K].copy())
+        return (
+            self.S_next.copy(),
+            self.theta[:K].copy(),
+            self.rcond[:K].copy(),
+            self.resid[:K].copy(),
+        )
 
 
 def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
@@ -71,21 +75,37 @@ def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
     S = ca.MX.sym("S", reg.n_state)
     X, U = ca.MX.sym("X", n, K), ca.MX.sym("U", m, K)
     s, h, T = ca.MX.sym("s", 1, K), ca.MX.sym("h"), ca.MX.sym("T")
-    S_all, th, rc, rs = reg.step_solve.mapaccum(K)(S, X, U, s, ca.repmat(h, 1, K),
-                                                   ca.repmat(T, 1, K))
+    S_all, th, rc, rs = reg.step_solve.mapaccum(K)(
+        S, X, U, s, ca.repmat(h, 1, K), ca.repmat(T, 1, K)
+    )
     opts = {}
     if jit:
         tmp = _jit_dir()
-        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True,
-                "jit_name": f"msd_block{K}",
-                "jit_options": {"compiler": c_compiler(), "flags": ["-O2"], "verbose": False,
-                                "directory": tmp}}
+        opts = {
+            "jit": True,
+            "compiler": "shell",
+            "jit_cleanup": True,
+            "jit_name": f"msd_block{K}",
+            "jit_options": {
+                "compiler": c_compiler(),
+                "flags": ["-O2"],
+                "verbose": False,
+                "directory": tmp,
+            },
+        }
     try:
-        fn = ca.Function(f"msd_est_block{K}", [S, X, U, s, h, T], [S_all[:, -1], th, rc, rs],
-                         ["S", "X", "U", "s", "h", "T"], ["S_next", "theta", "rcond", "residual"],
-                         opts)
+        fn = ca.Function(
+            f"msd_est_block{K}",
+            [S, X, U, s, h, T],
+            [S_all[:, -1], th, rc, rs],
+            ["S", "X", "U", "s", "h", "T"],
+            ["S_next", "theta", "rcond", "residual"],
+            opts,
+        )
     except RuntimeError as exc:  # compiler present but failing: use the VM
-        warnings.warn(f"JIT compilation failed, using CasADi's VM ({exc})", RuntimeWarning)
+        warnings.warn(
+            f"JIT compilation failed, using CasADi's VM ({exc})", RuntimeWarning, stacklevel=2
+        )
         return block_function(reg, K, False)
     _BLOCK_CACHE[key] = fn
     return fn

@@ -28,7 +28,6 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
 from ..errors import InputError
@@ -38,12 +37,21 @@ from ..toolchain import c_compiler
 from ._batch import BLOCK, BlockRunner, block_function
 from ._regressors import MODULATIONS, Regressors
 
-__all__ = ["AlgebraicEstimator", "StepResult", "WindowResult", "NOT_READY", "READY", "DEFAULTS", "PLAIN"]
+__all__ = [
+    "AlgebraicEstimator",
+    "StepResult",
+    "WindowResult",
+    "NOT_READY",
+    "READY",
+    "DEFAULTS",
+    "PLAIN",
+]
 
 #: Defaults of the real-time estimator (Python, batch and generated C); the
 #: study behind them is benchmarks/defaults_study.py (benchmarks/README.md).
-DEFAULTS = dict(extra_integrations=1, filter_rate=2 * np.pi * 10, weight_power=0.0,
-                modulation="auto")
+DEFAULTS = dict(
+    extra_integrations=1, filter_rate=2 * np.pi * 10, weight_power=0.0, modulation="auto"
+)
 #: The plain estimator of the paper's identity: pure integrators, no extra
 #: integration, unweighted rows (``AlgebraicEstimator(**PLAIN)``).
 PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0, modulation="tau2")
@@ -51,15 +59,27 @@ PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0, modulation
 NOT_READY = 0
 READY = 1
 
-def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
-                   modulation="tau2", nu_name: str = "extra_integrations"):
+
+def check_settings(
+    extra_integrations,
+    quadrature,
+    filter_rate,
+    weight_power,
+    modulation="tau2",
+    nu_name: str = "extra_integrations",
+):
     """Validate the estimator's settings (AlgebraicEstimator, the generated C,
     the sensitivity experiments); raises :class:`InputError` naming the
     problem."""
+
     def number(v):
         return isinstance(v, (int, float, np.integer, np.floating)) and bool(np.isfinite(v))
-    if not (number(extra_integrations) and int(extra_integrations) == extra_integrations
-            and extra_integrations >= 0):
+
+    if not (
+        number(extra_integrations)
+        and int(extra_integrations) == extra_integrations
+        and extra_integrations >= 0
+    ):
         raise InputError(f"{nu_name} must be an integer >= 0, got {extra_integrations!r}")
     if quadrature not in ("am4", "trapezoid"):
         raise InputError(f"quadrature must be 'am4' or 'trapezoid', got {quadrature!r}")
@@ -68,12 +88,14 @@ def check_settings(extra_integrations, quadrature, filter_rate, weight_power,
     if not (number(weight_power) and weight_power >= 0):
         raise InputError(f"weight_power must be a number >= 0, got {weight_power!r}")
     if modulation not in ("auto",) + MODULATIONS:
-        raise InputError(f"modulation must be 'auto' or one of {', '.join(map(repr, MODULATIONS))}, "
-                         f"got {modulation!r}")
+        raise InputError(
+            f"modulation must be 'auto' or one of {', '.join(map(repr, MODULATIONS))}, "
+            f"got {modulation!r}"
+        )
     if modulation == "exp" and filter_rate == 0:
-        raise InputError("modulation 'exp' takes its rate from the filters: it needs filter_rate > 0")
-
-
+        raise InputError(
+            "modulation 'exp' takes its rate from the filters: it needs filter_rate > 0"
+        )
 
 
 @dataclass(frozen=True)
@@ -227,14 +249,21 @@ class AlgebraicEstimator:
         the last sample).
     """
 
-    def __init__(self, model: Model | None = None, dt: float | None = None,
-                 window: float | None = None,
-                 extra_integrations: int = DEFAULTS["extra_integrations"],
-                 quadrature: str = "am4", min_rcond: float = 1e-6,
-                 time_scale: float | None = None, hold: bool = True, backend: str = "auto",
-                 filter_rate: float = DEFAULTS["filter_rate"],
-                 weight_power: float = DEFAULTS["weight_power"],
-                 modulation: str = DEFAULTS["modulation"]):
+    def __init__(
+        self,
+        model: Model | None = None,
+        dt: float | None = None,
+        window: float | None = None,
+        extra_integrations: int = DEFAULTS["extra_integrations"],
+        quadrature: str = "am4",
+        min_rcond: float = 1e-6,
+        time_scale: float | None = None,
+        hold: bool = True,
+        backend: str = "auto",
+        filter_rate: float = DEFAULTS["filter_rate"],
+        weight_power: float = DEFAULTS["weight_power"],
+        modulation: str = DEFAULTS["modulation"],
+    ):
         if window is not None and not (np.isfinite(window) and window > 0):
             raise InputError(f"window must be a positive number of seconds, got {window!r}")
         if dt is not None and not (np.isfinite(dt) and dt > 0):
@@ -267,8 +296,14 @@ class AlgebraicEstimator:
     # -- configuration ------------------------------------------------------
     def _setup(self, model: Model):
         self.model = model
-        self._reg = _regressors(model, self.extra_integrations, self.quadrature,
-                                self.filter_rate, self.weight_power, self.modulation)
+        self._reg = _regressors(
+            model,
+            self.extra_integrations,
+            self.quadrature,
+            self.filter_rate,
+            self.weight_power,
+            self.modulation,
+        )
 
     @property
     def regressors(self) -> Regressors:
@@ -289,15 +324,18 @@ class AlgebraicEstimator:
         W = int(round(self.window / dt))
         need = self.regressors.n_start + 2
         if W < need:
-            raise InputError(f"window {self.window} s is only {W} samples of {dt} s; "
-                             f"it needs at least {need}")
+            raise InputError(
+                f"window {self.window} s is only {W} samples of {dt} s; it needs at least {need}"
+            )
         return W
 
     def _ensure_model(self, n_y, n_u):
         if self.model is None:
             if n_y != n_u:
-                raise InputError(f"{n_y} positions but {n_u} forces: the default chain model "
-                                 "needs one force per carriage (pass a model otherwise)")
+                raise InputError(
+                    f"{n_y} positions but {n_u} forces: the default chain model "
+                    "needs one force per carriage (pass a model otherwise)"
+                )
             self._setup(chain(n_y))
         m = self.model
         if n_y != m.n:
@@ -339,9 +377,17 @@ class AlgebraicEstimator:
         st = self._stream
         if st is None:
             runner = BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
-            st = self._stream = dict(k=0, s=0, window=0, S=None, restart=False, runner=runner,
-                                     policy=_Policy(p, self.hold), W=self._window_steps(self.dt),
-                                     t_start=0.0)
+            st = self._stream = dict(
+                k=0,
+                s=0,
+                window=0,
+                S=None,
+                restart=False,
+                runner=runner,
+                policy=_Policy(p, self.hold),
+                W=self._window_steps(self.dt),
+                t_start=0.0,
+            )
             st["S"] = np.array(reg.init(y, u)).ravel()
             return self._stream_report(np.full(p, np.nan), 0.0, False)
         st["k"] += 1
@@ -359,8 +405,9 @@ class AlgebraicEstimator:
             theta = np.array(theta).ravel()
             rcond, resid = float(rcond), float(resid)
         else:  # the same step_solve, through the buffer interface (no conversions)
-            S, theta, rc, rs = st["runner"](st["S"], y[None, :], u[None, :], st["s"],
-                                              self.dt / self.T, self.T)
+            S, theta, rc, rs = st["runner"](
+                st["S"], y[None, :], u[None, :], st["s"], self.dt / self.T, self.T
+            )
             st["S"], theta, rcond, resid = S, theta[0], float(rc[0]), float(rs[0])
         st["s"] += 1
         ready = bool(self._ready(np.array([rcond]), np.array([resid]), theta[None, :])[0])
@@ -369,9 +416,14 @@ class AlgebraicEstimator:
             last = self._close_stream_window()
             st["S"] = np.array(reg.init(y, u)).ravel()
             st["t_start"] = t
-            res = StepResult(t=res.t, theta=last.copy() if last is not None else res.theta,
-                             status=READY if last is not None else NOT_READY, rcond=rcond,
-                             theta_window=res.theta_window, window=res.window)
+            res = StepResult(
+                t=res.t,
+                theta=last.copy() if last is not None else res.theta,
+                status=READY if last is not None else NOT_READY,
+                rcond=rcond,
+                theta_window=res.theta_window,
+                window=res.window,
+            )
         return res
 
     def _close_stream_window(self):
@@ -383,11 +435,17 @@ class AlgebraicEstimator:
     def _stream_report(self, theta, rcond, ready) -> StepResult:
         st = self._stream
         rep, status, win = st["policy"].block(theta[None, :], np.array([ready]))
-        return StepResult(t=st["k"] * self.dt, theta=rep[0], status=int(status[0]),
-                          rcond=rcond, theta_window=win[0], window=st["window"])
+        return StepResult(
+            t=st["k"] * self.dt,
+            theta=rep[0],
+            status=int(status[0]),
+            rcond=rcond,
+            theta_window=win[0],
+            window=st["window"],
+        )
 
     # -- batch ------------------------------------------------------------------
-    def fit(self, t, y, u, record_every: int = 1) -> "AlgebraicEstimator":
+    def fit(self, t, y, u, record_every: int = 1) -> AlgebraicEstimator:
         """Run the estimator over a whole record.
 
         Parameters
@@ -454,31 +512,49 @@ class AlgebraicEstimator:
             for s in range(n_st):
                 S = np.array(reg.start(S, y[a + s + 1], u[a + s + 1], s, h, T)).ravel()
                 th, rc, rs = reg.solve(S)
-                consume(a + s + 1, np.array(th).reshape(1, p), np.array([float(rc)]),
-                        np.array([float(rs)]))
+                consume(
+                    a + s + 1,
+                    np.array(th).reshape(1, p),
+                    np.array([float(rc)]),
+                    np.array([float(rs)]),
+                )
             k = a + n_st + 1
             while k <= b:
                 K = min(BLOCK, b - k + 1)
-                S, th, rc, rs = runner(S, y[k:k + K], u[k:k + K], k - a - 1, h, T)
+                S, th, rc, rs = runner(S, y[k : k + K], u[k : k + K], k - a - 1, h, T)
                 consume(k, th, rc, rs)
                 k += K
             complete = W is not None and b == a + W
             if complete or w_idx == len(starts) - 1:
-                windows.append(WindowResult(t_start=t[a] - t[0], t_end=t[b] - t[0],
-                                            theta=win["theta"].copy(), rcond=win["rcond"],
-                                            ready=bool(np.isfinite(win["theta"]).all()),
-                                            t_ready=win["t_ready"]))
+                windows.append(
+                    WindowResult(
+                        t_start=t[a] - t[0],
+                        t_end=t[b] - t[0],
+                        theta=win["theta"].copy(),
+                        rcond=win["rcond"],
+                        ready=bool(np.isfinite(win["theta"]).all()),
+                        t_ready=win["t_ready"],
+                    )
+                )
             if complete:
                 last = policy.end_window()
                 if last is not None:  # the boundary sample reports the closed window
                     status[b] = READY
                     if keep[b]:
                         kept_theta[kept_pos[b]] = last
-        self.history_ = dict(t=t - t[0], status=status, rcond=rcond, residual=resid,
-                             t_theta=(t - t[0])[keep], theta=kept_theta)
+        self.history_ = dict(
+            t=t - t[0],
+            status=status,
+            rcond=rcond,
+            residual=resid,
+            t_theta=(t - t[0])[keep],
+            theta=kept_theta,
+        )
         self.theta_ = kept_theta[-1].copy()
         self.status_ = "ok" if status[-1] == READY else "not_ready"
-        self.t_ready_ = float(t[np.argmax(status == READY)] - t[0]) if (status == READY).any() else None
+        self.t_ready_ = (
+            float(t[np.argmax(status == READY)] - t[0]) if (status == READY).any() else None
+        )
         self.rcond_ = float(rcond[-1])
         self.windows_ = windows
         return self
@@ -495,8 +571,11 @@ class AlgebraicEstimator:
         use_jit = self.backend == "jit" or (self.backend == "auto" and N > 200_000)
         if use_jit and c_compiler() is None:
             if self.backend == "jit":
-                warnings.warn("no C compiler found: batch evaluation falls back to CasADi's VM",
-                              RuntimeWarning, stacklevel=3)
+                warnings.warn(
+                    "no C compiler found: batch evaluation falls back to CasADi's VM",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
             use_jit = False
         return block_function(reg, BLOCK, use_jit)
 
@@ -505,8 +584,14 @@ class AlgebraicEstimator:
         """The fitted result as a JSON-ready dictionary (see the CLI)."""
         if not hasattr(self, "theta_"):
             raise RuntimeError("call fit() first")
-        params = self.model.split(np.nan_to_num(self.theta_, nan=0.0)) if self.status_ == "ok" \
-            else {k: [None] * len(v) for k, v in self.model.split(np.zeros(self.model.n_params)).items()}
+        params = (
+            self.model.split(np.nan_to_num(self.theta_, nan=0.0))
+            if self.status_ == "ok"
+            else {
+                k: [None] * len(v)
+                for k, v in self.model.split(np.zeros(self.model.n_params)).items()
+            }
+        )
         return {
             "parameters": params,
             "names": list(self.model.names),
@@ -515,18 +600,31 @@ class AlgebraicEstimator:
             "condition": (1.0 / self.rcond_) if self.rcond_ > 0 else None,
             "rcond": self.rcond_,
             "residual": float(self.history_["residual"][-1]),
-            "windows": [dict(t_start=w.t_start, t_end=w.t_end, ready=w.ready,
-                             t_ready=w.t_ready, rcond=w.rcond,
-                             theta=[float(v) if np.isfinite(v) else None for v in w.theta])
-                        for w in self.windows_],
+            "windows": [
+                dict(
+                    t_start=w.t_start,
+                    t_end=w.t_end,
+                    ready=w.ready,
+                    t_ready=w.t_ready,
+                    rcond=w.rcond,
+                    theta=[float(v) if np.isfinite(v) else None for v in w.theta],
+                )
+                for w in self.windows_
+            ],
         }
 
 
 _REG_CACHE: dict = {}
 
 
-def _regressors(model: Model, nu: int, quadrature: str, filter_rate: float = 0.0,
-                weight_power: float = 0.0, modulation: str = "tau2") -> Regressors:
+def _regressors(
+    model: Model,
+    nu: int,
+    quadrature: str,
+    filter_rate: float = 0.0,
+    weight_power: float = 0.0,
+    modulation: str = "tau2",
+) -> Regressors:
     """Regressors of a model, built once per model structure and settings
     (modulation "auto": "exp" with filters, "tau2" without)."""
     if modulation == "auto":
@@ -534,6 +632,7 @@ def _regressors(model: Model, nu: int, quadrature: str, filter_rate: float = 0.0
     key = (model.key(), nu, quadrature, float(filter_rate), float(weight_power), modulation)
     reg = _REG_CACHE.get(key)
     if reg is None:
-        reg = _REG_CACHE[key] = Regressors(model, nu, quadrature, filter_rate, weight_power,
-                                           modulation=modulation)
+        reg = _REG_CACHE[key] = Regressors(
+            model, nu, quadrature, filter_rate, weight_power, modulation=modulation
+        )
     return reg

@@ -169,9 +169,16 @@ class Regressors:
         functions above are these kernels composed on one state vector S.
     """
 
-    def __init__(self, model: Model, nu: int = 0, quadrature: str = "am4",
-                 filter_rate: float = 0.0, weight_power: float = 0.0, weight_floor: float = 0.1,
-                 modulation: str = "tau2"):
+    def __init__(
+        self,
+        model: Model,
+        nu: int = 0,
+        quadrature: str = "am4",
+        filter_rate: float = 0.0,
+        weight_power: float = 0.0,
+        weight_floor: float = 0.1,
+        modulation: str = "tau2",
+    ):
         if int(nu) != nu or nu < 0:
             raise ValueError(f"extra integrations nu must be an integer >= 0, got {nu!r}")
         if quadrature not in QUADRATURES:
@@ -202,16 +209,20 @@ class Regressors:
         if self.filter_rate == 0:
             # integral layout: one chain per tau^k x_i (k = 0, 1, 2) and per tau^2 u_i
             self.layout_kind = "integral"
-            self.chains = ([("x", i, k, L) for i in range(n) for k in range(3)]
-                           + [("u", i, 2, L) for i in range(m)])
+            self.chains = [("x", i, k, L) for i in range(n) for k in range(3)] + [
+                ("u", i, 2, L) for i in range(m)
+            ]
             self.levels = L
         elif modulation == "exp":
             # modulated layout: per position a chain of x_i (L levels) and one of
             # E x_i (L + 1 levels; F^j[tau E x] from F^j and F^(j+1)), per force
             # one chain of phi u_i (L levels)
             self.layout_kind = "modulated"
-            self.chains = ([("x", i, 0, L) for i in range(n)] + [("x", i, "e", L + 1) for i in range(n)]
-                           + [("u", i, "phi", L) for i in range(m)])
+            self.chains = (
+                [("x", i, 0, L) for i in range(n)]
+                + [("x", i, "e", L + 1) for i in range(n)]
+                + [("u", i, "phi", L) for i in range(m)]
+            )
             self.levels = L + 1
         else:
             # filtered layout: one chain per x_i with L + 2 levels; the tau-weighted
@@ -219,7 +230,9 @@ class Regressors:
             # (d/ds of 1/(s + l)^j), exact for the zero-state filters.  The
             # force chains filter tau^2 u_i and use L of their L + 2 levels.
             self.layout_kind = "filtered"
-            self.chains = [("x", i, 0, L + 2) for i in range(n)] + [("u", i, 2, L) for i in range(m)]
+            self.chains = [("x", i, 0, L + 2) for i in range(n)] + [
+                ("u", i, 2, L) for i in range(m)
+            ]
             self.levels = L + 2
         self.n_chains = len(self.chains)
         self.n_z = self.n_chains * self.levels
@@ -236,24 +249,39 @@ class Regressors:
         f = self._integrand(tau, z, x, u, lam)
         if lam is not None:
             f = f - lam * z
-        self.ode = ca.Function("msd_chain_ode", [tau, z, x, u, T], [f],
-                               ["tau", "z", "x", "u", "T"], ["dz"])
+        self.ode = ca.Function(
+            "msd_chain_ode", [tau, z, x, u, T], [f], ["tau", "z", "x", "u", "T"], ["dz"]
+        )
 
         a, b, d, q = self._channels(tau, z, x, u, lam)
-        self.channels = ca.Function("msd_channels", [tau, z, x, u, T], [a, b, d, q],
-                                    ["tau", "z", "x", "u", "T"], ["a", "b", "d", "q"])
+        self.channels = ca.Function(
+            "msd_channels",
+            [tau, z, x, u, T],
+            [a, b, d, q],
+            ["tau", "z", "x", "u", "T"],
+            ["a", "b", "d", "q"],
+        )
         theta = model.theta
-        r = (ca.mtimes(model.M, a) / T**2 + ca.mtimes(model.C, b) / T
-             + ca.mtimes(model.K, d) - ca.mtimes(ca.DM(model.B), q))
+        r = (
+            ca.mtimes(model.M, a) / T**2
+            + ca.mtimes(model.C, b) / T
+            + ca.mtimes(model.K, d)
+            - ca.mtimes(ca.DM(model.B), q)
+        )
         P = ca.jacobian(r, theta)
         Q = -ca.substitute(r, theta, ca.DM.zeros(p))
         if ca.depends_on(P, theta):
             raise ValueError("the identity is not affine in theta: check the model")
-        self.regressor = ca.Function("msd_regressor", [tau, z, x, u, T], [P, Q],
-                                     ["tau", "z", "x", "u", "T"], ["P", "Q"])
-        self.residual = ca.Function("msd_residual", [tau, z, x, u, T, theta],
-                                    [ca.mtimes(P, theta) - Q],
-                                    ["tau", "z", "x", "u", "T", "theta"], ["r"])
+        self.regressor = ca.Function(
+            "msd_regressor", [tau, z, x, u, T], [P, Q], ["tau", "z", "x", "u", "T"], ["P", "Q"]
+        )
+        self.residual = ca.Function(
+            "msd_residual",
+            [tau, z, x, u, T, theta],
+            [ca.mtimes(P, theta) - Q],
+            ["tau", "z", "x", "u", "T", "theta"],
+            ["r"],
+        )
         self._build_estimator(P, Q)
 
     # -- symbolic structure -------------------------------------------------
@@ -296,41 +324,52 @@ class Regressors:
     def _tau_filtered(self, tau):
         """Coefficients ``w[k][j]`` with ``F^j[tau^k g] = sum_r w[k][j][r] F^(j+r)[g]``
         (k = 0, 1, 2; r = 0 .. k): from ``F^j[tau g] = tau F^j[g] - j F^(j+1)[g]``."""
-        return {0: lambda j: [1],
-                1: lambda j: [tau, -j],
-                2: lambda j: [tau**2, -2 * j * tau, j * (j + 1)]}
+        return {
+            0: lambda j: [1],
+            1: lambda j: [tau, -j],
+            2: lambda j: [tau**2, -2 * j * tau, j * (j + 1)],
+        }
 
     def _channels(self, tau, z, x, u, lam=None):
         """Mass, damping, stiffness and force channels (I^nu of the integral
         form, or the filtered form with rate ``lam`` in normalised time)."""
         n, m, L = self.model.n, self.model.n_inputs, self.order
         if self.layout_kind == "integral":
+
             def J(i, k, j):
                 if j == 0:
                     return tau**k * x[i]
                 return z[self._index("x", i, k, j)]
+
             forms = [self._channel_forms(lambda k, j, i=i: J(i, k, j), L, lam) for i in range(n)]
             a, b, d = (ca.vertcat(*[f[r] for f in forms]) for r in range(3))
         elif self.layout_kind == "modulated":
             # F^j[phi^(r) x] from the chains of x and of E x: phi = 1 - (1 + lam tau) E,
             # phi' = lam^2 tau E, phi'' = lam^2 (1 - lam tau) E, and
             # F^j[tau E x] = tau F^j[E x] - j F^(j+1)[E x]
-            fx = ca.SX.sym("Fx", L + 1)      # F^0 (the sample) .. F^L of x
-            fe = ca.SX.sym("Fe", L + 2)      # F^0 .. F^(L+1) of E x
+            fx = ca.SX.sym("Fx", L + 1)  # F^0 (the sample) .. F^L of x
+            fe = ca.SX.sym("Fe", L + 2)  # F^0 .. F^(L+1) of E x
 
             def Jphi(r, j):
                 Fe, Fte = fe[j], tau * fe[j] - j * fe[j + 1]
                 return (fx[j] - Fe - lam * Fte, lam**2 * Fte, lam**2 * Fe - lam**3 * Fte)[r]
+
             syms = ca.vertcat(fx, fe)
             coef = [ca.jacobian(g, syms) for g in self._modulated_forms(Jphi, L, lam)]
             E = self._modulator(tau, lam)["e"]
 
             def vals(i):
                 cx, ce = self._index("x", i, 0, 1), self._index("x", i, "e", 1)
-                return ([x[i]] + [z[cx + j] for j in range(L)]
-                        + [E * x[i]] + [z[ce + j] for j in range(L + 1)])
-            a, b, d = (ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)])
-                       for r in range(3))
+                return (
+                    [x[i]]
+                    + [z[cx + j] for j in range(L)]
+                    + [E * x[i]]
+                    + [z[ce + j] for j in range(L + 1)]
+                )
+
+            a, b, d = (
+                ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)]) for r in range(3)
+            )
         else:
             # every channel is sum_j alpha_j(tau, lam) F^j[x_i]: the coefficients
             # come from placeholder symbols once and are shared by all carriages
@@ -339,15 +378,22 @@ class Regressors:
 
             def Jg(k, j):
                 return sum(c * fs[j + r] for r, c in enumerate(w[k](j)))
+
             coef = [ca.jacobian(g, fs) for g in self._channel_forms(Jg, L, lam)]
 
             def vals(i):
                 c0 = self._index("x", i, 0, 1)
                 return [x[i]] + [z[c0 + j] for j in range(self.levels)]
-            a, b, d = (ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)])
-                       for r in range(3))
-        q = ca.vertcat(*[z[self._index("u", i, 2 if self.modulation == "tau2" else "phi", L)]
-                         for i in range(m)])
+
+            a, b, d = (
+                ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)]) for r in range(3)
+            )
+        q = ca.vertcat(
+            *[
+                z[self._index("u", i, 2 if self.modulation == "tau2" else "phi", L)]
+                for i in range(m)
+            ]
+        )
         return a, b, d, q
 
     @staticmethod
@@ -356,8 +402,9 @@ class Regressors:
         ``J(k, j) = F^j[tau^k x]`` (j = 0: the sample itself): phi = tau^2,
         phi' = 2 tau, phi'' = 2 in :meth:`_modulated_forms` (the factors 2 are
         exact in floating point)."""
-        return Regressors._modulated_forms(lambda r, j: (J(2, j), 2 * J(1, j), 2 * J(0, j))[r],
-                                           L, lam)
+        return Regressors._modulated_forms(
+            lambda r, j: (J(2, j), 2 * J(1, j), 2 * J(0, j))[r], L, lam
+        )
 
     @staticmethod
     def _modulated_forms(Jphi, L, lam):
@@ -366,6 +413,7 @@ class Regressors:
         ``phi x'' = (phi x)'' - 2 (phi' x)' + phi'' x`` and
         ``phi x' = (phi x)' - phi' x``, whose Laplace transforms carry no
         initial condition when ``phi(0) = phi'(0) = 0``."""
+
         def s1(r):  # s F^L [phi^(r) x]
             return Jphi(r, L - 1) if lam is None else Jphi(r, L - 1) - lam * Jphi(r, L)
 
@@ -390,8 +438,9 @@ class Regressors:
         z_new, f_new = [], []
         for c in range(self.n_chains):
             sl = slice(c * L, (c + 1) * L)
-            z1, f1 = self._advance_chain(zc[sl], [Fr[sl] for Fr in F], g[c * L], coef, lam,
-                                         self.chains[c][3], keep[c])
+            z1, f1 = self._advance_chain(
+                zc[sl], [Fr[sl] for Fr in F], g[c * L], coef, lam, self.chains[c][3], keep[c]
+            )
             z_new.append(z1)
             f_new.append(f1)
         return ca.vertcat(*z_new), ca.vertcat(*f_new)
@@ -481,9 +530,13 @@ class Regressors:
             vals.append(zi)  # this level at t0..t3 feeds the next level
         z3 = ca.vertcat(*[vals[j + 1][3] for j in range(L)])
         hist = [ca.vertcat(*[ders[j][r] for j in range(L)]) for r in (3, 2, 1)]
-        return ca.Function("msd_kernel_rebuild_chain", [*g, h, T], [z3, *hist],
-                           ["g0", "g1", "g2", "g3", "h", "T"],
-                           ["z_next", "f0_next", "f1_next", "f2_next"])
+        return ca.Function(
+            "msd_kernel_rebuild_chain",
+            [*g, h, T],
+            [z3, *hist],
+            ["g0", "g1", "g2", "g3", "h", "T"],
+            ["z_next", "f0_next", "f1_next", "f2_next"],
+        )
 
     def _build_estimator(self, P, Q):
         nz, depth, L = self.n_z, self.depth, self.levels
@@ -505,42 +558,67 @@ class Regressors:
         kernels = {}
 
         z_st, f_st = self._advance(zc, F, xn, un, tau_new, h, self._rule, lam)
-        kernels["advance"] = ca.Function("msd_kernel_advance", [zc, *F, xn, un, sidx, h, T],
-                                         [z_st, f_st], ["z", *f_names, "x", "u", "s", "h", "T"],
-                                         ["z_next", "f_next"])
+        kernels["advance"] = ca.Function(
+            "msd_kernel_advance",
+            [zc, *F, xn, un, sidx, h, T],
+            [z_st, f_st],
+            ["z", *f_names, "x", "u", "s", "h", "T"],
+            ["z_next", "f_next"],
+        )
         # the same, one chain at a time (for loops in the generated C)
-        zl, Fl, g1 = ca.SX.sym("z", L), [ca.SX.sym(f"f{r}", L) for r in range(depth)], ca.SX.sym("g")
+        zl, Fl, g1 = (
+            ca.SX.sym("z", L),
+            [ca.SX.sym(f"f{r}", L) for r in range(depth)],
+            ca.SX.sym("g"),
+        )
         coef_l = self._step_coefficients(h, self._rule, lam)
         if self.modulation == "exp":  # the per-chain flush factor of _keep as an input
             kp = ca.SX.sym("keep")
             kernels["advance_chain"] = ca.Function(
-                "msd_kernel_advance_chain", [zl, *Fl, g1, kp, h, T],
+                "msd_kernel_advance_chain",
+                [zl, *Fl, g1, kp, h, T],
                 list(self._advance_chain(zl, Fl, g1, coef_l, lam, keep=kp)),
-                ["z", *f_names, "g", "keep", "h", "T"], ["z_next", "f_next"])
+                ["z", *f_names, "g", "keep", "h", "T"],
+                ["z_next", "f_next"],
+            )
         else:
             kernels["advance_chain"] = ca.Function(
-                "msd_kernel_advance_chain", [zl, *Fl, g1, h, T],
+                "msd_kernel_advance_chain",
+                [zl, *Fl, g1, h, T],
                 list(self._advance_chain(zl, Fl, g1, coef_l, lam)),
-                ["z", *f_names, "g", "h", "T"], ["z_next", "f_next"])
+                ["z", *f_names, "g", "h", "T"],
+                ["z_next", "f_next"],
+            )
         g_all = self._integrand(tau_new, zc, xn, un, lam)
         if self.modulation == "tau2":
             kernels["integrand"] = ca.Function(
-                "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"])
+                "msd_kernel_integrand", [xn, un, sidx, h], [g_all[::L]], ["x", "u", "s", "h"], ["g"]
+            )
         else:  # the modulation's rate is l T; keep: the flush factor of every chain
             keep = ca.vertcat(*[1 if k is None else k for k in self._keep(tau_new, lam)])
             kernels["integrand"] = ca.Function(
-                "msd_kernel_integrand", [xn, un, sidx, h, T], [g_all[::L], keep],
-                ["x", "u", "s", "h", "T"], ["g", "keep"])
+                "msd_kernel_integrand",
+                [xn, un, sidx, h, T],
+                [g_all[::L], keep],
+                ["x", "u", "s", "h", "T"],
+                ["g", "keep"],
+            )
         # z here is the chains at the new sample (s + 1) h
         Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
         # A + (h w) * sum of row terms: the form the generated C's row loop
         # for large models recognises (codegen_loops.RowAccumulate)
         hw = h * self._weight(tau_new)
         kernels["accumulate"] = ca.Function(
-            "msd_kernel_accumulate", [zc, Anz, bv, cv, xn, un, sidx, h, T],
-            [Anz + hw * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
-             bv + hw * ca.mtimes(Pn.T, Qn), cv + hw * ca.sumsqr(Qn)],
-            ["z", "A", "b", "c", "x", "u", "s", "h", "T"], ["A_next", "b_next", "c_next"])
+            "msd_kernel_accumulate",
+            [zc, Anz, bv, cv, xn, un, sidx, h, T],
+            [
+                Anz + hw * _nz(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
+                bv + hw * ca.mtimes(Pn.T, Qn),
+                cv + hw * ca.sumsqr(Qn),
+            ],
+            ["z", "A", "b", "c", "x", "u", "s", "h", "T"],
+            ["A_next", "b_next", "c_next"],
+        )
         if self.n_start:
             # steps 0 and 1 of a window: placeholders, no accumulation; step 2
             # rebuilds every chain (rebuild_chain).
@@ -550,19 +628,30 @@ class Regressors:
             g_new = self._integrand(tau_new, zc, xn, un, lam)
             f_tr = ca.vertcat(*[g_new[i] if i % L == 0 else ca.SX(0) for i in range(nz)])
             z_tr = ca.SX.zeros(nz)
-            kernels["start"] = ca.Function("msd_kernel_start", [zc, F[0], xn, un, sidx, h, T],
-                                           [z_tr, f_tr], ["z", "f0", "x", "u", "s", "h", "T"],
-                                           ["z_next", "f_next"])
+            kernels["start"] = ca.Function(
+                "msd_kernel_start",
+                [zc, F[0], xn, un, sidx, h, T],
+                [z_tr, f_tr],
+                ["z", "f0", "x", "u", "s", "h", "T"],
+                ["z_next", "f_next"],
+            )
             kernels["rebuild_chain"] = self._rebuild_chain_function(ca.SX.sym("h"), ca.SX.sym("T"))
         # first sample of a window: integrals zero, integrand history f_0
         tau, z = self._sym["tau"], self._sym["z"]
         # (E = 1 and phi = 0 at tau = 0 whatever T: substitute T = 1)
-        f0 = ca.substitute(self._integrand(tau, z, xn, un, self._lam(T)), ca.vertcat(tau, z, T),
-                           ca.vertcat(ca.DM.zeros(nz + 1), 1))
+        f0 = ca.substitute(
+            self._integrand(tau, z, xn, un, self._lam(T)),
+            ca.vertcat(tau, z, T),
+            ca.vertcat(ca.DM.zeros(nz + 1), 1),
+        )
         kernels["init"] = ca.Function("msd_kernel_init", [xn, un], [f0], ["x", "u"], ["f0"])
-        kernels["solve"] = ca.Function("msd_kernel_solve", [Anz, bv, cv],
-                                       list(self._solve_expr(Anz, bv, cv)), ["A", "b", "c"],
-                                       ["theta", "rcond", "residual"])
+        kernels["solve"] = ca.Function(
+            "msd_kernel_solve",
+            [Anz, bv, cv],
+            list(self._solve_expr(Anz, bv, cv)),
+            ["A", "b", "c"],
+            ["theta", "rcond", "residual"],
+        )
         self.kernels = kernels
 
         # -- the same kernels on one state vector S (Python, batch) ----------
@@ -574,7 +663,7 @@ class Regressors:
         self.layout = layout
         S = ca.SX.sym("S", self.n_state)
         zs = S[layout["z"]]
-        Fs = [S[layout["F"]][r * nz:(r + 1) * nz] for r in range(depth)]
+        Fs = [S[layout["F"]][r * nz : (r + 1) * nz] for r in range(depth)]
         normal = [S[layout["A"]], S[layout["b"]], S[layout["c"]]]
         ins = [S, xn, un, sidx, h, T]
         in_names = ["S", "x", "u", "s", "h", "T"]
@@ -582,8 +671,13 @@ class Regressors:
         nrm = kernels["accumulate"](z1, *normal, xn, un, sidx, h, T)
         S_st = ca.vertcat(z1, f1, *Fs[:-1], *nrm)  # history shifts by one
         self.step = ca.Function("msd_est_step", ins, [S_st], in_names, ["S_next"])
-        self.step_solve = ca.Function("msd_est_step_solve", ins, [S_st, *kernels["solve"](*nrm)],
-                                      in_names, ["S_next", "theta", "rcond", "residual"])
+        self.step_solve = ca.Function(
+            "msd_est_step_solve",
+            ins,
+            [S_st, *kernels["solve"](*nrm)],
+            in_names,
+            ["S_next", "theta", "rcond", "residual"],
+        )
         if self.n_start:
             z_tr, f_tr = kernels["start"](zs, Fs[0], xn, un, sidx, h, T)
             S_tr = ca.vertcat(z_tr, f_tr, *Fs[:-1], *normal)
@@ -596,18 +690,27 @@ class Regressors:
                 for r in range(3):
                     F_rb[r].append(hc[r])
             z_rb = ca.vertcat(*z_rb)
-            S_rb = ca.vertcat(z_rb, *[ca.vertcat(*col) for col in F_rb],
-                              *kernels["accumulate"](z_rb, *normal, xn, un, sidx, h, T))
-            self.start = ca.Function("msd_est_start", ins,
-                                     [ca.if_else(sidx >= self.n_start - 1, S_rb, S_tr)],
-                                     in_names, ["S_next"])
+            S_rb = ca.vertcat(
+                z_rb,
+                *[ca.vertcat(*col) for col in F_rb],
+                *kernels["accumulate"](z_rb, *normal, xn, un, sidx, h, T),
+            )
+            self.start = ca.Function(
+                "msd_est_start",
+                ins,
+                [ca.if_else(sidx >= self.n_start - 1, S_rb, S_tr)],
+                in_names,
+                ["S_next"],
+            )
         else:
             self.start = None
-        S0 = ca.vertcat(ca.DM.zeros(nz), kernels["init"](xn, un),
-                        ca.DM.zeros((depth - 1) * nz + nnzA + p + 1))
+        S0 = ca.vertcat(
+            ca.DM.zeros(nz), kernels["init"](xn, un), ca.DM.zeros((depth - 1) * nz + nnzA + p + 1)
+        )
         self.init = ca.Function("msd_est_init", [xn, un], [S0], ["x", "u"], ["S"])
-        self.solve = ca.Function("msd_est_solve", [S], kernels["solve"](*normal), ["S"],
-                                 ["theta", "rcond", "residual"])
+        self.solve = ca.Function(
+            "msd_est_solve", [S], kernels["solve"](*normal), ["S"], ["theta", "rcond", "residual"]
+        )
 
     def _solve_expr(self, Anz, bv, cv):
         """theta, rcond and the relative fit residual from the nonzeros of
@@ -658,9 +761,14 @@ class Regressors:
 
 def _inv3(M):
     """Inverse of a 3 x 3 SX matrix by its adjugate (branch-free, no libm)."""
-    c = [[M[(r + 1) % 3, (k + 1) % 3] * M[(r + 2) % 3, (k + 2) % 3]
-          - M[(r + 1) % 3, (k + 2) % 3] * M[(r + 2) % 3, (k + 1) % 3] for k in range(3)]
-         for r in range(3)]  # cofactors
+    c = [
+        [
+            M[(r + 1) % 3, (k + 1) % 3] * M[(r + 2) % 3, (k + 2) % 3]
+            - M[(r + 1) % 3, (k + 2) % 3] * M[(r + 2) % 3, (k + 1) % 3]
+            for k in range(3)
+        ]
+        for r in range(3)
+    ]  # cofactors
     det = M[0, 0] * c[0][0] + M[0, 1] * c[0][1] + M[0, 2] * c[0][2]
     return ca.SX(ca.vertcat(*[ca.horzcat(*[c[k][r] / det for k in range(3)]) for r in range(3)]))
 
@@ -691,8 +799,11 @@ def _combine(coef, vals):
     """``sum_j coef[j] vals[j]`` without the structurally zero coefficients
     (``coef``: a row of shared channel coefficients, ``vals``: one carriage's
     sample and chain levels)."""
-    terms = [coef[j] * vals[j] for j in range(len(vals))
-             if not (coef[j].is_constant() and float(coef[j]) == 0)]
+    terms = [
+        coef[j] * vals[j]
+        for j in range(len(vals))
+        if not (coef[j].is_constant() and float(coef[j]) == 0)
+    ]
     return sum(terms[1:], terms[0])
 
 

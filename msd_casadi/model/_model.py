@@ -61,16 +61,18 @@ class Model:
         for label, mat in (("M", self.M), ("C", self.C), ("K", self.K)):
             if mat.shape != (n, n):
                 raise InputError(f"{label} is {mat.shape}, expected {(n, n)}")
-            if not ca.is_equal(ca.simplify(mat - mat.T), ca.SX.zeros(n, n), 3) and \
-                    not _numerically_zero(mat - mat.T, theta):
+            if not ca.is_equal(
+                ca.simplify(mat - mat.T), ca.SX.zeros(n, n), 3
+            ) and not _numerically_zero(mat - mat.T, theta):
                 raise InputError(f"{label}(theta) is not symmetric")
             jac = ca.jacobian(ca.vec(mat), theta)
             if ca.depends_on(jac, theta):
                 raise InputError(f"{label}(theta) is not affine in theta")
         if self.B.shape[0] != n:
             raise InputError(f"B has {self.B.shape[0]} rows, expected {n}")
-        self._matrices = ca.Function("msd_matrices", [theta], [self.M, self.C, self.K],
-                                     ["theta"], ["M", "C", "K"])
+        self._matrices = ca.Function(
+            "msd_matrices", [theta], [self.M, self.C, self.K], ["theta"], ["M", "C", "K"]
+        )
 
     # -- sizes -------------------------------------------------------------
     @property
@@ -94,8 +96,15 @@ class Model:
         key give the same regressors, kernels and generated C; it keys every
         cache of derived Functions and enters the C content hash."""
         if self._key is None:
-            self._key = "|".join([str(self.M), str(self.C), str(self.K), self.B.tobytes().hex(),
-                                  ",".join(self.names)])
+            self._key = "|".join(
+                [
+                    str(self.M),
+                    str(self.C),
+                    str(self.K),
+                    self.B.tobytes().hex(),
+                    ",".join(self.names),
+                ]
+            )
         return self._key
 
     # -- numeric evaluation -------------------------------------------------
@@ -103,8 +112,10 @@ class Model:
         """Return ``theta`` as a float vector of length p, or raise InputError."""
         th = np.asarray(theta, dtype=float).reshape(-1)
         if th.size != self.n_params:
-            raise InputError(f"theta has {th.size} entries, the model has {self.n_params} "
-                             f"parameters {self.names}")
+            raise InputError(
+                f"theta has {th.size} entries, the model has {self.n_params} "
+                f"parameters {self.names}"
+            )
         if not np.all(np.isfinite(th)):
             raise InputError("theta contains NaN or Inf")
         return th
@@ -149,12 +160,12 @@ class Model:
         return out
 
     def __repr__(self):
-        return (f"Model(kind={self.kind!r}, n={self.n}, n_inputs={self.n_inputs}, "
-                f"params={self.names})")
+        return (
+            f"Model(kind={self.kind!r}, n={self.n}, n_inputs={self.n_inputs}, params={self.names})"
+        )
 
 
 def _numerically_zero(expr, theta) -> bool:
     f = ca.Function("f", [theta], [expr])
     rng = np.random.default_rng(0)
-    return all(np.allclose(np.array(f(rng.standard_normal(theta.numel()))), 0.0)
-               for _ in range(3))
+    return all(np.allclose(np.array(f(rng.standard_normal(theta.numel()))), 0.0) for _ in range(3))

@@ -3,8 +3,8 @@ chain of the seed paper."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import casadi as ca
 import numpy as np
@@ -45,7 +45,7 @@ class Topology:
     B: np.ndarray | None = None
     mass_names: Sequence[str] | None = None
 
-    def build(self) -> "Model":
+    def build(self) -> Model:
         """Return the symbolic :class:`Model` of this topology."""
         n = int(self.n)
         if n < 1:
@@ -53,19 +53,24 @@ class Topology:
         masses = list(self.masses) if self.masses is not None else [None] * n
         if len(masses) != n:
             raise InputError(f"masses has {len(masses)} entries for {n} carriages")
-        mnames = list(self.mass_names) if self.mass_names is not None else [f"m{i + 1}" for i in range(n)]
+        mnames = (
+            list(self.mass_names)
+            if self.mass_names is not None
+            else [f"m{i + 1}" for i in range(n)]
+        )
         if len(mnames) != n:
             raise InputError(f"mass_names has {len(mnames)} entries for {n} carriages")
         for e in self.elements:
             for end in (e.a, e.b):
                 if end != GROUND and not 0 <= end < n:
-                    raise InputError(f"{e.kind} {e.name or ''} refers to carriage {end}, "
-                                     f"valid are 0..{n - 1} or GROUND")
+                    raise InputError(
+                        f"{e.kind} {e.name or ''} refers to carriage {end}, "
+                        f"valid are 0..{n - 1} or GROUND"
+                    )
 
         # Unknown parameters, ordered masses, dampers, springs (the chain's
         # documented order m1..mn, c1..cn, k1..k(n+1) is a special case).
         names: list[str] = []
-        symbols: dict[int, ca.SX] = {}
 
         def new_symbol(name):
             if name in names:
@@ -76,8 +81,9 @@ class Topology:
         unknown_masses = [i for i in range(n) if masses[i] is None]
         for i in unknown_masses:
             new_symbol(mnames[i])
-        ordered = ([e for e in self.elements if e.kind == "damper"]
-                   + [e for e in self.elements if e.kind == "spring"])
+        ordered = [e for e in self.elements if e.kind == "damper"] + [
+            e for e in self.elements if e.kind == "spring"
+        ]
         counters = {"damper": 0, "spring": 0}
         element_names = {}
         for e in ordered:
@@ -118,7 +124,7 @@ class Topology:
         return Model(theta, M, Cm, Km, B, names)
 
 
-def chain(n: int) -> "Model":
+def chain(n: int) -> Model:
     """The n-carriage chain of the seed paper, eq. (1).
 
     ``m_i x_i'' + c_i x_i' + k_i (x_i - x_{i-1}) + k_{i+1} (x_i - x_{i+1}) = u_i``

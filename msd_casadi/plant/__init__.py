@@ -1,13 +1,35 @@
 """The plant side: exact sampled simulation, excitation signals, the benchmark
 case and reference trajectories."""
 
-from ._benchmark import (BENCHMARK_THETA, INITIAL_POSITION_STD, INITIAL_VELOCITY_STD,
-                         benchmark_record, benchmark_theta, random_chain_theta)
+from ._benchmark import (
+    BENCHMARK_THETA,
+    INITIAL_POSITION_STD,
+    INITIAL_VELOCITY_STD,
+    benchmark_record,
+    benchmark_theta,
+    random_chain_theta,
+)
 from ._excitation import multisine
 from ._reference import MAX_ORDER, PSI, PSI_PEAK_RATE, Multisine, Reference, Segment, psi
 from ._simulate import Record, expm, foh_discretize, simulate
 
-__all__ = ["BENCHMARK_THETA", "INITIAL_POSITION_STD", "INITIAL_VELOCITY_STD", "benchmark_record",
-           "benchmark_theta", "random_chain_theta", "multisine", "MAX_ORDER", "PSI",
-           "PSI_PEAK_RATE", "Multisine", "Reference", "Segment", "psi", "Record", "expm",
-           "foh_discretize", "simulate"]
+__all__ = [
+    "BENCHMARK_THETA",
+    "INITIAL_POSITION_STD",
+    "INITIAL_VELOCITY_STD",
+    "benchmark_record",
+    "benchmark_theta",
+    "random_chain_theta",
+    "multisine",
+    "MAX_ORDER",
+    "PSI",
+    "PSI_PEAK_RATE",
+    "Multisine",
+    "Reference",
+    "Segment",
+    "psi",
+    "Record",
+    "expm",
+    "foh_discretize",
+    "simulate",
+]

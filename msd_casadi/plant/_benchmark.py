@@ -33,13 +33,22 @@ def random_chain_theta(n: int, seed: int = 0) -> np.ndarray:
     """Random but physically plausible chain parameters for n carriages:
     masses 0.5-2 kg, dampers 0.5-3 N s/m, springs 500-1500 N/m."""
     rng = np.random.default_rng(seed)
-    return np.concatenate([rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 3.0, n),
-                           rng.uniform(500.0, 1500.0, n + 1)])
+    return np.concatenate(
+        [rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 3.0, n), rng.uniform(500.0, 1500.0, n + 1)]
+    )
 
 
-def benchmark_record(duration: float = 1.0, dt: float = 1e-4, noise_y: float = 0.0,
-                     noise_u: float = 0.0, seed: int = 0, n: int = 6, theta=None,
-                     noise_seed: int | None = None, oversample: int = 8) -> Record:
+def benchmark_record(
+    duration: float = 1.0,
+    dt: float = 1e-4,
+    noise_y: float = 0.0,
+    noise_u: float = 0.0,
+    seed: int = 0,
+    n: int = 6,
+    theta=None,
+    noise_seed: int | None = None,
+    oversample: int = 8,
+) -> Record:
     """Simulate the benchmark experiment.
 
     Each force is a sum of five unit sines log-spaced in 0.5-20 Hz with
@@ -56,8 +65,20 @@ def benchmark_record(duration: float = 1.0, dt: float = 1e-4, noise_y: float = 0
     N = int(round(duration / dt)) + 1
     t = np.arange(N) * dt
     rng = np.random.default_rng(seed + 1_000_003)
-    x0 = np.concatenate([INITIAL_POSITION_STD * rng.standard_normal(n),
-                         INITIAL_VELOCITY_STD * rng.standard_normal(n)])
-    return simulate(model, th, t, lambda tt: multisine(tt, n, seed=seed), x0=x0,
-                    noise_y=noise_y, noise_u=noise_u,
-                    seed=seed if noise_seed is None else noise_seed, oversample=oversample)
+    x0 = np.concatenate(
+        [
+            INITIAL_POSITION_STD * rng.standard_normal(n),
+            INITIAL_VELOCITY_STD * rng.standard_normal(n),
+        ]
+    )
+    return simulate(
+        model,
+        th,
+        t,
+        lambda tt: multisine(tt, n, seed=seed),
+        x0=x0,
+        noise_y=noise_y,
+        noise_u=noise_u,
+        seed=seed if noise_seed is None else noise_seed,
+        oversample=oversample,
+    )

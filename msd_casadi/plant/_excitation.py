@@ -9,8 +9,15 @@ from ..errors import InputError
 __all__ = ["multisine"]
 
 
-def multisine(t, n_channels: int, n_sines: int = 5, f_min: float = 0.5, f_max: float = 20.0,
-              amplitude: float = 1.0, seed: int | None = 0) -> np.ndarray:
+def multisine(
+    t,
+    n_channels: int,
+    n_sines: int = 5,
+    f_min: float = 0.5,
+    f_max: float = 20.0,
+    amplitude: float = 1.0,
+    seed: int | None = 0,
+) -> np.ndarray:
     """Sum of ``n_sines`` sines per channel, log-spaced in [f_min, f_max] Hz,
     each of the given amplitude with seeded random phases.  Returns (N, n_channels)."""
     if n_sines < 1 or not 0 < f_min <= f_max:

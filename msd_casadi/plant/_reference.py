@@ -32,8 +32,8 @@ to order 4 continuous and zero outside the excitation).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -46,7 +46,7 @@ PSI = np.array([0, 0, 0, 0, 0, 252, -1050, 1800, -1575, 700, -126], dtype=float)
 #: Highest derivative order provided (the ones that vanish at both ends).
 MAX_ORDER = 4
 #: max psi'(s) = psi'(4/9) = 1260 (4/9)^4 (5/9)^5.
-PSI_PEAK_RATE = 1260.0 * (4.0 / 9.0)**4 * (5.0 / 9.0)**5
+PSI_PEAK_RATE = 1260.0 * (4.0 / 9.0) ** 4 * (5.0 / 9.0) ** 5
 
 _DERIVS = [np.polynomial.polynomial.polyder(PSI, j) if j else PSI for j in range(MAX_ORDER + 1)]
 
@@ -80,7 +80,9 @@ class Segment:
         if not all(np.isfinite(v) for v in vals):
             raise InputError(f"segment {vals} has a non-finite entry")
         if not self.t_end > self.t_start:
-            raise InputError(f"segment ends at {self.t_end} s, not after its start {self.t_start} s")
+            raise InputError(
+                f"segment ends at {self.t_end} s, not after its start {self.t_start} s"
+            )
 
 
 class Multisine:
@@ -107,17 +109,28 @@ class Multisine:
         Seed of the random phases.
     """
 
-    def __init__(self, amplitude, frequencies, t_on: float, t_off: float, ramp: float, n: int,
-                 seed: int = 0):
+    def __init__(
+        self, amplitude, frequencies, t_on: float, t_off: float, ramp: float, n: int, seed: int = 0
+    ):
         self.amplitude = np.broadcast_to(np.asarray(amplitude, dtype=float), (n,)).copy()
         self.frequencies = np.asarray(frequencies, dtype=float).reshape(-1)
-        if not (np.all(np.isfinite(self.amplitude)) and np.all(np.isfinite(self.frequencies))
-                and np.all(self.frequencies > 0)):
+        if not (
+            np.all(np.isfinite(self.amplitude))
+            and np.all(np.isfinite(self.frequencies))
+            and np.all(self.frequencies > 0)
+        ):
             raise InputError("multisine amplitudes must be finite and frequencies positive")
-        if not (np.isfinite(ramp) and ramp > 0 and np.isfinite(t_on) and np.isfinite(t_off)
-                and t_off - t_on >= 2 * ramp):
-            raise InputError(f"multisine needs ramp > 0 and t_off - t_on >= 2 ramp, got "
-                             f"t_on={t_on}, t_off={t_off}, ramp={ramp}")
+        if not (
+            np.isfinite(ramp)
+            and ramp > 0
+            and np.isfinite(t_on)
+            and np.isfinite(t_off)
+            and t_off - t_on >= 2 * ramp
+        ):
+            raise InputError(
+                f"multisine needs ramp > 0 and t_off - t_on >= 2 ramp, got "
+                f"t_on={t_on}, t_off={t_off}, ramp={ramp}"
+            )
         self.t_on, self.t_off, self.ramp, self.n = float(t_on), float(t_off), float(ramp), int(n)
         self.phases = np.random.default_rng(seed).uniform(0, 2 * np.pi, (n, self.frequencies.size))
 
@@ -126,9 +139,15 @@ class Multisine:
         a = (t - self.t_on) / self.ramp
         b = (t - self.t_off + self.ramp) / self.ramp
         up = [psi(a, j) / self.ramp**j for j in range(order + 1)]
-        down = [(1.0 - psi(b, 0)) if j == 0 else -psi(b, j) / self.ramp**j for j in range(order + 1)]
-        return np.array([sum(_binom(j, i) * up[i] * down[j - i] for i in range(j + 1))
-                         for j in range(order + 1)])
+        down = [
+            (1.0 - psi(b, 0)) if j == 0 else -psi(b, j) / self.ramp**j for j in range(order + 1)
+        ]
+        return np.array(
+            [
+                sum(_binom(j, i) * up[i] * down[j - i] for i in range(j + 1))
+                for j in range(order + 1)
+            ]
+        )
 
     def evaluate(self, t, order: int = MAX_ORDER) -> np.ndarray:
         """The excitation and its derivatives: (order + 1, N, n), m/s^j."""
@@ -137,14 +156,21 @@ class Multisine:
         w = 2 * np.pi * self.frequencies
         arg = w[None, None, :] * t[:, None, None] + self.phases[None, :, :]  # (N, n, F)
         # j-th derivative of sin(w t + phi) is w^j sin(w t + phi + j pi / 2)
-        sines = [np.sum(w**j * np.sin(arg + j * np.pi / 2), axis=2) * self.amplitude
-                 for j in range(order + 1)]
-        return np.array([sum(_binom(j, i) * env[i][:, None] * sines[j - i] for i in range(j + 1))
-                         for j in range(order + 1)])
+        sines = [
+            np.sum(w**j * np.sin(arg + j * np.pi / 2), axis=2) * self.amplitude
+            for j in range(order + 1)
+        ]
+        return np.array(
+            [
+                sum(_binom(j, i) * env[i][:, None] * sines[j - i] for i in range(j + 1))
+                for j in range(order + 1)
+            ]
+        )
 
 
 def _binom(j, i):
     from math import comb
+
     return comb(j, i)
 
 
@@ -181,8 +207,10 @@ class Reference:
             chan = [s if isinstance(s, Segment) else Segment(*map(float, s)) for s in segs]
             for a, b in zip(chan, chan[1:]):
                 if b.t_start < a.t_end:
-                    raise InputError(f"channel {i + 1}: segment starting at {b.t_start} s overlaps "
-                                     f"the previous one ending at {a.t_end} s")
+                    raise InputError(
+                        f"channel {i + 1}: segment starting at {b.t_start} s overlaps "
+                        f"the previous one ending at {a.t_end} s"
+                    )
             self.segments.append(chan)
         if excitation is not None and excitation.n != y0.size:
             raise InputError(f"the excitation has {excitation.n} channels, the reference {y0.size}")

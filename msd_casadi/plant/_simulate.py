@@ -25,19 +25,34 @@ def expm(A: np.ndarray) -> np.ndarray:
     A = np.asarray(A, dtype=float)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise InputError(f"expm needs a square matrix, got shape {A.shape}")
-    b = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
-         129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
-         40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+    b = (
+        64764752532480000.0,
+        32382376266240000.0,
+        7771770303897600.0,
+        1187353796428800.0,
+        129060195264000.0,
+        10559470521600.0,
+        670442572800.0,
+        33522128640.0,
+        1323241920.0,
+        40840800.0,
+        960960.0,
+        16380.0,
+        182.0,
+        1.0,
+    )
     norm = np.linalg.norm(A, 1)
     theta13 = 5.371920351148152
     s = max(0, int(np.ceil(np.log2(norm / theta13)))) if norm > 0 else 0
     A = A / 2.0**s
-    I = np.eye(A.shape[0])
+    Id = np.eye(A.shape[0])
     A2 = A @ A
     A4 = A2 @ A2
     A6 = A4 @ A2
-    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * I)
-    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * I
+    U = A @ (
+        A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * Id
+    )
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * Id
     E = np.linalg.solve(V - U, V + U)
     for _ in range(s):
         E = E @ E
@@ -53,10 +68,10 @@ def foh_discretize(A, B, dt):
     nx, nu = B.shape
     Z = np.zeros((nx + 2 * nu, nx + 2 * nu))
     Z[:nx, :nx] = A * dt
-    Z[:nx, nx:nx + nu] = B * dt
-    Z[nx:nx + nu, nx + nu:] = np.eye(nu)
+    Z[:nx, nx : nx + nu] = B * dt
+    Z[nx : nx + nu, nx + nu :] = np.eye(nu)
     E = expm(Z)
-    return E[:nx, :nx], E[:nx, nx:nx + nu], E[:nx, nx + nu:]
+    return E[:nx, :nx], E[:nx, nx : nx + nu], E[:nx, nx + nu :]
 
 
 @dataclass
@@ -81,8 +96,17 @@ class Record:
         return float(self.t[1] - self.t[0])
 
 
-def simulate(model: Model, theta, t, u, x0=None, noise_y: float = 0.0, noise_u: float = 0.0,
-             seed: int | None = 0, oversample: int = 1) -> Record:
+def simulate(
+    model: Model,
+    theta,
+    t,
+    u,
+    x0=None,
+    noise_y: float = 0.0,
+    noise_u: float = 0.0,
+    seed: int | None = 0,
+    oversample: int = 1,
+) -> Record:
     """Simulate the model exactly at the sample instants.
 
     Parameters
