@@ -102,7 +102,7 @@ def c_figures(tab, results, quick):
         fw = {}
         # the default estimator in both precisions, and the plain one (nu = 0,
         # pure integrators, unweighted) in float for comparison
-        plain = msd.PLAIN
+        plain = {"settings": "plain"}
         for prec, cfg in (("float", {}), ("double", {}), ("float_plain", plain)):
             vec = Path(tmp) / f"vec_{prec}.txt"
             write_vectors(vec, short.t, short.y, short.u, **cfg)

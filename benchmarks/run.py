@@ -129,13 +129,12 @@ def fit_child(npz_path: str, backend: str) -> None:
 
     Runs in its own process so that its peak RSS is the batch path's alone."""
     import msd_casadi as msd
-    from msd_casadi.identification import PLAIN
 
     with np.load(npz_path) as data:
         t, y, u = data["t"], data["y"], data["u"]
     baseline = _rss_mb()
     t0 = time.perf_counter()
-    est = msd.AlgebraicEstimator(backend=backend, **PLAIN).fit(t, y, u, record_every=100)
+    est = msd.AlgebraicEstimator(backend=backend, settings="plain").fit(t, y, u, record_every=100)
     wall = time.perf_counter() - t0
     print(
         json.dumps(
@@ -190,7 +189,6 @@ def main(argv=None):
     import casadi as ca
 
     import msd_casadi as msd
-    from msd_casadi.identification import PLAIN
 
     sys.path.insert(0, str(HERE))
     from numpy_reference import fit_reference
@@ -266,7 +264,7 @@ def main(argv=None):
     )
 
     t0 = time.perf_counter()
-    est_cold = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(
+    est_cold = msd.AlgebraicEstimator(backend=backend_big, settings="plain").fit(
         rec.t, rec.y, rec.u, record_every=100
     )
     t_cold = time.perf_counter() - t0
@@ -274,14 +272,14 @@ def main(argv=None):
     warm = []
     for _ in range(1 if quick else 2):
         t0 = time.perf_counter()
-        est_big = msd.AlgebraicEstimator(backend=backend_big, **PLAIN).fit(
+        est_big = msd.AlgebraicEstimator(backend=backend_big, settings="plain").fit(
             rec.t, rec.y, rec.u, record_every=100
         )
         warm.append(time.perf_counter() - t0)
     t_warm = min(warm)
     _log(f"fit {backend_big} warm {t_warm:.2f} s")
     t0 = time.perf_counter()
-    est_vm = msd.AlgebraicEstimator(backend="vm", **PLAIN).fit(
+    est_vm = msd.AlgebraicEstimator(backend="vm", settings="plain").fit(
         rec.t, rec.y, rec.u, record_every=100
     )
     t_vm = time.perf_counter() - t0
@@ -366,7 +364,7 @@ def main(argv=None):
     rec1 = msd.benchmark_record(duration=1.0)
     results["noise_free"] = {}
     for quad in ("am4", "trapezoid"):
-        est = msd.AlgebraicEstimator(quadrature=quad, **PLAIN).fit(
+        est = msd.AlgebraicEstimator(settings="plain", quadrature=quad).fit(
             rec1.t, rec1.y, rec1.u, record_every=100
         )
         th_ref, _ = fit_reference(rec1.t, rec1.y, rec1.u, quadrature=quad)

@@ -44,11 +44,9 @@ from .control import (
 )
 from .errors import InputError, NotReadyError
 from .identification import (
-    DEFAULTS,
-    NOT_READY,
-    PLAIN,
-    READY,
+    PRESETS,
     AlgebraicEstimator,
+    EstimatorSettings,
     Regressors,
     StepResult,
     WindowResult,
@@ -67,6 +65,7 @@ from .plant import (
     random_chain_theta,
     simulate,
 )
+from .status import Reason, Status
 
 __all__ = [
     "__version__",
@@ -98,10 +97,10 @@ __all__ = [
     "tracking_rms",
     "InputError",
     "NotReadyError",
-    "DEFAULTS",
-    "NOT_READY",
-    "PLAIN",
-    "READY",
+    "PRESETS",
+    "EstimatorSettings",
+    "Status",
+    "Reason",
     "AlgebraicEstimator",
     "Regressors",
     "StepResult",

@@ -8,8 +8,8 @@ estimate (status not_ready), 1 an unexpected failure.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import math
 import os
 import sys
 import time
@@ -83,12 +83,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="restart the estimator every S seconds (default: one window)",
     )
     _estimator_options(i)
-    i.add_argument(
-        "--min-rcond",
-        type=_positive(),
-        default=1e-6,
-        help="readiness threshold on the conditioning figure (default 1e-6)",
-    )
     i.add_argument("--out", default=None, help="write the result as JSON")
     i.add_argument("--plot", default=None, help="write a PNG of the estimates against time")
     i.add_argument(
@@ -306,9 +300,8 @@ def cmd_identify(args) -> int:
     for path in (args.out, args.plot):
         if path is not None:
             _check_dir(path)
-    est = AlgebraicEstimator(
-        window=args.window, min_rcond=args.min_rcond, **_estimator_kwargs(args)
-    )
+    settings = _settings(args)
+    est = AlgebraicEstimator(window=args.window, settings=settings)
     t0 = time.perf_counter()
     est.fit(t, y, u, record_every=max(1, t.size // 20000))
     elapsed = time.perf_counter() - t0
@@ -317,7 +310,7 @@ def cmd_identify(args) -> int:
     if est.status_ != "ok":
         print(
             f"status: not_ready: the normal matrix never became well conditioned "
-            f"(rcond {est.rcond_:.2e} <= {args.min_rcond:g} after {t[-1] - t[0]:.4g} s): "
+            f"(rcond {est.rcond_:.2e} <= {settings.min_rcond:g} after {t[-1] - t[0]:.4g} s): "
             "the forces do not excite every parameter; use a richer or longer excitation",
             file=sys.stderr,
         )
@@ -325,7 +318,7 @@ def cmd_identify(args) -> int:
     print(
         f"{n}-DOF chain, {t.size} samples at dt = {est.dt:.6g} s, "
         f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
-        f"{_estimator_label(args)}"
+        f"{settings.describe()}"
     )
     print(format_table(est.model.names, est.theta_, truth))
     print(
@@ -342,70 +335,17 @@ def cmd_identify(args) -> int:
 
 
 def _estimator_options(parser):
-    """The estimator's settings, the same for identify, codegen and sensitivity."""
-    from .identification import DEFAULTS
+    """The estimator's settings, the same for identify, codegen and sensitivity:
+    one option per field of EstimatorSettings, plus --preset."""
+    from .identification import add_arguments
 
-    parser.add_argument(
-        "--extra-integrations",
-        type=_nonneg(int),
-        default=DEFAULTS["extra_integrations"],
-        metavar="NU",
-        help=f"extra integrations of the identity (default {DEFAULTS['extra_integrations']})",
-    )
-    parser.add_argument(
-        "--filter-rate",
-        type=_nonneg(),
-        default=DEFAULTS["filter_rate"],
-        metavar="RAD_S",
-        help="rate l of the chains' low-pass filters 1/(s + l), "
-        f"rad/s (default {DEFAULTS['filter_rate']:.4g} = 2 pi "
-        f"{DEFAULTS['filter_rate'] / 2 / math.pi:.3g} Hz; 0: pure integrators)",
-    )
-    parser.add_argument(
-        "--weight-power",
-        type=_nonneg(),
-        default=DEFAULTS["weight_power"],
-        metavar="Q",
-        help="weight the normal equations by 1/max(tau/T, 0.1)^Q "
-        f"(default {DEFAULTS['weight_power']:g}; 0: unweighted)",
-    )
-    parser.add_argument(
-        "--modulation",
-        choices=["auto", "exp", "tau2"],
-        default=DEFAULTS["modulation"],
-        help="function phi(tau) that removes the initial conditions: exp = "
-        "1 - (1 + l tau) e^(-l tau), tau2 = the paper's tau^2 (default auto: "
-        "exp with filters, tau2 without)",
-    )
-    parser.add_argument("--quadrature", choices=["am4", "trapezoid"], default="am4")
+    add_arguments(parser)
 
 
-def _estimator_kwargs(args) -> dict:
-    return dict(
-        extra_integrations=args.extra_integrations,
-        quadrature=args.quadrature,
-        filter_rate=args.filter_rate,
-        weight_power=args.weight_power,
-        modulation=args.modulation,
-    )
+def _settings(args):
+    from .identification import from_arguments
 
-
-def _experiment_kwargs(args) -> dict:
-    return dict(
-        nu=args.extra_integrations,
-        quadrature=args.quadrature,
-        filter_rate=args.filter_rate,
-        weight_power=args.weight_power,
-        modulation=args.modulation,
-    )
-
-
-def _estimator_label(args) -> str:
-    filt = f"filters 1/(s + {args.filter_rate:.4g})" if args.filter_rate > 0 else "pure integrators"
-    return (
-        f"nu = {args.extra_integrations}, {filt}, weight power {args.weight_power:g}, "
-        f"modulation {args.modulation}, {args.quadrature}"
-    )
+    return from_arguments(args)
 
 
 # -- codegen ----------------------------------------------------------------------
@@ -421,7 +361,7 @@ def cmd_codegen(args) -> int:
         precision=args.precision,
         prefix=args.prefix,
         solve_every=args.solve_every,
-        **_estimator_kwargs(args),
+        settings=_settings(args),
     )
     sz = mod.sizes
     print(
@@ -497,7 +437,7 @@ def cmd_sensitivity(args) -> int:
             noise_y=args.noise_y,
             noise_u=args.noise_u,
             theta=truth,
-            **_experiment_kwargs(args),
+            settings=_settings(args),
         )
     else:
         if args.truth is not None:
@@ -508,7 +448,7 @@ def cmd_sensitivity(args) -> int:
             dt=args.dt,
             noise_y=args.noise_y,
             noise_u=args.noise_u,
-            **_experiment_kwargs(args),
+            settings=_settings(args),
         )
         truth = exp.true_theta()
     exp.check()
@@ -540,7 +480,7 @@ def cmd_sensitivity(args) -> int:
 
     print(
         f"{len(names)} parameters, window {exp.window:g} s at dt = {exp.dt:g} s, "
-        f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu = {exp.nu}; "
+        f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, {exp.settings.describe()}; "
         f"prediction {t_pred:.2f} s"
         + (
             f", {mc.runs} Monte Carlo runs {mc.seconds:.1f} s "
@@ -596,7 +536,7 @@ def cmd_sensitivity(args) -> int:
         "dt": exp.dt,
         "noise_y": exp.noise_y,
         "noise_u": exp.noise_u,
-        "nu": exp.nu,
+        "settings": dataclasses.asdict(exp.settings),
         "runs": 0 if mc is None else mc.runs,
         "seed": args.seed,
     }
@@ -617,7 +557,7 @@ def _print_tables(exp) -> dict:
     if exp.record is None:
         specs.append(("dt", "dt [s]", [exp.dt / 2, exp.dt, 2 * exp.dt, 5 * exp.dt]))
         specs.append(("window", "window [s]", [exp.window * f for f in (0.4, 1.0, 2.0, 4.0)]))
-    specs.append(("nu", "nu", [0, 1, 2]))
+    specs.append(("extra_integrations", "extra integrations nu", [0, 1, 2]))
     specs.append(
         ("quantization", "ADC step q [m] (as white noise q^2/12)", [sig / 10, sig, 10 * sig])
     )

@@ -8,7 +8,8 @@ member carries the three spellings of the same state:
 * C: ``member.code``, the integer of the ``<PREFIX>_<NAME>`` macro of the
   generated ``<prefix>_config.h`` (``MSD_OK`` is 0).
 
-The integers are the C codes, so a numpy array of codes (the estimator's
+A member is also its string (``Status.OK == "ok"``, and ``json.dumps``
+writes the string).  The integers are the C codes, so a numpy array of codes (the estimator's
 ``history_["status"]``) compares with the members directly
 (``history["status"] == Status.OK.code``).
 
@@ -27,7 +28,7 @@ import enum
 __all__ = ["Status", "Reason", "EXIT_CODES"]
 
 
-class Status(enum.Enum):
+class Status(str, enum.Enum):
     """Status of an estimate, with its JSON string (``value``), its C code
     (``code``) and a one-line description (``doc``, also the comment of the C
     macro)."""
@@ -37,7 +38,7 @@ class Status(enum.Enum):
     BAD_INPUT = ("bad_input", -1, "NaN/Inf or out-of-range argument; nothing changed")
 
     def __new__(cls, text: str, code: int, doc: str):
-        obj = object.__new__(cls)
+        obj = str.__new__(cls, text)
         obj._value_ = text
         obj.code = code
         obj.doc = doc
@@ -60,7 +61,7 @@ class Status(enum.Enum):
         raise ValueError(f"no status has the C code {code!r}")
 
 
-class Reason(enum.Enum):
+class Reason(str, enum.Enum):
     """Why an estimate is ``not_ready`` (JSON ``reason_codes``)."""
 
     UNIDENTIFIABLE = "unidentifiable"

@@ -205,7 +205,7 @@ def test_codegen_command_rejects_bad_prefix(tmp_path, capsys):
 
 
 def test_identify_estimator_options_select_the_plain_estimator(sim_csv, tmp_path, capsys):
-    # --extra-integrations 0 --filter-rate 0 --weight-power 0 is msd.PLAIN; the default differs
+    # --extra-integrations 0 --filter-rate 0 --weight-power 0 is the "plain" preset; the default differs
     t, y, u = read_record(sim_csv)
     noisy = tmp_path / "noisy.npz"
     np.savez(noisy, t=t, y=y + 1e-5 * np.random.default_rng(3).standard_normal(y.shape), u=u)
@@ -220,7 +220,7 @@ def test_identify_estimator_options_select_the_plain_estimator(sim_csv, tmp_path
         printed = capsys.readouterr().out
         assert ("pure integrators" in printed) == (name == "plain")
     with np.load(noisy) as d:
-        ref = msd.AlgebraicEstimator(**msd.PLAIN).fit(d["t"], d["y"], d["u"]).theta_
+        ref = msd.AlgebraicEstimator(settings="plain").fit(d["t"], d["y"], d["u"]).theta_
     got = np.concatenate([outs["plain"][k] for k in "mck"])
     np.testing.assert_allclose(got, ref, rtol=1e-12)
     assert not np.allclose(np.concatenate([outs["default"][k] for k in "mck"]), ref, rtol=1e-9)

@@ -5,10 +5,10 @@ from conftest import max_rel
 from msd_casadi import (
     BENCHMARK_THETA,
     GROUND,
-    NOT_READY,
     AlgebraicEstimator,
     Element,
     InputError,
+    Status,
     Topology,
     benchmark_record,
     random_chain_theta,
@@ -27,7 +27,7 @@ def test_noise_free_benchmark_accurate_and_ready_early(bench_1s):
 def test_no_numbers_before_ready(bench_1s):
     est = AlgebraicEstimator().fit(bench_1s.t, bench_1s.y, bench_1s.u)
     H = est.history_
-    not_ready = H["status"] == NOT_READY
+    not_ready = H["status"] == Status.NOT_READY.code
     assert not_ready[0] and not_ready.sum() > 10
     assert np.all(np.isnan(H["theta"][not_ready]))
     assert np.all(np.isfinite(H["theta"][~not_ready]))
@@ -137,7 +137,7 @@ def test_streaming_equals_batch(window):
     th = np.array([r.theta for r in res])
     np.testing.assert_array_equal(np.isnan(th), np.isnan(batch.history_["theta"]))
     np.testing.assert_allclose(th, batch.history_["theta"], rtol=1e-13, equal_nan=True)
-    np.testing.assert_array_equal([r.status for r in res], batch.history_["status"])
+    np.testing.assert_array_equal([r.status.code for r in res], batch.history_["status"])
     np.testing.assert_allclose(
         [r.rcond for r in res], batch.history_["rcond"], rtol=1e-12, atol=1e-300
     )

@@ -36,7 +36,9 @@ def _symbolic_derivatives(model, nu, filter_rate=0.0, modulation="tau2"):
     """Residual and its time derivatives along the dynamics, as Functions of
     (tau, x, v, z, u-derivatives, theta), with T = 1.  The last output is
     (d/dt + l)^(nu+2) r (the plain (nu+2)-th derivative when l = 0)."""
-    reg = Regressors(model, nu=nu, filter_rate=filter_rate, modulation=modulation)
+    reg = Regressors(
+        model, "plain", extra_integrations=nu, filter_rate=filter_rate, modulation=modulation
+    )
     n, m = model.n, model.n_inputs
     tau = ca.SX.sym("tau")
     x, v = ca.SX.sym("x", n), ca.SX.sym("v", n)
@@ -186,7 +188,7 @@ def _iterated(f, k, j, t, lam=0.0):
 def test_identity_holds_on_exact_solution(nu, lam, modulation):
     model = chain(2)
     theta = np.array([1.0, 1.4, 0.8, 1.6, 900.0, 1100.0, 700.0])
-    reg = Regressors(model, nu=nu, filter_rate=lam, modulation=modulation)
+    reg = Regressors(model, "plain", extra_integrations=nu, filter_rate=lam, modulation=modulation)
     x, u = _modal_solution(
         model,
         theta,
@@ -214,7 +216,7 @@ def test_identity_holds_on_exact_solution(nu, lam, modulation):
 def test_regressor_sparsity_of_chain_row():
     # DESIGN.md: row i of P has exactly four nonzeros: m_i, c_i, k_i, k_{i+1}
     model = chain(4)
-    reg = Regressors(model)
+    reg = Regressors(model, "plain")
     P, _ = reg.regressor.call(
         [
             ca.SX.sym("tau"),
@@ -236,7 +238,7 @@ def test_normal_matrix_cost_grows_linearly():
     # number of nonzeros and the solve's operation count are O(n)
     counts = {}
     for n in (6, 12, 24):
-        reg = Regressors(chain(n))
+        reg = Regressors(chain(n), "plain")
         counts[n] = (reg.A_sparsity.nnz(), reg.solve.n_instructions())
     assert counts[24][0] <= 4.5 * counts[6][0]
     assert counts[24][1] <= 4.5 * counts[6][1]
@@ -251,7 +253,7 @@ def test_exponential_chains_are_flushed_not_left_to_go_subnormal():
 
     model = chain(6)
     lam = 2 * np.pi * 10
-    reg = Regressors(model, nu=1, filter_rate=lam, modulation="exp")
+    reg = Regressors(model, "plain", extra_integrations=1, filter_rate=lam, modulation="exp")
     rec = benchmark_record(duration=2.0, oversample=1)  # l tau reaches 126
     h, T = rec.dt / 1.0, 1.0
     S = np.array(reg.init(rec.y[0], rec.u[0])).ravel()

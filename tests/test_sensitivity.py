@@ -276,11 +276,11 @@ def test_monte_carlo_bad_input(monkeypatch):
     for bad, msg in (
         (dict(noise_y=-1.0), "noise_y"),
         (dict(window=1e-4), "shorter"),
-        (dict(nu=-1), "nu"),
+        (dict(extra_integrations=-1), "extra_integrations"),
         (dict(quadrature="rk4"), "quadrature"),
     ):
         with pytest.raises(InputError, match=msg):
-            monte_carlo(Experiment(dof=2, **{"window": 0.05, **bad}), runs=2)
+            monte_carlo(Experiment(dof=2, window=0.05).replace(**bad), runs=2)
     monkeypatch.setitem(__import__("sys").modules, "distributed", None)
     with pytest.raises(InputError, match="dask"):
         monte_carlo(exp, runs=2, scheduler="tcp://127.0.0.1:1", progress=False)
@@ -392,7 +392,7 @@ def test_predictions_for_other_estimator_settings_are_their_own(bench_sens):
     # the Jacobian cache is keyed by every estimator setting: the plain
     # estimator's prediction is computed afresh, not the default's reused
     default = predict(replace(BENCH, noise_y=1e-5))
-    plain = predict(replace(BENCH, noise_y=1e-5, nu=0, filter_rate=0.0, weight_power=0.0))
+    plain = predict(BENCH.replace(noise_y=1e-5, settings="plain"))
     assert plain.sensitivity is not default.sensitivity
     assert not np.allclose(
         plain.sensitivity.theta, default.sensitivity.theta, rtol=0, atol=0

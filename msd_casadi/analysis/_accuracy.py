@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from ..identification import DEFAULTS
+from ..identification import settings_from
 from ..model import Model
 from ._experiment import Experiment
 from ._montecarlo import monte_carlo
@@ -23,11 +23,7 @@ def assert_accuracy(
     noise_u: float = 0.0,
     rel_std: dict | None = None,
     rel_bias: dict | None = None,
-    nu: int = DEFAULTS["extra_integrations"],
-    quadrature: str = "am4",
-    filter_rate: float = DEFAULTS["filter_rate"],
-    weight_power: float = DEFAULTS["weight_power"],
-    modulation: str = DEFAULTS["modulation"],
+    settings=None,
     quantization: float = 0.0,
     theta=None,
     record=None,
@@ -35,6 +31,7 @@ def assert_accuracy(
     runs: int = 0,
     mc_seed: int = 0,
     n_workers: int | None = None,
+    **overrides,
 ):
     """Assert that a configuration meets an accuracy spec; one line in a pytest.
 
@@ -43,9 +40,12 @@ def assert_accuracy(
     model_or_dof : int or Model
         Carriages of the benchmark chain (int), or the model to estimate with
         (then give ``record`` and ``theta``).
-    window, dt, noise_y, noise_u, nu, quadrature, filter_rate, weight_power, modulation,
-    quantization, seed
+    window, dt, noise_y, noise_u, quantization, seed
         The experiment (see :class:`Experiment`).
+    settings : EstimatorSettings or str, optional
+        The estimator's settings or a preset name (default: the default
+        preset); further keywords (``extra_integrations=2``...) override
+        single fields of it.
     rel_std : dict
         Required relative standard deviation per parameter: keys are
         parameter names (``"k4"``) or first letters (``"m"``, ``"c"``,
@@ -87,11 +87,7 @@ def assert_accuracy(
         dt=dt,
         noise_y=noise_y,
         noise_u=noise_u,
-        nu=nu,
-        quadrature=quadrature,
-        filter_rate=filter_rate,
-        weight_power=weight_power,
-        modulation=modulation,
+        settings=settings_from(settings, **overrides),
         quantization=quantization,
         seed=seed,
         theta=theta,
@@ -141,7 +137,7 @@ def assert_accuracy(
     if fails:
         raise AssertionError(
             f"accuracy spec not met for {', '.join(fails)} (window {exp.window:g} s, dt {exp.dt:g} s, "
-            f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu {exp.nu}; relative "
+            f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, {exp.settings.key()}; relative "
             "figures)\n" + "\n".join(lines)
         )
     return pred

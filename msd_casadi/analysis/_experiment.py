@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import InputError
-from ..identification import DEFAULTS, Regressors, _regressors, check_settings
+from ..identification import PRESETS, EstimatorSettings, Regressors, regressors_for, settings_from
 from ..io import check_record
 from ..model import Model, chain
 from ..plant import BENCHMARK_THETA, benchmark_record, random_chain_theta
@@ -40,10 +41,10 @@ class Experiment:
         Coloured position noise: first-order autoregressive with this
         correlation between consecutive samples (0: white), stationary with
         standard deviation ``noise_y`` (see :func:`ar1_acf`).
-    nu, filter_rate, weight_power, modulation :
-        Extra integrations, filter rate (rad/s), row-weight power and
-        modulating function of the estimator (defaults: the estimator's, ``msd_casadi.identification.DEFAULTS``).
-    quadrature : {"am4", "trapezoid"}
+    settings : EstimatorSettings or str, default the "default" preset
+        The estimator's settings (:class:`msd_casadi.EstimatorSettings`) or a
+        preset name; :meth:`replace` changes single fields of it, e.g.
+        ``exp.replace(extra_integrations=2)``.
     quantization : float, default 0
         ADC step q on the positions (m); 0: none.  Predictions treat it as
         white noise of variance q^2 / 12; the Monte Carlo quantises for real
@@ -75,11 +76,7 @@ class Experiment:
     noise_y: float = 0.0
     noise_u: float = 0.0
     noise_y_rho: float = 0.0
-    nu: int = DEFAULTS["extra_integrations"]
-    quadrature: str = "am4"
-    filter_rate: float = DEFAULTS["filter_rate"]
-    weight_power: float = DEFAULTS["weight_power"]
-    modulation: str = DEFAULTS["modulation"]
+    settings: EstimatorSettings = PRESETS["default"]
     quantization: float = 0.0
     seed: int = 0
     theta: object = None
@@ -104,14 +101,7 @@ class Experiment:
             isinstance(self.noise_y_rho, (int, float, np.floating)) and 0 <= self.noise_y_rho < 1
         ):
             raise InputError(f"noise_y_rho must be in [0, 1), got {self.noise_y_rho!r}")
-        check_settings(
-            self.nu,
-            self.quadrature,
-            self.filter_rate,
-            self.weight_power,
-            self.modulation,
-            nu_name="nu (extra integrations)",
-        )
+        self.settings = settings_from(self.settings)
         if self.backend not in ("vm", "jit", "auto"):
             raise InputError(f"backend must be 'vm', 'jit' or 'auto', got {self.backend!r}")
         if self.record is None:
@@ -171,11 +161,16 @@ class Experiment:
         return rec.t, rec.x, rec.u
 
     def regressors(self) -> Regressors:
-        return _regressors(
-            self.get_model(),
-            int(self.nu),
-            self.quadrature,
-            float(self.filter_rate),
-            float(self.weight_power),
-            self.modulation,
-        )
+        """The regressors of the experiment's model and estimator settings."""
+        return regressors_for(self.get_model(), settings_from(self.settings))
+
+    def replace(self, **changes) -> Experiment:
+        """A copy with fields changed; the fields of the estimator settings
+        (``extra_integrations``, ``filter_rate``...) are accepted too and
+        change :attr:`settings`."""
+        names = {f.name for f in dataclasses.fields(self)}
+        own = {k: v for k, v in changes.items() if k in names}
+        est = {k: v for k, v in changes.items() if k not in names}
+        if est:
+            own["settings"] = settings_from(own.get("settings", self.settings), **est)
+        return dataclasses.replace(self, **own)

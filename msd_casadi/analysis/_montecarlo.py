@@ -289,14 +289,7 @@ def _run_chunk(config: Experiment, seed: int, indices):
     t, x, u = _clean(config)
     model = config.get_model()
     est = AlgebraicEstimator(
-        model,
-        window=config.window,
-        extra_integrations=config.nu,
-        quadrature=config.quadrature,
-        backend=config.backend,
-        filter_rate=config.filter_rate,
-        weight_power=config.weight_power,
-        modulation=config.modulation,
+        model, window=config.window, settings=config.settings, backend=config.backend
     )
     p = model.n_params
     truth = config.true_theta()

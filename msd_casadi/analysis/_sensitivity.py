@@ -345,12 +345,8 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
                 exp.dof,
                 exp.window,
                 exp.dt,
-                exp.nu,
-                exp.quadrature,
-                exp.filter_rate,
-                exp.weight_power,
-                exp.regressors().modulation,
-                exp.seed,  # "auto" resolved
+                exp.settings.regressors_key(),  # "auto" resolved
+                exp.seed,
                 None if exp.theta is None else tuple(exp.true_theta()),
             )
             sens = _SENS_CACHE.get(key)

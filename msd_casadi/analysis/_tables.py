@@ -36,8 +36,8 @@ def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
     rows = []
     cache = {}
     for v in values:
-        exp = replace(experiment, **{vary: v}).check()
-        key = (exp.dt, exp.window, exp.nu, exp.quadrature, exp.seed, exp.dof)
+        exp = experiment.replace(**{vary: v}).check()
+        key = (exp.dt, exp.window, exp.settings.regressors_key(), exp.seed, exp.dof)
         t0 = time.perf_counter()
         pred = predict(exp, cache.get(key))
         cache[key] = pred.sensitivity

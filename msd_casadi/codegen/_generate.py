@@ -33,7 +33,7 @@ import numpy as np
 
 from .._version import __version__
 from ..errors import InputError
-from ..identification import DEFAULTS, _regressors, check_settings
+from ..identification import regressors_for, settings_from
 from ..model import Model, chain
 from ._controller import CONTROLLER_C, CONTROLLER_H, controller_kernels, controller_sizes
 from ._loops import BlockSolve, RowAccumulate, chain_loop_c
@@ -169,12 +169,13 @@ def generate(
     precision: str = "double",
     prefix: str = "msd",
     solve_every: int = 1,
+    settings=None,
     extra_integrations: int | None = None,
-    quadrature: str = "am4",
+    quadrature: str | None = None,
     filter_rate: float | None = None,
     weight_power: float | None = None,
     modulation: str | None = None,
-    min_rcond: float = 1e-6,
+    min_rcond: float | None = None,
     loop_chains: bool | None = None,
     loop_accumulate: bool | None = None,
     chain_block: int = 16,
@@ -200,11 +201,13 @@ def generate(
     solve_every : int
         Solve the normal equations every K samples (and at window ends);
         the default 1 matches the Python estimator sample for sample.
-    extra_integrations, quadrature, filter_rate, weight_power, modulation :
+    settings : EstimatorSettings or str, optional
+        The estimator's settings or a preset name (default: the default
+        preset); the keywords below override single fields.
+    extra_integrations, quadrature, filter_rate, weight_power, modulation, min_rcond :
         As for :class:`msd_casadi.AlgebraicEstimator` (same defaults,
-        ``msd_casadi.identification.DEFAULTS``).
-    min_rcond : float
-        Default readiness threshold (changeable at run time).
+        :class:`msd_casadi.EstimatorSettings`); ``min_rcond`` is the default
+        readiness threshold (changeable at run time).
     loop_chains : bool, optional
         Update the integral chains in a loop over one generated per-chain
         kernel instead of one unrolled kernel.  Unrolled is faster while the
@@ -260,27 +263,17 @@ def generate(
         )
     if int(solve_every) != solve_every or solve_every < 1:
         raise InputError(f"solve_every must be an integer >= 1, got {solve_every!r}")
-    cfg = dict(DEFAULTS)
-    for key, val in (
-        ("extra_integrations", extra_integrations),
-        ("filter_rate", filter_rate),
-        ("weight_power", weight_power),
-        ("modulation", modulation),
-    ):
-        if val is not None:
-            cfg[key] = val
-    extra_integrations = cfg["extra_integrations"]
-    check_settings(
-        extra_integrations, quadrature, cfg["filter_rate"], cfg["weight_power"], cfg["modulation"]
+    st = settings_from(
+        settings,
+        extra_integrations=extra_integrations,
+        quadrature=quadrature,
+        filter_rate=filter_rate,
+        weight_power=weight_power,
+        modulation=modulation,
+        min_rcond=min_rcond,
     )
-    reg = _regressors(
-        model,
-        int(extra_integrations),
-        quadrature,
-        float(cfg["filter_rate"]),
-        float(cfg["weight_power"]),
-        cfg["modulation"],
-    )
+    extra_integrations, quadrature, min_rcond = st.extra_integrations, st.quadrature, st.min_rcond
+    reg = regressors_for(model, st)
     P = prefix.upper()
     real = "double" if precision == "double" else "float"
     # sizes at which the loop forms pay (measured on the host, codegen/README.md): the
@@ -962,7 +955,7 @@ def write_vectors(
     """Run the Python estimator over a record and write what the C replay
     test needs: the samples and, per sample, the status and reported
     estimate, as exact hexadecimal floats.  Returns the reported estimates."""
-    from ..identification import READY, AlgebraicEstimator
+    from ..identification import AlgebraicEstimator
 
     est = AlgebraicEstimator(window=window, min_rcond=min_rcond, hold=hold, **estimator_kw)
     est.fit(t, y, u)
@@ -975,7 +968,7 @@ def write_vectors(
             f"{int(hold)} 1\n"
         )
         for k in range(t.size):
-            st = 0 if H["status"][k] == READY else 1
+            st = int(H["status"][k])  # the C status code
             th = " ".join("nan" if not np.isfinite(v) else float(v).hex() for v in H["theta"][k])
             fh.write(
                 " ".join(float(v).hex() for v in y[k])

@@ -1,29 +1,35 @@
-"""Identification: integral-chain regressors of the algebraic identity and the
-on-line estimator (streaming, batch), all from the same CasADi Functions."""
+"""Identification: the estimator's settings, the integral-chain regressors of
+the algebraic identity and the on-line estimator (streaming and batch), all
+evaluated from the same CasADi Functions.
 
-from ._estimator import (
-    DEFAULTS,
-    NOT_READY,
-    PLAIN,
-    READY,
-    AlgebraicEstimator,
-    StepResult,
-    WindowResult,
-    _regressors,
-    check_settings,
-)
-from ._regressors import MODULATIONS, QUADRATURES, Regressors
+Strategy objects, one class per file and registered in one place each:
+modulating functions (:data:`MODULATIONS`), chain layouts (chosen by the
+modulation) and quadratures (:data:`QUADRATURES`).
+"""
+
+from ._estimator import AlgebraicEstimator, StepResult
+from ._layouts import ChainLayout
+from ._modulation import MODULATIONS, Modulation, resolve_modulation
+from ._quadrature import QUADRATURES, Quadrature
+from ._regressors import Regressors, regressors_for
+from ._runner import WindowResult
+from ._settings import PRESETS, EstimatorSettings, add_arguments, from_arguments, settings_from
 
 __all__ = [
     "AlgebraicEstimator",
     "StepResult",
     "WindowResult",
-    "NOT_READY",
-    "READY",
-    "DEFAULTS",
-    "PLAIN",
+    "EstimatorSettings",
+    "PRESETS",
+    "settings_from",
+    "add_arguments",
+    "from_arguments",
     "Regressors",
+    "regressors_for",
     "MODULATIONS",
+    "Modulation",
+    "resolve_modulation",
     "QUADRATURES",
-    "check_settings",
+    "Quadrature",
+    "ChainLayout",
 ]

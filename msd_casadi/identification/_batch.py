@@ -44,8 +44,10 @@ class BlockRunner:
 
     def __call__(self, S, y, u, s0, h, T):
         """Steps s0, s0 + 1, ... over the samples y, u (at most K of them);
-        returns the state after the last one and per-sample theta, rcond,
-        residual (copies)."""
+        returns the state after the block's last step and per-sample theta,
+        rcond, residual (copies).  Fewer than K samples are padded with zero
+        samples whose outputs are dropped, but the state returned is after the
+        padding too: only the last block of a window may be short."""
         K = y.shape[0]
         self.S[:] = S
         self.X[:K], self.U[:K] = y, u

@@ -33,69 +33,17 @@ import numpy as np
 from ..errors import InputError
 from ..io import check_record
 from ..model import Model, chain
+from ..status import Status
 from ..toolchain import c_compiler
 from ._batch import BLOCK, BlockRunner, block_function
-from ._regressors import MODULATIONS, Regressors
+from ._regressors import Regressors, regressors_for
+from ._runner import ReportPolicy, WindowResult, WindowRunner
+from ._settings import EstimatorSettings, settings_from
 
-__all__ = [
-    "AlgebraicEstimator",
-    "StepResult",
-    "WindowResult",
-    "NOT_READY",
-    "READY",
-    "DEFAULTS",
-    "PLAIN",
-]
+__all__ = ["AlgebraicEstimator", "StepResult", "WindowResult"]
 
-#: Defaults of the real-time estimator (Python, batch and generated C); the
-#: study behind them is benchmarks/defaults_study.py (benchmarks/README.md).
-DEFAULTS = dict(
-    extra_integrations=1, filter_rate=2 * np.pi * 10, weight_power=0.0, modulation="auto"
-)
-#: The plain estimator of the paper's identity: pure integrators, no extra
-#: integration, unweighted rows (``AlgebraicEstimator(**PLAIN)``).
-PLAIN = dict(extra_integrations=0, filter_rate=0.0, weight_power=0.0, modulation="tau2")
-
-NOT_READY = 0
-READY = 1
-
-
-def check_settings(
-    extra_integrations,
-    quadrature,
-    filter_rate,
-    weight_power,
-    modulation="tau2",
-    nu_name: str = "extra_integrations",
-):
-    """Validate the estimator's settings (AlgebraicEstimator, the generated C,
-    the sensitivity experiments); raises :class:`InputError` naming the
-    problem."""
-
-    def number(v):
-        return isinstance(v, (int, float, np.integer, np.floating)) and bool(np.isfinite(v))
-
-    if not (
-        number(extra_integrations)
-        and int(extra_integrations) == extra_integrations
-        and extra_integrations >= 0
-    ):
-        raise InputError(f"{nu_name} must be an integer >= 0, got {extra_integrations!r}")
-    if quadrature not in ("am4", "trapezoid"):
-        raise InputError(f"quadrature must be 'am4' or 'trapezoid', got {quadrature!r}")
-    if not (number(filter_rate) and filter_rate >= 0):
-        raise InputError(f"filter_rate must be a number >= 0 (rad/s), got {filter_rate!r}")
-    if not (number(weight_power) and weight_power >= 0):
-        raise InputError(f"weight_power must be a number >= 0, got {weight_power!r}")
-    if modulation not in ("auto",) + MODULATIONS:
-        raise InputError(
-            f"modulation must be 'auto' or one of {', '.join(map(repr, MODULATIONS))}, "
-            f"got {modulation!r}"
-        )
-    if modulation == "exp" and filter_rate == 0:
-        raise InputError(
-            "modulation 'exp' takes its rate from the filters: it needs filter_rate > 0"
-        )
+#: Records longer than this use the just-in-time compiled batch path ("auto").
+JIT_MIN_SAMPLES = 200_000
 
 
 @dataclass(frozen=True)
@@ -108,8 +56,8 @@ class StepResult:
         Time of the sample, s (from the first sample).
     theta : numpy.ndarray
         Reported estimate (SI units); all NaN when not ready.
-    status : int
-        :data:`READY` or :data:`NOT_READY`.
+    status : Status
+        :attr:`Status.OK <msd_casadi.status.Status.OK>` or ``NOT_READY``.
     rcond : float
         Conditioning figure of the current window's normal matrix.
     theta_window : numpy.ndarray
@@ -120,63 +68,24 @@ class StepResult:
 
     t: float
     theta: np.ndarray
-    status: int
+    status: Status
     rcond: float
     theta_window: np.ndarray
     window: int
 
     @property
     def ready(self) -> bool:
-        return self.status == READY
+        """True when an estimate is reported."""
+        return self.status is Status.OK
 
 
 @dataclass
-class WindowResult:
-    """Final estimate of one estimation window."""
+class _Stream:
+    """State of the streaming path: the window runner and the sample count."""
 
-    t_start: float
-    t_end: float
-    theta: np.ndarray
-    rcond: float
-    ready: bool
-    t_ready: float | None
-
-
-@dataclass
-class _Policy:
-    """Reporting state shared by the streaming and the batch paths."""
-
-    p: int
-    hold: bool
-    theta_window: np.ndarray | None = None
-    last_good: np.ndarray | None = None
-
-    def block(self, theta, ready):
-        """Reported estimates and statuses for K consecutive samples of one
-        window; ``theta`` (K, p), ``ready`` (K,) bool."""
-        K = ready.size
-        idx = np.maximum.accumulate(np.where(ready, np.arange(K), -1))
-        if self.theta_window is None:
-            prev = np.full(self.p, np.nan)
-        else:
-            prev = self.theta_window
-        win = np.where((idx >= 0)[:, None], theta[np.maximum(idx, 0)], prev[None, :])
-        fallback = self.last_good if self.last_good is not None else np.full(self.p, np.nan)
-        if self.hold and self.last_good is not None:
-            rep = np.broadcast_to(fallback, (K, self.p)).copy()
-        else:
-            rep = np.where(np.isfinite(win).all(axis=1)[:, None], win, fallback[None, :])
-        if idx[-1] >= 0:
-            self.theta_window = theta[idx[-1]].copy()
-        status = np.where(np.isfinite(rep).all(axis=1), READY, NOT_READY).astype(np.int8)
-        return rep, status, win
-
-    def end_window(self):
-        """Close the current window; returns the estimate now reported."""
-        if self.theta_window is not None:
-            self.last_good = self.theta_window
-        self.theta_window = None
-        return self.last_good
+    runner: WindowRunner
+    k: int = 0
+    restart: bool = False
 
 
 class AlgebraicEstimator:
@@ -192,35 +101,11 @@ class AlgebraicEstimator:
     window : float, optional
         Window length T_w (s): restart the chains every T_w.  None: one
         window for the whole record.
-    extra_integrations : int, default 1
-        ``nu``: extra integrations (or filters) of both sides; the chains
-        have ``nu + 2`` levels.  With ``nu = 0`` the mass channel contains
-        the raw sample ``tau^2 x``, whose noise biases short windows.
-    filter_rate : float, default 2 pi 10 rad/s
-        Rate l of the chains' low-pass filters ``1/(s + l)`` in place of the
-        integrators ``1/s`` (0: pure integrators, the paper's identity).
-        The identity stays exact (initial conditions still cancel); the
-        chains forget noise at rate l instead of accumulating it, so long
-        windows no longer lose accuracy.  Put l near the lowest frequency of
-        interest of the excitation and response (the benchmark: modes and
-        forcing 3-50 Hz).
-    modulation : {"auto", "exp", "tau2"}, default "auto"
-        The function phi(tau) every row of the model is multiplied by before
-        filtering; phi(0) = phi'(0) = 0 is what removes the unknown initial
-        position and velocity.  ``"tau2"``: the paper's tau^2 (two
-        s-derivatives).  ``"exp"``: ``1 - (1 + l tau) e^(-l tau)`` with l the
-        filter rate, which rises to 1 within a few 1/l and then weights every
-        later sample equally; tau^2 keeps discounting the start of the
-        window.  ``"auto"``: exp with filters, tau2 without.
-    weight_power : float, default 0
-        Rows enter the normal equations with weight
-        ``1 / max(tau / T, 0.1)^q`` (0: unweighted).  With tau^2 modulation
-        the equation error's variance grows like ``tau^4``, so q = 4 is the
-        inverse-variance weighting; the exp modulation needs none.
-    quadrature : {"am4", "trapezoid"}, default "am4"
-        Discrete update of the integral chains.
-    min_rcond : float, default 1e-6
-        Readiness threshold on the conditioning figure.
+    settings : EstimatorSettings or str, optional
+        The estimator's settings (:class:`EstimatorSettings`: extra
+        integrations, filter rate, modulating function, row weights,
+        quadrature, readiness threshold) or a preset name ("default",
+        "plain", "tau2-weighted"); default: the default preset.
     time_scale : float, optional
         Time normalisation T (s); default the window length, or 1 s.
     hold : bool, default True
@@ -230,23 +115,35 @@ class AlgebraicEstimator:
         Batch evaluation: CasADi's virtual machine, or the same Functions
         compiled just in time with the system C compiler ("auto": compile
         for records longer than 2e5 samples when a compiler is found).
+    **overrides
+        Single fields of the settings, e.g. ``extra_integrations=2`` or
+        ``min_rcond=1e-5`` (see :class:`EstimatorSettings`).
 
     Attributes set by :meth:`fit`
     -----------------------------
     theta_ : numpy.ndarray (p,)
         Reported estimate at the last sample (NaN if never ready).
-    status_ : str
-        "ok" or "not_ready".
+    status_ : Status
+        ``Status.OK`` ("ok") or ``Status.NOT_READY`` ("not_ready").
     t_ready_ : float or None
         First time (s, from the first sample) an estimate was reported.
     rcond_ : float
         Conditioning figure at the last sample.
     windows_ : list of WindowResult
     history_ : dict of arrays
-        ``t`` (N,), ``status`` (N,), ``rcond`` (N,), ``residual`` (N,: relative
-        fit residual int|P theta - Q|^2 / int|Q|^2, a model-error indicator), and ``t_theta``,
-        ``theta`` (reported estimate every ``record_every`` samples and at
-        the last sample).
+        ``t`` (N,), ``status`` (N,: the C status codes, ``Status.OK.code``
+        ...), ``rcond`` (N,), ``residual`` (N,: relative fit residual
+        int|P theta - Q|^2 / int|Q|^2, a model-error indicator), and
+        ``t_theta``, ``theta`` (reported estimate every ``record_every``
+        samples and at the last sample).
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> rec = msd.benchmark_record(duration=0.5, dt=1e-4)
+    >>> est = msd.AlgebraicEstimator(window=0.5).fit(rec.t, rec.y, rec.u)
+    >>> print(est.status_, bool(abs(est.theta_[0] / rec.theta[0] - 1) < 1e-6))
+    ok True
     """
 
     def __init__(
@@ -254,61 +151,45 @@ class AlgebraicEstimator:
         model: Model | None = None,
         dt: float | None = None,
         window: float | None = None,
-        extra_integrations: int = DEFAULTS["extra_integrations"],
-        quadrature: str = "am4",
-        min_rcond: float = 1e-6,
+        settings: EstimatorSettings | str | None = None,
+        *,
         time_scale: float | None = None,
         hold: bool = True,
         backend: str = "auto",
-        filter_rate: float = DEFAULTS["filter_rate"],
-        weight_power: float = DEFAULTS["weight_power"],
-        modulation: str = DEFAULTS["modulation"],
+        **overrides,
     ):
-        if window is not None and not (np.isfinite(window) and window > 0):
-            raise InputError(f"window must be a positive number of seconds, got {window!r}")
-        if dt is not None and not (np.isfinite(dt) and dt > 0):
-            raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
-        if not (np.isfinite(min_rcond) and 0 < min_rcond < 1):
-            raise InputError(f"min_rcond must be in (0, 1), got {min_rcond!r}")
-        if time_scale is not None and not (np.isfinite(time_scale) and time_scale > 0):
-            raise InputError(f"time_scale must be positive, got {time_scale!r}")
+        for name, v in (("window", window), ("dt", dt), ("time_scale", time_scale)):
+            if v is not None and not (_finite_number(v) and v > 0):
+                raise InputError(f"{name} must be a positive number of seconds, got {v!r}")
         if backend not in ("auto", "jit", "vm"):
             raise InputError(f"backend must be 'auto', 'jit' or 'vm', got {backend!r}")
-        check_settings(extra_integrations, quadrature, filter_rate, weight_power, modulation)
+        self.settings = settings_from(settings, **overrides)
         self.model = model
         self.dt = dt
         self.window = window
-        self.extra_integrations = int(extra_integrations)
-        self.quadrature = quadrature
-        self.filter_rate = float(filter_rate)
-        self.weight_power = float(weight_power)
-        self.modulation = modulation
-        self.min_rcond = float(min_rcond)
-
         self.time_scale = time_scale
         self.hold = bool(hold)
         self.backend = backend
         self._reg: Regressors | None = None
-        self._stream = None
+        self._stream: _Stream | None = None
         if model is not None:
             self._setup(model)
+
+    @property
+    def min_rcond(self) -> float:
+        """Readiness threshold on the conditioning figure (from the settings)."""
+        return self.settings.min_rcond
 
     # -- configuration ------------------------------------------------------
     def _setup(self, model: Model):
         self.model = model
-        self._reg = _regressors(
-            model,
-            self.extra_integrations,
-            self.quadrature,
-            self.filter_rate,
-            self.weight_power,
-            self.modulation,
-        )
+        self._reg = regressors_for(model, self.settings)
 
     @property
     def regressors(self) -> Regressors:
+        """The :class:`Regressors` in use (after a model is known)."""
         if self._reg is None:
-            raise RuntimeError("the estimator has no model yet: call fit() or update() first")
+            raise InputError("the estimator has no model yet: call fit() or update() first")
         return self._reg
 
     @property
@@ -343,6 +224,17 @@ class AlgebraicEstimator:
         if n_u != m.n_inputs:
             raise InputError(f"the data has {n_u} forces, the model has {m.n_inputs} inputs")
 
+    def _runner(self, dt, block: BlockRunner) -> WindowRunner:
+        return WindowRunner(
+            reg=self.regressors,
+            block=block,
+            h=dt / self.T,
+            T=self.T,
+            W=self._window_steps(dt),
+            min_rcond=self.min_rcond,
+            policy=ReportPolicy(self.model.n_params, self.hold),
+        )
+
     # -- streaming ------------------------------------------------------------
     def reset(self):
         """Forget everything (estimates included); the next sample starts anew."""
@@ -352,7 +244,7 @@ class AlgebraicEstimator:
         """Start a new window at the next sample (the current window is
         closed and its estimate kept as the last good one)."""
         if self._stream is not None:
-            self._stream["restart"] = True
+            self._stream.restart = True
 
     def update(self, y, u) -> StepResult:
         """Feed one sample (positions ``y`` in m, forces ``u`` in N).
@@ -372,77 +264,36 @@ class AlgebraicEstimator:
             raise InputError(f"u has {u.size} entries, expected {self.model.n_inputs}")
         if not (np.all(np.isfinite(y)) and np.all(np.isfinite(u))):
             raise InputError("y or u contains NaN or Inf; sample rejected")
-        reg = self.regressors
-        p = self.model.n_params
         st = self._stream
         if st is None:
-            runner = BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
-            st = self._stream = dict(
-                k=0,
-                s=0,
-                window=0,
-                S=None,
-                restart=False,
-                runner=runner,
-                policy=_Policy(p, self.hold),
-                W=self._window_steps(self.dt),
-                t_start=0.0,
-            )
-            st["S"] = np.array(reg.init(y, u)).ravel()
-            return self._stream_report(np.full(p, np.nan), 0.0, False)
-        st["k"] += 1
-        t = st["k"] * self.dt
-        if st["restart"]:
-            st["restart"] = False
-            self._close_stream_window()
-            st["S"] = np.array(reg.init(y, u)).ravel()
-            st["t_start"] = t
-            return self._stream_report(np.full(p, np.nan), 0.0, False)
-        if st["s"] < reg.n_start:
-            S = reg.start(st["S"], y, u, st["s"], self.dt / self.T, self.T)
-            theta, rcond, resid = reg.solve(S)
-            st["S"] = np.array(S).ravel()
-            theta = np.array(theta).ravel()
-            rcond, resid = float(rcond), float(resid)
-        else:  # the same step_solve, through the buffer interface (no conversions)
-            S, theta, rc, rs = st["runner"](
-                st["S"], y[None, :], u[None, :], st["s"], self.dt / self.T, self.T
-            )
-            st["S"], theta, rcond, resid = S, theta[0], float(rc[0]), float(rs[0])
-        st["s"] += 1
-        ready = bool(self._ready(np.array([rcond]), np.array([resid]), theta[None, :])[0])
-        res = self._stream_report(theta, rcond, ready)
-        if st["W"] is not None and st["s"] >= st["W"]:
-            last = self._close_stream_window()
-            st["S"] = np.array(reg.init(y, u)).ravel()
-            st["t_start"] = t
-            res = StepResult(
-                t=res.t,
-                theta=last.copy() if last is not None else res.theta,
-                status=READY if last is not None else NOT_READY,
-                rcond=rcond,
-                theta_window=res.theta_window,
-                window=res.window,
-            )
-        return res
+            reg = self.regressors
+            block = BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
+            st = self._stream = _Stream(runner=self._runner(self.dt, block))
+            st.runner.begin(y, u, 0.0)
+            return self._first_report(0.0)
+        st.k += 1
+        t = st.k * self.dt
+        runner = st.runner
+        if st.restart:
+            st.restart = False
+            runner.close(t)
+            runner.begin(y, u, t)
+            return self._first_report(t)
+        rep = runner.feed(y[None, :], u[None, :], np.array([t]))
+        theta, status = rep.theta[0], Status.from_code(rep.status[0])
+        if runner.full:  # the boundary sample reports the closed window
+            _, last = runner.close(t)
+            runner.begin(y, u, t)
+            if last is not None:
+                theta, status = last.copy(), Status.OK
+        return StepResult(t, theta, status, float(rep.rcond[0]), rep.theta_window[0], runner.index)
 
-    def _close_stream_window(self):
-        st = self._stream
-        st["s"] = 0
-        st["window"] += 1
-        return st["policy"].end_window()
-
-    def _stream_report(self, theta, rcond, ready) -> StepResult:
-        st = self._stream
-        rep, status, win = st["policy"].block(theta[None, :], np.array([ready]))
-        return StepResult(
-            t=st["k"] * self.dt,
-            theta=rep[0],
-            status=int(status[0]),
-            rcond=rcond,
-            theta_window=win[0],
-            window=st["window"],
-        )
+    def _first_report(self, t) -> StepResult:
+        """The first sample of a window: nothing new, the held estimate."""
+        runner = self._stream.runner
+        p = self.model.n_params
+        rep, status, win = runner.policy.block(np.full((1, p), np.nan), np.array([False]))
+        return StepResult(t, rep[0], Status.from_code(status[0]), 0.0, win[0], runner.index)
 
     # -- batch ------------------------------------------------------------------
     def fit(self, t, y, u, record_every: int = 1) -> AlgebraicEstimator:
@@ -463,112 +314,31 @@ class AlgebraicEstimator:
 
         Returns
         -------
-        self
+        AlgebraicEstimator
+            ``self``, with the fitted attributes set.
         """
         t, y, u, dt = check_record(t, y, u)
-        if int(record_every) != record_every or record_every < 1:
+        if not (
+            _finite_number(record_every) and int(record_every) == record_every and record_every >= 1
+        ):
             raise InputError(f"record_every must be an integer >= 1, got {record_every!r}")
         self._ensure_model(y.shape[1], u.shape[1])
         self.dt = dt
         reg = self.regressors
-        N, p = t.size, self.model.n_params
-        W = self._window_steps(dt)
-        h, T = dt / self.T, self.T
-        policy = _Policy(p, self.hold)
-        status = np.zeros(N, dtype=np.int8)
-        rcond = np.zeros(N)
-        resid = np.ones(N)
-        keep = np.zeros(N, dtype=bool)
-        keep[::record_every] = True
-        keep[-1] = True
-        kept_theta = np.full((int(keep.sum()), p), np.nan)
-        kept_pos = np.cumsum(keep) - 1
-        runner = BlockRunner(self._block_function(N), reg, y.shape[1], u.shape[1])
-        windows = []
-        starts = list(range(0, N - 1, W)) if W is not None else [0]
-        # sample 0 of the record: nothing yet
-        rep0, st0, _ = policy.block(np.full((1, p), np.nan), np.array([False]))
-        status[0] = st0[0]
-        if keep[0]:
-            kept_theta[0] = rep0[0]
-        for w_idx, a in enumerate(starts):
-            b = min(a + W, N - 1) if W is not None else N - 1
-            win = dict(t_ready=None, theta=np.full(p, np.nan), rcond=0.0)
-
-            def consume(k0, th, rc, rs):
-                """Report samples k0 .. k0 + len(rc) - 1 of this window."""
-                ready = self._ready(rc, rs, th)
-                rep, st, wth = policy.block(th, ready)
-                if win["t_ready"] is None and ready.any():
-                    win["t_ready"] = float(t[k0 + int(np.argmax(ready))] - t[0])
-                sl = slice(k0, k0 + rc.size)
-                status[sl], rcond[sl], resid[sl] = st, rc, rs
-                sel = keep[sl]
-                kept_theta[kept_pos[sl][sel]] = rep[sel]
-                win["theta"], win["rcond"] = wth[-1], float(rc[-1])
-
-            S = np.array(reg.init(y[a], u[a])).ravel()
-            n_st = min(reg.n_start, b - a)
-            for s in range(n_st):
-                S = np.array(reg.start(S, y[a + s + 1], u[a + s + 1], s, h, T)).ravel()
-                th, rc, rs = reg.solve(S)
-                consume(
-                    a + s + 1,
-                    np.array(th).reshape(1, p),
-                    np.array([float(rc)]),
-                    np.array([float(rs)]),
-                )
-            k = a + n_st + 1
-            while k <= b:
-                K = min(BLOCK, b - k + 1)
-                S, th, rc, rs = runner(S, y[k : k + K], u[k : k + K], k - a - 1, h, T)
-                consume(k, th, rc, rs)
-                k += K
-            complete = W is not None and b == a + W
-            if complete or w_idx == len(starts) - 1:
-                windows.append(
-                    WindowResult(
-                        t_start=t[a] - t[0],
-                        t_end=t[b] - t[0],
-                        theta=win["theta"].copy(),
-                        rcond=win["rcond"],
-                        ready=bool(np.isfinite(win["theta"]).all()),
-                        t_ready=win["t_ready"],
-                    )
-                )
-            if complete:
-                last = policy.end_window()
-                if last is not None:  # the boundary sample reports the closed window
-                    status[b] = READY
-                    if keep[b]:
-                        kept_theta[kept_pos[b]] = last
-        self.history_ = dict(
-            t=t - t[0],
-            status=status,
-            rcond=rcond,
-            residual=resid,
-            t_theta=(t - t[0])[keep],
-            theta=kept_theta,
-        )
-        self.theta_ = kept_theta[-1].copy()
-        self.status_ = "ok" if status[-1] == READY else "not_ready"
-        self.t_ready_ = (
-            float(t[np.argmax(status == READY)] - t[0]) if (status == READY).any() else None
-        )
-        self.rcond_ = float(rcond[-1])
-        self.windows_ = windows
+        runner = self._runner(dt, BlockRunner(self._block_function(t.size), reg, *_sizes(y, u)))
+        hist = _History(t - t[0], self.model.n_params, int(record_every))
+        self.windows_ = _run_record(runner, hist, y, u)
+        self.history_ = hist.as_dict()
+        self.theta_ = hist.theta[-1].copy()
+        ok = hist.status == Status.OK.code
+        self.status_ = Status.OK if ok[-1] else Status.NOT_READY
+        self.t_ready_ = float(hist.t[np.argmax(ok)]) if ok.any() else None
+        self.rcond_ = float(hist.rcond[-1])
         return self
-
-    def _ready(self, rcond, resid, theta):
-        """Readiness of each sample: well-conditioned normal matrix and finite
-        numbers.  (The fit residual is reported, not used: with noise the
-        early least-squares fit absorbs the noise and its residual is small
-        even when the estimate is poor.)"""
-        return (rcond > self.min_rcond) & np.isfinite(theta).all(axis=1)
 
     def _block_function(self, N):
         reg = self.regressors
-        use_jit = self.backend == "jit" or (self.backend == "auto" and N > 200_000)
+        use_jit = self.backend == "jit" or (self.backend == "auto" and N > JIT_MIN_SAMPLES)
         if use_jit and c_compiler() is None:
             if self.backend == "jit":
                 warnings.warn(
@@ -583,19 +353,16 @@ class AlgebraicEstimator:
     def result(self) -> dict:
         """The fitted result as a JSON-ready dictionary (see the CLI)."""
         if not hasattr(self, "theta_"):
-            raise RuntimeError("call fit() first")
-        params = (
-            self.model.split(np.nan_to_num(self.theta_, nan=0.0))
-            if self.status_ == "ok"
-            else {
-                k: [None] * len(v)
-                for k, v in self.model.split(np.zeros(self.model.n_params)).items()
-            }
-        )
+            raise InputError("the estimator has no result yet: call fit() first")
+        if self.status_ is Status.OK:
+            params = self.model.split(np.nan_to_num(self.theta_, nan=0.0))
+        else:
+            zeros = self.model.split(np.zeros(self.model.n_params))
+            params = {k: [None] * len(v) for k, v in zeros.items()}
         return {
             "parameters": params,
             "names": list(self.model.names),
-            "status": self.status_,
+            "status": self.status_.value,
             "t_ready": self.t_ready_,
             "condition": (1.0 / self.rcond_) if self.rcond_ > 0 else None,
             "rcond": self.rcond_,
@@ -614,25 +381,81 @@ class AlgebraicEstimator:
         }
 
 
-_REG_CACHE: dict = {}
+def _finite_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and bool(np.isfinite(v))
 
 
-def _regressors(
-    model: Model,
-    nu: int,
-    quadrature: str,
-    filter_rate: float = 0.0,
-    weight_power: float = 0.0,
-    modulation: str = "tau2",
-) -> Regressors:
-    """Regressors of a model, built once per model structure and settings
-    (modulation "auto": "exp" with filters, "tau2" without)."""
-    if modulation == "auto":
-        modulation = "exp" if filter_rate > 0 else "tau2"
-    key = (model.key(), nu, quadrature, float(filter_rate), float(weight_power), modulation)
-    reg = _REG_CACHE.get(key)
-    if reg is None:
-        reg = _REG_CACHE[key] = Regressors(
-            model, nu, quadrature, filter_rate, weight_power, modulation=modulation
+def _sizes(y, u):
+    return y.shape[1], u.shape[1]
+
+
+class _History:
+    """Per-sample records of a batch fit: status codes, rcond and residual at
+    every sample, the reported estimate every ``record_every`` samples and at
+    the last one."""
+
+    def __init__(self, t, p, record_every):
+        N = t.size
+        self.t = t
+        self.status = np.zeros(N, dtype=np.int8)
+        self.rcond = np.zeros(N)
+        self.residual = np.ones(N)
+        self.keep = np.zeros(N, dtype=bool)
+        self.keep[::record_every] = True
+        self.keep[-1] = True
+        self.theta = np.full((int(self.keep.sum()), p), np.nan)
+        self.pos = np.cumsum(self.keep) - 1
+
+    def store(self, k0, rep):
+        """Samples ``k0 .. k0 + K - 1`` of a :class:`Report`."""
+        sl = slice(k0, k0 + rep.rcond.size)
+        self.status[sl], self.rcond[sl], self.residual[sl] = rep.status, rep.rcond, rep.residual
+        sel = self.keep[sl]
+        self.theta[self.pos[sl][sel]] = rep.theta[sel]
+
+    def set_reported(self, k, theta):
+        """Sample k reports ``theta`` (a closed window's estimate)."""
+        self.status[k] = Status.OK.code
+        if self.keep[k]:
+            self.theta[self.pos[k]] = theta
+
+    def as_dict(self) -> dict:
+        return dict(
+            t=self.t,
+            status=self.status,
+            rcond=self.rcond,
+            residual=self.residual,
+            t_theta=self.t[self.keep],
+            theta=self.theta,
         )
-    return reg
+
+
+def _run_record(runner: WindowRunner, hist: _History, y, u) -> list[WindowResult]:
+    """Every window of a record through the runner; fills ``hist`` and
+    returns the windows (complete ones and the last, partial one)."""
+    N, t, p = hist.t.size, hist.t, hist.theta.shape[1]
+    windows = []
+    rep0 = runner.policy.block(np.full((1, p), np.nan), np.array([False]))
+    hist.status[0] = rep0[1][0]
+    if hist.keep[0]:
+        hist.theta[0] = rep0[0][0]
+    runner.begin(y[0], u[0], 0.0)
+    k = 1
+    while k < N:
+        # the start-up steps and then a whole block: the block Function's final
+        # state is after all BLOCK steps, padding included, so only the last
+        # block of a window (or of the record) may be short
+        K = BLOCK + runner.startup_left
+        K = min(K, N - k) if runner.remaining is None else min(K, N - k, runner.remaining)
+        hist.store(k, runner.feed(y[k : k + K], u[k : k + K], t[k : k + K]))
+        k += K
+        if runner.full:
+            result, last = runner.close(t[k - 1])
+            windows.append(result)
+            if last is not None:  # the boundary sample reports the closed window
+                hist.set_reported(k - 1, last)
+            if k < N:
+                runner.begin(y[k - 1], u[k - 1], t[k - 1])
+    if not runner.full:
+        windows.append(runner.close(t[-1])[0])
+    return windows

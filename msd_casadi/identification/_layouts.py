@@ -1,0 +1,200 @@
+"""Chain layouts: which filtered signals the estimator keeps, and how the
+mass, damping and stiffness channels are formed from them.
+
+With ``G = 1/(s + l)^L`` (``L = nu + 2``; pure integrators for l = 0) and a
+modulating function phi (:mod:`._modulation`) the channels of one carriage
+are (``F^j`` the j-fold filter, applied to zero initial state)::
+
+    a = s^2 G[phi x] - 2 s G[phi' x] + G[phi'' x],   b = s G[phi x] - G[phi' x],
+    d = G[phi x],   q = G[phi u]
+
+with ``s F^L = F^(L-1) - l F^L`` and ``s^2 F^L = F^(L-2) - 2 l F^(L-1) + l^2 F^L``.
+A layout lists the chains ``(kind, signal, factor, active levels)``:
+
+:data:`INTEGRAL`
+    Pure integrators: one chain per ``tau^k x_i`` (k = 0, 1, 2) and per
+    ``tau^2 u_i`` (combining chains would cancel digits there).
+:data:`FILTERED`
+    tau^2 with filters: one chain ``F^1 .. F^(L+2)`` of each position, from
+    which ``F^j[tau x] = tau F^j[x] - j F^(j+1)[x]`` (the s-derivative of
+    ``1/(s + l)^j``, exact for zero-state filters) gives every tau-weighted
+    filter; each channel is ``sum_j alpha_j(tau) F^j[x_i]`` with coefficients
+    shared by all carriages.  The force chains filter ``tau^2 u_i``.
+:data:`MODULATED`
+    The exponential modulation: per position a chain of ``x`` (L levels) and
+    one of ``E x`` (L + 1 levels, for ``F^j[tau E x] = tau F^j[E x] - j
+    F^(j+1)[E x]``), per force one chain of ``phi u``.
+
+One class per layout; a modulating function names the layout it uses.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+__all__ = ["ChainLayout", "INTEGRAL", "FILTERED", "MODULATED", "modulated_forms", "tau2_forms"]
+
+
+class ChainLayout:
+    """Which chains the estimator keeps and how the channels use them."""
+
+    name = ""
+
+    def chains(self, n: int, m: int, L: int, force_factor) -> list:
+        """``(kind, signal index, input factor, active levels)`` per chain."""
+        raise NotImplementedError
+
+    def levels(self, L: int) -> int:
+        """Levels stored per chain (the longest chain's)."""
+        raise NotImplementedError
+
+    def channels(self, reg, tau, z, x, u, lam):
+        """Mass, damping and stiffness channels ``(a, b, d)`` (n x 1 each)."""
+        raise NotImplementedError
+
+
+class _Integral(ChainLayout):
+    name = "integral"
+
+    def chains(self, n, m, L, force_factor):
+        return [("x", i, k, L) for i in range(n) for k in range(3)] + [
+            ("u", i, force_factor, L) for i in range(m)
+        ]
+
+    def levels(self, L):
+        return L
+
+    def channels(self, reg, tau, z, x, u, lam):
+        def J(i, k, j):
+            if j == 0:
+                return tau**k * x[i]
+            return z[reg.index("x", i, k, j)]
+
+        L = reg.order
+        forms = [tau2_forms(lambda k, j, i=i: J(i, k, j), L, lam) for i in range(reg.model.n)]
+        return tuple(ca.vertcat(*[f[r] for f in forms]) for r in range(3))
+
+
+class _Filtered(ChainLayout):
+    name = "filtered"
+
+    def chains(self, n, m, L, force_factor):
+        return [("x", i, 0, L + 2) for i in range(n)] + [
+            ("u", i, force_factor, L) for i in range(m)
+        ]
+
+    def levels(self, L):
+        return L + 2
+
+    def channels(self, reg, tau, z, x, u, lam):
+        # every channel is sum_j alpha_j(tau, lam) F^j[x_i]: the coefficients
+        # come from placeholder symbols once and are shared by all carriages
+        w = _tau_filtered(tau)
+        fs = ca.SX.sym("F", reg.levels + 1)  # F^0 (the sample) .. F^(L+2)
+
+        def Jg(k, j):
+            return sum(c * fs[j + r] for r, c in enumerate(w[k](j)))
+
+        coef = [ca.jacobian(g, fs) for g in tau2_forms(Jg, reg.order, lam)]
+
+        def vals(i):
+            c0 = reg.index("x", i, 0, 1)
+            return [x[i]] + [z[c0 + j] for j in range(reg.levels)]
+
+        n = reg.model.n
+        return tuple(ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)]) for r in range(3))
+
+
+class _Modulated(ChainLayout):
+    name = "modulated"
+
+    def chains(self, n, m, L, force_factor):
+        return (
+            [("x", i, 0, L) for i in range(n)]
+            + [("x", i, "e", L + 1) for i in range(n)]
+            + [("u", i, force_factor, L) for i in range(m)]
+        )
+
+    def levels(self, L):
+        return L + 1
+
+    def channels(self, reg, tau, z, x, u, lam):
+        # F^j[phi^(r) x] from the chains of x and of E x: phi = 1 - (1 + lam tau) E,
+        # phi' = lam^2 tau E, phi'' = lam^2 (1 - lam tau) E, and
+        # F^j[tau E x] = tau F^j[E x] - j F^(j+1)[E x]
+        L = reg.order
+        fx = ca.SX.sym("Fx", L + 1)  # F^0 (the sample) .. F^L of x
+        fe = ca.SX.sym("Fe", L + 2)  # F^0 .. F^(L+1) of E x
+
+        def Jphi(r, j):
+            Fe, Fte = fe[j], tau * fe[j] - j * fe[j + 1]
+            return (fx[j] - Fe - lam * Fte, lam**2 * Fte, lam**2 * Fe - lam**3 * Fte)[r]
+
+        syms = ca.vertcat(fx, fe)
+        coef = [ca.jacobian(g, syms) for g in modulated_forms(Jphi, L, lam)]
+        E = reg.modulation_.factors(tau, lam)["e"]
+
+        def vals(i):
+            cx, ce = reg.index("x", i, 0, 1), reg.index("x", i, "e", 1)
+            return (
+                [x[i]]
+                + [z[cx + j] for j in range(L)]
+                + [E * x[i]]
+                + [z[ce + j] for j in range(L + 1)]
+            )
+
+        n = reg.model.n
+        return tuple(ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)]) for r in range(3))
+
+
+INTEGRAL = _Integral()
+FILTERED = _Filtered()
+MODULATED = _Modulated()
+
+
+def modulated_forms(Jphi, L, lam):
+    """(a, b, d) of one carriage from ``Jphi(r, j) = F^j[phi^(r) x]``
+    (or ``I^j`` when ``lam`` is None), ``L`` the order of G:
+    ``phi x'' = (phi x)'' - 2 (phi' x)' + phi'' x`` and
+    ``phi x' = (phi x)' - phi' x``, whose Laplace transforms carry no
+    initial condition when ``phi(0) = phi'(0) = 0``."""
+
+    def s1(r):  # s F^L [phi^(r) x]
+        return Jphi(r, L - 1) if lam is None else Jphi(r, L - 1) - lam * Jphi(r, L)
+
+    def s2(r):  # s^2 F^L [phi^(r) x]
+        if lam is None:
+            return Jphi(r, L - 2)
+        return Jphi(r, L - 2) - 2 * lam * Jphi(r, L - 1) + lam**2 * Jphi(r, L)
+
+    return (s2(0) - 2 * s1(1) + Jphi(2, L), s1(0) - Jphi(1, L), Jphi(0, L))
+
+
+def tau2_forms(J, L, lam):
+    """(a, b, d) of one carriage for the paper's tau^2 from
+    ``J(k, j) = F^j[tau^k x]`` (j = 0: the sample itself): phi = tau^2,
+    phi' = 2 tau, phi'' = 2 in :func:`modulated_forms` (the factors 2 are
+    exact in floating point)."""
+    return modulated_forms(lambda r, j: (J(2, j), 2 * J(1, j), 2 * J(0, j))[r], L, lam)
+
+
+def _tau_filtered(tau):
+    """Coefficients ``w[k][j]`` with ``F^j[tau^k g] = sum_r w[k][j][r] F^(j+r)[g]``
+    (k = 0, 1, 2; r = 0 .. k): from ``F^j[tau g] = tau F^j[g] - j F^(j+1)[g]``."""
+    return {
+        0: lambda j: [1],
+        1: lambda j: [tau, -j],
+        2: lambda j: [tau**2, -2 * j * tau, j * (j + 1)],
+    }
+
+
+def _combine(coef, vals):
+    """``sum_j coef[j] vals[j]`` without the structurally zero coefficients
+    (``coef``: a row of shared channel coefficients, ``vals``: one carriage's
+    sample and chain levels)."""
+    terms = [
+        coef[j] * vals[j]
+        for j in range(len(vals))
+        if not (coef[j].is_constant() and float(coef[j]) == 0)
+    ]
+    return sum(terms[1:], terms[0])

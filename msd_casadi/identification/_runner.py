@@ -1,0 +1,194 @@
+"""The window runner: one window at a time over the estimator's Functions,
+shared by the streaming :meth:`AlgebraicEstimator.update` (one sample per
+call) and the batch :meth:`AlgebraicEstimator.fit` (blocks of samples).
+
+A window starts at a sample (``Regressors.init``); its first ``n_start``
+steps go through ``Regressors.start`` and ``solve``, the others through the
+block Function of ``step_solve`` (:mod:`._batch`).  Windows share their
+boundary sample: the sample that completes one window starts the next.
+
+What is reported is decided by :class:`ReportPolicy` for both paths: with
+``hold`` the last completed window's estimate while a new window fills; the
+current window's own estimate before any window has completed (or always,
+without ``hold``); NaN and ``not_ready`` before any estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..status import Status
+from ._batch import BlockRunner
+from ._regressors import Regressors
+
+__all__ = ["ReportPolicy", "WindowResult", "WindowRunner", "Report"]
+
+_OK, _NOT_READY = Status.OK.code, Status.NOT_READY.code
+
+
+@dataclass
+class WindowResult:
+    """Final estimate of one estimation window.
+
+    Attributes
+    ----------
+    t_start, t_end : float
+        Times of the window's first and last samples, s (from the record's
+        first sample).
+    theta : numpy.ndarray
+        The window's last ready estimate (NaN if it never became ready).
+    rcond : float
+        Conditioning figure at the window's last sample.
+    ready : bool
+        True if ``theta`` is an estimate.
+    t_ready : float or None
+        First time (s) the window's own estimate was ready.
+    """
+
+    t_start: float
+    t_end: float
+    theta: np.ndarray
+    rcond: float
+    ready: bool
+    t_ready: float | None
+
+
+@dataclass
+class ReportPolicy:
+    """Reporting state shared by the streaming and the batch paths."""
+
+    p: int
+    hold: bool
+    theta_window: np.ndarray | None = None
+    last_good: np.ndarray | None = None
+
+    def block(self, theta, ready):
+        """Reported estimates, status codes and the window's own estimates
+        for K consecutive samples of one window; ``theta`` (K, p), ``ready``
+        (K,) bool."""
+        K = ready.size
+        idx = np.maximum.accumulate(np.where(ready, np.arange(K), -1))
+        prev = np.full(self.p, np.nan) if self.theta_window is None else self.theta_window
+        win = np.where((idx >= 0)[:, None], theta[np.maximum(idx, 0)], prev[None, :])
+        fallback = self.last_good if self.last_good is not None else np.full(self.p, np.nan)
+        if self.hold and self.last_good is not None:
+            rep = np.broadcast_to(fallback, (K, self.p)).copy()
+        else:
+            rep = np.where(np.isfinite(win).all(axis=1)[:, None], win, fallback[None, :])
+        if idx[-1] >= 0:
+            self.theta_window = theta[idx[-1]].copy()
+        status = np.where(np.isfinite(rep).all(axis=1), _OK, _NOT_READY).astype(np.int8)
+        return rep, status, win
+
+    def end_window(self):
+        """Close the current window; returns the estimate now reported."""
+        if self.theta_window is not None:
+            self.last_good = self.theta_window
+        self.theta_window = None
+        return self.last_good
+
+
+@dataclass
+class Report:
+    """What a block of samples gave: per sample the reported estimate
+    ``theta`` (K, p), the status code, the window's own estimate, the
+    conditioning figure and the relative fit residual."""
+
+    theta: np.ndarray
+    status: np.ndarray
+    theta_window: np.ndarray
+    rcond: np.ndarray
+    residual: np.ndarray
+
+
+@dataclass
+class _Window:
+    """The running window."""
+
+    S: np.ndarray
+    t_start: float
+    steps: int = 0
+    t_ready: float | None = None
+    theta: np.ndarray | None = None
+    rcond: float = 0.0
+
+
+@dataclass
+class WindowRunner:
+    """Windows of ``W`` steps (None: one window) at normalised sample time
+    ``h`` and time scale ``T``, evaluated with ``block`` (a
+    :class:`BlockRunner` of ``step_solve``); readiness ``rcond > min_rcond``
+    with a finite estimate."""
+
+    reg: Regressors
+    block: BlockRunner
+    h: float
+    T: float
+    W: int | None
+    min_rcond: float
+    policy: ReportPolicy
+    index: int = 0
+    window: _Window | None = field(default=None, repr=False)
+
+    @property
+    def remaining(self) -> int | None:
+        """Steps left in the current window (None: unbounded)."""
+        return None if self.W is None else self.W - self.window.steps
+
+    @property
+    def startup_left(self) -> int:
+        """Start-up steps the current window still has to take."""
+        return max(0, self.reg.n_start - self.window.steps)
+
+    @property
+    def full(self) -> bool:
+        return self.W is not None and self.window.steps >= self.W
+
+    def begin(self, y, u, t: float):
+        """Start a window at the sample ``(y, u)`` taken at time t."""
+        S = np.array(self.reg.init(y, u)).ravel()
+        self.window = _Window(S=S, t_start=t, theta=np.full(self.reg.model.n_params, np.nan))
+
+    def feed(self, Y, U, t) -> Report:
+        """The next samples of the current window: ``Y`` (K, n), ``U`` (K, m)
+        at times ``t`` (K,); K at most :attr:`remaining`, and at most
+        :attr:`startup_left` plus the block size.  The block's final state is
+        the one after all its steps, padding included: a call whose block part
+        is shorter than the block size must be the window's last."""
+        reg, w, K = self.reg, self.window, Y.shape[0]
+        p = reg.model.n_params
+        th, rc, rs = np.empty((K, p)), np.empty(K), np.empty(K)
+        i = 0
+        while i < K and w.steps < reg.n_start:  # start-up steps, one by one
+            S = reg.start(w.S, Y[i], U[i], w.steps, self.h, self.T)
+            theta, rcond, resid = reg.solve(S)
+            w.S = np.array(S).ravel()
+            th[i], rc[i], rs[i] = np.array(theta).ravel(), float(rcond), float(resid)
+            w.steps += 1
+            i += 1
+        if i < K:  # the same step_solve, through the buffer interface
+            w.S, th[i:], rc[i:], rs[i:] = self.block(w.S, Y[i:], U[i:], w.steps, self.h, self.T)
+            w.steps += K - i
+        ready = (rc > self.min_rcond) & np.isfinite(th).all(axis=1)
+        if w.t_ready is None and ready.any():
+            w.t_ready = float(t[int(np.argmax(ready))])
+        rep, status, win = self.policy.block(th, ready)
+        w.theta, w.rcond = win[-1], float(rc[-1])
+        return Report(rep, status, win, rc, rs)
+
+    def close(self, t_end: float) -> tuple[WindowResult, np.ndarray | None]:
+        """End the current window: its result and the estimate now reported
+        (the last completed window's, None if there is none)."""
+        w = self.window
+        result = WindowResult(
+            t_start=w.t_start,
+            t_end=t_end,
+            theta=w.theta.copy(),
+            rcond=w.rcond,
+            ready=bool(np.isfinite(w.theta).all()),
+            t_ready=w.t_ready,
+        )
+        self.index += 1
+        return result, self.policy.end_window()
