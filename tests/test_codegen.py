@@ -631,7 +631,7 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     from msd_casadi.codegen import RowAccumulate
     from msd_casadi.identification import _regressors
 
-    reg = _regressors(chain(n), 0, "am4")
+    reg = regressors_for(chain(n), "plain")
     ra = RowAccumulate(reg)
     assert ra.ok and [r[1:] for r in ra.runs] == [[0, 1], [1, n - 2], [n - 1, 1]]
     assert not RowAccumulate(reg, max_runs=2).ok
