@@ -629,7 +629,7 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     assert "msd_kernel_solve_F1(" in text
     # the loop is checked bit for bit at generation; rows must form few runs
     from msd_casadi.codegen import RowAccumulate
-    from msd_casadi.identification import _regressors
+    from msd_casadi.identification import regressors_for
 
     reg = regressors_for(chain(n), "plain")
     ra = RowAccumulate(reg)
