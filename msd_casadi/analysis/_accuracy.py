@@ -110,6 +110,19 @@ def assert_accuracy(
     if runs:
         mc = monte_carlo(exp, runs=runs, seed=mc_seed, n_workers=n_workers, progress=False)
         pred.monte_carlo = mc
+    fails, lines = _verdicts(names, pred, mc, req_std, req_bias)
+    if fails:
+        raise AssertionError(
+            f"accuracy spec not met for {', '.join(fails)} (window {exp.window:g} s, dt {exp.dt:g} s, "
+            f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, {exp.settings.describe()}; "
+            "relative figures)\n" + "\n".join(lines)
+        )
+    return pred
+
+
+def _verdicts(names, pred, mc, req_std, req_bias):
+    """The failing parameters and the table lines: required, predicted (and
+    measured) relative figures per parameter."""
     fails = []
     head = f"{'parameter':<10}{'req. std':>10}{'pred. std':>11}"
     if mc is not None:
@@ -134,13 +147,7 @@ def assert_accuracy(
         lines.append(line + ("  ok" if ok else "  FAIL"))
         if not ok:
             fails.append(nm)
-    if fails:
-        raise AssertionError(
-            f"accuracy spec not met for {', '.join(fails)} (window {exp.window:g} s, dt {exp.dt:g} s, "
-            f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, {exp.settings.key()}; relative "
-            "figures)\n" + "\n".join(lines)
-        )
-    return pred
+    return fails, lines
 
 
 def _spec(spec, names, label):
