@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import enum
 
+from .errors import InputError
+
 __all__ = ["Status", "Reason", "EXIT_CODES"]
 
 
@@ -58,7 +60,7 @@ class Status(str, enum.Enum):
         for member in cls:
             if member.code == int(code):
                 return member
-        raise ValueError(f"no status has the C code {code!r}")
+        raise InputError(f"no status has the C code {code!r}")
 
 
 class Reason(str, enum.Enum):
