@@ -411,7 +411,7 @@ def run_peers(
 
 LABELS = {
     "alg": "algebraic estimator (defaults: nu = 1, filters 1/(s + 2 pi 10), phi = 1 - (1 + l tau) e^(-l tau)), estimate at T",
-    "refine": "msd_casadi.analysis from the algebraic estimate",
+    "refine": "msd_casadi.analysis.refine from the algebraic estimate",
     "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
     "sindy_tuned": "PySINDy, smoothing window tuned with the truth",

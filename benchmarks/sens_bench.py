@@ -7,7 +7,7 @@ estimator:
   estimate) against the Monte Carlo std of 200 runs, at sigma = 1e-5 and
   1e-4 m (target: every parameter within +-20 %), and the Monte Carlo bias at
   1e-4 m (second order in sigma, not predicted);
-* the Cramer-Rao bound of the output-error experiment (``msd_casadi.analysis``)
+* the Cramer-Rao bound of the output-error experiment (``msd_casadi.analysis.crlb``)
   and the efficiency of the real-time estimate (CRLB std / Monte Carlo std);
 * wall time of 1e4 Monte Carlo runs on all local cores (target: < 5 min).
 
