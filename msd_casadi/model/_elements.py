@@ -31,7 +31,19 @@ class Element:
         Known value in SI units, or ``None`` if the element is to be
         identified.
     name : str, optional
-        Parameter name used when the element is unknown.
+        Parameter name used when the element is unknown (default ``c<i>`` or
+        ``k<i>``, numbered in the order of the topology's elements).
+
+    Raises
+    ------
+    InputError
+        Unknown kind, both ends on the same carriage, or a non-finite value.
+
+    Examples
+    --------
+    >>> from msd_casadi.model import GROUND, Element
+    >>> Element("spring", 0, GROUND, value=1000.0)
+    Element(kind='spring', a=0, b=-1, value=1000.0, name=None)
     """
 
     kind: str

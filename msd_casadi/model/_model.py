@@ -34,6 +34,20 @@ __all__ = ["Model"]
 class Model:
     """A linear mechanical model ``M x'' + C x' + K x = B u``, affine in theta.
 
+    Built by :func:`chain` or :meth:`Topology.build` rather than directly.
+
+    Parameters
+    ----------
+    theta : casadi.SX
+        Column of the unknown parameters (``p`` entries).
+    M, C, K : casadi.SX or array_like
+        Inertia, damping and stiffness matrices (n x n): expressions in
+        ``theta``, checked symmetric and affine in it.
+    B : array_like
+        Input matrix (n x n_u), numeric.
+    names : sequence of str
+        Parameter names, in the order of ``theta``.
+
     Attributes
     ----------
     theta : casadi.SX
@@ -44,6 +58,23 @@ class Model:
         n x n_u input matrix.
     names : list of str
         Parameter names, in the order of ``theta``.
+    kind : str
+        ``"chain"`` for :func:`chain`, else ``"general"``.
+
+    Raises
+    ------
+    InputError
+        Wrong sizes, a matrix that is not symmetric or not affine in
+        ``theta``, or as many names as parameters missing.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> model = msd.chain(2)
+    >>> model
+    Model(kind='chain', n=2, n_inputs=2, params=['m1', 'm2', 'c1', 'c2', 'k1', 'k2', 'k3'])
+    >>> model.matrices([1.0, 2.0, 0.5, 0.5, 100.0, 200.0, 100.0])[2].tolist()  # K
+    [[300.0, -200.0], [-200.0, 300.0]]
     """
 
     def __init__(self, theta, M, C, K, B, names):
@@ -91,10 +122,18 @@ class Model:
         return self.theta.numel()
 
     def key(self) -> str:
-        """Stable text key of the model's structure: the expressions of M, C,
-        K, the input matrix and the parameter names.  Two models with the same
-        key give the same regressors, kernels and generated C; it keys every
-        cache of derived Functions and enters the C content hash."""
+        """Stable text key of the model's structure.
+
+        The key is made of the expressions of M, C, K, the input matrix and
+        the parameter names.  Two models with the same key give the same
+        regressors, kernels and generated C; it keys every cache of derived
+        Functions and enters the C content hash.
+
+        Returns
+        -------
+        str
+            The key (computed once, then kept).
+        """
         if self._key is None:
             self._key = "|".join(
                 [
@@ -109,7 +148,23 @@ class Model:
 
     # -- numeric evaluation -------------------------------------------------
     def check_theta(self, theta) -> np.ndarray:
-        """Return ``theta`` as a float vector of length p, or raise InputError."""
+        """Check a parameter vector against the model.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameter values, SI units, in the order of :attr:`names`.
+
+        Returns
+        -------
+        numpy.ndarray (p,)
+            ``theta`` as floats.
+
+        Raises
+        ------
+        InputError
+            Wrong number of entries, or NaN/Inf.
+        """
         th = np.asarray(theta, dtype=float).reshape(-1)
         if th.size != self.n_params:
             raise InputError(
@@ -121,15 +176,39 @@ class Model:
         return th
 
     def matrices(self, theta):
-        """Numeric ``(M, C, K)`` at a parameter value."""
+        """Numeric inertia, damping and stiffness matrices at a parameter value.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameter values, SI units.
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            ``(M, C, K)``, each n x n.
+        """
         th = self.check_theta(theta)
         return tuple(np.array(m) for m in self._matrices(th))
 
     def state_space(self, theta):
         """Continuous state-space form with state ``[x, x']`` and output ``x``.
 
-        Returns ``(A, B, C, D)`` as numpy arrays; raises InputError if M(theta)
-        is singular.
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameter values, SI units.
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            ``(A, B, C, D)``: ``A`` is 2n x 2n, ``B`` 2n x n_u, ``C`` n x 2n
+            and ``D`` n x n_u (zero).
+
+        Raises
+        ------
+        InputError
+            If ``M(theta)`` is singular (a mass that is not positive).
         """
         M, Cd, K = self.matrices(theta)
         n = self.n
@@ -145,14 +224,50 @@ class Model:
         return A, Bs, Cs, Ds
 
     def natural_frequencies(self, theta) -> np.ndarray:
-        """Undamped natural frequencies in rad/s, ascending."""
+        """Undamped natural frequencies of the model.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameter values, SI units.
+
+        Returns
+        -------
+        numpy.ndarray (n,)
+            Square roots of the eigenvalues of ``M^-1 K``, rad/s, ascending.
+
+        Examples
+        --------
+        >>> import msd_casadi as msd
+        >>> w = msd.chain(2).natural_frequencies([1.0, 2.0, 0.5, 0.5, 100.0, 200.0, 100.0])
+        >>> w.round(3).tolist()
+        [8.057, 19.623]
+        """
         M, _, K = self.matrices(theta)
         w2 = np.linalg.eigvals(np.linalg.solve(M, K)).real
         return np.sqrt(np.sort(np.clip(w2, 0.0, None)))
 
     def split(self, theta) -> dict:
-        """Split a parameter vector into ``{"m": [...], "c": [...], "k": [...]}``
-        by the first letter of each name (other names go under their own key)."""
+        """Split a parameter vector by kind of parameter.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameter values, SI units.
+
+        Returns
+        -------
+        dict
+            ``{"m": [...], "c": [...], "k": [...]}`` by the first letter of
+            each name (:func:`parameter_kind`; other names go under their own
+            key), each list in the order of :attr:`names`.
+
+        Examples
+        --------
+        >>> import msd_casadi as msd
+        >>> msd.chain(2).split([1.0, 2.0, 0.5, 0.5, 100.0, 200.0, 100.0])
+        {'m': [1.0, 2.0], 'c': [0.5, 0.5], 'k': [100.0, 200.0, 100.0]}
+        """
         th = self.check_theta(theta)
         out: dict[str, list[float]] = {}
         for name, v in zip(self.names, th):

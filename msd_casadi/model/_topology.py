@@ -36,6 +36,26 @@ class Topology:
         Input matrix (n x n_inputs), overrides ``inputs``.
     mass_names : sequence of str, optional
         Parameter names of the masses (default ``m1..mn``).
+
+    Examples
+    --------
+    Two carriages with a known first mass, an unknown spring between them, a
+    known spring from the second to ground, a damper on the first and one
+    force, on the first carriage:
+
+    >>> from msd_casadi.model import GROUND, Element, Topology
+    >>> model = Topology(
+    ...     2,
+    ...     masses=[1.0, None],
+    ...     elements=[
+    ...         Element("spring", 0, 1),
+    ...         Element("spring", 1, GROUND, value=50.0),
+    ...         Element("damper", 0, GROUND),
+    ...     ],
+    ...     inputs=[0],
+    ... ).build()
+    >>> model.names, model.B.ravel().tolist()
+    (['m2', 'c1', 'k1'], [1.0, 0.0])
     """
 
     n: int
@@ -46,7 +66,23 @@ class Topology:
     mass_names: Sequence[str] | None = None
 
     def build(self) -> Model:
-        """Return the symbolic :class:`Model` of this topology."""
+        """Build the symbolic model of this topology.
+
+        The unknown parameters are ordered masses, dampers, springs (each in
+        the order of :attr:`elements`).
+
+        Returns
+        -------
+        Model
+            ``M``, ``C``, ``K`` in the unknown parameters, ``B`` from
+            :attr:`inputs` or :attr:`B`.
+
+        Raises
+        ------
+        InputError
+            An element referring to a carriage that does not exist, a
+            parameter name used twice, or sizes that do not match ``n``.
+        """
         n = int(self.n)
         if n < 1:
             raise InputError(f"a topology needs at least one carriage, got n={self.n}")
@@ -129,8 +165,25 @@ def chain(n: int) -> Model:
 
     ``m_i x_i'' + c_i x_i' + k_i (x_i - x_{i-1}) + k_{i+1} (x_i - x_{i+1}) = u_i``
     with ``x_0 = x_{n+1} = 0``: every damper goes to ground, ``k1`` and
-    ``k(n+1)`` go to ground.  Parameters ``[m1..mn, c1..cn, k1..k(n+1)]``,
-    ``p = 3n + 1``; one force on every carriage (``B = I``).
+    ``k(n+1)`` go to ground.
+
+    Parameters
+    ----------
+    n : int
+        Number of carriages (>= 1).
+
+    Returns
+    -------
+    Model
+        Parameters ``[m1..mn, c1..cn, k1..k(n+1)]``, ``p = 3n + 1``; one
+        force on every carriage (``B = I``); ``kind`` is ``"chain"``.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> model = msd.chain(3)
+    >>> model.n, model.n_params, model.names[-4:]
+    (3, 10, ['k1', 'k2', 'k3', 'k4'])
     """
     if int(n) != n or n < 1:
         raise InputError(f"the chain needs an integer number of carriages >= 1, got {n!r}")

@@ -23,15 +23,50 @@ INITIAL_VELOCITY_STD = 1e-2  # m/s
 
 
 def benchmark_theta(n: int = 6) -> np.ndarray:
-    """True parameters ``[m, c, k]`` of the benchmark chain (n = 6 only)."""
+    """True parameters of the 6-DOF benchmark chain.
+
+    Parameters
+    ----------
+    n : int, default 6
+        Number of carriages; only 6 is defined.
+
+    Returns
+    -------
+    numpy.ndarray (19,)
+        A copy of :data:`BENCHMARK_THETA`, ``[m1..m6, c1..c6, k1..k7]``.
+
+    Raises
+    ------
+    InputError
+        For ``n != 6`` (use :func:`random_chain_theta`).
+    """
     if n != 6:
         raise InputError("the benchmark case has 6 DOF; use random_chain_theta for other n")
     return BENCHMARK_THETA.copy()
 
 
 def random_chain_theta(n: int, seed: int = 0) -> np.ndarray:
-    """Random but physically plausible chain parameters for n carriages:
-    masses 0.5-2 kg, dampers 0.5-3 N s/m, springs 500-1500 N/m."""
+    """Random but physically plausible parameters of an n-carriage chain.
+
+    Parameters
+    ----------
+    n : int
+        Number of carriages.
+    seed : int, default 0
+        Seed of the uniform draws.
+
+    Returns
+    -------
+    numpy.ndarray (3n + 1,)
+        ``[m1..mn, c1..cn, k1..k(n+1)]``: masses uniform in 0.5-2 kg,
+        dampers in 0.5-3 N s/m, springs in 500-1500 N/m.
+
+    Examples
+    --------
+    >>> from msd_casadi.plant import random_chain_theta
+    >>> random_chain_theta(2, seed=1).round(3).tolist()
+    [1.268, 1.926, 0.86, 2.872, 811.831, 923.326, 1327.703]
+    """
     rng = np.random.default_rng(seed)
     return np.concatenate(
         [rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 3.0, n), rng.uniform(500.0, 1500.0, n + 1)]
@@ -52,11 +87,46 @@ def benchmark_record(
     """Simulate the benchmark experiment.
 
     Each force is a sum of five unit sines log-spaced in 0.5-20 Hz with
-    phases seeded by ``seed``; the initial state is small and random (also
-    from ``seed``); noise is drawn from ``noise_seed`` (default ``seed``).
-    For ``n != 6`` pass ``theta`` (e.g. :func:`random_chain_theta`).
-    The plant is driven by the smooth multisine, approximated by a
-    first-order hold on a grid ``oversample`` times finer than ``dt``.
+    phases seeded by ``seed`` (:func:`multisine`); the initial state is
+    small and random (also from ``seed``; standard deviations
+    :data:`INITIAL_POSITION_STD` and :data:`INITIAL_VELOCITY_STD`).  The
+    plant is driven by the smooth multisine, approximated by a first-order
+    hold on a grid ``oversample`` times finer than ``dt``.
+
+    Parameters
+    ----------
+    duration : float, default 1
+        Length of the record, s (at least ``2 dt``).
+    dt : float, default 1e-4
+        Sample time, s.
+    noise_y : float, default 0
+        Standard deviation of white noise on the recorded positions, m.
+    noise_u : float, default 0
+        Standard deviation of white noise on the recorded forces, N (the
+        plant receives the noise-free forces).
+    seed : int, default 0
+        Seed of the excitation phases and of the initial state.
+    n : int, default 6
+        Number of carriages of the chain.
+    theta : array_like (3n + 1,), optional
+        True parameters; default :data:`BENCHMARK_THETA` (needed for
+        ``n != 6``, e.g. :func:`random_chain_theta`).
+    noise_seed : int, optional
+        Seed of the noise (default ``seed``).
+    oversample : int, default 8
+        Grid refinement of the force's first-order hold.
+
+    Returns
+    -------
+    Record
+        ``round(duration / dt) + 1`` samples from ``t = 0``.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> rec = msd.benchmark_record(duration=0.01)
+    >>> rec.t.shape, rec.y.shape, rec.u.shape, rec.dt
+    ((101,), (101, 6), (101, 6), 0.0001)
     """
     if duration <= 0 or dt <= 0 or duration < 2 * dt:
         raise InputError(f"need duration >= 2 dt > 0, got duration={duration}, dt={dt}")

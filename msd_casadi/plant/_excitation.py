@@ -18,8 +18,35 @@ def multisine(
     amplitude: float = 1.0,
     seed: int | None = 0,
 ) -> np.ndarray:
-    """Sum of ``n_sines`` sines per channel, log-spaced in [f_min, f_max] Hz,
-    each of the given amplitude with seeded random phases.  Returns (N, n_channels)."""
+    """Multisine excitation: a sum of sines per channel with seeded random phases.
+
+    Parameters
+    ----------
+    t : array_like (N,)
+        Times, s.
+    n_channels : int
+        Number of channels (forces).
+    n_sines : int, default 5
+        Sines per channel.
+    f_min, f_max : float, default 0.5 and 20
+        Lowest and highest frequency, Hz; the frequencies are log-spaced
+        between them, the same for every channel.
+    amplitude : float, default 1
+        Amplitude of every sine (N for a force).
+    seed : int or None, default 0
+        Seed of the phases (uniform in [0, 2 pi), one per sine and channel).
+
+    Returns
+    -------
+    numpy.ndarray (N, n_channels)
+        The signals at ``t``.
+
+    Examples
+    --------
+    >>> from msd_casadi.plant import multisine
+    >>> multisine([0.0, 0.01], 2).round(4).tolist()
+    [[-0.3297, -2.8013], [1.2924, -2.121]]
+    """
     if n_sines < 1 or not 0 < f_min <= f_max:
         raise InputError("multisine needs n_sines >= 1 and 0 < f_min <= f_max")
     t = np.asarray(t, dtype=float).reshape(-1)

@@ -55,6 +55,24 @@ def psi(s, order: int = 0) -> np.ndarray:
     """The transition polynomial or its ``order``-th derivative (in s) at ``s``.
 
     Outside ``[0, 1]`` the polynomial is held at 0 or 1 and its derivatives are zero.
+
+    Parameters
+    ----------
+    s : float or array_like
+        Normalised time(s).
+    order : int, default 0
+        Derivative order, 0..:data:`MAX_ORDER`.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``psi^(order)(s)``, the shape of ``s``.
+
+    Examples
+    --------
+    >>> from msd_casadi.plant import psi
+    >>> psi([0.0, 0.5, 1.0]).tolist(), float(psi(0.5, 1))
+    ([0.0, 0.623046875, 1.0], 2.4609375)
     """
     if int(order) != order or not 0 <= order <= MAX_ORDER:
         raise InputError(f"derivative order must be 0..{MAX_ORDER}, got {order!r}")
@@ -68,8 +86,20 @@ def psi(s, order: int = 0) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Segment:
-    """A rest-to-rest move of one channel to ``target`` (m) during
-    ``[t_start, t_end]`` (s)."""
+    """A rest-to-rest move of one channel to ``target`` during ``[t_start, t_end]``.
+
+    Parameters
+    ----------
+    t_start, t_end : float
+        Start and end of the move, s (``t_end > t_start``).
+    target : float
+        Position at the end of the move, m.
+
+    Raises
+    ------
+    InputError
+        A non-finite entry or ``t_end <= t_start``.
+    """
 
     t_start: float
     t_end: float
@@ -107,6 +137,13 @@ class Multisine:
         Number of channels.
     seed : int
         Seed of the random phases.
+
+    Examples
+    --------
+    >>> from msd_casadi.plant import Multisine
+    >>> ms = Multisine(0.002, [1.0, 3.0], t_on=0.0, t_off=1.0, ramp=0.2, n=2)
+    >>> ms.evaluate([0.0, 0.5], order=1).shape  # (order + 1, N, n)
+    (2, 2, 2)
     """
 
     def __init__(
@@ -150,7 +187,20 @@ class Multisine:
         )
 
     def evaluate(self, t, order: int = MAX_ORDER) -> np.ndarray:
-        """The excitation and its derivatives: (order + 1, N, n), m/s^j."""
+        """The excitation and its time derivatives.
+
+        Parameters
+        ----------
+        t : float or array_like (N,)
+            Times, s.
+        order : int, default 4
+            Highest derivative.
+
+        Returns
+        -------
+        numpy.ndarray (order + 1, N, n)
+            ``[j]`` is the j-th derivative, m/s^j.
+        """
         t = np.atleast_1d(np.asarray(t, dtype=float))
         env = self._envelope(t, order)
         w = 2 * np.pi * self.frequencies
@@ -266,5 +316,18 @@ class Reference:
         return out[:, 0] if scalar else out
 
     def __call__(self, t, order: int = 2) -> np.ndarray:
-        """Shorthand for :meth:`evaluate` with ``order=2`` (what the controllers take)."""
+        """Shorthand for :meth:`evaluate` with ``order=2`` (what the controllers take).
+
+        Parameters
+        ----------
+        t : float or array_like (N,)
+            Times, s.
+        order : int, default 2
+            Highest derivative.
+
+        Returns
+        -------
+        numpy.ndarray
+            As :meth:`evaluate`.
+        """
         return self.evaluate(t, order)

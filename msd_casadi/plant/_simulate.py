@@ -19,9 +19,28 @@ __all__ = ["expm", "foh_discretize", "simulate", "Record"]
 
 
 def expm(A: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring with a [13/13] Pade
-    approximant (Higham 2005).  Accurate to round-off for the small dense
-    matrices of this package."""
+    """Matrix exponential by scaling and squaring with a [13/13] Pade approximant.
+
+    The algorithm of Higham (2005), accurate to round-off for the small
+    dense matrices of this package.
+
+    Parameters
+    ----------
+    A : array_like (k, k)
+        Square matrix.
+
+    Returns
+    -------
+    numpy.ndarray (k, k)
+        ``e^A``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from msd_casadi.plant import expm
+    >>> expm(np.array([[0.0, 1.0], [0.0, 0.0]])).round(12).tolist()
+    [[1.0, 1.0], [0.0, 1.0]]
+    """
     A = np.asarray(A, dtype=float)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise InputError(f"expm needs a square matrix, got shape {A.shape}")
@@ -60,10 +79,32 @@ def expm(A: np.ndarray) -> np.ndarray:
 
 
 def foh_discretize(A, B, dt):
-    """Exact discretisation with a first-order hold on the input.
+    """Exact discretisation of ``x' = A x + B u`` with a first-order hold on the input.
 
-    Returns ``(Ad, G1, G2)`` such that for ``u`` linear between ``u_k`` and
-    ``u_{k+1}``: ``x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)``.
+    Parameters
+    ----------
+    A : numpy.ndarray (nx, nx)
+        State matrix.
+    B : numpy.ndarray (nx, nu)
+        Input matrix.
+    dt : float
+        Sample time, s.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``(Ad, G1, G2)`` such that, for ``u`` linear between ``u_k`` and
+        ``u_{k+1}``, ``x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)``.
+
+    Examples
+    --------
+    An integrator over 0.1 s: the hold's slope contributes half a step.
+
+    >>> import numpy as np
+    >>> from msd_casadi.plant import foh_discretize
+    >>> Ad, G1, G2 = foh_discretize(np.zeros((1, 1)), np.ones((1, 1)), 0.1)
+    >>> [round(float(g[0, 0]), 12) for g in (Ad, G1, G2)]
+    [1.0, 0.1, 0.05]
     """
     nx, nu = B.shape
     Z = np.zeros((nx + 2 * nu, nx + 2 * nu))
@@ -76,11 +117,26 @@ def foh_discretize(A, B, dt):
 
 @dataclass
 class Record:
-    """A sampled experiment: times (N,), positions (N, n), forces (N, m).
+    """A sampled experiment: times, positions and forces.
 
-    ``x`` holds the exact positions, ``y`` the measured (possibly noisy)
-    ones; ``u`` is the force record given to the estimator and ``u_applied``
-    the force the plant received.
+    Returned by :func:`simulate` and :func:`benchmark_record`.
+
+    Parameters
+    ----------
+    t : numpy.ndarray (N,)
+        Sample times, s.
+    y : numpy.ndarray (N, n)
+        Measured (possibly noisy) positions, m.
+    u : numpy.ndarray (N, m)
+        Recorded forces (possibly noisy), N: what the estimator is given.
+    x : numpy.ndarray (N, n)
+        Exact positions, m.
+    u_applied : numpy.ndarray (N, m)
+        Forces the plant received, N.
+    theta : numpy.ndarray (p,)
+        True parameters (SI units).
+    x0 : numpy.ndarray (2n,)
+        Initial positions and velocities ``[x, x']`` (m, m/s).
     """
 
     t: np.ndarray
@@ -93,6 +149,7 @@ class Record:
 
     @property
     def dt(self) -> float:
+        """Sample time, s (``t[1] - t[0]``)."""
         return float(self.t[1] - self.t[0])
 
 
@@ -112,6 +169,7 @@ def simulate(
     Parameters
     ----------
     model : Model
+        The model to simulate (any topology).
     theta : array_like (p,)
         True parameters (SI units).
     t : array_like (N,)
@@ -135,6 +193,24 @@ def simulate(
     Returns
     -------
     Record
+        The record at the times ``t``; ``x0`` as given.
+
+    Raises
+    ------
+    InputError
+        Non-uniform times, wrong shapes, ``oversample`` with a sampled
+        force, or a singular ``M(theta)``.
+
+    Examples
+    --------
+    One carriage from rest under a unit force:
+
+    >>> import numpy as np
+    >>> import msd_casadi as msd
+    >>> t = np.arange(5) * 0.01
+    >>> rec = msd.simulate(msd.chain(1), [1.0, 0.1, 50.0, 50.0], t, np.ones((5, 1)))
+    >>> rec.y.ravel().round(8).tolist()
+    [0.0, 4.994e-05, 0.0001992, 0.00044619, 0.00078834]
     """
     th = model.check_theta(theta)
     t = np.asarray(t, dtype=float).reshape(-1)
