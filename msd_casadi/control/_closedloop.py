@@ -97,8 +97,29 @@ __all__ = [
 def zoh_discretize(A, B, dt):
     """Exact zero-order-hold discretisation ``x_{k+1} = Ad x_k + Bd u_k``.
 
-    Returns ``(Ad, Bd)`` (``Bd = int_0^dt e^{A s} ds B``; the first-order-hold
-    matrices of :func:`msd_casadi.plant.foh_discretize` without the slope term).
+    Parameters
+    ----------
+    A : array_like (nx, nx)
+        State matrix.
+    B : array_like (nx, nu)
+        Input matrix.
+    dt : float
+        Sample time, s.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``(Ad, Bd)`` with ``Bd = int_0^dt e^{A s} ds B``: the first-order-hold
+        matrices of :func:`msd_casadi.plant.foh_discretize` without the slope
+        term.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from msd_casadi.control import zoh_discretize
+    >>> Ad, Bd = zoh_discretize(np.zeros((1, 1)), np.ones((1, 1)), 0.1)
+    >>> round(float(Ad[0, 0]), 12), round(float(Bd[0, 0]), 12)
+    (1.0, 0.1)
     """
     Ad, G1, _ = foh_discretize(np.asarray(A, dtype=float), np.asarray(B, dtype=float), dt)
     return Ad, G1
@@ -108,7 +129,7 @@ def zoh_discretize(A, B, dt):
 class SwitchSettings:
     """When and how the adaptive-like loop moves to the identified parameters.
 
-    Attributes
+    Parameters
     ----------
     check_every : float
         Interval between examinations of the estimate, s.
@@ -124,6 +145,12 @@ class SwitchSettings:
     bumpless : bool
         Shift the controller's integral of the error at every parameter
         change so that the force does not step (see the module notes).
+
+    Raises
+    ------
+    InputError
+        A non-positive ``check_every``, ``span`` or ``tol``, a negative
+        ``t_min`` or ``blend``, or ``span < check_every``.
     """
 
     check_every: float = 0.01
@@ -148,9 +175,9 @@ class SwitchSettings:
 
 @dataclass
 class ClosedLoopResult:
-    """One closed-loop run.
+    """One closed-loop run, as :func:`simulate_closed_loop` returns it.
 
-    Attributes
+    Parameters
     ----------
     t : numpy.ndarray (N,)
         Sample times, s.
@@ -221,17 +248,68 @@ class ClosedLoopResult:
     settings: dict = field(default_factory=dict)
 
     def rms(self, t_from: float = 0.0, t_to: float | None = None) -> float:
-        """Tracking-error RMS over all channels for ``t_from <= t <= t_to``, m."""
+        """Tracking-error RMS over all channels and a time span.
+
+        Parameters
+        ----------
+        t_from : float, default 0
+            Start of the span, s.
+        t_to : float, optional
+            End of the span, s (default the end of the run).
+
+        Returns
+        -------
+        float
+            RMS of :attr:`e` over ``t_from <= t <= t_to``, m.
+        """
         return tracking_rms(self.t, self.e, t_from, t_to)
 
     def max_force_step(self, t_from: float, t_to: float) -> float:
-        """Largest ``|u_k - u_(k-1)|`` (any channel) for ``t_from <= t_k <= t_to``, N."""
+        """Largest sample-to-sample force change over a time span.
+
+        Parameters
+        ----------
+        t_from, t_to : float
+            The span, s.
+
+        Returns
+        -------
+        float
+            Largest ``|u_k - u_(k-1)|`` (any channel) for
+            ``t_from <= t_k <= t_to``, N.
+        """
         return max_force_step(self.t, self.u, t_from, t_to)
 
 
 def max_force_step(t, u, t_from, t_to) -> float:
-    """Largest sample-to-sample change of the forces ``u`` (N, m) for
-    ``t_from <= t_k <= t_to`` (k >= 1), N."""
+    """Largest sample-to-sample change of the forces over a time span.
+
+    Parameters
+    ----------
+    t : array_like (N,)
+        Sample times, s.
+    u : array_like (N, m)
+        Forces, N.
+    t_from, t_to : float
+        The span, s.
+
+    Returns
+    -------
+    float
+        Largest ``|u_k - u_(k-1)|`` over the channels and the samples
+        ``k >= 1`` with ``t_from <= t_k <= t_to``, N.
+
+    Raises
+    ------
+    InputError
+        If no sample falls in the span.
+
+    Examples
+    --------
+    >>> from msd_casadi.control import max_force_step
+    >>> max_force_step([0.0, 1.0, 2.0], [[0.0], [1.0], [-0.5]], 0.0, 2.0)
+    1.5
+    """
     t = np.asarray(t)
     du = np.abs(np.diff(np.asarray(u), axis=0)).max(axis=1)
     sel = (t[1:] >= t_from) & (t[1:] <= t_to)
@@ -241,7 +319,35 @@ def max_force_step(t, u, t_from, t_to) -> float:
 
 
 def tracking_rms(t, e, t_from=0.0, t_to=None) -> float:
-    """RMS of the tracking error ``e`` (N, n) over ``[t_from, t_to]``, all channels, m."""
+    """RMS of the tracking error over all channels and a time span.
+
+    Parameters
+    ----------
+    t : array_like (N,)
+        Sample times, s.
+    e : array_like (N, n)
+        Tracking error, m.
+    t_from : float, default 0
+        Start of the span, s.
+    t_to : float, optional
+        End of the span, s (default the last sample).
+
+    Returns
+    -------
+    float
+        RMS over the samples with ``t_from <= t <= t_to``, m.
+
+    Raises
+    ------
+    InputError
+        If no sample falls in the span.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> msd.tracking_rms([0.0, 0.1, 0.2], [[0.0], [3e-3], [4e-3]], t_from=0.1)
+    0.0035355339059327377
+    """
     t = np.asarray(t)
     sel = (t >= t_from) & (t <= (t[-1] if t_to is None else t_to))
     if not sel.any():

@@ -82,6 +82,7 @@ class Flatness:
         Parameters
         ----------
         theta : array_like (p,)
+            Parameters of the model, SI units.
         Y : array_like (>=3, N, n)
             ``Y[j]`` is the j-th time derivative of the flat outputs at N
             instants (as returned by :meth:`Reference.evaluate`).
@@ -105,8 +106,18 @@ class Flatness:
     def states(self, Y) -> np.ndarray:
         """States ``[y, y']`` from flat outputs and derivatives.
 
-        ``Y`` is (>=2, N, n) (a trajectory: returns (N, 2n)) or (>=2, n) (one
-        instant, e.g. ``Reference.evaluate(0.0)``: returns (2n,))."""
+        Parameters
+        ----------
+        Y : array_like (>=2, N, n) or (>=2, n)
+            Flat outputs and their derivatives (rows 0 and 1 are used) along
+            a trajectory of N instants, or at one instant (e.g.
+            ``Reference.evaluate(0.0)``).
+
+        Returns
+        -------
+        numpy.ndarray (N, 2n) or (2n,)
+            Positions (m) and velocities (m/s).
+        """
         Y = np.asarray(Y, dtype=float)
         if Y.ndim not in (2, 3) or Y.shape[0] < 2 or Y.shape[-1] != self.model.n:
             raise InputError(f"Y must be (>=2, [N,] {self.model.n}), got shape {Y.shape}")
@@ -119,11 +130,29 @@ class Flatness:
 def flat_function(model: Model) -> ca.Function:
     """The flatness controller (measured velocities) as a CasADi Function.
 
-    ``msd_flat_step(y, dy, r, dr, ddr, theta, k) -> u, status``:
     ``u = B^-1 (M v + C y' + K y)``, ``v = y*'' - k1 (y' - y*') - k0 (y - y*)``
-    (eqs. (4)-(5)), gains ``k`` (2 x n, rows ``k0, k1`` as :attr:`Gains.k`);
-    ``status`` 1 ok, 0 non-finite input (``u`` NaN).  With exact parameters
-    and velocities, ``e'' + k1 e' + k0 e = 0`` (the paper's eq. (6)).
+    (eqs. (4)-(5)).  With exact parameters and velocities,
+    ``e'' + k1 e' + k0 e = 0`` (the paper's eq. (6)).
+
+    Parameters
+    ----------
+    model : Model
+        Any topology with a square, invertible ``B``.
+
+    Returns
+    -------
+    casadi.Function
+        ``msd_flat_step(y, dy, r, dr, ddr, theta, k) -> u, status``: gains
+        ``k`` (2 x n, rows ``k0, k1`` as :attr:`Gains.k`); ``status`` 1 ok,
+        0 non-finite input (then ``u`` is NaN).  Built once per model
+        structure.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.control import flat_function
+    >>> print(flat_function(msd.chain(1)))
+    msd_flat_step:(y,dy,r,dr,ddr,theta[4],k[2])->(u,status) SXFunction
     """
     key = ("flat", model.key())
     fn = _FN_CACHE.get(key)
@@ -155,11 +184,19 @@ class FlatnessController:
     Parameters
     ----------
     model : Model
+        Any topology with a square, invertible ``B``.
     gains : Gains
         Second-order gains (:func:`flat_gains`).
     theta : array_like (p,)
+        Parameters the controller uses (changeable per call of
+        :meth:`update`).
     dt : float, optional
         Sample time, s, only to check the gains against it.
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``msd_flat_step`` (see :func:`flat_function`).
     """
 
     def __init__(self, model: Model, gains: Gains, theta, dt: float | None = None):
@@ -170,8 +207,42 @@ class FlatnessController:
         self.function = flat_function(model)
 
     def update(self, y, dy, ref, theta=None) -> np.ndarray:
-        """Force in N from positions ``y`` (m), velocities ``dy`` (m/s) and the
-        reference ``ref`` (>=3, n); raises InputError on bad input."""
+        """Force from measured positions and velocities and the reference.
+
+        Parameters
+        ----------
+        y : array_like (n,)
+            Measured positions, m.
+        dy : array_like (n,)
+            Measured velocities, m/s.
+        ref : array_like (>=3, n)
+            Reference and its first two derivatives (m, m/s, m/s^2), e.g.
+            ``Reference.evaluate(t)``.
+        theta : array_like (p,), optional
+            Parameters for this call (default the controller's).
+
+        Returns
+        -------
+        numpy.ndarray (m,)
+            Force, N.
+
+        Raises
+        ------
+        InputError
+            Wrong length, NaN/Inf, or non-positive masses in ``theta``.
+
+        Examples
+        --------
+        One carriage 10 mm off a zero reference, at rest:
+
+        >>> import numpy as np
+        >>> import msd_casadi as msd
+        >>> model, theta = msd.chain(1), [1.0, 0.5, 100.0, 100.0]
+        >>> gains = msd.flat_gains(zeta=1.0, omega_n=10.0, n=1)
+        >>> ctrl = msd.FlatnessController(model, gains, theta)
+        >>> ctrl.update([0.01], [0.0], np.zeros((3, 1))).tolist()  # -k0 m y + k y
+        [1.0]
+        """
         n = self.model.n
         y, dy = _vector("y", y, n), _vector("dy", dy, n)
         R = _ref(ref, n)

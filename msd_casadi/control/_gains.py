@@ -17,7 +17,9 @@ __all__ = ["Gains", "hurwitz_gains", "gpi_gains", "flat_gains", "closed_loop_pol
 class Gains:
     """Controller gains of every channel, from closed-loop poles.
 
-    Attributes
+    Built by :func:`hurwitz_gains`, :func:`gpi_gains` or :func:`flat_gains`.
+
+    Parameters
     ----------
     k : numpy.ndarray (order, n)
         ``k[j]`` multiplies ``s^j`` in the closed-loop characteristic
@@ -33,10 +35,12 @@ class Gains:
 
     @property
     def order(self) -> int:
+        """Order of the error dynamics (rows of :attr:`k`)."""
         return self.k.shape[0]
 
     @property
     def n(self) -> int:
+        """Number of channels (columns of :attr:`k`)."""
         return self.k.shape[1]
 
     @property
@@ -68,6 +72,14 @@ def hurwitz_gains(poles, order: int, n: int) -> Gains:
     InputError
         Wrong number of poles, non-finite, not in the open left half plane,
         or complex without its conjugate.
+
+    Examples
+    --------
+    ``(s + 1)(s + 2) = s^2 + 3 s + 2``:
+
+    >>> from msd_casadi.control import hurwitz_gains
+    >>> hurwitz_gains([-1.0, -2.0], order=2, n=1).k.ravel().tolist()
+    [2.0, 3.0]
     """
     P = np.asarray(poles, dtype=complex)
     if P.ndim == 1:
@@ -181,6 +193,12 @@ def flat_gains(poles=None, *, zeta=None, omega_n=None, n: int) -> Gains:
     -------
     Gains
         ``k`` has rows ``k0, k1`` (the paper's beta_0, beta_1).
+
+    Examples
+    --------
+    >>> from msd_casadi.control import flat_gains
+    >>> flat_gains(zeta=1.0, omega_n=10.0, n=1).k.ravel().tolist()
+    [100.0, 20.0]
     """
     if poles is None:
         poles = _pair(zeta, omega_n)
@@ -204,8 +222,7 @@ def _check_gains(gains: Gains, order: int, n: int, dt: float | None):
 
 
 def closed_loop_poles(model: Model, theta_plant, theta_control, gains: Gains) -> np.ndarray:
-    """Poles of the continuous-time GPI closed loop (plant with ``theta_plant``,
-    controller with ``theta_control``), rad/s.
+    """Poles of the continuous-time GPI closed loop, plant and controller parameters apart.
 
     The closed loop has the plant state ``[x, x']`` and the controller's
     ``int u``, ``int y`` and the ``q - 1`` further integrals of ``y`` (the
@@ -217,10 +234,35 @@ def closed_loop_poles(model: Model, theta_plant, theta_control, gains: Gains) ->
     removed: the ``(2 + q) n`` poles returned are the ones that matter, and
     with ``theta_control = theta_plant`` they are the requested ``gains.poles``.
 
+    Parameters
+    ----------
+    model : Model
+        Plant and controller model (``B`` square and invertible).
+    theta_plant : array_like (p,)
+        Parameters of the plant.
+    theta_control : array_like (p,)
+        Parameters the controller uses (e.g. nominal or identified ones).
+    gains : Gains
+        GPI gains, order ``q + 2`` (:func:`gpi_gains`).
+
     Returns
     -------
     numpy.ndarray ((2 + q) n,), complex
-        Sorted by real part, largest first (the first one decides stability).
+        Poles in rad/s, sorted by real part, largest first (the first one
+        decides stability).
+
+    Examples
+    --------
+    With exact parameters the poles are the designed ones, here a triple
+    pole at -10 rad/s (which round-off splits by about 1e-4):
+
+    >>> import numpy as np
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.control import closed_loop_poles
+    >>> theta = [1.0, 0.5, 100.0, 100.0]
+    >>> gains = msd.gpi_gains(zeta=1.0, omega_n=10.0, real_pole=10.0, n=1)
+    >>> bool(np.allclose(closed_loop_poles(msd.chain(1), theta, theta, gains), -10.0, atol=1e-3))
+    True
     """
     if not isinstance(gains, Gains) or gains.order < 3:
         raise InputError("GPI gains must be a Gains object of order >= 3 (see gpi_gains)")

@@ -122,6 +122,25 @@ def gpi_function(model: Model, integrals: int = 1) -> ca.Function:
     With ``q`` integrals the control law is
     ``w = y*'' - k(q+1) (v_hat - y*') - k(q) e - k(q-1) int e - ... - k0 int^q e``
     and, with exact parameters, ``e^(q+2) + k(q+1) e^(q+1) + ... + k0 e = 0``.
+
+    Parameters
+    ----------
+    model : Model
+        Any topology with a square, invertible ``B``.
+    integrals : int, default 1
+        ``q``, the number of integrals of the tracking error.
+
+    Returns
+    -------
+    casadi.Function
+        ``msd_gpi_step``, built once per model structure and ``q``.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.control import gpi_function
+    >>> print(gpi_function(msd.chain(1)))
+    msd_gpi_step:(xi[7],y,r,dr,ddr,u_ext,theta[4],k[3],h)->(u,xi_next[7],v_hat,e,status) SXFunction
     """
     q = _integrals(integrals)
     key = ("gpi", q, model.key())
@@ -189,6 +208,18 @@ def gpi_transfer_function(model: Model, integrals: int = 1) -> ca.Function:
     used at once.  With exact new parameters the tracking error then
     continues along its error dynamics from its current (continuous) value
     and derivatives: the transfer itself causes no transient.
+
+    Parameters
+    ----------
+    model : Model
+        Any topology with a square, invertible ``B``.
+    integrals : int, default 1
+        ``q``, the number of integrals of the tracking error.
+
+    Returns
+    -------
+    casadi.Function
+        ``msd_gpi_transfer``, built once per model structure and ``q``.
     """
     q = _integrals(integrals)
     key = ("gpi_transfer", q, model.key())
@@ -293,7 +324,18 @@ class GPIController:
         self._theta_last = None
 
     def set_theta(self, theta):
-        """Parameters used from the next sample on (checked; bumpless if enabled)."""
+        """Set the parameters used from the next sample on (bumpless if enabled).
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            New parameters, SI units.
+
+        Raises
+        ------
+        InputError
+            Wrong length, NaN/Inf or non-positive masses; nothing changes.
+        """
         self.theta = _check_theta(self.model, theta)
 
     def _call(self, y, ref, theta, u_ext):
@@ -316,7 +358,24 @@ class GPIController:
         return out, th, du
 
     def force(self, y, ref, theta=None, u_ext=None) -> np.ndarray:
-        """The force :meth:`update` would return, without changing the state."""
+        """The force :meth:`update` would return, without changing the state.
+
+        Parameters
+        ----------
+        y : array_like (n,)
+            Measured positions, m.
+        ref : array_like (>=3, n)
+            Reference and its first two derivatives at this sample.
+        theta : array_like (p,), optional
+            Parameters for this sample (default the controller's).
+        u_ext : array_like (m,), optional
+            Known additive force, N.
+
+        Returns
+        -------
+        numpy.ndarray (m,)
+            Force in N, including ``u_ext``.
+        """
         return np.array(self._call(y, ref, theta, u_ext)[0][0]).ravel()
 
     def update(self, y, ref, theta=None, u_ext=None) -> np.ndarray:
