@@ -43,9 +43,20 @@ def assert_accuracy(
     model_or_dof : int or Model
         Carriages of the benchmark chain (int), or the model to estimate with
         (then give ``record`` and ``theta``).
-    window, dt, noise_y, noise_u, nu, quadrature, filter_rate, weight_power, modulation,
-    quantization, seed
-        The experiment (see :class:`Experiment`).
+    window : float, default 0.5
+        Estimation window, s.
+    dt : float, default 1e-4
+        Sample time, s.
+    noise_y, noise_u : float, default 0
+        Standard deviations of the white noise on the positions (m) and the
+        forces (N).
+    nu, quadrature, filter_rate, weight_power, modulation : optional
+        Estimator settings, as the fields of :class:`Experiment` (defaults:
+        the estimator's).
+    quantization : float, default 0
+        ADC step of the positions, m.
+    seed : int, default 0
+        Seed of the benchmark's excitation and initial state.
     rel_std : dict
         Required relative standard deviation per parameter: keys are
         parameter names (``"k4"``) or first letters (``"m"``, ``"c"``,
@@ -59,6 +70,10 @@ def assert_accuracy(
     runs : int, default 0
         If > 0, also run that many Monte Carlo realisations and require the
         *measured* relative RMS error (bias included) to meet ``rel_std``.
+    mc_seed : int, default 0
+        Seed of the Monte Carlo (:func:`monte_carlo`).
+    n_workers : int, optional
+        Processes of the Monte Carlo (default: every core).
 
     Returns
     -------
@@ -74,9 +89,16 @@ def assert_accuracy(
 
     Examples
     --------
+    On the 6-DOF benchmark, ``assert_accuracy(6, window=0.5, noise_y=1e-5,
+    rel_std={"m": 2e-3, "c": 3e-2, "k": 2e-3})`` passes.  A 2-carriage chain
+    over 0.2 s (a faster example) meets 1 % on the masses, not 0.1 %:
+
     >>> import msd_casadi as msd
-    >>> _ = msd.assert_accuracy(6, window=0.5, dt=1e-4, noise_y=1e-5,
-    ...                         rel_std={"m": 2e-3, "c": 3e-2, "k": 2e-3})
+    >>> pred = msd.assert_accuracy(2, window=0.2, noise_y=1e-5, rel_std={"m": 1e-2})
+    >>> msd.assert_accuracy(2, window=0.2, noise_y=1e-5, rel_std={"m": 1e-3})
+    Traceback (most recent call last):
+    ...
+    AssertionError: accuracy spec not met for m1 (window 0.2 s, dt 0.0001 s, ...
     """
     if not rel_std and not rel_bias:
         raise InputError(

@@ -76,6 +76,7 @@ class OutputErrorModel:
     Parameters
     ----------
     model : Model
+        The model (any topology).
     t : array_like (N,)
         Uniform sample times, s.
     u : array_like (N, m)
@@ -87,6 +88,29 @@ class OutputErrorModel:
         ``msd_state_matrices(theta) -> (A, B, dA, dB)``, ``dA`` is
         ``2n x 2n p`` (``[A_1, ..., A_p]``), ``dB`` is ``2n x m p``; all from
         CasADi AD of the model's expressions.
+
+    Raises
+    ------
+    InputError
+        Fewer than two samples, non-uniform times, or a force record of the
+        wrong shape or not finite.
+
+    Examples
+    --------
+    The exact outputs reproduce the simulated record, and the Jacobian has
+    one column per parameter and initial state:
+
+    >>> import numpy as np
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.analysis import OutputErrorModel
+    >>> theta = [1.0, 0.5, 100.0, 100.0]
+    >>> rec = msd.benchmark_record(duration=0.01, oversample=1, n=1, theta=theta)
+    >>> oe = OutputErrorModel(msd.chain(1), rec.t, rec.u)
+    >>> bool(np.allclose(oe.outputs(theta, rec.x0), rec.x, rtol=0, atol=1e-15))
+    True
+    >>> y, S = oe.sensitivities(theta, rec.x0)
+    >>> S.shape, oe.names
+    ((101, 1, 6), ['m1', 'c1', 'k1', 'k2', 'x1(0)', 'v1(0)'])
     """
 
     def __init__(self, model: Model, t, u):
@@ -120,6 +144,7 @@ class OutputErrorModel:
     # sizes
     @property
     def n_x(self) -> int:
+        """Number of states ``2n`` (positions and velocities)."""
         return 2 * self.model.n
 
     @property
@@ -129,6 +154,7 @@ class OutputErrorModel:
 
     @property
     def names(self) -> list[str]:
+        """Names of the unknowns: the parameters, then ``x<i>(0)`` and ``v<i>(0)``."""
         n = self.model.n
         return (
             list(self.model.names)
@@ -137,8 +163,28 @@ class OutputErrorModel:
         )
 
     def discretize(self, theta, sensitivities: bool = True):
-        """Exact FOH matrices ``Ad, G1, G2`` and, for every parameter, the
-        sensitivity blocks ``Phi (p, 2n, 2n), Gam1, Gam2 (p, 2n, m)``."""
+        """Exact first-order-hold matrices and their sensitivity blocks.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameters, SI units.
+        sensitivities : bool, default True
+            Also compute the sensitivity blocks (one augmented matrix
+            exponential per parameter).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            ``(Ad, G1, G2)`` of :func:`~msd_casadi.plant.foh_discretize`, and
+            with ``sensitivities`` also ``Phi`` (p, 2n, 2n), ``Gam1`` and
+            ``Gam2`` (p, 2n, m): the forcing of the sensitivity recursion.
+
+        Raises
+        ------
+        InputError
+            If the state matrix is singular or not finite at ``theta``.
+        """
         th = self.model.check_theta(theta)
         A, B, dA, dB = (np.array(v) for v in self.matrices(th))
         nx, m, p = self.n_x, self.model.n_inputs, self.model.n_params
@@ -165,18 +211,60 @@ class OutputErrorModel:
         return Ad, G1, G2, Phi, Gam1, Gam2
 
     def states(self, theta, x0, mats=None) -> np.ndarray:
-        """States ``z_k`` (N, 2n) from ``z0 = x0``."""
+        """States along the record from an initial state.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameters, SI units.
+        x0 : array_like (2n,)
+            Initial positions and velocities (m, m/s).
+        mats : tuple, optional
+            The output of :meth:`discretize` at ``theta``, to reuse it.
+
+        Returns
+        -------
+        numpy.ndarray (N, 2n)
+            States ``z_k`` at the samples.
+        """
         Ad, G1, G2 = (mats or self.discretize(theta, sensitivities=False))[:3]
         drive = self.u[:-1] @ G1.T + self._du @ G2.T
         return _recursion(Ad, np.asarray(x0, dtype=float).reshape(-1), drive)
 
     def outputs(self, theta, x0) -> np.ndarray:
-        """Positions ``y_k`` (N, n)."""
+        """Positions along the record from an initial state.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameters, SI units.
+        x0 : array_like (2n,)
+            Initial positions and velocities (m, m/s).
+
+        Returns
+        -------
+        numpy.ndarray (N, n)
+            Positions ``y_k``, m.
+        """
         return self.states(theta, x0)[:, : self.model.n]
 
     def sensitivities(self, theta, x0):
-        """Outputs ``y`` (N, n) and their exact Jacobian ``S`` (N, n, p + 2n)
-        with respect to ``[theta, x0]``."""
+        """Outputs and their exact Jacobian with respect to the parameters and the initial state.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameters, SI units.
+        x0 : array_like (2n,)
+            Initial positions and velocities (m, m/s).
+
+        Returns
+        -------
+        y : numpy.ndarray (N, n)
+            Positions, m.
+        S : numpy.ndarray (N, n, p + 2n)
+            ``d y_k / d [theta, x0]``.
+        """
         x0 = np.asarray(x0, dtype=float).reshape(-1)
         if x0.size != self.n_x:
             raise InputError(f"x0 has {x0.size} entries, expected {self.n_x}")
@@ -195,8 +283,21 @@ class OutputErrorModel:
         return z[:, :n], S
 
     def impulse_energy(self, theta) -> np.ndarray:
-        """Per position channel, ``sum_l sum_i h_{r,i,l}^2`` of a unit force
-        sample over the record (the FOH spreads a sample over two steps)."""
+        """Energy of each position's response to unit force samples over the record.
+
+        Parameters
+        ----------
+        theta : array_like (p,)
+            Parameters, SI units.
+
+        Returns
+        -------
+        numpy.ndarray (n,)
+            Per position channel r, ``sum_l sum_i h_{r,i,l}^2`` (m^2 / N^2)
+            with ``h_{r,i,l}`` the response of position r, l samples after a
+            unit sample of force i (the first-order hold spreads a sample
+            over two steps).
+        """
         Ad, G1, G2 = self.discretize(theta, sensitivities=False)
         N, n = self.t.size, self.model.n
         first = G2  # effect at the sample itself (through the previous interval)
@@ -259,6 +360,7 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     Parameters
     ----------
     model : Model
+        The model (any topology).
     theta : array_like (p,)
         Parameters at which the bound is evaluated (SI units).
     t : array_like (N,)
@@ -278,10 +380,18 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     -------
     dict
         ``std`` (p,) CRLB standard deviations, ``cov`` (p, p), ``rel_std``
-        (p,) = std / |theta|, ``fisher`` (p + 2n, p + 2n) over
+        (p,) = ``std / |theta|``, ``fisher`` (p + 2n, p + 2n) over
         ``[theta, x0]``, ``cov_full`` its inverse, ``names`` (p,),
         ``names_full`` (p + 2n,), ``sigma`` (n,) the per-channel output
         noise used.
+
+    Raises
+    ------
+    InputError
+        Negative or non-finite noise levels, or both zero.
+    ValueError
+        If the Fisher information is singular: a parameter (or the initial
+        state) is not identifiable from the experiment.
 
     Examples
     --------

@@ -40,10 +40,11 @@ class Experiment:
         Coloured position noise: first-order autoregressive with this
         correlation between consecutive samples (0: white), stationary with
         standard deviation ``noise_y`` (see :func:`ar1_acf`).
-    nu, filter_rate, weight_power, modulation :
+    nu, filter_rate, weight_power, modulation : optional
         Extra integrations, filter rate (rad/s), row-weight power and
         modulating function of the estimator (defaults: the estimator's, ``msd_casadi.identification.DEFAULTS``).
     quadrature : {"am4", "trapezoid"}
+        Discrete update of the estimator's chains.
     quantization : float, default 0
         ADC step q on the positions (m); 0: none.  Predictions treat it as
         white noise of variance q^2 / 12; the Monte Carlo quantises for real
@@ -89,7 +90,18 @@ class Experiment:
     backend: str = "auto"
 
     def check(self) -> Experiment:
-        """Validate the fields; raises :class:`InputError` naming the problem."""
+        """Validate the fields.
+
+        Returns
+        -------
+        Experiment
+            ``self``, so that ``exp = Experiment(...).check()`` reads.
+
+        Raises
+        ------
+        InputError
+            Naming the first field that is wrong.
+        """
         if int(self.dof) != self.dof or self.dof < 1:
             raise InputError(f"dof must be an integer >= 1, got {self.dof!r}")
         for name in ("window", "dt"):
@@ -125,6 +137,14 @@ class Experiment:
 
     # -- derived ------------------------------------------------------------
     def get_model(self) -> Model:
+        """The model to estimate with.
+
+        Returns
+        -------
+        Model
+            :attr:`model`, or the chain of the record's (or :attr:`dof`'s)
+            carriages.
+        """
         if self.model is not None:
             return self.model
         if self.record is not None:
@@ -133,6 +153,14 @@ class Experiment:
         return chain(int(self.dof))
 
     def true_theta(self) -> np.ndarray | None:
+        """The true parameters of the experiment.
+
+        Returns
+        -------
+        numpy.ndarray (p,) or None
+            :attr:`theta`, else the benchmark's (or the random chain's of
+            :attr:`seed`); None for a user's record without ``theta``.
+        """
         if self.theta is not None:
             return np.asarray(self.theta, dtype=float).reshape(-1)
         if self.record is not None:
@@ -144,12 +172,36 @@ class Experiment:
         )
 
     def window_steps(self) -> int:
+        """Sample steps in the window, ``round(window / dt)``.
+
+        Returns
+        -------
+        int
+            The window has this many steps, one more sample.
+        """
         return int(round(self.window / self.dt))
 
     def clean_record(self, theta=None):
-        """Noise-free ``(t, y, u)`` of the first window (``N = W + 1`` samples).
+        """Noise-free record of the first window.
 
-        ``theta`` overrides the true parameters (benchmark only)."""
+        Parameters
+        ----------
+        theta : array_like (p,), optional
+            True parameters to simulate with instead of :meth:`true_theta`
+            (benchmark only).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            ``(t, y, u)`` over ``N = W + 1`` samples (``W`` the window's
+            steps), ``t`` from 0.
+
+        Raises
+        ------
+        InputError
+            A given record shorter than the window, or a window of fewer
+            than 8 samples.
+        """
         if self.record is not None:
             t, y, u, dt = check_record(*self.record)
             W = int(round(self.window / dt))
@@ -171,6 +223,14 @@ class Experiment:
         return rec.t, rec.x, rec.u
 
     def regressors(self) -> Regressors:
+        """The estimator's regressors for this experiment's model and settings.
+
+        Returns
+        -------
+        Regressors
+            Built once per model structure and settings (shared with the
+            estimator).
+        """
         return _regressors(
             self.get_model(),
             int(self.nu),

@@ -10,10 +10,27 @@ __all__ = ["group_max"]
 
 
 def group_max(names, values) -> dict:
-    """Largest ``|value|`` over each group of parameters: ``{"m": .., "c": ..,
-    "k": ..}`` for the masses, dampers and springs (other parameters under
-    their own names).  ``names`` is a :class:`~msd_casadi.Model` or its
-    parameter names, ``values`` one number per parameter."""
+    """Largest ``|value|`` over each group of parameters (masses, dampers, springs).
+
+    Parameters
+    ----------
+    names : Model or sequence of str
+        The model, or its parameter names.
+    values : array_like (p,)
+        One number per parameter (e.g. relative errors).
+
+    Returns
+    -------
+    dict
+        ``{"m": .., "c": .., "k": ..}``; parameters of another kind under
+        their own names (:func:`~msd_casadi.model.parameter_kind`).
+
+    Examples
+    --------
+    >>> from msd_casadi.analysis import group_max
+    >>> group_max(["m1", "m2", "c1", "k1", "k2"], [0.1, -0.3, 2.0, 5.0, -7.0])
+    {'m': 0.3, 'c': 2.0, 'k': 7.0}
+    """
     if isinstance(names, Model):
         names = names.names
     out: dict = {}

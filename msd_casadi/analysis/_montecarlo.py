@@ -34,11 +34,12 @@ __all__ = ["monte_carlo", "MonteCarloResult", "run_seed"]
 
 @dataclass
 class MonteCarloResult:
-    """Estimates of every run and their statistics.
+    """Estimates of every run and their statistics, as :func:`monte_carlo` returns them.
 
-    Attributes
+    Parameters
     ----------
     names : list of str
+        Parameter names.
     truth : numpy.ndarray (p,) or None
         True parameters (per-run draws are in ``truths`` when
         ``theta_spread`` > 0).
@@ -50,6 +51,8 @@ class MonteCarloResult:
         Wall time.
     n_workers : int
         Processes used (Dask: the cluster's workers).
+    seed : int
+        Master seed of the runs.
     """
 
     names: list
@@ -62,6 +65,7 @@ class MonteCarloResult:
 
     @property
     def runs(self) -> int:
+        """Number of runs."""
         return self.theta.shape[0]
 
     @property
@@ -74,18 +78,22 @@ class MonteCarloResult:
 
     @property
     def mean(self) -> np.ndarray:
+        """Mean estimate over the runs that became ready, SI units."""
         return np.nanmean(self.theta, axis=0)
 
     @property
     def std(self) -> np.ndarray:
-        """Sample standard deviation of the estimates (ddof = 1), SI units
-        (with parameter draws: of the absolute errors)."""
+        """Sample standard deviation of the estimates (ddof = 1), SI units.
+
+        With parameter draws (``theta_spread``), of the absolute errors.
+        """
         if self.truths is not None:
             return np.nanstd(self.theta - self.truths, axis=0, ddof=1)
         return np.nanstd(self.theta, axis=0, ddof=1)
 
     @property
     def rel_std(self) -> np.ndarray:
+        """:attr:`std` relative to the truth (to the mean when it is unknown)."""
         ref = self.truth if self.truth is not None else self.mean
         return self.std / np.abs(ref)
 
@@ -101,7 +109,29 @@ class MonteCarloResult:
 
 
 def run_seed(seed: int, i: int) -> np.random.SeedSequence:
-    """Seed sequence of run ``i``: ``SeedSequence(seed).spawn(...)[i]``."""
+    """Seed sequence of run ``i`` of a Monte Carlo with master seed ``seed``.
+
+    Parameters
+    ----------
+    seed : int
+        Master seed.
+    i : int
+        Run index.
+
+    Returns
+    -------
+    numpy.random.SeedSequence
+        ``SeedSequence(seed).spawn(runs)[i]``, whatever ``runs``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from msd_casadi.analysis import run_seed
+    >>> a = np.random.default_rng(run_seed(0, 3)).random()
+    >>> b = np.random.default_rng(np.random.SeedSequence(0).spawn(5)[3]).random()
+    >>> a == b
+    True
+    """
     return np.random.SeedSequence(int(seed), spawn_key=(int(i),))
 
 
@@ -136,6 +166,21 @@ def monte_carlo(
     Returns
     -------
     MonteCarloResult
+        Run i's estimate in row i of ``theta``.
+
+    Raises
+    ------
+    InputError
+        A config that is not a valid :class:`Experiment`, ``runs`` or
+        ``seed`` not a non-negative integer, or an unreachable scheduler.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> exp = msd.Experiment(dof=2, window=0.2, noise_y=1e-5)
+    >>> mc = msd.monte_carlo(exp, runs=8, seed=0, n_workers=1, progress=False)
+    >>> mc.runs, mc.failed, mc.theta.shape
+    (8, 0, (8, 7))
     """
     if not isinstance(config, Experiment):
         raise InputError(f"config must be a msd_casadi Experiment, got {type(config).__name__}")

@@ -40,7 +40,7 @@ __all__ = ["RefineResult", "refine", "initial_state"]
 class RefineResult:
     """Result of :func:`refine`.
 
-    Attributes
+    Parameters
     ----------
     theta : numpy.ndarray (p,)
         Refined parameters (SI units).
@@ -62,7 +62,9 @@ class RefineResult:
     converged : bool
         The relative step fell below ``tol``.
     method : str
+        ``"gn"`` or ``"lm"``.
     names : list of str
+        Parameter names.
     history : list of float
         Cost after every iteration (the first entry is the start).
     jacobian : str
@@ -85,6 +87,7 @@ class RefineResult:
 
     @property
     def rel_std(self) -> np.ndarray:
+        """Predicted relative standard deviation, ``std / |theta|``."""
         return self.std / np.abs(self.theta)
 
 
@@ -104,8 +107,31 @@ def _check(model, t, y, u):
 
 
 def initial_state(model: Model, t, y, u, theta, oe: OutputErrorModel | None = None) -> np.ndarray:
-    """Least-squares initial state ``z0`` (2n,) for given ``theta``: the
-    positions are ``x_k = x_k(theta, 0) + O_k z0``, linear in ``z0``."""
+    """Least-squares initial state for given parameters.
+
+    The positions are ``x_k = x_k(theta, 0) + O_k z0``, linear in the
+    initial state ``z0``: one linear least-squares problem.
+
+    Parameters
+    ----------
+    model : Model
+        The model (any topology).
+    t : array_like (N,)
+        Uniform sample times, s.
+    y : array_like (N, n)
+        Measured positions, m.
+    u : array_like (N, m)
+        Recorded forces, N.
+    theta : array_like (p,)
+        Parameters, SI units.
+    oe : OutputErrorModel, optional
+        The output-error model of ``t, u``, to reuse it.
+
+    Returns
+    -------
+    numpy.ndarray (2n,)
+        Initial positions and velocities (m, m/s).
+    """
     t, y, u = _check(model, t, y, u)
     oe = oe or OutputErrorModel(model, t, u)
     Ad, G1, G2 = oe.discretize(theta, sensitivities=False)
@@ -135,6 +161,7 @@ def refine(
     Parameters
     ----------
     model : Model
+        The model (any topology).
     t : array_like (N,)
         Uniform sample times of the window, s.
     y : array_like (N, n)
@@ -169,6 +196,14 @@ def refine(
     Returns
     -------
     RefineResult
+        Refined parameters and initial state, predicted std and the
+        iteration record.
+
+    Raises
+    ------
+    InputError
+        Unknown method, bad ``max_iter`` or ``noise_y``, or records of the
+        wrong shape.
 
     Examples
     --------

@@ -73,12 +73,33 @@ _FN_CACHE: dict = {}
 def window_estimate_function(reg: Regressors, N: int) -> ca.Function:
     """The estimate at the end of a window of ``N`` samples as one Function.
 
-    ``msd_window_estimate(Y[n x N], U[m x N], h, T) -> theta[p], rcond, residual``
-    with ``h = dt / T`` and ``T`` the time normalisation (the window length
-    in :class:`AlgebraicEstimator`).  An MX graph: ``init`` on the first
-    sample, ``start`` for the first ``n_start`` steps, then ``step`` over the
-    remaining ``N - 1 - n_start`` samples as one ``mapaccum`` node, then
-    ``solve``; reverse-mode derivatives cost one sweep per output.
+    An MX graph: ``init`` on the first sample, ``start`` for the first
+    ``n_start`` steps, then ``step`` over the remaining ``N - 1 - n_start``
+    samples as one ``mapaccum`` node, then ``solve``; reverse-mode
+    derivatives cost one sweep per output.
+
+    Parameters
+    ----------
+    reg : Regressors
+        The estimator's regressors (e.g. :meth:`Experiment.regressors`).
+    N : int
+        Samples in the window (at least ``reg.n_start + 3``).
+
+    Returns
+    -------
+    casadi.Function
+        ``msd_window_estimate(Y[n x N], U[m x N], h, T) -> theta[p], rcond,
+        residual`` with ``h = dt / T`` and ``T`` the time normalisation (the
+        window length in :class:`~msd_casadi.AlgebraicEstimator`); built
+        once per regressors and ``N``.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.analysis import window_estimate_function
+    >>> reg = msd.Experiment(dof=2, window=0.2).regressors()
+    >>> print(window_estimate_function(reg, 2001))
+    msd_window_estimate:(Y[2x2001],U[2x2001],h,T)->(theta[7],rcond,residual) MXFunction
     """
     N = int(N)
     if N < reg.n_start + 3:
@@ -119,7 +140,9 @@ def window_estimate_function(reg: Regressors, N: int) -> ca.Function:
 class WindowSensitivity:
     """The estimate over one window and its Jacobians with respect to the record.
 
-    Attributes
+    Returned by :func:`window_sensitivity`.
+
+    Parameters
     ----------
     theta : numpy.ndarray (p,)
         Estimate on the record itself (the linearisation point).
@@ -128,8 +151,11 @@ class WindowSensitivity:
     Ju : numpy.ndarray (p, N, m)
         ``d theta / d u[k, i]`` (parameter unit per N).
     names : list of str
+        Parameter names.
     dt, T : float
         Sample time and time normalisation (s).
+    rcond : float
+        Conditioning figure of the window's normal matrix.
     seconds : float
         Wall time of the Jacobians.
     """
@@ -145,11 +171,11 @@ class WindowSensitivity:
 
     @property
     def n_samples(self) -> int:
+        """Samples in the window."""
         return self.Jy.shape[1]
 
     def covariance(self, noise_y=0.0, noise_u=0.0, acf_y=None, acf_u=None) -> np.ndarray:
-        """Predicted covariance (p x p) of the estimate for additive noise
-        independent between channels.
+        """Predicted covariance of the estimate for additive noise independent between channels.
 
         Parameters
         ----------
@@ -161,6 +187,11 @@ class WindowSensitivity:
             samples; zero beyond) of coloured noise on every position /
             force channel, used instead of ``noise_y`` / ``noise_u``.  See
             :func:`ar1_acf`.
+
+        Returns
+        -------
+        numpy.ndarray (p, p)
+            ``sum_c J_c R_c J_c^T`` over the position and force channels.
         """
         cov = np.zeros((self.theta.size,) * 2)
         for J, sigma, acf in ((self.Jy, noise_y, acf_y), (self.Ju, noise_u, acf_u)):
@@ -174,12 +205,39 @@ class WindowSensitivity:
         return cov
 
     def std(self, noise_y=0.0, noise_u=0.0, acf_y=None, acf_u=None) -> np.ndarray:
-        """Predicted standard deviation of every parameter (SI units)."""
+        """Predicted standard deviation of every parameter.
+
+        Parameters
+        ----------
+        noise_y, noise_u : float
+            Standard deviations of white noise on the positions (m) and the
+            forces (N).
+        acf_y, acf_u : array_like, optional
+            Autocorrelations of coloured noise instead (see
+            :meth:`covariance`).
+
+        Returns
+        -------
+        numpy.ndarray (p,)
+            Square roots of the diagonal of :meth:`covariance`, SI units.
+        """
         return np.sqrt(np.diag(self.covariance(noise_y, noise_u, acf_y, acf_u)))
 
     def first_order(self, dy=None, du=None) -> np.ndarray:
-        """First-order change of the estimate for a change ``dy`` (N, n) of
-        the positions and ``du`` (N, m) of the forces."""
+        """First-order change of the estimate for a change of the record.
+
+        Parameters
+        ----------
+        dy : array_like (N, n), optional
+            Change of the positions, m.
+        du : array_like (N, m), optional
+            Change of the forces, N.
+
+        Returns
+        -------
+        numpy.ndarray (p,)
+            ``Jy dy + Ju du``, SI units.
+        """
         out = np.zeros(self.theta.size)
         for J, d in ((self.Jy, dy), (self.Ju, du)):
             if d is not None:
@@ -191,10 +249,42 @@ class WindowSensitivity:
 
 
 def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> WindowSensitivity:
-    """Estimate and Jacobians over the whole record ``t, y, u`` as one window.
+    """Estimate and Jacobians over the whole record as one window.
 
-    ``T`` is the time normalisation (default: the record's length, as
-    :class:`AlgebraicEstimator` with ``window`` = that length).
+    Parameters
+    ----------
+    reg : Regressors
+        The estimator's regressors.
+    t : array_like (N,)
+        Uniform sample times, s.
+    y : array_like (N, n)
+        Positions, m (the linearisation point: usually noise-free).
+    u : array_like (N, m)
+        Forces, N.
+    T : float, optional
+        Time normalisation, s (default: the record's length, as
+        :class:`~msd_casadi.AlgebraicEstimator` with ``window`` = that
+        length).
+
+    Returns
+    -------
+    WindowSensitivity
+        The estimate and ``d theta / d y``, ``d theta / d u`` at every sample.
+
+    Raises
+    ------
+    InputError
+        A bad record, or an estimate that is not finite (the record does not
+        excite every parameter).
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.analysis import window_sensitivity
+    >>> exp = msd.Experiment(dof=2, window=0.2)
+    >>> sens = window_sensitivity(exp.regressors(), *exp.clean_record())
+    >>> sens.Jy.shape, sens.Ju.shape
+    ((7, 2001, 2), (7, 2001, 2))
     """
     t, y, u, dt = check_record(t, y, u)
     N = t.size
@@ -234,9 +324,28 @@ def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> Wind
 
 # -- coloured noise ------------------------------------------------------------------
 def ar1_acf(sigma: float, rho: float, n_lags: int | None = None) -> np.ndarray:
-    """Autocorrelation of a stationary AR(1) noise ``e_k = rho e_{k-1} + w_k``
-    of standard deviation ``sigma``: ``sigma^2 rho^|l|``, truncated where it
-    falls below 1e-12 of ``sigma^2`` (or at ``n_lags``)."""
+    """Autocorrelation of a stationary AR(1) noise ``e_k = rho e_{k-1} + w_k``.
+
+    Parameters
+    ----------
+    sigma : float
+        Standard deviation of the noise.
+    rho : float
+        Correlation between consecutive samples, in [0, 1).
+    n_lags : int, optional
+        Number of lags; default where ``rho^l`` falls below 1e-12.
+
+    Returns
+    -------
+    numpy.ndarray (n_lags,)
+        ``sigma^2 rho^l`` for ``l = 0, 1, ...``.
+
+    Examples
+    --------
+    >>> from msd_casadi.analysis import ar1_acf
+    >>> ar1_acf(1.0, 0.5, n_lags=4).tolist()
+    [1.0, 0.5, 0.25, 0.125]
+    """
     if not 0 <= rho < 1:
         raise InputError(f"rho must be in [0, 1), got {rho!r}")
     if n_lags is None:
@@ -281,13 +390,28 @@ def _coloured(J, r):
 # -- prediction for an Experiment -------------------------------------------------------
 @dataclass
 class Prediction:
-    """Predicted accuracy of one :class:`Experiment`.
+    """Predicted accuracy of one :class:`Experiment`, as :func:`predict` returns it.
 
-    ``theta`` is the noise-free estimate, ``bias`` its error against the
-    true parameters (the quadrature's, or an unmodelled element's), ``std``
-    the predicted standard deviation from the noise (and quantisation);
-    ``rel_*`` are relative to the true parameters (to the estimate when the
-    truth is unknown).
+    :attr:`bias` is the noise-free estimate's error against the true
+    parameters (the quadrature's, or an unmodelled element's), ``std`` the
+    predicted standard deviation from the noise (and quantisation); the
+    ``rel_*`` figures are relative to the true parameters (to the estimate
+    when the truth is unknown).
+
+    Parameters
+    ----------
+    names : list of str
+        Parameter names.
+    truth : numpy.ndarray (p,) or None
+        True parameters, if known.
+    theta : numpy.ndarray (p,)
+        The noise-free estimate.
+    std : numpy.ndarray (p,)
+        Predicted standard deviation, SI units.
+    cov : numpy.ndarray (p, p)
+        Predicted covariance.
+    sensitivity : WindowSensitivity
+        The Jacobians the prediction comes from.
     """
 
     names: list
@@ -299,26 +423,37 @@ class Prediction:
 
     @property
     def reference(self):
+        """The truth when known, else the estimate: what ``rel_*`` divide by."""
         return self.truth if self.truth is not None else self.theta
 
     @property
     def bias(self):
+        """Noise-free estimate minus truth, SI units (zero when the truth is unknown)."""
         return self.theta - self.truth if self.truth is not None else np.zeros_like(self.theta)
 
     @property
     def rel_std(self):
+        """Predicted relative standard deviation, ``std / |reference|``."""
         return self.std / np.abs(self.reference)
 
     @property
     def rel_bias(self):
+        """Relative bias, ``bias / |reference|``."""
         return self.bias / np.abs(self.reference)
 
     @property
     def rel_rms(self):
-        """Predicted relative RMS error, sqrt(bias^2 + std^2) / |theta|."""
+        """Predicted relative RMS error, ``sqrt(bias^2 + std^2) / |reference|``."""
         return np.hypot(self.bias, self.std) / np.abs(self.reference)
 
     def table(self) -> str:
+        """Text table: estimate, bias, predicted and relative std per parameter.
+
+        Returns
+        -------
+        str
+            One line per parameter, with its unit.
+        """
         head = f"{'parameter':<16}{'estimate':>13}{'bias':>11}{'pred. std':>11}{'rel. std':>10}"
         lines = [head, "-" * len(head)]
         for j, nm in enumerate(self.names):
@@ -333,10 +468,33 @@ _SENS_CACHE: dict = {}
 
 
 def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Prediction:
-    """Predicted bias and standard deviation of every parameter for an
-    :class:`Experiment` (white or AR(1) noise on the positions, white noise
-    on the forces, quantisation as white noise of variance q^2 / 12).  Pass ``sens`` to reuse Jacobians
-    already computed for the same record and estimator settings."""
+    """Predicted bias and standard deviation of every parameter for an experiment.
+
+    White or AR(1) noise on the positions, white noise on the forces,
+    quantisation as white noise of variance q^2 / 12.  The Jacobians of the
+    benchmark's experiments are kept (the last four), so varying only the
+    noise is cheap.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The experiment (checked).
+    sens : WindowSensitivity, optional
+        Jacobians already computed for the same record and estimator
+        settings, to reuse.
+
+    Returns
+    -------
+    Prediction
+        Noise-free estimate, bias, predicted std and covariance.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> pred = msd.predict(msd.Experiment(dof=2, window=0.2, noise_y=1e-5))
+    >>> {k: f"{v:.1e}" for k, v in msd.group_max(pred.names, pred.rel_std).items()}
+    {'m': '1.2e-03', 'c': '2.1e-02', 'k': '2.0e-03'}
+    """
     exp = experiment.check()
     if sens is None:
         key = None

@@ -25,13 +25,36 @@ __all__ = [
 
 
 def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
-    """Predicted bias and std of the estimate as one setting of an
-    experiment varies.
+    """Predicted bias and std of the estimate as one setting of an experiment varies.
 
-    ``vary`` is a field of :class:`Experiment` (``"dt"``, ``"window"``,
-    ``"nu"``, ``"quantization"``, ``"noise_y"``...); one Jacobian per value.
-    Returns rows ``{"value", "rel_bias": {m, c, k}, "rel_std": {m, c, k},
-    "seconds"}`` (max over each kind of parameter).
+    Parameters
+    ----------
+    experiment : Experiment
+        The experiment the other settings come from.
+    vary : str
+        A field of :class:`Experiment` (``"dt"``, ``"window"``, ``"nu"``,
+        ``"quantization"``, ``"noise_y"``...).
+    values : iterable
+        Its values; one Jacobian per value of a setting the record or the
+        estimator depends on, shared otherwise.
+
+    Returns
+    -------
+    list of dict
+        One row per value: ``{"value", "rel_bias": {m, c, k}, "rel_std":
+        {m, c, k}, "seconds"}`` (maxima over each kind of parameter,
+        :func:`group_max`).
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.analysis import format_sensitivity_table, sensitivity_table
+    >>> rows = sensitivity_table(msd.Experiment(dof=2, window=0.2), "noise_y", [1e-5, 1e-4])
+    >>> print(format_sensitivity_table(rows, "noise_y [m]"))
+    | noise_y [m] | bias m | bias c | bias k | std m | std c | std k |
+    |---|---|---|---|---|---|---|
+    | 1e-05 | 1.50e-08 | 4.79e-07 | 1.92e-08 | 1.24e-03 | 2.13e-02 | 2.01e-03 |
+    | 0.0001 | 1.50e-08 | 4.79e-07 | 1.92e-08 | 1.24e-02 | 2.13e-01 | 2.01e-02 |
     """
     rows = []
     cache = {}
@@ -53,7 +76,21 @@ def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
 
 
 def format_sensitivity_table(rows, label: str) -> str:
-    """Markdown table of :func:`sensitivity_table` (or of the other tables)."""
+    """Markdown table of :func:`sensitivity_table` (or of the other tables).
+
+    Parameters
+    ----------
+    rows : list of dict
+        Rows of :func:`sensitivity_table`, :func:`quantization_table` or
+        :func:`unmodelled_spring`.
+    label : str
+        Heading of the first column (the varied setting).
+
+    Returns
+    -------
+    str
+        The table, one line per row, figures to three digits.
+    """
     keys = [k for k in ("m", "c", "k") if k in rows[0]["rel_bias"]]
     groups = [c for c in ("rel_bias", "rel_std", "mc_std", "mc_rms", "first_order") if c in rows[0]]
     title = {
@@ -78,12 +115,32 @@ def format_sensitivity_table(rows, label: str) -> str:
 def quantization_table(
     experiment: Experiment, steps, runs: int = 50, seed: int = 0, n_workers: int | None = None
 ) -> list[dict]:
-    """ADC quantisation of the positions: predicted std with the white-noise
-    model (variance q^2 / 12) against a Monte Carlo of actual quantisation
-    (random grid offset per run and channel, plus the experiment's own
-    noise).  Rows as :func:`sensitivity_table` plus ``mc_std`` and ``mc_rms``
-    (relative, max per kind) and ``ratio`` (MC std / predicted, per
-    parameter)."""
+    """Quantised positions: the white-noise model of quantisation against a Monte Carlo.
+
+    The prediction models the ADC step q as white noise of variance
+    q^2 / 12; the Monte Carlo quantises for real (random grid offset per run
+    and channel, plus the experiment's own noise).
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The experiment (its ``quantization`` is replaced by each step).
+    steps : iterable of float
+        ADC steps q, m.
+    runs : int, default 50
+        Monte Carlo runs per step.
+    seed : int, default 0
+        Master seed of the Monte Carlo.
+    n_workers : int, optional
+        Processes of the Monte Carlo (default: every core).
+
+    Returns
+    -------
+    list of dict
+        Rows as :func:`sensitivity_table` (without ``seconds``) plus
+        ``mc_std`` and ``mc_rms`` (relative, max per kind) and ``ratio`` (MC
+        std / predicted, per parameter).
+    """
 
     rows = []
     sens = None
@@ -106,15 +163,33 @@ def quantization_table(
 
 
 def unmodelled_spring(experiment: Experiment, k_extra, between=(1, 3)) -> list[dict]:
-    """Bias from an unmodelled spring: the true plant is the chain plus a
-    spring of stiffness ``k_extra`` (N/m) between carriages ``between``
-    (0-based; default carriages 2 and 4), the estimate uses the chain model.
+    """Bias of the chain's estimate when the plant has one more spring.
 
-    For every value: ``rel_bias`` (actual, from the simulated record, max per
-    kind), ``first_order`` (the Jacobian applied to the change of the
-    positions, ``Jy dy``, plus the noise-free bias) and ``residual`` (the
-    estimator's relative fit residual, its model-error indicator).
-    Benchmark experiments only.
+    The true plant is the chain plus a spring between two carriages, the
+    estimate uses the chain model.  Benchmark experiments only.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        A benchmark experiment (no ``record``).
+    k_extra : iterable of float
+        Stiffnesses of the unmodelled spring, N/m.
+    between : tuple of int, default (1, 3)
+        The carriages it connects, 0-based (default carriages 2 and 4).
+
+    Returns
+    -------
+    list of dict
+        For every stiffness: ``rel_bias`` (actual, from the simulated record,
+        max per kind), ``first_order`` (the Jacobian applied to the change of
+        the positions, ``Jy dy``, plus the noise-free bias), ``residual``
+        (the estimator's relative fit residual, its model-error indicator),
+        ``theta`` and ``theta_first_order``.
+
+    Raises
+    ------
+    InputError
+        With a user's record, or ``between`` not two different carriages.
     """
 
     exp = experiment.check()
