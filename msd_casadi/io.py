@@ -18,12 +18,39 @@ UNIFORM_TIME_RTOL = 1e-6
 
 
 def read_record(path):
-    """Read ``(t, y, u)`` from a CSV with header ``t,y1..yN,u1..uM`` or an
-    NPZ with arrays ``t``, ``y`` (N, n) and ``u`` (N, m).
+    """Read a record from a CSV or NPZ file, checked.
 
-    Raises :class:`InputError` with a one-line message for an unreadable
-    file, a bad header, ragged rows, non-numeric values, NaN/Inf, bad time
-    axis or too few samples.
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A CSV with header ``t,y1..yN,u1..uM`` (SI units), or an NPZ (by its
+        ``.npz`` suffix) with arrays ``t`` (N,), ``y`` (N, n) and ``u``
+        (N, m).
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``(t, y, u)`` as :func:`check_record` returns them.
+
+    Raises
+    ------
+    InputError
+        With a one-line message for an unreadable file, a bad header, ragged
+        rows, non-numeric values, NaN/Inf, a bad time axis or too few
+        samples.
+
+    Examples
+    --------
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from msd_casadi.io import read_record, write_csv
+    >>> t = np.arange(10) * 1e-3
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     path = os.path.join(tmp, "data.csv")
+    ...     write_csv(path, t, np.sin(t)[:, None], np.cos(t)[:, None])
+    ...     t2, y, u = read_record(path)
+    >>> bool(np.array_equal(t2, t)), y.shape, u.shape
+    (True, (10, 1), (10, 1))
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -103,7 +130,22 @@ def _parse_header(header, path):
 
 
 def write_csv(path, t, y, u):
-    """Write a record as CSV ``t,y1..yN,u1..uM`` with full double precision."""
+    """Write a record as CSV ``t,y1..yN,u1..uM`` with full double precision.
+
+    The file is written under a temporary name and renamed, so a failure
+    leaves no partial file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file.
+    t : array_like (N,)
+        Sample times, s.
+    y : array_like (N, n)
+        Positions, m.
+    u : array_like (N, m)
+        Forces, N.
+    """
     y = np.atleast_2d(np.asarray(y))
     u = np.atleast_2d(np.asarray(u))
     header = (
@@ -116,7 +158,16 @@ def write_csv(path, t, y, u):
 
 
 def write_json(path, obj):
-    """Write JSON atomically (no partial file on failure)."""
+    """Write JSON atomically (no partial file on failure).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file.
+    obj : object
+        JSON-serialisable object; NaN and Inf are refused (``ValueError``),
+        as JSON has no spelling for them.
+    """
     tmp = f"{path}.tmp"
     with open(tmp, "w") as fh:
         json.dump(obj, fh, indent=2, allow_nan=False)
@@ -125,8 +176,47 @@ def write_json(path, obj):
 
 
 def check_record(t, y, u):
-    """Validate a record; returns float arrays ``t (N,), y (N, n), u (N, m)``
-    and the sample time, or raises :class:`InputError` naming the problem."""
+    """Validate a record and return it as float arrays with its sample time.
+
+    Parameters
+    ----------
+    t : array_like (N,)
+        Sample times, s: strictly increasing, uniform to
+        :data:`UNIFORM_TIME_RTOL` relative.
+    y : array_like (N, n) or (N,)
+        Positions, m.
+    u : array_like (N, m) or (N,)
+        Forces, N.
+
+    Returns
+    -------
+    t : numpy.ndarray (N,)
+        Times.
+    y : numpy.ndarray (N, n)
+        Positions.
+    u : numpy.ndarray (N, m)
+        Forces.
+    dt : float
+        Mean sample time, s.
+
+    Raises
+    ------
+    InputError
+        Naming the problem: shapes, fewer than 8 samples, NaN/Inf (with the
+        first bad sample), time not increasing or not uniform.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from msd_casadi.io import check_record
+    >>> t, y, u, dt = check_record(np.arange(8) * 0.5, np.zeros(8), np.zeros((8, 2)))
+    >>> y.shape, u.shape, dt
+    ((8, 1), (8, 2), 0.5)
+    >>> check_record(np.arange(8) * 0.5, np.full(8, np.nan), np.zeros(8))
+    Traceback (most recent call last):
+    ...
+    msd_casadi.errors.InputError: y contains NaN or Inf (first at sample 0)
+    """
     try:
         t = np.asarray(t, dtype=float)
         y = np.asarray(y, dtype=float)

@@ -10,9 +10,38 @@ __all__ = ["plot_estimates", "plot_sensitivity", "UNITS", "unit_of"]
 
 
 def plot_estimates(estimator, truth=None, path=None, title=None):
-    """Estimates against time, one panel per kind of parameter, true values
-    dashed, plus the conditioning figure.  Returns the matplotlib Figure
-    (saved to ``path`` if given)."""
+    """Figure of an estimator's estimates against time.
+
+    One panel per kind of parameter (masses, dampers, springs, others), true
+    values dashed, and a last panel with the conditioning figure ``rcond``
+    and the readiness threshold.
+
+    Parameters
+    ----------
+    estimator : AlgebraicEstimator
+        A fitted estimator (its ``history_`` is drawn).
+    truth : array_like (p,), optional
+        True parameters, drawn dashed.
+    path : str or os.PathLike, optional
+        Save the figure there (PNG at 120 dpi) and close it.
+    title : str, optional
+        Title of the first panel.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure (closed if saved).
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.plots import plot_estimates
+    >>> rec = msd.benchmark_record(duration=0.05)
+    >>> est = msd.AlgebraicEstimator().fit(rec.t, rec.y, rec.u)
+    >>> fig = plot_estimates(est, truth=rec.theta)
+    >>> len(fig.axes)  # masses, dampers, springs, rcond
+    4
+    """
     import matplotlib
 
     if path is not None:
@@ -69,10 +98,41 @@ def plot_sensitivity(
     path=None,
     runs=0,
 ):
-    """Relative standard deviation per parameter (predicted; Monte Carlo with
-    its 95 % interval; Cramer-Rao bound) and a histogram of one parameter's
-    Monte Carlo estimates against the predicted normal density.  Returns the
-    Figure (saved to ``path`` if given)."""
+    """Figure of the relative standard deviation per parameter, and one histogram.
+
+    Left: predicted relative std, Monte Carlo std with its 95 % interval and
+    the Cramer-Rao bound, per parameter (log scale).  Right: a histogram of
+    one parameter's Monte Carlo estimates against the predicted normal
+    density.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Parameter names.
+    value : array_like (p,)
+        Reference values the std are relative to (e.g. the truth).
+    pred_std : array_like (p,)
+        Predicted standard deviations, SI units.
+    mc_std : array_like (p,), optional
+        Monte Carlo standard deviations.
+    crlb_std : array_like (p,), optional
+        Cramer-Rao bound standard deviations.
+    samples : array_like, optional
+        Monte Carlo estimates of ``param`` (the histogram).
+    param : str, optional
+        Parameter of the histogram (none: the right panel is left empty).
+    centre : float, optional
+        Centre of the predicted density (default ``value`` of ``param``).
+    path : str or os.PathLike, optional
+        Save the figure there (PNG at 110 dpi) and close it.
+    runs : int, default 0
+        Number of Monte Carlo runs (for the interval and the legend).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure (closed if saved).
+    """
     import matplotlib
 
     if path is not None:

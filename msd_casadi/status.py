@@ -28,9 +28,20 @@ __all__ = ["Status", "Reason", "EXIT_CODES"]
 
 
 class Status(enum.Enum):
-    """Status of an estimate, with its JSON string (``value``), its C code
-    (``code``) and a one-line description (``doc``, also the comment of the C
-    macro)."""
+    """Status of an estimate, with its JSON string, C code and description.
+
+    Each member has ``value``, its JSON string; ``code``, the integer of its
+    C macro; and ``doc``, a one-line description (also the comment of the C
+    macro).
+
+    Examples
+    --------
+    >>> from msd_casadi.status import Status
+    >>> Status.OK.value, Status.OK.code, str(Status.NOT_READY)
+    ('ok', 0, 'not_ready')
+    >>> Status("not_ready") is Status.NOT_READY
+    True
+    """
 
     OK = ("ok", 0, "an estimate is available")
     NOT_READY = ("not_ready", 1, "no estimate yet (normal matrix not well conditioned)")
@@ -53,7 +64,29 @@ class Status(enum.Enum):
 
     @classmethod
     def from_code(cls, code: int) -> Status:
-        """The member of a C status code."""
+        """The member of a C status code.
+
+        Parameters
+        ----------
+        code : int
+            The C status code (``MSD_OK`` is 0).
+
+        Returns
+        -------
+        Status
+            The member with that code.
+
+        Raises
+        ------
+        ValueError
+            If no member has that code.
+
+        Examples
+        --------
+        >>> from msd_casadi.status import Status
+        >>> Status.from_code(-1)
+        <Status.BAD_INPUT: 'bad_input'>
+        """
         for member in cls:
             if member.code == int(code):
                 return member
@@ -61,7 +94,14 @@ class Status(enum.Enum):
 
 
 class Reason(enum.Enum):
-    """Why an estimate is ``not_ready`` (JSON ``reason_codes``)."""
+    """Why an estimate is ``not_ready``: the JSON ``reason_codes``.
+
+    Examples
+    --------
+    >>> from msd_casadi.status import Reason
+    >>> [str(r) for r in Reason][:2]
+    ['unidentifiable', 'no_input']
+    """
 
     UNIDENTIFIABLE = "unidentifiable"
     NO_INPUT = "no_input"

@@ -15,8 +15,14 @@ def _which(name: str) -> str | None:
 
 
 def c_compiler() -> str | None:
-    """Path of the host C compiler: ``$CC`` if set and found, else the first
-    of ``cc``, ``gcc``, ``clang`` on the PATH; None if there is none."""
+    """Path of the host C compiler.
+
+    Returns
+    -------
+    str or None
+        ``$CC`` if set and found, else the first of ``cc``, ``gcc``,
+        ``clang`` on the PATH; None if there is none.
+    """
     for cc in (os.environ.get("CC"), "cc", "gcc", "clang"):
         if cc and _which(cc):
             return _which(cc)
