@@ -65,7 +65,7 @@ class Model:
     ------
     InputError
         Wrong sizes, a matrix that is not symmetric or not affine in
-        ``theta``, or as many names as parameters missing.
+        ``theta``, or not one name per parameter.
 
     Examples
     --------

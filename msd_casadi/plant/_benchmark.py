@@ -15,6 +15,7 @@ __all__ = ["BENCHMARK_THETA", "benchmark_theta", "benchmark_record", "random_cha
 BENCHMARK_MASSES = [1.0, 1.2, 0.9, 1.1, 1.3, 0.8]
 BENCHMARK_DAMPERS = [2.0, 1.5, 2.5, 1.0, 3.0, 2.0]
 BENCHMARK_SPRINGS = [1000.0, 1200.0, 900.0, 1100.0, 1300.0, 800.0, 1000.0]
+#: True parameters of the 6-DOF benchmark chain, ``[m1..m6, c1..c6, k1..k7]`` (SI units).
 BENCHMARK_THETA = np.array(BENCHMARK_MASSES + BENCHMARK_DAMPERS + BENCHMARK_SPRINGS)
 
 #: Standard deviations of the benchmark's random initial state.
