@@ -1,12 +1,13 @@
 # Two commands on a fresh machine with Python 3.11 and a C compiler:
 #   make demo   -- the 6-DOF adaptive-like control demo (identification + GPI tracking)
 #   make test   -- the whole test suite
+#   make docs   -- the HTML reference (docs/_build/html/index.html)
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,5 +25,10 @@ bench: $(STAMP)
 	$(PY) -m pip install --quiet -e ".[test,bench]"
 	$(PY) benchmarks/run.py
 
+# the HTML reference in docs/_build/html (executes the notebooks; warnings are errors)
+docs: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[docs]"
+	$(PY) docs/build.py docs/_build --jobs 2
+
 clean:
-	rm -rf $(VENV) demo_out bench_out .pytest_cache
+	rm -rf $(VENV) demo_out bench_out docs/_build .pytest_cache
