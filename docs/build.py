@@ -125,6 +125,7 @@ def execute_notebooks(out: Path, jobs: int = 1) -> Path:
 
     dest = out / "executed"
     dest.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(out / "scratch", ignore_errors=True)  # the previous build's runs
     runner = NotebookExecutor(out / "scratch")
 
     def one(path):
