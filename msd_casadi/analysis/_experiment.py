@@ -86,7 +86,18 @@ class Experiment:
     backend: str = "auto"
 
     def check(self) -> Experiment:
-        """Validate the fields; raises :class:`InputError` naming the problem."""
+        """Validate the fields.
+
+        Returns
+        -------
+        Experiment
+            ``self``, so that ``exp = Experiment(...).check()`` reads.
+
+        Raises
+        ------
+        InputError
+            Naming the first field that is wrong.
+        """
         if int(self.dof) != self.dof or self.dof < 1:
             raise InputError(f"dof must be an integer >= 1, got {self.dof!r}")
         for name in ("window", "dt"):
@@ -115,6 +126,14 @@ class Experiment:
 
     # -- derived ------------------------------------------------------------
     def get_model(self) -> Model:
+        """The model to estimate with.
+
+        Returns
+        -------
+        Model
+            :attr:`model`, or the chain of the record's (or :attr:`dof`'s)
+            carriages.
+        """
         if self.model is not None:
             return self.model
         if self.record is not None:
@@ -123,6 +142,14 @@ class Experiment:
         return chain(int(self.dof))
 
     def true_theta(self) -> np.ndarray | None:
+        """The true parameters of the experiment.
+
+        Returns
+        -------
+        numpy.ndarray (p,) or None
+            :attr:`theta`, else the benchmark's (or the random chain's of
+            :attr:`seed`); None for a user's record without ``theta``.
+        """
         if self.theta is not None:
             return np.asarray(self.theta, dtype=float).reshape(-1)
         if self.record is not None:
@@ -134,12 +161,36 @@ class Experiment:
         )
 
     def window_steps(self) -> int:
+        """Sample steps in the window, ``round(window / dt)``.
+
+        Returns
+        -------
+        int
+            The window has this many steps, one more sample.
+        """
         return int(round(self.window / self.dt))
 
     def clean_record(self, theta=None):
-        """Noise-free ``(t, y, u)`` of the first window (``N = W + 1`` samples).
+        """Noise-free record of the first window.
 
-        ``theta`` overrides the true parameters (benchmark only)."""
+        Parameters
+        ----------
+        theta : array_like (p,), optional
+            True parameters to simulate with instead of :meth:`true_theta`
+            (benchmark only).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            ``(t, y, u)`` over ``N = W + 1`` samples (``W`` the window's
+            steps), ``t`` from 0.
+
+        Raises
+        ------
+        InputError
+            A given record shorter than the window, or a window of fewer
+            than 8 samples.
+        """
         if self.record is not None:
             t, y, u, dt = check_record(*self.record)
             W = int(round(self.window / dt))
@@ -161,13 +212,31 @@ class Experiment:
         return rec.t, rec.x, rec.u
 
     def regressors(self) -> Regressors:
-        """The regressors of the experiment's model and estimator settings."""
+        """The estimator's regressors for this experiment's model and settings.
+
+        Returns
+        -------
+        Regressors
+            Built once per model structure and settings (shared with the
+            estimator).
+        """
         return regressors_for(self.get_model(), settings_from(self.settings))
 
     def replace(self, **changes) -> Experiment:
-        """A copy with fields changed; the fields of the estimator settings
-        (``extra_integrations``, ``filter_rate``...) are accepted too and
-        change :attr:`settings`."""
+        """A copy with some fields changed.
+
+        Parameters
+        ----------
+        **changes
+            Fields of the experiment, or fields of its estimator settings
+            (``extra_integrations``, ``filter_rate``...), which change
+            :attr:`settings`.
+
+        Returns
+        -------
+        Experiment
+            The changed copy (not validated: call :meth:`check`).
+        """
         names = {f.name for f in dataclasses.fields(self)}
         own = {k: v for k, v in changes.items() if k in names}
         est = {k: v for k, v in changes.items() if k not in names}
