@@ -329,12 +329,14 @@ def main(argv=None):
     yc = base.x[:NT] + 1e-5 * np.random.default_rng(1).standard_normal((NT, 6))
     P, Q, tau = regressor_rows(0, "am4", yc, base.u[:NT], 0.5)
     th_me = estimate(P, Q, tau, np.ones_like(tau), DT / 0.5)
-    est = msd.AlgebraicEstimator(settings="plain").fit(base.t[:NT], yc, base.u[:NT], record_every=NT)
+    est = msd.AlgebraicEstimator(settings="plain").fit(
+        base.t[:NT], yc, base.u[:NT], record_every=NT
+    )
     est_T = msd.AlgebraicEstimator(time_scale=0.5, settings="plain").fit(
         base.t[:NT], yc, base.u[:NT], record_every=NT
     )
     print(
-        f"check: w = 1 vs AlgebraicEstimator(time_scale=T, settings="plain").fit: max rel. diff "
+        f"check: w = 1 vs AlgebraicEstimator(time_scale=T, settings='plain').fit: max rel. diff "
         f"{np.max(np.abs(th_me / est_T.theta_ - 1)):.1e}; vs default time scale (1 s): "
         f"{np.max(np.abs(th_me / est.theta_ - 1)):.1e}"
     )
@@ -342,7 +344,7 @@ def main(argv=None):
     # configurations: (label, nu, quad, q, bias-corrected, chain restart period Tc or None;
     # for quad "pkg" the AlgebraicEstimator keyword arguments)
     configs = [
-        ("nu=0 am4 w=1 (plain estimator, preset "plain")", 0, "am4", 0, False, None),
+        ("nu=0 am4 w=1 (plain estimator, preset plain)", 0, "am4", 0, False, None),
         ("nu=0 trapezoid w=1", 0, "trapezoid", 0, False, None),
         ("nu=0 am4 w=tau^-2", 0, "am4", 2, False, None),
         ("nu=0 am4 w=tau^-4", 0, "am4", 4, False, None),

@@ -354,7 +354,13 @@ def test_cli_sensitivity_tables(tmp_path, capsys):
     ):
         assert head in text
     tables = json.loads((tmp_path / "sensitivity.json").read_text())["tables"]
-    assert set(tables) == {"dt", "window", "extra_integrations", "quantization", "unmodelled_spring"}
+    assert set(tables) == {
+        "dt",
+        "window",
+        "extra_integrations",
+        "quantization",
+        "unmodelled_spring",
+    }
 
 
 def test_cli_sensitivity_on_a_data_file(tmp_path, capsys):
