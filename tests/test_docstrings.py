@@ -48,7 +48,7 @@ CHECKS = {
 ENUM_SKIP = {"PR01", "PR02"}
 
 #: Being rewritten; their docstrings get checked once that lands.
-NOT_YET = ("msd_casadi.identification", "msd_casadi.codegen")
+NOT_YET = ("msd_casadi.codegen",)
 
 
 def _public_api():
