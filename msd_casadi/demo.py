@@ -53,6 +53,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .control import SwitchSettings, closed_loop_poles, gpi_gains, simulate_closed_loop
+from .errors import InputError
 from .model import chain, unit_of
 from .plant import BENCHMARK_THETA, Multisine, Reference
 
@@ -485,12 +486,15 @@ FIGURES = {
 
 def write_figures(out: dict, directory: str) -> list:
     """Write the demo's PNG figures into ``directory``; returns their paths."""
-    os.makedirs(directory, exist_ok=True)
     paths = []
-    for name, build in FIGURES.items():
-        path = os.path.join(directory, name)
-        build(out).savefig(path, dpi=110)
-        paths.append(path)
+    try:
+        os.makedirs(directory, exist_ok=True)
+        for name, build in FIGURES.items():
+            path = os.path.join(directory, name)
+            build(out).savefig(path, dpi=110)
+            paths.append(path)
+    except OSError as exc:
+        raise InputError(f"cannot write the demo figures to {directory}: {exc.strerror}") from None
     return paths
 
 

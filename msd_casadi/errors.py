@@ -1,17 +1,71 @@
-"""Exceptions with messages that name the problem."""
+"""Exceptions with messages that name the problem, and the conversions of
+user input that raise them.
+
+Every error a user can cause -- a bad argument, bad data, bad settings -- is
+an :class:`InputError` (a :class:`ValueError`) with a one-line message naming
+the problem in plain numbers.  :class:`NotReadyError` is the one named
+subclass: the input is well formed but does not determine an estimate.
+
+Errors that remain :class:`RuntimeError` are internal invariant failures (a
+bug of the package), and say so where they are raised.
+"""
 
 from __future__ import annotations
 
-__all__ = ["InputError", "NotReadyError"]
+import numpy as np
+
+__all__ = ["InputError", "NotReadyError", "as_floats", "is_number"]
 
 
 class InputError(ValueError):
-    """Bad input data: wrong shape, NaN/Inf, non-uniform time, too short...
+    """Bad input: wrong shape, NaN/Inf, non-uniform time, too short, a
+    setting out of range...
 
     The message is one line naming the problem, suitable to show a user as is.
     """
 
 
-class NotReadyError(RuntimeError):
-    """The data never excited the system enough for an estimate (the normal
-    matrix never became well enough conditioned)."""
+class NotReadyError(InputError):
+    """The data do not determine an estimate: the window never excited every
+    parameter (its normal matrix never became well enough conditioned).
+
+    Raised where an estimate is asked for that does not exist, e.g.
+    :func:`~msd_casadi.analysis.window_sensitivity` on a record whose
+    window estimate is not finite.  (The streaming and batch estimators do
+    not raise it: they report ``status`` ``"not_ready"`` and NaN, DESIGN.md
+    section 3.)
+
+    A subclass of :class:`InputError` because the cause is the data given;
+    catch it first to tell the two apart (the command line exits with 3 for
+    it, 2 for other input errors).
+
+    Attributes
+    ----------
+    reason : str
+        The not_ready reason code (:class:`~msd_casadi.status.Reason` value,
+        e.g. ``"insufficient_excitation"``); it also ends the message.
+    """
+
+    def __init__(self, message: str, reason: str = "insufficient_excitation"):
+        self.reason = str(reason)
+        self.detail = message
+        super().__init__(f"{message} (not_ready: {self.reason})")
+
+    def __reduce__(self):  # pickles whole through worker processes
+        return (type(self), (self.detail, self.reason))
+
+
+def as_floats(value, name: str) -> np.ndarray:
+    """``value`` as a float array (any shape), or :class:`InputError`
+    naming ``name`` when it is not numbers."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        text = repr(value)
+        text = text if len(text) <= 40 else text[:37] + "..."
+        raise InputError(f"{name} must be numbers, got {text}") from None
+
+
+def is_number(value) -> bool:
+    """True for a finite real scalar (bools and numpy scalars included)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and bool(np.isfinite(value))

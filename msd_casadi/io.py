@@ -9,7 +9,7 @@ import re
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, as_floats
 
 __all__ = ["read_record", "write_csv", "write_json", "check_record", "UNIFORM_TIME_RTOL"]
 
@@ -104,24 +104,34 @@ def _parse_header(header, path):
 
 def write_csv(path, t, y, u):
     """Write a record as CSV ``t,y1..yN,u1..uM`` with full double precision."""
-    y = np.atleast_2d(np.asarray(y))
-    u = np.atleast_2d(np.asarray(u))
+    t = as_floats(t, "t").reshape(-1)
+    y, u = (a[:, None] if a.ndim == 1 else a for a in (as_floats(y, "y"), as_floats(u, "u")))
+    if y.ndim != 2 or u.ndim != 2 or not t.size == y.shape[0] == u.shape[0]:
+        raise InputError(
+            f"t, y and u must be (N,), (N, n) and (N, m), got shapes {t.shape}, {y.shape}, {u.shape}"
+        )
     header = (
         ["t"] + [f"y{i + 1}" for i in range(y.shape[1])] + [f"u{i + 1}" for i in range(u.shape[1])]
     )
     data = np.column_stack([t, y, u])
     tmp = f"{path}.tmp"
-    np.savetxt(tmp, data, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
-    os.replace(tmp, path)
+    try:
+        np.savetxt(tmp, data, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
 
 
 def write_json(path, obj):
     """Write JSON atomically (no partial file on failure)."""
     tmp = f"{path}.tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=2, allow_nan=False)
-        fh.write("\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
 
 
 def check_record(t, y, u):

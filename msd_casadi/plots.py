@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import InputError, as_floats
 from .model import UNITS, unit_of
 
 __all__ = ["plot_estimates", "plot_sensitivity", "UNITS", "unit_of"]
@@ -19,7 +20,9 @@ def plot_estimates(estimator, truth=None, path=None, title=None):
         matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    H = estimator.history_
+    H = getattr(estimator, "history_", None)
+    if H is None:
+        raise InputError("plot_estimates needs a fitted estimator: call fit(t, y, u) first")
     names = estimator.model.names
     groups = [(k, [i for i, nm in enumerate(names) if nm[:1] == k]) for k in "mck"]
     groups = [g for g in groups if g[1]]
@@ -79,7 +82,9 @@ def plot_sensitivity(
         matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    value = np.abs(np.asarray(value, dtype=float))
+    if param is not None and param not in list(names):
+        raise InputError(f"param {param!r} is not a parameter ({', '.join(names)})")
+    value = np.abs(as_floats(value, "value"))
     x = np.arange(len(names))
     fig, (ax, axh) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [2.2, 1]})
     ax.semilogy(x - 0.12, pred_std / value, "o", color="C0", label="predicted (CasADi AD)")

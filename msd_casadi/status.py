@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import enum
 
+from .errors import InputError, is_number
+
 __all__ = ["Status", "Reason", "EXIT_CODES"]
 
 
@@ -53,11 +55,13 @@ class Status(enum.Enum):
 
     @classmethod
     def from_code(cls, code: int) -> Status:
-        """The member of a C status code."""
+        """The member of a C status code (:class:`~msd_casadi.InputError` for
+        any other value)."""
         for member in cls:
-            if member.code == int(code):
+            if is_number(code) and member.code == code:
                 return member
-        raise ValueError(f"no status has the C code {code!r}")
+        codes = ", ".join(f"{m.code} ({m.value})" for m in cls)
+        raise InputError(f"no status has the C code {code!r}; the codes are {codes}")
 
 
 class Reason(enum.Enum):

@@ -2,7 +2,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from msd_casadi import GROUND, Element, Model, Topology, chain
+from msd_casadi import GROUND, Element, InputError, Model, Topology, chain
 
 
 def test_chain_names_and_order():
@@ -55,25 +55,25 @@ def test_topology_known_and_unknown_elements():
     ],
 )
 def test_topology_rejects_bad_descriptions(bad, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(InputError, match=message):
         Topology(**bad).build()
 
 
 def test_element_rejects_self_loop_and_bad_kind():
-    with pytest.raises(ValueError, match="itself"):
+    with pytest.raises(InputError, match="itself"):
         Element("spring", 1, 1)
-    with pytest.raises(ValueError, match="kind"):
+    with pytest.raises(InputError, match="kind"):
         Element("mass", 0, 1)
 
 
 def test_model_rejects_nonlinear_or_asymmetric():
     th = ca.SX.sym("theta", 2)
     eye = ca.SX.eye(2)
-    with pytest.raises(ValueError, match="not affine"):
+    with pytest.raises(InputError, match="not affine"):
         Model(th, eye * th[0] ** 2, eye, eye, np.eye(2), ["a", "b"])
     K = ca.SX.zeros(2, 2)
     K[0, 1] = th[1]
-    with pytest.raises(ValueError, match="not symmetric"):
+    with pytest.raises(InputError, match="not symmetric"):
         Model(th, eye, eye, K, np.eye(2), ["a", "b"])
 
 
@@ -87,7 +87,7 @@ def test_state_space_and_natural_frequency_single_dof():
 
 
 def test_check_theta_names_the_problem():
-    with pytest.raises(ValueError, match="3 entries"):
+    with pytest.raises(InputError, match="3 entries"):
         chain(2).check_theta([1.0, 2.0, 3.0])
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(InputError, match="NaN"):
         chain(1).check_theta([1.0, np.nan, 1.0, 1.0])

@@ -3,7 +3,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm as scipy_expm
 
-from msd_casadi import benchmark_record, chain, multisine, simulate
+from msd_casadi import InputError, benchmark_record, chain, multisine, simulate
 from msd_casadi.plant import expm
 
 
@@ -61,9 +61,9 @@ def test_multisine_band_and_amplitude():
 def test_simulate_rejects_bad_input():
     model = chain(1)
     th = [1.0, 0.1, 10.0, 10.0]
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(InputError, match="shape"):
         simulate(model, th, np.arange(5) * 0.1, np.zeros((4, 1)))
-    with pytest.raises(ValueError, match="uniformly"):
+    with pytest.raises(InputError, match="uniformly"):
         simulate(model, th, [0.0, 0.1, 0.3], np.zeros((3, 1)))
-    with pytest.raises(ValueError, match="x0"):
+    with pytest.raises(InputError, match="x0"):
         simulate(model, th, [0.0, 0.1], np.zeros((2, 1)), x0=[0.0])

@@ -46,7 +46,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats, is_number
 from ..model import Model
 from ..plant import foh_discretize
 
@@ -91,8 +91,8 @@ class OutputErrorModel:
 
     def __init__(self, model: Model, t, u):
         self.model = model
-        t = np.asarray(t, dtype=float).reshape(-1)
-        u = np.asarray(u, dtype=float)
+        t = as_floats(t, "t").reshape(-1)
+        u = as_floats(u, "u")
         if u.ndim == 1:
             u = u[:, None]
         if t.size < 2:
@@ -168,7 +168,10 @@ class OutputErrorModel:
         """States ``z_k`` (N, 2n) from ``z0 = x0``."""
         Ad, G1, G2 = (mats or self.discretize(theta, sensitivities=False))[:3]
         drive = self.u[:-1] @ G1.T + self._du @ G2.T
-        return _recursion(Ad, np.asarray(x0, dtype=float).reshape(-1), drive)
+        x0 = as_floats(x0, "x0").reshape(-1)
+        if x0.size != self.n_x:
+            raise InputError(f"x0 has {x0.size} entries, expected {self.n_x}")
+        return _recursion(Ad, x0, drive)
 
     def outputs(self, theta, x0) -> np.ndarray:
         """Positions ``y_k`` (N, n)."""
@@ -177,7 +180,7 @@ class OutputErrorModel:
     def sensitivities(self, theta, x0):
         """Outputs ``y`` (N, n) and their exact Jacobian ``S`` (N, n, p + 2n)
         with respect to ``[theta, x0]``."""
-        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        x0 = as_floats(x0, "x0").reshape(-1)
         if x0.size != self.n_x:
             raise InputError(f"x0 has {x0.size} entries, expected {self.n_x}")
         mats = self.discretize(theta)
@@ -233,22 +236,34 @@ def _powers(Ad, N):
     return P
 
 
-def _inverse_scaled(F):
-    """Inverse of a symmetric positive-definite matrix after Jacobi scaling."""
+def _inverse_scaled(F, names=None, what="the Fisher information"):
+    """Inverse of a symmetric positive-definite matrix after Jacobi scaling;
+    :class:`InputError` naming the unknowns the experiment does not
+    determine when it is singular (``names``: one per row)."""
+    names = list(names) if names is not None else [f"unknown {j + 1}" for j in range(F.shape[0])]
     d = np.sqrt(np.diag(F))
     if np.any(~(d > 0)):
-        raise ValueError(
-            "the Fisher information is singular: an unknown is not identifiable "
-            "from this experiment"
+        blind = [names[j] for j in np.flatnonzero(~(d > 0))]
+        raise InputError(
+            f"{what} is singular: {', '.join(blind[:6])}{' ...' if len(blind) > 6 else ''} "
+            f"({len(blind)} of {F.shape[0]} unknowns) have no information in this experiment"
         )
     Fs = F / np.outer(d, d)
+    # singular to working precision: a Cholesky pivot^2 at round-off level
+    # (n^2 eps; Fs has a unit diagonal, so its eigenvalues are at most n)
     try:
         L = np.linalg.cholesky(Fs)
-    except np.linalg.LinAlgError as exc:
-        raise ValueError(
-            "the Fisher information is not positive definite: the parameters "
-            "are not identifiable from this experiment"
-        ) from exc
+        ok = np.min(np.diag(L)) ** 2 > F.shape[0] ** 2 * np.finfo(float).eps
+    except np.linalg.LinAlgError:
+        ok = False
+    if not ok:
+        w, V = np.linalg.eigh(Fs)
+        worst = sorted(np.argsort(-np.abs(V[:, 0]))[:3])  # of the weakest direction
+        raise InputError(
+            f"{what} is singular to working precision (smallest eigenvalue of the scaled matrix "
+            f"{w[0]:.2e}): the combination of {', '.join(names[j] for j in worst)} "
+            "is not identifiable from this experiment"
+        ) from None
     Li = np.linalg.solve(L, np.eye(F.shape[0]))
     return (Li.T @ Li) / np.outer(d, d)
 
@@ -291,9 +306,9 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     >>> bool(b["rel_std"][:6].max() < 1e-3)
     True
     """
-    if not (np.isfinite(noise_y) and noise_y >= 0):
+    if not (is_number(noise_y) and noise_y >= 0):
         raise InputError(f"noise_y must be a standard deviation >= 0, got {noise_y!r}")
-    if not (np.isfinite(noise_u) and noise_u >= 0):
+    if not (is_number(noise_u) and noise_u >= 0):
         raise InputError(f"noise_u must be >= 0, got {noise_u!r}")
     if noise_y == 0 and noise_u == 0:
         raise InputError("noise-free data: the bound is zero; give noise_y > 0 or noise_u > 0")
@@ -304,7 +319,7 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     if noise_u > 0:
         sigma = np.sqrt(noise_y**2 + noise_u**2 * oe.impulse_energy(th))
     F = sum(S[:, i, :].T @ S[:, i, :] / sigma[i] ** 2 for i in range(model.n))
-    cov_full = _inverse_scaled(F)
+    cov_full = _inverse_scaled(F, oe.names)
     p = model.n_params
     cov = cov_full[:p, :p]
     std = np.sqrt(np.diag(cov))

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats
 from ..identification import DEFAULTS, Regressors, _regressors, check_settings
 from ..io import check_record
 from ..model import Model, chain
@@ -134,7 +134,7 @@ class Experiment:
 
     def true_theta(self) -> np.ndarray | None:
         if self.theta is not None:
-            return np.asarray(self.theta, dtype=float).reshape(-1)
+            return as_floats(self.theta, "theta").reshape(-1)
         if self.record is not None:
             return None
         return (
@@ -160,7 +160,7 @@ class Experiment:
             if W < 8:
                 raise InputError(f"window {self.window} s is only {W} samples of {dt} s")
             return t[: W + 1] - t[0], y[: W + 1], u[: W + 1]
-        th = self.true_theta() if theta is None else np.asarray(theta, dtype=float)
+        th = self.true_theta() if theta is None else as_floats(theta, "theta")
         rec = benchmark_record(
             duration=self.window_steps() * self.dt,
             dt=self.dt,

@@ -69,7 +69,10 @@ class MonteCarloResult:
         """Relative errors (runs, p) against the truth of each run."""
         ref = self.truths if self.truths is not None else self.truth
         if ref is None:
-            raise ValueError("no true parameters: relative errors are undefined")
+            raise InputError(
+                "no true parameters: relative errors are undefined "
+                "(give Experiment(theta=...) with a record of your own)"
+            )
         return self.theta / ref - 1
 
     @property

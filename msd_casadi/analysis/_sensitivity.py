@@ -50,10 +50,11 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, NotReadyError
 from ..identification import Regressors
 from ..io import check_record
 from ..model import unit_of
+from ..status import Reason
 from ._experiment import Experiment
 
 __all__ = [
@@ -195,6 +196,9 @@ def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> Wind
 
     ``T`` is the time normalisation (default: the record's length, as
     :class:`AlgebraicEstimator` with ``window`` = that length).
+
+    Raises :class:`~msd_casadi.NotReadyError` (an :class:`~msd_casadi.InputError`)
+    when the record does not determine a finite estimate.
     """
     t, y, u, dt = check_record(t, y, u)
     N = t.size
@@ -207,8 +211,10 @@ def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> Wind
     theta, rcond, _ = fn(*args)
     theta = np.array(theta).ravel()
     if not np.all(np.isfinite(theta)):
-        raise InputError(
-            "the estimate on this record is not finite: the window does not excite every parameter"
+        raise NotReadyError(
+            f"the estimate over this window of {N} samples is not finite "
+            f"(rcond {float(rcond):.2e}): the record does not excite every parameter",
+            reason=Reason.INSUFFICIENT_EXCITATION.value,
         )
     rev = fn.reverse(1)
     zeros = [ca.DM.zeros(1, 1), ca.DM.zeros(1, 1)]

@@ -4,11 +4,11 @@ time, window, estimator settings, ADC step or an unmodelled element."""
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats
 from ..model import GROUND, Element, Topology
 from ..plant import benchmark_record, multisine, simulate
 from ._experiment import Experiment
@@ -33,6 +33,11 @@ def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
     Returns rows ``{"value", "rel_bias": {m, c, k}, "rel_std": {m, c, k},
     "seconds"}`` (max over each kind of parameter).
     """
+    settings = [f.name for f in fields(Experiment)]
+    if vary not in settings:
+        raise InputError(
+            f"vary={vary!r} is not a setting of the Experiment ({', '.join(settings)})"
+        )
     rows = []
     cache = {}
     for v in values:
@@ -117,6 +122,7 @@ def unmodelled_spring(experiment: Experiment, k_extra, between=(1, 3)) -> list[d
     Benchmark experiments only.
     """
 
+    k_extra = as_floats(k_extra, "k_extra").reshape(-1)
     exp = experiment.check()
     if exp.record is not None:
         raise InputError("unmodelled_spring simulates the benchmark: no record may be given")

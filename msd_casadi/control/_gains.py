@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, is_number
 from ..model import Model
 from ._common import MAX_POLE_DT, _check_flat, _check_theta
 
@@ -69,7 +69,15 @@ def hurwitz_gains(poles, order: int, n: int) -> Gains:
         Wrong number of poles, non-finite, not in the open left half plane,
         or complex without its conjugate.
     """
-    P = np.asarray(poles, dtype=complex)
+    if not (is_number(n) and int(n) == n and n >= 1):
+        raise InputError(f"n (channels) must be an integer >= 1, got {n!r}")
+    if not (is_number(order) and int(order) == order and order >= 1):
+        raise InputError(f"order must be an integer >= 1, got {order!r}")
+    n, order = int(n), int(order)
+    try:
+        P = np.asarray(poles, dtype=complex)
+    except (TypeError, ValueError):
+        raise InputError(f"poles must be numbers (rad/s), got {poles!r}") from None
     if P.ndim == 1:
         P = np.broadcast_to(P, (n, P.size))
     if P.ndim != 2 or P.shape != (n, order):
@@ -110,9 +118,9 @@ def _check_conjugates(row, i):
 def _pair(zeta, omega_n):
     if zeta is None or omega_n is None:
         raise InputError("give either poles or both zeta and omega_n")
-    if not (np.isfinite(zeta) and zeta > 0):
+    if not (is_number(zeta) and zeta > 0):
         raise InputError(f"zeta must be positive (zeta <= 0 is not stable), got {zeta!r}")
-    if not (np.isfinite(omega_n) and omega_n > 0):
+    if not (is_number(omega_n) and omega_n > 0):
         raise InputError(f"omega_n must be positive, got {omega_n!r}")
     root = np.sqrt(complex(zeta**2 - 1.0))
     return [-zeta * omega_n + omega_n * root, -zeta * omega_n - omega_n * root]
@@ -153,14 +161,14 @@ def gpi_gains(
     if poles is None:
         if real_pole is None:
             raise InputError("give either poles or zeta, omega_n and real_pole")
-        if not (np.isfinite(real_pole) and real_pole > 0):
+        if not (is_number(real_pole) and real_pole > 0):
             raise InputError(f"real_pole p must be positive (the pole is at -p), got {real_pole!r}")
         poles = [-float(real_pole)] * q + _pair(zeta, omega_n)
     return hurwitz_gains(poles, q + 2, n)
 
 
 def _integrals(q):
-    if int(q) != q or q < 1:
+    if not (is_number(q) and int(q) == q and q >= 1):
         raise InputError(f"integrals must be an integer >= 1, got {q!r}")
     return int(q)
 
@@ -195,6 +203,8 @@ def _check_gains(gains: Gains, order: int, n: int, dt: float | None):
             f"gains are of order {gains.order} for {gains.n} channels; this "
             f"controller needs order {order} for {n} channels"
         )
+    if dt is not None and not (is_number(dt) and dt > 0):
+        raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
     if dt is not None and gains.fastest * dt > MAX_POLE_DT:
         raise InputError(
             f"the fastest closed-loop pole, {gains.fastest:.4g} rad/s, is too fast for "

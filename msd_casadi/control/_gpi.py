@@ -73,7 +73,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, is_number
 from ..model import Model
 from ._common import _FN_CACHE, _check_flat, _check_theta, _finite, _ref, _vector
 from ._gains import Gains, _check_gains, _integrals
@@ -270,7 +270,7 @@ class GPIController:
     """
 
     def __init__(self, model: Model, gains: Gains, dt: float, theta, bumpless: bool = True):
-        if not (np.isfinite(dt) and dt > 0):
+        if not (is_number(dt) and dt > 0):
             raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
         if not isinstance(gains, Gains) or gains.order < 3:
             raise InputError("GPI gains must be a Gains object of order >= 3 (see gpi_gains)")

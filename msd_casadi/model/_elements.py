@@ -5,9 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from ..errors import InputError
+from ..errors import InputError, is_number
 
 __all__ = ["GROUND", "Element"]
 
@@ -45,5 +43,8 @@ class Element:
             raise InputError(f"element kind must be 'spring' or 'damper', got {self.kind!r}")
         if self.a == self.b:
             raise InputError(f"{self.kind} {self.name or ''} connects carriage {self.a} to itself")
-        if self.value is not None and not np.isfinite(self.value):
-            raise InputError(f"{self.kind} {self.name or ''} has a non-finite value {self.value!r}")
+        if self.value is not None and not is_number(self.value):
+            raise InputError(
+                f"{self.kind} {self.name or ''} has the value {self.value!r}, "
+                "not a finite number (or None: unknown)"
+            )

@@ -25,7 +25,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats
 from ._kinds import parameter_kind
 
 __all__ = ["Model"]
@@ -51,7 +51,7 @@ class Model:
         self.M = ca.SX(M)
         self.C = ca.SX(C)
         self.K = ca.SX(K)
-        self.B = np.atleast_2d(np.asarray(B, dtype=float))
+        self.B = np.atleast_2d(as_floats(B, "B"))
         self.names = list(names)
         self.kind = "general"
         self._key: str | None = None
@@ -110,7 +110,7 @@ class Model:
     # -- numeric evaluation -------------------------------------------------
     def check_theta(self, theta) -> np.ndarray:
         """Return ``theta`` as a float vector of length p, or raise InputError."""
-        th = np.asarray(theta, dtype=float).reshape(-1)
+        th = as_floats(theta, "theta").reshape(-1)
         if th.size != self.n_params:
             raise InputError(
                 f"theta has {th.size} entries, the model has {self.n_params} "
@@ -133,8 +133,7 @@ class Model:
         """
         M, Cd, K = self.matrices(theta)
         n = self.n
-        if np.linalg.cond(M) > 1e12:
-            raise InputError("M(theta) is singular: check that every mass is positive")
+        _check_mass_matrix(M)
         Minv_K = np.linalg.solve(M, K)
         Minv_C = np.linalg.solve(M, Cd)
         Minv_B = np.linalg.solve(M, self.B)
@@ -147,6 +146,7 @@ class Model:
     def natural_frequencies(self, theta) -> np.ndarray:
         """Undamped natural frequencies in rad/s, ascending."""
         M, _, K = self.matrices(theta)
+        _check_mass_matrix(M)
         w2 = np.linalg.eigvals(np.linalg.solve(M, K)).real
         return np.sqrt(np.sort(np.clip(w2, 0.0, None)))
 
@@ -162,6 +162,15 @@ class Model:
     def __repr__(self):
         return (
             f"Model(kind={self.kind!r}, n={self.n}, n_inputs={self.n_inputs}, params={self.names})"
+        )
+
+
+def _check_mass_matrix(M):
+    cond = np.linalg.cond(M)
+    if not cond <= 1e12:  # NaN (a zero matrix) included
+        raise InputError(
+            f"M(theta) is singular (condition number {cond:.3g} > 1e12): "
+            "check that every mass is positive"
         )
 
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats, is_number
 from ._elements import GROUND, Element
 from ._model import Model
 
@@ -47,9 +47,9 @@ class Topology:
 
     def build(self) -> Model:
         """Return the symbolic :class:`Model` of this topology."""
+        if not (is_number(self.n) and int(self.n) == self.n and self.n >= 1):
+            raise InputError(f"a topology needs an integer n >= 1 of carriages, got n={self.n!r}")
         n = int(self.n)
-        if n < 1:
-            raise InputError(f"a topology needs at least one carriage, got n={self.n}")
         masses = list(self.masses) if self.masses is not None else [None] * n
         if len(masses) != n:
             raise InputError(f"masses has {len(masses)} entries for {n} carriages")
@@ -60,6 +60,9 @@ class Topology:
         )
         if len(mnames) != n:
             raise InputError(f"mass_names has {len(mnames)} entries for {n} carriages")
+        for i, v in enumerate(masses):
+            if v is not None and not is_number(v):
+                raise InputError(f"masses[{i}] must be a number (kg) or None, got {v!r}")
         for e in self.elements:
             for end in (e.a, e.b):
                 if end != GROUND and not 0 <= end < n:
@@ -111,16 +114,16 @@ class Topology:
                 target[j, i] -= val
 
         if self.B is not None:
-            B = np.atleast_2d(np.asarray(self.B, dtype=float))
+            B = np.atleast_2d(as_floats(self.B, "B"))
             if B.shape[0] != n:
                 raise InputError(f"B has {B.shape[0]} rows for {n} carriages")
         else:
             inputs = list(self.inputs) if self.inputs is not None else list(range(n))
             B = np.zeros((n, len(inputs)))
             for col, i in enumerate(inputs):
-                if not 0 <= i < n:
+                if not (is_number(i) and int(i) == i and 0 <= i < n):
                     raise InputError(f"input on carriage {i}, valid are 0..{n - 1}")
-                B[i, col] = 1.0
+                B[int(i), col] = 1.0
         return Model(theta, M, Cm, Km, B, names)
 
 
@@ -132,7 +135,7 @@ def chain(n: int) -> Model:
     ``k(n+1)`` go to ground.  Parameters ``[m1..mn, c1..cn, k1..k(n+1)]``,
     ``p = 3n + 1``; one force on every carriage (``B = I``).
     """
-    if int(n) != n or n < 1:
+    if not (is_number(n) and int(n) == n and n >= 1):
         raise InputError(f"the chain needs an integer number of carriages >= 1, got {n!r}")
     n = int(n)
     elements = [Element("damper", i, GROUND, name=f"c{i + 1}") for i in range(n)]

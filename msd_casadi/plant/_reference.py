@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats, is_number
 
 __all__ = ["PSI", "psi", "Segment", "Reference", "Multisine", "MAX_ORDER", "PSI_PEAK_RATE"]
 
@@ -56,9 +56,9 @@ def psi(s, order: int = 0) -> np.ndarray:
 
     Outside ``[0, 1]`` the polynomial is held at 0 or 1 and its derivatives are zero.
     """
-    if int(order) != order or not 0 <= order <= MAX_ORDER:
+    if not (is_number(order) and int(order) == order and 0 <= order <= MAX_ORDER):
         raise InputError(f"derivative order must be 0..{MAX_ORDER}, got {order!r}")
-    s = np.asarray(s, dtype=float)
+    s = as_floats(s, "s")
     inside = (s > 0) & (s < 1)
     val = np.polynomial.polynomial.polyval(np.clip(s, 0.0, 1.0), _DERIVS[order])
     if order == 0:
@@ -77,12 +77,22 @@ class Segment:
 
     def __post_init__(self):
         vals = (self.t_start, self.t_end, self.target)
-        if not all(np.isfinite(v) for v in vals):
+        if not all(is_number(v) for v in vals):
             raise InputError(f"segment {vals} has a non-finite entry")
         if not self.t_end > self.t_start:
             raise InputError(
                 f"segment ends at {self.t_end} s, not after its start {self.t_start} s"
             )
+
+
+def _segment(spec, channel) -> Segment:
+    """A Segment from ``(t_start, t_end, target)``."""
+    vals = as_floats(spec, f"channel {channel + 1}: segment (t_start, t_end, target)")
+    if vals.shape != (3,):
+        raise InputError(
+            f"channel {channel + 1}: a segment is (t_start, t_end, target), got {spec!r}"
+        )
+    return Segment(*map(float, vals))
 
 
 class Multisine:
@@ -112,8 +122,13 @@ class Multisine:
     def __init__(
         self, amplitude, frequencies, t_on: float, t_off: float, ramp: float, n: int, seed: int = 0
     ):
-        self.amplitude = np.broadcast_to(np.asarray(amplitude, dtype=float), (n,)).copy()
-        self.frequencies = np.asarray(frequencies, dtype=float).reshape(-1)
+        if not (is_number(n) and int(n) == n and n >= 1):
+            raise InputError(f"multisine needs an integer number of channels n >= 1, got {n!r}")
+        amplitude = as_floats(amplitude, "multisine amplitude")
+        if amplitude.size not in (1, n):
+            raise InputError(f"multisine amplitude has {amplitude.size} entries for {n} channels")
+        self.amplitude = np.broadcast_to(amplitude.reshape(-1), (n,)).copy()
+        self.frequencies = as_floats(frequencies, "multisine frequencies").reshape(-1)
         if not (
             np.all(np.isfinite(self.amplitude))
             and np.all(np.isfinite(self.frequencies))
@@ -121,10 +136,10 @@ class Multisine:
         ):
             raise InputError("multisine amplitudes must be finite and frequencies positive")
         if not (
-            np.isfinite(ramp)
+            is_number(ramp)
             and ramp > 0
-            and np.isfinite(t_on)
-            and np.isfinite(t_off)
+            and is_number(t_on)
+            and is_number(t_off)
             and t_off - t_on >= 2 * ramp
         ):
             raise InputError(
@@ -151,7 +166,9 @@ class Multisine:
 
     def evaluate(self, t, order: int = MAX_ORDER) -> np.ndarray:
         """The excitation and its derivatives: (order + 1, N, n), m/s^j."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if not (is_number(order) and int(order) == order and 0 <= order <= MAX_ORDER):
+            raise InputError(f"derivative order must be 0..{MAX_ORDER}, got {order!r}")
+        t = np.atleast_1d(as_floats(t, "t"))
         env = self._envelope(t, order)
         w = 2 * np.pi * self.frequencies
         arg = w[None, None, :] * t[:, None, None] + self.phases[None, :, :]  # (N, n, F)
@@ -196,7 +213,7 @@ class Reference:
     """
 
     def __init__(self, initial, segments: Sequence[Sequence], excitation: Multisine | None = None):
-        y0 = np.asarray(initial, dtype=float).reshape(-1)
+        y0 = as_floats(initial, "initial reference positions").reshape(-1)
         if not np.all(np.isfinite(y0)):
             raise InputError("initial reference positions contain NaN or Inf")
         if len(segments) != y0.size:
@@ -204,7 +221,7 @@ class Reference:
         self.initial = y0
         self.segments: list[list[Segment]] = []
         for i, segs in enumerate(segments):
-            chan = [s if isinstance(s, Segment) else Segment(*map(float, s)) for s in segs]
+            chan = [s if isinstance(s, Segment) else _segment(s, i) for s in segs]
             for a, b in zip(chan, chan[1:]):
                 if b.t_start < a.t_end:
                     raise InputError(
@@ -244,10 +261,10 @@ class Reference:
         numpy.ndarray (order + 1, N, n), or (order + 1, n) for a scalar ``t``
             ``[j]`` is the j-th derivative, in m/s^j.
         """
-        if int(order) != order or not 0 <= order <= MAX_ORDER:
+        if not (is_number(order) and int(order) == order and 0 <= order <= MAX_ORDER):
             raise InputError(f"derivative order must be 0..{MAX_ORDER}, got {order!r}")
         scalar = np.ndim(t) == 0
-        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        tt = np.atleast_1d(as_floats(t, "t"))
         if not np.all(np.isfinite(tt)):
             raise InputError("t contains NaN or Inf")
         out = np.zeros((order + 1, tt.size, self.n))

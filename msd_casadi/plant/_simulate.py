@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats, is_number
 from ..model import Model
 
 __all__ = ["expm", "foh_discretize", "simulate", "Record"]
@@ -22,7 +22,7 @@ def expm(A: np.ndarray) -> np.ndarray:
     """Matrix exponential by scaling and squaring with a [13/13] Pade
     approximant (Higham 2005).  Accurate to round-off for the small dense
     matrices of this package."""
-    A = np.asarray(A, dtype=float)
+    A = as_floats(A, "A")
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise InputError(f"expm needs a square matrix, got shape {A.shape}")
     b = (
@@ -65,6 +65,13 @@ def foh_discretize(A, B, dt):
     Returns ``(Ad, G1, G2)`` such that for ``u`` linear between ``u_k`` and
     ``u_{k+1}``: ``x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)``.
     """
+    A, B = as_floats(A, "A"), as_floats(B, "B")
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise InputError(
+            f"foh_discretize needs A (nx, nx) and B (nx, nu), got shapes {A.shape} and {B.shape}"
+        )
+    if not (is_number(dt) and dt > 0):
+        raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
     nx, nu = B.shape
     Z = np.zeros((nx + 2 * nu, nx + 2 * nu))
     Z[:nx, :nx] = A * dt
@@ -137,24 +144,33 @@ def simulate(
     Record
     """
     th = model.check_theta(theta)
-    t = np.asarray(t, dtype=float).reshape(-1)
+    t = as_floats(t, "t").reshape(-1)
     n, m = model.n, model.n_inputs
+    for name, v in (("noise_y", noise_y), ("noise_u", noise_u)):
+        if not (is_number(v) and v >= 0):
+            raise InputError(f"{name} must be a standard deviation >= 0, got {v!r}")
     if t.size < 2:
         raise InputError("simulate needs at least two sample times")
     dt = t[1] - t[0]
     if not np.allclose(np.diff(t), dt, rtol=1e-9, atol=0):
         raise InputError("simulate needs uniformly spaced sample times")
-    r = int(oversample)
-    if r < 1 or r != oversample:
+    if not (is_number(oversample) and int(oversample) == oversample and oversample >= 1):
         raise InputError(f"oversample must be an integer >= 1, got {oversample!r}")
+    r = int(oversample)
     if callable(u):
         t_fine = t[0] + np.arange((t.size - 1) * r + 1) * (dt / r)
-        u_fine = np.asarray(u(t_fine), dtype=float).reshape(t_fine.size, -1)
+        u_fine = as_floats(u(t_fine), "u(t)")
+        if u_fine.size % t_fine.size:
+            raise InputError(
+                f"u(t) returned {u_fine.size} values for {t_fine.size} times: "
+                f"expected ({t_fine.size}, {m})"
+            )
+        u_fine = u_fine.reshape(t_fine.size, -1)
         u = u_fine[::r]
     else:
         if r != 1:
             raise InputError("oversample > 1 needs the force as a function of time")
-        u = np.asarray(u, dtype=float)
+        u = as_floats(u, "u")
         if u.ndim == 1:
             u = u[:, None]
         u_fine = u
@@ -162,7 +178,7 @@ def simulate(
         raise InputError(f"u has shape {u.shape}, expected {(t.size, m)}")
     A, B, _, _ = model.state_space(th)
     Ad, G1, G2 = foh_discretize(A, B, dt / r)
-    xs = np.zeros(2 * n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
+    xs = np.zeros(2 * n) if x0 is None else as_floats(x0, "x0").reshape(-1)
     if xs.size != 2 * n:
         raise InputError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
     X = _propagate(Ad, G1, G2, xs, u_fine)[::r]
