@@ -20,6 +20,14 @@ the estimator's own).  At every sample ``t_k = k h``:
 The noise is drawn from ``seed`` the same way in every run, so runs with
 different controller parameters see the same noise.
 
+Evaluation.  Between parameter decisions the loop is evaluated in blocks of
+``check_every`` seconds by one CasADi Function (the GPI step and the plant
+step mapped over the block); the estimator is then fed the block's samples
+one by one through :meth:`AlgebraicEstimator.update`.  The controller's
+parameters change only at block ends, from the estimates of the samples up
+to there, so this is the same causal loop as a sample-by-sample one, only
+faster.
+
 Force given to the estimator.  The estimator integrates its samples as if
 they were a smooth signal; the held force is not, and taking ``u_k`` as the
 force at ``t_k`` shifts it by half a sample (an O(h) bias on the estimates,
@@ -71,12 +79,13 @@ one of the new parameters.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats, is_number
 from ..identification import AlgebraicEstimator
 from ..model import Model
 from ..plant import Reference, foh_discretize, psi
@@ -136,11 +145,11 @@ class SwitchSettings:
     def __post_init__(self):
         for name in ("check_every", "span", "tol"):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
+            if not (is_number(v) and v > 0):
                 raise InputError(f"SwitchSettings.{name} must be positive, got {v!r}")
         for name in ("t_min", "blend"):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
+            if not (is_number(v) and v >= 0):
                 raise InputError(f"SwitchSettings.{name} must be >= 0, got {v!r}")
         if self.span < self.check_every:
             raise InputError("SwitchSettings.span must cover at least one check interval")
@@ -338,7 +347,7 @@ def simulate_closed_loop(
     identify_until: float | None = None,
     record_every: int = 10,
 ) -> ClosedLoopResult:
-    """Run the sampled closed loop.
+    """Run the sampled closed loop (see the module notes).
 
     Parameters
     ----------
@@ -391,36 +400,69 @@ def simulate_closed_loop(
     Returns
     -------
     ClosedLoopResult
-
-    Notes
-    -----
-    Between parameter decisions the loop is evaluated in blocks of
-    ``check_every`` seconds by one CasADi Function (the GPI step and the
-    plant step mapped over the block); the estimator is then fed the
-    block's samples one by one through :meth:`AlgebraicEstimator.update`.
-    The controller's parameters change only at block ends, from the
-    estimates of the samples up to there, so this is the same causal loop
-    as a sample-by-sample one, only faster.
     """
     th_true = _check_theta(model, theta)
-    n, m, p = model.n, model.n_inputs, model.n_params
+    _check_run(model, reference, duration, record_every, noise_y, noise_u, estimator_options)
+    ctrl = GPIController(model, gains, dt, th_true if theta_control is None else theta_control)
+    t = np.arange(int(round(duration / dt)) + 1) * dt
+    drive = _drive(model, th_true, reference, t, dt, excitation, x0, noise_y, noise_u, seed)
+    est = None
+    if adaptive:
+        opts = dict(estimator_options or {})
+        opts.setdefault("window", None)
+        est = AlgebraicEstimator(model=model, dt=dt, **opts)
+    sw = switch or SwitchSettings()
+    run = _Run(model, ctrl, sw, drive, est, identify_until, identify_after_switch)
+    run.simulate()
+    return run.result(record_every, estimator_options)
+
+
+def _check_run(model, reference, duration, record_every, noise_y, noise_u, estimator_options):
+    """The arguments of :func:`simulate_closed_loop` the controller does not check."""
+    n = model.n
     if reference.n != n:
         raise InputError(f"the reference has {reference.n} channels, the model {n} positions")
-    if not (np.isfinite(duration) and duration > 0):
+    if not (is_number(duration) and duration > 0):
         raise InputError(f"duration must be positive, got {duration!r}")
-    if int(record_every) != record_every or record_every < 1:
+    if not (is_number(record_every) and int(record_every) == record_every and record_every >= 1):
         raise InputError(f"record_every must be an integer >= 1, got {record_every!r}")
-    ctrl = GPIController(model, gains, dt, th_true if theta_control is None else theta_control)
-    th_nom = ctrl.theta
-    sw = switch or SwitchSettings()
-    N = int(round(duration / dt)) + 1
-    t = np.arange(N) * dt
+    for name, v in (("noise_y", noise_y), ("noise_u", noise_u)):
+        if not (is_number(v) and v >= 0):
+            raise InputError(f"{name} must be a standard deviation >= 0, got {v!r}")
+    known = set(inspect.signature(AlgebraicEstimator).parameters) - {"model", "dt"}
+    unknown = sorted(set(estimator_options or {}) - known)
+    if unknown:
+        raise InputError(
+            f"estimator_options: {', '.join(unknown)} not an option of AlgebraicEstimator "
+            f"({', '.join(sorted(known))})"
+        )
 
+
+@dataclass
+class _Drive:
+    """What the plant and the sensors do in one run, at the sample times ``t``:
+    the reference ``R`` (3, N, n), the known force excitation ``U_ext``, the
+    position and force noise ``Ny``, ``Nu``, the exact ZOH plant ``Ad``, ``Bd``
+    and its initial state ``x0``."""
+
+    t: np.ndarray
+    R: np.ndarray
+    U_ext: np.ndarray
+    Ny: np.ndarray
+    Nu: np.ndarray
+    Ad: np.ndarray
+    Bd: np.ndarray
+    x0: np.ndarray
+    settings: dict
+
+
+def _drive(model, th_true, reference, t, dt, excitation, x0, noise_y, noise_u, seed) -> _Drive:
+    N, n, m = t.size, model.n, model.n_inputs
     R = reference.evaluate(t, order=2)
     if excitation is None:
         U_ext = np.zeros((N, m))
     else:
-        U_ext = np.asarray(excitation(t) if callable(excitation) else excitation, dtype=float)
+        U_ext = as_floats(excitation(t) if callable(excitation) else excitation, "excitation")
         if U_ext.ndim == 1:
             U_ext = U_ext[:, None]
         if U_ext.shape != (N, m) or not np.all(np.isfinite(U_ext)):
@@ -428,175 +470,217 @@ def simulate_closed_loop(
     rng = np.random.default_rng(seed)
     Ny = noise_y * rng.standard_normal((N, n))
     Nu = noise_u * rng.standard_normal((N, m))
-
     A, Bs, _, _ = model.state_space(th_true)
     Ad, Bd = zoh_discretize(A, Bs, dt)
-    xp = np.concatenate([R[0, 0], R[1, 0]]) if x0 is None else np.asarray(x0, dtype=float).ravel()
+    xp = np.concatenate([R[0, 0], R[1, 0]]) if x0 is None else as_floats(x0, "x0").ravel()
     if xp.size != 2 * n or not np.all(np.isfinite(xp)):
         raise InputError(f"x0 must be {2 * n} finite numbers, got {xp.size}")
+    settings = dict(
+        dt=dt, noise_y=noise_y, noise_u=noise_u, seed=seed, excitation=excitation is not None
+    )
+    return _Drive(t, R, U_ext, Ny, Nu, Ad, Bd, xp, settings)
 
-    gpi = ctrl.function
-    kg = gains.k
-    xi = ctrl.state
-    X = np.empty((N, 2 * n))
-    Y = np.empty((N, n))
-    U = np.empty((N, m))
-    TH = np.empty((N, p))  # parameters used at every sample
-    XI_in = np.empty((N, xi.size))  # controller state before every sample (before any transfer)
-    TH_e = np.full((N, p), np.nan) if adaptive else None
 
-    est = None
-    if adaptive:
-        opts = dict(estimator_options or {})
-        opts.setdefault("window", None)
-        est = AlgebraicEstimator(model=model, dt=dt, **opts)
-    K_block = max(1, int(round(sw.check_every / dt)))
-    n_span = int(round(sw.span / sw.check_every)) + 1
-    buf: list = []
-    buf_window = -1
-    t_ready = t_settled = t_ident = None
-    th_id = du_naive = None
-    k_switch = None
-    n_blend = max(1, int(round(sw.blend / dt)))
-    identifying = adaptive
-    u_prev = None
+class _Run:
+    """One run of :func:`simulate_closed_loop`: the loop evaluated block by
+    block (``check_every`` seconds, one CasADi Function per block: the GPI
+    step and the plant step mapped over the block), the estimator fed the
+    block's samples one by one, and the switching decision at block ends.
+    The controller's parameters change only at block ends, from the
+    estimates of the samples up to there: the same causal loop as a
+    sample-by-sample one, only faster."""
 
-    def schedule(ks):
-        if k_switch is None:
+    def __init__(self, model, ctrl, sw, drive, est, identify_until, identify_after_switch):
+        self.model, self.ctrl, self.sw, self.d, self.est = model, ctrl, sw, drive, est
+        self.identify_until, self.identify_after_switch = identify_until, identify_after_switch
+        N, n, m, p = drive.t.size, model.n, model.n_inputs, model.n_params
+        dt = ctrl.dt
+        self.X = np.empty((N, 2 * n))
+        self.Y = np.empty((N, n))
+        self.U = np.empty((N, m))
+        self.TH = np.empty((N, p))  # parameters used at every sample
+        # controller state before every sample (before any transfer)
+        self.XI_in = np.empty((N, ctrl.state.size))
+        self.TH_e = np.full((N, p), np.nan) if est is not None else None
+        self.K_block = max(1, int(round(sw.check_every / dt)))
+        self.n_span = int(round(sw.span / sw.check_every)) + 1
+        self.n_blend = max(1, int(round(sw.blend / dt)))
+        self.buf: list = []
+        self.buf_window = -1
+        self.t_ready = self.t_settled = self.t_ident = None
+        self.th_id = self.k_switch = None
+        self.identifying = est is not None
+        self.u_prev = None
+
+    def schedule(self, ks):
+        """Parameters of the controller at the samples ``ks``: nominal, then
+        blended to the identified ones from the switch on."""
+        th_nom, p = self.ctrl.theta, self.model.n_params
+        if self.k_switch is None:
             return np.broadcast_to(th_nom, (ks.size, p))
-        lam = np.clip((ks - k_switch + 1) / n_blend, 0.0, 1.0)
-        lam = np.where(ks >= k_switch, psi(lam), 0.0)
-        return th_nom[None, :] + lam[:, None] * (th_id - th_nom)[None, :]
+        lam = np.clip((ks - self.k_switch + 1) / self.n_blend, 0.0, 1.0)
+        lam = np.where(ks >= self.k_switch, psi(lam), 0.0)
+        return th_nom[None, :] + lam[:, None] * (self.th_id - th_nom)[None, :]
 
-    th_last = th_nom
-    k_a = 0
-    while k_a < N:
-        K = min(K_block, N - k_a)
-        ks = np.arange(k_a, k_a + K)
-        TH[ks] = schedule(ks)
+    def simulate(self):
+        N = self.d.t.size
+        xp, xi, th_last = self.d.x0, self.ctrl.state, self.ctrl.theta
+        k_a = 0
+        while k_a < N:
+            K = min(self.K_block, N - k_a)
+            ks = np.arange(k_a, k_a + K)
+            xp, xi, th_last = self._block(ks, xp, xi, th_last)
+            if self.identifying:
+                self._identify(ks)
+            k = int(ks[-1])
+            if (
+                self.th_id is not None
+                and self.k_switch is None
+                and self.d.t[k] >= self.sw.t_min
+                and k + 1 < N
+            ):
+                self.k_switch = k + 1
+                if not self.identify_after_switch:
+                    self.identifying = False
+            k_a += K
+
+    def _block(self, ks, xp, xi, th_last):
+        """Samples ``ks`` of the plant and the controller; returns the state after them."""
+        d, K, TH = self.d, ks.size, self.TH
+        TH[ks] = self.schedule(ks)
         TH_prev = np.vstack([th_last[None, :], TH[ks][:-1]])
         bump = np.any(TH[ks] != TH_prev, axis=1).astype(float)
-        f = _loop_function(model, ctrl.integrals, Ad, Bd, K, bool(sw.bumpless and bump.any()))
+        transfer = bool(self.sw.bumpless and bump.any())
+        f = _loop_function(self.model, self.ctrl.integrals, d.Ad, d.Bd, K, transfer)
+        R = d.R[:, ks]
         xp_n, xi_n, yb, ub, ok = f(
             xp,
             xi,
-            Ny[ks].T,
-            Nu[ks].T,
-            R[0, ks].T,
-            R[1, ks].T,
-            R[2, ks].T,
-            U_ext[ks].T,
+            d.Ny[ks].T,
+            d.Nu[ks].T,
+            R[0].T,
+            R[1].T,
+            R[2].T,
+            d.U_ext[ks].T,
             TH_prev.T,
             TH[ks].T,
             bump[None, :],
-            kg,
-            dt,
+            self.ctrl.gains.k,
+            self.ctrl.dt,
         )
         if not np.all(np.array(ok) == 1):
             bad = int(ks[int(np.argmin(np.array(ok).ravel()))])
-            raise InputError(f"non-finite controller input at t = {t[bad]:g} s; no force computed")
+            raise InputError(
+                f"non-finite controller input at t = {d.t[bad]:g} s; no force computed"
+            )
         xp_n, xi_n = np.array(xp_n), np.array(xi_n)
-        X[k_a] = xp
-        X[k_a + 1 : k_a + K] = xp_n[:, : K - 1].T
-        XI_in[k_a] = xi
-        XI_in[k_a + 1 : k_a + K] = xi_n[:, : K - 1].T
-        Y[ks], U[ks] = np.array(yb).T, np.array(ub).T
-        xp, xi = xp_n[:, -1], xi_n[:, -1]
-        th_last = TH[ks[-1]].copy()
-        if identifying:
-            feed = ks if identify_until is None else ks[t[ks] <= identify_until]
-            for k in feed:
-                uk = U[k]
-                r = est.update(Y[k], uk if u_prev is None else 0.5 * (u_prev + uk))
-                u_prev = uk
-                TH_e[k] = r.theta_window
-            if feed.size < ks.size:
-                identifying = False
-            if t_ready is None:
-                fin = np.isfinite(TH_e[ks]).all(axis=1)
-                if fin.any():
-                    t_ready = float(t[ks[int(np.argmax(fin))]])
-            if k_switch is None and feed.size:
-                theta_w = r.theta_window
-                ready = bool(np.all(np.isfinite(theta_w)))
-                if r.window != buf_window or not ready:
-                    buf, buf_window = [], r.window
-                if ready:
-                    buf.append(theta_w.copy())
-                    del buf[:-n_span]
-                if len(buf) == n_span and _settled(buf, sw.tol) and _physical(model, theta_w):
-                    if t_settled is None:
-                        t_settled = float(t[feed[-1]])
-                    th_id = theta_w.copy()  # the latest settled estimate
-                    t_ident = float(t[feed[-1]])
-        k = int(ks[-1])
-        if th_id is not None and k_switch is None and t[k] >= sw.t_min and k + 1 < N:
-            k_switch = k + 1
-            if not identify_after_switch:
-                identifying = False
-        k_a += K
+        k_a = ks[0]
+        self.X[k_a] = xp
+        self.X[k_a + 1 : k_a + K] = xp_n[:, : K - 1].T
+        self.XI_in[k_a] = xi
+        self.XI_in[k_a + 1 : k_a + K] = xi_n[:, : K - 1].T
+        self.Y[ks], self.U[ks] = np.array(yb).T, np.array(ub).T
+        return xp_n[:, -1], xi_n[:, -1], TH[ks[-1]].copy()
 
-    switch_step = step_max = None
-    if k_switch is not None:
+    def _identify(self, ks):
+        """Feed the block's samples to the estimator; look for a settled estimate."""
+        t, until = self.d.t, self.identify_until
+        feed = ks if until is None else ks[t[ks] <= until]
+        for k in feed:
+            uk = self.U[k]
+            r = self.est.update(self.Y[k], uk if self.u_prev is None else 0.5 * (self.u_prev + uk))
+            self.u_prev = uk
+            self.TH_e[k] = r.theta_window
+        if feed.size < ks.size:
+            self.identifying = False
+        if self.t_ready is None:
+            fin = np.isfinite(self.TH_e[ks]).all(axis=1)
+            if fin.any():
+                self.t_ready = float(t[ks[int(np.argmax(fin))]])
+        if self.k_switch is None and feed.size:
+            theta_w = r.theta_window
+            ready = bool(np.all(np.isfinite(theta_w)))
+            if r.window != self.buf_window or not ready:
+                self.buf, self.buf_window = [], r.window
+            if ready:
+                self.buf.append(theta_w.copy())
+                del self.buf[: -self.n_span]
+            if (
+                len(self.buf) == self.n_span
+                and _settled(self.buf, self.sw.tol)
+                and _physical(self.model, theta_w)
+            ):
+                if self.t_settled is None:
+                    self.t_settled = float(t[feed[-1]])
+                self.th_id = theta_w.copy()  # the latest settled estimate
+                self.t_ident = float(t[feed[-1]])
+
+    def _switch_figures(self):
+        """``(switch_step, du_naive, force_step_max)`` of the switch (see
+        :class:`ClosedLoopResult`)."""
+        d, ks_, N = self.d, self.k_switch, self.d.t.size
+        gpi, kg, dt = self.ctrl.function, self.ctrl.gains.k, self.ctrl.dt
         # force step caused by the parameter change at each blend sample: the
         # previous sample's parameters from the same (untransferred) state
-        kb = np.arange(k_switch, min(N, k_switch + n_blend))
-        u_old = np.array(
-            gpi.map(kb.size)(
-                XI_in[kb].T,
-                Y[kb].T,
-                R[0, kb].T,
-                R[1, kb].T,
-                R[2, kb].T,
-                U_ext[kb].T,
-                TH[kb - 1].T,
-                kg,
-                dt,
-            )[0]
-        ).T
-        switch_step = float(np.max(np.abs(U[kb] - u_old)))
-        ks_ = k_switch
-        u_id = np.array(
-            gpi(XI_in[ks_], Y[ks_], R[0, ks_], R[1, ks_], R[2, ks_], U_ext[ks_], th_id, kg, dt)[0]
-        ).ravel()
-        du_naive = float(np.max(np.abs(u_id - u_old[0])))
-        step_max = max_force_step(t, U, t[k_switch - 1], t[kb[-1]] + 0.05)
+        kb = np.arange(ks_, min(N, ks_ + self.n_blend))
+        R = d.R[:, kb]
+        u_old = gpi.map(kb.size)(
+            self.XI_in[kb].T,
+            self.Y[kb].T,
+            R[0].T,
+            R[1].T,
+            R[2].T,
+            d.U_ext[kb].T,
+            self.TH[kb - 1].T,
+            kg,
+            dt,
+        )[0]
+        u_old = np.array(u_old).T
+        switch_step = float(np.max(np.abs(self.U[kb] - u_old)))
+        R0 = d.R[:, ks_]
+        u_id = gpi(
+            self.XI_in[ks_], self.Y[ks_], R0[0], R0[1], R0[2], d.U_ext[ks_], self.th_id, kg, dt
+        )[0]
+        du_naive = float(np.max(np.abs(np.array(u_id).ravel() - u_old[0])))
+        step_max = max_force_step(d.t, self.U, d.t[ks_ - 1], d.t[kb[-1]] + 0.05)
+        return switch_step, du_naive, step_max
 
-    rec = np.unique(np.r_[np.arange(0, N, record_every), N - 1])
-    settings = dict(
-        dt=dt,
-        duration=float(t[-1]),
-        noise_y=noise_y,
-        noise_u=noise_u,
-        seed=seed,
-        adaptive=adaptive,
-        gains=gains.k.tolist(),
-        excitation=excitation is not None,
-        theta_control_initial=th_nom.tolist(),
-        switch=dict(vars(sw)) if adaptive else None,
-        estimator=dict(estimator_options or {}, window=est.window) if adaptive else None,
-    )
-    return ClosedLoopResult(
-        t=t,
-        x=X,
-        y=Y,
-        u=U,
-        u_applied=U + Nu,
-        ref=R,
-        e=X[:, :n] - R[0],
-        t_theta=t[rec],
-        theta_control=TH[rec],
-        theta_estimate=None if TH_e is None else TH_e[rec],
-        t_ready=t_ready,
-        t_settled=t_settled,
-        t_switch=None if k_switch is None else float(t[k_switch]),
-        t_identified=t_ident,
-        theta_identified=th_id,
-        du_naive=du_naive,
-        switch_step=switch_step,
-        force_step_max=step_max,
-        settings=settings,
-    )
+    def result(self, record_every, estimator_options) -> ClosedLoopResult:
+        d, t, n, est = self.d, self.d.t, self.model.n, self.est
+        switch_step = du_naive = step_max = None
+        if self.k_switch is not None:
+            switch_step, du_naive, step_max = self._switch_figures()
+        rec = np.unique(np.r_[np.arange(0, t.size, record_every), t.size - 1])
+        settings = dict(
+            d.settings,
+            duration=float(t[-1]),
+            adaptive=est is not None,
+            gains=self.ctrl.gains.k.tolist(),
+            theta_control_initial=self.ctrl.theta.tolist(),
+            switch=dict(vars(self.sw)) if est is not None else None,
+            estimator=dict(estimator_options or {}, window=est.window) if est is not None else None,
+        )
+        return ClosedLoopResult(
+            t=t,
+            x=self.X,
+            y=self.Y,
+            u=self.U,
+            u_applied=self.U + d.Nu,
+            ref=d.R,
+            e=self.X[:, :n] - d.R[0],
+            t_theta=t[rec],
+            theta_control=self.TH[rec],
+            theta_estimate=None if self.TH_e is None else self.TH_e[rec],
+            t_ready=self.t_ready,
+            t_settled=self.t_settled,
+            t_switch=None if self.k_switch is None else float(t[self.k_switch]),
+            t_identified=self.t_ident,
+            theta_identified=self.th_id,
+            du_naive=du_naive,
+            switch_step=switch_step,
+            force_step_max=step_max,
+            settings=settings,
+        )
 
 
 def _physical(model, theta) -> bool:
