@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, as_floats, is_number
 from ..model import Model
 from ._crlb import OutputErrorModel, _inverse_scaled, _powers
 
@@ -113,7 +113,8 @@ def initial_state(model: Model, t, y, u, theta, oe: OutputErrorModel | None = No
     Obs = _powers(Ad, t.size)[:, : model.n, :]
     H = sum(Obs[:, i, :].T @ Obs[:, i, :] for i in range(model.n))
     g = np.einsum("kri,kr->i", Obs, y - forced)
-    return _inverse_scaled(H) @ g
+    names = oe.names[model.n_params :]
+    return _inverse_scaled(H, names, "the information on the initial state") @ g
 
 
 def refine(
@@ -179,35 +180,78 @@ def refine(
     >>> bool(abs(res.theta / rec.theta - 1).max() < 1e-8)
     True
     """
-    if method not in ("gn", "lm"):
-        raise InputError(f"method must be 'gn' or 'lm', got {method!r}")
-    if int(max_iter) != max_iter or max_iter < 1:
-        raise InputError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-    if noise_y is not None and not (np.isfinite(noise_y) and noise_y > 0):
-        raise InputError(f"noise_y must be a positive standard deviation, got {noise_y!r}")
+    _check_settings(method, max_iter, noise_y)
     t, y, u = _check(model, t, y, u)
     oe = OutputErrorModel(model, t, u)
     th = model.check_theta(theta0).copy()
-    z0 = (
-        initial_state(model, t, y, u, th, oe)
-        if x0 is None
-        else np.asarray(x0, dtype=float).reshape(-1).copy()
-    )
+    z0 = initial_state(model, t, y, u, th, oe) if x0 is None else as_floats(x0, "x0").reshape(-1)
     if z0.size != oe.n_x:
         raise InputError(f"x0 has {z0.size} entries, expected {oe.n_x}")
-    p = model.n_params
-    w = np.concatenate([th, z0])
+    dof = _degrees_of_freedom(oe, y)
+    f, w = _Objective(oe, y), np.concatenate([th, z0])
+    start = f(w)
+    if start[1] is None:
+        raise InputError("the model cannot be simulated at theta0")
+    search = dict(method=method, tol=tol, stat_tol=stat_tol)
+    w, cost, H, history, it, converged = _iterate(
+        f, w, start, dof, noise_y, max_iter, lm_lambda, search
+    )
+    sigma = float(noise_y) if noise_y is not None else float(np.sqrt(2.0 * cost / max(dof, 1)))
+    cov = (_inverse_scaled(H, oe.names, "J^T J at the solution") * sigma**2)[: f.p, : f.p]
+    return RefineResult(
+        theta=w[: f.p].copy(),
+        x0=w[f.p :].copy(),
+        std=np.sqrt(np.diag(cov)),
+        cov=cov,
+        sigma=sigma,
+        cost=cost,
+        iterations=it,
+        converged=converged,
+        method=method,
+        n_jacobian=f.n_jacobian,
+        names=list(model.names),
+        history=history,
+    )
 
-    n_jac = [0]
 
-    def evaluate(w, jacobian=True):
+def _degrees_of_freedom(oe, y) -> int:
+    """Samples minus unknowns, the divisor of the noise estimate (> 0)."""
+    dof = y.size - oe.n_w
+    if dof <= 0:
+        raise InputError(
+            f"{y.shape[0]} samples of {y.shape[1]} positions cannot determine "
+            f"{oe.n_w} unknowns (parameters and initial state)"
+        )
+    return dof
+
+
+def _check_settings(method, max_iter, noise_y):
+    if method not in ("gn", "lm"):
+        raise InputError(f"method must be 'gn' or 'lm', got {method!r}")
+    if not (is_number(max_iter) and int(max_iter) == max_iter and max_iter >= 1):
+        raise InputError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    if noise_y is not None and not (is_number(noise_y) and noise_y > 0):
+        raise InputError(f"noise_y must be a positive standard deviation, got {noise_y!r}")
+
+
+class _Objective:
+    """``V(w) = 1/2 |y - x(w)|^2`` of :func:`refine` and its normal equations
+    ``J^T J``, ``J^T r``; counts the Jacobian evaluations."""
+
+    def __init__(self, oe: OutputErrorModel, y):
+        self.oe, self.y = oe, y
+        self.p = oe.model.n_params
+        self.n_jacobian = 0
+
+    def __call__(self, w, jacobian=True):
         """Cost, and the normal equations if asked; inf if the model fails."""
-        n_jac[0] += bool(jacobian)
+        p, y = self.p, self.y
+        self.n_jacobian += bool(jacobian)
         try:
             if jacobian:
-                yhat, S = oe.sensitivities(w[:p], w[p:])
+                yhat, S = self.oe.sensitivities(w[:p], w[p:])
             else:
-                yhat, S = oe.outputs(w[:p], w[p:]), None
+                yhat, S = self.oe.outputs(w[:p], w[p:]), None
         except (InputError, np.linalg.LinAlgError):
             return np.inf, None, None
         r = (y - yhat).reshape(-1)
@@ -218,77 +262,62 @@ def refine(
         H = sum(S[:, i, :].T @ S[:, i, :] for i in range(S.shape[1]))
         return c, H, np.einsum("kri,kr->i", S, r)
 
-    dof = y.size - oe.n_w
-    if dof <= 0:
-        raise InputError(
-            f"{t.size} samples of {model.n} positions cannot determine "
-            f"{oe.n_w} unknowns (parameters and initial state)"
-        )
-    cost, H, g = evaluate(w)
-    if H is None:
-        raise InputError("the model cannot be simulated at theta0")
+
+def _iterate(f, w, point, dof, noise_y, max_iter, lm_lambda, search):
+    """Gauss-Newton / Levenberg-Marquardt iterations from ``w`` (cost, H, g =
+    ``point``); returns ``w, cost, H, history, iterations, converged``."""
+    cost, H, g = point
     history = [cost]
     lam = float(lm_lambda)
     converged = False
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (it: the iterations made, after the loop)
-        d = np.sqrt(np.diag(H))
-        d[d == 0] = 1.0
-        Hs = H / np.outer(d, d)
-        gs = g / d
-        ws = w * d  # the unknowns in the scaled coordinates
-        damping = 0.0 if method == "gn" else lam
-        alpha = 1.0
-        accepted = False
-        while True:
-            step = alpha * np.linalg.solve(Hs + damping * np.eye(Hs.shape[0]), gs) / d
-            small = np.linalg.norm(step * d) <= tol * max(np.linalg.norm(ws), 1e-300)
-            # the step's length in units of the predicted std of the unknowns
-            var = noise_y**2 if noise_y is not None else 2.0 * cost / max(dof, 1)
-            flat = float(step @ H @ step) <= stat_tol**2 * var
-            if small or flat:
-                # the step no longer changes the estimate: take it, no new Jacobian
-                w = w + step
-                converged = True
-                break
-            new_cost, H_new, g_new = evaluate(w + step)
-            if new_cost <= cost:
-                accepted = True
-                break
-            if method == "gn":  # step halving
-                alpha *= 0.5
-                if alpha < 1e-4:
-                    break
-            else:
-                lam *= 4.0
-                damping = lam
-                if lam > 1e12:
-                    break
-        if converged:
-            break
-        if not accepted:  # no descent in any direction tried: at the minimum to round-off
+        var = noise_y**2 if noise_y is not None else 2.0 * cost / max(dof, 1)
+        kind, step, new, lam = _search(f, w, H, g, cost, var, lam, **search)
+        if kind == "final":  # the step no longer changes the estimate: take it, no new Jacobian
+            w = w + step
+        if kind != "accepted":  # final, or no descent in any direction tried: at the minimum
             converged = True
             break
         w = w + step
-        cost, H, g = new_cost, H_new, g_new
+        cost, H, g = new
         history.append(cost)
-        if method == "lm":
+        if search["method"] == "lm":
             lam = max(lam / 3.0, 1e-12)
+    return w, cost, H, history, it, converged
 
-    sigma = float(noise_y) if noise_y is not None else float(np.sqrt(2.0 * cost / max(dof, 1)))
-    cov_full = _inverse_scaled(H) * sigma**2
-    cov = cov_full[:p, :p]
-    return RefineResult(
-        theta=w[:p].copy(),
-        x0=w[p:].copy(),
-        std=np.sqrt(np.diag(cov)),
-        cov=cov,
-        sigma=sigma,
-        cost=cost,
-        iterations=it,
-        converged=converged,
-        method=method,
-        n_jacobian=n_jac[0],
-        names=list(model.names),
-        history=history,
-    )
+
+def _search(f, w, H, g, cost, var, lam, method, tol, stat_tol):
+    """One step from ``w`` on the Jacobi-scaled normal equations: Gauss-Newton
+    with step halving, or Levenberg-Marquardt with growing damping.
+
+    Returns ``(kind, step, new, lam)``: kind ``"final"`` when the step is
+    below ``tol`` (relative) or below ``stat_tol`` predicted std (``var``:
+    the noise variance), ``"accepted"`` when it lowers the cost (``new`` =
+    cost, H, g at ``w + step``), ``"stuck"`` when no step tried does."""
+    d = np.sqrt(np.diag(H))
+    d[d == 0] = 1.0
+    Hs = H / np.outer(d, d)
+    gs = g / d
+    ws = w * d  # the unknowns in the scaled coordinates
+    damping = 0.0 if method == "gn" else lam
+    alpha = 1.0
+    while True:
+        step = alpha * np.linalg.solve(Hs + damping * np.eye(Hs.shape[0]), gs) / d
+        small = np.linalg.norm(step * d) <= tol * max(np.linalg.norm(ws), 1e-300)
+        # the step's length in units of the predicted std of the unknowns
+        flat = float(step @ H @ step) <= stat_tol**2 * var
+        if small or flat:
+            return "final", step, None, lam
+        new = f(w + step)
+        if new[0] <= cost:
+            return "accepted", step, new, lam
+        if method == "gn":  # step halving
+            alpha *= 0.5
+            if alpha < 1e-4:
+                return "stuck", step, None, lam
+        else:
+            lam *= 4.0
+            damping = lam
+            if lam > 1e12:
+                return "stuck", step, None, lam
