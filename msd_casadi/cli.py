@@ -2,7 +2,8 @@
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the problem,
 no output file written), 3 the data never excited the system enough for an
-estimate (status not_ready), 1 an unexpected failure.
+estimate (status not_ready; a :class:`~msd_casadi.NotReadyError`, one line
+ending with the reason code), 1 an unexpected failure.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, NotReadyError
 
 EXIT_OK = 0
 EXIT_CRASH = 1
@@ -59,7 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
         "systems from positions and forces.",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in (_add_simulate, _add_identify, _add_codegen, _add_sensitivity, _add_demo):
+        add(sub)
+    return p
 
+
+def _add_simulate(sub):
     s = sub.add_parser("simulate", help="simulate the chain under the built-in multisine")
     s.add_argument("--dof", type=_positive(int), required=True, help="number of carriages")
     s.add_argument("--out", required=True, help="output CSV (t,y1..yN,u1..uN)")
@@ -74,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="seed of excitation, initial state, noise (and parameters when dof != 6)",
     )
 
+
+def _add_identify(sub):
     i = sub.add_parser("identify", help="estimate m, c, k of a chain from a record")
     i.add_argument("data", help="CSV with header t,y1..yN,u1..uN, or NPZ with t, y, u")
     i.add_argument(
@@ -97,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="JSON of true parameters (as written by simulate) to print relative errors",
     )
 
+
+def _add_codegen(sub):
     g = sub.add_parser("codegen", help="write the estimator as static-memory C for firmware")
     g.add_argument("--dof", type=_positive(int), required=True, help="carriages of the chain")
     g.add_argument("--out", required=True, help="output folder")
@@ -111,6 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _estimator_options(g)
 
+
+def _add_sensitivity(sub):
     e = sub.add_parser(
         "sensitivity",
         help="predicted and Monte Carlo standard deviations of the "
@@ -185,13 +197,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="directory for sensitivity.png and sensitivity.json (default: the current one)",
     )
 
+
+def _add_demo(sub):
     d = sub.add_parser(
         "demo",
         help="the paper's 6-DOF case: GPI tracking control with on-line "
         "identification (true, nominal and adaptive-like runs)",
     )
     d.add_argument("--out", default=None, help="directory for the PNG figures and summary.json")
-    return p
 
 
 def main(argv=None) -> int:
@@ -204,6 +217,9 @@ def main(argv=None) -> int:
             "sensitivity": cmd_sensitivity,
             "demo": cmd_demo,
         }[args.command](args)
+    except NotReadyError as exc:  # before InputError, its base class
+        print(f"msd-casadi {args.command}: {exc}", file=sys.stderr)
+        return EXIT_NOT_READY
     except InputError as exc:
         print(f"msd-casadi {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -446,7 +462,7 @@ def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
         return None
     try:
         res = crlb(model, theta, t, u, x0, noise_y, noise_u=noise_u)
-    except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:  # InputError included
+    except (InputError, np.linalg.LinAlgError) as exc:
         print(
             f"msd-casadi sensitivity: no Cramer-Rao bound for this experiment ({exc})",
             file=sys.stderr,
@@ -456,61 +472,10 @@ def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
 
 
 def cmd_sensitivity(args) -> int:
-    from .analysis import Experiment, monte_carlo, predict
-    from .io import read_record, write_json
-    from .model import unit_of
-    from .plots import plot_sensitivity
+    from .analysis import monte_carlo, predict
+    from .io import write_json
 
-    if args.data is not None and args.dof is not None:
-        raise InputError("give either a data file or --dof, not both")
-    parent = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(parent):
-        raise InputError(f"cannot write to {args.out}: directory {parent} does not exist")
-    if args.noise_y == 0 and args.noise_u == 0:
-        raise InputError("--noise-y and --noise-u are both 0: there is nothing to propagate")
-    truth = x0 = None
-    if args.data is not None:
-        t, y, u = read_record(args.data)
-        if y.shape[1] != u.shape[1]:
-            raise InputError(
-                f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
-                "columns; the chain needs one force per carriage"
-            )
-        from .model import chain
-
-        names = chain(y.shape[1]).names
-        tpath = args.truth or (
-            _params_path(args.data) if os.path.isfile(_params_path(args.data)) else None
-        )
-        if tpath is not None:
-            truth = _load_truth(tpath, names)
-            try:
-                with open(tpath) as fh:
-                    x0 = json.load(fh).get("x0")
-            except (OSError, ValueError):
-                x0 = None
-        window = args.window if args.window is not None else float(t[-1] - t[0])
-        exp = Experiment(
-            record=(t, y, u),
-            window=window,
-            dt=float(t[1] - t[0]),
-            noise_y=args.noise_y,
-            noise_u=args.noise_u,
-            theta=truth,
-            **_experiment_kwargs(args),
-        )
-    else:
-        if args.truth is not None:
-            raise InputError("--truth goes with a data file")
-        exp = Experiment(
-            dof=args.dof or 6,
-            window=args.window or 0.5,
-            dt=args.dt,
-            noise_y=args.noise_y,
-            noise_u=args.noise_u,
-            **_experiment_kwargs(args),
-        )
-        truth = exp.true_theta()
+    exp, truth, x0 = _sensitivity_experiment(args)
     exp.check()
     t0 = time.perf_counter()
     pred = predict(exp)
@@ -536,8 +501,93 @@ def cmd_sensitivity(args) -> int:
             duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=exp.dof, theta=truth
         ).x0
     crlb = _crlb_std(exp.get_model(), truth, t_c, u_c, x0, exp.noise_y, exp.noise_u)
-    ref = np.abs(pred.reference)
+    _print_sensitivity(exp, pred, mc, crlb, t_pred)
+    fig_path = _plot_sensitivity(args, pred, mc, crlb)
+    summary = {
+        "names": names,
+        "value": np.abs(pred.reference).tolist(),
+        "predicted_std": pred.std.tolist(),
+        "mc_std": None if mc is None else mc.std.tolist(),
+        "crlb_std": None if crlb is None else crlb.tolist(),
+        "window": exp.window,
+        "dt": exp.dt,
+        "noise_y": exp.noise_y,
+        "noise_u": exp.noise_u,
+        "nu": exp.nu,
+        "runs": 0 if mc is None else mc.runs,
+        "seed": args.seed,
+    }
+    if args.tables:
+        summary["tables"] = _print_tables(exp)
+    write_json(os.path.join(args.out, "sensitivity.json"), summary)
+    print(f"wrote {fig_path} and {os.path.join(args.out, 'sensitivity.json')}")
+    return EXIT_OK
 
+
+def _sensitivity_experiment(args):
+    """The Experiment of ``msd-casadi sensitivity``, its true parameters and
+    initial state (None when unknown)."""
+    from .analysis import Experiment
+    from .io import read_record
+
+    if args.data is not None and args.dof is not None:
+        raise InputError("give either a data file or --dof, not both")
+    parent = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(parent):
+        raise InputError(f"cannot write to {args.out}: directory {parent} does not exist")
+    if args.noise_y == 0 and args.noise_u == 0:
+        raise InputError("--noise-y and --noise-u are both 0: there is nothing to propagate")
+    if args.data is None:
+        if args.truth is not None:
+            raise InputError("--truth goes with a data file")
+        exp = Experiment(
+            dof=args.dof or 6,
+            window=args.window or 0.5,
+            dt=args.dt,
+            noise_y=args.noise_y,
+            noise_u=args.noise_u,
+            **_experiment_kwargs(args),
+        )
+        return exp, exp.true_theta(), None
+    truth = x0 = None
+    t, y, u = read_record(args.data)
+    if y.shape[1] != u.shape[1]:
+        raise InputError(
+            f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
+            "columns; the chain needs one force per carriage"
+        )
+    from .model import chain
+
+    names = chain(y.shape[1]).names
+    tpath = args.truth or (
+        _params_path(args.data) if os.path.isfile(_params_path(args.data)) else None
+    )
+    if tpath is not None:
+        truth = _load_truth(tpath, names)
+        try:
+            with open(tpath) as fh:
+                x0 = json.load(fh).get("x0")
+        except (OSError, ValueError):
+            x0 = None
+    window = args.window if args.window is not None else float(t[-1] - t[0])
+    exp = Experiment(
+        record=(t, y, u),
+        window=window,
+        dt=float(t[1] - t[0]),
+        noise_y=args.noise_y,
+        noise_u=args.noise_u,
+        theta=truth,
+        **_experiment_kwargs(args),
+    )
+    return exp, truth, x0
+
+
+def _print_sensitivity(exp, pred, mc, crlb, t_pred):
+    """The table of ``msd-casadi sensitivity``: value, predicted, Monte Carlo
+    and Cramer-Rao standard deviations per parameter."""
+    from .model import unit_of
+
+    names, ref = pred.names, np.abs(pred.reference)
     print(
         f"{len(names)} parameters, window {exp.window:g} s at dt = {exp.dt:g} s, "
         f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu = {exp.nu}; "
@@ -571,6 +621,13 @@ def cmd_sensitivity(args) -> int:
     )
     if mc is not None and mc.failed:
         print(f"{mc.failed} of {mc.runs} runs never became ready (left out)")
+
+
+def _plot_sensitivity(args, pred, mc, crlb) -> str:
+    """``sensitivity.png`` in ``args.out``; returns its path."""
+    from .plots import plot_sensitivity
+
+    names, ref = pred.names, np.abs(pred.reference)
     param = args.param or names[int(np.argmax(pred.rel_std))]
     os.makedirs(args.out, exist_ok=True)
     fig_path = os.path.join(args.out, "sensitivity.png")
@@ -586,25 +643,7 @@ def cmd_sensitivity(args) -> int:
         path=fig_path,
         runs=0 if mc is None else mc.runs,
     )
-    summary = {
-        "names": names,
-        "value": ref.tolist(),
-        "predicted_std": pred.std.tolist(),
-        "mc_std": None if mc is None else mc.std.tolist(),
-        "crlb_std": None if crlb is None else crlb.tolist(),
-        "window": exp.window,
-        "dt": exp.dt,
-        "noise_y": exp.noise_y,
-        "noise_u": exp.noise_u,
-        "nu": exp.nu,
-        "runs": 0 if mc is None else mc.runs,
-        "seed": args.seed,
-    }
-    if args.tables:
-        summary["tables"] = _print_tables(exp)
-    write_json(os.path.join(args.out, "sensitivity.json"), summary)
-    print(f"wrote {fig_path} and {os.path.join(args.out, 'sensitivity.json')}")
-    return EXIT_OK
+    return fig_path
 
 
 def _print_tables(exp) -> dict:
