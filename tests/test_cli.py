@@ -48,8 +48,8 @@ def test_identify_recovers_parameters_and_writes_json(sim_csv, tmp_path, capsys)
     res = json.loads(out.read_text())
     truth = json.loads(sim_csv.with_suffix(".params.json").read_text())["parameters"]
     assert res["status"] == "ok" and res["t_ready"] < 0.1 and res["condition"] > 1
-    for key in "mck":
-        np.testing.assert_allclose(res["parameters"][key], truth[key], rtol=1e-5)
+    for key in "mck":  # noise-free: measured at most 3.4e-8 (c3); 8.9x
+        np.testing.assert_allclose(res["parameters"][key], truth[key], rtol=3e-7)
 
 
 def test_identify_reads_npz_and_windows(tmp_path, sim_csv):

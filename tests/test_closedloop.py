@@ -47,9 +47,11 @@ def test_same_noise_in_every_run():
     kw = dict(noise_y=1e-5, noise_u=0.05, seed=11)
     a = simulate_closed_loop(model, theta, ref, g, 0.3, **kw)
     b = simulate_closed_loop(model, theta, ref, g, 0.3, theta_control=nominal, **kw)
-    # (the noise is recovered from the sums to round-off)
+    # (the noise is recovered from the sums to round-off: measured 8.7e-19 m on
+    # positions of ~1e-2 m (ulp 1.7e-18), 7.1e-15 N on forces of ~20 N (ulp 3.6e-15);
+    # atol 1e-17 m (11x) and 4e-14 N (5.6x) are a few ulp, IEEE addition everywhere)
     np.testing.assert_allclose(a.y - a.x[:, :2], b.y - b.x[:, :2], rtol=0, atol=1e-17)
-    np.testing.assert_allclose(a.u_applied - a.u, b.u_applied - b.u, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(a.u_applied - a.u, b.u_applied - b.u, rtol=0, atol=4e-14)
     assert np.std(a.y - a.x[:, :2]) == pytest.approx(1e-5, rel=0.05)
 
 
@@ -62,9 +64,9 @@ def test_centred_force_removes_the_hold_bias():
     ubar[1:] = 0.5 * (r.u[1:] + r.u[:-1])
     err_c = np.abs(msd.AlgebraicEstimator().fit(r.t, r.y, ubar).theta_ / theta - 1).max()
     err_h = np.abs(msd.AlgebraicEstimator().fit(r.t, r.y, r.u).theta_ / theta - 1).max()
-    # measured: 3e-6 centred, 4e-2 held (the dampers absorb the lag)
+    # measured: 2.3e-5 centred (4.4x), 7.7e-2 held (the dampers absorb the lag): 3400x
     assert err_c < 1e-4
-    assert err_h > 100 * err_c
+    assert err_h > 1000 * err_c
 
 
 def test_nominal_decay_follows_the_predicted_slowest_pole():
@@ -79,8 +81,9 @@ def test_nominal_decay_follows_the_predicted_slowest_pole():
     en = np.linalg.norm(r.e, axis=1)
     k1, k2 = int(0.7 / 1e-4), int(1.2 / 1e-4)
     rate = np.log(en[k2] / en[k1]) / 0.5
-    # continuous-time prediction against the sampled loop: the hold's lag, ~(h/2) |pole|
-    assert rate == pytest.approx(slowest.real, rel=1e-2)
+    # continuous-time prediction against the sampled loop: the hold's lag, ~(h/2) |pole|;
+    # measured 1.6e-4 relative; 9.2x
+    assert rate == pytest.approx(slowest.real, rel=1.5e-3)
 
 
 @pytest.fixture(scope="module")
@@ -125,8 +128,11 @@ def test_switch_waits_for_ready_settled_and_t_min(small_adaptive):
 
 def test_switch_is_bumpless(small_adaptive):
     res, *_ = small_adaptive
-    assert res.du_naive > 0.1  # what an immediate switch would have done, N
-    assert res.switch_step < 1e-9  # the transfer leaves no force step (round-off only)
+    assert res.du_naive > 0.1  # what an immediate switch would have done, N (measured 19 N)
+    # the transfer leaves no force step: round-off only, measured 3.1e-15 N (1 ulp of
+    # the ~20 N forces); 1e-13 N (28 ulp, 32x) rather than 10x: forces are computed in
+    # CasADi's compiled VM, whose rounding (FMA contraction) depends on the platform
+    assert res.switch_step < 1e-13
 
 
 def test_switch_without_transfer_steps_the_force():
@@ -146,7 +152,8 @@ def test_switch_without_transfer_steps_the_force():
         noise_u=0.01,
         seed=1,
     )
-    assert res.switch_step == pytest.approx(res.du_naive, rel=1e-6)
+    # the same force difference by construction (measured equal to the bit); round-off
+    assert res.switch_step == pytest.approx(res.du_naive, rel=1e-13)
     assert res.switch_step > 0.1
 
 
@@ -216,7 +223,9 @@ def test_demo_switch_sequence_and_force(demo):
     assert S["status"] == "ok"
     assert idn["t_ready"] < idn["t_settled"] <= idn["t_identified"] <= case.t_identify + 1e-12
     assert case.t_switch_min <= idn["t_switch"] < case.t_moves
-    assert sw["force_step_caused_by_switch"] < 1e-9
+    # round-off: measured 7.7e-15 N (2 ulp of forces up to ~30 N); 1e-13 N, 13x,
+    # for the platform's rounding as in test_switch_is_bumpless
+    assert sw["force_step_caused_by_switch"] < 1e-13
     assert sw["force_step_immediate_switch_without_transfer"] > 10.0
     steps = sw["max_force_step_around_switch"]
     # noise-driven sample-to-sample chatter only: the adaptive run's is the

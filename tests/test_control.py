@@ -87,9 +87,11 @@ def test_psi_is_rest_to_rest_with_four_vanishing_derivatives():
         assert 0.9 * lead < float(psi(eps, j)) <= lead
     # independent closed form of the first derivative: 1260 s^4 (1 - s)^5
     s = np.linspace(0, 1, 101)
-    # (the monomial form cancels terms of size ~1e4 near s = 1: absolute error ~1e-12)
-    np.testing.assert_allclose(psi(s, 1), 1260 * s**4 * (1 - s) ** 5, rtol=1e-12, atol=1e-11)
-    assert float(psi(4 / 9, 1)) == pytest.approx(PSI_PEAK_RATE, rel=1e-13)
+    # (the monomial form cancels terms of size ~1e4 near s = 1: measured absolute
+    # error 6.9e-13; 7.3x)
+    np.testing.assert_allclose(psi(s, 1), 1260 * s**4 * (1 - s) ** 5, rtol=1e-12, atol=5e-12)
+    # measured 6.7e-16 (3 ulp); 7.5x
+    assert float(psi(4 / 9, 1)) == pytest.approx(PSI_PEAK_RATE, rel=5e-15)
     assert psi(s, 1).max() <= PSI_PEAK_RATE * (1 + 1e-14)
 
 
@@ -108,9 +110,10 @@ def test_reference_derivatives_match_finite_differences():
     Y = ref.evaluate(t, 4)
     for j in range(4):
         fd = (ref.evaluate(t + d, 4)[j] - ref.evaluate(t - d, 4)[j]) / (2 * d)
-        # central differences: error ~ d^2 |y^(j+3)| / 6, ~1e-8 relative here
+        # central differences: error ~ d^2 |y^(j+3)| / 6 plus round-off / d; measured
+        # 4.5e-9 - 2.3e-8 relative (j = 3 the worst); 8.5x
         scale = np.abs(Y[j + 1]).max()
-        assert np.abs(fd - Y[j + 1]).max() < 1e-6 * scale, j
+        assert np.abs(fd - Y[j + 1]).max() < 2e-7 * scale, j
 
 
 def test_reference_segments_chain_and_rest():
@@ -207,15 +210,17 @@ def test_flatness_forward_inverts_reverse(case):
     y, dy, ddy = (rng.standard_normal(model.n) for _ in range(3))
     x, u = flat.reverse(theta, y, dy, ddy)
     yf, dyf, ddyf = flat.forward(theta, x, u)
+    # measured at most 6.6e-14 (chain), 2.0e-14 (general) on values of order 1;
+    # rtol + atol = 2e-13 against |a| <= 3: 3x - 9x
     for a, b in ((y, yf), (dy, dyf), (ddy, ddyf)):
-        np.testing.assert_allclose(np.array(b).ravel(), a, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(np.array(b).ravel(), a, rtol=1e-13, atol=1e-13)
     # independent check of eq. (3) on the chain: u_i by hand
     if case == "chain":
         n = model.n
         m, c, k = theta[:n], theta[n : 2 * n], theta[2 * n :]
         yp = np.r_[0.0, y, 0.0]
         hand = m * ddy + c * dy + k[:n] * (y - yp[:n]) + k[1:] * (y - yp[2:])
-        np.testing.assert_allclose(np.array(u).ravel(), hand, rtol=1e-12)
+        np.testing.assert_allclose(np.array(u).ravel(), hand, rtol=1e-15)  # measured 1.1e-16
 
 
 @pytest.mark.parametrize("case", ["chain", "general"])
@@ -240,12 +245,12 @@ def test_flatness_input_reproduces_reference_on_exact_plant(case):
     amp = np.abs(ref.evaluate(t, 0)[0]).max()
     e4, e8 = run(4), run(8)
     # The simulator holds the force linearly between its internal steps
-    # (h / oversample): an O(step^2) error, about 1e-9 of the 30 mm motion at
-    # oversample 8 (measured ~5e-10 chain, ~2e-10 general); halving the step
-    # divides it by about 4, which shows it is the hold and not the
-    # parametrisation.
+    # (h / oversample): an O(step^2) error, measured 3.8e-9 (chain) and 3.1e-9
+    # (general) of the 30 mm motion at oversample 8 (2.6x); halving the step
+    # divides it by 4 (measured 4.000005 and 4.0002: |ratio - 4| <= 2.0e-4, 10x),
+    # which shows it is the hold and not the parametrisation.
     assert e8 < 1e-8 * amp, e8 / amp
-    assert 3.0 < e4 / e8 < 5.0, e4 / e8
+    assert abs(e4 / e8 - 4.0) < 2e-3, e4 / e8
 
 
 def test_non_flat_topology_refused():
@@ -319,8 +324,10 @@ def test_gpi_exact_parameters_error_follows_designed_ode(integrals, case):
     assert dev < _hold_bound(g, 1e-4), dev
     res2, ode2, _ = _gpi_exact_error(2e-4, integrals, case)
     dev2 = np.abs(res2.e - ode2).max() / np.abs(res2.e).max()
-    assert 1.8 < dev2 / dev < 2.2  # first order in h: the discrepancy is the hold's
+    # first order in h: the discrepancy is the hold's (measured 1.997, 2.005, 1.995: 10x)
+    assert abs(dev2 / dev - 2.0) < 0.05
     # the reference does not enter the error dynamics: moves of 10-60 mm, error from 1 mm
+    # (measured 3.7e-5 - 6.4e-5 of the largest error; 1.6x - 2.7x)
     assert np.abs(res.e[-1]).max() < 1e-4 * np.abs(res.e).max()
 
 
@@ -346,10 +353,12 @@ def test_gpi_rejects_the_reconstruction_offset():
         offset.append(ctrl.v_hat - x[3:])
         x = Ad @ x + Bd @ u
     offset = np.array(offset)
-    # constant offset -v0 (to the O(h^2) trapezoid error of int y)
-    np.testing.assert_allclose(offset[10:], np.broadcast_to(-v0, offset[10:].shape), atol=1e-6)
+    # constant offset -v0 (to the O(h^2) trapezoid error of int y; measured 1.5e-7 m/s: 6.5x)
+    np.testing.assert_allclose(
+        offset[10:], np.broadcast_to(-v0, offset[10:].shape), rtol=0, atol=1e-6
+    )
     e_end = x[:3] - ref.evaluate(T, 0)[0]
-    assert np.abs(e_end).max() < 1e-8
+    assert np.abs(e_end).max() < 1e-9  # measured 1.1e-10 m; 8.9x
 
     # flatness controller with the same velocity offset: steady error -k1 delta / k0
     fg = flat_gains(zeta=0.9, omega_n=40, n=3)
@@ -362,7 +371,8 @@ def test_gpi_rejects_the_reconstruction_offset():
     # u = M v + C (y' - delta) + K y, v = y*'' - k1 (y' - delta - y*') - k0 e with
     # delta = v0 gives e'' + k1 e' + k0 e = (k1 - c/m) delta (chain: C diagonal)
     m, c = theta[:3], theta[3:6]
-    np.testing.assert_allclose(e_flat, (fg.k[1] - c / m) * v0 / fg.k[0], rtol=1e-3)
+    # the steady state is reached to round-off by T: measured 2.1e-9 relative; 9.5x
+    np.testing.assert_allclose(e_flat, (fg.k[1] - c / m) * v0 / fg.k[0], rtol=2e-8)
 
 
 def test_flatness_controller_error_follows_second_order_ode():
@@ -493,8 +503,11 @@ def test_closed_loop_poles_are_the_requested_ones():
     g = gpi_gains(poles, n=6)
     got = closed_loop_poles(model, BENCHMARK_THETA, BENCHMARK_THETA, g)
     assert got.size == 18
-    for p in poles:  # each requested pole six times (simple poles: round-off only)
-        assert np.sum(np.abs(got - p) < 1e-8 * abs(p)) == 6, p
+    # each requested pole six times (simple poles: round-off only).  Measured 4.3e-14
+    # relative (LAPACK's eigenvalues of the closed-loop matrix); 1e-12 is 23x, not 10x:
+    # the rounding of a nonsymmetric eigensolver differs between LAPACK builds
+    for p in poles:
+        assert np.sum(np.abs(got - p) < 1e-12 * abs(p)) == 6, p
     # stiffness 30 % low in the controller: slower but here still stable;
     # the simulated nominal loop decays at the same rate
     fac = np.ones(19)

@@ -56,12 +56,15 @@ def test_sensitivities_match_finite_differences(short6, fd6):
     model = msd.chain(6)
     oe = OutputErrorModel(model, rec.t, rec.u)
     y, S = oe.sensitivities(rec.theta, rec.x0)
-    np.testing.assert_allclose(y, rec.x, rtol=0, atol=1e-14)
+    # two propagations of the same FOH recursion: measured 2.2e-18 m (motions of
+    # 1e-3 m, ulp 2e-19); 9.2x
+    np.testing.assert_allclose(y, rec.x, rtol=0, atol=2e-17)
     scale = np.abs(fd6).max(axis=(0, 1))
-    assert np.max(np.abs(S - fd6) / scale) < 1e-6
+    # the finite differences' own error (see fd_jacobian): measured 3.7e-8; 8.1x
+    assert np.max(np.abs(S - fd6) / scale) < 3e-7
 
 
-def test_crlb_agrees_with_independent_fisher_to_1_percent(short6, fd6):
+def test_crlb_agrees_with_independent_fisher(short6, fd6):
     rec = short6
     model = msd.chain(6)
     sigma = 1e-5
@@ -69,8 +72,10 @@ def test_crlb_agrees_with_independent_fisher_to_1_percent(short6, fd6):
     b = crlb(model, rec.theta, rec.t, rec.u, rec.x0, noise_y=sigma)
     assert b["names"] == model.names
     assert b["std"].shape == (19,) and b["cov"].shape == (19, 19) and b["fisher"].shape == (31, 31)
-    assert np.max(np.abs(b["std"] / ref_std - 1)) < 0.01
-    np.testing.assert_allclose(b["fisher"], ref_F, rtol=1e-4, atol=1e-6 * np.abs(ref_F).max())
+    # the reference's finite differences (~4e-8) set the agreement: measured
+    # 7.4e-8 on the std, 4.5e-11 of the largest Fisher entry; 9.4x and 8.9x
+    assert np.max(np.abs(b["std"] / ref_std - 1)) < 7e-7
+    np.testing.assert_allclose(b["fisher"], ref_F, rtol=0, atol=4e-10 * np.abs(ref_F).max())
     np.testing.assert_allclose(b["rel_std"], b["std"] / rec.theta)
 
 
@@ -99,7 +104,7 @@ def test_crlb_general_topology_agrees_with_finite_differences():
     S = fd_jacobian(model, theta, t, u, x0)
     ref_std, _ = fisher_crlb(S, 1e-5, model.n_params)
     b = crlb(model, theta, t, u, x0, noise_y=1e-5)
-    assert np.max(np.abs(b["std"] / ref_std - 1)) < 0.01
+    assert np.max(np.abs(b["std"] / ref_std - 1)) < 5e-7  # measured 5.8e-8; 8.6x
 
 
 def test_crlb_full_inertia_matrix_agrees_with_finite_differences():
@@ -117,7 +122,7 @@ def test_crlb_full_inertia_matrix_agrees_with_finite_differences():
     x0 = np.array([1e-3, 0.0, 0.0, -1e-2])
     ref_std, _ = fisher_crlb(fd_jacobian(model, theta, t, u, x0), 1e-5, 4)
     b = crlb(model, theta, t, u, x0, noise_y=1e-5)
-    assert np.max(np.abs(b["std"] / ref_std - 1)) < 0.01
+    assert np.max(np.abs(b["std"] / ref_std - 1)) < 2e-7  # measured 2.1e-8; 9.4x
 
 
 def test_crlb_scales_with_noise_and_initial_state_costs_information(short6):
@@ -125,7 +130,7 @@ def test_crlb_scales_with_noise_and_initial_state_costs_information(short6):
     model = msd.chain(6)
     b1 = crlb(model, rec.theta, rec.t, rec.u, rec.x0, noise_y=1e-5)
     b2 = crlb(model, rec.theta, rec.t, rec.u, rec.x0, noise_y=1e-4)
-    np.testing.assert_allclose(b2["std"], 10 * b1["std"], rtol=1e-9)
+    np.testing.assert_allclose(b2["std"], 10 * b1["std"], rtol=4e-13)  # measured 4.5e-14
     # with x0 known the bound would be the inverse of the theta block: smaller
     p = model.n_params
     known_x0 = np.sqrt(np.diag(np.linalg.inv(b1["fisher"][:p, :p])))
@@ -156,13 +161,16 @@ def test_force_noise_adds_output_variance_through_the_impulse_response(short6):
         spike[j, i] = 1.0  # a sample of force noise, linear to its neighbours
         x = msd.simulate(model, rec.theta, t_long, spike).x
         energy += (x[j:] ** 2).sum(axis=0)  # the N samples from the spike on
-    np.testing.assert_allclose(oe.impulse_energy(rec.theta), energy, rtol=1e-9)
+    np.testing.assert_allclose(oe.impulse_energy(rec.theta), energy, rtol=2e-14)  # 2.4e-15
     b0 = crlb(model, rec.theta, rec.t, rec.u, rec.x0, noise_y=1e-5)
     b1 = crlb(model, rec.theta, rec.t, rec.u, rec.x0, noise_y=1e-5, noise_u=1e-2)
-    np.testing.assert_allclose(b1["sigma"] ** 2, 1e-10 + 1e-4 * oe.impulse_energy(rec.theta))
+    # measured 2.2e-16 (1 ulp) here and below; 9x
+    np.testing.assert_allclose(
+        b1["sigma"] ** 2, 1e-10 + 1e-4 * oe.impulse_energy(rec.theta), rtol=2e-15
+    )
     assert np.all(b1["std"] > b0["std"])
     bu = crlb(model, rec.theta, rec.t, rec.u, rec.x0, noise_y=0.0, noise_u=1e-2)  # force noise only
-    np.testing.assert_allclose(bu["sigma"] ** 2, 1e-4 * oe.impulse_energy(rec.theta))
+    np.testing.assert_allclose(bu["sigma"] ** 2, 1e-4 * oe.impulse_energy(rec.theta), rtol=2e-15)
 
 
 def test_crlb_rejects_bad_input(short6):

@@ -19,8 +19,8 @@ from msd_casadi import (
 def test_noise_free_benchmark_accurate_and_ready_early(bench_1s):
     est = AlgebraicEstimator().fit(bench_1s.t, bench_1s.y, bench_1s.u)
     assert est.status_ == "ok"
-    # issue target 1e-5; measured ~2e-8 (the simulator's oversampled hold)
-    assert max_rel(est.theta_, BENCHMARK_THETA) < 1e-5
+    # issue target 1e-5; measured 6.5e-8 (the simulator's oversampled hold); 7.7x
+    assert max_rel(est.theta_, BENCHMARK_THETA) < 5e-7
     assert est.t_ready_ < 0.05
 
 
@@ -34,7 +34,8 @@ def test_no_numbers_before_ready(bench_1s):
     # readiness is monotone here and the first ready estimate is sensible
     k = int(np.argmax(~not_ready))
     assert np.all(~not_ready[k:])
-    assert max_rel(H["theta"][k], BENCHMARK_THETA) < 0.1
+    # noise-free: measured 1.0e-3 at the first ready sample (24 ms); 9.7x
+    assert max_rel(H["theta"][k], BENCHMARK_THETA) < 1e-2
 
 
 def test_noise_sigma_1e5_rms_error_at_half_second_window():
@@ -60,14 +61,15 @@ def test_random_chain_recovered_noise_free(seed):
     rec = benchmark_record(duration=1.0, n=n, theta=theta, seed=seed)
     est = AlgebraicEstimator().fit(rec.t, rec.y, rec.u)
     assert est.status_ == "ok", n
-    # measured <= 1e-7 over n = 2..12; 1e-5 leaves room for worse conditioning
-    assert max_rel(est.theta_, theta) < 1e-5, n
+    # measured 6.6e-8 - 7.9e-8 for the four seeds (n = 10, 5, 6, 8); 6.3x
+    assert max_rel(est.theta_, theta) < 5e-7, n
 
 
 @pytest.mark.parametrize("nu", [1, 2])
 def test_extra_integrations_noise_free(bench_1s, nu):
     est = AlgebraicEstimator(extra_integrations=nu).fit(bench_1s.t, bench_1s.y, bench_1s.u)
-    assert max_rel(est.theta_, BENCHMARK_THETA) < 1e-5
+    # measured 6.5e-8 (nu = 1), 5.4e-8 (nu = 2); 7.7x
+    assert max_rel(est.theta_, BENCHMARK_THETA) < 5e-7
     assert est.t_ready_ < 0.1
 
 
@@ -84,8 +86,10 @@ def test_trapezoid_bias_is_second_order_am4_smaller(bench_1s):
         AlgebraicEstimator(quadrature="trapezoid").fit(coarse.t, coarse.y, coarse.u).theta_,
         BENCHMARK_THETA,
     )
-    assert 3.0 < e2 / errs["trapezoid"] < 5.0  # O(h^2): halving h divides the bias by ~4
-    assert errs["am4"] < errs["trapezoid"] / 50
+    # O(h^2): halving h divides the bias by 4; measured 4.0017 (|ratio - 4| 1.7e-3: 8.8x)
+    assert abs(e2 / errs["trapezoid"] - 4.0) < 0.015
+    # measured am4 3.5e-6, trapezoid 1.8e-3: am4 / trapezoid = 1 / 511; 5.1x
+    assert errs["am4"] < errs["trapezoid"] / 100
 
 
 def test_general_topology_identified():
@@ -119,7 +123,7 @@ def test_general_topology_identified():
     )
     est = AlgebraicEstimator(model=model).fit(rec.t, rec.y, rec.u)
     assert est.status_ == "ok"
-    assert max_rel(est.theta_, theta) < 1e-5
+    assert max_rel(est.theta_, theta) < 1e-6  # measured 1.1e-7; 8.8x
 
 
 def _stream(est, rec, n=None):
@@ -156,14 +160,14 @@ def test_windows_hold_last_estimate_while_new_fills(bench_1s):
         np.testing.assert_array_equal(
             th[sel], np.broadcast_to(est.windows_[a - 1].theta, th[sel].shape)
         )
-    # every window alone reaches the noise-free accuracy
+    # every window alone reaches the noise-free accuracy (measured 1.2e-7 - 6.0e-7; 8.3x)
     for w in est.windows_:
-        assert max_rel(w.theta, BENCHMARK_THETA) < 1e-5
+        assert max_rel(w.theta, BENCHMARK_THETA) < 5e-6
     # without hold, the new window's own estimate is reported once it is ready
     live = AlgebraicEstimator(window=W, hold=False).fit(bench_1s.t, bench_1s.y, bench_1s.u)
     k = int(round(0.3 / bench_1s.dt))
     assert not np.array_equal(live.history_["theta"][k], th[k])
-    assert max_rel(live.history_["theta"][k], BENCHMARK_THETA) < 1e-4
+    assert max_rel(live.history_["theta"][k], BENCHMARK_THETA) < 1e-5  # measured 1.1e-6; 8.7x
 
 
 def test_restart_on_request_starts_new_window():
@@ -273,7 +277,7 @@ def test_modulation_auto_follows_the_filters():
         assert est.regressors.layout_kind == layout
         assert est.regressors.modulation == ("exp" if layout == "modulated" else "tau2")
         # noise-free at 0.5 s (time scale 1 s): measured 6.8e-8 (exp), 4.8e-8 (nu = 1
-        # integrators), 6.9e-8 (filtered tau^2); the quadrature error, bounded 4x above
+        # integrators), 6.9e-8 (filtered tau^2); the quadrature error, bounded 4.4x above
         assert np.max(np.abs(est.theta_ / BENCHMARK_THETA - 1)) < 3e-7
         assert est.t_ready_ < 0.05
 

@@ -33,12 +33,13 @@ def test_noise_free_recovers_theta_and_initial_state(window, method):
     th0 = msd.AlgebraicEstimator().fit(rec.t, rec.y, rec.u).theta_
     res = msd.refine(model, rec.t, rec.y, rec.u, th0, method=method)
     assert res.converged and res.method == method
-    assert np.max(np.abs(res.theta / rec.theta - 1)) < 1e-8
-    np.testing.assert_allclose(res.x0, rec.x0, rtol=0, atol=1e-10)
-    # a start 30 % off converges too
+    # measured 9.5e-13 (gn), 1.6e-12 (lm) on theta, 6.4e-16 / 9.9e-16 m on x0: 9.3x / 9.1x
+    assert np.max(np.abs(res.theta / rec.theta - 1)) < 1.5e-11
+    np.testing.assert_allclose(res.x0, rec.x0, rtol=0, atol=9e-15)
+    # a start 30 % off converges too (measured 8.4e-13 gn, 9.7e-13 lm)
     off = rec.theta * np.where(np.arange(19) % 2, 1.3, 0.7)
     res = msd.refine(model, rec.t, rec.y, rec.u, off, method=method)
-    assert np.max(np.abs(res.theta / rec.theta - 1)) < 1e-8
+    assert np.max(np.abs(res.theta / rec.theta - 1)) < 1.5e-11
 
 
 def test_jacobian_is_the_exact_casadi_one_and_few_are_needed(window):
@@ -57,18 +58,19 @@ def test_jacobian_is_the_exact_casadi_one_and_few_are_needed(window):
         tp[j] += h
         tm[j] -= h
         fd = (oe.outputs(tp, rec.x0) - oe.outputs(tm, rec.x0)) / (2 * h)
-        assert np.abs(S[:, :, j] - fd).max() < 1e-6 * np.abs(fd).max()
+        # central differences' error: measured 2.5e-9 - 1.1e-8; 8.8x
+        assert np.abs(S[:, :, j] - fd).max() < 1e-7 * np.abs(fd).max()
     th0 = msd.AlgebraicEstimator().fit(rec.t, rec.y, rec.u).theta_
     res = msd.refine(model, rec.t, rec.y, rec.u, th0)
     assert res.jacobian == "casadi-ad+augmented-expm"
     assert res.n_jacobian <= 5
-    assert res.history[-1] < 1e-10 * res.history[0]
+    assert res.history[-1] < 4e-12 * res.history[0]  # measured 4.5e-13; 8.9x
 
 
 def test_initial_state_is_linear_least_squares(window):
     rec = window
     x0 = msd.initial_state(msd.chain(6), rec.t, rec.y, rec.u, rec.theta)
-    np.testing.assert_allclose(x0, rec.x0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(x0, rec.x0, rtol=0, atol=2e-14)  # measured 2.5e-15 m; 8x
 
 
 @pytest.fixture(scope="module")
@@ -132,6 +134,10 @@ def test_statistical_stop_loses_nothing(window):
     fast = msd.refine(model, rec.t, y, rec.u, th0)
     full = msd.refine(model, rec.t, y, rec.u, th0, stat_tol=1e-9, tol=1e-13)
     assert fast.n_jacobian < full.n_jacobian
+    # measured 2.1e-9 std (2 Jacobians against 9); not tightened to 10x: on noisy data
+    # the last untaken step's size depends on the start (the algebraic estimate)
+    # quadratically, so it moves by orders of magnitude with the noise seed or any
+    # change of the estimator; 1e-3 std is what "loses nothing" means here
     assert np.max(np.abs(fast.theta - full.theta) / full.std) < 1e-3
 
 

@@ -86,16 +86,19 @@ def test_residual_derivatives_vanish_along_dynamics(nu, filter_rate, modulation)
         us = rng.standard_normal(3 * (nu + 3))
         theta = rng.uniform(0.5, 2.0, model.n_params)
         out = [np.array(o).ravel() for o in D(tau, x, v, z, us, theta)]
-        # (d/dt + l)^(nu+2) r = tau^2 * (M v' + C v + K x - B u) = 0 identically
+        # (d/dt + l)^(nu+2) r = tau^2 * (M v' + C v + K x - B u) = 0 identically;
+        # round-off: measured at most 1.1e-14 of the scale (nu = 1, l = 7; 2.6e-16 -
+        # 1.0e-15 without filters, 3.6e-15 - 6.9e-15 for "exp"); 8.8x the worst
         scale = np.abs(out[-2]).max() + 1.0
-        assert np.abs(out[-1]).max() < 1e-12 * scale
+        assert np.abs(out[-1]).max() < 1e-13 * scale
         # at the window start (tau = 0, all integrals 0) r and its derivatives
         # below the highest vanish whatever the position and velocity
         start = [np.array(o).ravel() for o in D(0.0, x, v, np.zeros(reg.n_z), us, theta)]
         # (round-off: the k-th derivative sums terms carrying up to l^k, which
-        # cancel exactly in exact arithmetic)
+        # cancel exactly in exact arithmetic; measured exactly 0 for tau^2 and at
+        # most 1.7e-16 (1 + l)^k for "exp"; 6x)
         for k, o in enumerate(start[:-1]):
-            assert np.abs(o).max() < 1e-14 * (1 + filter_rate) ** k
+            assert np.abs(o).max() < 1e-15 * (1 + filter_rate) ** k
 
 
 def test_identity_for_a_general_topology():
@@ -126,7 +129,8 @@ def test_identity_for_a_general_topology():
             rng.uniform(0.5, 2, model.n_params),
         )
     ]
-    assert np.abs(out[-1]).max() < 1e-12 * (np.abs(out[-2]).max() + 1)
+    # round-off: measured 3.8e-15 of the scale; 7.9x
+    assert np.abs(out[-1]).max() < 3e-14 * (np.abs(out[-2]).max() + 1)
 
 
 def _modal_solution(model, theta, x0, v0, force_amp, omega):
@@ -207,8 +211,10 @@ def test_identity_holds_on_exact_solution(nu, lam, modulation):
                 )
         P, Q = (np.array(a) for a in reg.regressor(t, z, x(t), u(t), 1.0))
         resid = P @ theta - Q.ravel()
-        # quadrature at 1e-12 relative on terms of size |P| |theta|
-        assert np.abs(resid).max() < 1e-11 * np.abs(P * theta).max()
+        # quadrature asked for 1e-12 relative, reaching round-off (the warnings):
+        # measured at most 3.8e-14 of the terms |P| |theta| (nu = 2, l = 25, exp;
+        # 2.3e-15 - 3.4e-14 for the others); QUADPACK is deterministic; 8x
+        assert np.abs(resid).max() < 3e-13 * np.abs(P * theta).max()
 
 
 def test_regressor_sparsity_of_chain_row():

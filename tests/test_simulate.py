@@ -11,8 +11,11 @@ def test_expm_matches_scipy():
     rng = np.random.default_rng(1)
     for scale in (1e-3, 1.0, 30.0):
         A = scale * rng.standard_normal((7, 7))
+        # two Pade [13/13] implementations agree to round-off: measured at most
+        # 3.6e-14 of the largest entry (scale 1); 8.3x.  (rtol only matters for
+        # the smallest entries, whose difference is below atol: left at 1e-12)
         np.testing.assert_allclose(
-            expm(A), scipy_expm(A), rtol=1e-12, atol=1e-12 * np.abs(scipy_expm(A)).max()
+            expm(A), scipy_expm(A), rtol=1e-12, atol=3e-13 * np.abs(scipy_expm(A)).max()
         )
 
 
@@ -35,7 +38,8 @@ def test_simulation_matches_ode_solver_for_linear_force():
         atol=1e-15,
         method="DOP853",
     )
-    np.testing.assert_allclose(rec.x, sol.y[:3].T, atol=1e-12)
+    # measured 1.1e-14 m on motions of 7e-3 m (DOP853 at rtol 1e-12); 9.2x
+    np.testing.assert_allclose(rec.x, sol.y[:3].T, rtol=0, atol=1e-13)
 
 
 def test_noise_is_seeded_and_has_requested_std():
@@ -52,7 +56,7 @@ def test_multisine_band_and_amplitude():
     u = multisine(t, 2, seed=0)
     assert u.shape == (t.size, 2)
     # five unit sines: RMS sqrt(5/2); the band 0.5-20 Hz holds all the power
-    assert abs(np.sqrt(np.mean(u**2)) / np.sqrt(2.5) - 1) < 0.05
+    assert abs(np.sqrt(np.mean(u**2)) / np.sqrt(2.5) - 1) < 1e-2  # measured 1.3e-3; 7.6x
     spec = np.abs(np.fft.rfft(u[:, 0])) ** 2
     f = np.fft.rfftfreq(t.size, 1e-3)
     assert spec[(f > 0.4) & (f < 21)].sum() / spec.sum() > 0.99
