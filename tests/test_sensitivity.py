@@ -97,14 +97,17 @@ def test_coloured_noise_by_fft_equals_the_toeplitz_product(small_sens):
     N = sens.n_samples
     R = toeplitz(np.concatenate([r, np.zeros(max(0, N - r.size))])[:N])
     ref = sum(sens.Jy[:, :, c] @ R @ sens.Jy[:, :, c].T for c in range(sens.Jy.shape[2]))
+    # FFT round-off: measured 1.9e-15 relative per entry, 2.1e-16 of the largest.
+    # 1e-13 / 1e-14 (50x), not 10x: the rounding belongs to numpy's FFT (pocketfft,
+    # rewritten in numpy 2) and the BLAS of the reference product
     np.testing.assert_allclose(
-        sens.covariance(acf_y=r), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max()
+        sens.covariance(acf_y=r), ref, rtol=1e-13, atol=1e-14 * np.abs(ref).max()
     )
-    # white noise is the one-lag autocorrelation
+    # white noise is the one-lag autocorrelation (measured 1.7e-15 relative; as above)
     np.testing.assert_allclose(
         sens.covariance(acf_y=[1e-10], acf_u=[4e-4]),
         sens.covariance(noise_y=1e-5, noise_u=2e-2),
-        rtol=1e-12,
+        rtol=1e-13,
     )
 
 
@@ -119,10 +122,11 @@ def test_predicted_std_within_20_percent_of_monte_carlo(bench_sens, sigma):
     bad = {nm: round(float(r), 3) for nm, r in zip(pred.names, ratio) if not 0.8 <= r <= 1.2}
     assert not bad, f"MC std / predicted std outside [0.8, 1.2]: {bad}"
     # and the std scales with sigma: the prediction is linear in the noise level
+    # (measured 0 and 2.2e-16; 9x)
     np.testing.assert_allclose(
         pred.std,
         sigma / 1e-5 * predict(Experiment(window=0.5, dt=1e-4, noise_y=1e-5), bench_sens).std,
-        rtol=1e-12,
+        rtol=2e-15,
     )
 
 
@@ -156,9 +160,10 @@ def test_assert_accuracy_is_a_one_line_test(bench_sens):
     assert "c2" in text.splitlines()[0] and "k4" in text.splitlines()[0]
     assert "m1" not in text.splitlines()[0] and "c1" not in text.splitlines()[0]
     assert "pred. std" in text and "FAIL" in text and text.count("FAIL") == 3  # c2, c4, k4
-    # bias spec on the noise-free estimate (am4 quadrature: ~4e-9 relative)
+    # bias spec on the noise-free estimate: the quadrature's, measured 6.6e-9 (m),
+    # 6.8e-8 (c), 4.9e-9 (k); 7.6x, 7.4x, 8.2x
     msd.assert_accuracy(
-        6, window=0.5, dt=1e-4, noise_y=1e-5, rel_bias={"m": 1e-7, "k": 1e-7, "c": 1e-6}
+        6, window=0.5, dt=1e-4, noise_y=1e-5, rel_bias={"m": 5e-8, "k": 4e-8, "c": 5e-7}
     )
 
 
@@ -292,9 +297,13 @@ def test_unmodelled_spring_bias_and_its_first_order_prediction(bench_sens):
         th, fo = r["theta"], r["theta_first_order"]
         truth = BENCH.true_theta()
         # the bias grows with k_extra and the Jacobian predicts it to first order
+        # (measured 7.3e-4 at 1 N/m, 7.1e-3 at 10 N/m: 7x the worst)
         assert np.max(np.abs(fo - th) / np.abs(th - truth).max()) < 0.05
-    assert max(rows[1]["rel_bias"].values()) > 5 * max(rows[0]["rel_bias"].values())
-    assert rows[1]["residual"] > 10 * rows[0]["residual"]
+    # the bias is linear in k_extra (measured ratio 9.93 for 10x the spring), the
+    # residual quadratic (measured 100.006)
+    bias_ratio = max(rows[1]["rel_bias"].values()) / max(rows[0]["rel_bias"].values())
+    assert abs(bias_ratio - 10.0) < 0.5
+    assert abs(rows[1]["residual"] / rows[0]["residual"] - 100.0) < 1.0
 
 
 def test_cli_sensitivity_prints_table_and_writes_figure(tmp_path, capsys):
@@ -389,13 +398,37 @@ def test_cli_sensitivity_bad_input(argv, msg, capsys, tmp_path):
 
 
 def test_predictions_for_other_estimator_settings_are_their_own(bench_sens):
-    # the Jacobian cache is keyed by every estimator setting: the plain
-    # estimator's prediction is computed afresh, not the default's reused
+    """The Jacobian cache is keyed by every estimator setting: the plain
+    estimator's prediction linearises the plain estimator, and the default's
+    prediction asked afterwards is still the default's own."""
+    plain_exp = replace(BENCH, noise_y=1e-5, nu=0, filter_rate=0.0, weight_power=0.0)
+    plain = predict(plain_exp)
     default = predict(replace(BENCH, noise_y=1e-5))
-    plain = predict(replace(BENCH, noise_y=1e-5, nu=0, filter_rate=0.0, weight_power=0.0))
-    assert plain.sensitivity is not default.sensitivity
-    assert not np.allclose(
-        plain.sensitivity.theta, default.sensitivity.theta, rtol=0, atol=0
-    ) or not np.allclose(plain.sensitivity.Jy, default.sensitivity.Jy)
-    # the plain estimator is noisier at 0.5 s (about 2x on the dampers, benchmarks/README.md)
-    assert np.max(plain.rel_std[6:12]) > 1.3 * np.max(default.rel_std[6:12])
+    # (cached, or recomputed if other tests pushed it out of the 4-entry cache:
+    # the same numbers either way)
+    np.testing.assert_array_equal(default.sensitivity.Jy, bench_sens.Jy)
+    # Its linearisation point is the plain estimator's own noise-free estimate
+    # over the window, to the bit (the same Functions: see the first test) ...
+    t, y, u = plain_exp.clean_record()
+    est = msd.AlgebraicEstimator(window=BENCH.window, **msd.PLAIN).fit(t, y, u)
+    np.testing.assert_array_equal(plain.theta, est.windows_[0].theta)
+    # ... and its Jacobians are the ones computed from scratch, without any
+    # cache, to the bit: the same deterministic evaluation of the same graph
+    # on the same record (measured: identical)
+    fresh = window_sensitivity(plain_exp.regressors(), t, y, u, T=BENCH.window)
+    np.testing.assert_array_equal(plain.sensitivity.Jy, fresh.Jy)
+    np.testing.assert_array_equal(plain.std, fresh.std(noise_y=1e-5))
+    # The plain estimator is the noisier one at 0.5 s.  benchmarks/README.md
+    # (defaults study, sigma = 1e-5 m, T = 0.5 s, RMS over 10 noise seeds)
+    # measured plain / default = 4.0e-4 / 2.7e-4 (m), 9.3e-3 / 4.3e-3 (c),
+    # 4.2e-4 / 2.8e-4 (k): 1.48, 2.16, 1.50; the prediction gives 1.74, 1.43,
+    # 1.12 (worst parameter of each kind).  Each README figure is an RMS of 10
+    # realisations, relative standard error 1 / sqrt(20) = 22 %, so their ratio
+    # is known to ~30 % (less: the seeds are shared); a factor 2 between
+    # prediction and measurement (ln 2 = 2.2 standard errors of the log-ratio)
+    # is allowed.  (Reusing the default's Jacobians would give 1.0: 0.46 of the
+    # measured ratio on the dampers, a failure.)
+    measured = {"m": 4.0e-4 / 2.7e-4, "c": 9.3e-3 / 4.3e-3, "k": 4.2e-4 / 2.8e-4}
+    for key, sl in (("m", slice(0, 6)), ("c", slice(6, 12)), ("k", slice(12, 19))):
+        ratio = np.max(plain.rel_std[sl]) / np.max(default.rel_std[sl])
+        assert 0.5 < ratio / measured[key] < 2.0, (key, ratio, measured[key])
