@@ -114,6 +114,19 @@ def assert_accuracy(
     if runs:
         mc = monte_carlo(exp, runs=runs, seed=mc_seed, n_workers=n_workers, progress=False)
         pred.monte_carlo = mc
+    lines, fails = _table(pred, mc, req_std, req_bias)
+    if fails:
+        raise AssertionError(
+            f"accuracy spec not met for {', '.join(fails)} (window {exp.window:g} s, dt {exp.dt:g} s, "
+            f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu {exp.nu}; relative "
+            "figures)\n" + "\n".join(lines)
+        )
+    return pred
+
+
+def _table(pred, mc, req_std, req_bias):
+    """The lines of the accuracy table (required, predicted, measured per
+    parameter) and the names of the parameters that fail."""
     fails = []
     head = f"{'parameter':<10}{'req. std':>10}{'pred. std':>11}"
     if mc is not None:
@@ -121,7 +134,7 @@ def assert_accuracy(
     if req_bias is not None:
         head += f"{'req. bias':>11}{'bias':>10}"
     lines = [head + "  result", "-" * (len(head) + 8)]
-    for j, nm in enumerate(names):
+    for j, nm in enumerate(pred.names):
         ok = True
         line = f"{nm:<10}"
         line += f"{_fmt(None if req_std is None else req_std[j]):>10}{pred.rel_std[j]:>11.2e}"
@@ -138,13 +151,7 @@ def assert_accuracy(
         lines.append(line + ("  ok" if ok else "  FAIL"))
         if not ok:
             fails.append(nm)
-    if fails:
-        raise AssertionError(
-            f"accuracy spec not met for {', '.join(fails)} (window {exp.window:g} s, dt {exp.dt:g} s, "
-            f"noise_y {exp.noise_y:g} m, noise_u {exp.noise_u:g} N, nu {exp.nu}; relative "
-            "figures)\n" + "\n".join(lines)
-        )
-    return pred
+    return lines, fails
 
 
 def _spec(spec, names, label):
