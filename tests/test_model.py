@@ -81,9 +81,12 @@ def test_state_space_and_natural_frequency_single_dof():
     # one carriage between two springs: w_n = sqrt((k1 + k2) / m)
     m = chain(1)
     A, B, C, D = m.state_space([2.0, 0.4, 100.0, 50.0])
-    np.testing.assert_allclose(A, [[0.0, 1.0], [-75.0, -0.2]])
-    np.testing.assert_allclose(B, [[0.0], [0.5]])
-    np.testing.assert_allclose(m.natural_frequencies([2.0, 0.4, 100.0, 50.0]), [np.sqrt(75.0)])
+    # measured exactly equal (1 x 1 solves and eigenvalues); rtol 1e-15 (default
+    # 1e-7) leaves a few ulp for another LAPACK's rounding
+    np.testing.assert_allclose(A, [[0.0, 1.0], [-75.0, -0.2]], rtol=1e-15, atol=0)
+    np.testing.assert_allclose(B, [[0.0], [0.5]], rtol=1e-15, atol=0)
+    w = m.natural_frequencies([2.0, 0.4, 100.0, 50.0])
+    np.testing.assert_allclose(w, [np.sqrt(75.0)], rtol=1e-15, atol=0)
 
 
 def test_check_theta_names_the_problem():
