@@ -2,7 +2,8 @@
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the problem,
 no output file written), 3 the data never excited the system enough for an
-estimate (status not_ready), 1 an unexpected failure.
+estimate (status not_ready; a :class:`~msd_casadi.NotReadyError`, one line
+ending with the reason code), 1 an unexpected failure.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, NotReadyError
 from .status import EXIT_CODES
 
 EXIT_OK = EXIT_CODES["ok"]
@@ -60,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
         "systems from positions and forces.",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in (_add_simulate, _add_identify, _add_codegen, _add_sensitivity, _add_demo):
+        add(sub)
+    return p
 
     _add_simulate(sub)
     _add_identify(sub)
@@ -215,6 +219,9 @@ def main(argv=None) -> int:
             "sensitivity": cmd_sensitivity,
             "demo": cmd_demo,
         }[args.command](args)
+    except NotReadyError as exc:  # before InputError, its base class
+        print(f"msd-casadi {args.command}: {exc}", file=sys.stderr)
+        return EXIT_NOT_READY
     except InputError as exc:
         print(f"msd-casadi {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -403,7 +410,7 @@ def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
         return None
     try:
         res = crlb(model, theta, t, u, x0, noise_y, noise_u=noise_u)
-    except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:  # InputError included
+    except (InputError, np.linalg.LinAlgError) as exc:
         print(
             f"msd-casadi sensitivity: no Cramer-Rao bound for this experiment ({exc})",
             file=sys.stderr,

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import enum
 
-from .errors import InputError
+from .errors import InputError, is_number
 
 __all__ = ["Status", "Reason", "EXIT_CODES"]
 
@@ -81,7 +81,7 @@ class Status(str, enum.Enum):
 
         Raises
         ------
-        ValueError
+        InputError
             If no member has that code.
 
         Examples
@@ -91,9 +91,10 @@ class Status(str, enum.Enum):
         <Status.BAD_INPUT: 'bad_input'>
         """
         for member in cls:
-            if member.code == int(code):
+            if is_number(code) and member.code == code:
                 return member
-        raise InputError(f"no status has the C code {code!r}")
+        codes = ", ".join(f"{m.code} ({m.value})" for m in cls)
+        raise InputError(f"no status has the C code {code!r}; the codes are {codes}")
 
 
 class Reason(str, enum.Enum):

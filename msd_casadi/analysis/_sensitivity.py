@@ -50,10 +50,11 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, NotReadyError
 from ..identification import Regressors
 from ..io import check_record
 from ..model import unit_of
+from ..status import Reason
 from ._experiment import Experiment
 
 __all__ = [
@@ -274,8 +275,10 @@ def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> Wind
     Raises
     ------
     InputError
-        A bad record, or an estimate that is not finite (the record does not
-        excite every parameter).
+        A bad record.
+    NotReadyError
+        The estimate is not finite: the record does not excite every
+        parameter (a subclass of :class:`~msd_casadi.InputError`).
 
     Examples
     --------
@@ -297,8 +300,10 @@ def window_sensitivity(reg: Regressors, t, y, u, T: float | None = None) -> Wind
     theta, rcond, _ = fn(*args)
     theta = np.array(theta).ravel()
     if not np.all(np.isfinite(theta)):
-        raise InputError(
-            "the estimate on this record is not finite: the window does not excite every parameter"
+        raise NotReadyError(
+            f"the estimate over this window of {N} samples is not finite "
+            f"(rcond {float(rcond):.2e}): the record does not excite every parameter",
+            reason=Reason.INSUFFICIENT_EXCITATION.value,
         )
     rev = fn.reverse(1)
     zeros = [ca.DM.zeros(1, 1), ca.DM.zeros(1, 1)]
