@@ -38,10 +38,14 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from ._layout import ARGS, RESULTS
+from ._layout import integrand as _integrand
+from ._render import render
+
 __all__ = ["chain_block", "RowAccumulate", "SCALAR_ARGS"]
 
-#: C expression of the wrapper's scalar kernel arguments, by input name
-SCALAR_ARGS = {"h": "&e->h", "T": "&e->T", "s": "&s"}
+#: C expression of the wrapper's scalar kernel arguments, by input name (from _layout)
+SCALAR_ARGS = {n: ARGS[n] for n in ("h", "T", "s")}
 
 _PER_CHAIN = ("z", "g", "keep")
 
@@ -453,20 +457,17 @@ class RowAccumulate:
     def c_code(self, p: str) -> str:
         """C of ``static void <p>_accumulate(e, z, y, u, s, nb)``: the row
         loop, from bank ``e->bank`` into bank ``nb``."""
-        real = f"{p}_real"
+        # z, y, u, s: the parameters of <p>_accumulate; a pointer's address
+        # expression in parentheses, as the loops index and offset it
         src = {
             "z": "z",
             "x": "y",
             "u": "u",
             "Gin": "G",
             "G": "G",
-            "A": "e->A[e->bank]",
-            "b": "e->b[e->bank]",
-            "c": "(&e->c[e->bank])",
             "G_out": "G",
-            "A_next": "e->A[nb]",
-            "b_next": "e->b[nb]",
-            "c_next": "(&e->c[nb])",
+            **{n: _pointer(ARGS[n]) for n in ("A", "b", "c")},
+            **{n: _pointer(RESULTS[n]) for n in ("A_next", "b_next", "c_next")},
         }
         bufs, tables, body = {}, [], []
         loops = self._loops()
@@ -475,35 +476,31 @@ class RowAccumulate:
             body += loops[c].c_run(
                 p, f"{p}_kernel_acc_row{c}", src, start, count, bufs, tables, f"acc{c}_{start}"
             )
-        decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
-        n_arg = max(lp.n_arg for lp in loops)
-        n_res = max(lp.n_res for lp in loops)
-        return (
-            "".join(tables)
-            + f"""
-/* A += h P^T P (and b, c) one row of P at a time: each row kernel adds its
- * terms to the partial sums of the rows before it (in row order, as the
- * straight-line kernel sums them) and finishes the entries no later row
- * touches, normal + scale * sum (the same operations, bit for bit) */
-static void {p}_accumulate({p}_estimator_t *e, const {real} *z, const {real} *y,
-                          const {real} *u, const {real} *sp, int nb)
-{{
-    {real} G[{self.n_g}];   /* partial sums carried to the next rows */
-{decl}    const {real} *arg[{n_arg}];
-    {real} *res[{n_res}];
-    int r, k = 0;
-    (void)k;
-    (void)z;
-    (void)y;
-    (void)u;
-    (void)sp;
-"""
-            + "\n".join(body)
-            + "\n}\n"
+        return render(
+            "acc_loop.c.in",
+            dict(
+                p=p,
+                tables="".join(tables),
+                buffers=_buffers(p, bufs),
+                body="\n".join(body),
+                n_g=self.n_g,
+                n_arg=max(lp.n_arg for lp in loops),
+                n_res=max(lp.n_res for lp in loops),
+            ),
         )
 
 
-_WRAPPER_ARGS = {"x": "y", "u": "u", **SCALAR_ARGS}
+def _pointer(expr: str) -> str:
+    """``expr`` as the base of ``base + offset`` or ``base[i]``."""
+    return f"({expr})" if expr.startswith("&") else expr
+
+
+def _buffers(p: str, bufs: dict) -> str:
+    """Declarations of the local buffers ``{name: width}`` of a loop form."""
+    return "".join(f"    {p}_real {b}[{w}];\n" for b, w in sorted(bufs.items()))
+
+
+_WRAPPER_ARGS = {n: ARGS[n] for n in ("x", "u", *SCALAR_ARGS)}
 
 
 def chain_loop_c(
@@ -530,42 +527,38 @@ def chain_loop_c(
     per_chain = integrand.name_out()
     if per_chain not in (["g"], ["g", "keep"]):
         raise ValueError(f"integrand outputs {per_chain}")
-    lines = [
-        f"        /* {B} chains per call: code size independent of the model size */",
-        *[f"        {p}_real {nm}[{P}_N_CHAINS];" for nm in per_chain],
-        "        int c;",
-        "        (void)k;",
+    integrand_args = [
+        f"        arg[{j}] = {_WRAPPER_ARGS[nm]};" for j, nm in enumerate(integrand.name_in())
     ]
-    for j, nm in enumerate(integrand.name_in()):
-        lines.append(f"        arg[{j}] = {_WRAPPER_ARGS[nm]};")
-    lines += [f"        res[{j}] = {nm};" for j, nm in enumerate(per_chain)]
-    lines += [f"        {p}_kernel_integrand(arg, res);"]
-    step = {}
+    integrand_args += [f"        res[{j}] = {nm};" for j, nm in enumerate(per_chain)]
+    advance_args, step = [], {}
     for j, nm in enumerate(advance_chain.name_in()):
         if nm == "z":
-            src, step[j] = "e->z[e->zbank]", levels
+            src, step[j] = ARGS["z"], levels
         elif nm in per_chain:
             src, step[j] = nm, 1
         elif _per_chain(nm):
-            src, step[j] = f"e->hist[{p}_slot(e, {int(nm[1:])})]", levels
+            src, step[j] = _integrand(p, int(nm[1:])), levels
         else:
             src = _WRAPPER_ARGS[nm]
-        lines.append(f"        arg[{j}] = {src};")
-    lines += [
-        "        res[0] = e->z[1 - e->zbank];",
-        "        res[1] = e->hist[next];",
-        f"        for (c = 0; c + {B} <= {P}_N_CHAINS; c += {B}) {{",
-        f"            {p}_kernel_advance_block(arg, res);",
-    ]
-    lines += [f"            arg[{j}] += {B * s};" for j, s in step.items()]
-    lines += [
-        f"            res[0] += {B * levels};",
-        f"            res[1] += {B * levels};",
-        "        }",
-    ]
-    if rem:
-        lines.append(f"        {p}_kernel_advance_rem(arg, res);")
-    return "\n".join(lines) + "\n", kernels
+        advance_args.append(f"        arg[{j}] = {src};")
+    text = render(
+        "chain_loop.c.in",
+        dict(
+            p=p,
+            P=P,
+            B=B,
+            declarations="\n".join(f"        {p}_real {nm}[{P}_N_CHAINS];" for nm in per_chain),
+            integrand_args="\n".join(integrand_args),
+            advance_args="\n".join(advance_args),
+            strides="\n".join(f"            arg[{j}] += {B * s};" for j, s in step.items()),
+            block_stride=B * levels,
+            z_next=RESULTS["z_next"],
+            f_next=RESULTS["f_next"],
+        ),
+        dict(remainder=rem),
+    )
+    return text, kernels
 
 
 # ---------------------------------------------------------------- the solve
@@ -879,7 +872,6 @@ class BlockSolve:
 
     def c_code(self, p: str) -> str:
         """C of ``static void <p>_solve_blocks(A, b, c, theta, rcond, residual)``."""
-        real = f"{p}_real"
         src = {a: a for a in ("A", "b", "LT", "D", "Y", "W", "ST")}
         bufs, tables, body = {}, [], []
         loops = self._loops()
@@ -913,36 +905,19 @@ class BlockSolve:
                     alias,
                 )
         tables.append(_c_table(f"{p}_sv_perm", [self.perm]))
-        decl = "".join(f"    {real} {b}[{w}];\n" for b, w in sorted(bufs.items()))
-        return (
-            "".join(tables)
-            + f"""
-/* The normal equations solved by loops over block kernels: the operations of
- * the straight-line solve kernel (CasADi's LDL^T on its ordering, the
- * substitutions, the pivot figure), {self.q} pivots per block, bit for bit */
-static void {p}_solve_blocks(const {real} *A, const {real} *b, const {real} *c,
-                            {real} *theta, {real} *rcond, {real} *residual)
-{{
-    {real} LT[{self.n_lt}], D[{self.p}], Y[{self.p}], W[{self.p}], ST[2];
-{decl}    const {real} *arg[{max(n_arg, 4)}];
-    {real} *res[{max(n_res, 2)}];
-    int r, k = 0;
-    (void)k;
-"""
-            + "\n".join(body)
-            + f"""
-    for (k = 0; k < {self.p}; ++k) {{
-        theta[{p}_sv_perm[0][k]] = W[k];
-    }}
-    arg[0] = b;
-    arg[1] = theta;
-    arg[2] = c;
-    arg[3] = ST;
-    res[0] = rcond;
-    res[1] = residual;
-    {p}_kernel_solve_tail(arg, res);
-}}
-"""
+        return render(
+            "solve_loop.c.in",
+            dict(
+                p=p,
+                tables="".join(tables),
+                buffers=_buffers(p, bufs),
+                body="\n".join(body),
+                q=self.q,
+                n_lt=self.n_lt,
+                n_params=self.p,
+                n_arg=max(n_arg, 4),
+                n_res=max(n_res, 2),
+            ),
         )
 
 

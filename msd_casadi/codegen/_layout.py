@@ -1,0 +1,58 @@
+"""Where the estimator wrapper keeps what its kernels read and write.
+
+``<prefix>_estimator_t`` (``templates/estimator.h.in``) holds two banks of
+the integral chains ``z`` (current: ``e->zbank``) and of the normal
+equations ``A``, ``b``, ``c`` (current: ``e->bank``), and a ring of integrand
+samples ``hist`` (the latest at ``e->ring``; ``<prefix>_slot(e, k)`` is the
+slot ``k`` samples back).  The wrapper (``templates/estimator.c.in``) and the
+loop forms (:mod:`._loops`) pass these to the kernels through the C
+expressions below, keyed by the kernels' input and output names: one table,
+so that the two cannot disagree on where a bank lives.
+
+The expressions are valid inside ``<prefix>_step`` (and the other helpers of
+the wrapper): ``e`` is the estimator, ``y`` and ``u`` the sample, ``s`` the
+sample count as a real, ``nb`` the bank being written and ``next`` the ring
+slot the new integrand goes to.
+"""
+
+from __future__ import annotations
+
+__all__ = ["ARGS", "RESULTS", "integrand", "template_values"]
+
+#: kernel inputs by name: the state after the last sample, the sample, the scalars
+ARGS = {
+    "z": "e->z[e->zbank]",  # integral chains
+    "A": "e->A[e->bank]",  # normal matrix (upper-triangle nonzeros)
+    "b": "e->b[e->bank]",  # right-hand side
+    "c": "&e->c[e->bank]",  # integral of |Q|^2
+    "f0": "e->hist[e->ring]",  # integrand at the last sample
+    "x": "y",  # positions of the new sample
+    "u": "u",  # forces of the new sample
+    "s": "&s",  # samples since the window's start
+    "h": "&e->h",  # normalised time step dt / T
+    "T": "&e->T",  # window length (s; 1 for a single window)
+}
+
+#: kernel outputs by name: the state after the new sample
+RESULTS = {
+    "z_next": "e->z[1 - e->zbank]",
+    "f_next": "e->hist[next]",
+    "A_next": "e->A[nb]",
+    "b_next": "e->b[nb]",
+    "c_next": "&e->c[nb]",
+}
+
+
+def integrand(prefix: str, back: str) -> str:
+    """C of the integrand ``back`` samples before the last (a C expression)."""
+    return f"e->hist[{prefix}_slot(e, {back})]"
+
+
+def template_values(prefix: str) -> dict:
+    """The table as values of ``templates/estimator.c.in``."""
+    return {
+        **ARGS,
+        **RESULTS,
+        "f_k": integrand(prefix, "k"),
+        "f_3_minus_k": integrand(prefix, "3 - k"),
+    }
