@@ -296,6 +296,16 @@ def test_regeneration_is_byte_identical_and_carries_the_digest(work, modules):
     assert modules["double"].digest != modules["float"].digest
 
 
+def test_config_header_status_codes_are_the_status_enum(modules):
+    # one vocabulary: the C macros are rendered from msd_casadi.status.Status
+    from msd_casadi.status import Status
+
+    text = Path(modules["double"].directory, "msd_config.h").read_text()
+    found = re.findall(r"^#define MSD_([A-Z_]+) \(?(-?\d+)\)?\s+/\*\*< (.*) \*/$", text, re.M)
+    codes = {name: (int(code), doc) for name, code, doc in found if name in Status.__members__}
+    assert codes == {m.name: (m.code, m.doc) for m in Status}
+
+
 def _defined_symbols(nm: str, lib: Path):
     out = run([nm, "--defined-only", lib]).stdout
     return re.findall(r"^[0-9a-fA-F]+ ([A-Za-z]) (\S+)$", out, re.M)

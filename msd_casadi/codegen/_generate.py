@@ -35,6 +35,7 @@ from .._version import __version__
 from ..errors import InputError
 from ..identification import DEFAULTS, _regressors, check_settings
 from ..model import Model, chain
+from ..status import Status
 from ._controller import controller_kernels, controller_sizes
 from ._layout import template_values
 from ._loops import BlockSolve, RowAccumulate, chain_loop_c
@@ -408,6 +409,7 @@ def generate(
         **sizes,
         **ctrl_sizes,
         **template_values(prefix),
+        status_codes=status_codes(P),
         chain_loop=chain_loop,
         extra_protos=extra_protos,
         acc_loop=loop_acc.c_code(prefix) if loop_acc is not None else "",
@@ -444,6 +446,14 @@ def generate(
         sizes=sizes,
         functions={**functions, **ctrl_functions},
     )
+
+
+def status_codes(P: str) -> str:
+    """The ``#define <P>_<NAME> <code> /**< doc */`` lines of :class:`msd_casadi.status.Status`,
+    comments aligned (negative codes in parentheses)."""
+    items = [(f"{m.name} {m.code if m.code >= 0 else f'({m.code})'}", m.doc) for m in Status]
+    width = max(len(text) for text, _ in items) + 2
+    return "".join(f"#define {P}_{text.ljust(width)}/**< {doc} */\n" for text, doc in items)
 
 
 def _write(out_dir, name, text):
