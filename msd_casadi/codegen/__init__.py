@@ -11,14 +11,12 @@ from ._build import (
     run_qemu,
     toolchain_missing,
 )
-from ._controller import (
-    controller_kernels,
-    controller_sizes,
-    reference_segment_function,
-    write_controller_vectors,
-)
-from ._generate import GeneratedModule, generate, kernel_sources, write_vectors
+from ._controller import controller_kernels, controller_sizes, reference_segment_function
+from ._generate import GeneratedModule, generate
+from ._kernels import kernel_sources
 from ._loops import BlockSolve, RowAccumulate, chain_block
+from ._options import CodegenOptions
+from ._vectors import write_controller_vectors, write_vectors
 
 __all__ = [
     "M4F_FLAGS",
@@ -33,6 +31,7 @@ __all__ = [
     "controller_sizes",
     "reference_segment_function",
     "write_controller_vectors",
+    "CodegenOptions",
     "GeneratedModule",
     "generate",
     "kernel_sources",

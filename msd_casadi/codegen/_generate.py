@@ -15,6 +15,13 @@
     The firmware API: a caller-owned, fixed-size ``<prefix>_estimator_t``,
     status codes, windows, readiness; no dynamic memory, no I/O, no
     mutable globals.
+``<prefix>_controller.h/.c``, ``<prefix>_controller_kernels.c``
+    The GPI controller, when the model allows it.
+
+The pipeline has four stages: the kernels (CasADi Functions, and the loop
+forms that replace some of them on large models, :func:`build_kernels`),
+the description and its hash (:func:`describe`), the files rendered from
+``templates/`` (:func:`render_files`), and writing them.
 
 No timestamps: files carry a hash of what they were generated from, so
 regenerating the same description gives byte-identical files.
@@ -24,8 +31,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import re
-import tempfile
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -37,21 +42,38 @@ from ..identification import DEFAULTS, _regressors, check_settings
 from ..model import Model, chain
 from ..status import Status
 from ._controller import controller_kernels, controller_sizes
+from ._kernels import kernel_sources
 from ._layout import template_values
 from ._loops import BlockSolve, RowAccumulate, chain_loop_c
+from ._options import CodegenOptions
 from ._render import render
+
+__all__ = ["generate", "GeneratedModule", "Kernels", "build_kernels", "describe", "render_files"]
 
 #: kernels declared by the fixed part of <prefix>_kernels.h
 _CORE_KERNELS = ("init", "start", "rebuild_chain", "advance", "integrand", "accumulate", "solve")
 
-__all__ = ["generate", "GeneratedModule", "kernel_sources"]
-
-_PREFIX_RE = re.compile(r"[a-z][a-z0-9_]{0,15}")
-
 
 @dataclass
 class GeneratedModule:
-    """What :func:`generate` wrote."""
+    """What :func:`generate` wrote.
+
+    Attributes
+    ----------
+    directory : str
+        Absolute path of the module's folder.
+    prefix, precision : str
+        As in :class:`CodegenOptions`.
+    files : list of str
+        Paths of the files written.
+    digest : str
+        Hash of the description (16 hex digits), also in every file.
+    sizes : dict
+        The sizes and settings of ``<prefix>_config.h`` (``N_DOF``, ``N_Z``...).
+    functions : dict
+        name -> CasADi Function of every generated kernel (C:
+        ``<prefix>_kernel_<name>``).
+    """
 
     directory: str
     prefix: str
@@ -59,109 +81,43 @@ class GeneratedModule:
     files: list[str] = field(default_factory=list)
     digest: str = ""
     sizes: dict = field(default_factory=dict)
-    #: name -> CasADi Function of every generated kernel (C: <prefix>_kernel_<name>)
     functions: dict = field(default_factory=dict)
 
     @property
     def sources(self) -> list[str]:
+        """The C sources among :attr:`files`."""
         return [f for f in self.files if f.endswith(".c")]
 
 
-def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
-    """C source of kernels (``{name: casadi.Function}``), from CasADi's code
-    generator.
+@dataclass
+class Kernels:
+    """The kernels of a module and the loop forms chosen (:func:`build_kernels`).
 
-    CasADi writes each Function as ``static int casadi_fN(arg, res, iw, w,
-    mem)`` plus public wrappers and metadata queries.  Only the bodies are
-    kept, renamed ``<prefix>_kernel_<name>(arg, res)``: they use neither
-    ``iw``, ``w`` nor ``mem`` (checked here), and the wrapper always passes
-    every argument, so the generator's null-pointer guards are dropped.
-    Anything else of the generator's found in a body is an error: the
-    output must be plain arithmetic on ``<prefix>_real``.
+    Attributes
+    ----------
+    reg : Regressors
+        The estimator's regressors (kernels, sizes, settings).
+    functions : dict
+        name -> CasADi Function of the estimator's kernels.
+    controller : dict
+        name -> CasADi Function of the controller's kernels (empty: none).
+    loop_chains : bool
+        The chain update is a loop over block kernels.
+    chain_loop : str
+        Its C (empty when unrolled).
+    accumulate : RowAccumulate or None
+        The row loop of the normal equations, if used.
+    solve : BlockSolve or None
+        The block loops of the solve, if used.
     """
-    names = list(functions)
-    with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            cg = ca.CodeGenerator(
-                "kernels.c",
-                {"casadi_real": f"{prefix}_real", "with_export": False, "with_header": False},
-            )
-            for k in names:
-                cg.add(functions[k])
-            cg.generate()
-            text = open("kernels.c").read()
-        finally:
-            os.chdir(cwd)
-    bodies = {}
-    by_name = {fn.name(): k for k, fn in functions.items()}
-    for m in re.finditer(
-        r"/\* (\w+):.*?\*/\nstatic int casadi_f(\d+)\(const casadi_real\*\* arg, "
-        r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n\}\n",
-        text,
-        re.S,
-    ):
-        if m.group(1) in by_name:
-            bodies[by_name[m.group(1)]] = m.group(3)
-    if sorted(bodies) != sorted(names):
-        raise RuntimeError(
-            f"unexpected CasADi code generator output: found kernels {sorted(bodies)}"
-        )
-    out = []
-    helpers = set()
-    for k in names:
-        body = bodies[k]
-        body = re.sub(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0", r"arg[\1][\2]", body)
-        body = re.sub(r"if \(res\[(\d+)\]!=0\) ", "", body)
-        body = re.sub(r"\n\s*return 0;\s*$", "", body)
-        body = body.replace("casadi_real", f"{prefix}_real")
-        for used in re.findall(r"\bcasadi_(\w+)\(", body):
-            helpers.add(used)
-        body = re.sub(r"\bcasadi_(sq|fabs)\(", rf"{prefix}_\1(", body)
-        body = re.sub(r"\bcasadi_nan\b", f"(({prefix}_real)NAN)", body)  # math.h macro
-        if re.search(r"\b(iw|w|mem)\b", body):
-            raise RuntimeError(
-                f"kernel {k} uses CasADi work arrays; the wrapper does not provide them"
-            )
-        if re.search(r"\bcasadi_|arg\[\d+\]\?|res\[\d+\]!=0", body):
-            raise RuntimeError(f"kernel {k} still references CasADi run-time code")
-        if precision == "float":
-            body = _float_literals(body)
-        fn = functions[k]
-        sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
-        doc = (
-            f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
-            f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */"
-        )
-        out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
-    unknown = helpers - {"sq", "fabs"}
-    if unknown:
-        raise RuntimeError(
-            f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide"
-        )
-    head = ""
-    if "sq" in helpers:
-        head += f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n"
-    if "fabs" in helpers:  # no libm
-        head += (
-            f"static {prefix}_real {prefix}_fabs({prefix}_real x) {{ return x < 0 ? -x : x; }}\n"
-        )
-    head += "\n" if head else ""
-    return head + "\n".join(out)
 
-
-_FLOAT_LIT = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(?![\w.])")
-
-
-def _float_literals(body: str) -> str:
-    """Suffix floating-point literals with ``f`` (no double arithmetic);
-    magnitudes beyond the float range become the largest float."""
-
-    def fix(m):
-        return (m.group(1) if float(m.group(1)) < 3.4e38 else "3.40282347e+38") + "f"
-
-    return _FLOAT_LIT.sub(fix, body)
+    reg: object
+    functions: dict
+    controller: dict
+    loop_chains: bool
+    chain_loop: str = ""
+    accumulate: RowAccumulate | None = None
+    solve: BlockSolve | None = None
 
 
 def generate(
@@ -169,22 +125,13 @@ def generate(
     out_dir: str = "msd_module",
     *,
     dof: int | None = None,
-    precision: str = "double",
-    prefix: str = "msd",
-    solve_every: int = 1,
+    options: CodegenOptions | None = None,
     extra_integrations: int | None = None,
     quadrature: str = "am4",
     filter_rate: float | None = None,
     weight_power: float | None = None,
     modulation: str | None = None,
-    min_rcond: float = 1e-6,
-    loop_chains: bool | None = None,
-    loop_accumulate: bool | None = None,
-    chain_block: int = 16,
-    loop_solve: bool | None = None,
-    acc_rows: int = 8,
-    controller: bool | None = None,
-    integrals: int = 1,
+    **option_kw,
 ) -> GeneratedModule:
     """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
     chain) into ``out_dir``.
@@ -195,74 +142,80 @@ def generate(
         Any topology; default ``chain(dof)``.
     out_dir : str
         Output folder (created if needed).
-    precision : {"double", "float"}
-        ``<prefix>_real``.  The float module contains no double-precision
-        operation (literals are suffixed, no libm calls).
-    prefix : str
-        Prefix of every exported symbol and file (lower case, <= 16 chars).
-    solve_every : int
-        Solve the normal equations every K samples (and at window ends);
-        the default 1 matches the Python estimator sample for sample.
+    dof : int, optional
+        Carriages of the chain, when no model is given.
+    options : CodegenOptions, optional
+        How to write the module; or give its fields as keywords
+        (``precision="float"``, ``prefix="abc"``, ...), not both.
     extra_integrations, quadrature, filter_rate, weight_power, modulation :
-        As for :class:`msd_casadi.AlgebraicEstimator` (same defaults,
-        ``msd_casadi.identification.DEFAULTS``).
-    min_rcond : float
-        Default readiness threshold (changeable at run time).
-    loop_chains : bool, optional
-        Update the integral chains in a loop over one generated per-chain
-        kernel instead of one unrolled kernel.  Unrolled is faster while the
-        code fits the instruction cache; the loop keeps the code size
-        independent of the model size.  Default: loop above 96 chain levels
-        in all (above 12 carriages for the chain).
-    loop_accumulate : bool, optional
-        Update the normal equations in a loop over the rows of the regressor
-        instead of one unrolled kernel: row kernels derived from the
-        regressor and from the accumulate kernel's own expression (its scale
-        factor), ``acc_rows`` consecutive rows of one class composed per
-        kernel call; each call adds its rows' terms to the partial sums of
-        the rows before (in row order, as the unrolled kernel adds them) and
-        finishes the entries no later row touches.  Arrays are passed as
-        pointers to contiguous runs or through small buffers, with index
-        tables computed here.  Used only if it reproduces the unrolled kernel
-        bit for bit on random inputs (checked at generation) and the rows
-        fall into at most 8 runs of identical rows (the chain: 3).  Default:
-        above 48 positions (rows of the regressor; 48 carriages for the chain), where the
-        unrolled kernel no longer fits the instruction cache; ``True`` raises
-        if the structure does not allow it.
-    acc_rows : int
-        With ``loop_accumulate``: rows per kernel call (default 8).
-    loop_solve : bool, optional
-        Solve the normal equations by loops over block kernels instead of
-        one straight-line kernel: the same operations (CasADi's LDL^T on
-        its ordering, the substitutions, the pivot figure and residual of
-        ``Regressors._solve_expr``) traced ``q`` pivots at a time, blocks
-        with the same trace sharing one generated kernel, index tables in
-        the C.  Needs a periodic structure (the chain: 3 runs of blocks);
-        checked bit for bit against the straight-line kernel at generation.
-        Blocks are a multiple of the structure's period near 18 pivots.
-        Default: above 37 unknowns (12 carriages for the chain), when the structure
-        allows it; ``True`` raises if it does not.
-    chain_block : int
-        With ``loop_chains``: chains per call of the generated chain kernel
-        (default 16).
-    controller : bool, optional
-        Also write ``<prefix>_controller.h/.c``, the GPI controller of
-        :func:`msd_casadi.control.gpi_function` with ``integrals`` integrals
-        of the tracking error.  It needs the positions to be flat outputs
-        (square, invertible B); default: write it when they are.
+        The estimator's settings, as for :class:`msd_casadi.AlgebraicEstimator`
+        (same defaults, ``msd_casadi.identification.DEFAULTS``).
+    **option_kw
+        Fields of :class:`CodegenOptions`.
+
+    Returns
+    -------
+    GeneratedModule
+        The folder, the files, the description's hash, the sizes and the
+        kernels' CasADi Functions.
+
+    Raises
+    ------
+    msd_casadi.InputError
+        A bad option or setting, or a model that does not allow what was
+        asked (``controller=True``, ``loop_solve=True``...).
+
+    Examples
+    --------
+    >>> import os, tempfile
+    >>> from msd_casadi.codegen import generate
+    >>> mod = generate(dof=2, out_dir=tempfile.mkdtemp(), precision="float")
+    >>> mod.sizes["N_PARAMS"], sorted(os.path.basename(f) for f in mod.sources)
+    (7, ['msd_controller.c', 'msd_controller_kernels.c', 'msd_estimator.c', 'msd_kernels.c'])
     """
+    if options is None:
+        options = CodegenOptions(**option_kw)
+    elif option_kw:
+        raise InputError(f"give options or their keywords {sorted(option_kw)}, not both")
     if model is None:
         if dof is None:
             raise InputError("generate needs a model or dof")
         model = chain(dof)
-    if precision not in ("double", "float"):
-        raise InputError(f"precision must be 'double' or 'float', got {precision!r}")
-    if not _PREFIX_RE.fullmatch(prefix or ""):
-        raise InputError(
-            f"prefix must be a lower-case C identifier of at most 16 characters, got {prefix!r}"
-        )
-    if int(solve_every) != solve_every or solve_every < 1:
-        raise InputError(f"solve_every must be an integer >= 1, got {solve_every!r}")
+    reg, settings = _estimator(
+        model, extra_integrations, quadrature, filter_rate, weight_power, modulation
+    )
+    built = build_kernels(model, reg, options)
+    kernels_c = kernel_sources(built.functions, options.prefix, options.precision)
+    ctrl_c = (
+        kernel_sources(built.controller, options.prefix, options.precision)
+        if built.controller
+        else ""
+    )
+    description = describe(model, settings, options, built, kernels_c, ctrl_c)
+    digest = hashlib.sha256(description.encode()).hexdigest()[:16]
+    files = render_files(model, options, built, digest, kernels_c, ctrl_c)
+    os.makedirs(out_dir, exist_ok=True)
+    written = []
+    for name, text in files.items():
+        path = os.path.join(out_dir, name)
+        with open(path, "w") as fh:
+            fh.write(text)
+        written.append(path)
+    return GeneratedModule(
+        directory=os.path.abspath(out_dir),
+        prefix=options.prefix,
+        precision=options.precision,
+        files=written,
+        digest=digest,
+        sizes=_sizes(model, reg, options),
+        functions={**built.functions, **built.controller},
+    )
+
+
+def _estimator(model, extra_integrations, quadrature, filter_rate, weight_power, modulation):
+    """The regressors of the estimator's settings (``None``: the package default,
+    ``msd_casadi.identification.DEFAULTS``), and the settings' lines of the
+    description.  The one place that knows the settings' keywords."""
     cfg = dict(DEFAULTS)
     for key, val in (
         ("extra_integrations", extra_integrations),
@@ -272,88 +225,167 @@ def generate(
     ):
         if val is not None:
             cfg[key] = val
-    extra_integrations = cfg["extra_integrations"]
-    check_settings(
-        extra_integrations, quadrature, cfg["filter_rate"], cfg["weight_power"], cfg["modulation"]
-    )
+    nu = cfg["extra_integrations"]
+    check_settings(nu, quadrature, cfg["filter_rate"], cfg["weight_power"], cfg["modulation"])
     reg = _regressors(
         model,
-        int(extra_integrations),
+        int(nu),
         quadrature,
         float(cfg["filter_rate"]),
         float(cfg["weight_power"]),
         cfg["modulation"],
     )
-    P = prefix.upper()
-    real = "double" if precision == "double" else "float"
+    return reg, [
+        f"nu={nu}",
+        f"quadrature={quadrature}",
+        f"filter_rate={reg.filter_rate!r}",
+        f"weight_power={reg.weight_power!r}",
+        f"modulation={reg.modulation}",
+    ]
+
+
+def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
+    """The kernels of the module: the estimator's Functions, the loop forms that
+    replace some of them (by the model's size or as ``options`` ask), and the
+    controller's.
+
+    Parameters
+    ----------
+    model : Model
+        The model.
+    reg : Regressors
+        Its regressors with the estimator's settings.
+    options : CodegenOptions
+        The loop forms asked for (``None``: by the model's size) and the controller.
+
+    Returns
+    -------
+    Kernels
+        The Functions by kernel name and the loop forms used.
+
+    Raises
+    ------
+    msd_casadi.InputError
+        A loop form or the controller asked for (``True``) that the model does
+        not allow.
+    """
+    prefix = options.prefix
     # sizes at which the loop forms pay (measured on the host, codegen/README.md): the
     # chain update by its active levels, the solve by the unknowns, the rows by the positions
     levels = sum(c[3] for c in reg.chains)
-    loop = levels > 96 if loop_chains is None else bool(loop_chains)
-    large = model.n_params > 37
-    for name, v in (("chain_block", chain_block), ("acc_rows", acc_rows)):
-        if int(v) != v or v < 1:
-            raise InputError(f"{name} must be an integer >= 1, got {v!r}")
-    chain_update = ("integrand",) if loop else ("advance",)
-    loop_acc = None
-    if model.n > 48 if loop_accumulate is None else loop_accumulate:
-        loop_acc = RowAccumulate(reg, prefix, rows_per_call=int(acc_rows))
-        if not loop_acc.ok:
-            if loop_accumulate:
-                raise InputError(f"loop_accumulate: not available for this model ({loop_acc.why})")
-            loop_acc = None
+    loop = levels > 96 if options.loop_chains is None else options.loop_chains
+    update = ("integrand",) if loop else ("advance",)
     functions = {
-        k: reg.kernels[k]
-        for k in ("init", "start", "rebuild_chain", *chain_update)
-        if k in reg.kernels
+        k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *update) if k in reg.kernels
     }
-    chain_loop = ""
+    built = Kernels(reg, functions, {}, loop)
     if loop:
-        chain_loop, block_kernels = chain_loop_c(
+        built.chain_loop, blocks = chain_loop_c(
             reg.kernels["integrand"],
             reg.kernels["advance_chain"],
-            int(chain_block),
+            options.chain_block,
             reg.n_chains,
             reg.levels,
             prefix,
-            prefix.upper(),
+            options.upper,
         )
-        functions.update(block_kernels)
-    if loop_acc is not None:
-        functions.update(loop_acc.functions())
+        functions.update(blocks)
+    built.accumulate = _loop_form(
+        "loop_accumulate",
+        options.loop_accumulate,
+        model.n > 48,
+        lambda: RowAccumulate(reg, prefix, rows_per_call=options.acc_rows),
+    )
+    if built.accumulate is not None:
+        functions.update(built.accumulate.functions())
     else:
         functions["accumulate"] = reg.kernels["accumulate"]
-    block_solve = None
-    if large if loop_solve is None else loop_solve:
-        block_solve = BlockSolve(reg, prefix)
-        if not block_solve.ok:
-            if loop_solve:
-                raise InputError(f"loop_solve: not available for this model ({block_solve.why})")
-            block_solve = None
-    if block_solve is not None:
-        functions.update(block_solve.functions())
+    built.solve = _loop_form(
+        "loop_solve", options.loop_solve, model.n_params > 37, lambda: BlockSolve(reg, prefix)
+    )
+    if built.solve is not None:
+        functions.update(built.solve.functions())
     else:
         functions["solve"] = reg.kernels["solve"]
-    extra_protos = "".join(
-        f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res);\n"
-        for k in functions
-        if k not in _CORE_KERNELS
-    )
-    ctrl_sizes, ctrl_functions = {}, {}
-    if controller is None:
+    built.controller = _controller(model, options)
+    return built
+
+
+def _loop_form(name, asked, large, make):
+    """The loop form ``make()`` if asked for (or, asked ``None``, if ``large``)
+    and applicable; ``asked=True`` and not applicable raises."""
+    if not (large if asked is None else asked):
+        return None
+    form = make()
+    if form.ok:
+        return form
+    if asked:
+        raise InputError(f"{name}: not available for this model ({form.why})")
+    return None
+
+
+def _controller(model, options) -> dict:
+    """The controller's kernels, or ``{}`` when not written."""
+    wanted = options.controller
+    if wanted is None:
         B = model.B
-        controller = B.shape[0] == B.shape[1] and abs(np.linalg.det(B)) > 1e-12
-    if controller:
-        try:
-            ctrl_functions = controller_kernels(model, integrals)
-        except InputError as exc:
-            raise InputError(
-                f"no controller for this model ({exc}); use controller=False"
-            ) from None
-        ctrl_sizes = controller_sizes(model, integrals)
-    kernels = kernel_sources(functions, prefix, precision)
-    ctrl_kernels = kernel_sources(ctrl_functions, prefix, precision) if controller else ""
-    sizes = dict(
+        wanted = B.shape[0] == B.shape[1] and abs(np.linalg.det(B)) > 1e-12
+    if not wanted:
+        return {}
+    try:
+        return controller_kernels(model, options.integrals)
+    except InputError as exc:
+        raise InputError(f"no controller for this model ({exc}); use controller=False") from None
+
+
+def describe(model, settings, options, built, kernels_c, ctrl_c) -> str:
+    """The description a module is generated from: what its hash covers.
+
+    Parameters
+    ----------
+    model : Model
+        The model (its stable key).
+    settings : list of str
+        The estimator's settings, one ``key=value`` line each.
+    options : CodegenOptions
+        The options.
+    built : Kernels
+        The kernels and loop forms used.
+    kernels_c, ctrl_c : str
+        The kernels' C (estimator, controller).
+
+    Returns
+    -------
+    str
+        One line per item, the versions of CasADi and msd_casadi included:
+        the same description always gives the same files.
+    """
+    o = options
+    return "\n".join(
+        [
+            model.key(),
+            *settings,
+            f"precision={o.precision}",
+            f"prefix={o.prefix}",
+            f"solve_every={o.solve_every}",
+            f"min_rcond={o.min_rcond!r}",
+            f"loop_chains={built.loop_chains}",
+            f"loop_accumulate={built.accumulate is not None}",
+            f"chain_block={o.chain_block}",
+            f"loop_solve={built.solve is not None}",
+            f"acc_rows={o.acc_rows}",
+            f"controller={bool(built.controller)}",
+            f"integrals={o.integrals}",
+            ctrl_c,
+            f"casadi={ca.__version__}",
+            f"msd_casadi={__version__}",
+            kernels_c,
+        ]
+    )
+
+
+def _sizes(model, reg, options) -> dict:
+    return dict(
         N_DOF=model.n,
         N_INPUTS=model.n_inputs,
         N_PARAMS=model.n_params,
@@ -363,138 +395,93 @@ def generate(
         N_HIST=reg.depth,
         N_A=reg.A_sparsity.nnz(),
         N_START=reg.n_start,
-        SOLVE_EVERY=int(solve_every),
+        SOLVE_EVERY=options.solve_every,
         FILTER_RATE=repr(reg.filter_rate),
         WEIGHT_POWER=repr(reg.weight_power),
         NU=reg.nu,
         MODULATION=reg.modulation,
     )
-    description = "\n".join(
-        [
-            model.key(),
-            f"nu={extra_integrations}",
-            f"quadrature={quadrature}",
-            f"filter_rate={reg.filter_rate!r}",
-            f"weight_power={reg.weight_power!r}",
-            f"modulation={reg.modulation}",
-            f"precision={precision}",
-            f"prefix={prefix}",
-            f"solve_every={solve_every}",
-            f"min_rcond={min_rcond!r}",
-            f"loop_chains={loop}",
-            f"loop_accumulate={loop_acc is not None}",
-            f"chain_block={chain_block}",
-            f"loop_solve={block_solve is not None}",
-            f"acc_rows={acc_rows}",
-            f"controller={controller}",
-            f"integrals={integrals}",
-            ctrl_kernels,
-            f"casadi={ca.__version__}",
-            f"msd_casadi={__version__}",
-            kernels,
-        ]
-    )
-    digest = hashlib.sha256(description.encode()).hexdigest()[:16]
-    os.makedirs(out_dir, exist_ok=True)
+
+
+def render_files(model, options, built, digest, kernels_c, ctrl_c) -> dict:
+    """The module's files, rendered from ``templates/``.
+
+    Parameters
+    ----------
+    model : Model
+        The model (sizes, parameter names).
+    options : CodegenOptions
+        The options.
+    built : Kernels
+        The kernels and loop forms (:func:`build_kernels`).
+    digest : str
+        The description's hash, written into every file.
+    kernels_c, ctrl_c : str
+        The kernels' C (:func:`~msd_casadi.codegen.kernel_sources`).
+
+    Returns
+    -------
+    dict
+        File name -> text, in the order they are written.
+    """
+    p = options.prefix
     values = dict(
-        p=prefix,
-        P=P,
-        real=real,
+        p=p,
+        P=options.upper,
+        real=options.real,
         digest=digest,
         version=__version__,
         casadi=ca.__version__,
         names=", ".join(model.names),
-        min_rcond=repr(float(min_rcond)),
-        lit="f" if precision == "float" else "",
-        **sizes,
-        **ctrl_sizes,
-        **template_values(prefix),
-        status_codes=status_codes(P),
-        chain_loop=chain_loop,
-        extra_protos=extra_protos,
-        acc_loop=loop_acc.c_code(prefix) if loop_acc is not None else "",
-        solve_loop=block_solve.c_code(prefix) if block_solve is not None else "",
+        min_rcond=repr(options.min_rcond),
+        lit="f" if options.precision == "float" else "",
+        **_sizes(model, built.reg, options),
+        **(controller_sizes(model, options.integrals) if built.controller else {}),
+        **template_values(p),
+        status_codes=status_codes(options.upper),
+        chain_loop=built.chain_loop,
+        extra_protos="".join(
+            f"void {p}_kernel_{k}(const {p}_real **arg, {p}_real **res);\n"
+            for k in built.functions
+            if k not in _CORE_KERNELS
+        ),
+        acc_loop=built.accumulate.c_code(p) if built.accumulate is not None else "",
+        solve_loop=built.solve.c_code(p) if built.solve is not None else "",
     )
     flags = dict(
-        start=bool(reg.n_start),
-        loop_chains=loop,
-        loop_accumulate=loop_acc is not None,
-        loop_solve=block_solve is not None,
-        controller=bool(controller),
+        start=bool(built.reg.n_start),
+        loop_chains=built.loop_chains,
+        loop_accumulate=built.accumulate is not None,
+        loop_solve=built.solve is not None,
+        controller=bool(built.controller),
     )
-    banner = render("banner.in", values)
-    files = {
-        f"{prefix}_config.h": render("config.h.in", values),
-        f"{prefix}_kernels.h": render("kernels.h.in", values, flags),
-        f"{prefix}_estimator.h": render("estimator.h.in", values),
-        f"{prefix}_estimator.c": render("estimator.c.in", values, flags),
-    }
-    if controller:
-        files[f"{prefix}_controller.h"] = render("controller.h.in", values)
-        files[f"{prefix}_controller.c"] = render("controller.c.in", values)
+    names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
+    if built.controller:
+        names += ["controller.h", "controller.c"]
+    files = {f"{p}_{n}": render(f"{n}.in", values, flags) for n in names}
     head = render("kernels.c.in", values)
-    files[f"{prefix}_kernels.c"] = head + kernels
-    if controller:  # a file of its own: the estimator's size stays measurable alone
-        files[f"{prefix}_controller_kernels.c"] = head + ctrl_kernels
-    written = [_write(out_dir, name, banner + text) for name, text in files.items()]
-    return GeneratedModule(
-        directory=os.path.abspath(out_dir),
-        prefix=prefix,
-        precision=precision,
-        files=written,
-        digest=digest,
-        sizes=sizes,
-        functions={**functions, **ctrl_functions},
-    )
+    files[f"{p}_kernels.c"] = head + kernels_c
+    if built.controller:  # a file of its own: the estimator's size stays measurable alone
+        files[f"{p}_controller_kernels.c"] = head + ctrl_c
+    banner = render("banner.in", values)
+    return {name: banner + text for name, text in files.items()}
 
 
 def status_codes(P: str) -> str:
-    """The ``#define <P>_<NAME> <code> /**< doc */`` lines of :class:`msd_casadi.status.Status`,
-    comments aligned (negative codes in parentheses)."""
+    """The ``#define <P>_<NAME> <code> /**< doc */`` lines of
+    :class:`msd_casadi.status.Status`, comments aligned (negative codes in
+    parentheses).
+
+    Parameters
+    ----------
+    P : str
+        The macros' prefix (``MSD``).
+
+    Returns
+    -------
+    str
+        One line per status, each ending with a newline.
+    """
     items = [(f"{m.name} {m.code if m.code >= 0 else f'({m.code})'}", m.doc) for m in Status]
     width = max(len(text) for text, _ in items) + 2
     return "".join(f"#define {P}_{text.ljust(width)}/**< {doc} */\n" for text, doc in items)
-
-
-def _write(out_dir, name, text):
-    path = os.path.join(out_dir, name)
-    with open(path, "w") as fh:
-        fh.write(text)
-    return path
-
-
-def write_vectors(
-    path,
-    t,
-    y,
-    u,
-    window: float | None = None,
-    min_rcond: float = 1e-6,
-    hold: bool = True,
-    **estimator_kw,
-) -> np.ndarray:
-    """Run the Python estimator over a record and write what the C replay
-    test needs: the samples and, per sample, the status and reported
-    estimate, as exact hexadecimal floats.  Returns the reported estimates."""
-    from ..identification import READY, AlgebraicEstimator
-
-    est = AlgebraicEstimator(window=window, min_rcond=min_rcond, hold=hold, **estimator_kw)
-    est.fit(t, y, u)
-    H = est.history_
-    dt = est.dt
-    with open(path, "w") as fh:
-        fh.write(f"msd-vectors 1 {t.size} {y.shape[1]} {u.shape[1]} {est.model.n_params}\n")
-        fh.write(
-            f"{float(dt).hex()} {float(window or 0.0).hex()} {float(min_rcond).hex()} "
-            f"{int(hold)} 1\n"
-        )
-        for k in range(t.size):
-            st = 0 if H["status"][k] == READY else 1
-            th = " ".join("nan" if not np.isfinite(v) else float(v).hex() for v in H["theta"][k])
-            fh.write(
-                " ".join(float(v).hex() for v in y[k])
-                + " "
-                + " ".join(float(v).hex() for v in u[k])
-                + f" {st} {th}\n"
-            )
-    return H["theta"]

@@ -1,0 +1,108 @@
+"""The kernels' C: CasADi's code generator output reduced to plain arithmetic."""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+
+import casadi as ca
+
+__all__ = ["kernel_sources"]
+
+
+def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
+    """C source of kernels (``{name: casadi.Function}``), from CasADi's code
+    generator.
+
+    CasADi writes each Function as ``static int casadi_fN(arg, res, iw, w,
+    mem)`` plus public wrappers and metadata queries.  Only the bodies are
+    kept, renamed ``<prefix>_kernel_<name>(arg, res)``: they use neither
+    ``iw``, ``w`` nor ``mem`` (checked here), and the wrapper always passes
+    every argument, so the generator's null-pointer guards are dropped.
+    Anything else of the generator's found in a body is an error: the
+    output must be plain arithmetic on ``<prefix>_real``.
+    """
+    names = list(functions)
+    with tempfile.TemporaryDirectory() as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)
+        try:
+            cg = ca.CodeGenerator(
+                "kernels.c",
+                {"casadi_real": f"{prefix}_real", "with_export": False, "with_header": False},
+            )
+            for k in names:
+                cg.add(functions[k])
+            cg.generate()
+            text = open("kernels.c").read()
+        finally:
+            os.chdir(cwd)
+    bodies = {}
+    by_name = {fn.name(): k for k, fn in functions.items()}
+    for m in re.finditer(
+        r"/\* (\w+):.*?\*/\nstatic int casadi_f(\d+)\(const casadi_real\*\* arg, "
+        r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n\}\n",
+        text,
+        re.S,
+    ):
+        if m.group(1) in by_name:
+            bodies[by_name[m.group(1)]] = m.group(3)
+    if sorted(bodies) != sorted(names):
+        raise RuntimeError(
+            f"unexpected CasADi code generator output: found kernels {sorted(bodies)}"
+        )
+    out = []
+    helpers = set()
+    for k in names:
+        body = bodies[k]
+        body = re.sub(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0", r"arg[\1][\2]", body)
+        body = re.sub(r"if \(res\[(\d+)\]!=0\) ", "", body)
+        body = re.sub(r"\n\s*return 0;\s*$", "", body)
+        body = body.replace("casadi_real", f"{prefix}_real")
+        for used in re.findall(r"\bcasadi_(\w+)\(", body):
+            helpers.add(used)
+        body = re.sub(r"\bcasadi_(sq|fabs)\(", rf"{prefix}_\1(", body)
+        body = re.sub(r"\bcasadi_nan\b", f"(({prefix}_real)NAN)", body)  # math.h macro
+        if re.search(r"\b(iw|w|mem)\b", body):
+            raise RuntimeError(
+                f"kernel {k} uses CasADi work arrays; the wrapper does not provide them"
+            )
+        if re.search(r"\bcasadi_|arg\[\d+\]\?|res\[\d+\]!=0", body):
+            raise RuntimeError(f"kernel {k} still references CasADi run-time code")
+        if precision == "float":
+            body = _float_literals(body)
+        fn = functions[k]
+        sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
+        doc = (
+            f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
+            f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */"
+        )
+        out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
+    unknown = helpers - {"sq", "fabs"}
+    if unknown:
+        raise RuntimeError(
+            f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide"
+        )
+    head = ""
+    if "sq" in helpers:
+        head += f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n"
+    if "fabs" in helpers:  # no libm
+        head += (
+            f"static {prefix}_real {prefix}_fabs({prefix}_real x) {{ return x < 0 ? -x : x; }}\n"
+        )
+    head += "\n" if head else ""
+    return head + "\n".join(out)
+
+
+_FLOAT_LIT = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(?![\w.])")
+
+
+def _float_literals(body: str) -> str:
+    """Suffix floating-point literals with ``f`` (no double arithmetic);
+    magnitudes beyond the float range become the largest float."""
+
+    def fix(m):
+        return (m.group(1) if float(m.group(1)) < 3.4e38 else "3.40282347e+38") + "f"
+
+    return _FLOAT_LIT.sub(fix, body)

@@ -1,0 +1,157 @@
+"""The options of the C generation: one frozen object, checked once."""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from ..errors import InputError
+
+__all__ = ["CodegenOptions"]
+
+_PREFIX_RE = re.compile(r"[a-z][a-z0-9_]{0,15}")
+
+
+@dataclass(frozen=True)
+class CodegenOptions:
+    """How :func:`~msd_casadi.codegen.generate` writes a C module: everything
+    but the model and the estimator's settings.
+
+    Checked when made (:class:`msd_casadi.InputError` naming the problem);
+    integer fields are stored as ``int``.  The ``None`` defaults choose by
+    the model's size, at the sizes where the loop forms pay (measured on the
+    host, ``codegen/README.md``).
+
+    Parameters
+    ----------
+    precision : {"double", "float"}
+        ``<prefix>_real``.  The float module contains no double-precision
+        operation (literals are suffixed, no libm calls).
+    prefix : str
+        Prefix of every exported symbol and file: a lower-case C identifier
+        of at most 16 characters.
+    solve_every : int
+        Solve the normal equations every K samples (and at window ends);
+        the default 1 matches the Python estimator sample for sample.
+    min_rcond : float
+        Default readiness threshold, in (0, 1) (changeable at run time).
+    loop_chains : bool, optional
+        Update the integral chains in a loop over one generated per-chain
+        kernel instead of one unrolled kernel.  Unrolled is faster while the
+        code fits the instruction cache; the loop keeps the code size
+        independent of the model size.  Default: loop above 96 chain levels
+        in all (above 12 carriages for the chain).
+    chain_block : int
+        With ``loop_chains``: chains per call of the generated chain kernel.
+    loop_accumulate : bool, optional
+        Update the normal equations in a loop over the rows of the regressor
+        instead of one unrolled kernel: row kernels derived from the
+        regressor and from the accumulate kernel's own expression (its scale
+        factor), ``acc_rows`` consecutive rows of one class composed per
+        kernel call; each call adds its rows' terms to the partial sums of
+        the rows before (in row order, as the unrolled kernel adds them) and
+        finishes the entries no later row touches.  Arrays are passed as
+        pointers to contiguous runs or through small buffers, with index
+        tables computed at generation.  Used only if it reproduces the
+        unrolled kernel bit for bit on random inputs (checked at generation)
+        and the rows fall into at most 8 runs of identical rows (the chain:
+        3).  Default: above 48 positions (rows of the regressor; 48 carriages
+        for the chain), where the unrolled kernel no longer fits the
+        instruction cache; ``True`` raises if the structure does not allow it.
+    acc_rows : int
+        With ``loop_accumulate``: rows per kernel call.
+    loop_solve : bool, optional
+        Solve the normal equations by loops over block kernels instead of
+        one straight-line kernel: the same operations (CasADi's LDL^T on its
+        ordering, the substitutions, the pivot figure and residual of
+        ``Regressors._solve_expr``) traced ``q`` pivots at a time, blocks
+        with the same trace sharing one generated kernel, index tables in
+        the C.  Needs a periodic structure (the chain: 3 runs of blocks);
+        checked bit for bit against the straight-line kernel at generation.
+        Blocks are a multiple of the structure's period near 18 pivots.
+        Default: above 37 unknowns (12 carriages for the chain), when the
+        structure allows it; ``True`` raises if it does not.
+    controller : bool, optional
+        Also write ``<prefix>_controller.h/.c``, the GPI controller of
+        :func:`msd_casadi.control.gpi_function` with ``integrals`` integrals
+        of the tracking error.  It needs the positions to be flat outputs
+        (square, invertible B); default: write it when they are.
+    integrals : int
+        Integrals of the tracking error in the controller (>= 1).
+
+    Examples
+    --------
+    >>> from msd_casadi.codegen import CodegenOptions
+    >>> CodegenOptions(precision="float", prefix="axis").real
+    'float'
+    >>> CodegenOptions(prefix="Axis")
+    Traceback (most recent call last):
+    ...
+    msd_casadi.errors.InputError: prefix must be a lower-case C identifier of at most 16 characters, got 'Axis'
+    """
+
+    precision: str = "double"
+    prefix: str = "msd"
+    solve_every: int = 1
+    min_rcond: float = 1e-6
+    loop_chains: bool | None = None
+    chain_block: int = 16
+    loop_accumulate: bool | None = None
+    acc_rows: int = 8
+    loop_solve: bool | None = None
+    controller: bool | None = None
+    integrals: int = 1
+
+    def __post_init__(self):
+        if self.precision not in ("double", "float"):
+            raise InputError(f"precision must be 'double' or 'float', got {self.precision!r}")
+        if not isinstance(self.prefix, str) or not _PREFIX_RE.fullmatch(self.prefix):
+            raise InputError(
+                "prefix must be a lower-case C identifier of at most 16 characters, "
+                f"got {self.prefix!r}"
+            )
+        for name in ("solve_every", "chain_block", "acc_rows", "integrals"):
+            object.__setattr__(self, name, _count(name, getattr(self, name)))
+        try:
+            rcond = float(self.min_rcond)
+        except (TypeError, ValueError):
+            rcond = math.nan
+        if not (math.isfinite(rcond) and 0 < rcond < 1):
+            raise InputError(f"min_rcond must be in (0, 1), got {self.min_rcond!r}")
+        object.__setattr__(self, "min_rcond", rcond)
+        for name in ("loop_chains", "loop_accumulate", "loop_solve", "controller"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not _is_bool(value):
+                raise InputError(f"{name} must be True, False or None, got {value!r}")
+            object.__setattr__(self, name, bool(value))
+
+    @property
+    def real(self) -> str:
+        """The C type of ``<prefix>_real``."""
+        return self.precision
+
+    @property
+    def upper(self) -> str:
+        """The prefix of the macros (``MSD``)."""
+        return self.prefix.upper()
+
+
+def _is_bool(value) -> bool:
+    try:
+        return bool(value in (True, False))
+    except (TypeError, ValueError):  # arrays
+        return False
+
+
+def _count(name, value) -> int:
+    """``value`` as an integer >= 1 (integral floats and bools accepted, as ``int()`` does)."""
+    try:
+        ok = int(value) == value and value >= 1
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
