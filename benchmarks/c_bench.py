@@ -17,16 +17,18 @@ import numpy as np
 import msd_casadi as msd
 from msd_casadi.codegen import (
     M4F_FLAGS,
-    REPO_CODEGEN,
     compile_firmware,
     compile_host,
+    compiler_flags,
     generate,
+    harness_dir,
     run_qemu,
     toolchain_missing,
     write_vectors,
 )
 
-TRACE = REPO_CODEGEN / "tests" / "trace.c"
+TRACE = harness_dir() / "trace.c"
+FLAGS = compiler_flags()  # the flags of the generated C, one place
 
 
 def _trace_ns(mod, rec, tmp, tag, reps=5):
@@ -123,10 +125,9 @@ def c_figures(tab, results, quick):
                     [
                         "arm-none-eabi-gcc",
                         *M4F_FLAGS,
-                        "-std=c99",
+                        *FLAGS["MSD_STD_FLAGS"],
                         "-O2",
-                        "-ffunction-sections",
-                        "-fdata-sections",
+                        *FLAGS["MSD_FIRMWARE_FLAGS"],
                         "-fstack-usage",
                         "-I",
                         mod.directory,
@@ -155,7 +156,7 @@ def c_figures(tab, results, quick):
                 [
                     "arm-none-eabi-gcc",
                     *M4F_FLAGS,
-                    "-std=c99",
+                    *FLAGS["MSD_STD_FLAGS"],
                     "-fno-common",
                     "-I",
                     mod.directory,

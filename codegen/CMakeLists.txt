@@ -6,6 +6,8 @@
 # Firmware (Cortex-M4F, run under QEMU):
 #   cmake -S codegen -B build-fw -DCMAKE_TOOLCHAIN_FILE=codegen/cmake/arm-none-eabi-cortex-m4f.cmake \
 #         -DMSD_MODULE_DIR=<module folder> -DMSD_VECTORS=<file>
+# The C test programs and the compiler flags come from msd_casadi's package data
+# (-DMSD_HARNESS_DIR, default ../msd_casadi/codegen/harness).
 # See codegen/README.md for the options and the figures they report.
 cmake_minimum_required(VERSION 3.16)
 project(msd_codegen LANGUAGES C)
@@ -13,9 +15,21 @@ project(msd_codegen LANGUAGES C)
 if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
     set(CMAKE_BUILD_TYPE RelWithDebInfo CACHE STRING "Build type (default -O2 -g)" FORCE)
 endif()
-set(CMAKE_C_STANDARD 99)
-set(CMAKE_C_STANDARD_REQUIRED ON)
-set(CMAKE_C_EXTENSIONS OFF)       # -std=c99: also no FMA contraction with gcc
+# ------------------------------------------------------------ the harness
+# The C test programs, the firmware start-up and the compiler flags are package
+# data of msd_casadi (msd_casadi.codegen.harness_dir()); by default those of
+# this repository's msd_casadi/.
+set(MSD_HARNESS_DIR "${CMAKE_CURRENT_SOURCE_DIR}/../msd_casadi/codegen/harness" CACHE PATH
+    "Folder of the C test programs and flags: python -c 'import msd_casadi.codegen as c; print(c.harness_dir())'")
+get_filename_component(MSD_HARNESS_DIR "${MSD_HARNESS_DIR}" ABSOLUTE)
+if(NOT EXISTS "${MSD_HARNESS_DIR}/flags.cmake")
+    message(FATAL_ERROR "MSD_HARNESS_DIR=${MSD_HARNESS_DIR} has no flags.cmake: pass "
+                        "-DMSD_HARNESS_DIR=<msd_casadi.codegen.harness_dir()>")
+endif()
+# MSD_STD_FLAGS, MSD_WARNINGS, MSD_M4F_FLAGS, ...: the flags msd_casadi's own
+# builds use (compile_host, compile_firmware), from one file
+include("${MSD_HARNESS_DIR}/flags.cmake")
+add_compile_options(${MSD_STD_FLAGS})   # -std=c99: also no FMA contraction with gcc
 
 # ------------------------------------------------------------ the module
 set(MSD_MODULE_DIR "" CACHE PATH
@@ -51,12 +65,12 @@ file(GLOB MSD_MODULE_SOURCES CONFIGURE_DEPENDS "${MSD_MODULE_DIR}/*.c")
 list(SORT MSD_MODULE_SOURCES)
 message(STATUS "msd module: ${MSD_MODULE_DIR} (prefix ${MSD_PREFIX}, ${precision})")
 
-# MSD_WARNINGS: the test programs; MSD_MODULE_WARNINGS: the module (and the
-# fuzz harness), for float also -Wdouble-promotion: no silent double arithmetic
-set(MSD_WARNINGS -Wall -Wextra -Wpedantic -Werror)
+# MSD_WARNINGS (flags.cmake): the test programs; MSD_MODULE_WARNINGS: the module
+# (and the fuzz harness), for float also MSD_FLOAT_WARNINGS (-Wdouble-promotion:
+# no silent double arithmetic)
 set(MSD_MODULE_WARNINGS ${MSD_WARNINGS})
 if(precision STREQUAL "float")
-    list(APPEND MSD_MODULE_WARNINGS -Wdouble-promotion)
+    list(APPEND MSD_MODULE_WARNINGS ${MSD_FLOAT_WARNINGS})
 endif()
 
 # ------------------------------------------------------------ options
@@ -89,14 +103,12 @@ if(MSD_TARGET STREQUAL "cortex-m4f")
 endif()
 
 if(MSD_SANITIZE)
-    # float-cast-overflow: part of clang's "undefined", not of gcc's
-    set(san -fsanitize=address,undefined,float-cast-overflow -fno-sanitize-recover=all)
-    add_compile_options(${san} -fno-omit-frame-pointer)
-    add_link_options(${san})
+    add_compile_options(${MSD_SANITIZE_FLAGS} -fno-omit-frame-pointer)
+    add_link_options(${MSD_SANITIZE_FLAGS})
 endif()
 
 if(firmware)
-    add_compile_options(-ffunction-sections -fdata-sections)
+    add_compile_options(${MSD_FIRMWARE_FLAGS})
 endif()
 
 enable_testing()
@@ -158,7 +170,7 @@ endfunction()
 if(NOT firmware)
     # -------------------------------------------------------- host tests
     foreach(prog replay trace fuzz_estimator)
-        add_executable(${prog} tests/${prog}.c)
+        add_executable(${prog} "${MSD_HARNESS_DIR}/${prog}.c")
         target_link_libraries(${prog} PRIVATE msd_module ${libm})
         target_compile_options(${prog} PRIVATE ${MSD_WARNINGS})
     endforeach()
@@ -184,13 +196,12 @@ if(NOT firmware)
                                 "not ${CMAKE_C_COMPILER_ID}")
         endif()
         # the module compiled again, instrumented for coverage
-        add_executable(fuzz_libfuzzer tests/fuzz_estimator.c ${MSD_MODULE_SOURCES})
+        add_executable(fuzz_libfuzzer "${MSD_HARNESS_DIR}/fuzz_estimator.c" ${MSD_MODULE_SOURCES})
         target_include_directories(fuzz_libfuzzer PRIVATE "${MSD_MODULE_DIR}")
         target_compile_definitions(fuzz_libfuzzer PRIVATE MSD_LIBFUZZER)
         target_compile_options(fuzz_libfuzzer PRIVATE ${MSD_MODULE_WARNINGS}
-                               -fsanitize=fuzzer,address,undefined,float-cast-overflow
-                               -fno-sanitize-recover=all -fno-omit-frame-pointer)
-        target_link_options(fuzz_libfuzzer PRIVATE -fsanitize=fuzzer,address,undefined,float-cast-overflow)
+                               ${MSD_LIBFUZZER_FLAGS} -fno-omit-frame-pointer)
+        target_link_options(fuzz_libfuzzer PRIVATE ${MSD_LIBFUZZER_FLAGS})
         target_link_libraries(fuzz_libfuzzer PRIVATE ${libm})
         file(MAKE_DIRECTORY "${CMAKE_CURRENT_BINARY_DIR}/libfuzzer")
         add_test(NAME libfuzzer COMMAND fuzz_libfuzzer -runs=${MSD_LIBFUZZER_RUNS} -seed=1
@@ -201,7 +212,7 @@ if(NOT firmware)
 endif()
 
 # ------------------------------------------------------------ firmware
-set(fw_dir "${CMAKE_CURRENT_SOURCE_DIR}/firmware")
+set(fw_dir "${MSD_HARNESS_DIR}/firmware")
 set(fw_script "${fw_dir}/mps2_an386.ld")
 
 # sizeof(<prefix>_estimator_t) on the target, read back with nm -S
@@ -233,13 +244,12 @@ if(n_vectors GREATER 1)
     list(GET vectors 0 vectors)
 endif()
 
-add_executable(fw_replay tests/replay.c "${fw_dir}/main.c" "${fw_dir}/startup.c")
+add_executable(fw_replay "${MSD_HARNESS_DIR}/replay.c" "${fw_dir}/main.c" "${fw_dir}/startup.c")
 set_target_properties(fw_replay PROPERTIES SUFFIX ".elf" LINK_DEPENDS "${fw_script}")
 target_compile_options(fw_replay PRIVATE ${MSD_WARNINGS})
-target_compile_definitions(fw_replay PRIVATE MSD_FIRMWARE MSD_COUNT_INSTRUCTIONS
+target_compile_definitions(fw_replay PRIVATE ${MSD_FIRMWARE_DEFINES}
                            "MSD_VECTORS=\"${vectors}\"" "MSD_TOLERANCE=${MSD_REPLAY_TOLERANCE}")
-target_link_options(fw_replay PRIVATE "-T${fw_script}" -nostartfiles --specs=nano.specs
-                    --specs=rdimon.specs -u _printf_float -Wl,--gc-sections
+target_link_options(fw_replay PRIVATE "-T${fw_script}" ${MSD_FIRMWARE_LINK_FLAGS}
                     "-Wl,-Map=${CMAKE_CURRENT_BINARY_DIR}/fw_replay.map")
 target_link_libraries(fw_replay PRIVATE msd_module m)
 
@@ -249,8 +259,6 @@ if(NOT MSD_QEMU)
                     "fw_replay.elf is built but the fw_replay test is not added")
     return()
 endif()
-add_test(NAME fw_replay COMMAND "${MSD_QEMU}" -M mps2-an386 -nographic -monitor none -serial none
-         -semihosting-config enable=on,target=native -icount shift=0
-         -kernel $<TARGET_FILE:fw_replay>)
+add_test(NAME fw_replay COMMAND "${MSD_QEMU}" ${MSD_QEMU_ARGS} -kernel $<TARGET_FILE:fw_replay>)
 msd_replay_test(fw_replay "firmware replay exit [01]")
 set_tests_properties(fw_replay PROPERTIES TIMEOUT 600)

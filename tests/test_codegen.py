@@ -24,7 +24,13 @@ import numpy as np
 import pytest
 
 from msd_casadi import BENCHMARK_THETA, GROUND, Element, Topology, chain, multisine, simulate
-from msd_casadi.codegen import generate, write_vectors
+from msd_casadi.codegen import (
+    FLOAT_WARNINGS,
+    M4F_FLAGS,
+    STRICT_FLAGS,
+    generate,
+    write_vectors,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -347,11 +353,7 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
     run(
         [
             "gcc",
-            "-std=c99",
-            "-Wall",
-            "-Wextra",
-            "-Wpedantic",
-            "-Werror",
+            *STRICT_FLAGS,
             f"-I{abc.directory}",
             f"-I{modules['double'].directory}",
             main,
@@ -382,16 +384,12 @@ def test_no_error_directive_in_any_generated_file(work, modules):
     require_tools("gcc", packages="gcc")
     for directory in variants:
         config = next(Path(directory).glob("*_config.h")).read_text()
-        extra = ["-Wdouble-promotion"] if "typedef float" in config else []
+        extra = FLOAT_WARNINGS if "typedef float" in config else []
         for src in sorted(Path(directory).glob("*.c")):
             run(
                 [
                     "gcc",
-                    "-std=c99",
-                    "-Wall",
-                    "-Wextra",
-                    "-Wpedantic",
-                    "-Werror",
+                    *STRICT_FLAGS,
                     *extra,
                     "-O1",
                     "-c",
@@ -500,7 +498,8 @@ def test_float_module_within_documented_bound_of_double_on_60s(builds, long_reco
     b_f = host_build(builds, "gcc", "float")
     b_d = host_build(builds, "gcc", "double")
     flags = (b_f.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
-    assert "-Wdouble-promotion" in flags and "-Werror" in flags and "-std=c99" in flags
+    # the CMake project's flags are the package's (harness/flags.cmake)
+    assert all(f in flags.split() for f in [*STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     est_f, est_d = _trace(b_f, long_record), _trace(b_d, long_record)
     ends = list(range(WINDOW_END_STEPS, 600001, WINDOW_END_STEPS))  # 120 windows of 0.5 s
     assert all(k in est_f and k in est_d for k in ends)
@@ -571,6 +570,8 @@ def test_firmware_double_is_bit_identical_to_python(firmware):
 
 def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     b = firmware("float")
+    flags = (b.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text().split()
+    assert all(f in flags for f in [*M4F_FLAGS, *STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     out = b.check("fw_replay")
     # The float firmware is built with FMA contraction (VFMA.F32) and the host
     # float build is not, so they round differently: they must agree with

@@ -15,10 +15,10 @@ import pytest
 
 import msd_casadi as msd
 from msd_casadi.codegen import (
-    REPO_CODEGEN,
     STRICT_FLAGS,
     compile_host,
     generate,
+    harness_dir,
     host_compiler,
     reference_segment_function,
     write_controller_vectors,
@@ -26,7 +26,7 @@ from msd_casadi.codegen import (
 from msd_casadi.control import gpi_gains
 from msd_casadi.plant import Reference, psi
 
-REPLAY = REPO_CODEGEN / "tests" / "controller_replay.c"
+REPLAY = harness_dir() / "controller_replay.c"
 
 
 @pytest.fixture(scope="module")

@@ -19,9 +19,15 @@ set(CMAKE_ASM_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}gcc")
 # linker script are given: check the compiler with a static library.
 set(CMAKE_TRY_COMPILE_TARGET_TYPE STATIC_LIBRARY)
 
-# -ffp-contract=fast: a*b + c as one VFMA.F32 (the float build; the FPU has no
-# double, so the software double build is unchanged and stays bit-identical)
-set(MSD_CPU_FLAGS "-mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard -ffp-contract=fast")
+# The CPU flags, MSD_M4F_FLAGS, from the flags file msd_casadi's own firmware
+# build uses too (harness/flags.cmake; MSD_HARNESS_DIR as for CMakeLists.txt,
+# passed on to CMake's try_compile projects, which read this file again)
+if(NOT MSD_HARNESS_DIR)
+    set(MSD_HARNESS_DIR "${CMAKE_CURRENT_LIST_DIR}/../../msd_casadi/codegen/harness")
+endif()
+list(APPEND CMAKE_TRY_COMPILE_PLATFORM_VARIABLES MSD_HARNESS_DIR)
+include("${MSD_HARNESS_DIR}/flags.cmake")
+string(REPLACE ";" " " MSD_CPU_FLAGS "${MSD_M4F_FLAGS}")
 set(CMAKE_C_FLAGS_INIT "${MSD_CPU_FLAGS}")
 
 # Programs (qemu-system-arm) from the host; headers and libraries only

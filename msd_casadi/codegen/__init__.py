@@ -2,11 +2,13 @@
 controller's) CasADi Functions, and the helpers that build and run it."""
 
 from ._build import (
+    FLOAT_WARNINGS,
     M4F_FLAGS,
-    REPO_CODEGEN,
     STRICT_FLAGS,
     compile_firmware,
     compile_host,
+    compiler_flags,
+    harness_dir,
     host_compiler,
     run_qemu,
     toolchain_missing,
@@ -19,11 +21,13 @@ from ._options import CodegenOptions
 from ._vectors import write_controller_vectors, write_vectors
 
 __all__ = [
+    "FLOAT_WARNINGS",
     "M4F_FLAGS",
-    "REPO_CODEGEN",
     "STRICT_FLAGS",
     "compile_firmware",
     "compile_host",
+    "compiler_flags",
+    "harness_dir",
     "host_compiler",
     "run_qemu",
     "toolchain_missing",
