@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _tools import require, require_tools
 
 from msd_casadi import BENCHMARK_THETA, GROUND, Element, Topology, chain, multisine, simulate
 from msd_casadi.codegen import (
@@ -43,21 +44,6 @@ WINDOW_END_STEPS = 5000  # 0.5 s windows at 10 kHz in the long-record test
 
 
 # ------------------------------------------------------------------ tools
-
-
-def require(ok: bool, what: str, packages: str):
-    """Skip (fail when ``CI`` is set) unless ``ok``."""
-    if ok:
-        return
-    msg = f"{what}; to run this test install {packages} (Debian/Ubuntu package names)"
-    if os.environ.get("CI"):
-        pytest.fail(f"{msg} -- CI is set, so this test must run, not skip", pytrace=False)
-    pytest.skip(msg)
-
-
-def require_tools(*tools: str, packages: str):
-    missing = [t for t in tools if shutil.which(t) is None]
-    require(not missing, f"{', '.join(missing)} not found", packages)
 
 
 def run(args, cwd=None, timeout=600, check=True, env=None) -> subprocess.CompletedProcess:
@@ -237,6 +223,13 @@ def replay_summary(out: str) -> dict:
         max_rel_err=float(m.group(4)),
         line=m.group(0),
     )
+
+
+def well_conditioned(out: str) -> dict:
+    """The replay's second line: estimates of solves with rcond >= 1e-2."""
+    m = re.search(r"well_conditioned (\d+) max_rel_err (\S+) \(rcond >= 0\.01\)", out)
+    assert m, f"no well_conditioned line in:\n{out}"
+    return dict(count=int(m.group(1)), max_rel_err=float(m.group(2)), line=m.group(0))
 
 
 def report_figures(out: str) -> dict:
@@ -556,15 +549,28 @@ def _instructions(out: str):
     return int(m.group(1)), int(m.group(2))
 
 
-def test_firmware_double_is_bit_identical_to_python(firmware):
+def test_firmware_double_matches_python_to_round_off(firmware):
     b = firmware("double")
     out = b.check("fw_replay")
     s = replay_summary(out)
     assert s["samples"] == 10001 and s["mismatches"] == 0
-    assert s["max_rel_err"] <= 1e-12  # measured: 0 (software double, -std=c99)
+    # Measured 4.1e-15, not 0: the software double of the emulated M4F (libgcc
+    # 12.2.1 under QEMU 7.2) rounds 1.0 - 0x1.f5383141ff42ep-33 one ulp low
+    # (0x3fefffffffe0ac7c; x86-64 and exact rounding give ...7d; b - 1.0 is
+    # right).  That subtraction first happens at sample 4060, in the Taylor
+    # polynomial of e^(-l tau) of a force chain; 280 of 9760 estimates then
+    # differ from Python's by a few ulps.  The inputs parse identically.
+    assert s["max_rel_err"] <= 1e-12
     mean, most = _instructions(out)
     print(f"double on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean > 10_000  # software double: measured ~112,700
+    # Measured: mean 167,921-167,922, max 171,480-171,520 (two builds; QEMU's
+    # -icount is exact, the start-up's SysTick reads it to within 40
+    # instructions).  Nearly all of it is libgcc's software double, so the
+    # figure moves with the toolchain by a few percent; a change of the
+    # arithmetic per sample (another chain per signal, a second solve, a loop
+    # form chosen) moves it by far more than the +-10 % allowed here.
+    assert 151_000 <= mean <= 185_000
+    assert most <= 1.1 * mean  # no sample much dearer than the rest (one window)
     fig = report_figures(b.check("firmware_report"))
     print(f"double module: flash {fig['flash']} B, state {fig['state']} B, stack {fig['stack']} B")
 
@@ -576,21 +582,38 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     out = b.check("fw_replay")
     # The float firmware is built with FMA contraction (VFMA.F32) and the host
     # float build is not, so they round differently: they must agree with
-    # Python's double estimates equally well, not to the bit.  Measured on the
-    # 1 s vectors (no window, time scale 1 s): status differences from Python
-    # 235 (firmware) vs 236 (host) out of 10001 samples; largest relative
-    # difference 20 vs 32 (the float estimate right after readiness, still
-    # ill conditioned, dominates it).  (Without
-    # -ffp-contract=fast the two are bit-identical.)
+    # Python's double estimates equally well, not to the bit.  (Without
+    # -ffp-contract=fast the two are bit-identical.)  Measured on the 1 s
+    # vectors (one window): status differences from Python 235 (firmware) vs
+    # 236 (host) of 10001 samples.
+    #
+    # The largest relative difference over all samples, 20 (firmware) and 32
+    # (host), says nothing about float: it is the estimate right after
+    # readiness, whose rounding is amplified by 1/rcond (rcond ~3e-6 at the
+    # default threshold 1e-6; the measured error times Python's rcond stays
+    # within 5e-6..1.2e-3 while the error itself spans 5e-4..32).  Compared
+    # instead: the estimates of well-conditioned solves (rcond >= 1e-2, from
+    # sample ~1100 on): measured 1.92e-3 (firmware) and 2.38e-3 (host) over
+    # 8213 samples.  What float justifies there: the normal equations sum
+    # ~1e3-1e4 products per entry, rounding ~k eps_f (eps_f = 6e-8) relative,
+    # amplified by up to 1/rcond = 100: ~1100 * 6e-8 * 100 = 6.6e-3 at the
+    # first such sample.  The bound, 5e-3, is about 2x the measured figures;
+    # a regression of the time scaling or the accumulation gives 10-1000x.
     host = host_build(builds, "gcc", "float")
     fw_s, host_s = replay_summary(out), replay_summary(host.output("replay_plain"))
-    print(f"float firmware: {fw_s['line']}\nfloat host:     {host_s['line']}")
+    fw_w, host_w = well_conditioned(out), well_conditioned(host.output("replay_plain"))
+    print(f"float firmware: {fw_s['line']}, {fw_w['line']}")
+    print(f"float host:     {host_s['line']}, {host_w['line']}")
     assert fw_s["samples"] == host_s["samples"] == 10001
     assert abs(fw_s["mismatches"] - host_s["mismatches"]) <= 0.02 * host_s["mismatches"] + 2
-    assert fw_s["max_rel_err"] <= 3 * host_s["max_rel_err"]
+    assert min(fw_w["count"], host_w["count"]) >= 8000  # of 9760 compared
+    assert abs(fw_w["count"] - host_w["count"]) <= 0.01 * host_w["count"]
+    assert host_w["max_rel_err"] <= 5e-3 and fw_w["max_rel_err"] <= 5e-3
+    assert fw_w["max_rel_err"] <= 1.5 * host_w["max_rel_err"]  # FMA: no worse than the host
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean <= 3000  # measured: 2760 (max 2800), default estimator
+    # measured: mean 2760, max 2800 (default estimator; 3,303 without FMA)
+    assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(

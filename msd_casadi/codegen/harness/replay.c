@@ -5,7 +5,14 @@
  *   replay VECTORS [TOLERANCE]
  *
  * Prints one summary line; exits 0 when every status matches and the
- * largest relative difference is within TOLERANCE (default 1e-12).
+ * largest relative difference is within TOLERANCE (default 1e-12).  A
+ * second line gives the largest relative difference over the samples whose
+ * reported estimate is that of the last solve and that solve was well
+ * conditioned (rcond >= REPLAY_WELL_RCOND): right after
+ * readiness a float module's estimate carries its rounding amplified by
+ * 1/rcond (up to ~1e6 at the default readiness threshold), so the overall
+ * maximum says little about float; this one says how well it does once the
+ * data determine the parameters.
  * Built for the host and, with MSD_COUNT_INSTRUCTIONS, for the Cortex-M
  * firmware under QEMU (file access through semihosting). */
 #include <math.h>
@@ -18,6 +25,8 @@
 #ifdef MSD_COUNT_INSTRUCTIONS
 unsigned long fw_counter(void);          /* provided by the firmware start-up */
 #endif
+
+#define REPLAY_WELL_RCOND 1e-2
 
 static int read_real(FILE *f, double *out)
 {
@@ -39,9 +48,9 @@ int replay_run(const char *path, double tol)
 {
     static msd_estimator_t est;
     FILE *f;
-    long n_samples, k, mismatches = 0, compared = 0;
-    int n, m, p, hold, solve_every, i, status, expect;
-    double dt, window, min_rcond, worst = 0.0, v;
+    long n_samples, k, mismatches = 0, compared = 0, well = 0;
+    int n, m, p, hold, solve_every, i, status, expect, conditioned;
+    double dt, window, min_rcond, worst = 0.0, worst_well = 0.0, v;
     msd_real y[MSD_N_DOF], u[MSD_N_INPUTS], theta[MSD_N_PARAMS];
     double ref[MSD_N_PARAMS];
 #ifdef MSD_COUNT_INSTRUCTIONS
@@ -114,18 +123,27 @@ int replay_run(const char *path, double tol)
                 mismatches += 1;
                 continue;
             }
+            /* the reported estimate is the last solve's, and that was well conditioned */
+            conditioned = (double)msd_estimator_rcond(&est) >= REPLAY_WELL_RCOND
+                          && !(est.have_last && est.hold);
             for (i = 0; i < p; ++i) {
                 double d = fabs((double)theta[i] - ref[i]) / fabs(ref[i]);
                 if (!(d <= worst)) {
                     worst = d;          /* NaN propagates as failure */
                 }
+                if (conditioned && !(d <= worst_well)) {
+                    worst_well = d;
+                }
             }
             compared += 1;
+            well += conditioned;
         }
     }
     fclose(f);
     printf("samples %ld compared %ld status_mismatches %ld max_rel_err %.3e\n",
            n_samples, compared, mismatches, worst);
+    printf("well_conditioned %ld max_rel_err %.3e (rcond >= %g)\n", well, worst_well,
+           REPLAY_WELL_RCOND);
 #ifdef MSD_COUNT_INSTRUCTIONS
     printf("instructions_per_update mean %lu max %lu\n",
            counted ? total / counted : 0UL, most);
