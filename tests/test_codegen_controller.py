@@ -4,6 +4,8 @@ The vectors come from msd_casadi.control's Functions driven by the
 independent Python reference (msd_casadi.plant.Reference); the C side
 evaluates its reference with the generated segment kernel.  Double must
 agree to round-off (it is bit for bit today).
+
+A missing compiler skips, or fails when ``CI`` is set (``tests/_tools.py``).
 """
 
 import shutil
@@ -12,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _tools import require, require_tools
 
 import msd_casadi as msd
 from msd_casadi.codegen import (
@@ -31,8 +34,7 @@ REPLAY = harness_dir() / "controller_replay.c"
 
 @pytest.fixture(scope="module")
 def vectors(tmp_path_factory):
-    if host_compiler() is None:
-        pytest.skip("no C compiler: install gcc or clang")
+    require(host_compiler() is not None, "no C compiler found", "gcc")
     tmp = tmp_path_factory.mktemp("ctrl")
     gains = gpi_gains(zeta=0.8, omega_n=60.0, real_pole=60.0, n=6)
     ref = Reference(np.zeros(6), [[(0.01, 0.05, 1e-3), (0.06, 0.09, -5e-4)]] * 6)
@@ -55,8 +57,7 @@ def vectors(tmp_path_factory):
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 def test_controller_c_matches_functions(vectors, cc):
-    if shutil.which(cc) is None:
-        pytest.skip(f"{cc} not installed")
+    require_tools(cc, packages=cc)
     tmp, path = vectors
     mod = generate(dof=6, out_dir=str(tmp / f"mod_{cc}"))
     exe = compile_host(mod, [REPLAY], tmp / f"replay_{cc}", cc=shutil.which(cc))
