@@ -306,6 +306,50 @@ def test_config_header_status_codes_are_the_status_enum(modules):
     assert codes == {m.name: (m.code, m.doc) for m in Status}
 
 
+def test_template_renderer_substitutes_keeps_blocks_and_refuses_unknown_names():
+    from msd_casadi.codegen._render import render_text
+
+    text = (
+        "@# a comment\nint @p@_x;\n@lines@\n@if a\nA\n@if not b\nnot b\n@end\n@else\nnot a\n@end\n"
+    )
+    assert (
+        render_text(text, {"p": "msd", "lines": ""}, {"a": 1, "b": 0}) == "int msd_x;\nA\nnot b\n"
+    )
+    assert (
+        render_text(text, {"p": "q", "lines": "x\ny"}, {"a": 0, "b": 1})
+        == "int q_x;\nx\ny\nnot a\n"
+    )
+    for bad, err in [
+        ("@nope@\n", KeyError),
+        ("@if nope\n@end\n", KeyError),
+        ("@if a\n", ValueError),
+        ("@end\n", ValueError),
+        ("a @ b\n", ValueError),
+    ]:
+        with pytest.raises(err):
+            render_text(bad, {}, {"a": True}, "t")
+
+
+def test_public_functions_have_numpydoc_sections_and_their_examples_run():
+    import doctest
+    import inspect
+
+    import msd_casadi.codegen as cg
+    from msd_casadi.codegen import _generate, _options
+
+    for name in cg.__all__:
+        obj = getattr(cg, name)
+        if not inspect.isfunction(obj):
+            continue
+        doc = inspect.getdoc(obj) or ""
+        if inspect.signature(obj).parameters:
+            assert "Parameters\n----------" in doc, f"{name}: no Parameters section"
+        assert "Returns\n-------" in doc, f"{name}: no Returns section"
+    for mod in (_generate, _options):
+        res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+        assert res.attempted > 0 and res.failed == 0, mod.__name__
+
+
 def _defined_symbols(nm: str, lib: Path):
     out = run([nm, "--defined-only", lib]).stdout
     return re.findall(r"^[0-9a-fA-F]+ ([A-Za-z]) (\S+)$", out, re.M)

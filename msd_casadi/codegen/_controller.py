@@ -20,9 +20,16 @@ MAX_SEGMENTS = 8
 
 
 def reference_segment_function() -> ca.Function:
-    """``msd_ref_segment(t, t_start, t_end, delta) -> r, dr, ddr``: the
-    increment ``delta * psi(s)``, ``s = (t - t_start) / (t_end - t_start)``
-    clipped to [0, 1], and its first two time derivatives."""
+    """The reference-segment kernel of the controller module.
+
+    Returns
+    -------
+    casadi.Function
+        ``msd_kernel_ref_segment(t, t_start, t_end, delta) -> r, dr, ddr``:
+        the increment ``delta * psi(s)``, ``s = (t - t_start) / (t_end -
+        t_start)`` clipped to [0, 1], and its first two time derivatives
+        (``psi``: :data:`msd_casadi.plant.PSI`, by Horner's rule).
+    """
     t, t0, t1, d = (ca.SX.sym(nm) for nm in ("t", "t_start", "t_end", "delta"))
     T = t1 - t0
     s = (t - t0) / T
@@ -50,6 +57,27 @@ def reference_segment_function() -> ca.Function:
 
 
 def controller_kernels(model, integrals: int = 1) -> dict:
+    """The kernels of the controller module.
+
+    Parameters
+    ----------
+    model : Model
+        The model; its positions must be flat outputs (square, invertible B).
+    integrals : int
+        Integrals of the tracking error.
+
+    Returns
+    -------
+    dict
+        ``gpi_step``, ``gpi_transfer`` (:func:`msd_casadi.control.gpi_function`,
+        :func:`msd_casadi.control.gpi_transfer_function`) and ``ref_segment``
+        (:func:`reference_segment_function`), as CasADi Functions.
+
+    Raises
+    ------
+    msd_casadi.InputError
+        The model's positions are not flat outputs.
+    """
     return {
         "gpi_step": gpi_function(model, integrals),
         "gpi_transfer": gpi_transfer_function(model, integrals),
@@ -58,6 +86,21 @@ def controller_kernels(model, integrals: int = 1) -> dict:
 
 
 def controller_sizes(model, integrals: int = 1) -> dict:
+    """The sizes of ``<prefix>_controller.h``.
+
+    Parameters
+    ----------
+    model : Model
+        The model (flat outputs).
+    integrals : int
+        Integrals of the tracking error.
+
+    Returns
+    -------
+    dict
+        ``CTRL_N_XI`` (controller states), ``CTRL_ORDER`` (``integrals + 2``),
+        ``CTRL_N_GAINS`` and ``MAX_SEGMENTS`` (reference segments per channel).
+    """
     step = gpi_function(model, integrals)
     return dict(
         CTRL_N_XI=step.nnz_in(0),

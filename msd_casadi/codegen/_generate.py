@@ -169,7 +169,8 @@ def generate(
     --------
     >>> import os, tempfile
     >>> from msd_casadi.codegen import generate
-    >>> mod = generate(dof=2, out_dir=tempfile.mkdtemp(), precision="float")
+    >>> with tempfile.TemporaryDirectory() as out:
+    ...     mod = generate(dof=2, out_dir=out, precision="float")
     >>> mod.sizes["N_PARAMS"], sorted(os.path.basename(f) for f in mod.sources)
     (7, ['msd_controller.c', 'msd_controller_kernels.c', 'msd_estimator.c', 'msd_kernels.c'])
     """

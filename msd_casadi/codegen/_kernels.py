@@ -22,6 +22,26 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
     every argument, so the generator's null-pointer guards are dropped.
     Anything else of the generator's found in a body is an error: the
     output must be plain arithmetic on ``<prefix>_real``.
+
+    Parameters
+    ----------
+    functions : dict
+        Kernel name -> CasADi Function (SX, no work arrays).
+    prefix : str
+        Prefix of the C symbols (``<prefix>_kernel_<name>``, ``<prefix>_real``).
+    precision : {"double", "float"}
+        For float, literals are suffixed ``f`` (no double arithmetic).
+
+    Returns
+    -------
+    str
+        The kernels' C, each preceded by a comment of its inputs and outputs.
+
+    Raises
+    ------
+    RuntimeError
+        CasADi's output is not what this reduction expects (work arrays,
+        helpers it does not provide, a kernel not found).
     """
     names = list(functions)
     with tempfile.TemporaryDirectory() as tmp:

@@ -55,9 +55,23 @@ def _per_chain(name: str) -> bool:
 
 
 def chain_block(advance_chain: ca.Function, B: int, name: str) -> ca.Function:
-    """``advance_chain`` on ``B`` consecutive chains: per-chain inputs and
-    outputs stacked (contiguous in the estimator's arrays), scalar inputs
-    (``h``, ...) shared."""
+    """``advance_chain`` on ``B`` consecutive chains.
+
+    Parameters
+    ----------
+    advance_chain : casadi.Function
+        The per-chain kernel of :attr:`Regressors.kernels`.
+    B : int
+        Chains per call.
+    name : str
+        Name of the new Function (its C symbol).
+
+    Returns
+    -------
+    casadi.Function
+        Per-chain inputs and outputs stacked (contiguous in the estimator's
+        arrays), scalar inputs (``h``, ...) shared.
+    """
     ins, calls = [], [[] for _ in range(B)]
     for i, nm in enumerate(advance_chain.name_in()):
         k = advance_chain.nnz_in(i)
@@ -96,6 +110,19 @@ class RowAccumulate:
     ``classes``: per class the kernel ``fn`` and per call its index tables
     ``tin``/``tout`` (arrays z, x, u, G, A, b, c / G, A_next, b_next,
     c_next; G holds partial sums carried to later rows).
+
+    Parameters
+    ----------
+    reg : Regressors
+        The regressors (``regressor``, the ``accumulate`` kernel).
+    prefix : str
+        Prefix of the C symbols.
+    max_runs : int
+        Most runs of identical rows accepted (else: no periodic structure).
+    check : int
+        Random inputs the loop is checked on, bit for bit.
+    rows_per_call : int
+        Consecutive rows of one class composed into one kernel.
     """
 
     def __init__(
@@ -616,6 +643,21 @@ class BlockSolve:
     checked against ``reg.kernels["solve"]`` bit for bit on random inputs at
     generation; if it differs (e.g. ``_solve_expr`` changed), ``ok`` is
     False and the straight-line kernel is kept.
+
+    Parameters
+    ----------
+    reg : Regressors
+        The regressors (``A_sparsity``, the ``solve`` kernel).
+    prefix : str
+        Prefix of the C symbols.
+    max_runs : int
+        Most runs of identical blocks accepted (else: no periodic structure).
+    periods : iterable of int
+        Block sizes tried for the structure's period.
+    check : int
+        Random systems the trace is checked on.
+    target : int
+        Pivots per block aimed at (a multiple of the period).
     """
 
     ARRAYS = ("A", "b", "LT", "D", "W", "ST")

@@ -23,7 +23,7 @@ import re
 from functools import cache
 from importlib import resources
 
-__all__ = ["render", "template"]
+__all__ = ["render", "render_text", "template"]
 
 _NAME = re.compile(r"@([A-Za-z_]\w*)@")
 _DIRECTIVE = re.compile(r"@(if|else|end)\b\s*(not\s+)?(\w*)\s*$")
@@ -38,10 +38,15 @@ def template(name: str) -> str:
 def render(name: str, values: dict | None = None, flags: dict | None = None) -> str:
     """Render the template ``name`` with ``values`` (placeholders) and ``flags``
     (optional blocks)."""
+    return render_text(template(name), values, flags, f"templates/{name}")
+
+
+def render_text(text: str, values: dict | None = None, flags: dict | None = None, source="") -> str:
+    """Render template ``text`` (``source`` names it in error messages)."""
     values, flags = values or {}, flags or {}
     out, keep = [], [True]  # keep: one entry per open block, and the file itself
-    for number, line in enumerate(template(name).splitlines(keepends=True), 1):
-        where = f"templates/{name}:{number}"
+    for number, line in enumerate(text.splitlines(keepends=True), 1):
+        where = f"{source}:{number}"
         if line.startswith("@#"):
             continue
         m = _DIRECTIVE.fullmatch(line.rstrip("\n"))
@@ -60,7 +65,7 @@ def render(name: str, values: dict | None = None, flags: dict | None = None) -> 
             raise ValueError(f"{where}: stray '@' in {line!r}")
         out.append(text)
     if len(keep) != 1:
-        raise ValueError(f"templates/{name}: {len(keep) - 1} @if block(s) not closed")
+        raise ValueError(f"{source}: {len(keep) - 1} @if block(s) not closed")
     return "".join(out)
 
 
