@@ -43,6 +43,36 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
         CasADi's output is not what this reduction expects (work arrays,
         helpers it does not provide, a kernel not found).
     """
+    bodies = _casadi_bodies(functions, prefix)
+    out, helpers = [], set()
+    for k, fn in functions.items():
+        body = _plain_body(k, bodies[k], prefix, helpers)
+        if precision == "float":
+            body = _float_literals(body)
+        sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
+        doc = (
+            f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
+            f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */"
+        )
+        out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
+    unknown = helpers - {"sq", "fabs"}
+    if unknown:
+        raise RuntimeError(
+            f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide"
+        )
+    head = ""
+    if "sq" in helpers:
+        head += f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n"
+    if "fabs" in helpers:  # no libm
+        head += (
+            f"static {prefix}_real {prefix}_fabs({prefix}_real x) {{ return x < 0 ? -x : x; }}\n"
+        )
+    head += "\n" if head else ""
+    return head + "\n".join(out)
+
+
+def _casadi_bodies(functions: dict, prefix: str) -> dict:
+    """Kernel name -> body of its ``casadi_fN`` as CasADi's generator writes it."""
     names = list(functions)
     with tempfile.TemporaryDirectory() as tmp:
         cwd = os.getcwd()
@@ -72,47 +102,24 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
         raise RuntimeError(
             f"unexpected CasADi code generator output: found kernels {sorted(bodies)}"
         )
-    out = []
-    helpers = set()
-    for k in names:
-        body = bodies[k]
-        body = re.sub(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0", r"arg[\1][\2]", body)
-        body = re.sub(r"if \(res\[(\d+)\]!=0\) ", "", body)
-        body = re.sub(r"\n\s*return 0;\s*$", "", body)
-        body = body.replace("casadi_real", f"{prefix}_real")
-        for used in re.findall(r"\bcasadi_(\w+)\(", body):
-            helpers.add(used)
-        body = re.sub(r"\bcasadi_(sq|fabs)\(", rf"{prefix}_\1(", body)
-        body = re.sub(r"\bcasadi_nan\b", f"(({prefix}_real)NAN)", body)  # math.h macro
-        if re.search(r"\b(iw|w|mem)\b", body):
-            raise RuntimeError(
-                f"kernel {k} uses CasADi work arrays; the wrapper does not provide them"
-            )
-        if re.search(r"\bcasadi_|arg\[\d+\]\?|res\[\d+\]!=0", body):
-            raise RuntimeError(f"kernel {k} still references CasADi run-time code")
-        if precision == "float":
-            body = _float_literals(body)
-        fn = functions[k]
-        sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
-        doc = (
-            f"/* {fn.name()}: ({', '.join(f'{n}[{fn.nnz_in(i)}]' for i, n in enumerate(fn.name_in()))})"
-            f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */"
-        )
-        out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
-    unknown = helpers - {"sq", "fabs"}
-    if unknown:
-        raise RuntimeError(
-            f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide"
-        )
-    head = ""
-    if "sq" in helpers:
-        head += f"static {prefix}_real {prefix}_sq({prefix}_real x) {{ return x * x; }}\n"
-    if "fabs" in helpers:  # no libm
-        head += (
-            f"static {prefix}_real {prefix}_fabs({prefix}_real x) {{ return x < 0 ? -x : x; }}\n"
-        )
-    head += "\n" if head else ""
-    return head + "\n".join(out)
+    return bodies
+
+
+def _plain_body(k: str, body: str, prefix: str, helpers: set) -> str:
+    """A body without CasADi's null-pointer guards and names (the helpers it
+    calls added to ``helpers``); anything else of CasADi's left is an error."""
+    body = re.sub(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0", r"arg[\1][\2]", body)
+    body = re.sub(r"if \(res\[(\d+)\]!=0\) ", "", body)
+    body = re.sub(r"\n\s*return 0;\s*$", "", body)
+    body = body.replace("casadi_real", f"{prefix}_real")
+    helpers.update(re.findall(r"\bcasadi_(\w+)\(", body))
+    body = re.sub(r"\bcasadi_(sq|fabs)\(", rf"{prefix}_\1(", body)
+    body = re.sub(r"\bcasadi_nan\b", f"(({prefix}_real)NAN)", body)  # math.h macro
+    if re.search(r"\b(iw|w|mem)\b", body):
+        raise RuntimeError(f"kernel {k} uses CasADi work arrays; the wrapper does not provide them")
+    if re.search(r"\bcasadi_|arg\[\d+\]\?|res\[\d+\]!=0", body):
+        raise RuntimeError(f"kernel {k} still references CasADi run-time code")
+    return body
 
 
 _FLOAT_LIT = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(?![\w.])")
