@@ -16,15 +16,23 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _tools import require, require_tools
 
 from msd_casadi import BENCHMARK_THETA, GROUND, Element, Topology, chain, multisine, simulate
-from msd_casadi.codegen import generate, write_vectors
+from msd_casadi.codegen import (
+    FLOAT_WARNINGS,
+    M4F_FLAGS,
+    STRICT_FLAGS,
+    generate,
+    write_vectors,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -38,24 +46,9 @@ WINDOW_END_STEPS = 5000  # 0.5 s windows at 10 kHz in the long-record test
 # ------------------------------------------------------------------ tools
 
 
-def require(ok: bool, what: str, packages: str):
-    """Skip (fail when ``CI`` is set) unless ``ok``."""
-    if ok:
-        return
-    msg = f"{what}; to run this test install {packages} (Debian/Ubuntu package names)"
-    if os.environ.get("CI"):
-        pytest.fail(f"{msg} -- CI is set, so this test must run, not skip", pytrace=False)
-    pytest.skip(msg)
-
-
-def require_tools(*tools: str, packages: str):
-    missing = [t for t in tools if shutil.which(t) is None]
-    require(not missing, f"{', '.join(missing)} not found", packages)
-
-
-def run(args, cwd=None, timeout=600, check=True) -> subprocess.CompletedProcess:
+def run(args, cwd=None, timeout=600, check=True, env=None) -> subprocess.CompletedProcess:
     p = subprocess.run(
-        [str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=timeout
+        [str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
     )
     if check and p.returncode != 0:
         raise AssertionError(
@@ -232,6 +225,13 @@ def replay_summary(out: str) -> dict:
     )
 
 
+def well_conditioned(out: str) -> dict:
+    """The replay's second line: estimates of solves with rcond >= 1e-2."""
+    m = re.search(r"well_conditioned (\d+) max_rel_err (\S+) \(rcond >= 0\.01\)", out)
+    assert m, f"no well_conditioned line in:\n{out}"
+    return dict(count=int(m.group(1)), max_rel_err=float(m.group(2)), line=m.group(0))
+
+
 def report_figures(out: str) -> dict:
     m = re.search(r"firmware_report (.*)", out)
     assert m, f"no firmware_report line in:\n{out}"
@@ -296,6 +296,60 @@ def test_regeneration_is_byte_identical_and_carries_the_digest(work, modules):
     assert modules["double"].digest != modules["float"].digest
 
 
+def test_config_header_status_codes_are_the_status_enum(modules):
+    # one vocabulary: the C macros are rendered from msd_casadi.status.Status
+    from msd_casadi.status import Status
+
+    text = Path(modules["double"].directory, "msd_config.h").read_text()
+    found = re.findall(r"^#define MSD_([A-Z_]+) \(?(-?\d+)\)?\s+/\*\*< (.*) \*/$", text, re.M)
+    codes = {name: (int(code), doc) for name, code, doc in found if name in Status.__members__}
+    assert codes == {m.name: (m.code, m.doc) for m in Status}
+
+
+def test_template_renderer_substitutes_keeps_blocks_and_refuses_unknown_names():
+    from msd_casadi.codegen._render import render_text
+
+    text = (
+        "@# a comment\nint @p@_x;\n@lines@\n@if a\nA\n@if not b\nnot b\n@end\n@else\nnot a\n@end\n"
+    )
+    assert (
+        render_text(text, {"p": "msd", "lines": ""}, {"a": 1, "b": 0}) == "int msd_x;\nA\nnot b\n"
+    )
+    assert (
+        render_text(text, {"p": "q", "lines": "x\ny"}, {"a": 0, "b": 1})
+        == "int q_x;\nx\ny\nnot a\n"
+    )
+    for bad, err in [
+        ("@nope@\n", KeyError),
+        ("@if nope\n@end\n", KeyError),
+        ("@if a\n", ValueError),
+        ("@end\n", ValueError),
+        ("a @ b\n", ValueError),
+    ]:
+        with pytest.raises(err):
+            render_text(bad, {}, {"a": True}, "t")
+
+
+def test_public_functions_have_numpydoc_sections_and_their_examples_run():
+    import doctest
+    import inspect
+
+    import msd_casadi.codegen as cg
+    from msd_casadi.codegen import _generate, _options
+
+    for name in cg.__all__:
+        obj = getattr(cg, name)
+        if not inspect.isfunction(obj):
+            continue
+        doc = inspect.getdoc(obj) or ""
+        if inspect.signature(obj).parameters:
+            assert "Parameters\n----------" in doc, f"{name}: no Parameters section"
+        assert "Returns\n-------" in doc, f"{name}: no Returns section"
+    for mod in (_generate, _options):
+        res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+        assert res.attempted > 0 and res.failed == 0, mod.__name__
+
+
 def _defined_symbols(nm: str, lib: Path):
     out = run([nm, "--defined-only", lib]).stdout
     return re.findall(r"^[0-9a-fA-F]+ ([A-Za-z]) (\S+)$", out, re.M)
@@ -337,11 +391,7 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
     run(
         [
             "gcc",
-            "-std=c99",
-            "-Wall",
-            "-Wextra",
-            "-Wpedantic",
-            "-Werror",
+            *STRICT_FLAGS,
             f"-I{abc.directory}",
             f"-I{modules['double'].directory}",
             main,
@@ -372,16 +422,12 @@ def test_no_error_directive_in_any_generated_file(work, modules):
     require_tools("gcc", packages="gcc")
     for directory in variants:
         config = next(Path(directory).glob("*_config.h")).read_text()
-        extra = ["-Wdouble-promotion"] if "typedef float" in config else []
+        extra = FLOAT_WARNINGS if "typedef float" in config else []
         for src in sorted(Path(directory).glob("*.c")):
             run(
                 [
                     "gcc",
-                    "-std=c99",
-                    "-Wall",
-                    "-Wextra",
-                    "-Wpedantic",
-                    "-Werror",
+                    *STRICT_FLAGS,
                     *extra,
                     "-O1",
                     "-c",
@@ -490,7 +536,8 @@ def test_float_module_within_documented_bound_of_double_on_60s(builds, long_reco
     b_f = host_build(builds, "gcc", "float")
     b_d = host_build(builds, "gcc", "double")
     flags = (b_f.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
-    assert "-Wdouble-promotion" in flags and "-Werror" in flags and "-std=c99" in flags
+    # the CMake project's flags are the package's (harness/flags.cmake)
+    assert all(f in flags.split() for f in [*STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     est_f, est_d = _trace(b_f, long_record), _trace(b_d, long_record)
     ends = list(range(WINDOW_END_STEPS, 600001, WINDOW_END_STEPS))  # 120 windows of 0.5 s
     assert all(k in est_f and k in est_d for k in ends)
@@ -546,39 +593,71 @@ def _instructions(out: str):
     return int(m.group(1)), int(m.group(2))
 
 
-def test_firmware_double_is_bit_identical_to_python(firmware):
+def test_firmware_double_matches_python_to_round_off(firmware):
     b = firmware("double")
     out = b.check("fw_replay")
     s = replay_summary(out)
     assert s["samples"] == 10001 and s["mismatches"] == 0
-    assert s["max_rel_err"] <= 1e-12  # measured: 0 (software double, -std=c99)
+    # Measured 4.1e-15, not 0: the software double of the emulated M4F (libgcc
+    # 12.2.1 under QEMU 7.2) rounds 1.0 - 0x1.f5383141ff42ep-33 one ulp low
+    # (0x3fefffffffe0ac7c; x86-64 and exact rounding give ...7d; b - 1.0 is
+    # right).  That subtraction first happens at sample 4060, in the Taylor
+    # polynomial of e^(-l tau) of a force chain; 280 of 9760 estimates then
+    # differ from Python's by a few ulps.  The inputs parse identically.
+    assert s["max_rel_err"] <= 1e-12
     mean, most = _instructions(out)
     print(f"double on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean > 10_000  # software double: measured ~112,700
+    # Measured: mean 167,921-167,922, max 171,480-171,520 (two builds; QEMU's
+    # -icount is exact, the start-up's SysTick reads it to within 40
+    # instructions).  Nearly all of it is libgcc's software double, so the
+    # figure moves with the toolchain by a few percent; a change of the
+    # arithmetic per sample (another chain per signal, a second solve, a loop
+    # form chosen) moves it by far more than the +-10 % allowed here.
+    assert 151_000 <= mean <= 185_000
+    assert most <= 1.1 * mean  # no sample much dearer than the rest (one window)
     fig = report_figures(b.check("firmware_report"))
     print(f"double module: flash {fig['flash']} B, state {fig['state']} B, stack {fig['stack']} B")
 
 
 def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     b = firmware("float")
+    flags = (b.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text().split()
+    assert all(f in flags for f in [*M4F_FLAGS, *STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     out = b.check("fw_replay")
     # The float firmware is built with FMA contraction (VFMA.F32) and the host
     # float build is not, so they round differently: they must agree with
-    # Python's double estimates equally well, not to the bit.  Measured on the
-    # 1 s vectors (no window, time scale 1 s): status differences from Python
-    # 235 (firmware) vs 236 (host) out of 10001 samples; largest relative
-    # difference 20 vs 32 (the float estimate right after readiness, still
-    # ill conditioned, dominates it).  (Without
-    # -ffp-contract=fast the two are bit-identical.)
+    # Python's double estimates equally well, not to the bit.  (Without
+    # -ffp-contract=fast the two are bit-identical.)  Measured on the 1 s
+    # vectors (one window): status differences from Python 235 (firmware) vs
+    # 236 (host) of 10001 samples.
+    #
+    # The largest relative difference over all samples, 20 (firmware) and 32
+    # (host), says nothing about float: it is the estimate right after
+    # readiness, whose rounding is amplified by 1/rcond (rcond ~3e-6 at the
+    # default threshold 1e-6; the measured error times Python's rcond stays
+    # within 5e-6..1.2e-3 while the error itself spans 5e-4..32).  Compared
+    # instead: the estimates of well-conditioned solves (rcond >= 1e-2, from
+    # sample ~1100 on): measured 1.92e-3 (firmware) and 2.38e-3 (host) over
+    # 8213 samples.  What float justifies there: the normal equations sum
+    # ~1e3-1e4 products per entry, rounding ~k eps_f (eps_f = 6e-8) relative,
+    # amplified by up to 1/rcond = 100: ~1100 * 6e-8 * 100 = 6.6e-3 at the
+    # first such sample.  The bound, 5e-3, is about 2x the measured figures;
+    # a regression of the time scaling or the accumulation gives 10-1000x.
     host = host_build(builds, "gcc", "float")
     fw_s, host_s = replay_summary(out), replay_summary(host.output("replay_plain"))
-    print(f"float firmware: {fw_s['line']}\nfloat host:     {host_s['line']}")
+    fw_w, host_w = well_conditioned(out), well_conditioned(host.output("replay_plain"))
+    print(f"float firmware: {fw_s['line']}, {fw_w['line']}")
+    print(f"float host:     {host_s['line']}, {host_w['line']}")
     assert fw_s["samples"] == host_s["samples"] == 10001
     assert abs(fw_s["mismatches"] - host_s["mismatches"]) <= 0.02 * host_s["mismatches"] + 2
-    assert fw_s["max_rel_err"] <= 3 * host_s["max_rel_err"]
+    assert min(fw_w["count"], host_w["count"]) >= 8000  # of 9760 compared
+    assert abs(fw_w["count"] - host_w["count"]) <= 0.01 * host_w["count"]
+    assert host_w["max_rel_err"] <= 5e-3 and fw_w["max_rel_err"] <= 5e-3
+    assert fw_w["max_rel_err"] <= 1.5 * host_w["max_rel_err"]  # FMA: no worse than the host
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    assert mean <= 3000  # measured: 2760 (max 2800), default estimator
+    # measured: mean 2760, max 2800 (default estimator; 3,303 without FMA)
+    assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(
@@ -654,3 +733,74 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
         assert s["mismatches"] == 0 and s["compared"] > 2000
         assert s["max_rel_err"] <= 1e-12  # measured: 0 (bit-identical)
         b.check("fuzz")
+
+
+# ------------------------------------------------ (g) the installed package
+
+_REPLAY_FROM_INSTALL = """
+import subprocess, sys
+from pathlib import Path
+import msd_casadi as msd
+from msd_casadi.codegen import compile_host, harness_dir, write_vectors
+
+work, site = Path(sys.argv[1]), Path(sys.argv[2])
+for path in (msd.__file__, harness_dir()):
+    assert Path(path).resolve().is_relative_to(site.resolve()), f"{path} is not in {site}"
+n = 2
+rec = msd.benchmark_record(duration=0.2, n=n, theta=msd.random_chain_theta(n, seed=n))
+write_vectors(work / "vec.txt", rec.t, rec.y, rec.u, model=msd.chain(n))
+exe = compile_host(work / "m", [harness_dir() / "replay.c"], work / "replay")
+p = subprocess.run([str(exe), str(work / "vec.txt"), "1e-12"], capture_output=True, text=True)
+print(p.stdout + p.stderr)
+sys.exit(p.returncode)
+"""
+
+
+def _can_build_wheels() -> bool:
+    """setuptools >= 70.1 builds wheels by itself; older ones need the wheel package."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major, minor = (int(v) for v in version("setuptools").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return False
+    if (major, minor) >= (70, 1):
+        return True
+    try:
+        version("wheel")
+    except PackageNotFoundError:
+        return False
+    return True
+
+
+def test_installed_package_generates_builds_and_replays_without_the_repository(tmp_path):
+    """A non-editable install carries what the C needs (templates, test programs,
+    flags): from another folder, with only that install of msd_casadi on the path,
+    the CLI writes a 2-DOF module and the package's own build helper compiles the
+    replay program against it, which replays Python bit for bit."""
+    require(shutil.which("gcc") or shutil.which("cc"), "no C compiler", "gcc")
+    require(_can_build_wheels(), "setuptools < 70.1 and no wheel package", "python3-setuptools")
+    src = tmp_path / "src"  # a copy: pip's in-tree build must not write into the repository
+    shutil.copytree(
+        ROOT / "msd_casadi", src / "msd_casadi", ignore=shutil.ignore_patterns("__pycache__")
+    )
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    site = tmp_path / "site"
+    run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
+        + ["--no-index", "--no-compile", "--target", site, src]
+    )
+    assert (site / "msd_casadi" / "codegen" / "templates" / "estimator.c.in").is_file()
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    out = run(
+        [sys.executable, "-m", "msd_casadi.cli", "codegen", "--dof", 2, "--out", "m"],
+        cwd=work,
+        env=env,
+    )
+    assert (work / "m" / "msd_estimator.c").is_file(), out.stdout
+    p = run([sys.executable, "-c", _REPLAY_FROM_INSTALL, work, site], cwd=work, env=env)
+    s = replay_summary(p.stdout)
+    assert s["mismatches"] == 0 and s["compared"] > 1000 and s["max_rel_err"] <= 1e-12, s

@@ -2,30 +2,32 @@
 controller's) CasADi Functions, and the helpers that build and run it."""
 
 from ._build import (
+    FLOAT_WARNINGS,
     M4F_FLAGS,
-    REPO_CODEGEN,
     STRICT_FLAGS,
     compile_firmware,
     compile_host,
+    compiler_flags,
+    harness_dir,
     host_compiler,
     run_qemu,
     toolchain_missing,
 )
-from ._controller import (
-    controller_kernels,
-    controller_sizes,
-    reference_segment_function,
-    write_controller_vectors,
-)
-from ._generate import GeneratedModule, generate, kernel_sources, write_vectors
+from ._controller import controller_kernels, controller_sizes, reference_segment_function
+from ._generate import GeneratedModule, generate
+from ._kernels import kernel_sources
 from ._loops import BlockSolve, RowAccumulate, chain_block
+from ._options import CodegenOptions
+from ._vectors import write_controller_vectors, write_vectors
 
 __all__ = [
+    "FLOAT_WARNINGS",
     "M4F_FLAGS",
-    "REPO_CODEGEN",
     "STRICT_FLAGS",
     "compile_firmware",
     "compile_host",
+    "compiler_flags",
+    "harness_dir",
     "host_compiler",
     "run_qemu",
     "toolchain_missing",
@@ -33,6 +35,7 @@ __all__ = [
     "controller_sizes",
     "reference_segment_function",
     "write_controller_vectors",
+    "CodegenOptions",
     "GeneratedModule",
     "generate",
     "kernel_sources",
