@@ -50,20 +50,20 @@ JIT_MIN_SAMPLES = 200_000
 class StepResult:
     """What :meth:`AlgebraicEstimator.update` returns at every sample.
 
-    Attributes
+    Parameters
     ----------
     t : float
         Time of the sample, s (from the first sample).
-    theta : numpy.ndarray
+    theta : numpy.ndarray (p,)
         Reported estimate (SI units); all NaN when not ready.
     status : Status
         :attr:`Status.OK <msd_casadi.status.Status.OK>` or ``NOT_READY``.
     rcond : float
         Conditioning figure of the current window's normal matrix.
-    theta_window : numpy.ndarray
+    theta_window : numpy.ndarray (p,)
         The current window's own latest ready estimate (NaN if none yet).
     window : int
-        Index of the current window.
+        Index of the current window (0 for the first).
     """
 
     t: float
@@ -90,6 +90,9 @@ class _Stream:
 
 class AlgebraicEstimator:
     """On-line algebraic estimator of mass, damping and stiffness.
+
+    Stream samples with :meth:`update`, or run a whole record with
+    :meth:`fit`, which sets the attributes ending in ``_``.
 
     Parameters
     ----------
@@ -119,8 +122,8 @@ class AlgebraicEstimator:
         Single fields of the settings, e.g. ``extra_integrations=2`` or
         ``min_rcond=1e-5`` (see :class:`EstimatorSettings`).
 
-    Attributes set by :meth:`fit`
-    -----------------------------
+    Attributes
+    ----------
     theta_ : numpy.ndarray (p,)
         Reported estimate at the last sample (NaN if never ready).
     status_ : Status
@@ -130,6 +133,8 @@ class AlgebraicEstimator:
     rcond_ : float
         Conditioning figure at the last sample.
     windows_ : list of WindowResult
+        Every window of the record in time order (the last one may be
+        incomplete).
     history_ : dict of arrays
         ``t`` (N,), ``status`` (N,: the C status codes, ``Status.OK.code``
         ...), ``rcond`` (N,), ``residual`` (N,: relative fit residual
@@ -241,16 +246,37 @@ class AlgebraicEstimator:
         self._stream = None
 
     def restart(self):
-        """Start a new window at the next sample (the current window is
-        closed and its estimate kept as the last good one)."""
+        """Start a new window at the next sample.
+
+        The current window is closed there and its estimate kept as the last
+        good one (what ``hold`` reports while the new window fills).
+        """
         if self._stream is not None:
             self._stream.restart = True
 
     def update(self, y, u) -> StepResult:
         """Feed one sample (positions ``y`` in m, forces ``u`` in N).
 
-        Returns a :class:`StepResult`.  A sample with the wrong length or a
-        NaN/Inf raises :class:`InputError` and leaves the state unchanged.
+        The samples are ``dt`` apart; the first one starts the first window
+        at t = 0.
+
+        Parameters
+        ----------
+        y : array_like (n,)
+            Measured positions, m.
+        u : array_like (m,)
+            Applied forces, N.
+
+        Returns
+        -------
+        StepResult
+            Time, reported estimate, status and conditioning at this sample.
+
+        Raises
+        ------
+        InputError
+            No ``dt`` given, a sample of the wrong length or with a NaN/Inf
+            (the state is left unchanged).
         """
         if self.dt is None:
             raise InputError("streaming use needs the sample time: AlgebraicEstimator(dt=...)")
@@ -351,7 +377,23 @@ class AlgebraicEstimator:
 
     # -- results -------------------------------------------------------------------
     def result(self) -> dict:
-        """The fitted result as a JSON-ready dictionary (see the CLI)."""
+        """The fitted result as a JSON-ready dictionary (see the CLI).
+
+        Returns
+        -------
+        dict
+            ``parameters`` (:meth:`~msd_casadi.model.Model.split` of
+            ``theta_``, SI units; None entries when not ready), ``names``,
+            ``status`` ("ok" or "not_ready"), ``t_ready`` (s, or None),
+            ``condition`` (``1 / rcond``, None unless rcond > 0), ``rcond``
+            and ``residual`` at the last sample, and ``windows``: one
+            dictionary per :class:`WindowResult` (its fields, NaN as None).
+
+        Raises
+        ------
+        InputError
+            :meth:`fit` has not run yet.
+        """
         if not hasattr(self, "theta_"):
             raise InputError("the estimator has no result yet: call fit() first")
         if self.status_ is Status.OK:

@@ -41,15 +41,69 @@ class ChainLayout:
     name = ""
 
     def chains(self, n: int, m: int, L: int, force_factor) -> list:
-        """``(kind, signal index, input factor, active levels)`` per chain."""
+        """The chains of a model, positions first, then forces.
+
+        Parameters
+        ----------
+        n : int
+            Positions (carriages).
+        m : int
+            Forces (inputs).
+        L : int
+            Order of G: ``nu + 2`` integrations (or filters) per channel.
+        force_factor : int or str
+            Key of the force chains' input factor in
+            :meth:`Modulation.factors` (:attr:`Modulation.force_factor`).
+
+        Returns
+        -------
+        list of tuple
+            ``(kind, signal index, input factor, active levels)`` per chain:
+            kind ``"x"`` (position) or ``"u"`` (force), the 0-based index of
+            the signal, the key of its factor, and how many of its levels
+            are updated (the others stay zero).
+        """
         raise NotImplementedError
 
     def levels(self, L: int) -> int:
-        """Levels stored per chain (the longest chain's)."""
+        """Levels stored per chain (the longest chain's).
+
+        Parameters
+        ----------
+        L : int
+            Order of G: ``nu + 2``.
+
+        Returns
+        -------
+        int
+            Levels of every chain in the state (shorter chains are padded).
+        """
         raise NotImplementedError
 
     def channels(self, reg, tau, z, x, u, lam):
-        """Mass, damping and stiffness channels ``(a, b, d)`` (n x 1 each)."""
+        """Mass, damping and stiffness channels ``(a, b, d)`` (n x 1 each).
+
+        Parameters
+        ----------
+        reg : Regressors
+            The regressors being built (chain index, order, model).
+        tau : casadi.SX
+            Normalised time since the window's start.
+        z : casadi.SX
+            Chain state.
+        x : casadi.SX (n,)
+            Positions at tau.
+        u : casadi.SX (m,)
+            Forces at tau.
+        lam : casadi.SX or None
+            Filter rate in normalised time, ``l T``; None without filters.
+
+        Returns
+        -------
+        tuple of casadi.SX
+            ``a``, ``b``, ``d``: the channels multiplying M, C and K, in
+            normalised-time units.
+        """
         raise NotImplementedError
 
 

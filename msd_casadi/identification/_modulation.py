@@ -53,16 +53,55 @@ class Modulation:
     flushes = False
 
     def factors(self, tau, lam) -> dict:
-        """Factors of the chain inputs at tau: ``{k: tau^k}`` for k = 0, 1, 2."""
+        """Factors of the chain inputs at tau: ``{k: tau^k}`` for k = 0, 1, 2.
+
+        Parameters
+        ----------
+        tau : casadi.SX
+            Normalised time since the window's start.
+        lam : casadi.SX or None
+            Filter rate in normalised time, ``l T`` (None without filters).
+
+        Returns
+        -------
+        dict
+            Factor by key (the chains' input factor; subclasses add keys).
+        """
         return {k: tau**k for k in range(3)}
 
     def keep(self, tau, lam, chains) -> list:
-        """Per chain a factor the chain is multiplied by after each update,
-        or None (no operation)."""
+        """Per chain a factor the chain is multiplied by after each update.
+
+        Parameters
+        ----------
+        tau : casadi.SX
+            Normalised time of the new sample.
+        lam : casadi.SX or None
+            Filter rate in normalised time, ``l T`` (None without filters).
+        chains : list of tuple
+            The chains, as :meth:`ChainLayout.chains` lists them.
+
+        Returns
+        -------
+        list
+            A casadi.SX factor (1 or 0) or None (no operation) per chain; here
+            None for every chain.
+        """
         return [None] * len(chains)
 
     def layout(self, filter_rate: float) -> ChainLayout:
-        """The chain layout of this modulation at this filter rate."""
+        """The chain layout of this modulation at this filter rate.
+
+        Parameters
+        ----------
+        filter_rate : float
+            Filter rate l, rad/s (0: pure integrators).
+
+        Returns
+        -------
+        ChainLayout
+            One of :data:`INTEGRAL`, :data:`FILTERED`, :data:`MODULATED`.
+        """
         raise NotImplementedError
 
 
@@ -131,7 +170,20 @@ MODULATIONS = {m.name: m for m in (Tau2(), Exponential())}
 
 
 def resolve_modulation(name: str, filter_rate: float) -> str:
-    """``"auto"``: ``"exp"`` with filters, ``"tau2"`` without; else ``name``."""
+    """``"auto"``: ``"exp"`` with filters, ``"tau2"`` without; else ``name``.
+
+    Parameters
+    ----------
+    name : str
+        ``"auto"`` or a key of :data:`MODULATIONS`.
+    filter_rate : float
+        Filter rate l, rad/s (0: pure integrators).
+
+    Returns
+    -------
+    str
+        The name of the modulating function in use.
+    """
     if name == "auto":
         return "exp" if filter_rate > 0 else "tau2"
     return name

@@ -40,18 +40,52 @@ class Quadrature:
         return len(self.weights) - 1
 
     def step_coefficients(self, h, lam=None):
-        """Coefficients of one level's update ``z_new = c_z z + sum_r c_r f_r``
-        (f_0 the derivative at the new sample, f_r r samples back).  With a
-        filter the new sample's ``-lam z_new`` is taken implicitly, which
-        scales every coefficient by ``1 / (1 + w_0 h lam)``."""
+        """Coefficients of one level's update ``z_new = c_z z + sum_r c_r f_r``.
+
+        ``f_0`` is the level's input at the new sample, ``f_r`` (r >= 1) its
+        derivative r samples back.  With a filter the new sample's
+        ``-lam z_new`` is taken implicitly, which scales every coefficient by
+        ``1 / (1 + w_0 h lam)``.
+
+        Parameters
+        ----------
+        h : float or casadi.SX
+            Normalised sample time ``dt / T``.
+        lam : casadi.SX, optional
+            Filter rate in normalised time, ``l T``; None without filters.
+
+        Returns
+        -------
+        c_z : casadi.SX or None
+            Factor on the level's previous value (None without filters: 1,
+            no operation).
+        c : list
+            ``c_0, c_1, ...``: ``h`` times the rule's weights (and the gain
+            with a filter).
+        """
         if lam is None:
             return None, [h * w for w in self.weights]
         gain = 1 / (1 + self.weights[0] * h * lam)
         return gain, [(gain * h) * w for w in self.weights]
 
     def rebuild_chain_function(self, levels: int, lam_of) -> ca.Function | None:
-        """The start-up rebuild of one chain (None when ``n_start`` is 0);
-        ``lam_of(T)`` is the filter rate in normalised time or None."""
+        """The start-up rebuild of one chain (None when ``n_start`` is 0).
+
+        Parameters
+        ----------
+        levels : int
+            Levels of the chain.
+        lam_of : callable
+            ``lam_of(T)``: the filter rate in normalised time, ``l T``, for
+            the time scale symbol T, or None without filters.
+
+        Returns
+        -------
+        casadi.Function or None
+            The chain and its derivative history at the end of the start-up
+            from the level-1 input at the window's first samples (see
+            :meth:`AdamsMoulton4.rebuild_chain_function`); None here.
+        """
         return None
 
 

@@ -104,34 +104,47 @@ class Regressors:
         The mechanical model (any topology).
     settings : EstimatorSettings or str, optional
         The estimator's settings or a preset name (default: the default
-        preset); keyword arguments override single fields, e.g.
+        preset).
+    **overrides
+        Single fields of the settings, e.g.
         ``Regressors(model, "plain", extra_integrations=1)``.
 
-    Attributes (all CasADi Functions, named, with named inputs and outputs)
+    Attributes
     ----------
-    ode : ``msd_chain_ode(tau, z, x, u, T) -> dz``
-        Continuous chain dynamics in normalised time (T enters through the
-        filter rate ``l T`` only).
-    channels : ``msd_channels(tau, z, x, u, T) -> a, b, d, q``
-    regressor : ``msd_regressor(tau, z, x, u, T) -> P, Q``
-        P (n x p) and Q (n x 1) from the chain state at time tau.
-    residual : ``msd_residual(tau, z, x, u, T, theta) -> r``
-        ``P theta - Q``.
-    init : ``msd_est_init(x, u) -> S``
-        Estimator state at the first sample of a window.
-    step : ``msd_est_step(S, x, u, s, h, T) -> S``
-        One sample: chains by quadrature, then ``A += h w P^T P``,
+    ode : casadi.Function
+        ``msd_chain_ode(tau, z, x, u, T) -> dz``: continuous chain dynamics
+        in normalised time (T enters through the filter rate ``l T`` only).
+    channels : casadi.Function
+        ``msd_channels(tau, z, x, u, T) -> a, b, d, q``: the mass, damping
+        and stiffness channels (n x 1 each) and the force channel (m x 1).
+    regressor : casadi.Function
+        ``msd_regressor(tau, z, x, u, T) -> P, Q``: P (n x p) and Q (n x 1)
+        from the chain state at time tau.
+    residual : casadi.Function
+        ``msd_residual(tau, z, x, u, T, theta) -> r``: ``P theta - Q``.
+    init : casadi.Function
+        ``msd_est_init(x, u) -> S``: estimator state at the first sample of
+        a window.
+    step : casadi.Function
+        ``msd_est_step(S, x, u, s, h, T) -> S_next``: one sample, chains by
+        quadrature, then ``A += h w P^T P``,
         ``b += h w P^T Q`` (w = 1 unless weighted).  ``s`` counts the steps
         already taken in the window (0 for the step from the window's first
         sample to its second), ``h`` is the normalised sample time ``dt / T``.
         Valid for ``s >= n_start``.
-    start : ``msd_est_start(S, x, u, s, h, T) -> S`` or None
-        The steps ``s < n_start`` of a window (None for the trapezoid).
-        The normal equations start accumulating at sample ``n_start``; the
-        identity holds at every sample, so starting later is consistent.
-    step_solve : ``msd_est_step_solve(S, x, u, s, h, T) -> S_next, theta, rcond, residual``
-        ``step`` followed by ``solve``.
-    kernels : dict of Functions
+    start : casadi.Function or None
+        ``msd_est_start(S, x, u, s, h, T) -> S_next``: the steps
+        ``s < n_start`` of a window (None for the trapezoid).  The normal
+        equations start accumulating at sample ``n_start``; the identity
+        holds at every sample, so starting later is consistent.
+    solve : casadi.Function
+        ``msd_est_solve(S) -> theta, rcond, residual``: the estimate (SI
+        units), the conditioning figure and the relative fit residual from
+        the normal equations in S.
+    step_solve : casadi.Function
+        ``msd_est_step_solve(S, x, u, s, h, T) -> S_next, theta, rcond,
+        residual``: ``step`` followed by ``solve``.
+    kernels : dict of casadi.Function
         The same estimator split into parts with separate arguments, as the
         generated C calls them: ``init(x, u) -> f0``;
         ``advance(z, f0.., x, u, s, h, T) -> z_next, f_next`` (the caller keeps
@@ -139,12 +152,19 @@ class Regressors:
         A_next, b_next, c_next`` (z: chains at the new sample);
         ``start(z, f0, x, u, s, h, T)`` for the first ``n_start - 1`` steps and
         ``rebuild_chain(g0..g3, h, T)`` applied to every chain at the last
-        start-up step; ``solve(A, b, c) -> theta, rcond, residual``.  The
-        functions above are these kernels composed on one state vector S.
+        start-up step; ``solve(A, b, c) -> theta, rcond, residual``;
+        ``advance_chain`` (one chain) and ``integrand`` (every chain's
+        level-1 input) for the loops of the generated C.  The functions
+        above are these kernels composed on one state vector S.
+    n_start : int
+        Start-up steps of a window (the quadrature's; 0 for the trapezoid).
     chains : list of tuple
-        ``(kind, signal index, input factor, active levels)`` per chain.
+        ``(kind, signal index, input factor, active levels)`` per chain
+        (:meth:`ChainLayout.chains`).
     layout : dict of slice
-        Where z, the integrand history F, A, b and c sit in the state S.
+        Where z, the integrand history F, A (the nonzeros of its upper
+        triangle, ``A_sparsity``), b and c (``int w |Q|^2``) sit in the
+        state S.
     """
 
     def __init__(self, model: Model, settings: EstimatorSettings | str | None = None, **overrides):
@@ -182,18 +202,22 @@ class Regressors:
 
     @property
     def quadrature(self) -> str:
+        """Discrete update of the chains ("am4" or "trapezoid")."""
         return self.settings.quadrature
 
     @property
     def filter_rate(self) -> float:
+        """Filter rate l of the chains, rad/s (0: pure integrators)."""
         return self.settings.filter_rate
 
     @property
     def weight_power(self) -> float:
+        """Power q of the row weight ``1 / max(tau / T, weight_floor)^q`` (0: unweighted)."""
         return self.settings.weight_power
 
     @property
     def weight_floor(self) -> float:
+        """Floor sigma_min of ``tau / T`` in the row weight."""
         return self.settings.weight_floor
 
     @property
@@ -258,9 +282,31 @@ class Regressors:
         return None if self.filter_rate == 0 else self.filter_rate * T
 
     def index(self, kind, i, k, j) -> int:
-        """Position in z of level ``j`` (1-based) of the chain filtering
-        ``factor k * x_i`` (kind 'x') or ``* u_i`` (kind 'u'): ``I^j`` or
-        ``F^j`` of that signal."""
+        """Position in z of one level of one chain.
+
+        Parameters
+        ----------
+        kind : {"x", "u"}
+            Chain of a position or of a force.
+        i : int
+            Index of the position or force (0-based).
+        k : int or str
+            Key of the chain's input factor (:meth:`Modulation.factors`:
+            0, 1, 2 for ``tau^k``, ``"e"``, ``"phi"``).
+        j : int
+            Level, 1-based: ``I^j`` or ``F^j`` of ``factor k * x_i`` (or
+            ``* u_i``).
+
+        Returns
+        -------
+        int
+            Index into the chain state z.
+
+        Raises
+        ------
+        KeyError
+            The layout has no such chain.
+        """
         for c, (kd, ii, kk, _) in enumerate(self.chains):
             if kd == kind and ii == i and kk == k:
                 return c * self.levels + (j - 1)
@@ -513,7 +559,19 @@ class Regressors:
 
     # -- helpers ------------------------------------------------------------
     def normal_matrix(self, S) -> np.ndarray:
-        """Full symmetric normal matrix A from an estimator state (numpy)."""
+        """Full symmetric normal matrix A from an estimator state (numpy).
+
+        Parameters
+        ----------
+        S : array_like (n_state,)
+            Estimator state (what :attr:`init`, :attr:`step` and
+            :attr:`start` return).
+
+        Returns
+        -------
+        numpy.ndarray (p, p)
+            ``A = int w P^T P`` in normalised time.
+        """
         S = np.asarray(S, dtype=float).reshape(-1)
         Au = np.array(ca.DM(self.A_sparsity, S[self.layout["A"]]))
         return Au + Au.T - np.diag(np.diag(Au))
@@ -525,9 +583,27 @@ _REG_CACHE: dict = {}
 def regressors_for(
     model: Model, settings: EstimatorSettings | str | None = None, **overrides
 ) -> Regressors:
-    """The :class:`Regressors` of a model and settings, built once per model
-    structure (:meth:`Model.key`) and regressor settings
-    (:meth:`EstimatorSettings.regressors_key`) and shared afterwards."""
+    """The :class:`Regressors` of a model and settings, built once and shared.
+
+    One instance per model structure (:meth:`Model.key`) and regressor
+    settings (:meth:`EstimatorSettings.regressors_key`), kept for the
+    process.
+
+    Parameters
+    ----------
+    model : Model
+        The mechanical model.
+    settings : EstimatorSettings or str, optional
+        The estimator's settings or a preset name (default: the default
+        preset).
+    **overrides
+        Single fields of the settings (``extra_integrations=2``...).
+
+    Returns
+    -------
+    Regressors
+        The shared instance (not to be modified).
+    """
     st = settings_from(settings, **overrides)
     key = (model.key(), st.regressors_key())
     reg = _REG_CACHE.get(key)

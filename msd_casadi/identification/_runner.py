@@ -32,19 +32,21 @@ _OK, _NOT_READY = Status.OK.code, Status.NOT_READY.code
 class WindowResult:
     """Final estimate of one estimation window.
 
-    Attributes
+    Parameters
     ----------
     t_start, t_end : float
         Times of the window's first and last samples, s (from the record's
         first sample).
-    theta : numpy.ndarray
-        The window's last ready estimate (NaN if it never became ready).
+    theta : numpy.ndarray (p,)
+        The window's last ready estimate, SI units (NaN if it never became
+        ready).
     rcond : float
         Conditioning figure at the window's last sample.
     ready : bool
         True if ``theta`` is an estimate.
     t_ready : float or None
-        First time (s) the window's own estimate was ready.
+        First time (s, from the record's first sample) the window's own
+        estimate was ready; None if never.
     """
 
     t_start: float

@@ -43,26 +43,33 @@ def _doc(text: str, metavar: str | None = None, choices=None) -> dict:
 class EstimatorSettings:
     """Settings of the algebraic estimator (validated once, when created).
 
-    Every field is documented by one line here and by its ``metadata["doc"]``
-    (the command-line help).  Build one with keywords, from a preset name
+    Every field is documented here and by its ``metadata["doc"]`` (the
+    command-line help).  Build one with keywords, from a preset name
     (:meth:`preset`) or from another by :meth:`replace`.
 
-    Attributes
+    Parameters
     ----------
-    extra_integrations : int
+    extra_integrations : int, default 1
         nu: extra integrations (or filters) of both sides of the identity.
-    filter_rate : float
+    filter_rate : float, default 2 pi 10 (62.83, i.e. 10 Hz)
         l, rad/s: every integrator 1/s of the chains becomes 1/(s + l).
-    modulation : str
-        The function phi(tau) multiplying the model ("auto", "exp", "tau2").
-    weight_power : float
+    modulation : {"auto", "exp", "tau2"}, default "auto"
+        The function phi(tau) multiplying the model ("auto": "exp" with
+        filters, "tau2" without).
+    weight_power : float, default 0
         q: rows weighted by 1 / max(tau / T, weight_floor)^q (0: unweighted).
-    weight_floor : float
+    weight_floor : float, default 0.1
         sigma_min of the row weight, in (0, 1].
-    quadrature : str
-        Discrete update of the chains ("am4" or "trapezoid").
-    min_rcond : float
+    quadrature : {"am4", "trapezoid"}, default "am4"
+        Discrete update of the chains.
+    min_rcond : float, default 1e-6
         Readiness threshold on the conditioning figure, in (0, 1).
+
+    Raises
+    ------
+    InputError
+        A value of the wrong type or out of its range, an unknown name, or a
+        modulation that needs filters with ``filter_rate = 0``.
 
     Examples
     --------
@@ -151,7 +158,14 @@ class EstimatorSettings:
         return resolve_modulation(self.modulation, self.filter_rate)
 
     def describe(self) -> str:
-        """One line for reports: ``nu = 1, filters 1/(s + 62.83), ...``."""
+        """One line for reports: ``nu = 1, filters 1/(s + 62.83), ...``.
+
+        Returns
+        -------
+        str
+            Extra integrations, filters, weight power, modulation (resolved)
+            and quadrature.
+        """
         filt = (
             f"filters 1/(s + {self.filter_rate:.4g})"
             if self.filter_rate > 0
@@ -163,12 +177,25 @@ class EstimatorSettings:
         )
 
     def key(self) -> str:
-        """Stable text key of every field (for caches and content hashes)."""
+        """Stable text key of every field (for caches and content hashes).
+
+        Returns
+        -------
+        str
+            ``name=value`` of every field, in field order, joined by ``|``.
+        """
         return "|".join(f"{f.name}={getattr(self, f.name)!r}" for f in dataclasses.fields(self))
 
     def regressors_key(self) -> str:
-        """Key of what the regressors depend on: every field but the
-        readiness threshold, with the modulation resolved."""
+        """Key of what the regressors depend on.
+
+        Returns
+        -------
+        str
+            As :meth:`key`, without the readiness threshold and with the
+            modulation resolved: settings with the same key give a model
+            the same :class:`Regressors`.
+        """
         parts = [
             f"{f.name}={getattr(self, f.name)!r}"
             for f in dataclasses.fields(self)
@@ -177,14 +204,45 @@ class EstimatorSettings:
         return "|".join([*parts, f"modulation={self.resolved_modulation!r}"])
 
     def replace(self, **changes) -> EstimatorSettings:
-        """A copy with some fields changed (validated again)."""
+        """A copy with some fields changed (validated again).
+
+        Parameters
+        ----------
+        **changes
+            New values of fields, e.g. ``filter_rate=0.0``.
+
+        Returns
+        -------
+        EstimatorSettings
+            The new settings.
+
+        Raises
+        ------
+        InputError
+            An unknown field name or a bad value.
+        """
         _check_names(changes)
         return dataclasses.replace(self, **changes)
 
     @classmethod
     def preset(cls, name: str) -> EstimatorSettings:
-        """The named preset (see the module notes): "default", "plain" or
-        "tau2-weighted"."""
+        """The named preset (see the module notes).
+
+        Parameters
+        ----------
+        name : {"default", "plain", "tau2-weighted"}
+            A key of :data:`PRESETS`.
+
+        Returns
+        -------
+        EstimatorSettings
+            The preset's settings.
+
+        Raises
+        ------
+        InputError
+            An unknown name.
+        """
         try:
             return PRESETS[name]
         except KeyError:
@@ -227,10 +285,27 @@ PRESETS = {
 
 
 def settings_from(settings=None, **overrides) -> EstimatorSettings:
-    """Settings from an :class:`EstimatorSettings`, a preset name or None (the
-    default preset), with fields overridden by keywords (None values are
-    ignored).  Raises :class:`InputError` naming an unknown field or a bad
-    value."""
+    """Settings from an :class:`EstimatorSettings` or a preset name, with fields overridden.
+
+    Parameters
+    ----------
+    settings : EstimatorSettings or str, optional
+        The base settings, or a preset name; None: the default preset.
+    **overrides
+        Single fields changed, e.g. ``extra_integrations=2``; None values are
+        ignored (unset command-line options).
+
+    Returns
+    -------
+    EstimatorSettings
+        The base itself when nothing is overridden, else a validated copy.
+
+    Raises
+    ------
+    InputError
+        A ``settings`` of another type, an unknown preset or field name, or
+        a bad value.
+    """
     if settings is None:
         base = PRESETS["default"]
     elif isinstance(settings, EstimatorSettings):
@@ -248,9 +323,20 @@ def settings_from(settings=None, **overrides) -> EstimatorSettings:
 
 # -- the command line -----------------------------------------------------------
 def add_arguments(parser, exclude=()):
-    """Add one option per field of :class:`EstimatorSettings` (``--filter-rate``
-    for ``filter_rate``...) to an argparse parser, plus ``--preset``; the
-    defaults and help come from the fields."""
+    """Add ``--preset`` and one option per field of :class:`EstimatorSettings` to a parser.
+
+    The option of ``filter_rate`` is ``--filter-rate``, and so on; the help
+    and the default shown come from the fields.  The options default to
+    None (the preset's value, see :func:`from_arguments`), and a bad value
+    is an argparse error.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The parser (or an argument group of it).
+    exclude : collection of str, optional
+        Fields that get no option.
+    """
     default = PRESETS["default"]
     parser.add_argument(
         "--preset",
@@ -298,7 +384,20 @@ def _argparse_error(message):
 
 
 def from_arguments(args, exclude=()) -> EstimatorSettings:
-    """The settings an argparse namespace of :func:`add_arguments` describes."""
+    """The settings an argparse namespace of :func:`add_arguments` describes.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed arguments of a parser prepared by :func:`add_arguments`.
+    exclude : collection of str, optional
+        The fields excluded there (they keep the preset's value).
+
+    Returns
+    -------
+    EstimatorSettings
+        The preset ``args.preset`` with the options given changed.
+    """
     overrides = {
         f.name: getattr(args, f.name)
         for f in dataclasses.fields(EstimatorSettings)
