@@ -47,8 +47,6 @@ CHECKS = {
 #: Parameter checks make no sense for an enum's constructor.
 ENUM_SKIP = {"PR01", "PR02"}
 
-#: Being rewritten; their docstrings get checked once that lands.
-NOT_YET = ("msd_casadi.codegen",)
 
 
 def _public_api():
@@ -83,8 +81,6 @@ def test_public_api_found():
 
 @pytest.mark.parametrize("path", sorted(API))
 def test_numpydoc_sections(path):
-    if path.startswith(NOT_YET):
-        pytest.skip("identification/ and codegen/ are being rewritten")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = validate(path)

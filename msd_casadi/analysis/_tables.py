@@ -9,6 +9,7 @@ from dataclasses import fields, replace
 import numpy as np
 
 from ..errors import InputError, as_floats
+from ..identification import EstimatorSettings
 from ..model import GROUND, Element, Topology
 from ..plant import benchmark_record, multisine, simulate
 from ._experiment import Experiment
@@ -32,8 +33,9 @@ def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
     experiment : Experiment
         The experiment the other settings come from.
     vary : str
-        A field of :class:`Experiment` (``"dt"``, ``"window"``, ``"nu"``,
-        ``"quantization"``, ``"noise_y"``...).
+        A field of :class:`Experiment` (``"dt"``, ``"window"``,
+        ``"quantization"``, ``"noise_y"``...) or of its estimator settings
+        (``"extra_integrations"``, ``"filter_rate"``...).
     values : iterable
         Its values; one Jacobian per value of a setting the record or the
         estimator depends on, shared otherwise.
@@ -56,10 +58,12 @@ def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
     | 1e-05 | 1.50e-08 | 4.79e-07 | 1.92e-08 | 1.24e-03 | 2.13e-02 | 2.01e-03 |
     | 0.0001 | 1.50e-08 | 4.79e-07 | 1.92e-08 | 1.24e-02 | 2.13e-01 | 2.01e-02 |
     """
-    settings = [f.name for f in fields(Experiment)]
+    settings = [f.name for f in fields(Experiment) if f.name != "settings"]
+    settings += [f.name for f in fields(EstimatorSettings)]
     if vary not in settings:
         raise InputError(
-            f"vary={vary!r} is not a setting of the Experiment ({', '.join(settings)})"
+            f"vary={vary!r} is neither a field of the Experiment nor an estimator setting "
+            f"({', '.join(settings)})"
         )
     rows = []
     cache = {}

@@ -182,8 +182,9 @@ def _module_files(module) -> tuple[str, list[str]]:
 
 
 def compile_firmware(module, vectors, out, tolerance=1e-12, extra_defines=()):
-    """Build the replay test (``harness/replay.c``) for the emulated Cortex-M4F
-    (QEMU's mps2-an386), with the vector file baked in.
+    """Build the replay test for the emulated Cortex-M4F, vector file baked in.
+
+    The program is ``harness/replay.c`` for QEMU's mps2-an386.
 
     Parameters
     ----------

@@ -58,7 +58,7 @@ _CORE_KERNELS = ("init", "start", "rebuild_chain", "advance", "integrand", "accu
 class GeneratedModule:
     """What :func:`generate` wrote.
 
-    Attributes
+    Parameters
     ----------
     directory : str
         Absolute path of the module's folder.
@@ -135,8 +135,9 @@ def generate(
     min_rcond: float | None = None,
     **option_kw,
 ) -> GeneratedModule:
-    """Write the C module of the estimator of ``model`` (or the ``dof``-carriage
-    chain) into ``out_dir``.
+    """Write the C module of the estimator of a model into a folder.
+
+    The model is ``model``, or the ``dof``-carriage chain.
 
     Parameters
     ----------

@@ -12,8 +12,7 @@ __all__ = ["kernel_sources"]
 
 
 def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
-    """C source of kernels (``{name: casadi.Function}``), from CasADi's code
-    generator.
+    """C source of kernels (``{name: casadi.Function}``) from CasADi's generator.
 
     CasADi writes each Function as ``static int casadi_fN(arg, res, iw, w,
     mem)`` plus public wrappers and metadata queries.  Only the bodies are

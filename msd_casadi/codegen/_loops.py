@@ -464,7 +464,13 @@ class RowAccumulate:
 
     # ------------------------------------------------------------ C output
     def functions(self) -> dict:
-        """name -> Function of every kernel the loop calls."""
+        """The kernels the row loop calls.
+
+        Returns
+        -------
+        dict
+            name -> CasADi Function (C: ``<prefix>_kernel_<name>``).
+        """
         return {f"acc_row{c}": lp.fn for c, lp in enumerate(self._loops())}
 
     def _loops(self):
@@ -482,8 +488,21 @@ class RowAccumulate:
         return self._loop_cache
 
     def c_code(self, p: str) -> str:
-        """C of ``static void <p>_accumulate(e, z, y, u, s, nb)``: the row
-        loop, from bank ``e->bank`` into bank ``nb``."""
+        """C of ``static void <p>_accumulate(e, z, y, u, s, nb)``: the row loop.
+
+        It updates the normal equations from bank ``e->bank`` into bank
+        ``nb``.
+
+        Parameters
+        ----------
+        p : str
+            Prefix of the C symbols.
+
+        Returns
+        -------
+        str
+            The index tables and the function, C99.
+        """
         # z, y, u, s: the parameters of <p>_accumulate; a pointer's address
         # expression in parentheses, as the loops index and offset it
         src = {
@@ -632,16 +651,18 @@ class _Ctx:
 
 
 class BlockSolve:
-    """``solve`` (LDL^T with CasADi's ordering, ``ldl_solve``, the pivot
-    figure and the residual of :meth:`Regressors._solve_expr`) as loops over
-    small block kernels.
+    """The ``solve`` kernel as loops over small block kernels.
+
+    ``solve`` is the LDL^T on CasADi's ordering, ``ldl_solve``, the pivot
+    figure and the residual of
+    :func:`~msd_casadi.identification._normal.solve_expression`.
 
     The operations are those of CasADi's ``casadi_ldl`` / ``casadi_ldl_solve``
     on the same ordering and of ``_solve_expr``, traced block by block of
     ``q`` consecutive pivots; blocks with the same traced kernel share one
     generated kernel, called in a loop with index tables.  The trace is
     checked against ``reg.kernels["solve"]`` bit for bit on random inputs at
-    generation; if it differs (e.g. ``_solve_expr`` changed), ``ok`` is
+    generation; if it differs (e.g. ``solve_expression`` changed), ``ok`` is
     False and the straight-line kernel is kept.
 
     Parameters
@@ -901,6 +922,14 @@ class BlockSolve:
         return self._loop_cache
 
     def functions(self) -> dict:
+        """The kernels the loops call.
+
+        Returns
+        -------
+        dict
+            name -> CasADi Function (C: ``<prefix>_kernel_<name>``): the block
+            kernels and ``solve_tail``.
+        """
         out = {f"solve_{ph}{k}": lp.fn for (ph, k), lp in self._loops().items()}
         J, residual, rcond, (b, th, c, st) = self._tail_kernel()
         out["solve_tail"] = ca.Function(
@@ -913,7 +942,18 @@ class BlockSolve:
         return out
 
     def c_code(self, p: str) -> str:
-        """C of ``static void <p>_solve_blocks(A, b, c, theta, rcond, residual)``."""
+        """C of ``static void <p>_solve_blocks(A, b, c, theta, rcond, residual)``.
+
+        Parameters
+        ----------
+        p : str
+            Prefix of the C symbols.
+
+        Returns
+        -------
+        str
+            The index tables and the function, C99.
+        """
         src = {a: a for a in ("A", "b", "LT", "D", "Y", "W", "ST")}
         bufs, tables, body = {}, [], []
         loops = self._loops()

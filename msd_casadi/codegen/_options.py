@@ -14,8 +14,9 @@ _PREFIX_RE = re.compile(r"[a-z][a-z0-9_]{0,15}")
 
 @dataclass(frozen=True)
 class CodegenOptions:
-    """How :func:`~msd_casadi.codegen.generate` writes a C module: everything
-    but the model and the estimator's settings.
+    """How :func:`~msd_casadi.codegen.generate` writes a C module.
+
+    Everything but the model and the estimator's settings.
 
     Checked when made (:class:`msd_casadi.InputError` naming the problem);
     integer fields are stored as ``int``.  The ``None`` defaults choose by

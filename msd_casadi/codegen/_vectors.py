@@ -22,8 +22,9 @@ def write_vectors(
     hold: bool = True,
     **estimator_kw,
 ) -> np.ndarray:
-    """Run the Python estimator over a record and write what the C replay
-    program (``harness/replay.c``) needs.
+    """Run the Python estimator over a record and write the C replay's vectors.
+
+    The file is what the replay program (``harness/replay.c``) reads.
 
     Parameters
     ----------
@@ -83,9 +84,10 @@ def write_controller_vectors(
     k_switch: int = -1,
     integrals: int = 1,
 ):
-    """Run the controller's CasADi Functions over a record of positions and
-    write what the C replay program (``harness/controller_replay.c``) needs,
-    as exact hexadecimal floats.
+    """Run the controller's Functions over a record and write the C replay's vectors.
+
+    The file is what ``harness/controller_replay.c`` reads, as exact
+    hexadecimal floats.
 
     Parameters
     ----------
