@@ -1,7 +1,7 @@
 """Independent plain-numpy reference of the package's batch estimator (n-DOF chain).
 
 Written by hand from DESIGN.md sections 2-3 and the discretisation documented
-in ``msd_casadi/regressors.py``; it shares no code with the package (no CasADi).
+in ``msd_casadi/identification/``; it shares no code with the package (no CasADi).
 For a record ``t (N,), y (N, n), u (N, n)`` and one window starting at the
 first sample:
 

@@ -103,23 +103,15 @@ def assert_accuracy(
         raise InputError(
             "give rel_std and/or rel_bias: e.g. rel_std={'m': 2e-3, 'c': 3e-2, 'k': 2e-3}"
         )
-    kw = dict(
-        window=window,
-        dt=dt,
-        noise_y=noise_y,
-        noise_u=noise_u,
-        settings=settings_from(settings, **overrides),
-        quantization=quantization,
-        seed=seed,
-        theta=theta,
-        record=record,
-    )
+    kw = dict(window=window, dt=dt, noise_y=noise_y, noise_u=noise_u, quantization=quantization)
+    kw.update(seed=seed, theta=theta, record=record, settings=settings_from(settings, **overrides))
     if isinstance(model_or_dof, Model):
         if record is None:
             raise InputError("with a Model, give record=(t, y, u) of its noise-free experiment")
-        exp = Experiment(model=model_or_dof, **kw)
+        kw["model"] = model_or_dof
     else:
-        exp = Experiment(dof=model_or_dof, **kw)
+        kw["dof"] = model_or_dof
+    exp = Experiment(**kw)
     exp.check()
     pred = predict(exp)
     names = pred.names

@@ -17,7 +17,7 @@ index tables computed here, in Python:
   factor read from the accumulate kernel's own expression graph;
 * :class:`BlockSolve` -- the solve: the operations of the straight-line
   ``solve`` kernel (CasADi's ``casadi_ldl`` / ``casadi_ldl_solve`` on its
-  AMD ordering, the pivot figure and residual of ``_solve_expr``) traced a
+  AMD ordering, the pivot figure and residual of ``solve_expression`` (identification._normal)) traced a
   block of pivots at a time; blocks with the same trace share one kernel.
 
 :class:`_Loop` writes the C of such loops: the kernels take contiguous runs
@@ -29,7 +29,7 @@ operations are the same, only their grouping into functions changes); if
 not, :mod:`.codegen` keeps the straight-line kernel.  Nothing here copies the
 model's mathematics: the kernels are the Regressors' Functions and
 expressions evaluated on local symbols; :class:`BlockSolve` replays the
-order of CasADi's LDL routines and of ``_solve_expr`` and is checked against
+order of CasADi's LDL routines and of ``solve_expression`` (identification._normal) and is checked against
 the kernel they produce.
 """
 
@@ -658,7 +658,7 @@ class BlockSolve:
     :func:`~msd_casadi.identification._normal.solve_expression`.
 
     The operations are those of CasADi's ``casadi_ldl`` / ``casadi_ldl_solve``
-    on the same ordering and of ``_solve_expr``, traced block by block of
+    on the same ordering and of ``solve_expression`` (identification._normal), traced block by block of
     ``q`` consecutive pivots; blocks with the same traced kernel share one
     generated kernel, called in a loop with index tables.  The trace is
     checked against ``reg.kernels["solve"]`` bit for bit on random inputs at
@@ -748,7 +748,7 @@ class BlockSolve:
         blocks[-1] = list(range(starts[-1], p))  # the last block takes the remainder
         return blocks
 
-    # -- the operations, per column (casadi_ldl, casadi_ldl_trs, _solve_expr)
+    # -- the operations, per column (casadi_ldl, casadi_ldl_trs, solve_expression)
     def _forward_column(self, ctx, c, first):
         ci, row, perm = self.lt_colind, self.lt_row, self.perm
         pc = perm[c]
@@ -841,7 +841,7 @@ class BlockSolve:
 
     def _tail_kernel(self):
         """theta is W permuted back; residual and rcond from the running
-        figures (as _solve_expr: J = c - b.theta, rcond = the smallest pivot
+        figures (as solve_expression: J = c - b.theta, rcond = the smallest pivot
         if it and the pivots' sum are positive)."""
         p = self.p
         b, th, c = ca.SX.sym("b", p), ca.SX.sym("theta", p), ca.SX.sym("c")

@@ -63,7 +63,7 @@ class CodegenOptions:
         Solve the normal equations by loops over block kernels instead of
         one straight-line kernel: the same operations (CasADi's LDL^T on its
         ordering, the substitutions, the pivot figure and residual of
-        ``Regressors._solve_expr``) traced ``q`` pivots at a time, blocks
+        ``identification._normal.solve_expression``) traced ``q`` pivots at a time, blocks
         with the same trace sharing one generated kernel, index tables in
         the C.  Needs a periodic structure (the chain: 3 runs of blocks);
         checked bit for bit against the straight-line kernel at generation.
