@@ -48,7 +48,6 @@ CHECKS = {
 ENUM_SKIP = {"PR01", "PR02"}
 
 
-
 def _public_api():
     seen: dict[int, str] = {}
     for mod_name in MODULES:
