@@ -217,7 +217,7 @@ def c_figures(tab, results, quick):
         )
         tab.add(
             "f",
-            "double on Cortex-M4F replays Python bit for bit",
+            "double on Cortex-M4F replays Python to 1e-12 relative (soft double: ulps, not bits)",
             "yes" if d["rc"] == 0 else "NO",
             "exit 0",
             d["rc"] == 0,
