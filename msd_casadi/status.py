@@ -90,11 +90,16 @@ class Status(str, enum.Enum):
         >>> Status.from_code(-1)
         <Status.BAD_INPUT: 'bad_input'>
         """
-        for member in cls:
-            if is_number(code) and member.code == code:
+        if is_number(code):
+            member = _BY_CODE.get(int(code)) if int(code) == code else None
+            if member is not None:
                 return member
         codes = ", ".join(f"{m.code} ({m.value})" for m in cls)
         raise InputError(f"no status has the C code {code!r}; the codes are {codes}")
+
+
+#: Status by C code (the per-sample lookup of the streaming estimator).
+_BY_CODE = {member.code: member for member in Status}
 
 
 class Reason(str, enum.Enum):

@@ -87,6 +87,8 @@ class Model:
         self.kind = "general"
         self._key: str | None = None
         n = self.M.shape[0]
+        # sizes as ints, once (the properties are read at every streaming sample)
+        self._n, self._n_inputs, self._n_params = n, self.B.shape[1], theta.numel()
         if len(self.names) != theta.numel():
             raise InputError(f"{len(self.names)} names for {theta.numel()} parameters")
         for label, mat in (("M", self.M), ("C", self.C), ("K", self.K)):
@@ -109,17 +111,17 @@ class Model:
     @property
     def n(self) -> int:
         """Number of degrees of freedom (positions)."""
-        return self.M.shape[0]
+        return self._n
 
     @property
     def n_inputs(self) -> int:
         """Number of force inputs."""
-        return self.B.shape[1]
+        return self._n_inputs
 
     @property
     def n_params(self) -> int:
         """Number of unknown parameters ``p``."""
-        return self.theta.numel()
+        return self._n_params
 
     def key(self) -> str:
         """Stable text key of the model's structure.
