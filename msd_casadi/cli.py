@@ -400,12 +400,10 @@ def cmd_codegen(args) -> int:
 
 # -- sensitivity ------------------------------------------------------------------
 def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
-    """CRLB standard deviations from msd_casadi.analysis if that module exists
-    (None otherwise, or when the experiment lacks what it needs)."""
-    try:
-        from .analysis import crlb
-    except ImportError:
-        return None
+    """CRLB standard deviations of the experiment (None when it lacks the true
+    parameters, the initial state or any noise, or its bound does not exist)."""
+    from .analysis import crlb
+
     if theta is None or x0 is None or (noise_y <= 0 and noise_u <= 0):
         return None
     try:
