@@ -17,6 +17,7 @@ import subprocess
 from importlib import resources
 from pathlib import Path
 
+from ..errors import InputError
 from ..toolchain import c_compiler
 
 __all__ = [
@@ -66,6 +67,7 @@ def compiler_flags() -> dict:
             continue
         m = _SET.fullmatch(line)
         if not m:
+            # a bug of the package: flags.cmake is package data
             raise RuntimeError(f"flags.cmake: not a one-line set(MSD_NAME flags...): {line!r}")
         flags[m.group(1)] = m.group(2).split()
     return flags
@@ -147,14 +149,14 @@ def compile_host(module, sources, out, cc=None, flags=(), opt="-O2"):
 
     Raises
     ------
-    RuntimeError
+    InputError
         No C compiler.
     subprocess.CalledProcessError
         The compiler failed (its output in ``stderr``).
     """
     cc = cc or host_compiler()
     if cc is None:
-        raise RuntimeError("no C compiler found (install gcc or clang)")
+        raise InputError("no C compiler found (install gcc or clang, or set CC)")
     directory, module_sources = _module_files(module)
     cmd = [
         cc,

@@ -561,7 +561,8 @@ def chain_loop_c(
     """C of the chain update as a loop over :func:`chain_block` kernels of
     ``B`` chains (and one of the remainder), and those kernels by name."""
     if advance_chain.name_out() != ["z_next", "f_next"]:
-        raise ValueError(f"advance_chain outputs {advance_chain.name_out()}")
+        # a bug of the package: the Regressors' kernels changed under this code
+        raise RuntimeError(f"advance_chain outputs {advance_chain.name_out()}")
     B = max(1, min(B, n_chains))
     kernels = {"advance_block": chain_block(advance_chain, B, f"{p}_kernel_advance_block")}
     rem = n_chains % B
@@ -572,7 +573,7 @@ def chain_loop_c(
     # both with stride 1
     per_chain = integrand.name_out()
     if per_chain not in (["g"], ["g", "keep"]):
-        raise ValueError(f"integrand outputs {per_chain}")
+        raise RuntimeError(f"integrand outputs {per_chain}")  # a bug, as above
     integrand_args = [
         f"        arg[{j}] = {_WRAPPER_ARGS[nm]};" for j, nm in enumerate(integrand.name_in())
     ]
