@@ -234,10 +234,11 @@ def _params_path(csv_path):
 
 
 def cmd_simulate(args) -> int:
-    from .io import write_csv, write_json
+    from .io import check_outputs, write_csv, write_json
     from .model import chain
     from .plant import benchmark_record, random_chain_theta
 
+    check_outputs(files=[args.out, _params_path(args.out)])
     n = args.dof
     if args.duration < 8 * args.dt:
         raise InputError(f"--duration {args.duration} s is shorter than 8 samples of {args.dt} s")
@@ -251,7 +252,6 @@ def cmd_simulate(args) -> int:
         n=n,
         theta=theta,
     )
-    _check_dir(args.out)
     write_csv(args.out, rec.t, rec.y, rec.u)
     model = chain(n)
     write_json(
@@ -270,12 +270,6 @@ def cmd_simulate(args) -> int:
     )
     print(f"wrote {args.out} ({rec.t.size} samples, {n} DOF) and {_params_path(args.out)}")
     return EXIT_OK
-
-
-def _check_dir(path):
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise InputError(f"cannot write {path}: directory {d} does not exist")
 
 
 # -- identify ---------------------------------------------------------------------
@@ -313,17 +307,15 @@ def format_table(names, theta, truth=None) -> str:
 
 def cmd_identify(args) -> int:
     from .identification import AlgebraicEstimator
-    from .io import read_record, write_json
+    from .io import check_outputs, read_record, write_json
 
+    check_outputs(files=[args.out, args.plot], inputs=[args.data, args.truth], figures=[args.plot])
     t, y, u = read_record(args.data)
     if y.shape[1] != u.shape[1]:
         raise InputError(
             f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
             "columns; the chain needs one force per carriage"
         )
-    for path in (args.out, args.plot):
-        if path is not None:
-            _check_dir(path)
     settings = _settings(args)
     est = AlgebraicEstimator(window=args.window, settings=settings)
     t0 = time.perf_counter()
@@ -375,10 +367,9 @@ def _settings(args):
 # -- codegen ----------------------------------------------------------------------
 def cmd_codegen(args) -> int:
     from .codegen import generate
+    from .io import check_outputs
 
-    parent = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(parent):
-        raise InputError(f"cannot write {args.out}: directory {parent} does not exist")
+    check_outputs(folders=[args.out])
     mod = generate(
         dof=args.dof,
         out_dir=args.out,
@@ -419,13 +410,15 @@ def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
 
 def cmd_sensitivity(args) -> int:
     from .analysis import monte_carlo, predict
-    from .io import write_json
+    from .io import check_outputs, write_json
 
     if args.data is not None and args.dof is not None:
         raise InputError("give either a data file or --dof, not both")
-    parent = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(parent):
-        raise InputError(f"cannot write to {args.out}: directory {parent} does not exist")
+    check_outputs(
+        folders=[args.out],
+        files=[os.path.join(args.out, f) for f in ("sensitivity.png", "sensitivity.json")],
+        inputs=[args.data, args.truth],
+    )
     if args.noise_y == 0 and args.noise_u == 0:
         raise InputError("--noise-y and --noise-u are both 0: there is nothing to propagate")
     exp, truth, x0 = _sensitivity_experiment(args)
@@ -628,8 +621,15 @@ def _print_tables(exp) -> dict:
 # -- demo -------------------------------------------------------------------------
 def cmd_demo(args) -> int:
     """The paper's 6-DOF case: GPI control with on-line identification (msd_casadi.demo)."""
+    from .demo import FIGURES
     from .demo import main as demo_main
+    from .io import check_outputs
 
+    if args.out is not None:
+        check_outputs(
+            folders=[args.out],
+            files=[os.path.join(args.out, f) for f in (*FIGURES, "summary.json")],
+        )
     return demo_main(args.out)
 
 

@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
 import re
+import tempfile
 
 import numpy as np
 
 from .errors import InputError, as_floats
 
-__all__ = ["read_record", "write_csv", "write_json", "check_record", "UNIFORM_TIME_RTOL"]
+__all__ = [
+    "read_record",
+    "write_csv",
+    "write_json",
+    "check_record",
+    "check_outputs",
+    "UNIFORM_TIME_RTOL",
+]
 
 #: Relative tolerance on the sample spacing of a record.
 UNIFORM_TIME_RTOL = 1e-6
@@ -53,6 +62,8 @@ def read_record(path):
     (True, (10, 1), (10, 1))
     """
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise InputError(f"cannot read {path}: it is a directory, not a record file")
     if not os.path.isfile(path):
         raise InputError(f"cannot read {path}: no such file")
     if path.lower().endswith(".npz"):
@@ -156,12 +167,8 @@ def write_csv(path, t, y, u):
         ["t"] + [f"y{i + 1}" for i in range(y.shape[1])] + [f"u{i + 1}" for i in range(u.shape[1])]
     )
     data = np.column_stack([t, y, u])
-    tmp = f"{path}.tmp"
-    try:
-        np.savetxt(tmp, data, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror}") from None
+    with _atomic(path) as fh:
+        np.savetxt(fh, data, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
 
 
 def write_json(path, obj):
@@ -175,14 +182,99 @@ def write_json(path, obj):
         JSON-serialisable object; NaN and Inf are refused (``ValueError``),
         as JSON has no spelling for them.
     """
-    tmp = f"{path}.tmp"
+    with _atomic(path) as fh:
+        json.dump(obj, fh, indent=2, allow_nan=False)
+        fh.write("\n")
+
+
+@contextlib.contextmanager
+def _atomic(path):
+    """A text file open for writing under a temporary name beside ``path``,
+    renamed to ``path`` when the block succeeds and removed whatever fails
+    (so a failure leaves neither a partial file nor a temporary one)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
     try:
-        with open(tmp, "w") as fh:
-            json.dump(obj, fh, indent=2, allow_nan=False)
-            fh.write("\n")
+        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it 0600: the usual mode instead
+        with os.fdopen(fd, "w") as fh:
+            yield fh
         os.replace(tmp, path)
     except OSError as exc:
         raise InputError(f"cannot write {path}: {exc.strerror}") from None
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def check_outputs(files=(), folders=(), inputs=(), figures=()):
+    """Check output paths before anything is computed.
+
+    Parameters
+    ----------
+    files : iterable of str or None
+        Files to be written (None entries are skipped).
+    folders : iterable of str or None
+        Folders to be written into (created if missing).
+    inputs : iterable of str or None
+        Files read: no output may be one of them.
+    figures : iterable of str or None
+        Figure files among ``files``: their extension must be a format
+        matplotlib writes.
+
+    Raises
+    ------
+    InputError
+        An output that is an input, a directory where a file is meant, a
+        file where a folder is meant, a missing parent directory, two outputs
+        on one path, or a figure format matplotlib does not write; the message
+        names the path.
+    """
+    files = [os.fspath(f) for f in files if f is not None]
+    folders = [os.fspath(f) for f in folders if f is not None]
+    inputs = [os.fspath(f) for f in inputs if f is not None]
+    for path in folders:  # first: a file where a folder is meant is the clearer message
+        if os.path.exists(path) and not os.path.isdir(path):
+            raise InputError(f"cannot write into {path}: it is a file, a directory is needed")
+    made = {os.path.realpath(f) for f in folders}  # created if missing
+    seen = {}
+    for path in files + folders:
+        key = os.path.realpath(path)
+        if key in seen:
+            raise InputError(f"{path} is given for two outputs ({seen[key]} and {path})")
+        seen[key] = path
+        for src in inputs:
+            if key == os.path.realpath(src) or (
+                os.path.exists(path) and os.path.exists(src) and os.path.samefile(path, src)
+            ):
+                raise InputError(f"refusing to write {path}: it is the input file {src}")
+        parent = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(parent) and os.path.realpath(parent) not in made:
+            raise InputError(f"cannot write {path}: directory {parent} does not exist")
+    for path in files:
+        if os.path.isdir(path):
+            raise InputError(f"cannot write {path}: it is a directory, a file name is needed")
+    figures = [os.fspath(f) for f in figures if f is not None]
+    if figures:
+        from matplotlib.figure import Figure
+
+        formats = Figure().canvas.get_supported_filetypes()
+        for path in figures:
+            ext = os.path.splitext(path)[1].lower().lstrip(".")
+            if ext not in formats:
+                raise InputError(
+                    f"cannot write the figure {path}: unknown format {ext or '(none)'!r}; "
+                    f"use one of {', '.join(sorted(formats))}"
+                )
 
 
 def check_record(t, y, u):
