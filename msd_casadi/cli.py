@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -338,7 +339,7 @@ def cmd_identify(args) -> int:
     )
     print(format_table(est.model.names, est.theta_, truth))
     print(
-        f"status ok, ready at t = {est.t_ready_:.4g} s, condition {1 / est.rcond_:.3g}, "
+        f"status ok, ready at t = {est.t_ready_:.4g} s, condition {1 / est.rcond_ if est.rcond_ > 0 else math.inf:.3g}, "
         f"{elapsed:.2f} s"
     )
     if args.plot:

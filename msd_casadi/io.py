@@ -92,7 +92,7 @@ def _read_npz(path):
 
 def _read_csv(path):
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # a BOM is not a column
             rows = list(csv.reader(fh))
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read {path}: {exc}") from None
@@ -343,13 +343,15 @@ def check_record(t, y, u):
     d = np.diff(t)
     if np.any(d <= 0):
         row = int(np.argmax(d <= 0)) + 1
-        raise InputError(f"time is not strictly increasing (at sample {row}: t = {t[row]!r})")
+        raise InputError(
+            f"time is not strictly increasing (at sample {row}: t = {float(t[row])!r})"
+        )
     dt = (t[-1] - t[0]) / (t.size - 1)
     dev = np.max(np.abs(d - dt))
     if dev > UNIFORM_TIME_RTOL * dt:
         row = int(np.argmax(np.abs(d - dt))) + 1
         raise InputError(
-            f"time is not uniformly sampled: step at sample {row} is {d[row - 1]!r} s, "
-            f"mean {dt!r} s (tolerance {UNIFORM_TIME_RTOL:g} relative)"
+            f"time is not uniformly sampled: step at sample {row} is {float(d[row - 1])!r} s, "
+            f"mean {float(dt)!r} s (tolerance {UNIFORM_TIME_RTOL:g} relative)"
         )
     return t, y, u, float(dt)

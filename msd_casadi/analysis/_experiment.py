@@ -108,6 +108,8 @@ class Experiment:
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"{name} must be a number >= 0, got {v!r}")
+            if v > 1e150:  # its variance, v^2, and the covariance would overflow
+                raise InputError(f"{name} = {float(v):g} is too large: its square overflows")
         if not (
             isinstance(self.noise_y_rho, (int, float, np.floating)) and 0 <= self.noise_y_rho < 1
         ):
