@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, is_number
 from ..io import check_record
 from ..model import Model, chain
 from ..status import Status
@@ -164,7 +164,7 @@ class AlgebraicEstimator:
         **overrides,
     ):
         for name, v in (("window", window), ("dt", dt), ("time_scale", time_scale)):
-            if v is not None and not (_finite_number(v) and v > 0):
+            if v is not None and not (is_number(v) and v > 0):
                 raise InputError(f"{name} must be a positive number of seconds, got {v!r}")
         if backend not in ("auto", "jit", "vm"):
             raise InputError(f"backend must be 'auto', 'jit' or 'vm', got {backend!r}")
@@ -345,13 +345,15 @@ class AlgebraicEstimator:
         """
         t, y, u, dt = check_record(t, y, u)
         if not (
-            _finite_number(record_every) and int(record_every) == record_every and record_every >= 1
+            is_number(record_every) and int(record_every) == record_every and record_every >= 1
         ):
             raise InputError(f"record_every must be an integer >= 1, got {record_every!r}")
         self._ensure_model(y.shape[1], u.shape[1])
         self.dt = dt
         reg = self.regressors
-        runner = self._runner(dt, BlockRunner(self._block_function(t.size), reg, *_sizes(y, u)))
+        runner = self._runner(
+            dt, BlockRunner(self._block_function(t.size), reg, y.shape[1], u.shape[1])
+        )
         hist = _History(t - t[0], self.model.n_params, int(record_every))
         self.windows_ = _run_record(runner, hist, y, u)
         self.history_ = hist.as_dict()
@@ -421,14 +423,6 @@ class AlgebraicEstimator:
                 for w in self.windows_
             ],
         }
-
-
-def _finite_number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and bool(np.isfinite(v))
-
-
-def _sizes(y, u):
-    return y.shape[1], u.shape[1]
 
 
 class _History:

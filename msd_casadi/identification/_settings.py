@@ -26,9 +26,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from ..errors import InputError
+from ..errors import InputError, is_number
 from ._modulation import MODULATIONS, resolve_modulation
 from ._quadrature import QUADRATURES
 
@@ -120,7 +118,7 @@ class EstimatorSettings:
     def __post_init__(self):
         set_ = object.__setattr__
         nu = self.extra_integrations
-        if not (_number(nu) and int(nu) == nu and nu >= 0):
+        if not (is_number(nu) and int(nu) == nu and nu >= 0):
             raise InputError(f"extra_integrations must be an integer >= 0, got {nu!r}")
         set_(self, "extra_integrations", int(nu))
         for name, lo, lo_open, hi, hi_open in (
@@ -130,7 +128,7 @@ class EstimatorSettings:
             ("min_rcond", 0.0, True, 1.0, True),
         ):
             v = getattr(self, name)
-            ok = _number(v) and (v > lo if lo_open else v >= lo)
+            ok = is_number(v) and (v > lo if lo_open else v >= lo)
             ok = ok and (v < hi if hi_open else v <= hi)
             if not ok:
                 raise InputError(f"{name} must be {_range(lo, lo_open, hi, hi_open)}, got {v!r}")
@@ -249,10 +247,6 @@ class EstimatorSettings:
             raise InputError(
                 f"unknown estimator preset {name!r}; the presets are {_alternatives(PRESETS)}"
             ) from None
-
-
-def _number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and bool(np.isfinite(v))
 
 
 def _range(lo, lo_open, hi, hi_open) -> str:
