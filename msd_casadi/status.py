@@ -17,8 +17,10 @@ writes the string).  The integers are the C codes, so a numpy array of codes (th
 instead of returning it, and the CLI exits with :data:`EXIT_CODES`
 ``["bad_input"]``.
 
-``Reason`` holds the reason codes that go with ``not_ready`` (the JSON
-``reason_codes``).
+``Reason`` holds the reason codes (the JSON ``reason_codes``) that say why an
+estimate is ``not_ready``, ``implausible`` or ``mismatch``.  An
+``implausible`` or ``mismatch`` estimate is still reported (its numbers are
+there), but it must not be used without looking at the reasons.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ class Status(str, enum.Enum):
 
     OK = ("ok", 0, "an estimate is available")
     NOT_READY = ("not_ready", 1, "no estimate yet (normal matrix not well conditioned)")
+    IMPLAUSIBLE = ("implausible", 2, "an estimate exists but is non-physical (e.g. a mass <= 0)")
+    MISMATCH = ("mismatch", 3, "an estimate exists but the model cannot explain the data")
     BAD_INPUT = ("bad_input", -1, "NaN/Inf or out-of-range argument; nothing changed")
 
     def __new__(cls, text: str, code: int, doc: str):
@@ -103,7 +107,11 @@ _BY_CODE = {member.code: member for member in Status}
 
 
 class Reason(str, enum.Enum):
-    """Why an estimate is ``not_ready``: the JSON ``reason_codes``.
+    """Why an estimate is not ``ok``: the JSON ``reason_codes``.
+
+    The first five go with ``not_ready``; ``non_physical`` and
+    ``beyond_bandwidth`` with ``implausible``; ``residual`` and ``outlier``
+    with ``mismatch``.
 
     Examples
     --------
@@ -117,6 +125,19 @@ class Reason(str, enum.Enum):
     NO_MOTION = "no_motion"
     INSUFFICIENT_EXCITATION = "insufficient_excitation"
     NUMERICAL = "numerical"
+    NON_PHYSICAL = "non_physical"
+    BEYOND_BANDWIDTH = "beyond_bandwidth"
+    RESIDUAL = "residual"
+    OUTLIER = "outlier"
+
+    @property
+    def status(self) -> Status:
+        """The status this reason goes with."""
+        if self in (Reason.NON_PHYSICAL, Reason.BEYOND_BANDWIDTH):
+            return Status.IMPLAUSIBLE
+        if self in (Reason.RESIDUAL, Reason.OUTLIER):
+            return Status.MISMATCH
+        return Status.NOT_READY
 
     def __str__(self) -> str:
         return self.value
