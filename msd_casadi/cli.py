@@ -1,9 +1,13 @@
 """Command line: ``msd-casadi simulate | identify | codegen | sensitivity | demo``.
 
-Exit codes: 0 success, 2 bad input (one line on stderr naming the problem,
-no output file written), 3 the data never excited the system enough for an
-estimate (status not_ready; a :class:`~msd_casadi.NotReadyError`, one line
-ending with the reason code), 1 an unexpected failure.
+Exit codes (DESIGN.md section 6, :data:`~msd_casadi.status.EXIT_CODES`):
+0 ok; 2 bad input (one line on stderr naming the problem, no output file
+written); 3 not_ready, no estimate (one stderr line with the reason code:
+``unidentifiable``, ``no_input``, ``no_motion``, ``numerical`` or
+``insufficient_excitation``); 4 an estimate that is ``implausible`` or a
+``mismatch`` (one stderr line per reason, with its code; the table is
+printed and ``--out`` is still written, with ``reasons`` and
+``reason_codes``); 1 an unexpected failure (a bug).
 """
 
 from __future__ import annotations
@@ -324,11 +328,10 @@ def cmd_identify(args) -> int:
     elapsed = time.perf_counter() - t0
     truth = _load_truth(args.truth, est.model.names) if args.truth else None
     n = y.shape[1]
-    if est.status_ != "ok":
+    verdict = est.verdict_
+    if est.status_ == "not_ready":
         print(
-            f"status: not_ready: the normal matrix never became well conditioned "
-            f"(rcond {est.rcond_:.2e} <= {settings.min_rcond:g} after {t[-1] - t[0]:.4g} s): "
-            "the forces do not excite every parameter; use a richer or longer excitation",
+            f"msd-casadi identify: not_ready ({verdict.reason_codes[0]}): {verdict.reasons[0]}",
             file=sys.stderr,
         )
         return EXIT_NOT_READY
@@ -338,17 +341,27 @@ def cmd_identify(args) -> int:
         f"{settings.describe()}"
     )
     print(format_table(est.model.names, est.theta_, truth))
+    condition = 1 / est.rcond_ if est.rcond_ > 0 else math.inf
     print(
-        f"status ok, ready at t = {est.t_ready_:.4g} s, condition {1 / est.rcond_ if est.rcond_ > 0 else math.inf:.3g}, "
-        f"{elapsed:.2f} s"
+        f"status {est.status_}, ready at t = {est.t_ready_:.4g} s, condition {condition:.3g}, "
+        f"residual {verdict.residual_ratio if verdict.residual_ratio is not None else math.nan:.3g}"
+        f" x the noise's, {elapsed:.2f} s"
     )
+    if verdict.reasons:  # one line: the codes, the first reason, how many more
+        codes = ", ".join(dict.fromkeys(str(c) for c in verdict.reason_codes))
+        more = len(verdict.reasons) - 1
+        tail = f" (and {more} more reason{'s' * (more > 1)}: see --out)" if more else ""
+        print(
+            f"msd-casadi identify: {est.status_} ({codes}): {verdict.reasons[0]}{tail}",
+            file=sys.stderr,
+        )
     if args.plot:
         from .plots import plot_estimates
 
         plot_estimates(est, truth=truth, path=args.plot)
     if args.out:
         write_json(args.out, est.result())
-    return EXIT_OK
+    return EXIT_CODES[est.status_.value]
 
 
 def _estimator_options(parser):

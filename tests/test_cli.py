@@ -138,7 +138,8 @@ def test_identify_not_exciting_has_own_exit_code(tmp_path, capsys):
     out = tmp_path / "out.json"
     rc = main(["identify", str(path), "--out", str(out)])
     err = capsys.readouterr().err
-    assert rc == EXIT_NOT_READY and "not_ready" in err and "excite" in err
+    # all zero: no force is the first thing the record lacks (no_input)
+    assert rc == EXIT_NOT_READY and "not_ready (no_input)" in err and len(err.splitlines()) == 1
     assert not out.exists()
 
 

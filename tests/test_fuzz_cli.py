@@ -103,6 +103,9 @@ def test_identify_never_crashes_nor_writes_on_refusal(good, tmp_path):
                 assert json.loads(out.read_text())["status"] == "ok"
             elif rc in (2, 3):
                 assert not out.exists(), (rc, msg)
+            else:  # an estimate, flagged: the JSON says why
+                doc = json.loads(out.read_text())
+                assert doc["status"] in ("implausible", "mismatch") and doc["reason_codes"]
             assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
     assert sum(codes.values()) == 6 * CLI_ROUNDS
     assert codes.get(0, 0) > 0 and codes.get(2, 0) > 0  # both outcomes were exercised

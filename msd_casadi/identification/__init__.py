@@ -5,6 +5,10 @@ evaluated from the same CasADi Functions.
 Strategy objects, one class per file and registered in one place each:
 modulating functions (:data:`MODULATIONS`), chain layouts (chosen by the
 modulation) and quadratures (:data:`QUADRATURES`).
+
+After :meth:`AlgebraicEstimator.fit`, ``verdict_`` (:class:`Verdict`) says
+whether the estimate can be used: ``ok``, ``not_ready``, ``implausible`` or
+``mismatch``, with reasons and reason codes.
 """
 
 from ._estimator import AlgebraicEstimator, StepResult
@@ -14,6 +18,7 @@ from ._quadrature import QUADRATURES, Quadrature
 from ._regressors import Regressors, regressors_for
 from ._runner import WindowResult
 from ._settings import PRESETS, EstimatorSettings, add_arguments, from_arguments, settings_from
+from ._verdict import RESIDUAL_RATIO_LIMIT, Verdict, data_noise
 
 __all__ = [
     "AlgebraicEstimator",
@@ -32,4 +37,7 @@ __all__ = [
     "QUADRATURES",
     "Quadrature",
     "ChainLayout",
+    "Verdict",
+    "data_noise",
+    "RESIDUAL_RATIO_LIMIT",
 ]

@@ -31,6 +31,7 @@ class BlockRunner:
     def __init__(self, fn, reg, n, m, block=BLOCK):
         K, p = block, reg.model.n_params
         self.K = K
+        self.reg = reg
         self.S = np.zeros(reg.n_state)
         self.X, self.U = np.zeros((K, n)), np.zeros((K, m))
         self.s, self.h, self.T = np.zeros(K), np.zeros(1), np.zeros(1)
@@ -44,16 +45,22 @@ class BlockRunner:
 
     def __call__(self, S, y, u, s0, h, T):
         """Steps s0, s0 + 1, ... over the samples y, u (at most K of them);
-        returns the state after the block's last step and per-sample theta,
-        rcond, residual (copies).  Fewer than K samples are padded with zero
-        samples whose outputs are dropped, but the state returned is after the
-        padding too: only the last block of a window may be short."""
+        returns the state after the last sample's step and per-sample theta,
+        rcond, residual (copies).  Fewer than K samples (the last block of a
+        window or record) go through a Function of exactly that many steps,
+        evaluated by CasADi's virtual machine."""
         K = y.shape[0]
+        if K < self.K:
+            fn = block_function(self.reg, K, False)
+            out = fn(S, y.T, u.T, np.arange(s0, s0 + K)[None, :], h, T)
+            return (
+                np.array(out[0]).ravel(),
+                np.array(out[1]).T.reshape(K, -1),
+                np.array(out[2]).ravel(),
+                np.array(out[3]).ravel(),
+            )
         self.S[:] = S
-        self.X[:K], self.U[:K] = y, u
-        if K < self.K:  # padding: harmless samples whose outputs are dropped
-            self.X[K:] = 0.0
-            self.U[K:] = 0.0
+        self.X[:], self.U[:] = y, u
         self.s[:] = np.arange(s0, s0 + self.K)
         self.h[0], self.T[0] = h, T
         self._eval()

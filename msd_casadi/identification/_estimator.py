@@ -25,6 +25,7 @@ window's estimate replaces the old one as soon as it is ready.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -39,6 +40,7 @@ from ._batch import BLOCK, BlockRunner, block_function
 from ._regressors import Regressors, regressors_for
 from ._runner import ReportPolicy, WindowResult, WindowRunner
 from ._settings import EstimatorSettings, settings_from
+from ._verdict import Verdict, data_noise, judge, noise_runs, not_ready_reasons, outliers
 
 __all__ = ["AlgebraicEstimator", "StepResult", "WindowResult"]
 
@@ -127,7 +129,15 @@ class AlgebraicEstimator:
     theta_ : numpy.ndarray (p,)
         Reported estimate at the last sample (NaN if never ready).
     status_ : Status
-        ``Status.OK`` ("ok") or ``Status.NOT_READY`` ("not_ready").
+        The verdict on the reported estimate (``verdict_.status``): ``OK``;
+        ``NOT_READY`` (no estimate, ``theta_`` is NaN); ``IMPLAUSIBLE`` or
+        ``MISMATCH`` (an estimate that must not be used without reading
+        ``verdict_.reasons``).  It judges the whole record (the residual
+        against the noise the record shows, outliers), so it can differ from
+        the last per-sample status in ``history_``.
+    verdict_ : Verdict
+        Status, reasons and reason codes, the noise level the record shows
+        per column and the residual ratio (:class:`Verdict`).
     t_ready_ : float or None
         First time (s, from the first sample) an estimate was reported.
     rcond_ : float
@@ -359,10 +369,65 @@ class AlgebraicEstimator:
         self.history_ = hist.as_dict()
         self.theta_ = hist.theta[-1].copy()
         ok = hist.status == Status.OK.code
-        self.status_ = Status.OK if ok[-1] else Status.NOT_READY
         self.t_ready_ = float(hist.t[np.argmax(ok)]) if ok.any() else None
         self.rcond_ = float(hist.rcond[-1])
+        self.verdict_ = self._judge(t, y, u)
+        self.status_ = self.verdict_.status
+        if self.status_ is Status.NOT_READY:  # no numbers without an estimate
+            self.theta_ = np.full(self.model.n_params, np.nan)
         return self
+
+    # -- verdict -------------------------------------------------------------------
+    def _judge(self, t, y, u) -> Verdict:
+        """The verdict on the reported estimate (see :mod:`._verdict`)."""
+        sig_y, sig_u = data_noise(y), data_noise(u)
+        theta = self.theta_
+        ready = bool(np.isfinite(theta).all())
+        ratio, residual = None, math.nan
+        if ready:
+            window = self._reported_window()
+            if window is not None and np.isfinite(window.residual):
+                residual = window.residual
+                expected = self._noise_residual(window.steps, sig_y, sig_u, theta)
+                J = window.residual * window.energy
+                ratio = float(J / expected) if expected > 0 else (math.inf if J > 0 else None)
+        status, reasons, codes = judge(
+            model=self.model,
+            theta=theta,
+            ready=ready,
+            reasons_not_ready=not_ready_reasons(self, t, y, u, ready),
+            dt=self.dt,
+            outlier_reasons=outliers(y, t, sig_y),
+            ratio=ratio,
+            residual=residual,
+        )
+        return Verdict(status, reasons, codes, sig_y, sig_u, ratio)
+
+    def _reported_window(self) -> WindowResult | None:
+        """The window whose estimate is reported at the last sample."""
+        for w in reversed(self.windows_):
+            if w.ready and np.array_equal(w.theta, self.theta_):
+                return w
+        return None
+
+    def _noise_residual(self, steps, sigma_y, sigma_u, theta) -> float:
+        """Expected ``int w |P(e) theta - Q(e)|^2`` over a window of ``steps``
+        steps when the record is white noise e of the given std per column:
+        the mean over a few seeded noise-only records (:func:`noise_runs`) run
+        through the estimator's own Functions."""
+        reg, n, m = self.regressors, self.model.n, self.model.n_inputs
+        rng = np.random.default_rng(20261216)
+        t = np.arange(steps + 1) * self.dt
+        total, runs = 0.0, noise_runs(steps)
+        for _ in range(runs):
+            Y = rng.standard_normal((steps + 1, n)) * sigma_y
+            U = rng.standard_normal((steps + 1, m)) * sigma_u
+            runner = self._runner(self.dt, BlockRunner(self._block_function(t.size), reg, n, m))
+            runner.W = None
+            _run_record(runner, _History(t, self.model.n_params, steps + 1), Y, U)
+            A, b, c = runner.normal()
+            total += c - 2.0 * b @ theta + theta @ A @ theta
+        return float(total / runs)
 
     def _block_function(self, N):
         reg = self.regressors
@@ -386,7 +451,11 @@ class AlgebraicEstimator:
         dict
             ``parameters`` (:meth:`~msd_casadi.model.Model.split` of
             ``theta_``, SI units; None entries when not ready), ``names``,
-            ``status`` ("ok" or "not_ready"), ``t_ready`` (s, or None),
+            ``status`` ("ok", "not_ready", "implausible" or "mismatch"),
+            ``reasons`` and ``reason_codes`` (lists, empty when ok),
+            ``noise`` (the std per column the record shows: ``y`` in m, ``u``
+            in N), ``residual_ratio`` (the reported window's residual over
+            what that noise explains), ``t_ready`` (s, or None),
             ``condition`` (``1 / rcond``, None unless rcond > 0), ``rcond``
             and ``residual`` at the last sample, and ``windows``: one
             dictionary per :class:`WindowResult` (its fields, NaN as None).
@@ -398,15 +467,20 @@ class AlgebraicEstimator:
         """
         if not hasattr(self, "theta_"):
             raise InputError("the estimator has no result yet: call fit() first")
-        if self.status_ is Status.OK:
+        if self.status_ is not Status.NOT_READY:
             params = self.model.split(np.nan_to_num(self.theta_, nan=0.0))
         else:
             zeros = self.model.split(np.zeros(self.model.n_params))
             params = {k: [None] * len(v) for k, v in zeros.items()}
+        verdict = self.verdict_.as_dict()
         return {
             "parameters": params,
             "names": list(self.model.names),
             "status": self.status_.value,
+            "reasons": verdict["reasons"],
+            "reason_codes": verdict["reason_codes"],
+            "noise": verdict["noise"],
+            "residual_ratio": verdict["residual_ratio"],
             "t_ready": self.t_ready_,
             "condition": (1.0 / self.rcond_) if self.rcond_ > 0 else None,
             "rcond": self.rcond_,
@@ -418,6 +492,7 @@ class AlgebraicEstimator:
                     ready=w.ready,
                     t_ready=w.t_ready,
                     rcond=w.rcond,
+                    residual=w.residual if np.isfinite(w.residual) else None,
                     theta=[float(v) if np.isfinite(v) else None for v in w.theta],
                 )
                 for w in self.windows_
@@ -478,9 +553,8 @@ def _run_record(runner: WindowRunner, hist: _History, y, u) -> list[WindowResult
     runner.begin(y[0], u[0], 0.0)
     k = 1
     while k < N:
-        # the start-up steps and then a whole block: the block Function's final
-        # state is after all BLOCK steps, padding included, so only the last
-        # block of a window (or of the record) may be short
+        # the start-up steps and then a whole block (the last block of a
+        # window or of the record may be short)
         K = BLOCK + runner.startup_left
         K = min(K, N - k) if runner.remaining is None else min(K, N - k, runner.remaining)
         hist.store(k, runner.feed(y[k : k + K], u[k : k + K], t[k : k + K]))

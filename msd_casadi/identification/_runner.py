@@ -47,6 +47,14 @@ class WindowResult:
     t_ready : float or None
         First time (s, from the record's first sample) the window's own
         estimate was ready; None if never.
+    residual : float
+        Relative fit residual ``int w |P theta - Q|^2 / int w |Q|^2`` of
+        ``theta`` over the whole window (NaN if not ready).
+    energy : float
+        ``int w |Q|^2`` over the window, normalised time (the residual's
+        denominator).
+    steps : int
+        Sample steps in the window.
     """
 
     t_start: float
@@ -55,6 +63,9 @@ class WindowResult:
     rcond: float
     ready: bool
     t_ready: float | None
+    residual: float = float("nan")
+    energy: float = 0.0
+    steps: int = 0
 
 
 @dataclass
@@ -156,9 +167,7 @@ class WindowRunner:
     def feed(self, Y, U, t) -> Report:
         """The next samples of the current window: ``Y`` (K, n), ``U`` (K, m)
         at times ``t`` (K,); K at most :attr:`remaining`, and at most
-        :attr:`startup_left` plus the block size.  The block's final state is
-        the one after all its steps, padding included: a call whose block part
-        is shorter than the block size must be the window's last."""
+        :attr:`startup_left` plus the block size."""
         reg, w, K = self.reg, self.window, Y.shape[0]
         p = reg.model.n_params
         th, rc, rs = np.empty((K, p)), np.empty(K), np.empty(K)
@@ -180,17 +189,33 @@ class WindowRunner:
         w.theta, w.rcond = win[-1], float(rc[-1])
         return Report(rep, status, win, rc, rs)
 
+    def normal(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The current window's normal equations: ``A`` (p, p), ``b`` (p,) and
+        ``c = int w |Q|^2``."""
+        S, lay = self.window.S, self.reg.layout
+        with np.errstate(all="ignore"):  # an overflowed state stays inf/NaN
+            A = self.reg.normal_matrix(S)
+        return A, S[lay["b"]].copy(), float(S[lay["c"]][0])
+
     def close(self, t_end: float) -> tuple[WindowResult, np.ndarray | None]:
         """End the current window: its result and the estimate now reported
         (the last completed window's, None if there is none)."""
         w = self.window
+        ready = bool(np.isfinite(w.theta).all())
+        A, b, c = self.normal()
+        with np.errstate(all="ignore"):
+            J = c - 2.0 * b @ w.theta + w.theta @ A @ w.theta if ready else np.nan
+            residual = max(J, 0.0) / c if ready and c > 0 else np.nan
         result = WindowResult(
             t_start=w.t_start,
             t_end=t_end,
             theta=w.theta.copy(),
             rcond=w.rcond,
-            ready=bool(np.isfinite(w.theta).all()),
+            ready=ready,
             t_ready=w.t_ready,
+            residual=float(residual),
+            energy=float(c),
+            steps=w.steps,
         )
         self.index += 1
         return result, self.policy.end_window()
