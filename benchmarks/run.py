@@ -134,7 +134,9 @@ def fit_child(npz_path: str, backend: str) -> None:
         t, y, u = data["t"], data["y"], data["u"]
     baseline = _rss_mb()
     t0 = time.perf_counter()
-    est = msd.AlgebraicEstimator(backend=backend, settings="plain").fit(t, y, u, record_every=100)
+    est = msd.AlgebraicEstimator(backend=backend, settings="plain").fit(
+        t, y, u, record_every=100, verdict=False
+    )
     wall = time.perf_counter() - t0
     print(
         json.dumps(
@@ -265,7 +267,7 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     est_cold = msd.AlgebraicEstimator(backend=backend_big, settings="plain").fit(
-        rec.t, rec.y, rec.u, record_every=100
+        rec.t, rec.y, rec.u, record_every=100, verdict=False
     )
     t_cold = time.perf_counter() - t0
     _log(f"fit {backend_big} cold {t_cold:.2f} s")
@@ -273,14 +275,14 @@ def main(argv=None):
     for _ in range(1 if quick else 2):
         t0 = time.perf_counter()
         est_big = msd.AlgebraicEstimator(backend=backend_big, settings="plain").fit(
-            rec.t, rec.y, rec.u, record_every=100
+            rec.t, rec.y, rec.u, record_every=100, verdict=False
         )
         warm.append(time.perf_counter() - t0)
     t_warm = min(warm)
     _log(f"fit {backend_big} warm {t_warm:.2f} s")
     t0 = time.perf_counter()
     est_vm = msd.AlgebraicEstimator(backend="vm", settings="plain").fit(
-        rec.t, rec.y, rec.u, record_every=100
+        rec.t, rec.y, rec.u, record_every=100, verdict=False
     )
     t_vm = time.perf_counter() - t0
     _log(f"fit vm {t_vm:.2f} s")
@@ -307,11 +309,16 @@ def main(argv=None):
     )
     # the default estimator (filtered chains) on the same record: compile once, then time
     msd.AlgebraicEstimator(backend=backend_big).fit(
-        rec.t[:300000], rec.y[:300000], rec.u[:300000], record_every=100
+        rec.t[:300000], rec.y[:300000], rec.u[:300000], record_every=100, verdict=False
     )
     t0 = time.perf_counter()
-    msd.AlgebraicEstimator(backend=backend_big).fit(rec.t, rec.y, rec.u, record_every=100)
+    msd.AlgebraicEstimator(backend=backend_big).fit(
+        rec.t, rec.y, rec.u, record_every=100, verdict=False
+    )
     t_def = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    judged = msd.AlgebraicEstimator(backend=backend_big).fit(rec.t, rec.y, rec.u, record_every=100)
+    t_judged = time.perf_counter() - t0
     tab.add(
         "b",
         f"fit(record_every=100), default estimator, backend={backend_big}, compiled",
@@ -320,6 +327,13 @@ def main(argv=None):
         (t_def < 3) if big else None,
     )
     results["batch_default_s"] = t_def
+    tab.add(
+        "b",
+        "the same fit with the verdict (outliers, residual vs the record's noise: "
+        "one noise-only pass), status",
+        f"{t_judged:.2f} s = {t_judged / t_def:.2f}x; {judged.status_}",
+    )
+    results["batch_verdict_s"] = t_judged
     same_vm = float(np.max(np.abs(est_vm.theta_ / est_big.theta_ - 1)))
     results["batch"] = dict(
         N=N,

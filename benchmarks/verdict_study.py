@@ -149,6 +149,7 @@ def main(argv=None):
             records=len(ratios),
             not_ok=len(flagged),
             flagged=flagged,
+            ratio_min=float(np.nanmin(r)),
             ratio_mean=float(np.nanmean(r)),
             ratio_p99=float(np.nanpercentile(r, 99)),
             ratio_max=float(np.nanmax(r)),
@@ -157,7 +158,7 @@ def main(argv=None):
         total += len(ratios)
         print(
             f"matched  {label:62s} {len(flagged):3d}/{len(ratios)} not ok; residual ratio "
-            f"mean {np.nanmean(r):.3f}, p99 {np.nanpercentile(r, 99):.3f}, max {np.nanmax(r):.3f}"
+            f"min {np.nanmin(r):.3f}, mean {np.nanmean(r):.3f}, p99 {np.nanpercentile(r, 99):.3f}, max {np.nanmax(r):.3f}"
         )
     out["false_alarm_rate"] = alarms / total
     print(f"false-alarm rate {alarms}/{total} = {alarms / total:.2%} (target <= 1 %)")

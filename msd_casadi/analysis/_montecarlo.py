@@ -364,7 +364,7 @@ def _run_chunk(config: Experiment, seed: int, indices):
             q = config.quantization
             off = q * rng.random(y.shape[1])
             y = q * np.round((y + off) / q) - off
-        est.fit(t, y, uu)
+        est.fit(t, y, uu, verdict=False)
         out[r] = est.windows_[0].theta
     return list(indices), out, tr_out
 

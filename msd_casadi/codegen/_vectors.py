@@ -50,7 +50,7 @@ def write_vectors(
         The reported estimates (NaN while not ready).
     """
     est = AlgebraicEstimator(window=window, min_rcond=min_rcond, hold=hold, **estimator_kw)
-    est.fit(t, y, u)
+    est.fit(t, y, u, verdict=False)
     H = est.history_
     dt = est.dt
     with open(path, "w") as fh:

@@ -332,7 +332,7 @@ class AlgebraicEstimator:
         return StepResult(t, rep[0], Status.from_code(status[0]), 0.0, win[0], runner.index)
 
     # -- batch ------------------------------------------------------------------
-    def fit(self, t, y, u, record_every: int = 1) -> AlgebraicEstimator:
+    def fit(self, t, y, u, record_every: int = 1, verdict: bool = True) -> AlgebraicEstimator:
         """Run the estimator over a whole record.
 
         Parameters
@@ -347,6 +347,13 @@ class AlgebraicEstimator:
             Keep the reported estimate every this many samples in
             ``history_`` (memory N / record_every x p); status and rcond are
             kept at every sample.
+        verdict : bool, default True
+            Judge the record (``verdict_``: reasons for not_ready, outliers,
+            non-physical values, the residual against the record's noise,
+            which costs up to 4 noise-only passes of one window, about one
+            more fit).  False: ``status_`` is the last sample's per-sample
+            status and ``verdict_`` has no reasons (for Monte Carlo loops
+            that only read the estimates).
 
         Returns
         -------
@@ -371,7 +378,10 @@ class AlgebraicEstimator:
         ok = hist.status == Status.OK.code
         self.t_ready_ = float(hist.t[np.argmax(ok)]) if ok.any() else None
         self.rcond_ = float(hist.rcond[-1])
-        self.verdict_ = self._judge(t, y, u)
+        if verdict:
+            self.verdict_ = self._judge(t, y, u)
+        else:
+            self.verdict_ = Verdict(Status.from_code(hist.status[-1]))
         self.status_ = self.verdict_.status
         if self.status_ is Status.NOT_READY:  # no numbers without an estimate
             self.theta_ = np.full(self.model.n_params, np.nan)
