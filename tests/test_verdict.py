@@ -216,3 +216,28 @@ def test_ok_json_has_empty_reasons_and_the_noise(rec, tmp_path):
     # the CSV keeps enough digits that the noise it shows is the simulated 1e-5 m
     np.testing.assert_allclose(doc["noise"]["y"], 1e-5, rtol=0.1)
     assert 0.5 < doc["residual_ratio"] < 1.5
+
+
+# -- measured data -------------------------------------------------------------------------
+EMPS = pathlib.Path(__file__).parent / "data" / "emps_estimation.csv"
+
+
+def test_measured_emps_without_coulomb_friction_is_a_mismatch():
+    """EMPS (tests/data/README.md): a rigid axis with viscous and Coulomb
+    friction and a force offset.  Fitted as a mass and a viscous damper only,
+    the mass is still close to the benchmark's published 95.1 kg (measured
+    94.71 kg), but the model cannot explain the record and the verdict says
+    so; positions and forces are resampled to the mean step (the logger's
+    stamps jitter by up to 3.2e-5 of it)."""
+    d = np.genfromtxt(EMPS, delimiter=",", names=True)
+    t = d["t"][0] + np.mean(np.diff(d["t"])) * np.arange(d["t"].size)
+    y = np.interp(t, d["t"], d["qm"])[:, None]
+    u = 35.15065188248547 * np.interp(t, d["t"], d["vir"])[:, None]  # gtau * vir, N
+    model = msd.model.Topology(
+        n=1, elements=[msd.model.Element("damper", 0, msd.model.GROUND, name="c1")]
+    ).build()
+    est = msd.AlgebraicEstimator(model=model).fit(t, y, u)
+    v = est.verdict_
+    assert est.theta_[0] == pytest.approx(95.1, rel=0.02)
+    assert v.status is Status.MISMATCH and v.reason_codes == (Reason.RESIDUAL,)
+    assert v.residual_ratio > 1e3  # measured 5.4e5: Coulomb friction is 20 N

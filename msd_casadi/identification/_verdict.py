@@ -188,7 +188,11 @@ def outliers(y, t, sigma) -> list[str]:
 
     A sample is an outlier when a third difference through it exceeds the
     Gaussian bound that matched noise crosses with probability
-    :data:`OUTLIER_FALSE_ALARM` over the whole record."""
+    :data:`OUTLIER_FALSE_ALARM` over the whole record, the noise std being
+    the larger of the record's (``sigma``) and the local one (the median
+    over :data:`LOCAL_BLOCK` samples around it: measured records are often
+    noisier in places, e.g. positions stored with a fixed number of
+    significant digits)."""
     N, n = y.shape
     if N < 8:
         return []
@@ -197,26 +201,43 @@ def outliers(y, t, sigma) -> list[str]:
         d3 = np.abs(np.diff(y, n=3, axis=0))
     found = []
     for j in range(n):
-        scale = _D3 * sigma[j]
-        if not scale > 0:
+        scale = _D3 * np.maximum(sigma[j], _local_noise(d3[:, j]))
+        if not sigma[j] > 0:
             continue
-        bad = np.flatnonzero(d3[:, j] > z * scale)
+        with np.errstate(invalid="ignore"):
+            bad = np.flatnonzero(d3[:, j] > z * scale)
         if bad.size:
-            k = int(bad[np.argmax(d3[bad, j])])
+            k = int(bad[np.argmax(d3[bad, j] / scale[bad])])
             # d3[k] = -y[k] + 3 y[k+1] - 3 y[k+2] + y[k+3]: a jump d at sample i
             # gives 3 d in d3[i-1] and d3[i-2] and d in d3[i-3] and d3[i], so the
             # sample is where the two neighbouring differences add up the most
             cand = [i for i in range(k, k + 4) if 2 <= i <= N - 2]
             i = max(cand, key=lambda i: d3[i - 1, j] + d3[i - 2, j]) if cand else k
             jump = (d3[i - 1, j] + d3[i - 2, j]) / 6.0 if cand else d3[k, j]
+            noise = scale[k] / _D3
             with np.errstate(over="ignore"):
-                times = jump / sigma[j]
+                times = jump / noise
             found.append(
                 f"y{j + 1} at t = {t[i] - t[0]:.6g} s is off its neighbours by about "
-                f"{jump:.3g} m, {times:.3g} times the noise std {sigma[j]:.3g} m "
+                f"{jump:.3g} m, {times:.3g} times the noise std {noise:.3g} m "
                 f"(an outlier: {bad.size} third differences beyond {z:.3g} std)"
             )
     return found
+
+
+#: Samples of the blocks whose median third difference is the local noise.
+LOCAL_BLOCK = 512
+
+
+def _local_noise(d3):
+    """Local noise std at every third difference: the largest of the median
+    of its block of :data:`LOCAL_BLOCK` and of the two neighbouring blocks."""
+    nb = max(1, d3.size // LOCAL_BLOCK)
+    edges = np.linspace(0, d3.size, nb + 1).astype(int)
+    med = np.array([np.median(d3[a:b]) for a, b in zip(edges[:-1], edges[1:])])
+    padded = np.concatenate([med[:1], med, med[-1:]])
+    around = np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])
+    return _MAD / _D3 * np.repeat(around, np.diff(edges))
 
 
 def non_physical(model, theta) -> list[str]:
