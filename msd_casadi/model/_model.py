@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InputError, as_floats
+from ._identifiability import structural_identifiability
 from ._kinds import parameter_kind
 
 __all__ = ["Model"]
@@ -60,12 +61,26 @@ class Model:
         Parameter names, in the order of ``theta``.
     kind : str
         ``"chain"`` for :func:`chain`, else ``"general"``.
+    parallel_groups : tuple of tuple of str
+        Parameters whose regressor columns coincide for every record
+        (elements acting in parallel); see :meth:`identifiability_message`.
 
     Raises
     ------
     InputError
         Wrong sizes, a matrix that is not symmetric or not affine in
         ``theta``, or not one name per parameter.
+
+    Notes
+    -----
+    Building a model also checks its *structural* identifiability (from the
+    Jacobians of ``M``, ``C``, ``K`` in theta, so for every record and every
+    estimator method): parameters acting in parallel, other linear
+    dependences between the regressor columns, and carriages that no force
+    or known element reaches.  Such a model is still built (it can be
+    simulated); :meth:`identifiability_message` says what cannot be
+    identified, and the estimator reports ``not_ready`` with the reason code
+    ``unidentifiable``.
 
     Examples
     --------
@@ -106,6 +121,9 @@ class Model:
         self._matrices = ca.Function(
             "msd_matrices", [theta], [self.M, self.C, self.K], ["theta"], ["M", "C", "K"]
         )
+        self._identifiability = structural_identifiability(
+            self.M, self.C, self.K, theta, self.B, self.names
+        )
 
     # -- sizes -------------------------------------------------------------
     @property
@@ -122,6 +140,77 @@ class Model:
     def n_params(self) -> int:
         """Number of unknown parameters ``p``."""
         return self._n_params
+
+    # -- structural identifiability ----------------------------------------
+    @property
+    def parallel_groups(self) -> tuple:
+        """Parameters whose regressor columns coincide for every record.
+
+        Two springs (or two dampers) between the same two carriages, or
+        between the same carriage and ground, enter ``M``, ``C`` and ``K``
+        only through their sum: their columns of the regressor are identical
+        whatever the record, so only the sum can be identified.  Found from
+        the Jacobians of the model's own expressions, not from element
+        descriptions.
+
+        Returns
+        -------
+        tuple of tuple of str
+            One tuple of parameter names per group (in the order of
+            :attr:`names`); empty when no parameters act in parallel.
+
+        Examples
+        --------
+        >>> from msd_casadi.model import GROUND, Element, Topology
+        >>> model = Topology(
+        ...     1,
+        ...     elements=[
+        ...         Element("spring", 0, GROUND),
+        ...         Element("spring", GROUND, 0),
+        ...         Element("damper", 0, GROUND),
+        ...     ],
+        ... ).build()
+        >>> model.parallel_groups
+        (('k1', 'k2'),)
+        """
+        return self._identifiability.parallel_groups
+
+    def identifiability_message(self) -> str | None:
+        """What the model's structure leaves unidentifiable, in one line.
+
+        Checked when the model is built, from the Jacobians of ``M``, ``C``
+        and ``K`` in theta (the regressor's column of ``theta_j`` is
+        ``dM/dtheta_j a(x) + dC/dtheta_j b(x) + dK/dtheta_j d(x)`` for every
+        estimator method), so it holds for every record:
+
+        * parameters acting in parallel (:attr:`parallel_groups`), e.g.
+          ``"k1 and k2 act in parallel on carriage 1: only k1 + k2 can be
+          identified"`` (``"on carriages 1 and 2"`` between two carriages);
+        * a parameter that does not enter ``M``, ``C`` or ``K``, or other
+          linear dependences between the columns (only possible for a
+          hand-built :class:`Model`);
+        * carriages that no force and no known element reaches (their
+          parameters are known up to a common factor only).
+
+        Returns
+        -------
+        str or None
+            ``None`` if every parameter is structurally identifiable; else
+            the problems, separated by ``"; "``.
+
+        Examples
+        --------
+        >>> import msd_casadi as msd
+        >>> msd.chain(3).identifiability_message() is None
+        True
+        >>> from msd_casadi.model import Element, Topology
+        >>> Topology(
+        ...     2, elements=[Element("damper", 0, 1), Element("damper", 1, 0)]
+        ... ).build().identifiability_message()
+        'c1 and c2 act in parallel on carriages 1 and 2: only c1 + c2 can be identified'
+        """
+        msgs = self._identifiability.messages
+        return "; ".join(msgs) if msgs else None
 
     def key(self) -> str:
         """Stable text key of the model's structure.
