@@ -76,7 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_simulate(sub):
     s = sub.add_parser("simulate", help="simulate the chain under the built-in multisine")
-    s.add_argument("--dof", type=_positive(int), required=True, help="number of carriages")
+    s.add_argument(
+        "--dof",
+        type=_positive(int),
+        required=True,
+        help="number of carriages (1: the oscillator m1, c1, k1)",
+    )
     s.add_argument("--out", required=True, help="output CSV (t,y1..yN,u1..uN)")
     s.add_argument("--duration", type=_positive(), default=1.0, help="s (default 1)")
     s.add_argument("--dt", type=_positive(), default=1e-4, help="sample time, s (default 1e-4)")

@@ -286,3 +286,25 @@ def test_codegen_command_writes_the_estimator_settings(tmp_path, capsys):
         == 2
     )
     assert "filter_rate > 0" in capsys.readouterr().err
+
+
+def test_one_dof_record_is_identified_as_the_textbook_oscillator(tmp_path, capsys):
+    """simulate --dof 1 then identify: m1, c1, k1 with one spring, ok."""
+    data = tmp_path / "x.csv"
+    assert main(["simulate", "--dof", "1", "--out", str(data)]) == 0
+    assert data.read_text().splitlines()[0] == "t,y1,u1"
+    truth = json.loads((tmp_path / "x.params.json").read_text())
+    assert truth["names"] == ["m1", "c1", "k1"]
+    assert [len(truth["parameters"][key]) for key in "mck"] == [1, 1, 1]
+    out = tmp_path / "r.json"
+    assert (
+        main(["identify", str(data), "--out", str(out), "--truth", str(data)[:-4] + ".params.json"])
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "1-DOF chain" in text and "k1 [N/m]" in text and "k2" not in text
+    res = json.loads(out.read_text())
+    assert res["status"] == "ok" and res["names"] == ["m1", "c1", "k1"]
+    err = {key: abs(res["parameters"][key][0] / truth["parameters"][key][0] - 1) for key in "mck"}
+    # noise-free: measured 4.3e-9 (m1), 1.0e-8 (c1), 3.7e-9 (k1)
+    assert max(err.values()) < 1e-7, err

@@ -488,6 +488,22 @@ def test_non_chain_topology_compiles_and_replays(work):
     b.check("fuzz")
 
 
+def test_one_dof_oscillator_compiles_and_replays(work):
+    """``generate(dof=1)``: the textbook oscillator m1, c1, k1 (one spring)."""
+    from msd_casadi import benchmark_record, random_chain_theta
+
+    rec = benchmark_record(duration=0.5, n=1, theta=random_chain_theta(1, seed=1), oversample=1)
+    vec = work / "dof1.txt"
+    write_vectors(vec, rec.t, rec.y, rec.u, model=chain(1), window=0.25)
+    mod = generate(out_dir=str(work / "mod_dof1"), dof=1)
+    assert mod.sizes["N_DOF"] == 1 and mod.sizes["N_INPUTS"] == 1 and mod.sizes["N_PARAMS"] == 3
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    b = cmake_build(work / "build_dof1", Path(mod.directory), cc="gcc", vectors=(vec,))
+    s = replay_summary(b.check("replay"))
+    assert s["mismatches"] == 0 and s["compared"] > 4000 and s["max_rel_err"] <= 1e-12
+    b.check("fuzz")
+
+
 # ------------------------------------------- (d) float on a long record
 
 

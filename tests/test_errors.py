@@ -33,28 +33,28 @@ BAD_CALLS = {
         "has the value 'a', not a finite number",
     ),
     "singular mass matrix (frequencies)": (
-        lambda: msd.chain(1).natural_frequencies([0.0, 1.0, 1.0, 1.0]),
+        lambda: msd.chain(1).natural_frequencies([0.0, 1.0, 1.0]),
         "M.theta. is singular .condition number",
     ),
     "simulate t not numbers": (
-        lambda: msd.simulate(msd.chain(1), [1, 1, 1, 1], ["a", "b"], np.zeros((2, 1))),
+        lambda: msd.simulate(msd.chain(1), [1, 1, 1], ["a", "b"], np.zeros((2, 1))),
         "t must be numbers",
     ),
     "simulate u not numbers": (
-        lambda: msd.simulate(msd.chain(1), [1, 1, 1, 1], [0.0, 0.1], "ab"),
+        lambda: msd.simulate(msd.chain(1), [1, 1, 1], [0.0, 0.1], "ab"),
         "u must be numbers",
     ),
     "simulate x0 not numbers": (
-        lambda: msd.simulate(msd.chain(1), [1, 1, 1, 1], [0.0, 0.1], np.zeros(2), x0="ab"),
+        lambda: msd.simulate(msd.chain(1), [1, 1, 1], [0.0, 0.1], np.zeros(2), x0="ab"),
         "x0 must be numbers",
     ),
     "simulate negative noise": (
-        lambda: msd.simulate(msd.chain(1), [1, 1, 1, 1], [0.0, 0.1], np.zeros(2), noise_y=-1e-5),
+        lambda: msd.simulate(msd.chain(1), [1, 1, 1], [0.0, 0.1], np.zeros(2), noise_y=-1e-5),
         "noise_y must be a standard deviation >= 0, got -1e-05",
     ),
     "u(t) of the wrong size": (
         lambda: msd.simulate(
-            msd.chain(1), [1, 1, 1, 1], [0.0, 0.1], lambda t: np.zeros(4), oversample=2
+            msd.chain(1), [1, 1, 1], [0.0, 0.1], lambda t: np.zeros(4), oversample=2
         ),
         r"u\(t\) returned 4 values for 3 times: expected \(3, 1\)",
     ),
@@ -90,7 +90,7 @@ BAD_CALLS = {
         "SwitchSettings.tol must be positive, got 'a'",
     ),
     "crlb noise not a number": (
-        lambda: msd.crlb(msd.chain(1), [1, 1, 1, 1], [0.0, 0.1], np.zeros(2), np.zeros(2), "a"),
+        lambda: msd.crlb(msd.chain(1), [1, 1, 1], [0.0, 0.1], np.zeros(2), np.zeros(2), "a"),
         "noise_y must be a standard deviation >= 0, got 'a'",
     ),
     "output-error model t not numbers": (
@@ -98,9 +98,7 @@ BAD_CALLS = {
         "t must be numbers",
     ),
     "output-error model x0 size": (
-        lambda: OutputErrorModel(msd.chain(1), [0.0, 0.1], np.zeros(2)).outputs(
-            [1, 1, 1, 1], [0.0]
-        ),
+        lambda: OutputErrorModel(msd.chain(1), [0.0, 0.1], np.zeros(2)).outputs([1, 1, 1], [0.0]),
         "x0 has 1 entries, expected 2",
     ),
     "Monte Carlo errors without truth": (
@@ -154,7 +152,7 @@ def test_bad_input_is_an_input_error_naming_the_problem(case):
 
 def test_closed_loop_arguments_are_input_errors():
     model = msd.chain(1)
-    theta = [1.0, 1.0, 100.0, 100.0]
+    theta = [1.0, 1.0, 200.0]
     ref = msd.Reference([0.0], [[]])
     g = msd.gpi_gains(zeta=1.0, omega_n=10.0, real_pole=10.0, n=1)
     for kw, message in [
@@ -177,17 +175,18 @@ def test_closed_loop_arguments_are_input_errors():
 
 def test_unidentifiable_experiment_names_the_unknowns():
     """No force and no initial motion: the parameters have zero information
-    (the initial state still has: it sets the motion); free decay only: k1
-    and k2 act only through k1 + k2, so the Fisher matrix is singular."""
+    (the initial state still has: it sets the motion); free decay only: the
+    decay fixes c1 / m1 and k1 / m1, not the scale, so the Fisher matrix is
+    singular."""
     t = np.arange(200) * 1e-3
     u = np.zeros((t.size, 1))
-    with pytest.raises(InputError, match=r"singular: m1, c1, k1, k2 \(4 of 6 unknowns\) have no"):
-        msd.crlb(msd.chain(1), [1.0, 1.0, 100.0, 100.0], t, u, np.zeros(2), noise_y=1e-5)
+    with pytest.raises(InputError, match=r"singular: m1, c1, k1 \(3 of 5 unknowns\) have no"):
+        msd.crlb(msd.chain(1), [1.0, 1.0, 200.0], t, u, np.zeros(2), noise_y=1e-5)
     with pytest.raises(
         InputError,
         match=r"singular to working precision \(smallest eigenvalue .*is not identifiable from",
     ):
-        msd.crlb(msd.chain(1), [1.0, 1.0, 100.0, 100.0], t, u, [1e-3, 0.0], noise_y=1e-5)
+        msd.crlb(msd.chain(1), [1.0, 1.0, 200.0], t, u, [1e-3, 0.0], noise_y=1e-5)
 
 
 # -- NotReadyError ------------------------------------------------------------------------

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -64,10 +66,58 @@ def test_multisine_band_and_amplitude():
 
 def test_simulate_rejects_bad_input():
     model = chain(1)
-    th = [1.0, 0.1, 10.0, 10.0]
+    th = [1.0, 0.1, 20.0]
     with pytest.raises(InputError, match="shape"):
         simulate(model, th, np.arange(5) * 0.1, np.zeros((4, 1)))
     with pytest.raises(InputError, match="uniformly"):
         simulate(model, th, [0.0, 0.1, 0.3], np.zeros((3, 1)))
     with pytest.raises(InputError, match="x0"):
         simulate(model, th, [0.0, 0.1], np.zeros((2, 1)), x0=[0.0])
+
+
+def oscillator_response(t, m, c, k, x0, v0, freqs, phases):
+    """Closed-form response of m x'' + c x' + k x = sum_j sin(w_j t + phi_j)
+    (underdamped), from x(0) = x0, x'(0) = v0: the steady-state sines through
+    H(i w) = 1 / (k - m w^2 + i c w) plus the free decay that matches the
+    initial state."""
+    w = 2 * np.pi * np.asarray(freqs)
+    H = 1.0 / (k - m * w**2 + 1j * c * w)
+    z = H[None, :] * np.exp(1j * (w[None, :] * t[:, None] + np.asarray(phases)[None, :]))
+    xp, xp0, vp0 = z.imag.sum(axis=1), z[0].imag.sum(), (1j * w * z[0]).imag.sum()
+    zeta_wn, wd = c / (2 * m), np.sqrt(k / m - (c / (2 * m)) ** 2)
+    A = x0 - xp0
+    B = (v0 - vp0 + zeta_wn * A) / wd
+    return xp + np.exp(-zeta_wn * t) * (A * np.cos(wd * t) + B * np.sin(wd * t))
+
+
+def test_one_dof_record_is_the_textbook_oscillator(tmp_path):
+    """`simulate --dof 1` writes t,y1,u1 and m, c, k with one spring; the
+    positions are the closed-form response to the recorded force (five unit
+    sines at the documented frequencies, phases fitted to u1), not the
+    package's own simulator."""
+    from msd_casadi.cli import main
+    from msd_casadi.io import read_record
+
+    path = tmp_path / "x.csv"
+    assert main(["simulate", "--dof", "1", "--out", str(path), "--seed", "3"]) == 0
+    assert path.read_text().splitlines()[0] == "t,y1,u1"
+    params = json.loads((tmp_path / "x.params.json").read_text())
+    assert params["names"] == ["m1", "c1", "k1"]
+    (m,), (c,), (k,) = (params["parameters"][key] for key in "mck")
+    t, y, u = read_record(path)
+    # the force: five unit sines log-spaced in 0.5-20 Hz (amplitude and phase
+    # fitted per frequency; the fit is exact to round-off)
+    freqs = np.geomspace(0.5, 20.0, 5)
+    basis = np.hstack(
+        [np.sin(2 * np.pi * freqs * t[:, None]), np.cos(2 * np.pi * freqs * t[:, None])]
+    )
+    coef = np.linalg.lstsq(basis, u[:, 0], rcond=None)[0]
+    amp, phases = np.hypot(coef[:5], coef[5:]), np.arctan2(coef[5:], coef[:5])
+    np.testing.assert_allclose(amp, 1.0, rtol=1e-12)  # measured 4e-15
+    assert np.max(np.abs(basis @ coef - u[:, 0])) < 1e-12  # measured 5e-15
+    x0, v0 = params["x0"]
+    x = oscillator_response(t, m, c, k, x0, v0, freqs, phases)
+    err = np.max(np.abs(y[:, 0] - x)) / np.max(np.abs(x))
+    # the plant is driven by a first-order hold of the force on dt / 8: measured
+    # 2.42e-8 (1.55e-6, 3.87e-7, 1.52e-9 with oversample 1, 2, 32: the hold's h^2)
+    assert err < 1e-7, err

@@ -103,14 +103,14 @@ class OutputErrorModel:
     >>> import numpy as np
     >>> import msd_casadi as msd
     >>> from msd_casadi.analysis import OutputErrorModel
-    >>> theta = [1.0, 0.5, 100.0, 100.0]
+    >>> theta = [1.0, 0.5, 200.0]
     >>> rec = msd.benchmark_record(duration=0.01, oversample=1, n=1, theta=theta)
     >>> oe = OutputErrorModel(msd.chain(1), rec.t, rec.u)
     >>> bool(np.allclose(oe.outputs(theta, rec.x0), rec.x, rtol=0, atol=1e-15))
     True
     >>> y, S = oe.sensitivities(theta, rec.x0)
     >>> S.shape, oe.names
-    ((101, 1, 6), ['m1', 'c1', 'k1', 'k2', 'x1(0)', 'v1(0)'])
+    ((101, 1, 5), ['m1', 'c1', 'k1', 'x1(0)', 'v1(0)'])
     """
 
     def __init__(self, model: Model, t, u):

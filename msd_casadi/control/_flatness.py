@@ -152,7 +152,7 @@ def flat_function(model: Model) -> ca.Function:
     >>> import msd_casadi as msd
     >>> from msd_casadi.control import flat_function
     >>> print(flat_function(msd.chain(1)))
-    msd_flat_step:(y,dy,r,dr,ddr,theta[4],k[2])->(u,status) SXFunction
+    msd_flat_step:(y,dy,r,dr,ddr,theta[3],k[2])->(u,status) SXFunction
     """
     key = ("flat", model.key())
     fn = _FN_CACHE.get(key)
@@ -237,7 +237,7 @@ class FlatnessController:
 
         >>> import numpy as np
         >>> import msd_casadi as msd
-        >>> model, theta = msd.chain(1), [1.0, 0.5, 100.0, 100.0]
+        >>> model, theta = msd.chain(1), [1.0, 0.5, 200.0]
         >>> gains = msd.flat_gains(zeta=1.0, omega_n=10.0, n=1)
         >>> ctrl = msd.FlatnessController(model, gains, theta)
         >>> ctrl.update([0.01], [0.0], np.zeros((3, 1))).tolist()  # -k0 m y + k y

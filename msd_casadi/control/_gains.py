@@ -269,7 +269,7 @@ def closed_loop_poles(model: Model, theta_plant, theta_control, gains: Gains) ->
     >>> import numpy as np
     >>> import msd_casadi as msd
     >>> from msd_casadi.control import closed_loop_poles
-    >>> theta = [1.0, 0.5, 100.0, 100.0]
+    >>> theta = [1.0, 0.5, 200.0]
     >>> gains = msd.gpi_gains(zeta=1.0, omega_n=10.0, real_pole=10.0, n=1)
     >>> bool(np.allclose(closed_loop_poles(msd.chain(1), theta, theta, gains), -10.0, atol=1e-3))
     True

@@ -140,7 +140,7 @@ def gpi_function(model: Model, integrals: int = 1) -> ca.Function:
     >>> import msd_casadi as msd
     >>> from msd_casadi.control import gpi_function
     >>> print(gpi_function(msd.chain(1)))
-    msd_gpi_step:(xi[7],y,r,dr,ddr,u_ext,theta[4],k[3],h)->(u,xi_next[7],v_hat,e,status) SXFunction
+    msd_gpi_step:(xi[7],y,r,dr,ddr,u_ext,theta[3],k[3],h)->(u,xi_next[7],v_hat,e,status) SXFunction
     """
     q = _integrals(integrals)
     key = ("gpi", q, model.key())

@@ -14,7 +14,8 @@ Two ways to build one:
 
 * :func:`chain` -- the n-carriage chain of the seed paper (eq. (1)): masses
   ``m1..mn``, dampers ``c1..cn`` to ground and springs ``k1..k(n+1)``, with
-  ``k1`` and ``k(n+1)`` to ground and one force on every carriage.
+  ``k1`` and ``k(n+1)`` to ground and one force on every carriage; for
+  n = 1 the textbook oscillator ``m1, c1, k1`` (one spring).
 * :class:`Topology` -- any graph of springs and dampers between two carriages
   or between a carriage and ground, each element known or unknown, with the
   forces entering through a chosen set of carriages (or a matrix ``B``).

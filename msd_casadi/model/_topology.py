@@ -164,11 +164,14 @@ class Topology:
 
 
 def chain(n: int) -> Model:
-    """The n-carriage chain of the seed paper, eq. (1).
+    """The n-carriage chain of the seed paper, eq. (1); for n = 1 the textbook oscillator.
 
     ``m_i x_i'' + c_i x_i' + k_i (x_i - x_{i-1}) + k_{i+1} (x_i - x_{i+1}) = u_i``
     with ``x_0 = x_{n+1} = 0``: every damper goes to ground, ``k1`` and
-    ``k(n+1)`` go to ground.
+    ``k(n+1)`` go to ground.  For ``n = 1`` those two springs would both
+    join the one carriage to ground, in parallel (only ``k1 + k2`` could be
+    identified), so the chain of one carriage is the oscillator
+    ``m1 x'' + c1 x' + k1 x = u1`` with a single spring.
 
     Parameters
     ----------
@@ -178,8 +181,9 @@ def chain(n: int) -> Model:
     Returns
     -------
     Model
-        Parameters ``[m1..mn, c1..cn, k1..k(n+1)]``, ``p = 3n + 1``; one
-        force on every carriage (``B = I``); ``kind`` is ``"chain"``.
+        Parameters ``[m1..mn, c1..cn, k1..k(n+1)]``, ``p = 3n + 1``, for
+        ``n >= 2``; ``[m1, c1, k1]`` for ``n = 1``.  One force on every
+        carriage (``B = I``); ``kind`` is ``"chain"``.
 
     Examples
     --------
@@ -187,12 +191,16 @@ def chain(n: int) -> Model:
     >>> model = msd.chain(3)
     >>> model.n, model.n_params, model.names[-4:]
     (3, 10, ['k1', 'k2', 'k3', 'k4'])
+    >>> msd.chain(1).names
+    ['m1', 'c1', 'k1']
     """
     if not (is_number(n) and int(n) == n and n >= 1):
         raise InputError(f"the chain needs an integer number of carriages >= 1, got {n!r}")
     n = int(n)
     elements = [Element("damper", i, GROUND, name=f"c{i + 1}") for i in range(n)]
-    for i in range(n + 1):
+    if n == 1:
+        elements.append(Element("spring", 0, GROUND, name="k1"))
+    for i in range(n + 1 if n >= 2 else 0):
         a = i - 1 if i >= 1 else GROUND
         b = i if i < n else GROUND
         elements.append(Element("spring", a, b, name=f"k{i + 1}"))

@@ -58,19 +58,24 @@ def random_chain_theta(n: int, seed: int = 0) -> np.ndarray:
 
     Returns
     -------
-    numpy.ndarray (3n + 1,)
-        ``[m1..mn, c1..cn, k1..k(n+1)]``: masses uniform in 0.5-2 kg,
-        dampers in 0.5-3 N s/m, springs in 500-1500 N/m.
+    numpy.ndarray (p,)
+        In the order of :func:`~msd_casadi.model.chain`'s names:
+        ``[m1..mn, c1..cn, k1..k(n+1)]`` (``p = 3n + 1``), or ``[m1, c1, k1]``
+        for ``n = 1``; masses uniform in 0.5-2 kg, dampers in 0.5-3 N s/m,
+        springs in 500-1500 N/m.
 
     Examples
     --------
     >>> from msd_casadi.plant import random_chain_theta
     >>> random_chain_theta(2, seed=1).round(3).tolist()
     [1.268, 1.926, 0.86, 2.872, 811.831, 923.326, 1327.703]
+    >>> random_chain_theta(1, seed=1).round(3).tolist()
+    [1.268, 2.876, 644.16]
     """
     rng = np.random.default_rng(seed)
+    springs = n + 1 if n >= 2 else 1
     return np.concatenate(
-        [rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 3.0, n), rng.uniform(500.0, 1500.0, n + 1)]
+        [rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 3.0, n), rng.uniform(500.0, 1500.0, springs)]
     )
 
 
@@ -109,9 +114,10 @@ def benchmark_record(
         Seed of the excitation phases and of the initial state.
     n : int, default 6
         Number of carriages of the chain.
-    theta : array_like (3n + 1,), optional
-        True parameters; default :data:`BENCHMARK_THETA` (needed for
-        ``n != 6``, e.g. :func:`random_chain_theta`).
+    theta : array_like (p,), optional
+        True parameters of ``chain(n)`` (``p = 3n + 1``, 3 for ``n = 1``);
+        default :data:`BENCHMARK_THETA` (needed for ``n != 6``, e.g.
+        :func:`random_chain_theta`).
     noise_seed : int, optional
         Seed of the noise (default ``seed``).
     oversample : int, default 8

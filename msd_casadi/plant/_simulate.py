@@ -215,7 +215,7 @@ def simulate(
     >>> import numpy as np
     >>> import msd_casadi as msd
     >>> t = np.arange(5) * 0.01
-    >>> rec = msd.simulate(msd.chain(1), [1.0, 0.1, 50.0, 50.0], t, np.ones((5, 1)))
+    >>> rec = msd.simulate(msd.chain(1), [1.0, 0.1, 100.0], t, np.ones((5, 1)))
     >>> rec.y.ravel().round(8).tolist()
     [0.0, 4.994e-05, 0.0001992, 0.00044619, 0.00078834]
     """
