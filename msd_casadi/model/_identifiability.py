@@ -85,30 +85,26 @@ def structural_identifiability(M, C, K, theta, B, names) -> Identifiability:
     n, p = M.shape[0], theta.numel()
     if p == 0:
         return Identifiability((), ())
-    blocks = [ca.evalf(ca.jacobian(ca.vec(m), theta)).full() for m in (M, C, K)]
-    J = np.vstack(blocks)  # 3 n^2 x p, exact constants
-    # rows (carriages) on which each parameter acts, from the nonzeros of its column
-    acts = [
-        {
-            r
-            for blk in blocks
-            for r in range(n)
-            if np.any(blk[:, j].reshape(n, n, order="F")[r] != 0)
-        }
-        for j in range(p)
-    ]
+    # J = d[vec M; vec C; vec K]/dtheta (3 n^2 x p, exact constants), kept
+    # sparse: each column as its sorted (row of J, value) nonzeros
+    cols: list[list] = [[] for _ in range(p)]
+    for b, mat in enumerate((M, C, K)):
+        jac = ca.evalf(ca.jacobian(ca.vec(mat), theta))
+        rows, cs = jac.sparsity().get_triplet()
+        for r, c, v in zip(rows, cs, jac.nonzeros()):
+            if v != 0:
+                cols[c].append((b * n * n + r, v + 0.0))
+    cols = [tuple(sorted(c)) for c in cols]
+    # carriages on which each parameter acts (vec is column-major: row r of the
+    # matrix at index r + n * column)
+    acts = [{(k % (n * n)) % n for k, _ in c} for c in cols]
     messages: list[str] = []
 
-    groups: list[list[int]] = []
-    for j in range(p):
-        if not np.any(J[:, j]):
-            continue
-        for g in groups:
-            if np.array_equal(J[:, g[0]], J[:, j]):
-                g.append(j)
-                break
-        else:
-            groups.append([j])
+    by_column: dict[tuple, list[int]] = {}
+    for j, c in enumerate(cols):
+        if c:
+            by_column.setdefault(c, []).append(j)
+    groups = sorted(by_column.values())
     parallel = [g for g in groups if len(g) > 1]
     for g in parallel:
         gn = [names[j] for j in g]
@@ -117,22 +113,27 @@ def structural_identifiability(M, C, K, theta, B, names) -> Identifiability:
             f"only {' + '.join(gn)} can be identified"
         )
 
-    absent = [names[j] for j in range(p) if not np.any(J[:, j])]
+    absent = [names[j] for j in range(p) if not cols[j]]
     if absent:
         verb = "does" if len(absent) == 1 else "do"
         messages.append(f"{_and(absent)} {verb} not enter M, C or K: cannot be identified")
 
-    messages += _dependences(J, groups, names)
+    messages += _dependences(cols, groups, names)
     messages += _unreached(M, C, K, theta, B, acts, names)
     return Identifiability(tuple(tuple(names[j] for j in g) for g in parallel), tuple(messages))
 
 
-def _dependences(J, groups, names) -> list[str]:
+def _dependences(cols, groups, names) -> list[str]:
     """Linear dependences left among one column per group of identical columns."""
     reps = [g[0] for g in groups]
     if not reps:
         return []
-    Jr = J[:, reps]
+    used = sorted({k for j in reps for k, _ in cols[j]})  # the nonzero rows of J only
+    at = {k: i for i, k in enumerate(used)}
+    Jr = np.zeros((len(used), len(reps)))
+    for i, j in enumerate(reps):
+        for k, v in cols[j]:
+            Jr[at[k], i] = v
     s = np.linalg.svd(Jr, compute_uv=False)
     tol = max(Jr.shape) * np.finfo(float).eps * (s[0] if s.size else 0.0)
     rank = int(np.sum(s > tol))
@@ -157,9 +158,10 @@ def _dependences(J, groups, names) -> list[str]:
 def _unreached(M, C, K, theta, B, acts, names) -> list[str]:
     """Groups of carriages that no force and no known element reaches."""
     n, p = M.shape[0], theta.numel()
-    const = ca.Function("msd_constant_part", [theta], [M, C, K])(np.zeros(p))
-    anchored = {r for r in range(n) if np.any(B[r] != 0)}
-    anchored |= {r for m in const for r in range(n) if np.any(np.array(m)[r] != 0)}
+    # rows with a term that does not depend on theta: known elements and masses
+    const = [ca.evalf(ca.substitute(m, theta, ca.DM.zeros(p))).full() for m in (M, C, K)]
+    anchored = {int(r) for r in np.flatnonzero(np.any(B != 0, axis=1))}
+    anchored |= {int(r) for m in const for r in np.flatnonzero(np.any(m != 0, axis=1))}
     parent = list(range(n))
 
     def root(r):
