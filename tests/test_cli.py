@@ -294,13 +294,10 @@ def test_one_dof_record_is_identified_as_the_textbook_oscillator(tmp_path, capsy
     assert main(["simulate", "--dof", "1", "--out", str(data)]) == 0
     assert data.read_text().splitlines()[0] == "t,y1,u1"
     truth = json.loads((tmp_path / "x.params.json").read_text())
-    assert truth["names"] == ["m1", "c1", "k1"]
+    assert truth["names"] == ["m1", "c1", "k1"]  # the textbook oscillator: one spring
     assert [len(truth["parameters"][key]) for key in "mck"] == [1, 1, 1]
-    out = tmp_path / "r.json"
-    assert (
-        main(["identify", str(data), "--out", str(out), "--truth", str(data)[:-4] + ".params.json"])
-        == 0
-    )
+    out, params = tmp_path / "r.json", tmp_path / "x.params.json"
+    assert main(["identify", str(data), "--out", str(out), "--truth", str(params)]) == 0
     text = capsys.readouterr().out
     assert "1-DOF chain" in text and "k1 [N/m]" in text and "k2" not in text
     res = json.loads(out.read_text())
