@@ -241,3 +241,29 @@ def test_measured_emps_without_coulomb_friction_is_a_mismatch():
     assert est.theta_[0] == pytest.approx(95.1, rel=0.02)
     assert v.status is Status.MISMATCH and v.reason_codes == (Reason.RESIDUAL,)
     assert v.residual_ratio > 1e3  # measured 5.4e5: Coulomb friction is 20 N
+
+
+def test_parallel_springs_are_unidentifiable_and_named():
+    """Two springs from carriage 1 to ground: their columns coincide for every
+    record, so no excitation helps (the message comes from the model)."""
+    E, G = msd.model.Element, msd.model.GROUND
+    model = msd.model.Topology(
+        n=1,
+        elements=[
+            E("damper", 0, G, name="c1"),
+            E("spring", 0, G, name="k1"),
+            E("spring", 0, G, name="k2"),
+        ],
+    ).build()
+    rec = msd.simulate(
+        model,
+        [1.0, 2.0, 300.0, 400.0],
+        np.arange(5001) * 1e-4,
+        np.sin(2 * np.pi * 7 * np.arange(5001) * 1e-4)[:, None],
+    )
+    est = msd.AlgebraicEstimator(model=model).fit(rec.t, rec.y, rec.u)
+    assert est.status_ is Status.NOT_READY
+    assert est.verdict_.reason_codes == (Reason.UNIDENTIFIABLE,)
+    assert est.verdict_.reasons[0] == (
+        "k1 and k2 act in parallel on carriage 1: only k1 + k2 can be identified"
+    )

@@ -326,7 +326,7 @@ def not_ready_reasons(est, t, y, u, ready):
 
 def _before(model, y, u):
     """A reason found in the model or the record alone, or None."""
-    message = getattr(model, "identifiability_message", lambda: None)()  # TODO merge h_m
+    message = model.identifiability_message()
     if message:
         return Reason.UNIDENTIFIABLE, message
     if not np.any(u):
