@@ -101,6 +101,28 @@ def test_an_outlier_sample_is_named(study):
     assert text.startswith(f"y3 at t = {rec.t[4321]:.6g} s"), text
 
 
+@pytest.mark.parametrize("dt", [1e-4, 1e-3])
+def test_an_impact_and_a_force_step_are_not_outliers(dt):
+    """An impact hammer (a two-sample pulse of 200 N) kinks the position and a
+    force step bends it; neither is a wrong sample.  At 1 kHz the kink is 37x
+    the noise in one sample, beyond the third-difference bound; the pattern
+    test (a kink explains at most 2/3 of the second differences) keeps it."""
+    model, theta = msd.chain(6), msd.plant.benchmark_theta(6)
+    t = np.arange(int(round(2 / dt)) + 1) * dt
+    u = 0.5 * np.sin(2 * np.pi * np.outer(t, [1, 2, 3, 5, 7, 11]))
+    u[(t > 0.3) & (t < 0.3 + 2 * dt), 2] += 200.0
+    u[t > 0.8, 4] += 1.0
+    rec = msd.simulate(model, theta, t, u, noise_y=1e-6, seed=1)
+    v = _fit(rec.t, rec.y, rec.u).verdict_
+    assert v.status is Status.OK, v.reasons
+    y = rec.y.copy()
+    y[1234, 1] += 20e-6  # the same record with one wrong sample of 20 noise std
+    v = _fit(rec.t, y, rec.u).verdict_
+    assert v.reason_codes == (Reason.OUTLIER,) and v.reasons[0].startswith(
+        f"y2 at t = {t[1234]:.6g} s"
+    )
+
+
 def test_rayleigh_damping_is_not_a_chain_of_dampers(study):
     t, y, u = study.rayleigh_record(seed=1)
     v = _fit(t, y, u).verdict_

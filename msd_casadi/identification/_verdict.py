@@ -50,11 +50,13 @@ __all__ = ["Verdict", "data_noise", "noise_runs", "RESIDUAL_RATIO_LIMIT", "OUTLI
 #: which the verdict is ``mismatch`` (calibrated: see the module notes).
 RESIDUAL_RATIO_LIMIT = 2.0
 
-#: Relative residual below which no model error is claimed: the double
-#: precision normal equations resolve ``int w |P theta - Q|^2 / int w |Q|^2``
-#: only to about eps / rcond (2e-10 at the readiness limit rcond = 1e-6), and
-#: a model error of 3e-5 of the force gives 1e-9.
-RESIDUAL_FLOOR = 1e-9
+#: Relative residual below which no model error is claimed: 1e-8 is a model
+#: error of 1e-4 of the force (RMS), below what matters in vibration work and
+#: above what the method itself leaves on noise-free records (round-off, at
+#: most eps / rcond = 2e-10 at the readiness limit; the quadrature of a
+#: two-sample force pulse at 1 kHz, 1.8e-9).  A cubic spring with 1 % of its
+#: spring's force gives 3.6e-6.
+RESIDUAL_FLOOR = 1e-8
 
 #: Probability that a record of matched Gaussian noise shows one position
 #: sample flagged as an outlier (the per-sample threshold follows from it
@@ -206,6 +208,7 @@ def outliers(y, t, sigma) -> list[str]:
             continue
         with np.errstate(invalid="ignore"):
             bad = np.flatnonzero(d3[:, j] > z * scale)
+        bad = _isolated(y[:, j], bad)
         if bad.size:
             k = int(bad[np.argmax(d3[bad, j] / scale[bad])])
             # d3[k] = -y[k] + 3 y[k+1] - 3 y[k+2] + y[k+3]: a jump d at sample i
@@ -223,6 +226,34 @@ def outliers(y, t, sigma) -> list[str]:
                 f"(an outlier: {bad.size} third differences beyond {z:.3g} std)"
             )
     return found
+
+
+#: Share of the second differences around a sample that the pattern of a
+#: lone wrong sample, (1, -2, 1), must explain for it to be an outlier: a
+#: kink (an impulse: the velocity jumps, as under an impact hammer) explains
+#: at most 2/3, a jump of the acceleration (a force step) less.
+OUTLIER_PATTERN = 0.9
+
+
+def _isolated(y, bad):
+    """The flagged third differences whose largest sample looks like one
+    wrong sample, not a kink or a step of the motion: around the sample i
+    (the one with the larger central weight), the second differences
+    ``y[i-1] - 2 y[i] + y[i+1]`` and its two neighbours follow
+    ``(1, -2, 1) * delta`` to :data:`OUTLIER_PATTERN`."""
+    keep = []
+    N = y.size
+    for k in bad:
+        i = k + 1 if abs(y[k + 1] - y[k]) >= abs(y[k + 2] - y[k + 3]) else k + 2
+        for c in (i, 2 * k + 3 - i):  # the sample with weight 3, then the other one
+            if 2 <= c <= N - 3:
+                v = np.diff(y[c - 2 : c + 3], n=2)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    share = (v[0] - 2 * v[1] + v[2]) ** 2 / (6 * (v @ v))
+                if share >= OUTLIER_PATTERN:
+                    keep.append(k)
+                    break
+    return np.array(keep, dtype=int)
 
 
 #: Samples of the blocks whose median third difference is the local noise.
@@ -290,7 +321,7 @@ def judge(*, model, theta, ready, reasons_not_ready, dt, outlier_reasons, ratio,
         found.append(
             (
                 Reason.RESIDUAL,
-                f"the fit residual ({residual:.3g} of the force) is {ratio:.3g} times what "
+                f"the relative fit residual {residual:.3g} is {ratio:.3g} times what "
                 f"the record's noise explains (limit {RESIDUAL_RATIO_LIMIT:g}): the model "
                 "misses something in the data",
             )
