@@ -203,21 +203,18 @@ def test_unexciting_static_force_is_not_ready():
     assert est.status_ == "not_ready"
 
 
-def test_bad_sample_rejected_and_state_unchanged():
+def test_wrong_length_sample_rejected_and_state_unchanged():
+    # (a NaN sample is a dropped sample, not an error: tests/test_c_safety.py)
     rec = benchmark_record(duration=0.05)
     a = AlgebraicEstimator(dt=rec.dt)
     b = AlgebraicEstimator(dt=rec.dt)
     ra = _stream(a, rec)
     for k in range(rec.t.size):
         if k == 200:
-            bad = rec.y[k].copy()
-            bad[2] = np.nan
-            with pytest.raises(InputError, match="NaN"):
-                b.update(bad, rec.u[k])
             with pytest.raises(InputError, match="expected 6"):
                 b.update(rec.y[k][:5], rec.u[k])
-            with pytest.raises(InputError, match="NaN or Inf"):
-                b.update(rec.y[k], np.full(6, np.inf))
+            with pytest.raises(InputError, match="expected 6"):
+                b.update(rec.y[k], np.zeros(7))
         rb = b.update(rec.y[k], rec.u[k])
     np.testing.assert_array_equal(ra[-1].theta, rb.theta)
 

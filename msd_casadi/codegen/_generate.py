@@ -38,7 +38,13 @@ import numpy as np
 
 from .._version import __version__
 from ..errors import InputError
-from ..identification import regressors_for, settings_from
+from ..identification import (
+    FLOAT_MAX_WINDOW_STEPS,
+    RCOND_GROWTH,
+    parameter_bounds,
+    regressors_for,
+    settings_from,
+)
 from ..model import Model, chain
 from ..status import Status
 from ._controller import controller_kernels, controller_sizes
@@ -436,6 +442,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         names=", ".join(model.names),
         min_rcond=repr(settings.min_rcond),
         lit="f" if options.precision == "float" else "",
+        **_safety_values(model, options),
         **_sizes(model, built.reg, options),
         **(controller_sizes(model, options.integrals) if built.controller else {}),
         **template_values(p),
@@ -455,6 +462,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         loop_accumulate=built.accumulate is not None,
         loop_solve=built.solve is not None,
         controller=bool(built.controller),
+        float=options.precision == "float",
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:
@@ -466,6 +474,23 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         files[f"{p}_controller_kernels.c"] = head + ctrl_c
     banner = render("banner.in", values)
     return {name: banner + text for name, text in files.items()}
+
+
+def _safety_values(model, options) -> dict:
+    """The readiness floor, the window limit, the flush threshold and the
+    table of physical bounds, as values of the templates."""
+    single = options.precision == "float"
+    lit = "f" if single else ""
+    lower, strict = parameter_bounds(model)
+    kinds = [0 if not np.isfinite(lo) else (2 if st else 1) for lo, st in zip(lower, strict)]
+    return dict(
+        RCOND_GROWTH=f"{RCOND_GROWTH:.1e}{lit}",
+        eps_macro="FLT_EPSILON" if single else "DBL_EPSILON",
+        min_macro="FLT_MIN" if single else "DBL_MIN",
+        MAX_WINDOW_STEPS=str(FLOAT_MAX_WINDOW_STEPS if single else 2**53),
+        lower_bounds=", ".join(f"{float(lo) if np.isfinite(lo) else 0.0!r}{lit}" for lo in lower),
+        bound_kinds=", ".join(map(str, kinds)),
+    )
 
 
 def status_codes(P: str) -> str:

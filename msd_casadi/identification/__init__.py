@@ -12,7 +12,13 @@ from ._layouts import ChainLayout
 from ._modulation import MODULATIONS, Modulation, resolve_modulation
 from ._quadrature import QUADRATURES, Quadrature
 from ._regressors import Regressors, regressors_for
-from ._runner import WindowResult
+from ._runner import (
+    FLOAT_MAX_WINDOW_STEPS,
+    RCOND_FLOOR,
+    RCOND_GROWTH,
+    WindowResult,
+    parameter_bounds,
+)
 from ._settings import PRESETS, EstimatorSettings, add_arguments, from_arguments, settings_from
 
 __all__ = [
@@ -32,4 +38,8 @@ __all__ = [
     "QUADRATURES",
     "Quadrature",
     "ChainLayout",
+    "parameter_bounds",
+    "RCOND_GROWTH",
+    "RCOND_FLOOR",
+    "FLOAT_MAX_WINDOW_STEPS",
 ]

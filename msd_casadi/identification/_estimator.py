@@ -37,7 +37,7 @@ from ..status import Status
 from ..toolchain import c_compiler
 from ._batch import BLOCK, BlockRunner, block_function
 from ._regressors import Regressors, regressors_for
-from ._runner import ReportPolicy, WindowResult, WindowRunner
+from ._runner import ReportPolicy, WindowResult, WindowRunner, parameter_bounds
 from ._settings import EstimatorSettings, settings_from
 
 __all__ = ["AlgebraicEstimator", "StepResult", "WindowResult"]
@@ -57,7 +57,9 @@ class StepResult:
     theta : numpy.ndarray (p,)
         Reported estimate (SI units); all NaN when not ready.
     status : Status
-        :attr:`Status.OK <msd_casadi.status.Status.OK>` or ``NOT_READY``.
+        :attr:`Status.OK <msd_casadi.status.Status.OK>`, ``NOT_READY``, or
+        ``IMPLAUSIBLE`` (the reported estimate is non-physical: a mass <= 0,
+        a damper or spring < 0).
     rcond : float
         Conditioning figure of the current window's normal matrix.
     theta_window : numpy.ndarray (p,)
@@ -75,16 +77,19 @@ class StepResult:
 
     @property
     def ready(self) -> bool:
-        """True when an estimate is reported."""
+        """True when an estimate is reported and it is physical (``ok``)."""
         return self.status is Status.OK
 
 
 @dataclass
 class _Stream:
-    """State of the streaming path: the window runner and the sample count."""
+    """State of the streaming path: the window runner, the index of the last
+    sample (good or dropped), whether a window has started, and a restart
+    pending (asked for, or after dropped samples)."""
 
     runner: WindowRunner
-    k: int = 0
+    k: int = -1
+    started: bool = False
     restart: bool = False
 
 
@@ -237,7 +242,7 @@ class AlgebraicEstimator:
             T=self.T,
             W=self._window_steps(dt),
             min_rcond=self.min_rcond,
-            policy=ReportPolicy(self.model.n_params, self.hold),
+            policy=ReportPolicy(self.model.n_params, self.hold, *parameter_bounds(self.model)),
         )
 
     # -- streaming ------------------------------------------------------------
@@ -257,8 +262,14 @@ class AlgebraicEstimator:
     def update(self, y, u) -> StepResult:
         """Feed one sample (positions ``y`` in m, forces ``u`` in N).
 
-        The samples are ``dt`` apart; the first one starts the first window
-        at t = 0.
+        The samples are ``dt`` apart; the first one is at t = 0.
+
+        Gap policy (the same as the generated C): a sample with NaN or Inf
+        in ``y`` or ``u`` is a dropped measurement, not an error.  Time
+        advances by ``dt``, the current window closes as if restarted (its
+        estimate becomes the held one) and a new window starts at the next
+        good sample; the result reports the current estimate and status.
+        Magnitudes below the smallest normal double are taken as 0.
 
         Parameters
         ----------
@@ -275,9 +286,78 @@ class AlgebraicEstimator:
         Raises
         ------
         InputError
-            No ``dt`` given, a sample of the wrong length or with a NaN/Inf
-            (the state is left unchanged).
+            No ``dt`` given, or a sample of the wrong length (the state is
+            left unchanged).
         """
+        y, u = self._sample(y, u)
+        st = self._ensure_stream()
+        st.k += 1
+        t = st.k * self.dt
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(u))):
+            st.restart = st.restart or st.started
+            return self._first_report(t)
+        tiny = np.finfo(float).tiny
+        y = np.where(np.abs(y) < tiny, 0.0, y)
+        u = np.where(np.abs(u) < tiny, 0.0, u)
+        runner = st.runner
+        if not st.started or st.restart:
+            if st.restart:
+                runner.close(t)
+            st.started, st.restart = True, False
+            runner.begin(y, u, t)
+            return self._first_report(t)
+        rep = runner.feed(y[None, :], u[None, :], np.array([t]))
+        theta, status = rep.theta[0], Status.from_code(rep.status[0])
+        if runner.full:  # the boundary sample reports the closed window
+            _, last = runner.close(t)
+            runner.begin(y, u, t)
+            if last is not None:
+                theta = last.copy()
+                status = runner.policy.status_of(theta)
+        return StepResult(t, theta, status, float(rep.rcond[0]), rep.theta_window[0], runner.index)
+
+    def skip(self, n: int = 1) -> StepResult:
+        """``n`` dropped samples: time advances by ``n dt`` and a new window
+        starts at the next good sample (see :meth:`update`, gap policy).
+
+        Parameters
+        ----------
+        n : int, default 1
+            Number of samples dropped (>= 0).
+
+        Returns
+        -------
+        StepResult
+            The report at the last dropped sample (the current estimate and
+            status; nothing new is estimated).
+
+        Raises
+        ------
+        InputError
+            No ``dt`` or no model yet (give one, or feed a sample first), or
+            ``n`` is not an integer >= 0.
+
+        Examples
+        --------
+        >>> import msd_casadi as msd
+        >>> est = msd.AlgebraicEstimator(model=msd.chain(2), dt=1e-3)
+        >>> print(est.skip(3).t, est.update([0, 0], [0, 0]).t)
+        0.002 0.003
+        """
+        if not (is_number(n) and int(n) == n and n >= 0):
+            raise InputError(f"skip needs an integer number of samples >= 0, got {n!r}")
+        if self.dt is None:
+            raise InputError("streaming use needs the sample time: AlgebraicEstimator(dt=...)")
+        if self.model is None:
+            raise InputError("skip needs a model: give one, or feed a sample first")
+        st = self._ensure_stream()
+        st.k += int(n)
+        st.restart = st.started and (st.restart or n > 0)
+        return self._first_report(max(st.k, 0) * self.dt)
+
+    def _sample(self, y, u):
+        """``y``, ``u`` as float vectors of the model's sizes (the model is
+        inferred from the first sample if none was given)."""
         if self.dt is None:
             raise InputError("streaming use needs the sample time: AlgebraicEstimator(dt=...)")
         y = np.asarray(y, dtype=float).reshape(-1)
@@ -288,34 +368,18 @@ class AlgebraicEstimator:
             raise InputError(f"y has {y.size} entries, expected {self.model.n}")
         if u.size != self.model.n_inputs:
             raise InputError(f"u has {u.size} entries, expected {self.model.n_inputs}")
-        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(u))):
-            raise InputError("y or u contains NaN or Inf; sample rejected")
-        st = self._stream
-        if st is None:
+        return y, u
+
+    def _ensure_stream(self) -> _Stream:
+        if self._stream is None:
             reg = self.regressors
             block = BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
-            st = self._stream = _Stream(runner=self._runner(self.dt, block))
-            st.runner.begin(y, u, 0.0)
-            return self._first_report(0.0)
-        st.k += 1
-        t = st.k * self.dt
-        runner = st.runner
-        if st.restart:
-            st.restart = False
-            runner.close(t)
-            runner.begin(y, u, t)
-            return self._first_report(t)
-        rep = runner.feed(y[None, :], u[None, :], np.array([t]))
-        theta, status = rep.theta[0], Status.from_code(rep.status[0])
-        if runner.full:  # the boundary sample reports the closed window
-            _, last = runner.close(t)
-            runner.begin(y, u, t)
-            if last is not None:
-                theta, status = last.copy(), Status.OK
-        return StepResult(t, theta, status, float(rep.rcond[0]), rep.theta_window[0], runner.index)
+            self._stream = _Stream(runner=self._runner(self.dt, block))
+        return self._stream
 
     def _first_report(self, t) -> StepResult:
-        """The first sample of a window: nothing new, the held estimate."""
+        """The first sample of a window, or a dropped one: nothing new, the
+        held estimate."""
         runner = self._stream.runner
         p = self.model.n_params
         rep, status, win = runner.policy.block(np.full((1, p), np.nan), np.array([False]))
@@ -449,9 +513,9 @@ class _History:
         sel = self.keep[sl]
         self.theta[self.pos[sl][sel]] = rep.theta[sel]
 
-    def set_reported(self, k, theta):
-        """Sample k reports ``theta`` (a closed window's estimate)."""
-        self.status[k] = Status.OK.code
+    def set_reported(self, k, theta, status: Status):
+        """Sample k reports ``theta`` (a closed window's estimate) with ``status``."""
+        self.status[k] = status.code
         if self.keep[k]:
             self.theta[self.pos[k]] = theta
 
@@ -489,7 +553,7 @@ def _run_record(runner: WindowRunner, hist: _History, y, u) -> list[WindowResult
             result, last = runner.close(t[k - 1])
             windows.append(result)
             if last is not None:  # the boundary sample reports the closed window
-                hist.set_reported(k - 1, last)
+                hist.set_reported(k - 1, last, runner.policy.status_of(last))
             if k < N:
                 runner.begin(y[k - 1], u[k - 1], t[k - 1])
     if not runner.full:

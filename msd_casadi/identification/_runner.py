@@ -10,7 +10,12 @@ boundary sample: the sample that completes one window starts the next.
 What is reported is decided by :class:`ReportPolicy` for both paths: with
 ``hold`` the last completed window's estimate while a new window fills; the
 current window's own estimate before any window has completed (or always,
-without ``hold``); NaN and ``not_ready`` before any estimate.
+without ``hold``); NaN and ``not_ready`` before any estimate; ``implausible``
+when the reported estimate is non-physical (:func:`parameter_bounds`).
+
+Readiness knows the working precision: ``rcond > min_rcond`` and
+``rcond > RCOND_GROWTH * eps``, the same test as the generated C (where eps
+is that of its real type; for double the two agree bit for bit).
 """
 
 from __future__ import annotations
@@ -19,13 +24,71 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..model import parameter_kind
 from ..status import Status
 from ._batch import BlockRunner
 from ._regressors import Regressors
 
-__all__ = ["ReportPolicy", "WindowResult", "WindowRunner", "Report"]
+__all__ = [
+    "ReportPolicy",
+    "WindowResult",
+    "WindowRunner",
+    "Report",
+    "RCOND_GROWTH",
+    "RCOND_FLOOR",
+    "FLOAT_MAX_WINDOW_STEPS",
+    "parameter_bounds",
+]
 
-_OK, _NOT_READY = Status.OK.code, Status.NOT_READY.code
+_OK, _NOT_READY, _IMPLAUSIBLE = Status.OK.code, Status.NOT_READY.code, Status.IMPLAUSIBLE.code
+
+#: Growth factor G of the rounding in a solve: an estimate is ready only when
+#: rcond > G eps (eps of the working precision), as well as rcond > min_rcond.
+#: The error of a solve is about G' eps / rcond with G' measured <= 8e4 on
+#: noise-free records (float C, codegen/README.md); G = 4e5 keeps an estimate
+#: reported as ready within 1 % (float floor 0.048; double 8.9e-11, below any
+#: usual min_rcond).
+RCOND_GROWTH = 4.0e5
+
+#: The readiness floor in double precision (Python, and the double C).
+RCOND_FLOOR = RCOND_GROWTH * float(np.finfo(np.float64).eps)
+
+#: Longest window of a float C module, in samples: float accumulation of the
+#: normal equations stays within 1 % up to about 3e5 samples (measured 0.28 %
+#: at 2e5, 0.37 % at 3e5, 2.6 % at 6e5 on noise-free records).
+FLOAT_MAX_WINDOW_STEPS = 2**18
+
+
+def parameter_bounds(model) -> tuple[np.ndarray, np.ndarray]:
+    """Physical lower bounds of a model's parameters, from their kinds.
+
+    Every element of the models is declared positive: a mass must be > 0, a
+    damper or a spring >= 0; other kinds of parameter have no bound.
+
+    Parameters
+    ----------
+    model : Model
+        The model (its parameter names give their kinds).
+
+    Returns
+    -------
+    lower : numpy.ndarray (p,)
+        Lower bound of each parameter (``-inf``: none).
+    strict : numpy.ndarray (p,) of bool
+        True where the bound is strict (``theta > lower``).
+
+    Examples
+    --------
+    >>> from msd_casadi import chain
+    >>> from msd_casadi.identification import parameter_bounds
+    >>> lower, strict = parameter_bounds(chain(1))
+    >>> lower.tolist(), strict.tolist()
+    ([0.0, 0.0, 0.0, 0.0], [True, False, False, False])
+    """
+    kinds = [parameter_kind(name) for name in model.names]
+    lower = np.array([0.0 if k in ("m", "c", "k") else -np.inf for k in kinds])
+    strict = np.array([k == "m" for k in kinds])
+    return lower, strict
 
 
 @dataclass
@@ -59,12 +122,31 @@ class WindowResult:
 
 @dataclass
 class ReportPolicy:
-    """Reporting state shared by the streaming and the batch paths."""
+    """Reporting state shared by the streaming and the batch paths; ``lower``
+    and ``strict`` (:func:`parameter_bounds`, None: no bounds) make a
+    non-physical reported estimate ``implausible``."""
 
     p: int
     hold: bool
+    lower: np.ndarray | None = None
+    strict: np.ndarray | None = None
     theta_window: np.ndarray | None = None
     last_good: np.ndarray | None = None
+
+    def statuses(self, rep) -> np.ndarray:
+        """Status codes of reported estimates ``rep`` (K, p): ``not_ready``
+        where not finite, ``implausible`` where outside the bounds, else ``ok``."""
+        finite = np.isfinite(rep).all(axis=1)
+        status = np.where(finite, _OK, _NOT_READY).astype(np.int8)
+        if self.lower is not None:
+            with np.errstate(invalid="ignore"):
+                bad = np.where(self.strict, rep <= self.lower, rep < self.lower).any(axis=1)
+            status[finite & bad] = _IMPLAUSIBLE
+        return status
+
+    def status_of(self, theta) -> Status:
+        """The status of one reported estimate ``theta`` (p,)."""
+        return Status.from_code(int(self.statuses(np.asarray(theta)[None, :])[0]))
 
     def block(self, theta, ready):
         """Reported estimates, status codes and the window's own estimates
@@ -81,8 +163,7 @@ class ReportPolicy:
             rep = np.where(np.isfinite(win).all(axis=1)[:, None], win, fallback[None, :])
         if idx[-1] >= 0:
             self.theta_window = theta[idx[-1]].copy()
-        status = np.where(np.isfinite(rep).all(axis=1), _OK, _NOT_READY).astype(np.int8)
-        return rep, status, win
+        return rep, self.statuses(rep), win
 
     def end_window(self):
         """Close the current window; returns the estimate now reported."""
@@ -122,7 +203,7 @@ class WindowRunner:
     """Windows of ``W`` steps (None: one window) at normalised sample time
     ``h`` and time scale ``T``, evaluated with ``block`` (a
     :class:`BlockRunner` of ``step_solve``); readiness ``rcond > min_rcond``
-    with a finite estimate."""
+    and ``rcond >`` :data:`RCOND_FLOOR` with a finite estimate."""
 
     reg: Regressors
     block: BlockRunner
@@ -173,7 +254,7 @@ class WindowRunner:
         if i < K:  # the same step_solve, through the buffer interface
             w.S, th[i:], rc[i:], rs[i:] = self.block(w.S, Y[i:], U[i:], w.steps, self.h, self.T)
             w.steps += K - i
-        ready = (rc > self.min_rcond) & np.isfinite(th).all(axis=1)
+        ready = (rc > self.min_rcond) & (rc > RCOND_FLOOR) & np.isfinite(th).all(axis=1)
         if w.t_ready is None and ready.any():
             w.t_ready = float(t[int(np.argmax(ready))])
         rep, status, win = self.policy.block(th, ready)

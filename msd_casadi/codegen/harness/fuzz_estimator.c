@@ -14,14 +14,19 @@
  * and re-initialisation happen at random times.
  *
  * Checked after every call:
- *   - BAD_INPUT is returned exactly when an argument is non-finite, out of
- *     range or a NULL pointer, and the estimator struct is then
+ *   - BAD_INPUT is returned exactly when a setting is non-finite or out of
+ *     range or a pointer is NULL, and the estimator struct is then
  *     byte-identical to before the call (memcmp against a copy);
- *   - otherwise update returns OK or NOT_READY, and parameters() agrees
- *     with the last status;
- *   - parameters() never reports a non-finite number with OK (extreme but
- *     finite inputs may overflow inside the kernels: the readiness test
- *     must refuse such an estimate), and leaves theta untouched otherwise;
+ *   - a sample with NaN or Inf is a dropped sample (gap policy): update
+ *     returns the reporting status, the dropped count grows by one and the
+ *     reported estimate is unchanged; skip(n) likewise;
+ *   - otherwise update returns OK, IMPLAUSIBLE or NOT_READY, and
+ *     parameters() agrees with the last status; IMPLAUSIBLE exactly when a
+ *     mass of the reported estimate is <= 0 or another parameter < 0 (the
+ *     chain models: every parameter is an element declared positive);
+ *   - parameters() never reports a non-finite number (extreme but finite
+ *     inputs may overflow inside the kernels: the readiness test must refuse
+ *     such an estimate), and leaves theta untouched when not ready;
  *   - const entry points (parameters, rcond) do not modify the struct.
  * Meant to run under AddressSanitizer + UndefinedBehaviorSanitizer.
  *
@@ -74,6 +79,7 @@ typedef struct {
     uint64_t seed;
     long call;                         /* calls made, for the failure report */
     long n_update, n_ok, n_not_ready, n_bad, n_init, n_bad_init, n_ok_extreme;
+    long n_implausible, n_dropped;
 } fz_state;
 
 static fz_state fz;
@@ -126,12 +132,22 @@ static void fz_check_report(void)
         fz_fail("parameters() modified the estimator");
     }
     if (rc != fz.status) {
-        fz_fail(rc == MSD_OK ? "parameters() reports an estimate, the last status said NOT_READY"
-                             : "parameters() has no estimate, the last status said OK");
+        fz_fail("parameters() returned another status than the last update");
     }
-    if (rc == MSD_OK) {
+    if (rc == MSD_OK || rc == MSD_IMPLAUSIBLE) {
+        int physical = 1;
         if (!all_finite(theta, MSD_N_PARAMS)) {
-            fz_fail("parameters() returned OK with a non-finite estimate");
+            fz_fail("parameters() returned an estimate that is not finite");
+        }
+        for (i = 0; i < MSD_N_PARAMS; ++i) {
+            /* the chain's parameter order: n masses first */
+            if (i < MSD_N_DOF ? !(theta[i] > (msd_real)0.0) : theta[i] < (msd_real)0.0) {
+                physical = 0;
+            }
+        }
+        if (physical != (rc == MSD_OK)) {
+            fz_fail(physical ? "IMPLAUSIBLE for a physical estimate"
+                             : "OK for a non-physical estimate");
         }
     } else if (memcmp(theta, pattern, sizeof theta) != 0) {
         fz_fail("parameters() wrote theta without an estimate");
@@ -154,21 +170,22 @@ static void fz_check_report(void)
 }
 
 /* -1: init must refuse, 1: must accept, 0: too close to a boundary to say
- * (the module rounds window / dt in its own precision). */
+ * (the module rounds window / dt in its own precision).  Float modules
+ * refuse window 0 (one growing window). */
 static int fz_expect_init(msd_real dt, msd_real window)
 {
-    double ratio, edge;
+    double ratio, edge, most = (double)MSD_MAX_WINDOW_STEPS;
     if (!isfinite(dt) || !isfinite(window) || !(dt > (msd_real)0.0) || window < (msd_real)0.0) {
         return -1;
     }
     if (!(window > (msd_real)0.0)) {
-        return 1;
+        return is_float() ? -1 : 1;
     }
     ratio = (double)window / (double)dt;
-    if (ratio >= 2.0e9 * (1.0 + 1e-5)) {
+    if (ratio >= most * (1.0 + 1e-5)) {
         return -1;
     }
-    if (ratio >= 2.0e9 * (1.0 - 1e-5)) {
+    if (ratio >= most * (1.0 - 1e-5)) {
         return 0;
     }
     edge = (double)MSD_N_START + 1.5;  /* round(ratio) < N_START + 2 is refused */
@@ -212,11 +229,27 @@ static int fz_init(msd_real dt, msd_real window)
     return rc;
 }
 
+/* a dropped sample (NaN/Inf) or skip(n): the reported estimate and status
+ * stay, the dropped count grows by n */
+static void fz_check_drop(int rc, int64_t n)
+{
+    msd_real before[MSD_N_PARAMS], after[MSD_N_PARAMS];
+    int st0 = msd_estimator_parameters(&fz.before, before);
+    int st1 = msd_estimator_parameters(&fz.e, after);
+    fz.n_dropped += 1;
+    if (rc != st0 || st1 != st0 || (st0 != MSD_NOT_READY && memcmp(before, after, sizeof after))) {
+        fz_fail("a dropped sample changed the reported estimate or status");
+    }
+    if (msd_estimator_dropped(&fz.e) != msd_estimator_dropped(&fz.before) + n) {
+        fz_fail("a dropped sample was not counted");
+    }
+}
+
 /* null: bit 0 estimator, bit 1 y, bit 2 u passed as NULL */
 static int fz_update(const msd_real y[MSD_N_DOF], const msd_real u[MSD_N_INPUTS], int null,
                      int extreme)
 {
-    int bad = null != 0 || !all_finite(y, MSD_N_DOF) || !all_finite(u, MSD_N_INPUTS);
+    int dropped = !all_finite(y, MSD_N_DOF) || !all_finite(u, MSD_N_INPUTS);
     int rc;
     if (!fz.initialised) {
         return MSD_NOT_READY;
@@ -226,28 +259,57 @@ static int fz_update(const msd_real y[MSD_N_DOF], const msd_real u[MSD_N_INPUTS]
     fz_snapshot();
     rc = msd_estimator_update((null & 1) ? NULL : &fz.e, (null & 2) ? NULL : y,
                               (null & 4) ? NULL : u);
-    if (bad) {
+    if (null) {
         fz.n_bad += 1;
         if (rc != MSD_BAD_INPUT) {
-            fz_fail(null ? "update accepted a NULL pointer" : "update accepted NaN or Inf");
+            fz_fail("update accepted a NULL pointer");
         }
         if (!fz_unchanged()) {
             fz_fail("update returned BAD_INPUT and modified the estimator");
         }
-    } else {
-        if (rc == MSD_OK) {
-            fz.n_ok += 1;
-            fz.n_ok_extreme += extreme;
-        } else if (rc == MSD_NOT_READY) {
-            fz.n_not_ready += 1;
-        } else {
-            fz_fail(rc == MSD_BAD_INPUT ? "update refused finite input"
-                                        : "update returned an unknown status");
-        }
-        fz.status = rc;
+        fz_check_report();
+        return rc;
     }
+    if (rc == MSD_OK) {
+        fz.n_ok += 1;
+        fz.n_ok_extreme += extreme;
+    } else if (rc == MSD_NOT_READY) {
+        fz.n_not_ready += 1;
+    } else if (rc == MSD_IMPLAUSIBLE) {
+        fz.n_implausible += 1;
+    } else {
+        fz_fail(rc == MSD_BAD_INPUT ? "update refused a sample"
+                                    : "update returned an unknown status");
+    }
+    if (dropped) {
+        fz_check_drop(rc, 1);
+    }
+    fz.status = rc;
     fz_check_report();
     return rc;
+}
+
+static void fz_skip(int64_t n)
+{
+    int rc;
+    if (!fz.initialised) {
+        return;
+    }
+    fz.call += 1;
+    if (msd_estimator_skip(NULL, 1) != MSD_BAD_INPUT) {
+        fz_fail("skip(NULL) did not return BAD_INPUT");
+    }
+    fz_snapshot();
+    rc = msd_estimator_skip(&fz.e, n);
+    if (n < 0) {
+        if (rc != MSD_BAD_INPUT || !fz_unchanged()) {
+            fz_fail("skip(n < 0) was not refused, or changed the estimator");
+        }
+        return;
+    }
+    fz_check_drop(rc, n);
+    fz.status = rc;
+    fz_check_report();
 }
 
 static void fz_min_rcond(msd_real v)
@@ -299,6 +361,10 @@ static void fz_hold(int hold)
     msd_estimator_set_hold(NULL, hold);
     if (fz.initialised) {
         msd_estimator_set_hold(&fz.e, hold);
+        if (fz.status != MSD_NOT_READY) {   /* another estimate: its own plausibility */
+            msd_real theta[MSD_N_PARAMS];
+            fz.status = msd_estimator_parameters(&fz.e, theta);
+        }
         fz_check_report();
     }
 }
@@ -558,7 +624,7 @@ static void fz_bad_configs(fz_rng *r)
         {0.0, 0.1}, {-1e-3, 0.1}, {1e-3, inf}, {inf, 0.1}, {-inf, 0.1}, {1e-3, -inf},
         {1e-3, (double)(MSD_N_START + 1) * 1e-3},       /* one sample too short */
         {1e-3, 1e-3}, {1e-3, 1e-9},                      /* far too short */
-        {1e-30, 1.0}, {1e-3, 1e7},                       /* window / dt >= 2e9 */
+        {1e-30, 1.0}, {1e-3, 1e7},                       /* window / dt too large */
     };
     size_t i;
     int k;
@@ -584,12 +650,15 @@ static void fz_good_config(fz_rng *r)
         dt = pow(10.0, fz_uniform(r, -extreme_exp(), extreme_exp()));
     }
     if (fz_chance(r, 0.7)) {
-        steps = fz_chance(r, 0.2) ? fz_int(r, MSD_N_START + 2, MSD_N_START + 6)
-                                  : fz_int(r, MSD_N_START + 2, 600);
+        /* long windows now and then: a float module is ready only once rcond
+         * passes its floor (~0.05), typically after a thousand samples */
+        steps = fz_chance(r, 0.2)    ? fz_int(r, MSD_N_START + 2, MSD_N_START + 6)
+                : fz_chance(r, 0.2) ? fz_int(r, 1000, 6000)
+                                     : fz_int(r, MSD_N_START + 2, 600);
         window = (double)steps * dt;
     }
     if (fz_init((msd_real)dt, (msd_real)window) != MSD_OK && !fz.initialised) {
-        fz_init((msd_real)1e-3, (msd_real)0.0);
+        fz_init((msd_real)1e-3, (msd_real)(is_float() ? 0.1 : 0.0));
     }
     if (fz_chance(r, 0.3)) {
         fz_min_rcond((msd_real)pow(10.0, fz_uniform(r, -12.0, -0.01)));
@@ -629,7 +698,7 @@ static void fz_round(fz_rng *r)
     fz_good_config(r);
     fz_signal_start(r, &sig);
     extreme = sig.sy != 1.0 || sig.su != 1.0 || sig.kind == SIG_WILD || sig.kind == SIG_STEP;
-    n = fz_int(r, 20, 2500);
+    n = fz_chance(r, 0.15) ? fz_int(r, 2500, 8000) : fz_int(r, 20, 2500);
     for (k = 0; k < n; ++k) {
         int null = 0;
         fz_signal_next(r, &sig, y, u);
@@ -649,6 +718,9 @@ static void fz_round(fz_rng *r)
         fz_update(y, u, null, extreme);
         if (fz_chance(r, 0.003)) {
             fz_restart();
+        }
+        if (fz_chance(r, 0.002)) {
+            fz_skip(fz_chance(r, 0.1) ? -fz_int(r, 1, 3) : fz_int(r, 0, 50));
         }
         if (fz_chance(r, 0.0007)) {
             fz_reset();
@@ -686,11 +758,15 @@ int main(int argc, char **argv)
         fz_round(&r);
     }
     printf("fuzz seed %lu rounds %ld updates %ld ok %ld ok_extreme %ld not_ready %ld "
-           "bad_input %ld inits %ld refused_inits %ld: all checks passed\n",
+           "bad_input %ld inits %ld refused_inits %ld implausible %ld dropped %ld: "
+           "all checks passed\n",
            (unsigned long)fz.seed, rounds, fz.n_update, fz.n_ok, fz.n_ok_extreme,
-           fz.n_not_ready, fz.n_bad, fz.n_init, fz.n_bad_init);
+           fz.n_not_ready, fz.n_bad, fz.n_init, fz.n_bad_init, fz.n_implausible, fz.n_dropped);
     /* the harness itself: every outcome must have been exercised */
-    if (fz.n_ok == 0 || fz.n_not_ready == 0 || fz.n_bad == 0 || fz.n_bad_init == 0) {
+    /* (a float module is ready only on rich excitation: in the fuzz's signals
+     * its estimates may all be flagged IMPLAUSIBLE) */
+    if (fz.n_ok + fz.n_implausible == 0 || fz.n_not_ready == 0 || fz.n_bad == 0
+        || fz.n_bad_init == 0 || fz.n_dropped == 0) {
         fprintf(stderr, "fuzz_estimator: some outcome was never exercised; more rounds?\n");
         return 1;
     }
@@ -785,8 +861,9 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
     if (!fz_byte(&b, &c)) {
         return 0;
     }
-    fz_init((msd_real)1e-3,
-            c == 0 ? (msd_real)0.0 : (msd_real)(1e-3 * (double)(MSD_N_START + 1 + c)));
+    fz_init((msd_real)1e-3, c == 0 && !is_float()
+                                ? (msd_real)0.0
+                                : (msd_real)(1e-3 * (double)(MSD_N_START + 1 + c)));
     if (!fz.initialised) {
         return 0;
     }
