@@ -60,7 +60,7 @@ class EstimatorSettings:
         sigma_min of the row weight, in (0, 1].
     quadrature : {"am4", "trapezoid"}, default "am4"
         Discrete update of the chains.
-    min_rcond : float, default 1e-6
+    min_rcond : float, default 1e-5
         Readiness threshold on the conditioning figure, in (0, 1).
 
     Raises
@@ -111,7 +111,7 @@ class EstimatorSettings:
         metadata=_doc("discrete update of the integral chains", choices=tuple(QUADRATURES)),
     )
     min_rcond: float = field(
-        default=1e-6,
+        default=1e-5,
         metadata=_doc("readiness threshold on the conditioning figure, in (0, 1)", "R"),
     )
 

@@ -782,7 +782,8 @@ int main(int argc, char **argv)
  * refused), dt is 1e-3.  Then commands, one byte each, with operands:
  *   0-4  update: one value code per y and u entry (see fz_value), the
  *        command's upper bits select NULL pointers now and then
- *   5    restart     6 reset     7 set_hold(next byte & 1)
+ *   5    restart     6 reset     7 set_hold(next byte & 1), or with bit 1 of
+ *        the next byte skip((next byte >> 2) - 8)
  *   8    set_min_rcond(value)    9 init(value, value)
  * A value code below 0xF0 is a small number (code - 120) / 8; 0xF0-0xFE a
  * special (zero, -0, denormal, min, max, 1e+-E, NaN, +-Inf); 0xFF takes the
@@ -886,7 +887,11 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
             break;
         case 7:
             fz_byte(&b, &c);
-            fz_hold(c & 1);
+            if (c & 2) {
+                fz_skip((int64_t)(c >> 2) - 8);
+            } else {
+                fz_hold(c & 1);
+            }
             break;
         case 8:
             fz_min_rcond(fz_value(&b));

@@ -118,8 +118,8 @@ int replay_run(const char *path, double tol)
             mismatches += 1;
             continue;
         }
-        if (status == MSD_OK) {
-            if (msd_estimator_parameters(&est, theta) != MSD_OK) {
+        if (status == MSD_OK || status == MSD_IMPLAUSIBLE) {
+            if (msd_estimator_parameters(&est, theta) != status) {
                 mismatches += 1;
                 continue;
             }
