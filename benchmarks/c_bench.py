@@ -222,3 +222,108 @@ def c_figures(tab, results, quick):
             "exit 0",
             d["rc"] == 0,
         )
+
+
+# -- issue 16: the float module that never lies ---------------------------------------
+def _stream_exe(tmp, precision):
+    mod = generate(dof=6, out_dir=str(Path(tmp) / f"safety_{precision}"), precision=precision)
+    return compile_host(
+        mod, [harness_dir() / "stream.c"], Path(tmp) / f"stream_{precision}", opt="-O2"
+    )
+
+
+def float_accuracy_20min(tmp, minutes=20.0, chunk_s=30.0, hold=1):
+    """Worst relative error (max over the 19 parameters) of the float module's
+    estimate while it reports OK, 0.5 s windows at 10 kHz, over ``minutes`` of
+    the noise-free benchmark.  The record is simulated in chunks of
+    ``chunk_s`` (seeds 0, 1, ...: new excitation and initial state each), each
+    a whole number of windows; between chunks ``skip(1)`` (gap policy) starts
+    a new window, so no window straddles two chunks.  Returns (worst error,
+    samples under OK, samples)."""
+    exe = _stream_exe(tmp, "float")
+    n_chunks = int(round(minutes * 60 / chunk_s))
+    rows = []
+    truth = None
+    for seed in range(n_chunks):
+        rec = msd.benchmark_record(duration=chunk_s, seed=seed, oversample=1)
+        truth = rec.theta
+        block = np.column_stack([np.zeros(rec.t.size), rec.y, rec.u])
+        rows.append(block)
+        rows.append(np.r_[-1.0, 1.0, np.zeros(11)][None, :])  # skip(1)
+    script = Path(tmp) / "float20.bin"
+    np.ascontiguousarray(np.vstack(rows), dtype="<f8").tofile(script)
+    out = subprocess.run(
+        [str(exe), str(script), "1e-4", "0.5", str(hold)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    worst, n_ok, n = 0.0, 0, 0
+    for line in out.splitlines():
+        status, _, _, _, *theta = line.split()
+        n += 1
+        if int(status) == 0:
+            th = np.array([float.fromhex(v) for v in theta])
+            worst = max(worst, float(np.max(np.abs(th / truth - 1))))
+            n_ok += 1
+    return worst, n_ok, n
+
+
+def subnormal_cost_ratio(tmp, precision, reps=5):
+    """ns per update with every input subnormal / with the benchmark's inputs
+    (update + solve every sample, 0.5 s windows), best of ``reps``."""
+    from msd_casadi.codegen import harness_dir as hd
+
+    mod = generate(dof=6, out_dir=str(Path(tmp) / f"sub_{precision}"), precision=precision)
+    exe = compile_host(mod, [hd() / "trace.c"], Path(tmp) / f"trace_sub_{precision}")
+    rec = msd.benchmark_record(duration=1.0, oversample=1)
+    tiny = 1e-310 if precision == "double" else 1e-40
+    normal = np.hstack([rec.y, rec.u])
+    sub = tiny * np.sign(normal)
+    cost = {}
+    for tag, data in (("normal", normal), ("subnormal", sub)):
+        raw = Path(tmp) / f"sub_{precision}_{tag}.bin"
+        data.astype("<f8").tofile(raw)
+        best = np.inf
+        for _ in range(reps):
+            p = subprocess.run(
+                [str(exe), str(raw), str(10**9), "1e-4", "0.5"],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            best = min(best, float(re.search(r"per_sample_ns ([\d.]+)", p.stderr).group(1)))
+        cost[tag] = best
+    return cost["subnormal"] / cost["normal"], cost
+
+
+def safety_figures(tab, results, quick):
+    """Section i: float accuracy under OK over 20 minutes (0.5 s windows), and
+    the cost of subnormal inputs."""
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        tab.add("i", "float module safety", "skipped: no C compiler")
+        return
+    res = results.setdefault("safety", {})
+    with tempfile.TemporaryDirectory() as tmp:
+        minutes = 1.0 if quick else 20.0
+        for hold in (1, 0):
+            worst, n_ok, n = float_accuracy_20min(tmp, minutes=minutes, hold=hold)
+            res[f"float_worst_err_hold{hold}"] = worst
+            tab.add(
+                "i",
+                f"float C, {minutes:g} min at 10 kHz, 0.5 s windows, hold = {hold}: worst "
+                f"error under OK (max over parameters); samples under OK",
+                f"{worst:.2e}; {n_ok / n:.1%}",
+                "<= 1 %",
+                worst <= 0.01,
+            )
+        for precision in ("float", "double"):
+            ratio, cost = subnormal_cost_ratio(tmp, precision)
+            res[f"subnormal_ratio_{precision}"] = ratio
+            tab.add(
+                "i",
+                f"C update cost, subnormal / normal inputs, {precision}",
+                f"{ratio:.2f} ({cost['subnormal']:.0f} / {cost['normal']:.0f} ns)",
+                "<= 1.2",
+                ratio <= 1.2,
+            )

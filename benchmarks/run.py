@@ -496,6 +496,12 @@ def main(argv=None):
     c_figures(tab, results, quick)
     _log("generated C done")
 
+    # ---- (i) the float module that never lies (issue 16): accuracy under OK, subnormals ------
+    from c_bench import safety_figures
+
+    safety_figures(tab, results, quick)
+    _log("float safety done")
+
     # ---- (g) peer comparison on the same records (peers.py; bench extras: scipy, pysindy) --------
     from peers import peer_figures
 

@@ -176,10 +176,12 @@ def modules(work):
 
 @pytest.fixture(scope="session")
 def vectors(work, bench_1s):
-    """Replay vectors of the 1 s benchmark record: one window, and 0.2 s windows."""
+    """Replay vectors of the 1 s benchmark record: one 1 s window (float modules
+    refuse window 0; the same time scale T = 1 s, so the same numbers as one
+    growing window but for the window's end at the last sample), and 0.2 s windows."""
     r = bench_1s
     out = {"plain": work / "plain.txt", "window": work / "window.txt"}
-    write_vectors(out["plain"], r.t, r.y, r.u)
+    write_vectors(out["plain"], r.t, r.y, r.u, window=1.0)
     write_vectors(out["window"], r.t, r.y, r.u, window=0.2)
     return out
 
@@ -268,7 +270,12 @@ def test_sanitized_build_replays_and_survives_fuzzing(builds, cc, precision):
             assert s["mismatches"] == 0 and s["max_rel_err"] <= 1e-12
     out = b.check("fuzz")
     m = re.search(r"updates (\d+) ok (\d+) ok_extreme (\d+) not_ready (\d+) bad_input (\d+)", out)
-    assert m and all(int(g) > 0 for g in m.groups()), out
+    implausible = re.search(r"implausible (\d+) dropped (\d+)", out)
+    assert m and implausible and all(int(g) > 0 for g in implausible.groups()), out
+    if precision == "double":
+        assert all(int(g) > 0 for g in m.groups()), out
+    else:  # float is ready only above its rcond floor (0.048): rare on the fuzz's signals
+        assert int(m.group(4)) > 0 and int(m.group(5)) > 0, out
     if cc == "clang":
         assert re.search(r"Done \d+ runs", b.check("libfuzzer"))
 
@@ -650,14 +657,23 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     print(f"float host:     {host_s['line']}, {host_w['line']}")
     assert fw_s["samples"] == host_s["samples"] == 10001
     assert abs(fw_s["mismatches"] - host_s["mismatches"]) <= 0.02 * host_s["mismatches"] + 2
-    assert min(fw_w["count"], host_w["count"]) >= 8000  # of 9760 compared
+    # with the readiness floor (rcond > 0.048 in float, issue 16) the float module is
+    # ready from sample ~2235: measured 7,765 well-conditioned of 7,766 compared
+    # (1,964 status differences from Python, which is ready from sample ~270), and
+    # the largest difference over all of them is 1.1e-3 (firmware) / 9.9e-4 (host),
+    # not 20 / 32 as before the floor
+    assert min(fw_w["count"], host_w["count"]) >= 7500
+    assert max(fw_s["max_rel_err"], host_s["max_rel_err"]) <= 5e-3
     assert abs(fw_w["count"] - host_w["count"]) <= 0.01 * host_w["count"]
     assert host_w["max_rel_err"] <= 5e-3 and fw_w["max_rel_err"] <= 5e-3
     assert fw_w["max_rel_err"] <= 1.5 * host_w["max_rel_err"]  # FMA: no worse than the host
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
-    # measured: mean 2760, max 2800 (default estimator; 3,303 without FMA)
-    assert 2500 <= mean <= 3000
+    # measured: mean 2760, max 2800 before issue 16 (default estimator; 3,303 without
+    # FMA); now 3,123, max 4,160: the flush of the inputs and the plausibility check of
+    # the reported estimate at every update (~19 comparisons), and the 1 s window's end
+    # at the last sample.  TODO: cache the status where the reported estimate changes.
+    assert 2500 <= mean <= 3300
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(
