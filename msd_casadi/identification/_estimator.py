@@ -317,8 +317,10 @@ class AlgebraicEstimator:
         return StepResult(t, theta, status, float(rep.rcond[0]), rep.theta_window[0], runner.index)
 
     def skip(self, n: int = 1) -> StepResult:
-        """``n`` dropped samples: time advances by ``n dt`` and a new window
-        starts at the next good sample (see :meth:`update`, gap policy).
+        """Drop ``n`` samples: time advances by ``n dt``, a new window follows.
+
+        The new window starts at the next good sample (see :meth:`update`,
+        gap policy).
 
         Parameters
         ----------
