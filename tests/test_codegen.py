@@ -686,10 +686,11 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     mean, most = _instructions(out)
     print(f"float on Cortex-M4F: instructions_per_update mean {mean} max {most}")
     # measured: mean 2760, max 2800 before issue 16 (default estimator; 3,303 without
-    # FMA); now 3,123, max 4,160: the flush of the inputs and the plausibility check of
-    # the reported estimate at every update (~19 comparisons), and the 1 s window's end
-    # at the last sample.  TODO: cache the status where the reported estimate changes.
-    assert 2500 <= mean <= 3300
+    # FMA); now 2,942, max 3,960 (the 1 s window's end at the last sample): +83 for
+    # the plausibility check of every new estimate, +40 for the 64-bit counters, and
+    # the subnormal flush, which also replaced the finiteness check of the inputs (one
+    # pass on the bit patterns: +59; the first version, compares on the values, +143)
+    assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
     print(

@@ -487,10 +487,23 @@ def _safety_values(model, options) -> dict:
         RCOND_GROWTH=f"{RCOND_GROWTH:.1e}{lit}",
         eps_macro="FLT_EPSILON" if single else "DBL_EPSILON",
         min_macro="FLT_MIN" if single else "DBL_MIN",
+        bits_t="uint32_t" if single else "uint64_t",
+        exp_mask="0x7F800000u" if single else "0x7FF0000000000000u",
         MAX_WINDOW_STEPS=str(FLOAT_MAX_WINDOW_STEPS if single else 2**53),
-        lower_bounds=", ".join(f"{float(lo) if np.isfinite(lo) else 0.0!r}{lit}" for lo in lower),
-        bound_kinds=", ".join(map(str, kinds)),
+        physical_test=_physical_test(lower, kinds, lit),
     )
+
+
+def _physical_test(lower, kinds, lit) -> str:
+    """Unrolled C statements setting ``bad`` when a parameter is outside its
+    physical range (one comparison each: no table, no loop, no branch)."""
+    lines = []
+    for i, (lo, kind) in enumerate(zip(lower, kinds)):
+        if kind == 2:
+            lines.append(f"    bad |= !(theta[{i}] > {float(lo)!r}{lit});")
+        elif kind == 1:
+            lines.append(f"    bad |= theta[{i}] < {float(lo)!r}{lit};")
+    return "\n".join(lines) if lines else "    (void)theta;"
 
 
 def status_codes(P: str) -> str:

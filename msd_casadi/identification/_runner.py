@@ -83,7 +83,7 @@ def parameter_bounds(model) -> tuple[np.ndarray, np.ndarray]:
     >>> from msd_casadi.identification import parameter_bounds
     >>> lower, strict = parameter_bounds(chain(1))
     >>> lower.tolist(), strict.tolist()
-    ([0.0, 0.0, 0.0, 0.0], [True, False, False, False])
+    ([0.0, 0.0, 0.0], [True, False, False])
     """
     kinds = [parameter_kind(name) for name in model.names]
     lower = np.array([0.0 if k in ("m", "c", "k") else -np.inf for k in kinds])
