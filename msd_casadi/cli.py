@@ -347,8 +347,9 @@ def cmd_identify(args) -> int:
     )
     print(format_table(est.model.names, est.theta_, truth))
     condition = 1 / est.rcond_ if est.rcond_ > 0 else math.inf
+    ready = "no time of readiness" if est.t_ready_ is None else f"ready at t = {est.t_ready_:.4g} s"
     print(
-        f"status {est.status_}, ready at t = {est.t_ready_:.4g} s, condition {condition:.3g}, "
+        f"status {est.status_}, {ready}, condition {condition:.3g}, "
         f"residual {verdict.residual_ratio if verdict.residual_ratio is not None else math.nan:.3g}"
         f" x the noise's, {elapsed:.2f} s"
     )

@@ -70,7 +70,7 @@ def test_data_noise_is_not_moved_by_outliers_and_sees_quantisation():
 # -- ok is a promise -----------------------------------------------------------------
 def test_matched_noisy_records_are_ok_and_their_residual_is_the_noise(study):
     """Twelve matched records of three cases: all ok, and the residual ratio
-    near 1 (the 200-record study measured 0.66-1.13; the bound 0.5-1.5 leaves
+    near 1 (the 200-record study measured 0.64-1.14; the bound 0.5-1.5 leaves
     room for these seeds, and the limit of the verdict is 2)."""
     ratios = []
     for label, (kw, window) in list(study.MATCHED.items())[:3]:

@@ -441,8 +441,8 @@ class AlgebraicEstimator:
         self.windows_ = _run_record(runner, hist, y, u)
         self.history_ = hist.as_dict()
         self.theta_ = hist.theta[-1].copy()
-        ok = hist.status == Status.OK.code
-        self.t_ready_ = float(hist.t[np.argmax(ok)]) if ok.any() else None
+        ready = hist.status != Status.NOT_READY.code  # an estimate, ok or implausible
+        self.t_ready_ = float(hist.t[np.argmax(ready)]) if ready.any() else None
         self.rcond_ = float(hist.rcond[-1])
         if verdict:
             self.verdict_ = self._judge(t, y, u)
