@@ -190,8 +190,9 @@ def test_float_refuses_one_growing_window_and_over_long_windows(stream):
 def test_ok_never_comes_more_than_1pc_off_at_any_window_start(stream, precision, hold):
     # 8 s of the noise-free benchmark, 16 windows of 0.5 s.  Measured worst
     # error under OK (max over the 19 parameters), default min_rcond 1e-5:
-    # double 1.2e-3 (hold 0) / 1.0e-3 (hold 1); float 2.7e-3 / 9e-4 (the floor
-    # rcond > 4e5 eps = 0.048).  Before the floor float gave 1.4e3 (hold 0),
+    # double 1.2e-3 (hold 0) / 1.0e-3 (hold 1); float 1.1e-3 / 9e-4 (the floor
+    # rcond > 4e5 eps = 0.048; hold 0: the replacement floor 1.5e6 eps = 0.18,
+    # 2.7e-3 before it).  Before the floor float gave 1.4e3 (hold 0),
     # and double with min_rcond 1e-6 1.6e-2: the bound is the target, 1 %.
     exe, work = stream(precision)
     rec = benchmark_record(duration=8.0, seed=0, oversample=1)

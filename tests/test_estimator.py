@@ -288,3 +288,23 @@ def test_jit_backend_matches_vm(bench_1s):
     b = AlgebraicEstimator(backend="jit").fit(bench_1s.t, bench_1s.y, bench_1s.u)
     np.testing.assert_allclose(b.theta_, a.theta_, rtol=1e-12)
     np.testing.assert_array_equal(a.history_["status"], b.history_["status"])
+
+
+def test_without_hold_a_new_estimate_replaces_the_held_one_beyond_the_replacement_floor():
+    # issue 16: the current window's estimate replaces the held one only while
+    # its rcond > RCOND_REPLACE_FLOOR (the float C: 0.18; float hold = 0 over 20
+    # minutes 3.2 % -> 0.28 %); before any window has completed it is reported
+    # at readiness
+    from msd_casadi.identification._runner import ReportPolicy
+
+    pol = ReportPolicy(p=2, hold=False)
+    theta = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    ready = np.array([False, True, True])
+    rep, _, _ = pol.block(theta, ready, np.array([False, False, False]))
+    assert np.isnan(rep[0]).all() and np.array_equal(rep[1:], theta[1:])  # nothing held
+    pol.end_window()  # holds [5, 6]
+    rep, _, win = pol.block(theta + 10, ready, np.array([True, False, True]))
+    assert np.array_equal(rep, [[5, 6], [5, 6], [15, 16]])  # [13, 14] is below the floor
+    assert np.array_equal(win[2], [15, 16])
+    rep, _, _ = pol.block(theta + 20, np.zeros(3, bool), np.ones(3, bool))
+    assert np.array_equal(rep, np.broadcast_to([15, 16], (3, 2)))  # still the window's, replaces

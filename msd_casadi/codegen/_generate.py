@@ -41,6 +41,7 @@ from ..errors import InputError
 from ..identification import (
     FLOAT_MAX_WINDOW_STEPS,
     RCOND_GROWTH,
+    RCOND_REPLACE_GROWTH,
     parameter_bounds,
     regressors_for,
     settings_from,
@@ -485,6 +486,7 @@ def _safety_values(model, options) -> dict:
     kinds = [0 if not np.isfinite(lo) else (2 if st else 1) for lo, st in zip(lower, strict)]
     return dict(
         RCOND_GROWTH=f"{RCOND_GROWTH:.1e}{lit}",
+        RCOND_REPLACE_GROWTH=f"{RCOND_REPLACE_GROWTH:.1e}{lit}",
         eps_macro="FLT_EPSILON" if single else "DBL_EPSILON",
         min_macro="FLT_MIN" if single else "DBL_MIN",
         bits_t="uint32_t" if single else "uint64_t",

@@ -20,6 +20,8 @@ from ._runner import (
     FLOAT_MAX_WINDOW_STEPS,
     RCOND_FLOOR,
     RCOND_GROWTH,
+    RCOND_REPLACE_FLOOR,
+    RCOND_REPLACE_GROWTH,
     WindowResult,
     parameter_bounds,
 )
@@ -49,5 +51,7 @@ __all__ = [
     "parameter_bounds",
     "RCOND_GROWTH",
     "RCOND_FLOOR",
+    "RCOND_REPLACE_GROWTH",
+    "RCOND_REPLACE_FLOOR",
     "FLOAT_MAX_WINDOW_STEPS",
 ]

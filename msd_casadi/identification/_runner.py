@@ -9,13 +9,16 @@ boundary sample: the sample that completes one window starts the next.
 
 What is reported is decided by :class:`ReportPolicy` for both paths: with
 ``hold`` the last completed window's estimate while a new window fills; the
-current window's own estimate before any window has completed (or always,
-without ``hold``); NaN and ``not_ready`` before any estimate; ``implausible``
+current window's own estimate before any window has completed (without
+``hold``, also after, while its rcond is beyond the replacement floor); NaN and ``not_ready`` before any estimate; ``implausible``
 when the reported estimate is non-physical (:func:`parameter_bounds`).
 
 Readiness knows the working precision: ``rcond > min_rcond`` and
 ``rcond > RCOND_GROWTH * eps``, the same test as the generated C (where eps
-is that of its real type; for double the two agree bit for bit).
+is that of its real type; for double the two agree bit for bit).  Without
+``hold``, the current window's estimate replaces a held one only while its
+rcond > :data:`RCOND_REPLACE_FLOOR` (``RCOND_REPLACE_GROWTH * eps``), also as
+in the C.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ __all__ = [
     "Report",
     "RCOND_GROWTH",
     "RCOND_FLOOR",
+    "RCOND_REPLACE_GROWTH",
+    "RCOND_REPLACE_FLOOR",
     "FLOAT_MAX_WINDOW_STEPS",
     "parameter_bounds",
 ]
@@ -52,6 +57,19 @@ RCOND_GROWTH = 4.0e5
 
 #: The readiness floor in double precision (Python, and the double C).
 RCOND_FLOOR = RCOND_GROWTH * float(np.finfo(np.float64).eps)
+
+#: Growth factor of the replacement floor: without ``hold``, the current
+#: window's estimate replaces the held one (the last completed window's) only
+#: while its rcond > RCOND_REPLACE_GROWTH eps.  The readiness floor is set so
+#: that a window with no estimate to fall back on becomes ready; when a held
+#: estimate exists, waiting costs no accuracy, so this floor uses the largest
+#: G = err rcond / eps measured over 20 minutes of float windows (1.5e4, mid-
+#: window: 3.2 % at rcond 0.048) for 1 %: float 0.18, double 3.3e-10 (below
+#: any usual min_rcond: no effect in double).
+RCOND_REPLACE_GROWTH = 1.5e6
+
+#: The replacement floor in double precision (Python, and the double C).
+RCOND_REPLACE_FLOOR = RCOND_REPLACE_GROWTH * float(np.finfo(np.float64).eps)
 
 #: Longest window of a float C module, in samples: float accumulation of the
 #: normal equations stays within 1 % up to about 3e5 samples (measured 0.28 %
@@ -142,6 +160,7 @@ class ReportPolicy:
     lower: np.ndarray | None = None
     strict: np.ndarray | None = None
     theta_window: np.ndarray | None = None
+    replaces: bool = False
     last_good: np.ndarray | None = None
 
     def statuses(self, rep) -> np.ndarray:
@@ -159,21 +178,28 @@ class ReportPolicy:
         """The status of one reported estimate ``theta`` (p,)."""
         return Status.from_code(int(self.statuses(np.asarray(theta)[None, :])[0]))
 
-    def block(self, theta, ready):
+    def block(self, theta, ready, replaces=None):
         """Reported estimates, status codes and the window's own estimates
         for K consecutive samples of one window; ``theta`` (K, p), ``ready``
-        (K,) bool."""
+        (K,) bool; ``replaces`` (K,) bool (None: all True): whether each
+        sample's estimate, if ready, may replace a held one without ``hold``
+        (its rcond > :data:`RCOND_REPLACE_FLOOR`)."""
         K = ready.size
+        replaces = np.ones(K, bool) if replaces is None else replaces
         idx = np.maximum.accumulate(np.where(ready, np.arange(K), -1))
         prev = np.full(self.p, np.nan) if self.theta_window is None else self.theta_window
         win = np.where((idx >= 0)[:, None], theta[np.maximum(idx, 0)], prev[None, :])
+        own = np.isfinite(win).all(axis=1)
         fallback = self.last_good if self.last_good is not None else np.full(self.p, np.nan)
-        if self.hold and self.last_good is not None:
-            rep = np.broadcast_to(fallback, (K, self.p)).copy()
-        else:
-            rep = np.where(np.isfinite(win).all(axis=1)[:, None], win, fallback[None, :])
+        if self.last_good is not None:
+            # the window's latest ready estimate replaces the held one only
+            # while it is conditioned beyond the replacement floor
+            repl = np.where(idx >= 0, replaces[np.maximum(idx, 0)], self.replaces)
+            own &= repl & (not self.hold)
+        rep = np.where(own[:, None], win, fallback[None, :])
         if idx[-1] >= 0:
             self.theta_window = theta[idx[-1]].copy()
+            self.replaces = bool(replaces[idx[-1]])
         return rep, self.statuses(rep), win
 
     def end_window(self):
@@ -181,6 +207,7 @@ class ReportPolicy:
         if self.theta_window is not None:
             self.last_good = self.theta_window
         self.theta_window = None
+        self.replaces = False
         return self.last_good
 
 
@@ -214,7 +241,9 @@ class WindowRunner:
     """Windows of ``W`` steps (None: one window) at normalised sample time
     ``h`` and time scale ``T``, evaluated with ``block`` (a
     :class:`BlockRunner` of ``step_solve``); readiness ``rcond > min_rcond``
-    and ``rcond >`` :data:`RCOND_FLOOR` with a finite estimate."""
+    and ``rcond >`` :data:`RCOND_FLOOR` with a finite estimate; without
+    ``hold`` a ready estimate replaces a held one while ``rcond >``
+    :data:`RCOND_REPLACE_FLOOR`."""
 
     reg: Regressors
     block: BlockRunner
@@ -266,7 +295,7 @@ class WindowRunner:
         ready = (rc > self.min_rcond) & (rc > RCOND_FLOOR) & np.isfinite(th).all(axis=1)
         if w.t_ready is None and ready.any():
             w.t_ready = float(t[int(np.argmax(ready))])
-        rep, status, win = self.policy.block(th, ready)
+        rep, status, win = self.policy.block(th, ready, rc > RCOND_REPLACE_FLOOR)
         w.theta, w.rcond = win[-1], float(rc[-1])
         return Report(rep, status, win, rc, rs)
 
