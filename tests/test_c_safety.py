@@ -72,6 +72,9 @@ def run_c(exe, work, script, window, hold=1, jumps=()):
     assert p.returncode == 0, p.stderr
     out = []
     for line in p.stdout.splitlines():
+        if line.startswith("rejected "):
+            run_c.rejected = int(line.split()[1])
+            continue
         status, steps, samples, dropped, *theta = line.split()
         th = np.array([float.fromhex(v) for v in theta]) if theta else None
         out.append((int(status), int(steps), int(samples), int(dropped), th))
@@ -96,7 +99,7 @@ def _agree(c, py):
     """Statuses sample by sample, estimates bit for bit (double)."""
     for k, (cc, pp) in enumerate(zip(c, py)):
         assert cc[0] == pp.status.code, f"command {k}: C {cc[0]}, Python {pp.status}"
-        if pp.status in (Status.OK, Status.IMPLAUSIBLE):
+        if pp.status in (Status.OK, Status.IMPLAUSIBLE, Status.MISMATCH):
             np.testing.assert_array_equal(cc[4], pp.theta, err_msg=f"command {k}")
 
 
@@ -156,6 +159,37 @@ def test_implausible_estimates_agree_sample_by_sample(stream, tmp_path):
         # the batch fit gives the same statuses
         est = AlgebraicEstimator(window=0.1, hold=bool(hold)).fit(rec.t, rec.y, rec.u)
         assert est.history_["status"].tolist() == codes.tolist()
+
+
+def test_a_wrong_sample_rejects_its_window_in_c_and_python(stream):
+    """The issue's case: one finite wrong sample (1e-2 m in 1e-5 m noise) made
+    the next window's reported estimate 780 % wrong with OK.  Now its window
+    is rejected (fit error 29x the previous windows'; matched windows stay
+    below 3.2), the previous window's estimate stays reported with status
+    mismatch for one window, then a clean window is accepted: the same, bit
+    for bit, in the double C and in Python, streaming and batch."""
+    exe, work = stream("double")
+    rec = benchmark_record(duration=2.0, noise_y=1e-5, seed=3)
+    y = rec.y.copy()
+    k_bad = int(round(1.3 / DT))  # in the third 0.5 s window
+    y[k_bad, 2] += 1e-2
+    rec_bad = type(rec)(**{**rec.__dict__, "y": y})
+    script = _script(rec_bad)
+    c = run_c(exe, work, script, window=0.5)
+    assert run_c.rejected == 1
+    py = run_python(script, window=0.5)
+    _agree(c, py)
+    codes = np.array([p.status.code for p in py])
+    mismatch = np.flatnonzero(codes == Status.MISMATCH.code)
+    assert mismatch.size == 5000 and mismatch[0] == 15000 and mismatch[-1] == 19999
+    held = py[15000].theta
+    np.testing.assert_array_equal(held, py[14999].theta)  # the second window's estimate
+    assert np.max(np.abs(held / rec.theta - 1)) < 0.05
+    est = AlgebraicEstimator(window=0.5).fit(rec_bad.t, rec_bad.y, rec_bad.u)
+    assert est.history_["status"].tolist() == codes.tolist()
+    assert [w.rejected for w in est.windows_] == [False, False, True, False]
+    # on the clean record nothing is rejected
+    assert Status.MISMATCH.code not in [p.status.code for p in run_python(_script(rec), 0.5)]
 
 
 @pytest.mark.parametrize("precision", ["double", "float"])

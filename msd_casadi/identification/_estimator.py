@@ -38,7 +38,7 @@ from ..status import Status
 from ..toolchain import c_compiler
 from ._batch import BLOCK, BlockRunner, block_function
 from ._regressors import Regressors, regressors_for
-from ._runner import ReportPolicy, WindowResult, WindowRunner, parameter_bounds
+from ._runner import REJECT_FACTOR, ReportPolicy, WindowResult, WindowRunner, parameter_bounds
 from ._settings import EstimatorSettings, settings_from
 from ._verdict import Verdict, data_noise, judge, noise_runs, not_ready_reasons, outliers
 
@@ -467,6 +467,14 @@ class AlgebraicEstimator:
                 expected = self._noise_residual(window.steps, sig_y, sig_u, theta)
                 J = window.residual * window.energy
                 ratio = float(J / expected) if expected > 0 else (math.inf if J > 0 else None)
+        rejected = []
+        if self.history_["status"][-1] == Status.MISMATCH.code:
+            w = [w for w in self.windows_ if w.rejected][-1]
+            rejected.append(
+                f"the window {w.t_start:.6g}-{w.t_end:.6g} s was rejected: its fit error is "
+                f"over {REJECT_FACTOR:g} times the previous windows' (a wrong sample or a "
+                "change the model cannot follow); the estimate reported is an earlier window's"
+            )
         status, reasons, codes = judge(
             model=self.model,
             theta=theta,
@@ -474,6 +482,7 @@ class AlgebraicEstimator:
             reasons_not_ready=not_ready_reasons(self, t, y, u, ready),
             dt=self.dt,
             outlier_reasons=outliers(y, t, sig_y),
+            rejected_reasons=rejected,
             ratio=ratio,
             residual=residual,
         )

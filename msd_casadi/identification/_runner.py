@@ -42,10 +42,30 @@ __all__ = [
     "RCOND_REPLACE_GROWTH",
     "RCOND_REPLACE_FLOOR",
     "FLOAT_MAX_WINDOW_STEPS",
+    "REJECT_FACTOR",
+    "REJECT_MEMORY",
+    "REJECT_FLOOR",
     "parameter_bounds",
 ]
 
 _OK, _NOT_READY, _IMPLAUSIBLE = Status.OK.code, Status.NOT_READY.code, Status.IMPLAUSIBLE.code
+_MISMATCH = Status.MISMATCH.code
+
+#: A completed window whose fit error ``int w |P theta - Q|^2`` at its last
+#: solve is more than this many times the smallest of the last
+#: :data:`REJECT_MEMORY` accepted windows' (and whose relative residual is above
+#: :data:`REJECT_FLOOR`) is rejected: its estimate does not become the held one,
+#: and the held estimate is reported ``mismatch`` until a window is accepted
+#: again.  Under a matched model the fit error is the noise's, the same in every
+#: window of a stationary record: on matched noisy records (4 cases, 40 records,
+#: windows 0.1-0.5 s) the ratio is at most 3.1; one wrong sample of 1e-3 m in
+#: 1e-5 m noise makes it 20-30.
+REJECT_FACTOR = 10.0
+#: Accepted windows whose residuals are the reference of the rejection test.
+REJECT_MEMORY = 4
+#: Relative residual below which no window is rejected (as the verdict's
+#: floor: a model error of 1e-4 of the force; noise-free records stay below).
+REJECT_FLOOR = 1e-8
 
 #: Growth factor G of the rounding in a solve: an estimate is ready only when
 #: rcond > G eps (eps of the working precision), as well as rcond > min_rcond.
@@ -136,6 +156,9 @@ class WindowResult:
         denominator).
     steps : int
         Sample steps in the window.
+    rejected : bool
+        True if the window's fit error was far above the previous windows'
+        (:data:`REJECT_FACTOR`): its estimate did not become the held one.
     """
 
     t_start: float
@@ -147,6 +170,7 @@ class WindowResult:
     residual: float = float("nan")
     energy: float = 0.0
     steps: int = 0
+    rejected: bool = False
 
 
 @dataclass
@@ -162,12 +186,19 @@ class ReportPolicy:
     theta_window: np.ndarray | None = None
     replaces: bool = False
     last_good: np.ndarray | None = None
+    references: list = field(default_factory=list)
+    rejected: int = 0
+    last_rejected: bool = False
 
-    def statuses(self, rep) -> np.ndarray:
+    def statuses(self, rep, held=None) -> np.ndarray:
         """Status codes of reported estimates ``rep`` (K, p): ``not_ready``
-        where not finite, ``implausible`` where outside the bounds, else ``ok``."""
+        where not finite, ``implausible`` where outside the bounds,
+        ``mismatch`` where ``held`` (K,) bool says the held estimate is
+        reported after a rejected window, else ``ok``."""
         finite = np.isfinite(rep).all(axis=1)
         status = np.where(finite, _OK, _NOT_READY).astype(np.int8)
+        if held is not None and self.last_rejected:
+            status[finite & held] = _MISMATCH
         if self.lower is not None:
             with np.errstate(invalid="ignore"):
                 bad = np.where(self.strict, rep <= self.lower, rep < self.lower).any(axis=1)
@@ -175,8 +206,9 @@ class ReportPolicy:
         return status
 
     def status_of(self, theta) -> Status:
-        """The status of one reported estimate ``theta`` (p,)."""
-        return Status.from_code(int(self.statuses(np.asarray(theta)[None, :])[0]))
+        """The status of the held estimate ``theta`` (p,) reported alone."""
+        held = np.array([True])
+        return Status.from_code(int(self.statuses(np.asarray(theta)[None, :], held)[0]))
 
     def block(self, theta, ready, replaces=None):
         """Reported estimates, status codes and the window's own estimates
@@ -200,12 +232,25 @@ class ReportPolicy:
         if idx[-1] >= 0:
             self.theta_window = theta[idx[-1]].copy()
             self.replaces = bool(replaces[idx[-1]])
-        return rep, self.statuses(rep), win
+        return rep, self.statuses(rep, ~own), win
 
-    def end_window(self):
-        """Close the current window; returns the estimate now reported."""
+    def end_window(self, residual=float("nan"), error=float("nan")):
+        """Close the current window; returns the estimate now reported.
+
+        ``residual`` and ``error`` are the relative and absolute fit error of
+        the window's last solve when that solve was ready (its estimate is
+        the window's), else NaN.  The window's estimate becomes the held one
+        unless the window is rejected (:data:`REJECT_FACTOR`)."""
         if self.theta_window is not None:
-            self.last_good = self.theta_window
+            refs = self.references
+            if refs and residual > REJECT_FLOOR and error > REJECT_FACTOR * min(refs):
+                self.rejected += 1
+                self.last_rejected = True
+            else:
+                self.last_good = self.theta_window
+                self.last_rejected = False
+                if error >= 0:
+                    self.references = (refs + [error])[-REJECT_MEMORY:]
         self.theta_window = None
         self.replaces = False
         return self.last_good
@@ -234,6 +279,8 @@ class _Window:
     t_ready: float | None = None
     theta: np.ndarray | None = None
     rcond: float = 0.0
+    last_ready: bool = False
+    last_residual: float = float("nan")
 
 
 @dataclass
@@ -296,6 +343,7 @@ class WindowRunner:
         if w.t_ready is None and ready.any():
             w.t_ready = float(t[int(np.argmax(ready))])
         rep, status, win = self.policy.block(th, ready, rc > RCOND_REPLACE_FLOOR)
+        w.last_ready, w.last_residual = bool(ready[-1]), float(rs[-1])
         w.theta, w.rcond = win[-1], float(rc[-1])
         return Report(rep, status, win, rc, rs)
 
@@ -328,4 +376,10 @@ class WindowRunner:
             steps=w.steps,
         )
         self.index += 1
-        return result, self.policy.end_window()
+        before = self.policy.rejected
+        if w.last_ready:  # the last solve's estimate is the window's: judge it
+            held = self.policy.end_window(w.last_residual, w.last_residual * c)
+        else:
+            held = self.policy.end_window()
+        result.rejected = self.policy.rejected > before
+        return result, held

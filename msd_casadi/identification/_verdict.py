@@ -306,7 +306,18 @@ def beyond_bandwidth(model, theta, dt) -> list[str]:
     ]
 
 
-def judge(*, model, theta, ready, reasons_not_ready, dt, outlier_reasons, ratio, residual):
+def judge(
+    *,
+    model,
+    theta,
+    ready,
+    reasons_not_ready,
+    dt,
+    outlier_reasons,
+    ratio,
+    residual,
+    rejected_reasons=(),
+):
     """Combine the tests: ``(status, reasons, reason_codes)``.
 
     ``reasons_not_ready`` is the ``not_ready`` triple when the record itself
@@ -317,6 +328,7 @@ def judge(*, model, theta, ready, reasons_not_ready, dt, outlier_reasons, ratio,
     found = [(Reason.NON_PHYSICAL, s) for s in non_physical(model, theta)]
     found += [(Reason.BEYOND_BANDWIDTH, s) for s in beyond_bandwidth(model, theta, dt)]
     found += [(Reason.OUTLIER, s) for s in outlier_reasons]
+    found += [(Reason.RESIDUAL, s) for s in rejected_reasons]
     if ratio is not None and ratio > RESIDUAL_RATIO_LIMIT and residual > RESIDUAL_FLOOR:
         found.append(
             (

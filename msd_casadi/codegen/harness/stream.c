@@ -11,7 +11,8 @@
  * before command AT (a test-only jump of the 64-bit counters).
  *
  * Prints one line per command: "status steps samples dropped theta_1 ..
- * theta_p" (theta as hexadecimal floats when parameters() writes it), and
+ * theta_p" (theta as hexadecimal floats when parameters() writes it), and a
+ * last line "rejected N" (windows rejected, status MISMATCH), and
  * exits 0; 2 on bad arguments or a refused init ("init refused" on stderr). */
 #include <math.h>
 #include <stdio.h>
@@ -75,7 +76,7 @@ int main(int argc, char **argv)
         printf("%d %lld %lld %lld", status, (long long)est.steps, (long long)est.samples,
                (long long)msd_estimator_dropped(&est));
         if (msd_estimator_parameters(&est, theta) == status
-            && (status == MSD_OK || status == MSD_IMPLAUSIBLE)) {
+            && (status == MSD_OK || status == MSD_IMPLAUSIBLE || status == MSD_MISMATCH)) {
             for (i = 0; i < MSD_N_PARAMS; ++i) {
                 printf(" %a", (double)theta[i]);
             }
@@ -83,5 +84,6 @@ int main(int argc, char **argv)
         printf("\n");
     }
     fclose(f);
+    printf("rejected %lld\n", (long long)msd_estimator_rejected(&est));
     return 0;
 }
