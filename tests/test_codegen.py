@@ -270,8 +270,11 @@ def test_sanitized_build_replays_and_survives_fuzzing(builds, cc, precision):
             assert s["mismatches"] == 0 and s["max_rel_err"] <= 1e-12
     out = b.check("fuzz")
     m = re.search(r"updates (\d+) ok (\d+) ok_extreme (\d+) not_ready (\d+) bad_input (\d+)", out)
-    implausible = re.search(r"implausible (\d+) dropped (\d+)", out)
-    assert m and implausible and all(int(g) > 0 for g in implausible.groups()), out
+    implausible = re.search(r"implausible (\d+) mismatch (\d+) dropped (\d+)", out)
+    assert m and implausible, out
+    assert int(implausible.group(1)) > 0 and int(implausible.group(3)) > 0, out
+    if precision == "double":  # the fuzz's jumps reject windows (measured: 2,153 updates)
+        assert int(implausible.group(2)) > 0, out
     if precision == "double":
         assert all(int(g) > 0 for g in m.groups()), out
     else:  # float is ready only above its rcond floor (0.048): rare on the fuzz's signals

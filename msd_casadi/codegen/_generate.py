@@ -492,7 +492,7 @@ def _safety_values(model, options) -> dict:
         RCOND_REPLACE_GROWTH=f"{RCOND_REPLACE_GROWTH:.1e}{lit}",
         REJECT_FACTOR=f"{REJECT_FACTOR!r}{lit}",
         REJECT_MEMORY=str(REJECT_MEMORY),
-        REJECT_FLOOR=f"{REJECT_FLOOR!r}{lit}",
+        REJECT_FLOOR=f"{_reject_floor(single)!r}{lit}",
         eps_macro="FLT_EPSILON" if single else "DBL_EPSILON",
         min_macro="FLT_MIN" if single else "DBL_MIN",
         bits_t="uint32_t" if single else "uint64_t",
@@ -500,6 +500,20 @@ def _safety_values(model, options) -> dict:
         MAX_WINDOW_STEPS=str(FLOAT_MAX_WINDOW_STEPS if single else 2**53),
         physical_test=_physical_test(lower, kinds, lit),
     )
+
+
+#: Rounding growth of the relative fit residual: noise-free float modules
+#: leave up to 6e-6 = 50 eps at a window's end (8 s benchmark), so 1e3 eps
+#: keeps a margin of 20 above what rounding alone gives.
+REJECT_GROWTH = 1e3
+
+
+def _reject_floor(single: bool) -> float:
+    """Relative residual below which no window is rejected: the model-error
+    floor of Python (:data:`msd_casadi.identification.REJECT_FLOOR`), or what
+    the working precision resolves when that is coarser (float: 1.2e-4)."""
+    eps = float(np.finfo(np.float32 if single else np.float64).eps)
+    return max(REJECT_FLOOR, REJECT_GROWTH * eps)
 
 
 def _physical_test(lower, kinds, lit) -> str:

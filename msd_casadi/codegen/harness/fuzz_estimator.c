@@ -79,7 +79,7 @@ typedef struct {
     uint64_t seed;
     long call;                         /* calls made, for the failure report */
     long n_update, n_ok, n_not_ready, n_bad, n_init, n_bad_init, n_ok_extreme;
-    long n_implausible, n_dropped;
+    long n_implausible, n_mismatch, n_dropped;
 } fz_state;
 
 static fz_state fz;
@@ -134,7 +134,7 @@ static void fz_check_report(void)
     if (rc != fz.status) {
         fz_fail("parameters() returned another status than the last update");
     }
-    if (rc == MSD_OK || rc == MSD_IMPLAUSIBLE) {
+    if (rc == MSD_OK || rc == MSD_IMPLAUSIBLE || rc == MSD_MISMATCH) {
         int physical = 1;
         if (!all_finite(theta, MSD_N_PARAMS)) {
             fz_fail("parameters() returned an estimate that is not finite");
@@ -145,9 +145,9 @@ static void fz_check_report(void)
                 physical = 0;
             }
         }
-        if (physical != (rc == MSD_OK)) {
+        if (physical != (rc != MSD_IMPLAUSIBLE)) {   /* MISMATCH holds a physical one */
             fz_fail(physical ? "IMPLAUSIBLE for a physical estimate"
-                             : "OK for a non-physical estimate");
+                             : "OK or MISMATCH for a non-physical estimate");
         }
     } else if (memcmp(theta, pattern, sizeof theta) != 0) {
         fz_fail("parameters() wrote theta without an estimate");
@@ -277,6 +277,8 @@ static int fz_update(const msd_real y[MSD_N_DOF], const msd_real u[MSD_N_INPUTS]
         fz.n_not_ready += 1;
     } else if (rc == MSD_IMPLAUSIBLE) {
         fz.n_implausible += 1;
+    } else if (rc == MSD_MISMATCH) {
+        fz.n_mismatch += 1;
     } else {
         fz_fail(rc == MSD_BAD_INPUT ? "update refused a sample"
                                     : "update returned an unknown status");
@@ -758,10 +760,11 @@ int main(int argc, char **argv)
         fz_round(&r);
     }
     printf("fuzz seed %lu rounds %ld updates %ld ok %ld ok_extreme %ld not_ready %ld "
-           "bad_input %ld inits %ld refused_inits %ld implausible %ld dropped %ld: "
-           "all checks passed\n",
+           "bad_input %ld inits %ld refused_inits %ld implausible %ld mismatch %ld "
+           "dropped %ld: all checks passed\n",
            (unsigned long)fz.seed, rounds, fz.n_update, fz.n_ok, fz.n_ok_extreme,
-           fz.n_not_ready, fz.n_bad, fz.n_init, fz.n_bad_init, fz.n_implausible, fz.n_dropped);
+           fz.n_not_ready, fz.n_bad, fz.n_init, fz.n_bad_init, fz.n_implausible, fz.n_mismatch,
+           fz.n_dropped);
     /* the harness itself: every outcome must have been exercised */
     /* (a float module is ready only on rich excitation: in the fuzz's signals
      * its estimates may all be flagged IMPLAUSIBLE) */
