@@ -42,6 +42,7 @@ from ..identification import (
     FLOAT_MAX_WINDOW_STEPS,
     RCOND_GROWTH,
     RCOND_REPLACE_GROWTH,
+    RCOND_REPLACE_MIN,
     REJECT_FACTOR,
     REJECT_FLOOR,
     REJECT_MEMORY,
@@ -490,6 +491,7 @@ def _safety_values(model, options) -> dict:
     return dict(
         RCOND_GROWTH=f"{RCOND_GROWTH:.1e}{lit}",
         RCOND_REPLACE_GROWTH=f"{RCOND_REPLACE_GROWTH:.1e}{lit}",
+        RCOND_REPLACE_FLOOR=f"{_replace_floor(single)!r}{lit}",
         REJECT_FACTOR=f"{REJECT_FACTOR!r}{lit}",
         REJECT_MEMORY=str(REJECT_MEMORY),
         REJECT_FLOOR=f"{_reject_floor(single)!r}{lit}",
@@ -506,6 +508,13 @@ def _safety_values(model, options) -> dict:
 #: leave up to 6e-6 = 50 eps at a window's end (8 s benchmark), so 1e3 eps
 #: keeps a margin of 20 above what rounding alone gives.
 REJECT_GROWTH = 1e3
+
+
+def _replace_floor(single: bool) -> float:
+    """rcond above which, without hold, a new window's estimate replaces the
+    held one (:data:`msd_casadi.identification.RCOND_REPLACE_FLOOR` in double)."""
+    eps = float(np.finfo(np.float32 if single else np.float64).eps)
+    return max(RCOND_REPLACE_MIN, RCOND_REPLACE_GROWTH * eps)
 
 
 def _reject_floor(single: bool) -> float:

@@ -41,6 +41,7 @@ __all__ = [
     "RCOND_FLOOR",
     "RCOND_REPLACE_GROWTH",
     "RCOND_REPLACE_FLOOR",
+    "RCOND_REPLACE_MIN",
     "FLOAT_MAX_WINDOW_STEPS",
     "REJECT_FACTOR",
     "REJECT_MEMORY",
@@ -88,8 +89,15 @@ RCOND_FLOOR = RCOND_GROWTH * float(np.finfo(np.float64).eps)
 #: any usual min_rcond: no effect in double).
 RCOND_REPLACE_GROWTH = 1.5e6
 
+#: Smallest replacement floor whatever the precision: in double the errors of
+#: a new window's estimate are the quadrature's, not rounding's; over 20
+#: minutes of the noise-free benchmark with hold = 0 they reached 1.8 % at
+#: rcond 1.0e-5 to 1.9e-5 (188-421 samples into a window), so a held estimate
+#: is replaced only from rcond 1e-4.
+RCOND_REPLACE_MIN = 1e-4
+
 #: The replacement floor in double precision (Python, and the double C).
-RCOND_REPLACE_FLOOR = RCOND_REPLACE_GROWTH * float(np.finfo(np.float64).eps)
+RCOND_REPLACE_FLOOR = max(RCOND_REPLACE_MIN, RCOND_REPLACE_GROWTH * float(np.finfo(np.float64).eps))
 
 #: Longest window of a float C module, in samples: float accumulation of the
 #: normal equations stays within 1 % up to about 3e5 samples (measured 0.28 %
