@@ -260,6 +260,8 @@ def float_accuracy_20min(tmp, minutes=20.0, chunk_s=30.0, hold=1):
     ).stdout
     worst, n_ok, n = 0.0, 0, 0
     for line in out.splitlines():
+        if line.startswith("rejected "):  # stream.c's last line: windows rejected
+            continue
         status, _, _, _, *theta = line.split()
         n += 1
         if int(status) == 0:
