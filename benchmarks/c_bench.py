@@ -107,7 +107,9 @@ def c_figures(tab, results, quick):
         plain = {"settings": "plain"}
         for prec, cfg in (("float", {}), ("double", {}), ("float_plain", plain)):
             vec = Path(tmp) / f"vec_{prec}.txt"
-            write_vectors(vec, short.t, short.y, short.u, **cfg)
+            # one window longer than the record (T = 1 s as window 0; float modules
+            # refuse window 0)
+            write_vectors(vec, short.t, short.y, short.u, window=1.0, **cfg)
             mod = generate(
                 dof=6, out_dir=str(Path(tmp) / f"fw_{prec}"), precision=prec.split("_")[0], **cfg
             )
