@@ -510,19 +510,22 @@ def _safety_values(model, options) -> dict:
 REJECT_GROWTH = 1e3
 
 
+def _eps(single: bool) -> float:
+    """Machine epsilon of the module's real type."""
+    return float(np.finfo(np.float32 if single else np.float64).eps)
+
+
 def _replace_floor(single: bool) -> float:
     """rcond above which, without hold, a new window's estimate replaces the
     held one (:data:`msd_casadi.identification.RCOND_REPLACE_FLOOR` in double)."""
-    eps = float(np.finfo(np.float32 if single else np.float64).eps)
-    return max(RCOND_REPLACE_MIN, RCOND_REPLACE_GROWTH * eps)
+    return max(RCOND_REPLACE_MIN, RCOND_REPLACE_GROWTH * _eps(single))
 
 
 def _reject_floor(single: bool) -> float:
     """Relative residual below which no window is rejected: the model-error
     floor of Python (:data:`msd_casadi.identification.REJECT_FLOOR`), or what
     the working precision resolves when that is coarser (float: 1.2e-4)."""
-    eps = float(np.finfo(np.float32 if single else np.float64).eps)
-    return max(REJECT_FLOOR, REJECT_GROWTH * eps)
+    return max(REJECT_FLOOR, REJECT_GROWTH * _eps(single))
 
 
 def _physical_test(lower, kinds, lit) -> str:

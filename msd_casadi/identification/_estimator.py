@@ -38,7 +38,14 @@ from ..status import Status
 from ..toolchain import c_compiler
 from ._batch import BLOCK, BlockRunner, block_function
 from ._regressors import Regressors, regressors_for
-from ._runner import REJECT_FACTOR, ReportPolicy, WindowResult, WindowRunner, parameter_bounds
+from ._runner import (
+    REJECT_FACTOR,
+    ReportPolicy,
+    WindowResult,
+    WindowRunner,
+    fit_error,
+    parameter_bounds,
+)
 from ._settings import EstimatorSettings, settings_from
 from ._verdict import Verdict, data_noise, judge, noise_runs, not_ready_reasons, outliers
 
@@ -511,7 +518,7 @@ class AlgebraicEstimator:
             runner.W = None
             _run_record(runner, _History(t, self.model.n_params, steps + 1), Y, U)
             A, b, c = runner.normal()
-            total += c - 2.0 * b @ theta + theta @ A @ theta
+            total += fit_error(A, b, c, theta)
         return float(total / runs)
 
     def _block_function(self, N):

@@ -137,6 +137,12 @@ def parameter_bounds(model) -> tuple[np.ndarray, np.ndarray]:
     return lower, strict
 
 
+def fit_error(A, b, c, theta) -> float:
+    """``int w |P theta - Q|^2 = c - 2 b . theta + theta^T A theta`` from a
+    window's normal equations (numpy)."""
+    return c - 2.0 * b @ theta + theta @ A @ theta
+
+
 @dataclass
 class WindowResult:
     """Final estimate of one estimation window.
@@ -370,7 +376,7 @@ class WindowRunner:
         ready = bool(np.isfinite(w.theta).all())
         A, b, c = self.normal()
         with np.errstate(all="ignore"):
-            J = c - 2.0 * b @ w.theta + w.theta @ A @ w.theta if ready else np.nan
+            J = fit_error(A, b, c, w.theta) if ready else np.nan
             residual = max(J, 0.0) / c if ready and c > 0 else np.nan
         result = WindowResult(
             t_start=w.t_start,
