@@ -141,7 +141,7 @@ def test_null_pointer_stays_bad_input_and_skip_refuses_negative(stream):
 def test_implausible_estimates_agree_sample_by_sample(stream, tmp_path):
     # noise (10 um) and 0.1 s windows: many estimates with a negative damper
     exe, work = stream("double")
-    rec = benchmark_record(duration=0.4, noise_y=1e-5, oversample=1)
+    rec = benchmark_record(duration=0.6, noise_y=1e-5, oversample=1)
     script = _script(rec)
     for hold in (0, 1):
         c = run_c(exe, work, script, window=0.1, hold=hold)

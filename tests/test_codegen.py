@@ -676,12 +676,14 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     print(f"float host:     {host_s['line']}, {host_w['line']}")
     assert fw_s["samples"] == host_s["samples"] == 10001
     assert abs(fw_s["mismatches"] - host_s["mismatches"]) <= 0.02 * host_s["mismatches"] + 2
-    # with the readiness floor (rcond > 0.048 in float, issue 16) the float module is
-    # ready from sample ~2235: measured 7,765 well-conditioned of 7,766 compared
-    # (1,964 status differences from Python, which is ready from sample ~270), and
-    # the largest difference over all of them is 1.1e-3 (firmware) / 9.9e-4 (host),
-    # not 20 / 32 as before the floor
-    assert min(fw_w["count"], host_w["count"]) >= 7500
+    # issue 16: a first window is reported from rcond > RCOND_REPLACE_FLOOR (0.18 in
+    # float; ready from the readiness floor 0.048 at sample ~2235, which is what the
+    # window would leave when it closes), so the float module reports from sample
+    # ~5200: measured 4,800 well-conditioned of 4,801 compared (4,882 status
+    # differences from Python, which reports from sample 318), and the largest
+    # difference over all of them is 5.5e-4 (firmware) / 5.6e-4 (host) (1.1e-3 /
+    # 9.9e-4 from the readiness floor, 20 / 32 before the floors)
+    assert min(fw_w["count"], host_w["count"]) >= 4500
     assert max(fw_s["max_rel_err"], host_s["max_rel_err"]) <= 5e-3
     assert abs(fw_w["count"] - host_w["count"]) <= 0.01 * host_w["count"]
     assert host_w["max_rel_err"] <= 5e-3 and fw_w["max_rel_err"] <= 5e-3

@@ -21,6 +21,8 @@ def test_noise_free_benchmark_accurate_and_ready_early(bench_1s):
     assert est.status_ == "ok"
     # issue target 1e-5; measured 6.5e-8 (the simulator's oversampled hold); 7.7x
     assert max_rel(est.theta_, BENCHMARK_THETA) < 5e-7
+    # the first estimate is reported from rcond > RCOND_REPLACE_FLOOR (5e-5):
+    # measured 31.8 ms (27.1 ms from min_rcond alone)
     assert est.t_ready_ < 0.05
 
 
@@ -31,11 +33,12 @@ def test_no_numbers_before_ready(bench_1s):
     assert not_ready[0] and not_ready.sum() > 10
     assert np.all(np.isnan(H["theta"][not_ready]))
     assert np.all(np.isfinite(H["theta"][~not_ready]))
-    # readiness is monotone here and the first ready estimate is sensible
+    # once reported, the estimate stays reported (the window passed the
+    # replacement floor, its later ready estimates follow), and the first
+    # one is within the 1 % promise: measured 1.7e-4 (31.8 ms); 5.9x below 1e-3
     k = int(np.argmax(~not_ready))
     assert np.all(~not_ready[k:])
-    # noise-free: measured 1.0e-3 at the first ready sample (24 ms); 9.7x
-    assert max_rel(H["theta"][k], BENCHMARK_THETA) < 1e-2
+    assert max_rel(H["theta"][k], BENCHMARK_THETA) < 1e-3
 
 
 def test_noise_sigma_1e5_rms_error_at_half_second_window():
@@ -173,7 +176,7 @@ def test_windows_hold_last_estimate_while_new_fills(bench_1s):
 def test_restart_on_request_starts_new_window():
     rec = benchmark_record(duration=0.1)
     est = AlgebraicEstimator(dt=rec.dt)
-    res = _stream(est, rec, 600)
+    res = _stream(est, rec, 600)  # the first estimate is reported from 31.8 ms
     assert res[-1].ready and res[-1].window == 0
     est.restart()
     r = est.update(rec.y[600], rec.u[600])
@@ -276,7 +279,10 @@ def test_modulation_auto_follows_the_filters():
         # noise-free at 0.5 s (time scale 1 s): measured 6.8e-8 (exp), 4.8e-8 (nu = 1
         # integrators), 6.9e-8 (filtered tau^2); the quadrature error, bounded 4.4x above
         assert np.max(np.abs(est.theta_ / BENCHMARK_THETA - 1)) < 3e-7
-        assert est.t_ready_ < 0.05
+        # reported from the replacement floor 5e-5: measured 31.8 ms (exp),
+        # 89.3 ms (integrators: rcond stays near 5e-5 until then), 51.0 ms (tau^2);
+        # from min_rcond alone 26-30 ms
+        assert est.t_ready_ < 0.1
 
 
 def test_jit_backend_matches_vm(bench_1s):
@@ -293,18 +299,25 @@ def test_jit_backend_matches_vm(bench_1s):
 def test_without_hold_a_new_estimate_replaces_the_held_one_beyond_the_replacement_floor():
     # issue 16: the current window's estimate replaces the held one only while
     # its rcond > RCOND_REPLACE_FLOOR (the float C: 0.18; float hold = 0 over 20
-    # minutes 3.2 % -> 0.28 %); before any window has completed it is reported
-    # at readiness
+    # minutes 3.2 % -> 0.28 %); the first window (nothing held) is reported
+    # from the same floor on, and becomes the held one when it closes ready
     from msd_casadi.identification._runner import ReportPolicy
 
     pol = ReportPolicy(p=2, hold=False)
     theta = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
     ready = np.array([False, True, True])
-    rep, _, _ = pol.block(theta, ready, np.array([False, False, False]))
-    assert np.isnan(rep[0]).all() and np.array_equal(rep[1:], theta[1:])  # nothing held
-    pol.end_window()  # holds [5, 6]
-    rep, _, win = pol.block(theta + 10, ready, np.array([True, False, True]))
-    assert np.array_equal(rep, [[5, 6], [5, 6], [15, 16]])  # [13, 14] is below the floor
+    rep, status, _ = pol.block(theta, ready, np.array([False, False, False]))
+    assert np.isnan(rep).all() and (status == Status.NOT_READY.code).all()  # below the floor
+    pol.end_window()  # closes ready: holds [5, 6]
+    rep, _, win = pol.block(theta + 10, ready, np.array([False, True, False]))
+    assert np.array_equal(rep, [[5, 6], [13, 14], [15, 16]])  # from [13, 14] on: it passed
     assert np.array_equal(win[2], [15, 16])
-    rep, _, _ = pol.block(theta + 20, np.zeros(3, bool), np.ones(3, bool))
-    assert np.array_equal(rep, np.broadcast_to([15, 16], (3, 2)))  # still the window's, replaces
+    rep, _, _ = pol.block(theta + 20, np.zeros(3, bool), np.zeros(3, bool))
+    assert np.array_equal(rep, np.broadcast_to([15, 16], (3, 2)))  # still the window's
+    pol.end_window()
+    rep, _, _ = pol.block(theta + 30, ready, np.array([True, False, False]))
+    # a floor passed by a sample that is not ready does not count
+    assert np.array_equal(rep, np.broadcast_to([15, 16], (3, 2)))
+    first = ReportPolicy(p=2, hold=True)
+    rep, _, _ = first.block(theta, ready, np.array([False, False, True]))
+    assert np.isnan(rep[:2]).all() and np.array_equal(rep[2], [5, 6])  # hold: the first window

@@ -12,15 +12,21 @@ ready" and returns no numbers (NaN).
 Conditioning figure: ``rcond``, the ratio of the smallest to the largest
 pivot of the LDL^T factorisation of the Jacobi-equilibrated normal matrix
 ``D^-1/2 A D^-1/2`` (``D = diag(A)``); ``1 / rcond`` estimates its condition
-number.  The estimate is ready when ``rcond > min_rcond``.
+number.  A window's estimate is ready when ``rcond > min_rcond`` (and above
+the floor of the working precision,
+:data:`~msd_casadi.identification.RCOND_FLOOR`); it is reported
+before its window closes only once one of its estimates had rcond beyond
+:data:`~msd_casadi.identification.RCOND_REPLACE_FLOOR` (5e-5 in double: the quadrature's error, over
+a small rcond, can otherwise exceed 1 %), and becomes the held estimate when
+the window closes ready.
 
 Windows: with ``window = T_w`` the chains restart every ``T_w`` seconds
 (windows share their boundary sample), which bounds the growth of the
 ``tau^k``-weighted integrals and follows parameters that change.  With
 ``hold=True`` (default) the reported estimate is the last completed window's
 while a new window fills; before any window has completed it is the
-current window's, as soon as that is ready.  With ``hold=False`` a new
-window's estimate replaces the old one as soon as it is ready.
+current window's, from the replacement floor on.  With ``hold=False`` a new
+window's estimate replaces the held one from the replacement floor on.
 """
 
 from __future__ import annotations

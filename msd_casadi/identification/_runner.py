@@ -8,17 +8,19 @@ block Function of ``step_solve`` (:mod:`._batch`).  Windows share their
 boundary sample: the sample that completes one window starts the next.
 
 What is reported is decided by :class:`ReportPolicy` for both paths: with
-``hold`` the last completed window's estimate while a new window fills; the
-current window's own estimate before any window has completed (without
-``hold``, also after, while its rcond is beyond the replacement floor); NaN and ``not_ready`` before any estimate; ``implausible``
-when the reported estimate is non-physical (:func:`parameter_bounds`).
+``hold`` the last completed window's estimate while a new window fills;
+without ``hold``, or before any window has completed, the current window's
+own estimate once one of its estimates was conditioned beyond the
+replacement floor (else the held one, or NaN and ``not_ready``);
+``implausible`` when the reported estimate is non-physical
+(:func:`parameter_bounds`).
 
 Readiness knows the working precision: ``rcond > min_rcond`` and
 ``rcond > RCOND_GROWTH * eps``, the same test as the generated C (where eps
-is that of its real type; for double the two agree bit for bit).  Without
-``hold``, the current window's estimate replaces a held one only while its
-rcond > :data:`RCOND_REPLACE_FLOOR` (``RCOND_REPLACE_GROWTH * eps``), also as
-in the C.
+is that of its real type; for double the two agree bit for bit).  A window's
+ready estimate becomes the held one when the window closes; before that it
+is reported only from rcond > :data:`RCOND_REPLACE_FLOOR`
+(``max(RCOND_REPLACE_MIN, RCOND_REPLACE_GROWTH * eps)``), also as in the C.
 """
 
 from __future__ import annotations
@@ -79,22 +81,26 @@ RCOND_GROWTH = 4.0e5
 #: The readiness floor in double precision (Python, and the double C).
 RCOND_FLOOR = RCOND_GROWTH * float(np.finfo(np.float64).eps)
 
-#: Growth factor of the replacement floor: without ``hold``, the current
-#: window's estimate replaces the held one (the last completed window's) only
-#: while its rcond > RCOND_REPLACE_GROWTH eps.  The readiness floor is set so
-#: that a window with no estimate to fall back on becomes ready; when a held
-#: estimate exists, waiting costs no accuracy, so this floor uses the largest
-#: G = err rcond / eps measured over 20 minutes of float windows (1.5e4, mid-
-#: window: 3.2 % at rcond 0.048) for 1 %: float 0.18, double 3.3e-10 (below
-#: any usual min_rcond: no effect in double).
+#: Growth factor of the replacement floor: a window's estimate is reported
+#: before the window closes (without ``hold`` in place of the held one, and in
+#: a first window with nothing held) only once one of its estimates had
+#: rcond > RCOND_REPLACE_GROWTH eps.  The readiness floor decides which
+#: estimate a window leaves when it closes (then the window is complete:
+#: worst 0.16 % in float over 20 minutes); mid-window errors are larger, so
+#: this floor uses the largest G = err rcond / eps measured over 20 minutes of
+#: float windows (1.5e4, mid-window: 3.2 % at rcond 0.048) for 1 %: float
+#: 0.18 (worst own-window error beyond it 0.28 %), double 3.3e-10.
 RCOND_REPLACE_GROWTH = 1.5e6
 
 #: Smallest replacement floor whatever the precision: in double the errors of
-#: a new window's estimate are the quadrature's, not rounding's; over 20
-#: minutes of the noise-free benchmark with hold = 0 they reached 1.8 % at
-#: rcond 1.0e-5 to 1.9e-5 (188-421 samples into a window), so a held estimate
-#: is replaced only from rcond 1e-4.
-RCOND_REPLACE_MIN = 1e-4
+#: a window's estimate are the quadrature's, not rounding's; over 20 minutes
+#: of the noise-free benchmark (0.5 s windows) the worst own-window error with
+#: rcond beyond 1e-5 / 2e-5 / 3e-5 / 5e-5 / 1e-4 was 1.8 % / 0.97 % / 0.72 % /
+#: 0.62 % / 0.58 % (188-421 samples into a window), so 5e-5.  The first
+#: estimate of the 1 s benchmark comes at 31.8 ms, 1.7e-4 off (27.1 ms from
+#: min_rcond alone; 1e-4 would wait until 55.6 ms, the plain estimator's
+#: until 80.6 ms).
+RCOND_REPLACE_MIN = 5e-5
 
 #: The replacement floor in double precision (Python, and the double C).
 RCOND_REPLACE_FLOOR = max(RCOND_REPLACE_MIN, RCOND_REPLACE_GROWTH * float(np.finfo(np.float64).eps))
@@ -228,8 +234,10 @@ class ReportPolicy:
         """Reported estimates, status codes and the window's own estimates
         for K consecutive samples of one window; ``theta`` (K, p), ``ready``
         (K,) bool; ``replaces`` (K,) bool (None: all True): whether each
-        sample's estimate, if ready, may replace a held one without ``hold``
-        (its rcond > :data:`RCOND_REPLACE_FLOOR`)."""
+        sample's estimate, if ready, is conditioned beyond
+        :data:`RCOND_REPLACE_FLOOR`; from the first such estimate on, the
+        window's estimates are reported (without ``hold``, or with nothing
+        held)."""
         K = ready.size
         replaces = np.ones(K, bool) if replaces is None else replaces
         idx = np.maximum.accumulate(np.where(ready, np.arange(K), -1))
@@ -237,15 +245,20 @@ class ReportPolicy:
         win = np.where((idx >= 0)[:, None], theta[np.maximum(idx, 0)], prev[None, :])
         own = np.isfinite(win).all(axis=1)
         fallback = self.last_good if self.last_good is not None else np.full(self.p, np.nan)
+        # a window's latest ready estimate is reported before the window
+        # closes only once one of its ready estimates was conditioned beyond
+        # the replacement floor, with or without a held estimate (the first
+        # window after a start or a reset too: with nothing to fall back on
+        # it is not ready until then, or until it closes ready), and never
+        # over a held one with hold
+        passed = np.logical_or.accumulate(ready & replaces) | self.replaces
+        own &= passed
         if self.last_good is not None:
-            # the window's latest ready estimate replaces the held one only
-            # while it is conditioned beyond the replacement floor
-            repl = np.where(idx >= 0, replaces[np.maximum(idx, 0)], self.replaces)
-            own &= repl & (not self.hold)
+            own &= not self.hold
         rep = np.where(own[:, None], win, fallback[None, :])
         if idx[-1] >= 0:
             self.theta_window = theta[idx[-1]].copy()
-            self.replaces = bool(replaces[idx[-1]])
+        self.replaces = bool(passed[-1])
         return rep, self.statuses(rep, ~own), win
 
     def end_window(self, residual=float("nan"), error=float("nan")):
