@@ -238,6 +238,27 @@ def test_ok_never_comes_more_than_1pc_off_at_any_window_start(stream, precision,
     assert all(r[0] != Status.IMPLAUSIBLE.code for r in c)  # noise-free: always physical
 
 
+@pytest.mark.parametrize("seed, start", [(21, 85_000), (22, 120_000)])
+def test_a_first_window_is_not_reported_before_the_replacement_floor(stream, seed, start):
+    # The two worst float windows of the 20-minute diagnostics (make bench
+    # section i, benchmarks/float_window_diag.py: chunk = seed, window start =
+    # sample): their own estimates were 1.7 % and 3.2 % off at rcond 0.048-0.08,
+    # 1,600-2,000 samples in.  Started there from init (a first window: nothing
+    # held) a window's estimate is reported only from rcond > 0.18, or once the
+    # window closes ready; measured worst under OK 0.053 % and 0.071 % (here: the
+    # held estimate after the close), 1.7 % and 3.2 % when reported from the
+    # readiness floor 0.048.  1.5 windows: the held estimate is compared too.
+    exe, work = stream("float")
+    rec = benchmark_record(duration=(start + 7_600) * DT, seed=seed, oversample=1)
+    k = slice(start, start + 7_500)
+    script = np.column_stack([np.zeros(7_500), rec.y[k], rec.u[k]])
+    c = run_c(exe, work, script, window=0.5)
+    errs = [np.max(np.abs(r[4] / rec.theta - 1)) for r in c if r[0] == Status.OK.code]
+    print(f"seed {seed}: worst error under OK {max(errs):.3g} over {len(errs)} samples")
+    assert len(errs) >= 2_500  # at least the held estimate after the close
+    assert max(errs) <= 0.01
+
+
 def test_64_bit_counters_pass_2_31_and_2_32_without_freezing(stream):
     # the test-only jump: the window's step count and the sample count grow by
     # 2^31 and later 2^32 (one growing window, double: tau = s h becomes 2e5
