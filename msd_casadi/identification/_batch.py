@@ -37,8 +37,13 @@ class BlockRunner:
         self.s, self.h, self.T = np.zeros(K), np.zeros(1), np.zeros(1)
         self.S_next = np.zeros(reg.n_state)
         self.theta, self.rcond, self.resid = np.zeros((K, p)), np.zeros(K), np.zeros(K)
+        args = [self.S, self.X, self.U, self.s, self.h, self.T]
+        self.live = None
+        if fn.n_in() == 7:  # a block Function: its steps past the samples keep the state
+            self.live = np.zeros(K)
+            args.append(self.live)
         self.buf, self._eval = fn.buffer()
-        for i, a in enumerate((self.S, self.X, self.U, self.s, self.h, self.T)):
+        for i, a in enumerate(args):
             self.buf.set_arg(i, memoryview(a))
         for i, r in enumerate((self.S_next, self.theta, self.rcond, self.resid)):
             self.buf.set_res(i, memoryview(r))
@@ -47,22 +52,19 @@ class BlockRunner:
         """Steps s0, s0 + 1, ... over the samples y, u (at most K of them);
         returns the state after the last sample's step and per-sample theta,
         rcond, residual (copies).  Fewer than K samples (the last block of a
-        window or record) go through a Function of exactly that many steps,
-        evaluated by CasADi's virtual machine."""
+        window or record) go through the same Function, padded with zeros:
+        its steps past the last sample leave the state as it was (``live``),
+        so the final state is exactly that of the last sample."""
         K = y.shape[0]
-        if K < self.K:
-            fn = block_function(self.reg, K, False)
-            out = fn(S, y.T, u.T, np.arange(s0, s0 + K)[None, :], h, T)
-            return (
-                np.array(out[0]).ravel(),
-                np.array(out[1]).T.reshape(K, -1),
-                np.array(out[2]).ravel(),
-                np.array(out[3]).ravel(),
-            )
+        if K > self.K or (K < self.K and self.live is None):
+            raise ValueError(f"a block of {K} samples for a Function of {self.K}")
         self.S[:] = S
-        self.X[:], self.U[:] = y, u
+        self.X[:K], self.U[:K] = y, u
+        self.X[K:], self.U[K:] = 0.0, 0.0
         self.s[:] = np.arange(s0, s0 + self.K)
         self.h[0], self.T[0] = h, T
+        if self.live is not None:
+            self.live[:K], self.live[K:] = 1.0, 0.0
         self._eval()
         return (
             self.S_next.copy(),
@@ -74,8 +76,11 @@ class BlockRunner:
 
 def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
     """``K`` samples of ``step_solve`` as one Function:
-    ``(S, X[n x K], U[m x K], s[1 x K], h, T) -> (S_K, theta[p x K], rcond[1 x K],
-    residual[1 x K])``."""
+    ``(S, X[n x K], U[m x K], s[1 x K], h, T, live[1 x K]) -> (S_K, theta[p x K],
+    rcond[1 x K], residual[1 x K])``; a step whose ``live`` is 0 leaves the
+    state unchanged (a selection, not arithmetic: the state stays bit for bit
+    that of the last live step), so one compiled Function serves blocks of
+    any length up to K."""
     key = (id(reg), K, jit)
     fn = _BLOCK_CACHE.get(key)
     if fn is not None:
@@ -84,8 +89,9 @@ def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
     S = ca.MX.sym("S", reg.n_state)
     X, U = ca.MX.sym("X", n, K), ca.MX.sym("U", m, K)
     s, h, T = ca.MX.sym("s", 1, K), ca.MX.sym("h"), ca.MX.sym("T")
-    S_all, th, rc, rs = reg.step_solve.mapaccum(K)(
-        S, X, U, s, ca.repmat(h, 1, K), ca.repmat(T, 1, K)
+    live = ca.MX.sym("live", 1, K)
+    S_all, th, rc, rs = _live_step(reg).mapaccum(K)(
+        S, X, U, s, ca.repmat(h, 1, K), ca.repmat(T, 1, K), live
     )
     opts = {}
     if jit:
@@ -105,9 +111,9 @@ def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
     try:
         fn = ca.Function(
             f"msd_est_block{K}",
-            [S, X, U, s, h, T],
+            [S, X, U, s, h, T, live],
             [S_all[:, -1], th, rc, rs],
-            ["S", "X", "U", "s", "h", "T"],
+            ["S", "X", "U", "s", "h", "T", "live"],
             ["S_next", "theta", "rcond", "residual"],
             opts,
         )
@@ -118,6 +124,21 @@ def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
         return block_function(reg, K, False)
     _BLOCK_CACHE[key] = fn
     return fn
+
+
+def _live_step(reg: Regressors) -> ca.Function:
+    """``step_solve`` with a last input ``live``: 0 keeps the state."""
+    f = reg.step_solve
+    ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    live = ca.MX.sym("live")
+    S_next, th, rc, rs = f(*ins)
+    return ca.Function(
+        "msd_est_step_live",
+        [*ins, live],
+        [ca.if_else(live, S_next, ins[0]), th, rc, rs],
+        [*f.name_in(), "live"],
+        f.name_out(),
+    )
 
 
 @functools.lru_cache(maxsize=1)
