@@ -13,6 +13,7 @@ printed and ``--out`` is still written, with ``reasons`` and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -65,21 +66,72 @@ def build_parser() -> argparse.ArgumentParser:
         description="Algebraic identification of mass-spring-damper "
         "systems from positions and forces.",
     )
+    p.add_argument("--version", action="version", version=version_line())
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="print nothing on stdout (errors and verdicts still go to stderr)",
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for add in (_add_simulate, _add_identify, _add_codegen, _add_sensitivity, _add_demo):
-        add(sub)
-    return p
-
-    _add_simulate(sub)
-    _add_identify(sub)
-    _add_codegen(sub)
-    _add_sensitivity(sub)
-    _add_demo(sub)
+        add(sub, common)
     return p
 
 
-def _add_simulate(sub):
-    s = sub.add_parser("simulate", help="simulate the chain under the built-in multisine")
+def versions() -> dict:
+    """The versions a result depends on: this package, CasADi, NumPy, Python."""
+    import platform
+
+    import casadi
+
+    from ._version import __version__
+
+    return {
+        "msd_casadi": __version__,
+        "casadi": casadi.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def version_line() -> str:
+    """``msd-casadi 0.1.0 (casadi 3.8.2, numpy 2.4.6, Python 3.11.7)``."""
+    v = versions()
+    return (
+        f"msd-casadi {v['msd_casadi']} (casadi {v['casadi']}, numpy {v['numpy']}, "
+        f"Python {v['python']})"
+    )
+
+
+def _record_options(parser):
+    """How to read a record: column mapping, delimiter, sample rate."""
+    parser.add_argument(
+        "--columns",
+        default=None,
+        metavar="MAP",
+        help="map the record's names to the file's columns, e.g. t=TIME,y1=pos_a,u1=F "
+        "(a trailing *FACTOR scales: u1=vir*35.15); unmapped columns are ignored",
+    )
+    parser.add_argument(
+        "--delimiter",
+        default=None,
+        help="of a text file: ',' ';' 'tab' 'space' or one character (default: from the header)",
+    )
+    parser.add_argument(
+        "--fs",
+        type=_positive(),
+        default=None,
+        metavar="HZ",
+        help="sample rate: take the samples as uniform at 1/HZ (replaces the time column)",
+    )
+
+
+def _add_simulate(sub, common):
+    s = sub.add_parser(
+        "simulate", parents=[common], help="simulate the chain under the built-in multisine"
+    )
     s.add_argument(
         "--dof",
         type=_positive(int),
@@ -99,9 +151,16 @@ def _add_simulate(sub):
     )
 
 
-def _add_identify(sub):
-    i = sub.add_parser("identify", help="estimate m, c, k of a chain from a record")
-    i.add_argument("data", help="CSV with header t,y1..yN,u1..uN, or NPZ with t, y, u")
+def _add_identify(sub, common):
+    i = sub.add_parser(
+        "identify", parents=[common], help="estimate m, c, k of a chain from a record"
+    )
+    i.add_argument(
+        "data",
+        help="CSV (or other delimited text) with header t,y1..yN,u1..uN or mapped by "
+        "--columns; NPZ with t, y, u; MATLAB .mat (v5/v7, needs scipy)",
+    )
+    _record_options(i)
     i.add_argument(
         "--window",
         type=_positive(),
@@ -109,7 +168,17 @@ def _add_identify(sub):
         help="restart the estimator every S seconds (default: one window)",
     )
     _estimator_options(i)
-    i.add_argument("--out", default=None, help="write the result as JSON")
+    i.add_argument(
+        "--out",
+        default=None,
+        help="write the result as JSON ('-': to stdout, and nothing else goes there)",
+    )
+    i.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="also print the time axis, the columns read, the input's hash and every segment",
+    )
     i.add_argument("--plot", default=None, help="write a PNG of the estimates against time")
     i.add_argument(
         "--truth",
@@ -118,8 +187,10 @@ def _add_identify(sub):
     )
 
 
-def _add_codegen(sub):
-    g = sub.add_parser("codegen", help="write the estimator as static-memory C for firmware")
+def _add_codegen(sub, common):
+    g = sub.add_parser(
+        "codegen", parents=[common], help="write the estimator as static-memory C for firmware"
+    )
     g.add_argument("--dof", type=_positive(int), required=True, help="carriages of the chain")
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--precision", choices=["double", "float"], default="double")
@@ -134,9 +205,10 @@ def _add_codegen(sub):
     _estimator_options(g)
 
 
-def _add_sensitivity(sub):
+def _add_sensitivity(sub, common):
     e = sub.add_parser(
         "sensitivity",
+        parents=[common],
         help="predicted and Monte Carlo standard deviations of the "
         "estimate (and the Cramer-Rao bound) for given noise levels",
     )
@@ -147,6 +219,7 @@ def _add_sensitivity(sub):
         help="noise-free record (CSV t,y1..yN,u1..uN "
         "or NPZ) to linearise about; default: the built-in benchmark (--dof)",
     )
+    _record_options(e)
     e.add_argument(
         "--dof",
         type=_positive(int),
@@ -210,9 +283,10 @@ def _add_sensitivity(sub):
     )
 
 
-def _add_demo(sub):
+def _add_demo(sub, common):
     d = sub.add_parser(
         "demo",
+        parents=[common],
         help="the paper's 6-DOF case: GPI tracking control with on-line "
         "identification (true, nominal and adaptive-like runs)",
     )
@@ -221,20 +295,33 @@ def _add_demo(sub):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # the report's stream: stdout; stderr under --out - with -v; nowhere with -q
+    # or --out - alone (stdout then carries the JSON only)
+    args.stdout = sys.stdout
+    to_stdout = getattr(args, "out", None) == "-" and args.command == "identify"
+    report, devnull = sys.stdout, None
+    if args.quiet or (to_stdout and not args.verbose):
+        report = devnull = open(os.devnull, "w")
+    elif to_stdout:
+        report = sys.stderr
     try:
-        return {
-            "simulate": cmd_simulate,
-            "identify": cmd_identify,
-            "codegen": cmd_codegen,
-            "sensitivity": cmd_sensitivity,
-            "demo": cmd_demo,
-        }[args.command](args)
+        with contextlib.redirect_stdout(report):
+            return {
+                "simulate": cmd_simulate,
+                "identify": cmd_identify,
+                "codegen": cmd_codegen,
+                "sensitivity": cmd_sensitivity,
+                "demo": cmd_demo,
+            }[args.command](args)
     except NotReadyError as exc:  # before InputError, its base class
         print(f"msd-casadi {args.command}: {exc}", file=sys.stderr)
         return EXIT_NOT_READY
     except InputError as exc:
         print(f"msd-casadi {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    finally:
+        if devnull is not None:
+            devnull.close()
 
 
 # -- simulate -------------------------------------------------------------------
@@ -316,23 +403,28 @@ def format_table(names, theta, truth=None) -> str:
 
 
 def cmd_identify(args) -> int:
-    from .identification import AlgebraicEstimator
-    from .io import check_outputs, read_record, write_json
+    from .io import check_outputs, load_record, write_json
 
-    check_outputs(files=[args.out, args.plot], inputs=[args.data, args.truth], figures=[args.plot])
-    t, y, u = read_record(args.data)
-    if y.shape[1] != u.shape[1]:
+    to_stdout = args.out == "-"
+    check_outputs(
+        files=[None if to_stdout else args.out, args.plot],
+        inputs=[args.data, args.truth],
+        figures=[args.plot],
+    )
+    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+    if rec.y.shape[1] != rec.u.shape[1]:
         raise InputError(
-            f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "
+            f"{args.data}: {rec.y.shape[1]} position columns but {rec.u.shape[1]} force "
             "columns; the chain needs one force per carriage"
         )
     settings = _settings(args)
-    est = AlgebraicEstimator(window=args.window, settings=settings)
     t0 = time.perf_counter()
-    est.fit(t, y, u, record_every=max(1, t.size // 20000))
+    fits = _fit_segments(rec, args.window, settings)
     elapsed = time.perf_counter() - t0
+    main_i = max((i for i, f in enumerate(fits) if f is not None), key=lambda i: _length(rec, i))
+    est = fits[main_i]
     truth = _load_truth(args.truth, est.model.names) if args.truth else None
-    n = y.shape[1]
+    n = rec.y.shape[1]
     verdict = est.verdict_
     if est.status_ == "not_ready":
         print(
@@ -340,11 +432,21 @@ def cmd_identify(args) -> int:
             file=sys.stderr,
         )
         return EXIT_NOT_READY
+    samples = _length(rec, main_i)
     print(
-        f"{n}-DOF chain, {t.size} samples at dt = {est.dt:.6g} s, "
+        f"{n}-DOF chain, {samples} samples at dt = {est.dt:.6g} s, "
         f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
         f"{settings.describe()}"
     )
+    if len(rec.segments) > 1:
+        a, b = rec.segments[main_i]
+        print(
+            f"{len(rec.segments) - 1} gap(s) split the record into {len(rec.segments)} "
+            f"segments, each identified from its own start; reported: segment {main_i + 1}, "
+            f"the longest (t = {rec.t[a]:.6g}-{rec.t[b - 1]:.6g} s)"
+        )
+    if args.verbose:
+        _print_input(rec, args)
     print(format_table(est.model.names, est.theta_, truth))
     condition = 1 / est.rcond_ if est.rcond_ > 0 else math.inf
     ready = "no time of readiness" if est.t_ready_ is None else f"ready at t = {est.t_ready_:.4g} s"
@@ -353,6 +455,8 @@ def cmd_identify(args) -> int:
         f"residual {verdict.residual_ratio if verdict.residual_ratio is not None else math.nan:.3g}"
         f" x the noise's, {elapsed:.2f} s"
     )
+    if args.verbose and len(rec.segments) > 1:
+        _print_segments(rec, fits, main_i)
     if verdict.reasons:  # one line: the codes, the first reason, how many more
         codes = ", ".join(dict.fromkeys(str(c) for c in verdict.reason_codes))
         more = len(verdict.reasons) - 1
@@ -366,8 +470,121 @@ def cmd_identify(args) -> int:
 
         plot_estimates(est, truth=truth, path=args.plot)
     if args.out:
-        write_json(args.out, est.result())
+        doc = _identify_record(rec, fits, main_i, args, settings)
+        if to_stdout:
+            args.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+            args.stdout.flush()
+        else:
+            write_json(args.out, doc)
     return EXIT_CODES[est.status_.value]
+
+
+def _length(rec, i) -> int:
+    a, b = rec.segments[i]
+    return b - a
+
+
+def _fit_segments(rec, window, settings):
+    """One fitted estimator per segment of the record (None for a segment of
+    fewer than 8 samples, which nothing identifies)."""
+    from .identification import AlgebraicEstimator
+
+    fits = []
+    for i in range(len(rec.segments)):
+        if _length(rec, i) < 8:
+            fits.append(None)
+            continue
+        t, y, u = rec.segment(i)
+        est = AlgebraicEstimator(window=window, settings=settings)
+        fits.append(est.fit(t, y, u, record_every=max(1, t.size // 20000)))
+    if all(f is None for f in fits):
+        raise InputError(
+            f"{rec.source}: every segment between the gaps has fewer than 8 samples "
+            f"(the longest {max(_length(rec, i) for i in range(len(fits)))})"
+        )
+    return fits
+
+
+def _shifted(result: dict, offset: float) -> dict:
+    """An estimator's result with its times moved from its segment's clock to the record's."""
+    if offset == 0:
+        return result
+    out = dict(result)
+    if out.get("t_ready") is not None:
+        out["t_ready"] += offset
+    out["windows"] = [
+        {
+            **w,
+            "t_start": w["t_start"] + offset,
+            "t_end": w["t_end"] + offset,
+            "t_ready": None if w["t_ready"] is None else w["t_ready"] + offset,
+        }
+        for w in result["windows"]
+    ]
+    return out
+
+
+def _identify_record(rec, fits, main_i, args, settings) -> dict:
+    """The JSON of ``identify``: the reported segment's result, the time axis,
+    every segment, and what reproduces the run (settings, versions, the input's hash)."""
+    a = rec.segments[main_i][0]
+    doc = _shifted(fits[main_i].result(), float(rec.t[a]))
+    segments = rec.segments_info()
+    for info, est, (s0, _) in zip(segments, fits, rec.segments):
+        if est is None:
+            info.update(status=None, reason_codes=[], t_ready=None, theta=None)
+            info["note"] = "fewer than 8 samples: not identified"
+            continue
+        info.update(
+            status=est.status_.value,
+            reason_codes=[str(c) for c in est.verdict_.reason_codes],
+            t_ready=None if est.t_ready_ is None else est.t_ready_ + float(rec.t[s0]),
+            theta=[float(v) if np.isfinite(v) else None for v in est.theta_],
+        )
+    ext = os.path.splitext(args.data)[1].lower()
+    doc.update(
+        dt=rec.dt,
+        time_jitter=rec.time_jitter,
+        t0=rec.t0,
+        samples=rec.samples,
+        segments=segments,
+        segment=main_i,
+        window=args.window,
+        preset=args.preset,
+        settings=dataclasses.asdict(settings),
+        input={
+            "path": os.path.abspath(args.data),
+            "sha256": rec.sha256,
+            "format": {".npz": "npz", ".mat": "mat"}.get(ext, "text"),
+            "columns": rec.columns,
+            "delimiter": rec.delimiter,
+            "fs": args.fs,
+        },
+        versions=versions(),
+    )
+    return doc
+
+
+def _print_input(rec, args):
+    """-v: where the numbers came from and the time axis."""
+    cols = ", ".join(f"{k}={v}" for k, v in rec.columns.items())
+    origin = f"--fs {args.fs:g} Hz" if args.fs is not None else f"t0 = {rec.t0:.17g} s"
+    print(
+        f"input {args.data} (sha256 {rec.sha256}); columns {cols}; {origin}, dt = "
+        f"{rec.dt:.9g} s, time jitter {rec.time_jitter:.3g} of dt, {rec.samples} samples in "
+        f"{len(rec.segments)} segment(s)"
+    )
+
+
+def _print_segments(rec, fits, main_i):
+    """-v: one line per segment."""
+    for i, ((a, b), est) in enumerate(zip(rec.segments, fits)):
+        mark = " (reported)" if i == main_i else ""
+        state = "not identified (fewer than 8 samples)" if est is None else f"{est.status_}"
+        print(
+            f"segment {i + 1}: t = {rec.t[a]:.6g}-{rec.t[b - 1]:.6g} s, {b - a} samples, "
+            f"{state}{mark}"
+        )
 
 
 def _estimator_options(parser):
@@ -511,7 +728,7 @@ def _sensitivity_experiment(args):
         )
         return exp, exp.true_theta(), None
     truth = x0 = None
-    t, y, u = read_record(args.data)
+    t, y, u = read_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
     if y.shape[1] != u.shape[1]:
         raise InputError(
             f"{args.data}: {y.shape[1]} position columns but {u.shape[1]} force "

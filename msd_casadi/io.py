@@ -1,52 +1,429 @@
-"""Reading and writing records: CSV ``t,y1..yN,u1..uN`` (SI units) or NPZ."""
+"""Reading and writing records.
+
+A record is sample times ``t`` (s), positions ``y<i>`` (m) and forces
+``u<j>`` (N).  :func:`load_record` reads one from a CSV (or any delimited
+text), an NPZ, a MATLAB ``.mat`` (v5/v7, with scipy) or a table object
+(a pandas DataFrame, or anything with ``.columns`` and ``[name]``), maps
+the file's column names to these with ``columns`` and checks the time axis:
+
+- **Columns.** Without a mapping the header must be ``t,y1..yN,u1..uM`` in
+  that order.  ``columns="t=TIME,y1=pos_a,u1=F"`` (or a dict) takes the
+  named columns and ignores the others; ``u1=vir*35.15`` also scales a
+  column (e.g. volts to newtons, mm to m).  ``a<i>`` (acceleration) and
+  ``v<i>`` (velocity) are reserved and not supported yet.
+- **Text.** ``#`` comment lines and trailing comments, blank lines, a UTF-8
+  byte-order mark, CRLF or CR line ends; the delimiter is ``,``, ``;``, tab
+  or whitespace, taken from the header unless given.  The CSV is read in
+  blocks of :data:`CSV_BLOCK` lines into one preallocated float64 array of
+  the columns used (memory about that array plus one block).
+- **Time.** Stamps as loggers write them: each within :data:`TIME_JITTER_TOL`
+  (1 %) of the step from a uniform grid, which a least-squares fit finds
+  (one step for the whole record, one offset per segment); the first stamp
+  ``t0`` is subtracted before anything else, so epoch times work.  A step
+  of two samples or more is a gap: the record is split into segments,
+  never interpolated.  ``fs`` takes the samples as uniform at that rate
+  instead (and replaces a missing time column).
+"""
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
+import itertools
 import json
+import math
 import os
 import re
 import tempfile
+import warnings
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import InputError, as_floats
 
 __all__ = [
+    "MeasuredRecord",
+    "load_record",
+    "parse_columns",
     "read_record",
     "write_csv",
     "write_json",
     "check_record",
     "check_outputs",
     "UNIFORM_TIME_RTOL",
+    "TIME_JITTER_TOL",
+    "CSV_BLOCK",
 ]
 
-#: Relative tolerance on the sample spacing of a record.
+#: Relative tolerance on the sample spacing of a record given to the estimator.
 UNIFORM_TIME_RTOL = 1e-6
 
+#: Largest deviation of a time stamp from the fitted uniform grid, relative to the step.
+TIME_JITTER_TOL = 0.01
 
-def read_record(path):
-    """Read a record from a CSV or NPZ file, checked.
+#: Lines of a CSV parsed at a time.
+CSV_BLOCK = 65536
+
+_TARGET = re.compile(r"([tyuav])(\d*)")
+_DELIMITERS = {"comma": ",", "semicolon": ";", "tab": "\t", "\\t": "\t", "space": None}
+_OPTION_HINT = "map other names with --columns (Python: columns=), e.g. t=TIME,y1=POS,u1=FORCE"
+
+
+@dataclass(frozen=True)
+class MeasuredRecord:
+    """A record as read and checked by :func:`load_record`.
 
     Parameters
     ----------
-    path : str or os.PathLike
-        A CSV with header ``t,y1..yN,u1..uM`` (SI units), or an NPZ (by its
-        ``.npz`` suffix) with arrays ``t`` (N,), ``y`` (N, n) and ``u``
-        (N, m).
+    t : numpy.ndarray (N,)
+        Sample times from the first sample, s: the stamps less ``t0`` when
+        they are uniform to :data:`UNIFORM_TIME_RTOL` without gaps, otherwise
+        the fitted grid (each segment uniform at ``dt``).
+    y : numpy.ndarray (N, n)
+        Positions, m.
+    u : numpy.ndarray (N, m)
+        Forces, N.
+    dt : float
+        Sample time, s (the fitted grid's step, or ``1 / fs``).
+    t0 : float
+        The first time stamp as read, s (0 when ``fs`` replaced the times).
+    time_jitter : float
+        Largest ``|stamp - grid| / dt`` (0 when ``fs`` replaced the times).
+    segments : tuple of (int, int)
+        ``(start, stop)`` sample ranges without gaps, in order.
+    source : str or None
+        The file read (None for a table object).
+    sha256 : str or None
+        SHA-256 of the file's bytes (None for a table object).
+    columns : dict
+        Each record name (``t``, ``y1`` ...) and the source column it came
+        from (with its scale, as given).
+    delimiter : str or None
+        The CSV delimiter used (None: whitespace, or not a CSV).
+    """
+
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    dt: float
+    t0: float = 0.0
+    time_jitter: float = 0.0
+    segments: tuple = ()
+    source: str | None = None
+    sha256: str | None = None
+    columns: dict = field(default_factory=dict)
+    delimiter: str | None = None
+    _grid: bool = False
+
+    @property
+    def samples(self) -> int:
+        """Number of samples N."""
+        return int(self.t.size)
+
+    def segment(self, i: int):
+        """Segment ``i`` as ``(t, y, u)``, its time from its own first sample.
+
+        Parameters
+        ----------
+        i : int
+            Index into :attr:`segments`.
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            ``t`` (uniform: ``k dt`` on the fitted grid, or the stamps less
+            the segment's first), ``y`` and ``u`` (views of the record).
+        """
+        a, b = self.segments[i]
+        t = np.arange(b - a) * self.dt if self._grid else self.t[a:b] - self.t[a]
+        return t, self.y[a:b], self.u[a:b]
+
+    def segments_info(self) -> list[dict]:
+        """The segments for a JSON record: ``t_start``, ``t_end`` (s from the
+        first sample) and ``samples`` of each.
+
+        Returns
+        -------
+        list of dict
+            One dictionary per segment.
+        """
+        return [
+            {"t_start": float(self.t[a]), "t_end": float(self.t[b - 1]), "samples": int(b - a)}
+            for a, b in self.segments
+        ]
+
+
+def parse_columns(columns) -> dict | None:
+    """The column mapping ``{name: (column, scale)}`` of ``columns``.
+
+    Parameters
+    ----------
+    columns : str, dict or None
+        ``"t=TIME,y1=pos_a,u1=F*35.15"`` or ``{"t": "TIME", ...}``; a
+        trailing ``*FACTOR`` multiplies that column by FACTOR (a column
+        whose full name contains ``*`` is found first).  None: no mapping.
 
     Returns
     -------
-    tuple of numpy.ndarray
-        ``(t, y, u)`` as :func:`check_record` returns them.
+    dict or None
+        Record name -> (source column, scale text or None), in the order
+        given.
 
     Raises
     ------
     InputError
-        With a one-line message for an unreadable file, a bad header, ragged
-        rows, non-numeric values, NaN/Inf, a bad time axis or too few
-        samples.
+        A name that is not ``t``, ``y<i>`` or ``u<j>`` (``a<i>``, ``v<i>``:
+        not supported yet), an entry without ``=``, a name given twice, or
+        positions / forces not numbered 1..n without holes.
+
+    Examples
+    --------
+    >>> from msd_casadi.io import parse_columns
+    >>> parse_columns("t=Time (s), y1=x_a, u1=F")
+    {'t': ('Time (s)', None), 'y1': ('x_a', None), 'u1': ('F', None)}
+    """
+    if columns is None:
+        return None
+    if isinstance(columns, str):
+        pairs = []
+        for item in columns.split(","):
+            if not item.strip():
+                continue
+            if "=" not in item:
+                raise InputError(
+                    f"--columns entry {item.strip()!r} has no '=': write NAME=COLUMN, "
+                    "e.g. t=TIME,y1=pos_a,u1=F"
+                )
+            key, value = item.split("=", 1)
+            pairs.append((key.strip(), value.strip()))
+    elif isinstance(columns, dict):
+        pairs = [(str(k).strip(), str(v).strip()) for k, v in columns.items()]
+    else:
+        raise InputError(f"columns must be a string or a dict, got {type(columns).__name__}")
+    if not pairs:
+        raise InputError("--columns is empty: write NAME=COLUMN, e.g. t=TIME,y1=pos_a,u1=F")
+    out = {}
+    for key, value in pairs:
+        mt = _TARGET.fullmatch(key)
+        if not mt or (mt.group(1) == "t") != (mt.group(2) == "") or mt.group(2)[:1] == "0":
+            raise InputError(
+                f"--columns: unknown name {key!r}; the names are t, y1..yN (position, m) "
+                "and u1..uM (force, N)"
+            )
+        if mt.group(1) in "av":
+            kind = "acceleration" if mt.group(1) == "a" else "velocity"
+            raise InputError(
+                f"--columns: {key} ({kind}) is not supported yet: the estimator takes "
+                "positions y1..yN and forces u1..uM"
+            )
+        if key in out:
+            raise InputError(f"--columns names {key} twice")
+        if not value:
+            raise InputError(f"--columns: {key} maps to an empty column name")
+        out[key] = (value, None)
+    for kind in "yu":
+        idx = sorted(int(k[1:]) for k in out if k[0] == kind)
+        if idx and idx != list(range(1, len(idx) + 1)):
+            missing = sorted(set(range(1, max(idx) + 1)) - set(idx))
+            raise InputError(
+                f"--columns maps {', '.join(f'{kind}{i}' for i in idx)} but not "
+                f"{', '.join(f'{kind}{i}' for i in missing)}: number them from 1 without holes"
+            )
+    return out
+
+
+def _resolve(names, mapping, fs, where, ordered=True):
+    """Which source column gives each record name.
+
+    Returns ``(t, ys, us)``: each an entry ``(index into names, scale)``
+    (``t`` None when ``fs`` replaces it or there is none)."""
+    if mapping is None:
+        return _strict(names, fs, where, ordered)
+    found = {}
+    for key, (col, _) in mapping.items():
+        scale = None
+        hits = [i for i, nm in enumerate(names) if nm == col]
+        if not hits and "*" in col:
+            base, factor = col.rsplit("*", 1)
+            try:
+                scale = float(factor)
+            except ValueError:
+                scale = None
+            if scale is not None and not math.isfinite(scale):
+                raise InputError(f"--columns {key}={col}: the scale must be a finite number")
+            if scale is not None:
+                hits = [i for i, nm in enumerate(names) if nm == base.strip()]
+                col = base.strip()
+        if not hits:
+            raise InputError(
+                f"{where}: no column {col!r} (for {key}); the columns are {_list_names(names)}"
+            )
+        if len(hits) > 1:
+            raise InputError(f"{where}: {len(hits)} columns are named {col!r} (for {key})")
+        found[key] = (hits[0], scale)
+    ys = [found[f"y{i}"] for i in range(1, 1 + sum(k[0] == "y" for k in found))]
+    us = [found[f"u{j}"] for j in range(1, 1 + sum(k[0] == "u" for k in found))]
+    if not ys:
+        raise InputError(f"{where}: --columns maps no position y1 (a column of positions, m)")
+    if not us:
+        raise InputError(f"{where}: --columns maps no force u1 (a column of forces, N)")
+    t = found.get("t")
+    if t is None and fs is None:
+        raise InputError(f"{where}: --columns maps no time t: map t=COLUMN or give --fs HZ")
+    return (None if fs is not None else t), ys, us
+
+
+def _strict(names, fs, where, ordered):
+    """The header ``t,y1..yN,u1..uM`` exactly (``t`` optional with ``fs``)."""
+    if not names or all(not nm for nm in names):
+        raise InputError(f"{where}: empty header")
+    has_t = names[0] == "t" if ordered else "t" in names
+    if not has_t and fs is None:
+        raise InputError(
+            f"{where}: the first column must be 't', got {names[0]!r} (or give --fs HZ); "
+            + _OPTION_HINT
+        )
+    rest = [nm for nm in names if nm != "t"] if not ordered else names[1 if has_t else 0 :]
+    ys, us = [], []
+    for name in rest:
+        mt = re.fullmatch(r"([yu])([1-9]\d*)", name)
+        if not mt:
+            raise InputError(
+                f"{where}: unexpected column {name!r}; expected t,y1..yN,u1..uM; " + _OPTION_HINT
+            )
+        (ys if mt.group(1) == "y" else us).append(int(mt.group(2)))
+    if not ys:
+        raise InputError(f"{where}: no position columns y1..yN; " + _OPTION_HINT)
+    if not us:
+        raise InputError(f"{where}: no force columns u1..uM; " + _OPTION_HINT)
+    want_y = [f"y{i}" for i in range(1, len(ys) + 1)]
+    want_u = [f"u{i}" for i in range(1, len(us) + 1)]
+    if ordered and rest != want_y + want_u:
+        raise InputError(
+            f"{where}: columns must be t,y1..y{len(ys)},u1..u{len(us)} in order, "
+            f"got {','.join(names)}; " + _OPTION_HINT
+        )
+    if not ordered and sorted(rest) != sorted(want_y + want_u):
+        raise InputError(
+            f"{where}: the arrays must be t, y1..y{len(ys)}, u1..u{len(us)}, got "
+            f"{_list_names(names)}; " + _OPTION_HINT
+        )
+    index = {nm: i for i, nm in enumerate(names)}
+    t = (index["t"], None) if has_t and fs is None else None
+    return t, [(index[nm], None) for nm in want_y], [(index[nm], None) for nm in want_u]
+
+
+def _list_names(names, most=12) -> str:
+    shown = ", ".join(repr(nm) for nm in names[:most])
+    return shown + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def load_record(source, columns=None, delimiter=None, fs=None) -> MeasuredRecord:
+    """Read and check a record: a file (CSV, NPZ, MAT) or a table object.
+
+    Parameters
+    ----------
+    source : str, os.PathLike or table
+        A file: ``.npz`` (arrays ``t``, ``y`` (N, n), ``u`` (N, m), or one
+        array per column), ``.mat`` (MATLAB v5/v7 variables, needs scipy:
+        ``pip install msd_casadi[mat]``), anything else delimited text.  Or
+        an object with ``.columns`` and ``obj[name]`` giving a column (a
+        pandas DataFrame).
+    columns : str or dict, optional
+        Mapping of record names to the source's columns (see
+        :func:`parse_columns`); unmapped columns are ignored.  Without it
+        the columns must be ``t,y1..yN,u1..uM`` (in that order in text).
+        For NPZ and MAT, ``NAME:J`` is column J (from 1) of a 2-D array.
+    delimiter : str, optional
+        Of text: ``","``, ``";"``, ``"\\t"`` (or ``"tab"``), ``"space"``
+        (runs of whitespace) or another single character; default: the
+        first of ``, ; tab`` the header contains, else whitespace.
+    fs : float, optional
+        Sample rate, Hz: the samples are taken as uniform at ``1 / fs``
+        and any time column is ignored (it may be missing).
+
+    Returns
+    -------
+    MeasuredRecord
+        The checked record with its time axis, segments, source and hash.
+
+    Raises
+    ------
+    InputError
+        One line naming the problem: an unreadable file, a header that does
+        not fit (with the hint to map columns), ragged rows, a non-numeric
+        value (with its line), NaN/Inf, time not strictly increasing, stamps
+        beyond :data:`TIME_JITTER_TOL` of a uniform grid (the largest
+        deviation and where), fewer than 8 samples.
+
+    Examples
+    --------
+    >>> import os, tempfile
+    >>> from msd_casadi.io import load_record
+    >>> text = "# logger v2\\nTIME;pos;F;status\\n" + "".join(
+    ...     f"{1.7e9 + k * 1e-3};{k * 1e-6};1.0;OK\\n" for k in range(10))
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     path = os.path.join(tmp, "log.csv")
+    ...     with open(path, "w") as fh:
+    ...         _ = fh.write(text)
+    ...     rec = load_record(path, columns="t=TIME,y1=pos,u1=F")
+    >>> rec.samples, round(rec.dt, 9), rec.t0, rec.delimiter, len(rec.segments)
+    (10, 0.001, 1700000000.0, ';', 1)
+    """
+    if fs is not None:
+        if not (isinstance(fs, (int, float)) and math.isfinite(fs) and fs > 0):
+            raise InputError(f"fs must be a positive number of Hz, got {fs!r}")
+    mapping = parse_columns(columns)
+    if isinstance(source, (str, os.PathLike)):
+        path = os.fspath(source)
+        if os.path.isdir(path):
+            raise InputError(f"cannot read {path}: it is a directory, not a record file")
+        if not os.path.isfile(path):
+            raise InputError(f"cannot read {path}: no such file")
+        ext = os.path.splitext(path)[1].lower()
+        if ext in (".npz", ".mat"):
+            digest = _sha256(path)
+            arrays = _read_npz(path) if ext == ".npz" else _read_mat(path)
+            t, y, u, used = _from_arrays(arrays, mapping, fs, path)
+            delim = None
+        else:
+            t, y, u, used, delim, digest = _read_text(path, mapping, delimiter, fs)
+    elif hasattr(source, "columns") and hasattr(source, "__getitem__"):
+        path = digest = delim = None
+        t, y, u, used = _from_table(source, mapping, fs)
+    else:
+        raise InputError(
+            "a record is a file path or a table with .columns (a pandas DataFrame), "
+            f"got {type(source).__name__}"
+        )
+    return _checked(t, y, u, fs, path, digest, used, delim)
+
+
+def read_record(path, columns=None, delimiter=None, fs=None):
+    """Read a record without gaps, checked: ``(t, y, u)``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A CSV with header ``t,y1..yN,u1..uM`` (SI units), an NPZ with arrays
+        ``t`` (N,), ``y`` (N, n) and ``u`` (N, m), or a MAT file; other
+        layouts with ``columns`` (see :func:`load_record`, which also reads
+        table objects and records with gaps).
+    columns, delimiter, fs
+        As :func:`load_record`.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``(t, y, u)``: times from the first sample (uniform: the stamps, or
+        the fitted grid of jittered ones), positions (N, n), forces (N, m).
+
+    Raises
+    ------
+    InputError
+        As :func:`load_record`, and for a record with a gap.
 
     Examples
     --------
@@ -61,83 +438,438 @@ def read_record(path):
     >>> bool(np.array_equal(t2, t)), y.shape, u.shape
     (True, (10, 1), (10, 1))
     """
-    path = os.fspath(path)
-    if os.path.isdir(path):
-        raise InputError(f"cannot read {path}: it is a directory, not a record file")
-    if not os.path.isfile(path):
-        raise InputError(f"cannot read {path}: no such file")
-    if path.lower().endswith(".npz"):
-        t, y, u = _read_npz(path)
-    else:
-        t, y, u = _read_csv(path)
-    t, y, u, _ = check_record(t, y, u)
-    return t, y, u
+    rec = load_record(path, columns=columns, delimiter=delimiter, fs=fs)
+    if len(rec.segments) > 1:
+        a = rec.segments[0][1]
+        raise InputError(
+            f"{os.fspath(path)} has {len(rec.segments) - 1} gap(s), the first after "
+            f"t = {float(rec.t[a - 1]):.6g} s; msd-casadi identify (or load_record) "
+            "identifies its segments one by one"
+        )
+    return rec.t, rec.y, rec.u
 
 
-def _read_npz(path):
+# -- sources ---------------------------------------------------------------------
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror}") from None
+    return h.hexdigest()
+
+
+def _read_npz(path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("t", "y", "u") if k not in data.files]
-            if missing:
-                raise InputError(
-                    f"{path}: missing array(s) {', '.join(missing)} "
-                    f"(found {', '.join(data.files) or 'none'}); expected t, y, u"
-                )
-            return data["t"], data["y"], data["u"]
-    except InputError:
-        raise
+            return {k: data[k] for k in data.files}
     except Exception as exc:  # zipfile/pickle/format errors of all kinds
-        raise InputError(f"cannot read {path} as NPZ: {exc}") from None
+        raise InputError(f"cannot read {path} as NPZ: {_one_line(exc)}") from None
 
 
-def _read_csv(path):
+def _read_mat(path) -> dict:
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:  # a BOM is not a column
-            rows = list(csv.reader(fh))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read {path}: {exc}") from None
-    rows = [r for r in rows if r and any(c.strip() for c in r)]
-    if not rows:
-        raise InputError(f"{path} is empty")
-    header = [c.strip() for c in rows[0]]
-    n, m = _parse_header(header, path)
-    width = len(header)
-    data = np.empty((len(rows) - 1, width))
-    for i, row in enumerate(rows[1:], start=2):
-        if len(row) != width:
-            raise InputError(f"{path} line {i}: {len(row)} columns, the header has {width}")
+        import scipy.io
+    except ImportError:
+        raise InputError(
+            f"cannot read {path}: .mat files need scipy (pip install 'msd_casadi[mat]'), "
+            "or export the record as CSV"
+        ) from None
+    try:
+        data = scipy.io.loadmat(path)
+    except NotImplementedError:  # v7.3 files are HDF5
+        raise InputError(
+            f"cannot read {path}: MATLAB v7.3 (HDF5) files are not supported; save it with "
+            "save(..., '-v7') or export CSV"
+        ) from None
+    except Exception as exc:
+        raise InputError(f"cannot read {path} as a MATLAB file: {_one_line(exc)}") from None
+    return {k: v for k, v in data.items() if not k.startswith("__")}
+
+
+def _one_line(exc) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _from_arrays(arrays: dict, mapping, fs, where):
+    """``t, y, u`` from named arrays (NPZ, MAT): ``t, y, u`` themselves, or
+    one array per column (mapped, or named t, y1.., u1..)."""
+    if mapping is None and {"y", "u"} <= set(arrays) and ("t" in arrays or fs is not None):
+        t = None if fs is not None else arrays["t"]
+        used = {"t": "t", "y": "y", "u": "u"} if fs is None else {"y": "y", "u": "u"}
+        return t, arrays["y"], arrays["u"], used
+    names, columns = [], []
+    for key, arr in arrays.items():
+        arr = np.asarray(arr)
+        if arr.dtype.kind not in "biuf":
+            continue
+        if arr.ndim == 2 and 1 in arr.shape:
+            arr = arr.reshape(-1)
+        if arr.ndim == 1:
+            names.append(key)
+            columns.append(arr)
+        elif arr.ndim == 2 and mapping is not None:  # NAME:J, J from 1
+            for j in range(arr.shape[1]):
+                names.append(f"{key}:{j + 1}")
+                columns.append(arr[:, j])
+    if mapping is None and not any(re.fullmatch(r"[yu][1-9]\d*", nm) for nm in names):
+        raise InputError(
+            f"{where}: expected arrays t, y, u (or t, y1..yN, u1..uM), found "
+            f"{_list_names(list(arrays)) or 'none'}; " + _OPTION_HINT
+        )
+    return _assemble(names, lambda i: columns[i], mapping, fs, where, ordered=False)
+
+
+def _from_table(obj, mapping, fs):
+    names = [str(c) for c in list(obj.columns)]
+    keys = list(obj.columns)
+
+    def get(i):
         try:
-            data[i - 2] = [float(c) for c in row]
-        except ValueError:
-            raise InputError(f"{path} line {i}: non-numeric value") from None
-    return data[:, 0], data[:, 1 : 1 + n], data[:, 1 + n : 1 + n + m]
+            col = obj[keys[i]]
+            return np.asarray(getattr(col, "to_numpy", lambda: col)(), dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"column {names[i]!r} is not numeric ({_one_line(exc)})") from None
+
+    return _assemble(names, get, mapping, fs, "the table", ordered=False)
 
 
-def _parse_header(header, path):
-    if not header or header[0] != "t":
+def _assemble(names, get, mapping, fs, where, ordered):
+    t_src, ys, us = _resolve(names, mapping, fs, where, ordered)
+
+    def column(entry):
+        i, scale = entry
+        col = np.asarray(get(i))
+        if col.dtype.kind not in "biuf":
+            raise InputError(f"{where}: column {names[i]!r} is not numeric")
+        col = col.astype(float).reshape(-1)
+        return col * scale if scale is not None else col
+
+    cols = [column(e) for e in ys + us]
+    sizes = {c.size for c in cols} | ({column(t_src).size} if t_src is not None else set())
+    if len(sizes) > 1:
+        raise InputError(f"{where}: the columns have different lengths ({sorted(sizes)})")
+    y = np.column_stack(cols[: len(ys)])
+    u = np.column_stack(cols[len(ys) :])
+    t = column(t_src) if t_src is not None else None
+    return t, y, u, _used(names, t_src, ys, us, mapping)
+
+
+def _used(names, t_src, ys, us, mapping) -> dict:
+    """Record name -> source column (as mapped, with its scale)."""
+    if mapping is not None:
+        return {k: v for k, (v, _) in mapping.items() if k != "t" or t_src is not None}
+    out = {} if t_src is None else {"t": names[t_src[0]]}
+    out.update({f"y{i + 1}": names[e[0]] for i, e in enumerate(ys)})
+    out.update({f"u{j + 1}": names[e[0]] for j, e in enumerate(us)})
+    return out
+
+
+# -- delimited text ----------------------------------------------------------------
+def _delimiter(option, header):
+    if option is not None:
+        text = _DELIMITERS.get(option.lower(), option) if option.strip() else None
+        if text is not None and (len(text) != 1 or text in "#\"'\n\r" or text in "0123456789.+-eE"):
+            raise InputError(
+                f"--delimiter {option!r}: use one character such as ',' ';' or 'tab', or 'space'"
+            )
+        return text
+    for d in (",", ";", "\t"):
+        if d in header:
+            return d
+    return None if len(header.split()) > 1 else ","
+
+
+def _split(line, delim):
+    """Fields of one line (quotes allowed), spaces stripped."""
+    if delim is None:
+        return line.split()
+    return [f.strip() for f in next(csv.reader([line], delimiter=delim), [])]
+
+
+def _scan(path):
+    """SHA-256 of the file and an upper bound on its number of lines (one pass)."""
+    h, lf, cr = hashlib.sha256(), 0, 0
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+                lf += block.count(b"\n")
+                cr += block.count(b"\r")
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror}") from None
+    return h.hexdigest(), max(lf, cr) + 1
+
+
+def _read_text(path, mapping, delimiter, fs):
+    digest, bound = _scan(path)
+    try:
+        with open(path, encoding="utf-8-sig", newline=None) as fh:  # BOM, CRLF, CR
+            lineno, header = 0, None
+            for line in fh:
+                lineno += 1
+                text = line.strip()
+                if text and not text.startswith("#"):
+                    header = line
+                    break
+            if header is None:
+                raise InputError(f"{path} is empty")
+            delim = _delimiter(delimiter, header)
+            names = [nm.strip().strip('"') for nm in _split(header.split("#")[0], delim)]
+            t_src, ys, us = _resolve(names, mapping, fs, path, ordered=True)
+            entries = ([t_src] if t_src is not None else []) + ys + us
+            cols = sorted({i for i, _ in entries})
+            data = np.empty((max(bound - lineno, 1), len(cols)))
+            n = 0
+            while True:
+                lines = list(itertools.islice(fh, CSV_BLOCK))
+                if not lines:
+                    break
+                rows = _parse_block(lines, delim, len(names), cols, names, path, lineno + 1)
+                if n + rows.shape[0] > data.shape[0]:  # mixed line ends: grow
+                    data = np.concatenate([data[:n], np.empty_like(data)])
+                data[n : n + rows.shape[0]] = rows
+                n += rows.shape[0]
+                lineno += len(lines)
+    except UnicodeDecodeError as exc:
         raise InputError(
-            f"{path}: the first column must be 't', got {header[0]!r}"
-            if header
-            else f"{path}: empty header"
-        )
-    ys, us = [], []
-    for name in header[1:]:
-        mt = re.fullmatch(r"([yu])(\d+)", name)
-        if not mt:
-            raise InputError(f"{path}: unexpected column {name!r}; expected t,y1..yN,u1..uM")
-        (ys if mt.group(1) == "y" else us).append(int(mt.group(2)))
-    if not ys:
-        raise InputError(f"{path}: no position columns y1..yN")
-    if not us:
-        raise InputError(f"{path}: no force columns u1..uM")
-    if header[1:] != [f"y{i}" for i in range(1, len(ys) + 1)] + [
-        f"u{i}" for i in range(1, len(us) + 1)
-    ]:
+            f"cannot read {path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x})"
+        ) from None
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror}") from None
+    data = data[:n]
+    where = {c: k for k, c in enumerate(cols)}
+
+    def column(entry):
+        i, scale = entry
+        col = data[:, where[i]]
+        if scale is not None:
+            col *= scale  # in place: each source column has one record name here
+        return col
+
+    # a column used twice (u1=F, u2=F*2) is copied before a scale applies
+    counts = {}
+    for i, _ in entries:
+        counts[i] = counts.get(i, 0) + 1
+    if any(c > 1 for c in counts.values()):
+        data = data.copy()
+        t = data[:, where[t_src[0]]] if t_src is not None else None
+        y = np.column_stack([data[:, where[i]] * (s or 1.0) for i, s in ys])
+        u = np.column_stack([data[:, where[i]] * (s or 1.0) for i, s in us])
+    else:
+        t = column(t_src) if t_src is not None else None
+        y = np.column_stack([column(e) for e in ys]) if len(ys) > 1 else column(ys[0])[:, None]
+        u = np.column_stack([column(e) for e in us]) if len(us) > 1 else column(us[0])[:, None]
+    return t, y, u, _used(names, t_src, ys, us, mapping), delim, digest
+
+
+def _parse_block(lines, delim, width, cols, names, path, first):
+    """Rows of one block of lines (numbered from ``first``) as floats of the
+    columns ``cols``; blank and comment lines are skipped."""
+    if delim is not None and not any('"' in ln for ln in lines):
+        counts = np.fromiter(map(str.count, lines, itertools.repeat(delim)), int, len(lines))
+        odd = np.flatnonzero(counts != width - 1)
+    else:
+        odd = range(len(lines))
+    for k in odd:
+        text = lines[k].split("#")[0]
+        if not text.strip():
+            continue
+        got = len(_split(text, delim))
+        if got != width:
+            raise InputError(f"{path} line {first + k}: {got} columns, the header has {width}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a block of comments only: "no data"
+            rows = np.loadtxt(
+                lines,
+                delimiter=delim,
+                usecols=cols,
+                ndmin=2,
+                comments="#",
+                quotechar='"',
+                dtype=float,
+            )
+        return rows.reshape(-1, len(cols))
+    except Exception:  # find the line and the value, one by one
+        return _parse_slowly(lines, delim, cols, names, path, first)
+
+
+def _parse_slowly(lines, delim, cols, names, path, first):
+    rows = []
+    for k, line in enumerate(lines):
+        text = line.split("#")[0]
+        if not text.strip():
+            continue
+        fields = _split(text, delim)
+        row = []
+        for c in cols:
+            try:
+                row.append(float(fields[c]))
+            except (ValueError, IndexError):
+                value = fields[c] if c < len(fields) else ""
+                raise InputError(
+                    f"{path} line {first + k}: non-numeric value {value[:20]!r} in column "
+                    f"{names[c][:40]!r}"
+                ) from None
+        rows.append(row)
+    return np.array(rows, dtype=float).reshape(-1, len(cols))
+
+
+# -- the time axis -------------------------------------------------------------------
+def _checked(t, y, u, fs, path, digest, used, delim) -> MeasuredRecord:
+    """Shapes, finiteness and the time axis of a record just read."""
+    where = f"{path}: " if path else ""
+    try:
+        y = np.asarray(y, dtype=float)
+        u = np.asarray(u, dtype=float)
+        t = None if t is None else np.asarray(t, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{where}t, y and u must be numeric arrays ({_one_line(exc)})") from None
+    y = y[:, None] if y.ndim == 1 else y
+    u = u[:, None] if u.ndim == 1 else u
+    if y.ndim != 2 or u.ndim != 2:
+        raise InputError(f"{where}y and u must be (N, n) arrays, got shapes {y.shape}, {u.shape}")
+    N = y.shape[0]
+    if fs is not None:
+        t = None
+    elif t.ndim != 1:
+        raise InputError(f"{where}t must be one-dimensional, got shape {t.shape}")
+    if u.shape[0] != N or (t is not None and t.size != N):
         raise InputError(
-            f"{path}: columns must be t,y1..y{len(ys)},u1..u{len(us)} in order, "
-            f"got {','.join(header)}"
+            f"{where}t has {N if t is None else t.size} samples but y has {N} and u has "
+            f"{u.shape[0]}"
         )
-    return len(ys), len(us)
+    if N < 8:
+        raise InputError(f"{where}too few samples: {N} (at least 8 are needed)")
+    for name, arr in (("t", t), ("y", y), ("u", u)):
+        if arr is None:
+            continue
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise InputError(f"{where}{name} contains NaN or Inf (first at sample {row})")
+    common = dict(source=path, sha256=digest, columns=used, delimiter=delim)
+    if t is None:
+        dt = 1.0 / fs
+        return MeasuredRecord(np.arange(N) * dt, y, u, dt, segments=((0, N),), **common)
+    t0 = float(t[0])
+    axis = _time_axis(t - t0, where)
+    return MeasuredRecord(
+        axis["t"],
+        y,
+        u,
+        axis["dt"],
+        t0=t0,
+        time_jitter=axis["jitter"],
+        segments=axis["segments"],
+        _grid=axis["grid"],
+        **common,
+    )
+
+
+def _time_axis(tr, where=""):
+    """The uniform grid of time stamps ``tr`` (s from the first one).
+
+    A least-squares fit of one step ``dt`` and one offset per segment, each
+    stamp counted in whole steps from its neighbour (a step of 2 dt or more
+    starts a new segment).
+
+    Parameters
+    ----------
+    tr : numpy.ndarray (N,)
+        Stamps less the first one, s; finite.
+    where : str, optional
+        Prefix of the messages.
+
+    Returns
+    -------
+    dict
+        ``t`` (the stamps when uniform to :data:`UNIFORM_TIME_RTOL` with no
+        gap, else the grid), ``dt``, ``jitter`` (max ``|stamp - grid| / dt``),
+        ``segments`` (``(start, stop)`` ranges) and ``grid`` (whether ``t``
+        is the grid).
+
+    Raises
+    ------
+    InputError
+        Time not strictly increasing, a step that is neither within the
+        tolerance of ``dt`` nor a gap, or a stamp beyond
+        :data:`TIME_JITTER_TOL` of the grid.
+    """
+    N = tr.size
+    d = np.diff(tr)
+    if np.any(d <= 0):
+        row = int(np.argmax(d <= 0)) + 1
+        raise InputError(
+            f"{where}time is not strictly increasing (at sample {row}: "
+            f"t = {float(tr[row]):.9g} s from the first)"
+        )
+    mean = float(tr[-1] / (N - 1))
+    if np.max(np.abs(d - mean)) <= UNIFORM_TIME_RTOL * mean:  # uniform as given
+        return {
+            "t": tr,
+            "dt": mean,
+            "jitter": _jitter(tr, mean),
+            "segments": ((0, N),),
+            "grid": False,
+        }
+    dt = float(np.median(d))
+    for _ in range(3):  # whole steps, the fit, again with the fitted step
+        steps = np.maximum(np.rint(d / dt), 1).astype(np.int64)
+        cuts = np.flatnonzero(steps > 1) + 1
+        starts = np.concatenate([[0], cuts])
+        stops = np.concatenate([cuts, [N]])
+        seg = np.repeat(np.arange(starts.size), stops - starts)
+        k = np.concatenate([[0], np.cumsum(steps)])
+        k_local = k - k[starts][seg]
+        dt_new, offsets = _fit_grid(tr, k_local, seg, starts.size)
+        if dt_new == dt:
+            break
+        dt = dt_new
+    grid = offsets[seg] + k_local * dt
+    dev = tr - grid
+    worst = int(np.argmax(np.abs(dev)))
+    jitter = float(abs(dev[worst]) / dt)
+    if jitter > TIME_JITTER_TOL:
+        raise InputError(
+            f"{where}time is not uniformly sampled: sample {worst} (t = "
+            f"{float(tr[worst]):.9g} s from the first) is {100 * jitter:.3g} % of the step "
+            f"({dt:.6g} s) off the fitted grid (tolerance {100 * TIME_JITTER_TOL:g} %); give "
+            "--fs HZ to take the samples as uniform, or resample the record"
+        )
+    for c in cuts:
+        if d[c - 1] < (2 - 2 * TIME_JITTER_TOL) * dt:
+            raise InputError(
+                f"{where}time step at sample {c} is {float(d[c - 1] / dt):.3g} steps of "
+                f"{dt:.6g} s: neither jitter (within {TIME_JITTER_TOL:g}) nor a gap (2 steps "
+                "or more); give --fs HZ to take the samples as uniform"
+            )
+    segments = tuple((int(a), int(b)) for a, b in zip(starts, stops))
+    # the grid from the first stamp: segment 0 starts at 0
+    grid = grid - offsets[0]
+    return {"t": grid, "dt": dt, "jitter": jitter, "segments": segments, "grid": True}
+
+
+def _fit_grid(tr, k, seg, n_seg):
+    """Least squares ``tr = offset[seg] + k dt``: the common step and the offsets."""
+    count = np.bincount(seg, minlength=n_seg).astype(float)
+    k_mean = np.bincount(seg, weights=k, minlength=n_seg) / count
+    t_mean = np.bincount(seg, weights=tr, minlength=n_seg) / count
+    kc = k - k_mean[seg]
+    dt = float(np.dot(kc, tr - t_mean[seg]) / np.dot(kc, kc))
+    return dt, t_mean - k_mean * dt
+
+
+def _jitter(tr, dt) -> float:
+    """max |stamp - fitted grid| / dt of stamps without gaps."""
+    k = np.arange(tr.size, dtype=float)
+    kc = k - k.mean()
+    slope = float(np.dot(kc, tr - tr.mean()) / np.dot(kc, kc))
+    dev = tr - (tr.mean() - k.mean() * slope + k * slope)
+    return float(np.max(np.abs(dev)) / dt)
 
 
 def write_csv(path, t, y, u):
