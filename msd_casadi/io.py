@@ -489,6 +489,12 @@ def _read_mat(path) -> dict:
     return {k: v for k, v in data.items() if not k.startswith("__")}
 
 
+def _vector(arr):
+    """A 1 x N or N x 1 matrix as a vector (as MATLAB stores vectors)."""
+    arr = np.asarray(arr)
+    return arr.reshape(-1) if arr.ndim == 2 and 1 in arr.shape else arr
+
+
 def _one_line(exc) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
@@ -497,9 +503,13 @@ def _from_arrays(arrays: dict, mapping, fs, where):
     """``t, y, u`` from named arrays (NPZ, MAT): ``t, y, u`` themselves, or
     one array per column (mapped, or named t, y1.., u1..)."""
     if mapping is None and {"y", "u"} <= set(arrays) and ("t" in arrays or fs is not None):
-        t = None if fs is not None else arrays["t"]
+        t = None if fs is not None else _vector(arrays["t"])
+        y, u = np.asarray(arrays["y"]), np.asarray(arrays["u"])
+        N = t.size if t is not None else max(y.shape, default=0)
+        # MATLAB keeps vectors as 1 x N or N x 1 matrices
+        y, u = (a.T if a.ndim == 2 and a.shape[0] == 1 and a.shape[1] == N else a for a in (y, u))
         used = {"t": "t", "y": "y", "u": "u"} if fs is None else {"y": "y", "u": "u"}
-        return t, arrays["y"], arrays["u"], used
+        return t, y, u, used
     names, columns = [], []
     for key, arr in arrays.items():
         arr = np.asarray(arr)
@@ -620,7 +630,7 @@ def _read_text(path, mapping, delimiter, fs):
             names = [nm.strip().strip('"') for nm in _split(header.split("#")[0], delim)]
             t_src, ys, us = _resolve(names, mapping, fs, path, ordered=True)
             entries = ([t_src] if t_src is not None else []) + ys + us
-            cols = sorted({i for i, _ in entries})
+            cols = [i for i, _ in entries]  # the buffer's columns: t, y1..yN, u1..uM
             data = np.empty((max(bound - lineno, 1), len(cols)))
             n = 0
             while True:
@@ -640,28 +650,12 @@ def _read_text(path, mapping, delimiter, fs):
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror}") from None
     data = data[:n]
-    where = {c: k for k, c in enumerate(cols)}
-
-    def column(entry):
-        i, scale = entry
-        col = data[:, where[i]]
+    for k, (_, scale) in enumerate(entries):
         if scale is not None:
-            col *= scale  # in place: each source column has one record name here
-        return col
-
-    # a column used twice (u1=F, u2=F*2) is copied before a scale applies
-    counts = {}
-    for i, _ in entries:
-        counts[i] = counts.get(i, 0) + 1
-    if any(c > 1 for c in counts.values()):
-        data = data.copy()
-        t = data[:, where[t_src[0]]] if t_src is not None else None
-        y = np.column_stack([data[:, where[i]] * (s or 1.0) for i, s in ys])
-        u = np.column_stack([data[:, where[i]] * (s or 1.0) for i, s in us])
-    else:
-        t = column(t_src) if t_src is not None else None
-        y = np.column_stack([column(e) for e in ys]) if len(ys) > 1 else column(ys[0])[:, None]
-        u = np.column_stack([column(e) for e in us]) if len(us) > 1 else column(us[0])[:, None]
+            data[:, k] *= scale
+    off = 0 if t_src is None else 1
+    t = data[:, 0] if t_src is not None else None
+    y, u = data[:, off : off + len(ys)], data[:, off + len(ys) :]  # views: no copy
     return t, y, u, _used(names, t_src, ys, us, mapping), delim, digest
 
 
