@@ -628,6 +628,12 @@ def _read_text(path, mapping, delimiter, fs):
                 raise InputError(f"{path} is empty")
             delim = _delimiter(delimiter, header)
             names = [nm.strip().strip('"') for nm in _split(header.split("#")[0], delim)]
+            if len(names) < 2:  # a record has a position and a force at least
+                shown = "whitespace" if delim is None else repr(delim)
+                raise InputError(
+                    f"{path}: the header {header.strip()[:60]!r} is one column when split at "
+                    f"{shown}; give the delimiter with --delimiter (, ; tab space)"
+                )
             t_src, ys, us = _resolve(names, mapping, fs, path, ordered=True)
             entries = ([t_src] if t_src is not None else []) + ys + us
             cols = [i for i, _ in entries]  # the buffer's columns: t, y1..yN, u1..uM
@@ -830,7 +836,7 @@ def _time_axis(tr, where=""):
     if jitter > TIME_JITTER_TOL:
         raise InputError(
             f"{where}time is not uniformly sampled: sample {worst} (t = "
-            f"{float(tr[worst]):.9g} s from the first) is {100 * jitter:.3g} % of the step "
+            f"{float(tr[worst]):.9g} s from the first) is {100 * jitter:.2f} % of the step "
             f"({dt:.6g} s) off the fitted grid (tolerance {100 * TIME_JITTER_TOL:g} %); give "
             "--fs HZ to take the samples as uniform, or resample the record"
         )
