@@ -102,6 +102,9 @@ class MeasuredRecord:
         from (with its scale, as given).
     delimiter : str or None
         The CSV delimiter used (None: whitespace, or not a CSV).
+    on_grid : bool
+        True when ``t`` is the fitted grid, False when it is the stamps
+        (less ``t0``) or ``k / fs``.
     """
 
     t: np.ndarray
@@ -115,7 +118,7 @@ class MeasuredRecord:
     sha256: str | None = None
     columns: dict = field(default_factory=dict)
     delimiter: str | None = None
-    _grid: bool = False
+    on_grid: bool = False
 
     @property
     def samples(self) -> int:
@@ -137,17 +140,17 @@ class MeasuredRecord:
             the segment's first), ``y`` and ``u`` (views of the record).
         """
         a, b = self.segments[i]
-        t = np.arange(b - a) * self.dt if self._grid else self.t[a:b] - self.t[a]
+        t = np.arange(b - a) * self.dt if self.on_grid else self.t[a:b] - self.t[a]
         return t, self.y[a:b], self.u[a:b]
 
     def segments_info(self) -> list[dict]:
-        """The segments for a JSON record: ``t_start``, ``t_end`` (s from the
-        first sample) and ``samples`` of each.
+        """The segments for a JSON record.
 
         Returns
         -------
         list of dict
-            One dictionary per segment.
+            One dictionary per segment: ``t_start``, ``t_end`` (s from the
+            first sample) and ``samples``.
         """
         return [
             {"t_start": float(self.t[a]), "t_end": float(self.t[b - 1]), "samples": int(b - a)}
@@ -765,7 +768,7 @@ def _checked(t, y, u, fs, path, digest, used, delim) -> MeasuredRecord:
         t0=t0,
         time_jitter=axis["jitter"],
         segments=axis["segments"],
-        _grid=axis["grid"],
+        on_grid=axis["grid"],
         **common,
     )
 
