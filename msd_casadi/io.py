@@ -803,6 +803,8 @@ def _time_axis(tr, where=""):
         :data:`TIME_JITTER_TOL` of the grid.
     """
     N = tr.size
+    if not np.isfinite(tr[-1]):
+        raise InputError(f"{where}the time span t[-1] - t[0] overflows a double")
     d = np.diff(tr)
     if np.any(d <= 0):
         row = int(np.argmax(d <= 0)) + 1
@@ -836,7 +838,7 @@ def _time_axis(tr, where=""):
     dev = tr - grid
     worst = int(np.argmax(np.abs(dev)))
     jitter = float(abs(dev[worst]) / dt)
-    if jitter > TIME_JITTER_TOL:
+    if not jitter <= TIME_JITTER_TOL:  # NaN too
         raise InputError(
             f"{where}time is not uniformly sampled: sample {worst} (t = "
             f"{float(tr[worst]):.9g} s from the first) is {100 * jitter:.2f} % of the step "
