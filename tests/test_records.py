@@ -282,6 +282,20 @@ def test_epoch_time_stamps(rec, tmp_path):
     np.testing.assert_array_equal(got.y, y)
 
 
+def test_a_3_khz_record_rounded_to_microseconds(tmp_path):
+    """Stamps k / 3000 written with 6 decimals: each off by up to 0.5 us = 0.15 % of the step."""
+    N = 3000
+    t = np.round(np.arange(N) / 3000, 6)
+    path = tmp_path / "r.csv"
+    path.write_text("t,y1,u1\n" + "".join(f"{v:.6f},{float(np.sin(v))!r},1\n" for v in t))
+    got = load_record(path)
+    # slope error ~ 0.29 us * sqrt(12 / N^3) = 6e-12 s, 2e-8 of the step (1e-7: margin)
+    assert abs(got.dt * 3000 - 1) < 1e-7 and len(got.segments) == 1
+    assert 0.1e-2 < got.time_jitter <= 0.15e-2 + 1e-6
+    # the grid from the first stamp drifts by at most N x (the step's bound): 1e-7 s
+    np.testing.assert_allclose(got.t, np.arange(N) / 3000, rtol=0, atol=1e-7)
+
+
 def test_a_missing_time_column_with_fs(rec, tmp_path):
     t, y, u = rec
     path = tmp_path / "no_t.csv"
@@ -368,6 +382,8 @@ def test_out_dash_writes_only_the_json_to_stdout_and_quiet_prints_nothing(rec, t
     assert rc == 0 and json.loads(printed)["status"] == "ok" and "m1 [kg]" in err
     rc, printed, err = _run(["identify", str(path), "-q"])
     assert rc == 0 and printed == "" and err == ""
+    rc, printed, _ = _run(["simulate", "--dof", "1", "--out", str(tmp_path / "s.csv"), "-q"])
+    assert rc == 0 and printed == "" and (tmp_path / "s.csv").exists()
     bad = tmp_path / "bad.csv"
     bad.write_text("t,y1,u1\n0,0,0\n")
     rc, printed, err = _run(["identify", str(bad), "--out", "-"])
