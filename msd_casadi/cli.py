@@ -700,6 +700,7 @@ def cmd_sensitivity(args) -> int:
         "settings": dataclasses.asdict(exp.settings),
         "runs": 0 if mc is None else mc.runs,
         "seed": args.seed,
+        "versions": versions(),
     }
     if args.tables:
         summary["tables"] = _print_tables(exp)
