@@ -438,6 +438,11 @@ def cmd_identify(args) -> int:
         f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
         f"{settings.describe()}"
     )
+    if rec.on_grid and not args.verbose:
+        print(
+            f"time stamps put on their fitted grid: dt = {rec.dt:.9g} s, the largest "
+            f"deviation {rec.time_jitter:.2g} of dt (-v: more)"
+        )
     if len(rec.segments) > 1:
         a, b = rec.segments[main_i]
         print(
