@@ -1,5 +1,5 @@
-"""The plant side: exact sampled simulation, excitation signals, the benchmark
-case and reference trajectories."""
+"""The plant side: exact sampled simulation (with parameter changes), excitation
+signals, the benchmark case and reference trajectories."""
 
 from ._benchmark import (
     BENCHMARK_THETA,
@@ -9,6 +9,7 @@ from ._benchmark import (
     benchmark_theta,
     random_chain_theta,
 )
+from ._changes import Change, parse_change, theta_schedule
 from ._excitation import multisine
 from ._reference import MAX_ORDER, PSI, PSI_PEAK_RATE, Multisine, Reference, Segment, psi
 from ._simulate import Record, expm, foh_discretize, simulate
@@ -20,6 +21,9 @@ __all__ = [
     "benchmark_record",
     "benchmark_theta",
     "random_chain_theta",
+    "Change",
+    "parse_change",
+    "theta_schedule",
     "multisine",
     "MAX_ORDER",
     "PSI",

@@ -89,6 +89,7 @@ def benchmark_record(
     theta=None,
     noise_seed: int | None = None,
     oversample: int = 8,
+    changes=(),
 ) -> Record:
     """Simulate the benchmark experiment.
 
@@ -122,6 +123,9 @@ def benchmark_record(
         Seed of the noise (default ``seed``).
     oversample : int, default 8
         Grid refinement of the force's first-order hold.
+    changes : sequence of Change, optional
+        Parameter changes during the record (:class:`Change`), e.g.
+        ``[Change("k3", -0.05, at=25.0)]``; see :func:`simulate`.
 
     Returns
     -------
@@ -158,4 +162,5 @@ def benchmark_record(
         noise_u=noise_u,
         seed=seed if noise_seed is None else noise_seed,
         oversample=oversample,
+        changes=changes,
     )

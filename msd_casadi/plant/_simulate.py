@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import InputError, as_floats, is_number
 from ..model import Model
+from ._changes import theta_schedule
 
 __all__ = ["expm", "foh_discretize", "simulate", "Record"]
 
@@ -144,6 +145,10 @@ class Record:
         True parameters (SI units).
     x0 : numpy.ndarray (2n,)
         Initial positions and velocities ``[x, x']`` (m, m/s).
+    theta_t : numpy.ndarray (N, p) or None
+        With parameter changes (:class:`~msd_casadi.plant.Change`): the true
+        parameters in effect at every sample (``theta`` is then the initial
+        set); None when they never change.
     """
 
     t: np.ndarray
@@ -153,6 +158,7 @@ class Record:
     u_applied: np.ndarray
     theta: np.ndarray
     x0: np.ndarray
+    theta_t: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -170,6 +176,7 @@ def simulate(
     noise_u: float = 0.0,
     seed: int | None = 0,
     oversample: int = 1,
+    changes=(),
 ) -> Record:
     """Simulate the model exactly at the sample instants.
 
@@ -196,11 +203,18 @@ def simulate(
         Seed of the noise generator.
     oversample : int
         Internal steps per sample when ``u`` is a function.
+    changes : sequence of Change, optional
+        Parameter changes (:class:`~msd_casadi.plant.Change`: steps and
+        ramps of any element).  Each internal step uses the parameters in
+        effect at its start; the state is continuous across a change, and
+        every stretch of constant parameters is discretised exactly (a ramp
+        is a staircase of internal steps).
 
     Returns
     -------
     Record
-        The record at the times ``t``; ``x0`` as given.
+        The record at the times ``t``; ``x0`` as given; ``theta_t`` the
+        parameters at every sample when ``changes`` are given.
 
     Raises
     ------
@@ -252,17 +266,40 @@ def simulate(
         u_fine = u
     if u.shape != (t.size, m):
         raise InputError(f"u has shape {u.shape}, expected {(t.size, m)}")
-    A, B, _, _ = model.state_space(th)
-    Ad, G1, G2 = foh_discretize(A, B, dt / r)
     xs = np.zeros(2 * n) if x0 is None else as_floats(x0, "x0").reshape(-1)
     if xs.size != 2 * n:
         raise InputError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
-    X = _propagate(Ad, G1, G2, xs, u_fine)[::r]
+    changes = tuple(changes or ())
+    if changes:
+        t_fine = t[0] + np.arange(u_fine.shape[0]) * (dt / r)
+        schedule = theta_schedule(model, th, changes, t_fine)
+        X = _propagate_schedule(model, schedule, dt / r, xs, u_fine)[::r]
+        theta_t = schedule[::r].copy()
+    else:
+        A, B, _, _ = model.state_space(th)
+        Ad, G1, G2 = foh_discretize(A, B, dt / r)
+        X = _propagate(Ad, G1, G2, xs, u_fine)[::r]
+        theta_t = None
     x = X[:, :n]
     rng = np.random.default_rng(seed)
     y = x + noise_y * rng.standard_normal(x.shape) if noise_y > 0 else x.copy()
     um = u + noise_u * rng.standard_normal(u.shape) if noise_u > 0 else u.copy()
-    return Record(t=t, y=y, u=um, x=x, u_applied=u, theta=th, x0=X[0].copy())
+    return Record(t=t, y=y, u=um, x=x, u_applied=u, theta=th, x0=X[0].copy(), theta_t=theta_t)
+
+
+def _propagate_schedule(model, schedule, h, x0, u):
+    """:func:`_propagate` with the parameters ``schedule[k]`` on step k -> k+1:
+    one exact discretisation per stretch of constant parameters."""
+    X = np.empty((u.shape[0], x0.size))
+    X[0] = x0
+    steps = u.shape[0] - 1
+    moves = np.flatnonzero(np.any(schedule[1:steps] != schedule[: steps - 1], axis=1)) + 1
+    edges = [0, *moves.tolist(), steps]
+    for a, b in zip(edges[:-1], edges[1:]):
+        A, B, _, _ = model.state_space(schedule[a])
+        Ad, G1, G2 = foh_discretize(A, B, h)
+        X[a : b + 1] = _propagate(Ad, G1, G2, X[a], u[a : b + 1])
+    return X
 
 
 def _propagate(Ad, G1, G2, x0, u):
