@@ -182,6 +182,9 @@ def test_codegen_command_writes_module(tmp_path, capsys):
     )
     names = sorted(p.name for p in out.iterdir())
     assert names == [
+        "CMakeLists.txt",
+        "vib.mk",
+        "vibConfig.cmake.in",
         "vib_config.h",
         "vib_controller.c",
         "vib_controller.h",

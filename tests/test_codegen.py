@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import subprocess
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -369,6 +367,9 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
     require_tools("gcc", "nm", packages="gcc binutils")
     abc = generate(out_dir=str(work / "mod_abc"), dof=6, prefix="abc")
     assert sorted(Path(f).name for f in abc.files) == [
+        "CMakeLists.txt",
+        "abc.mk",
+        "abcConfig.cmake.in",
         "abc_config.h",
         "abc_controller.c",
         "abc_controller.h",
@@ -769,74 +770,3 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
         assert s["mismatches"] == 0 and s["compared"] > 2000
         assert s["max_rel_err"] <= 1e-12  # measured: 0 (bit-identical)
         b.check("fuzz")
-
-
-# ------------------------------------------------ (g) the installed package
-
-_REPLAY_FROM_INSTALL = """
-import subprocess, sys
-from pathlib import Path
-import msd_casadi as msd
-from msd_casadi.codegen import compile_host, harness_dir, write_vectors
-
-work, site = Path(sys.argv[1]), Path(sys.argv[2])
-for path in (msd.__file__, harness_dir()):
-    assert Path(path).resolve().is_relative_to(site.resolve()), f"{path} is not in {site}"
-n = 2
-rec = msd.benchmark_record(duration=0.2, n=n, theta=msd.random_chain_theta(n, seed=n))
-write_vectors(work / "vec.txt", rec.t, rec.y, rec.u, model=msd.chain(n))
-exe = compile_host(work / "m", [harness_dir() / "replay.c"], work / "replay")
-p = subprocess.run([str(exe), str(work / "vec.txt"), "1e-12"], capture_output=True, text=True)
-print(p.stdout + p.stderr)
-sys.exit(p.returncode)
-"""
-
-
-def _can_build_wheels() -> bool:
-    """setuptools >= 70.1 builds wheels by itself; older ones need the wheel package."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        major, minor = (int(v) for v in version("setuptools").split(".")[:2])
-    except (PackageNotFoundError, ValueError):
-        return False
-    if (major, minor) >= (70, 1):
-        return True
-    try:
-        version("wheel")
-    except PackageNotFoundError:
-        return False
-    return True
-
-
-def test_installed_package_generates_builds_and_replays_without_the_repository(tmp_path):
-    """A non-editable install carries what the C needs (templates, test programs,
-    flags): from another folder, with only that install of msd_casadi on the path,
-    the CLI writes a 2-DOF module and the package's own build helper compiles the
-    replay program against it, which replays Python bit for bit."""
-    require(shutil.which("gcc") or shutil.which("cc"), "no C compiler", "gcc")
-    require(_can_build_wheels(), "setuptools < 70.1 and no wheel package", "python3-setuptools")
-    src = tmp_path / "src"  # a copy: pip's in-tree build must not write into the repository
-    shutil.copytree(
-        ROOT / "msd_casadi", src / "msd_casadi", ignore=shutil.ignore_patterns("__pycache__")
-    )
-    for name in ("pyproject.toml", "README.md"):
-        shutil.copy(ROOT / name, src / name)
-    site = tmp_path / "site"
-    run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
-        + ["--no-index", "--no-compile", "--target", site, src]
-    )
-    assert (site / "msd_casadi" / "codegen" / "templates" / "estimator.c.in").is_file()
-    work = tmp_path / "elsewhere"
-    work.mkdir()
-    env = {**os.environ, "PYTHONPATH": str(site)}
-    out = run(
-        [sys.executable, "-m", "msd_casadi.cli", "codegen", "--dof", 2, "--out", "m"],
-        cwd=work,
-        env=env,
-    )
-    assert (work / "m" / "msd_estimator.c").is_file(), out.stdout
-    p = run([sys.executable, "-c", _REPLAY_FROM_INSTALL, work, site], cwd=work, env=env)
-    s = replay_summary(p.stdout)
-    assert s["mismatches"] == 0 and s["compared"] > 1000 and s["max_rel_err"] <= 1e-12, s

@@ -13,6 +13,7 @@ set(CMAKE_SYSTEM_PROCESSOR arm)
 set(MSD_ARM_TOOLCHAIN_PREFIX "arm-none-eabi-" CACHE STRING
     "Prefix of the cross tools (arm-none-eabi-gcc, -size, -nm)")
 set(CMAKE_C_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}gcc")
+set(CMAKE_CXX_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}g++")     # for C++ firmware (codegen/example)
 set(CMAKE_ASM_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}gcc")
 
 # No host-style executable can be linked before the start-up code and the
@@ -29,6 +30,7 @@ list(APPEND CMAKE_TRY_COMPILE_PLATFORM_VARIABLES MSD_HARNESS_DIR)
 include("${MSD_HARNESS_DIR}/flags.cmake")
 string(REPLACE ";" " " MSD_CPU_FLAGS "${MSD_M4F_FLAGS}")
 set(CMAKE_C_FLAGS_INIT "${MSD_CPU_FLAGS}")
+set(CMAKE_CXX_FLAGS_INIT "${MSD_CPU_FLAGS}")
 
 # Programs (qemu-system-arm) from the host; headers and libraries only
 # from the cross toolchain.

@@ -1,0 +1,411 @@
+"""The generated module consumed the way a firmware project consumes it.
+
+``codegen/example`` is a small consumer project (the integration layer of
+codegen/README.md's firmware guide and a check on the package's own test
+vectors), in C and in C++.  It is built against the folder ``generate()``
+writes with ``add_subdirectory`` and, after ``cmake --install`` of that
+folder into a temporary prefix, with ``find_package``; on the host and for
+the Cortex-M4F (run under QEMU).  The module's Makefile fragment and a
+non-editable install of the package are checked here too.
+
+Missing tools skip these tests with the packages to install, unless ``CI`` is
+set (``.ci/run`` installs them; there a missing tool fails the test).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+from _tools import require, require_tools
+
+from msd_casadi.codegen import M4F_FLAGS, generate, harness_dir, run_qemu, write_vectors
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "codegen" / "example"
+README = ROOT / "codegen" / "README.md"
+TOOLCHAIN = ROOT / "codegen" / "cmake" / "arm-none-eabi-cortex-m4f.cmake"
+FIRMWARE_PACKAGES = "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm"
+_SUMMARY = re.compile(
+    r"example samples (\d+) status_mismatches (\d+) compared (\d+) max_rel_err (\S+) "
+    r"last_status (-?\d+) sizeof_estimator (\d+)"
+)
+
+# Tolerances of the check, as the other C tests use them (tests/test_codegen.py):
+# the double module is Python's to the bit on the host (measured 0), so 1e-12;
+# the float firmware's well-conditioned estimates (rcond >= 1e-2) are within
+# 5e-3 of Python's double ones (measured 1.09e-3 on these vectors; accumulation
+# rounding ~1e3 eps_f amplified by 1/rcond <= 100 gives ~6.6e-3).
+DOUBLE_TOL = 1e-12
+FLOAT_TOL = 5e-3
+
+
+def run(args, cwd=None, env=None, timeout=600) -> subprocess.CompletedProcess:
+    p = subprocess.run(
+        [str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
+    if p.returncode != 0:
+        raise AssertionError(
+            f"{' '.join(map(str, args))} exited {p.returncode}\n{p.stdout[-4000:]}\n"
+            f"{p.stderr[-4000:]}"
+        )
+    return p
+
+
+def summary(out: str) -> dict:
+    m = _SUMMARY.search(out)
+    assert m, f"no summary line in:\n{out}"
+    keys = ("samples", "mismatches", "compared", "max_rel_err", "last_status", "sizeof")
+    return {k: (float(v) if k == "max_rel_err" else int(v)) for k, v in zip(keys, m.groups())}
+
+
+def require_host():
+    require_tools("cmake", "gcc", "g++", packages="cmake gcc g++")
+
+
+def require_firmware():
+    require_tools("cmake", packages="cmake")
+    require_tools(
+        "arm-none-eabi-gcc",
+        "arm-none-eabi-g++",
+        "arm-none-eabi-nm",
+        "qemu-system-arm",
+        packages=FIRMWARE_PACKAGES,
+    )
+    p = subprocess.run(
+        ["arm-none-eabi-gcc", "-print-file-name=rdimon.specs"], capture_output=True, text=True
+    )
+    require(os.path.isabs(p.stdout.strip()), "newlib not found", FIRMWARE_PACKAGES)
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("consumer")
+
+
+@pytest.fixture(scope="module")
+def modules(work):
+    """The 6-DOF modules as ``generate()`` writes them, prefix msd."""
+    return {
+        p: generate(out_dir=str(work / f"mod_{p}"), dof=6, precision=p) for p in ("double", "float")
+    }
+
+
+@pytest.fixture(scope="module")
+def vectors(work, bench_1s):
+    """The package's test vectors of the 1 s benchmark record, one 1 s window
+    (the replay tests' "plain" vectors: float modules refuse window 0)."""
+    path = work / "vec.txt"
+    write_vectors(path, bench_1s.t, bench_1s.y, bench_1s.u, window=1.0)
+    return path
+
+
+def configure_and_build(source, build, *args):
+    run(["cmake", "-S", source, "-B", build, "-DCMAKE_BUILD_TYPE=RelWithDebInfo", *args])
+    run(["cmake", "--build", build, "-j2"])
+    return build
+
+
+def install_module(work, module, name, *args) -> Path:
+    """``cmake --install`` of the module's own CMake project into a prefix."""
+    build = configure_and_build(module.directory, work / f"build_{name}", *args)
+    prefix = work / f"prefix_{name}"
+    run(["cmake", "--install", build, "--prefix", prefix])
+    return prefix
+
+
+def firmware_args(vectors, tol):
+    return [
+        f"-DCMAKE_TOOLCHAIN_FILE={TOOLCHAIN}",
+        f"-DMSD_HARNESS_DIR={harness_dir()}",
+        f"-DEXAMPLE_VECTORS={vectors}",
+        f"-DEXAMPLE_TOLERANCE={tol!r}",
+    ]
+
+
+def qemu(elf) -> str:
+    rc, out, _ = run_qemu(elf, timeout=300)
+    assert rc == 0 and "example exit 0" in out, out
+    return out
+
+
+def check_double(out: str) -> dict:
+    s = summary(out)
+    assert s["samples"] == 10001 and s["mismatches"] == 0 and s["compared"] > 9000, s
+    assert s["max_rel_err"] <= DOUBLE_TOL and s["last_status"] == 0, s
+    return s
+
+
+def check_float(out: str) -> dict:
+    s = summary(out)
+    # ready from sample ~2235 (readiness floor rcond > 0.048): measured 7,765 compared
+    assert s["samples"] == 10001 and s["compared"] >= 7500, s
+    assert s["max_rel_err"] <= FLOAT_TOL and s["last_status"] == 0, s
+    return s
+
+
+# ------------------------------------------------------------------ host
+
+
+def test_host_consumer_by_add_subdirectory_in_c_and_cxx(work, modules, vectors):
+    require_host()
+    build = configure_and_build(
+        EXAMPLE,
+        work / "ex_host_sub",
+        f"-DEXAMPLE_MODULE_DIR={modules['double'].directory}",
+        "-DMSD_STRICT_WARNINGS=ON",
+    )
+    flags = (build / "msd" / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
+    assert "-std=c99" in flags.split() and "-Werror" in flags.split()
+    cxx = (build / "CMakeFiles" / "example_cxx.dir" / "flags.make").read_text()
+    assert "CXX_FLAGS" in cxx  # example.cpp is compiled as C++, linked to the C module
+    for prog in ("example_c", "example_cxx"):
+        s = check_double(run([build / prog, vectors, DOUBLE_TOL]).stdout)
+        print(prog, s)
+
+
+def test_host_consumer_by_find_package_in_c_and_cxx(work, modules, vectors):
+    require_host()
+    mod = modules["double"]
+    prefix = install_module(work, mod, "host", "-DMSD_STRICT_WARNINGS=ON")
+    cmake_dir = prefix / "lib" / "cmake" / "msd"
+    for name in ("msdConfig.cmake", "msdConfigVersion.cmake", "msdTargets.cmake"):
+        assert (cmake_dir / name).is_file(), sorted(p.name for p in cmake_dir.iterdir())
+    assert (prefix / "lib" / "libmsd_module.a").is_file()
+    for name in ("msd_config.h", "msd_estimator.h"):
+        assert (prefix / "include" / name).read_text() == Path(mod.directory, name).read_text()
+    # the find_package variables are the module's own
+    config = (cmake_dir / "msdConfig.cmake").read_text()
+    assert f'set(MSD_DESCRIPTION_HASH "{mod.digest}")' in config
+    build = configure_and_build(EXAMPLE, work / "ex_host_pkg", f"-DCMAKE_PREFIX_PATH={prefix}")
+    cache = (build / "CMakeCache.txt").read_text()
+    assert f"msd_DIR:PATH={cmake_dir}" in cache
+    for prog in ("example_c", "example_cxx"):
+        check_double(run([build / prog, vectors, DOUBLE_TOL]).stdout)
+    # a version the module does not have is refused by the version file
+    probe = work / "version_probe"
+    probe.mkdir()
+    (probe / "CMakeLists.txt").write_text(
+        "cmake_minimum_required(VERSION 3.16)\nproject(p LANGUAGES C)\n"
+        "find_package(msd 99.0 CONFIG REQUIRED)\n"
+    )
+    p = subprocess.run(
+        ["cmake", "-S", probe, "-B", probe / "b", f"-DCMAKE_PREFIX_PATH={prefix}"],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode != 0 and "99.0" in p.stderr, p.stderr
+
+
+def test_makefile_fragment_builds_the_module_without_cmake(work, modules, vectors):
+    require_tools("make", "gcc", packages="make gcc")
+    mod = modules["double"]
+    mk = work / "make_consumer"
+    mk.mkdir()
+    # a user's Makefile: the fragment's list and flags, the example's sources
+    (mk / "Makefile").write_text(
+        f"include {mod.directory}/msd.mk\n"
+        f"EX := {EXAMPLE}\n"
+        "OBJS := $(MSD_SOURCES:.c=.o) main.o estimator_task.o\n"
+        "CPPFLAGS += $(MSD_CPPFLAGS)\n"
+        "CFLAGS := -O2\n"
+        "example: $(OBJS)\n\t$(CC) $(OBJS) -o $@ -lm\n"
+        "$(MSD_SOURCES:.c=.o): CFLAGS += $(MSD_STRICT_CFLAGS)\n"
+        "%.o: $(EX)/%.c\n\t$(CC) $(CPPFLAGS) $(CFLAGS) -std=c99 -c $< -o $@\n"
+    )
+    run(["make", "-j2", "-C", mk, "CC=gcc"])
+    check_double(run([mk / "example", vectors, DOUBLE_TOL]).stdout)
+
+
+# -------------------------------------------------------------- firmware
+
+
+@pytest.fixture(scope="module")
+def firmware_builds(work, modules, vectors):
+    """The example for the Cortex-M4F against the float module, by
+    add_subdirectory and by find_package (the module cross-built and installed)."""
+    require_firmware()
+    mod = modules["float"]
+    args = firmware_args(vectors, FLOAT_TOL)
+    sub = configure_and_build(
+        EXAMPLE,
+        work / "ex_fw_sub",
+        f"-DEXAMPLE_MODULE_DIR={mod.directory}",
+        "-DMSD_STRICT_WARNINGS=ON",
+        *args,
+    )
+    prefix = install_module(
+        work, mod, "fw", f"-DCMAKE_TOOLCHAIN_FILE={TOOLCHAIN}", f"-DMSD_HARNESS_DIR={harness_dir()}"
+    )
+    pkg = configure_and_build(EXAMPLE, work / "ex_fw_pkg", f"-DCMAKE_PREFIX_PATH={prefix}", *args)
+    return {"add_subdirectory": sub, "find_package": pkg}
+
+
+@pytest.mark.parametrize("how", ["add_subdirectory", "find_package"])
+def test_firmware_consumer_runs_under_qemu_in_c_and_cxx(firmware_builds, how):
+    build = firmware_builds[how]
+    flags = (build / "CMakeFiles" / "example_cxx.dir" / "flags.make").read_text()
+    assert "-mfloat-abi=hard" in flags and "-fno-exceptions" in flags
+    for prog in ("example_c", "example_cxx"):
+        s = check_float(qemu(build / f"{prog}.elf"))
+        print(how, prog, s)
+
+
+def _target_sizeof(work, module, name) -> int:
+    """sizeof(msd_estimator_t) on the Cortex-M4F: nm -S of an array of that size."""
+    src = work / f"sizeof_{name}.c"
+    src.write_text(
+        '#include "msd_estimator.h"\n'
+        "extern const char probe[sizeof(msd_estimator_t)];\n"
+        "const char probe[sizeof(msd_estimator_t)] = {1};\n"
+    )
+    obj = src.with_suffix(".o")
+    run(["arm-none-eabi-gcc", *M4F_FLAGS, "-std=c99", "-I", module.directory, "-c", src, "-o", obj])
+    m = re.search(
+        r"^[0-9a-f]+ ([0-9a-f]+) R probe$", run(["arm-none-eabi-nm", "-S", obj]).stdout, re.M
+    )
+    assert m
+    return int(m.group(1), 16)
+
+
+def test_readme_state_sizes_are_the_measured_ones(work, modules, firmware_builds):
+    """codegen/README.md's sizeof(msd_estimator_t) on the Cortex-M4F, float and
+    double, is what the target's compiler gives (and what the example prints)."""
+    measured = {p: _target_sizeof(work, m, p) for p, m in modules.items()}
+    printed = summary(qemu(firmware_builds["add_subdirectory"] / "example_c.elf"))["sizeof"]
+    assert printed == measured["float"]
+    text = README.read_text()
+    row = re.search(
+        r"\| state: `sizeof\(msd_estimator_t\)` on Cortex-M4F \| ([\d,]+) B \| ([\d,]+) B \|", text
+    )
+    assert row, "no state row in the figures table of codegen/README.md"
+    claimed = {
+        "float": int(row.group(1).replace(",", "")),
+        "double": int(row.group(2).replace(",", "")),
+    }
+    assert claimed == measured, f"README says {claimed}, measured {measured}"
+
+
+def test_readme_lists_the_files_generate_writes(modules):
+    text = README.read_text()
+    listed = re.search(r"<!-- files -->\n```\n(.*?)```", text, re.S)
+    assert listed, "no file list (<!-- files -->) in codegen/README.md"
+    names = {line.split()[0] for line in listed.group(1).splitlines() if line.strip()}
+    written = {Path(f).name for f in modules["float"].files}
+    assert names == written
+
+
+# ------------------------------------------------- the installed package
+
+
+def test_installed_package_generates_and_builds_from_another_folder(tmp_path):
+    """``pip install .`` (not editable) into a fresh virtual environment: its
+    console script writes a module in a folder outside the repository, the
+    module's CMake project builds and installs there, and the package's build
+    helper compiles its replay program against it, which replays Python bit
+    for bit.  Only the virtual environment's msd_casadi is on the path."""
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    require(_can_build_wheels(), "setuptools < 70.1 and no wheel package", "python3-setuptools")
+    src = tmp_path / "src"  # a copy: pip's in-tree build must not write into the repository
+    shutil.copytree(
+        ROOT / "msd_casadi", src / "msd_casadi", ignore=shutil.ignore_patterns("__pycache__")
+    )
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    venv = tmp_path / "venv"
+    run([sys.executable, "-m", "venv", "--without-pip", venv])
+    py = venv / "bin" / "python"
+    site = Path(
+        run([py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"]).stdout.strip()
+    )
+    # the dependencies (casadi, numpy...) from this interpreter's site-packages, after
+    # the venv's own: a .pth line adds the folder, its .pth files (this checkout's
+    # editable install) are not run
+    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    run(
+        [sys.executable, "-m", "pip", "--python", py, "install", "--quiet", "--no-deps"]
+        + ["--no-build-isolation", "--no-index", "--no-compile", src],
+        env=env,
+    )
+    assert (site / "msd_casadi" / "codegen" / "templates" / "CMakeLists.txt.in").is_file()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    out = run(
+        [venv / "bin" / "msd-casadi", "codegen", "--dof", 2, "--out", "m"], cwd=elsewhere, env=env
+    )
+    assert (elsewhere / "m" / "CMakeLists.txt").is_file(), out.stdout
+    build = configure_and_build(elsewhere / "m", elsewhere / "build", "-DMSD_STRICT_WARNINGS=ON")
+    run(["cmake", "--install", build, "--prefix", elsewhere / "prefix"])
+    assert (elsewhere / "prefix" / "lib" / "cmake" / "msd" / "msdConfig.cmake").is_file()
+    p = run([py, "-c", _REPLAY_FROM_INSTALL, elsewhere, site], cwd=elsewhere, env=env)
+    m = re.search(
+        r"samples (\d+) compared (\d+) status_mismatches (\d+) max_rel_err (\S+)", p.stdout
+    )
+    assert m, p.stdout
+    assert int(m.group(3)) == 0 and int(m.group(2)) > 1000 and float(m.group(4)) <= DOUBLE_TOL
+
+
+def _can_build_wheels() -> bool:
+    """setuptools >= 70.1 builds wheels by itself; older ones need the wheel package."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major, minor = (int(v) for v in version("setuptools").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return False
+    if (major, minor) >= (70, 1):
+        return True
+    try:
+        version("wheel")
+    except PackageNotFoundError:
+        return False
+    return True
+
+
+_REPLAY_FROM_INSTALL = """
+import subprocess, sys
+from pathlib import Path
+import msd_casadi as msd
+from msd_casadi.codegen import compile_host, harness_dir, write_vectors
+
+work, site = Path(sys.argv[1]), Path(sys.argv[2])
+for path in (msd.__file__, harness_dir()):
+    assert Path(path).resolve().is_relative_to(site.resolve()), f"{path} is not in {site}"
+n = 2
+rec = msd.benchmark_record(duration=0.2, n=n, theta=msd.random_chain_theta(n, seed=n))
+write_vectors(work / "vec.txt", rec.t, rec.y, rec.u, model=msd.chain(n))
+exe = compile_host(work / "m", [harness_dir() / "replay.c"], work / "replay")
+p = subprocess.run([str(exe), str(work / "vec.txt"), "1e-12"], capture_output=True, text=True)
+print(p.stdout + p.stderr)
+sys.exit(p.returncode)
+"""
+
+
+def test_generate_never_overwrites_a_file_it_did_not_write(tmp_path, capsys):
+    from msd_casadi import InputError
+    from msd_casadi.cli import main
+
+    out = tmp_path / "fw"
+    out.mkdir()
+    (out / "CMakeLists.txt").write_text("project(my_firmware)\n")
+    with pytest.raises(InputError, match=r"refusing to overwrite .*CMakeLists\.txt"):
+        generate(out_dir=str(out), dof=2)
+    assert main(["codegen", "--dof", "2", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not written by msd_casadi" in err, err
+    assert sorted(p.name for p in out.iterdir()) == ["CMakeLists.txt"]  # nothing written
+    assert (out / "CMakeLists.txt").read_text() == "project(my_firmware)\n"
+    # its own files it rewrites (regeneration)
+    (out / "CMakeLists.txt").unlink()
+    first = generate(out_dir=str(out), dof=2)
+    again = generate(out_dir=str(out), dof=2)
+    assert again.files == first.files
