@@ -29,13 +29,14 @@ from msd_casadi.codegen import (
     M4F_FLAGS,
     STRICT_FLAGS,
     generate,
+    harness_dir,
     write_vectors,
 )
 
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-CODEGEN = ROOT / "codegen"
+CODEGEN = harness_dir()  # the CMake project of the C tests (package data)
 TOOLCHAIN = CODEGEN / "cmake" / "arm-none-eabi-cortex-m4f.cmake"
 FIRMWARE_PACKAGES = "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm"
 WINDOW_END_STEPS = 5000  # 0.5 s windows at 10 kHz in the long-record test
@@ -260,7 +261,7 @@ def test_host_double_replays_python_bit_for_bit(builds, cc):
 @pytest.mark.parametrize("precision", ["double", "float"])
 def test_sanitized_build_replays_and_survives_fuzzing(builds, cc, precision):
     b = host_build(builds, cc, precision, sanitize=True)
-    flags = (b.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
+    flags = (b.dir / "module" / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
     assert "-fsanitize=address,undefined" in flags and "-fno-sanitize-recover=all" in flags
     for name in ("replay_plain", "replay_window"):
         s = replay_summary(b.check(name))
@@ -383,7 +384,7 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
     b = cmake_build(work / "build_abc", Path(abc.directory), cc="gcc")
     b.check("symbols")
     assert sorted(b.tests) == ["symbols"]  # the C test programs are written for msd_
-    lib = b.dir / "libabc_module.a"
+    lib = b.dir / "module" / "libabc_module.a"
     syms = _defined_symbols("nm", lib)
     glob = [name for kind, name in syms if kind in "TDBRCGSVW"]
     assert glob and all(name.startswith("abc_") for name in glob), glob
@@ -407,7 +408,7 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
             f"-I{modules['double'].directory}",
             main,
             lib,
-            msd.dir / "libmsd_module.a",
+            msd.dir / "module" / "libmsd_module.a",
             "-lm",
             "-o",
             exe,
@@ -562,7 +563,7 @@ def test_residual_accessor_equals_python_at_window_ends(builds, long_record):
 def test_float_module_within_documented_bound_of_double_on_60s(builds, long_record):
     b_f = host_build(builds, "gcc", "float")
     b_d = host_build(builds, "gcc", "double")
-    flags = (b_f.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
+    flags = (b_f.dir / "module" / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
     # the CMake project's flags are the package's (harness/flags.cmake)
     assert all(f in flags.split() for f in [*STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     est_f, est_d = _trace(b_f, long_record), _trace(b_d, long_record)
@@ -648,7 +649,7 @@ def test_firmware_double_matches_python_to_round_off(firmware):
 
 def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     b = firmware("float")
-    flags = (b.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text().split()
+    flags = (b.dir / "module" / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text().split()
     assert all(f in flags for f in [*M4F_FLAGS, *STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     out = b.check("fw_replay")
     # The float firmware is built with FMA contraction (VFMA.F32) and the host

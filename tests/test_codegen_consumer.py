@@ -32,7 +32,7 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "codegen" / "example"
 README = ROOT / "codegen" / "README.md"
-TOOLCHAIN = ROOT / "codegen" / "cmake" / "arm-none-eabi-cortex-m4f.cmake"
+TOOLCHAIN = harness_dir() / "cmake" / "arm-none-eabi-cortex-m4f.cmake"
 FIRMWARE_PACKAGES = "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm"
 _SUMMARY = re.compile(
     r"example samples (\d+) status_mismatches (\d+) compared (\d+) max_rel_err (\S+) "
@@ -249,13 +249,22 @@ def firmware_builds(work, modules, vectors):
     return {"add_subdirectory": sub, "find_package": pkg}
 
 
+@pytest.fixture(scope="module")
+def firmware_outputs(firmware_builds):
+    """What each firmware image prints under QEMU: (how, program) -> output."""
+    return {
+        (how, prog): qemu(build / f"{prog}.elf")
+        for how, build in firmware_builds.items()
+        for prog in ("example_c", "example_cxx")
+    }
+
+
 @pytest.mark.parametrize("how", ["add_subdirectory", "find_package"])
-def test_firmware_consumer_runs_under_qemu_in_c_and_cxx(firmware_builds, how):
-    build = firmware_builds[how]
-    flags = (build / "CMakeFiles" / "example_cxx.dir" / "flags.make").read_text()
+def test_firmware_consumer_runs_under_qemu_in_c_and_cxx(firmware_builds, firmware_outputs, how):
+    flags = (firmware_builds[how] / "CMakeFiles" / "example_cxx.dir" / "flags.make").read_text()
     assert "-mfloat-abi=hard" in flags and "-fno-exceptions" in flags
     for prog in ("example_c", "example_cxx"):
-        s = check_float(qemu(build / f"{prog}.elf"))
+        s = check_float(firmware_outputs[how, prog])
         print(how, prog, s)
 
 
@@ -276,11 +285,11 @@ def _target_sizeof(work, module, name) -> int:
     return int(m.group(1), 16)
 
 
-def test_readme_state_sizes_are_the_measured_ones(work, modules, firmware_builds):
+def test_readme_state_sizes_are_the_measured_ones(work, modules, firmware_outputs):
     """codegen/README.md's sizeof(msd_estimator_t) on the Cortex-M4F, float and
     double, is what the target's compiler gives (and what the example prints)."""
     measured = {p: _target_sizeof(work, m, p) for p, m in modules.items()}
-    printed = summary(qemu(firmware_builds["add_subdirectory"] / "example_c.elf"))["sizeof"]
+    printed = summary(firmware_outputs["add_subdirectory", "example_c"])["sizeof"]
     assert printed == measured["float"]
     text = README.read_text()
     row = re.search(
@@ -292,13 +301,17 @@ def test_readme_state_sizes_are_the_measured_ones(work, modules, firmware_builds
         "double": int(row.group(2).replace(",", "")),
     }
     assert claimed == measured, f"README says {claimed}, measured {measured}"
+    top = re.search(
+        r"static msd_estimator_t est; +/\* ([\d,]+) B in float", (ROOT / "README.md").read_text()
+    )
+    assert top and int(top.group(1).replace(",", "")) == measured["float"]
 
 
 def test_readme_lists_the_files_generate_writes(modules):
     text = README.read_text()
     listed = re.search(r"<!-- files -->\n```\n(.*?)```", text, re.S)
     assert listed, "no file list (<!-- files -->) in codegen/README.md"
-    names = {line.split()[0] for line in listed.group(1).splitlines() if line.strip()}
+    names = {ln.split()[0] for ln in listed.group(1).splitlines() if ln[:1].strip()}
     written = {Path(f).name for f in modules["float"].files}
     assert names == written
 
@@ -409,3 +422,25 @@ def test_generate_never_overwrites_a_file_it_did_not_write(tmp_path, capsys):
     first = generate(out_dir=str(out), dof=2)
     again = generate(out_dir=str(out), dof=2)
     assert again.files == first.files
+
+
+def test_readme_shows_the_example_files_as_they_are():
+    """The guide's listings of the integration layer are the tested files."""
+    text = README.read_text()
+    shown = re.findall(r"<!-- (example/[\w.]+) -->\n```c\n(.*?)```\n", text, re.S)
+    assert sorted(name for name, _ in shown) == [
+        "example/estimator_task.c",
+        "example/estimator_task.h",
+    ]
+    for name, body in shown:
+        assert body == (README.parent / name).read_text(), f"{name} differs from its listing"
+
+
+def test_readme_example_output_is_the_firmware_output(firmware_outputs):
+    """The output the guide shows is what the example prints on QEMU (the
+    largest difference to 1.5x: another cross-compiler release rounds otherwise)."""
+    shown = summary(README.read_text())
+    got = summary(firmware_outputs["add_subdirectory", "example_c"])
+    err_shown, err_got = shown.pop("max_rel_err"), got.pop("max_rel_err")
+    assert shown == got
+    assert err_shown / 1.5 <= err_got <= 1.5 * err_shown

@@ -10,7 +10,7 @@
 #   build-ex/example_c vec.txt 1e-12 && build-ex/example_cxx vec.txt 1e-12
 # Cortex-M4F under QEMU (the vector file compiled in, read through semihosting):
 #   cmake -S codegen/example -B build-ex-fw -DEXAMPLE_MODULE_DIR=$PWD/mod_f \
-#         -DCMAKE_TOOLCHAIN_FILE=codegen/cmake/arm-none-eabi-cortex-m4f.cmake \
+#         -DCMAKE_TOOLCHAIN_FILE=msd_casadi/codegen/harness/cmake/arm-none-eabi-cortex-m4f.cmake \
 #         -DEXAMPLE_VECTORS=$PWD/vec.txt -DEXAMPLE_TOLERANCE=5e-3
 cmake_minimum_required(VERSION 3.16)
 project(msd_example LANGUAGES C CXX)

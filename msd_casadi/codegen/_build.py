@@ -1,11 +1,13 @@
 """Compile and run generated C: host builds, the Cortex-M4F firmware build
 and QEMU runs.  Used by the tests, the notebooks and the benchmarks; firmware
-projects use ``codegen/CMakeLists.txt`` or their own build instead.
+projects build a module with its own ``CMakeLists.txt`` (or ``<prefix>.mk``)
+instead.
 
-The C test programs, the firmware start-up and the compiler flags are
-package data in :func:`harness_dir` (``harness/flags.cmake`` holds the
-flags, read here and by the CMake project), so an installed package builds
-and checks its own C without the repository.
+The C tests' CMake project, the test programs, the firmware start-up, the
+Cortex-M4F toolchain file and the compiler flags are package data in
+:func:`harness_dir` (``harness/flags.cmake`` holds the flags, read here, by
+the CMake projects and by :func:`~msd_casadi.codegen.generate`), so an
+installed package builds and checks its own C without the repository.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ _SET = re.compile(r"set\((MSD_\w+)((?:\s+[^\s()\"#]+)*)\s*\)")
 
 
 def harness_dir() -> Path:
-    """The folder of the C test programs and the firmware start-up (package data).
+    """The folder of the C tests: CMake project, programs, firmware start-up (package data).
 
     Returns
     -------
@@ -45,9 +47,11 @@ def harness_dir() -> Path:
         ``replay.c`` (replay of :func:`write_vectors` files), ``trace.c``
         (a binary record through the estimator), ``controller_replay.c``,
         ``fuzz_estimator.c``, ``firmware/`` (``main.c``, ``startup.c``,
-        ``mps2_an386.ld`` for QEMU's mps2-an386) and ``flags.cmake`` (the
-        compiler flags).  ``codegen/CMakeLists.txt`` takes it as
-        ``-DMSD_HARNESS_DIR``.
+        ``mps2_an386.ld`` for QEMU's mps2-an386), ``flags.cmake`` (the
+        compiler flags), ``CMakeLists.txt`` (the CMake project of the C
+        tests: ``cmake -S harness_dir() -DMSD_MODULE_DIR=...``) and
+        ``cmake/`` (``arm-none-eabi-cortex-m4f.cmake``, the toolchain file,
+        and the scripts of its ctests).
     """
     return Path(str(resources.files(__package__).joinpath("harness")))
 

@@ -1,8 +1,9 @@
 # Compiler flags of the generated C: the one place they are written down.
 #
 # Read by msd_casadi.codegen (compile_host, compile_firmware, STRICT_FLAGS,
-# M4F_FLAGS, run_qemu) and include()d by codegen/CMakeLists.txt and
-# codegen/cmake/arm-none-eabi-cortex-m4f.cmake.  Python reads only lines of
+# M4F_FLAGS, run_qemu, and generate(), which writes them into a module's
+# CMakeLists.txt and <prefix>.mk) and include()d by this folder's
+# CMakeLists.txt and cmake/arm-none-eabi-cortex-m4f.cmake.  Python reads only lines of
 # the form set(MSD_NAME flag flag ...) on one line, flags separated by
 # spaces, no quotes; keep it that way.
 

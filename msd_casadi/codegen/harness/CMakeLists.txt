@@ -1,14 +1,16 @@
-# C side of msd_casadi: builds a generated estimator module and its tests.
+# The C tests of a generated module: replay, fuzz, sanitizers, firmware.
+# Package data of msd_casadi: H=$(python -c 'import msd_casadi.codegen as c; print(c.harness_dir())')
+# (in a checkout: msd_casadi/codegen/harness).
 #
 # Host:
-#   cmake -S codegen -B build -DMSD_MODULE_DIR=<module folder> [-DMSD_VECTORS=<file>[;<file>...]]
+#   cmake -S $H -B build -DMSD_MODULE_DIR=<module folder> [-DMSD_VECTORS=<file>[;<file>...]]
 #   cmake --build build -j2 && ctest --test-dir build --output-on-failure
 # Firmware (Cortex-M4F, run under QEMU):
-#   cmake -S codegen -B build-fw -DCMAKE_TOOLCHAIN_FILE=codegen/cmake/arm-none-eabi-cortex-m4f.cmake \
+#   cmake -S $H -B build-fw -DCMAKE_TOOLCHAIN_FILE=$H/cmake/arm-none-eabi-cortex-m4f.cmake \
 #         -DMSD_MODULE_DIR=<module folder> -DMSD_VECTORS=<file>
-# The C test programs and the compiler flags come from msd_casadi's package data
-# (-DMSD_HARNESS_DIR, default ../msd_casadi/codegen/harness).
-# See codegen/README.md for the options and the figures they report.
+# The module is built by its own CMakeLists.txt (add_subdirectory), as a
+# firmware project builds it.  See codegen/README.md for the options and the
+# figures they report.
 cmake_minimum_required(VERSION 3.16)
 project(msd_codegen LANGUAGES C)
 
@@ -16,18 +18,10 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
     set(CMAKE_BUILD_TYPE RelWithDebInfo CACHE STRING "Build type (default -O2 -g)" FORCE)
 endif()
 # ------------------------------------------------------------ the harness
-# The C test programs, the firmware start-up and the compiler flags are package
-# data of msd_casadi (msd_casadi.codegen.harness_dir()); by default those of
-# this repository's msd_casadi/.
-set(MSD_HARNESS_DIR "${CMAKE_CURRENT_SOURCE_DIR}/../msd_casadi/codegen/harness" CACHE PATH
-    "Folder of the C test programs and flags: python -c 'import msd_casadi.codegen as c; print(c.harness_dir())'")
-get_filename_component(MSD_HARNESS_DIR "${MSD_HARNESS_DIR}" ABSOLUTE)
-if(NOT EXISTS "${MSD_HARNESS_DIR}/flags.cmake")
-    message(FATAL_ERROR "MSD_HARNESS_DIR=${MSD_HARNESS_DIR} has no flags.cmake: pass "
-                        "-DMSD_HARNESS_DIR=<msd_casadi.codegen.harness_dir()>")
-endif()
+# The C test programs, the firmware start-up and the compiler flags: this folder
+set(MSD_HARNESS_DIR "${CMAKE_CURRENT_SOURCE_DIR}")
 # MSD_STD_FLAGS, MSD_WARNINGS, MSD_M4F_FLAGS, ...: the flags msd_casadi's own
-# builds use (compile_host, compile_firmware), from one file
+# builds use (compile_host, compile_firmware, the module's CMakeLists.txt), from one file
 include("${MSD_HARNESS_DIR}/flags.cmake")
 add_compile_options(${MSD_STD_FLAGS})   # -std=c99: also no FMA contraction with gcc
 
@@ -61,6 +55,10 @@ if(MSD_PRECISION AND NOT MSD_PRECISION STREQUAL detected_precision)
 endif()
 set(precision "${detected_precision}")
 
+if(NOT EXISTS "${MSD_MODULE_DIR}/CMakeLists.txt")
+    message(FATAL_ERROR "MSD_MODULE_DIR=${MSD_MODULE_DIR} has no CMakeLists.txt: "
+                        "generate the module again with this msd_casadi")
+endif()
 file(GLOB MSD_MODULE_SOURCES CONFIGURE_DEPENDS "${MSD_MODULE_DIR}/*.c")
 list(SORT MSD_MODULE_SOURCES)
 message(STATUS "msd module: ${MSD_MODULE_DIR} (prefix ${MSD_PREFIX}, ${precision})")
@@ -113,16 +111,17 @@ endif()
 
 enable_testing()
 
-add_library(msd_module STATIC ${MSD_MODULE_SOURCES})
-set_target_properties(msd_module PROPERTIES OUTPUT_NAME "${MSD_PREFIX}_module")
-target_include_directories(msd_module PUBLIC "${MSD_MODULE_DIR}")
-target_compile_options(msd_module PRIVATE ${MSD_MODULE_WARNINGS})
+# the module's own CMake project, its warnings (MSD_MODULE_WARNINGS) as errors
+string(TOUPPER "${MSD_PREFIX}" prefix_upper)
+set(${prefix_upper}_STRICT_WARNINGS ON)
+add_subdirectory("${MSD_MODULE_DIR}" module)
+set(module ${MSD_PREFIX}_module)
 if(firmware)
     include(CheckCCompilerFlag)
     check_c_compiler_flag(-fcallgraph-info=su have_callgraph_info)
-    target_compile_options(msd_module PRIVATE -fstack-usage)
+    target_compile_options(${module} PRIVATE -fstack-usage)
     if(have_callgraph_info)
-        target_compile_options(msd_module PRIVATE -fcallgraph-info=su)
+        target_compile_options(${module} PRIVATE -fcallgraph-info=su)
     endif()
 endif()
 
@@ -131,13 +130,13 @@ if(UNIX OR firmware)
     set(libm m)
 endif()
 
-add_test(NAME symbols COMMAND "${CMAKE_COMMAND}" -DNM=${CMAKE_NM} -DLIB=$<TARGET_FILE:msd_module>
+add_test(NAME symbols COMMAND "${CMAKE_COMMAND}" -DNM=${CMAKE_NM} -DLIB=$<TARGET_FILE:${module}>
          -DPREFIX=${MSD_PREFIX} -P "${CMAKE_CURRENT_SOURCE_DIR}/cmake/check_symbols.cmake")
 
 find_program(MSD_SIZE NAMES "${MSD_ARM_TOOLCHAIN_PREFIX}size" size)
 if(MSD_SIZE)
-    add_custom_target(size COMMAND "${MSD_SIZE}" -t $<TARGET_FILE:msd_module>
-                      DEPENDS msd_module VERBATIM
+    add_custom_target(size COMMAND "${MSD_SIZE}" -t $<TARGET_FILE:${module}>
+                      DEPENDS ${module} VERBATIM
                       COMMENT "text/data/bss of the ${MSD_PREFIX} module objects")
 endif()
 
@@ -171,7 +170,7 @@ if(NOT firmware)
     # -------------------------------------------------------- host tests
     foreach(prog replay trace fuzz_estimator)
         add_executable(${prog} "${MSD_HARNESS_DIR}/${prog}.c")
-        target_link_libraries(${prog} PRIVATE msd_module ${libm})
+        target_link_libraries(${prog} PRIVATE ${module} ${libm})
         target_compile_options(${prog} PRIVATE ${MSD_WARNINGS})
     endforeach()
     target_compile_options(fuzz_estimator PRIVATE ${MSD_MODULE_WARNINGS})
@@ -228,9 +227,9 @@ target_include_directories(msd_sizeof_probe PRIVATE "${MSD_MODULE_DIR}")
 target_compile_options(msd_sizeof_probe PRIVATE ${MSD_MODULE_WARNINGS})
 
 add_test(NAME firmware_report COMMAND "${CMAKE_COMMAND}"
-         -DSIZE=${MSD_SIZE} -DNM=${CMAKE_NM} -DLIB=$<TARGET_FILE:msd_module>
+         -DSIZE=${MSD_SIZE} -DNM=${CMAKE_NM} -DLIB=$<TARGET_FILE:${module}>
          -DPROBE=$<TARGET_FILE:msd_sizeof_probe>
-         -DOBJDIR=${CMAKE_CURRENT_BINARY_DIR}/CMakeFiles/msd_module.dir
+         -DOBJDIR=${CMAKE_CURRENT_BINARY_DIR}/module/CMakeFiles/${module}.dir
          -DPREFIX=${MSD_PREFIX} -DPRECISION=${precision}
          -DFLASH_LIMIT=${MSD_FLASH_LIMIT} -DRAM_LIMIT=${MSD_RAM_LIMIT}
          -P "${CMAKE_CURRENT_SOURCE_DIR}/cmake/firmware_report.cmake")
@@ -251,7 +250,7 @@ target_compile_definitions(fw_replay PRIVATE ${MSD_FIRMWARE_DEFINES}
                            "MSD_VECTORS=\"${vectors}\"" "MSD_TOLERANCE=${MSD_REPLAY_TOLERANCE}")
 target_link_options(fw_replay PRIVATE "-T${fw_script}" ${MSD_FIRMWARE_LINK_FLAGS}
                     "-Wl,-Map=${CMAKE_CURRENT_BINARY_DIR}/fw_replay.map")
-target_link_libraries(fw_replay PRIVATE msd_module m)
+target_link_libraries(fw_replay PRIVATE ${module} m)
 
 find_program(MSD_QEMU qemu-system-arm)
 if(NOT MSD_QEMU)

@@ -2,11 +2,13 @@
 # with the GNU Arm Embedded toolchain and newlib.  Debian/Ubuntu packages:
 # gcc-arm-none-eabi libnewlib-arm-none-eabi (and qemu-system-arm to run).
 #
-#   cmake -S codegen -B build-fw \
-#         -DCMAKE_TOOLCHAIN_FILE=codegen/cmake/arm-none-eabi-cortex-m4f.cmake \
+#   H=$(python -c 'import msd_casadi.codegen as c; print(c.harness_dir())')
+#   cmake -S $H -B build-fw -DCMAKE_TOOLCHAIN_FILE=$H/cmake/arm-none-eabi-cortex-m4f.cmake \
 #         -DMSD_MODULE_DIR=mod_f -DMSD_VECTORS=$PWD/vectors.txt
 #
-# Selects the firmware mode of codegen/CMakeLists.txt (MSD_TARGET).
+# Selects the firmware mode of the harness's CMakeLists.txt (MSD_TARGET); any
+# other project (a generated module's own, codegen/example) builds for the
+# Cortex-M4F with it too.
 set(CMAKE_SYSTEM_NAME Generic)
 set(CMAKE_SYSTEM_PROCESSOR arm)
 
@@ -21,10 +23,10 @@ set(CMAKE_ASM_COMPILER "${MSD_ARM_TOOLCHAIN_PREFIX}gcc")
 set(CMAKE_TRY_COMPILE_TARGET_TYPE STATIC_LIBRARY)
 
 # The CPU flags, MSD_M4F_FLAGS, from the flags file msd_casadi's own firmware
-# build uses too (harness/flags.cmake; MSD_HARNESS_DIR as for CMakeLists.txt,
-# passed on to CMake's try_compile projects, which read this file again)
+# build uses too (harness/flags.cmake, the folder above this file's; passed on
+# to CMake's try_compile projects, which read this file again)
 if(NOT MSD_HARNESS_DIR)
-    set(MSD_HARNESS_DIR "${CMAKE_CURRENT_LIST_DIR}/../../msd_casadi/codegen/harness")
+    get_filename_component(MSD_HARNESS_DIR "${CMAKE_CURRENT_LIST_DIR}/.." ABSOLUTE)
 endif()
 list(APPEND CMAKE_TRY_COMPILE_PLATFORM_VARIABLES MSD_HARNESS_DIR)
 include("${MSD_HARNESS_DIR}/flags.cmake")
