@@ -84,6 +84,21 @@ def require_firmware():
         ["arm-none-eabi-gcc", "-print-file-name=rdimon.specs"], capture_output=True, text=True
     )
     require(os.path.isabs(p.stdout.strip()), "newlib not found", FIRMWARE_PACKAGES)
+    p = subprocess.run(
+        [
+            "arm-none-eabi-g++",
+            *M4F_FLAGS,
+            "--specs=nano.specs",
+            "-print-file-name=libstdc++_nano.a",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    require(
+        os.path.isabs(p.stdout.strip()),
+        "newlib's libstdc++ for arm-none-eabi-g++ not found",
+        "libstdc++-arm-none-eabi-newlib",
+    )
 
 
 @pytest.fixture(scope="module")
