@@ -152,6 +152,12 @@ def qemu(elf) -> str:
     return out
 
 
+def qemu_board(elf) -> str:
+    rc, out, _ = run_qemu(elf, timeout=300)
+    assert rc == 0, out
+    return out
+
+
 def check_double(out: str) -> dict:
     s = summary(out)
     assert s["samples"] == 10001 and s["mismatches"] == 0 and s["compared"] > 9000, s
@@ -267,11 +273,15 @@ def firmware_builds(work, modules, vectors):
 @pytest.fixture(scope="module")
 def firmware_outputs(firmware_builds):
     """What each firmware image prints under QEMU: (how, program) -> output."""
-    return {
+    out = {
         (how, prog): qemu(build / f"{prog}.elf")
         for how, build in firmware_builds.items()
         for prog in ("example_c", "example_cxx")
     }
+    out["add_subdirectory", "example_board"] = qemu_board(
+        firmware_builds["add_subdirectory"] / "example_board.elf"
+    )
+    return out
 
 
 @pytest.mark.parametrize("how", ["add_subdirectory", "find_package"])
@@ -281,6 +291,26 @@ def test_firmware_consumer_runs_under_qemu_in_c_and_cxx(firmware_builds, firmwar
     for prog in ("example_c", "example_cxx"):
         s = check_float(firmware_outputs[how, prog])
         print(how, prog, s)
+
+
+def test_firmware_snapshots_taken_during_the_sampling_interrupt_are_never_torn(firmware_outputs):
+    """board_main.c: SysTick delivers the 10,001 samples to the estimator while
+    the main loop reads snapshots; each read must be bit for bit the snapshot
+    the same samples gave without an interrupt.  With the seqlock's retry
+    removed from estimator_task_read() this measured 6,552 torn reads of
+    208,819, so a read that is not checked against an interrupt shows."""
+    out = firmware_outputs["add_subdirectory", "example_board"]
+    m = re.search(
+        r"board samples (\d+) reads (\d+) seen (\d+) retries (\d+) differ (\d+) last_status (-?\d+)",
+        out,
+    )
+    assert m, out
+    samples, reads, seen, retries, differ, last = map(int, m.groups())
+    print(m.group(0))
+    assert samples == 10001 and differ == 0 and last == 0
+    # measured: 200,176 reads, every state seen (10,002 with the one before the first
+    # sample), 5,062 reads interrupted and copied again: the retry path ran
+    assert seen >= samples // 2 and retries >= 100 and reads > seen
 
 
 def _target_sizeof(work, module, name) -> int:
@@ -444,6 +474,8 @@ def test_readme_shows_the_example_files_as_they_are():
     text = README.read_text()
     shown = re.findall(r"<!-- (example/[\w.]+) -->\n```c\n(.*?)```\n", text, re.S)
     assert sorted(name for name, _ in shown) == [
+        "example/board.h",
+        "example/board_cortex_m.c",
         "example/estimator_task.c",
         "example/estimator_task.h",
     ]

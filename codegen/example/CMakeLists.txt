@@ -1,7 +1,9 @@
 # A firmware-style consumer of a generated module, in C and in C++: the
 # integration layer estimator_task.c (the estimator in the sampling ISR, a
 # lock-free snapshot for the main loop) and main.c, which checks it on the
-# package's test vectors.  codegen/README.md walks through it.
+# package's test vectors (example_c, example_cxx); on bare metal also
+# example_board, the same layer under a real sampling interrupt (SysTick,
+# board_cortex_m.c).  codegen/README.md walks through it.
 #
 # The module by add_subdirectory (EXAMPLE_MODULE_DIR, the folder written by
 # msd-casadi codegen) or, without it, by find_package(msd) of an installed
@@ -63,4 +65,15 @@ if(CMAKE_SYSTEM_NAME STREQUAL "Generic")
     endforeach()
     target_compile_options(example_cxx PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-fno-exceptions>
                            $<$<COMPILE_LANGUAGE:CXX>:-fno-rtti>)
+
+    # the example with a real sampling interrupt: its own board file (vector
+    # table, reset, FPU, SysTick), the same linker script
+    add_executable(example_board board_main.c board_cortex_m.c estimator_task.c)
+    target_link_libraries(example_board PRIVATE msd::module m)
+    set_target_properties(example_board PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON
+                                                   C_EXTENSIONS OFF SUFFIX ".elf")
+    target_compile_options(example_board PRIVATE ${warnings} ${MSD_FIRMWARE_FLAGS})
+    target_compile_definitions(example_board PRIVATE "EXAMPLE_VECTORS=\"${EXAMPLE_VECTORS}\"")
+    target_link_options(example_board PRIVATE "-T${EXAMPLE_BOARD_DIR}/mps2_an386.ld"
+                        ${MSD_FIRMWARE_LINK_FLAGS})
 endif()

@@ -15,11 +15,7 @@ static volatile int pub_status = MSD_NOT_READY;
 static volatile msd_real pub_theta[MSD_N_PARAMS];
 static volatile msd_real pub_rcond, pub_residual;
 static volatile int64_t pub_samples, pub_dropped, pub_rejected;
-
-int estimator_task_init(msd_real dt, msd_real window)
-{
-    return msd_estimator_init(&est, dt, window);
-}
+static volatile uint32_t retries;   /* reads that had to copy again */
 
 static void publish(int status)
 {
@@ -37,6 +33,16 @@ static void publish(int status)
     pub_dropped = msd_estimator_dropped(&est);
     pub_rejected = msd_estimator_rejected(&est);
     seq = seq + 1u;                 /* even: consistent again */
+}
+
+int estimator_task_init(msd_real dt, msd_real window)
+{
+    int status = msd_estimator_init(&est, dt, window);
+    if (status == MSD_OK) {
+        samples = 0;
+        publish(MSD_NOT_READY);
+    }
+    return status;
 }
 
 int estimator_task_sample(const msd_real y[MSD_N_DOF], const msd_real u[MSD_N_INPUTS])
@@ -74,5 +80,13 @@ void estimator_task_read(estimator_snapshot_t *out)
         out->dropped = pub_dropped;
         out->rejected = pub_rejected;
         after = seq;
+        if ((before & 1u) != 0u || before != after) {
+            retries = retries + 1u;     /* the ISR wrote meanwhile: copy again */
+        }
     } while ((before & 1u) != 0u || before != after);
+}
+
+uint32_t estimator_task_retries(void)
+{
+    return retries;
 }

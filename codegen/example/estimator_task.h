@@ -25,7 +25,8 @@ typedef struct {
     int64_t dropped, rejected;      /* msd_estimator_dropped(), msd_estimator_rejected() */
 } estimator_snapshot_t;
 
-/** Before the sampling interrupt is enabled.  MSD_OK or MSD_BAD_INPUT. */
+/** Before the sampling interrupt is enabled (again: a fresh start, the
+ *  snapshot NOT_READY at sample 0).  MSD_OK or MSD_BAD_INPUT. */
 int estimator_task_init(msd_real dt, msd_real window);
 
 /** From the sampling ISR, once per sample; a NaN in y or u marks a lost
@@ -37,6 +38,9 @@ int estimator_task_skip(int64_t n);
 
 /** From any context the ISR preempts: the latest snapshot. */
 void estimator_task_read(estimator_snapshot_t *out);
+
+/** Reads that copied again because the ISR published meanwhile (a diagnostic). */
+uint32_t estimator_task_retries(void);
 
 #ifdef __cplusplus
 }
