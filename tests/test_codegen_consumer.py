@@ -25,7 +25,14 @@ from pathlib import Path
 import pytest
 from _tools import require, require_tools
 
-from msd_casadi.codegen import M4F_FLAGS, generate, harness_dir, run_qemu, write_vectors
+from msd_casadi.codegen import (
+    M4F_FLAGS,
+    STRICT_FLAGS,
+    generate,
+    harness_dir,
+    run_qemu,
+    write_vectors,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -240,7 +247,7 @@ def test_makefile_fragment_builds_the_module_without_cmake(work, modules, vector
         "CFLAGS := -O2\n"
         "example: $(OBJS)\n\t$(CC) $(OBJS) -o $@ -lm\n"
         "$(MSD_SOURCES:.c=.o): CFLAGS += $(MSD_STRICT_CFLAGS)\n"
-        "%.o: $(EX)/%.c\n\t$(CC) $(CPPFLAGS) $(CFLAGS) -std=c99 -c $< -o $@\n"
+        "%.o: $(EX)/%.c\n\t$(CC) $(CPPFLAGS) $(CFLAGS) $(MSD_CFLAGS) -c $< -o $@\n"
     )
     run(["make", "-j2", "-C", mk, "CC=gcc"])
     check_double(run([mk / "example", vectors, DOUBLE_TOL]).stdout)
@@ -322,7 +329,19 @@ def _target_sizeof(work, module, name) -> int:
         "const char probe[sizeof(msd_estimator_t)] = {1};\n"
     )
     obj = src.with_suffix(".o")
-    run(["arm-none-eabi-gcc", *M4F_FLAGS, "-std=c99", "-I", module.directory, "-c", src, "-o", obj])
+    run(
+        [
+            "arm-none-eabi-gcc",
+            *M4F_FLAGS,
+            *STRICT_FLAGS,
+            "-I",
+            module.directory,
+            "-c",
+            src,
+            "-o",
+            obj,
+        ]
+    )
     m = re.search(
         r"^[0-9a-f]+ ([0-9a-f]+) R probe$", run(["arm-none-eabi-nm", "-S", obj]).stdout, re.M
     )
@@ -367,9 +386,10 @@ def test_readme_lists_the_files_generate_writes(modules):
 def test_installed_package_generates_and_builds_from_another_folder(tmp_path):
     """``pip install .`` (not editable) into a fresh virtual environment: its
     console script writes a module in a folder outside the repository, the
-    module's CMake project builds and installs there, and the package's build
+    module's CMake project builds and installs there, the package's build
     helper compiles its replay program against it, which replays Python bit
-    for bit.  Only the virtual environment's msd_casadi is on the path."""
+    for bit, and the C tests' CMake project (package data) builds and passes
+    its ctests.  Only the virtual environment's msd_casadi is on the path."""
     require_tools("cmake", "gcc", packages="cmake gcc")
     require(_can_build_wheels(), "setuptools < 70.1 and no wheel package", "python3-setuptools")
     src = tmp_path / "src"  # a copy: pip's in-tree build must not write into the repository
@@ -410,6 +430,17 @@ def test_installed_package_generates_and_builds_from_another_folder(tmp_path):
     )
     assert m, p.stdout
     assert int(m.group(3)) == 0 and int(m.group(2)) > 1000 and float(m.group(4)) <= DOUBLE_TOL
+    # the C tests' CMake project, from the installed package data
+    harness = site / "msd_casadi" / "codegen" / "harness"
+    build = configure_and_build(
+        harness,
+        elsewhere / "build_tests",
+        f"-DMSD_MODULE_DIR={elsewhere / 'm'}",
+        f"-DMSD_VECTORS={elsewhere / 'vec.txt'}",
+        "-DMSD_FUZZ_ROUNDS=50",
+    )
+    out = run(["ctest", "--output-on-failure"], cwd=build).stdout
+    assert "100% tests passed, 0 tests failed out of 3" in out, out  # symbols, replay, fuzz
 
 
 def _can_build_wheels() -> bool:

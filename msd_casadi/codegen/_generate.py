@@ -17,6 +17,13 @@
     mutable globals.
 ``<prefix>_controller.h/.c``, ``<prefix>_controller_kernels.c``
     The GPI controller, when the model allows it.
+``CMakeLists.txt``, ``<prefix>Config.cmake.in``, ``<prefix>.mk``
+    Its build: the static library ``<prefix>_module`` (ALIAS
+    ``<prefix>::module``) for ``add_subdirectory``, ``cmake --install`` for
+    ``find_package(<prefix>)``, and the file list and flags for make.
+
+A file of these names that :func:`generate` did not write is never
+overwritten (:class:`msd_casadi.InputError`).
 
 The pipeline has four stages: the kernels (CasADi Functions, and the loop
 forms that replace some of them on large models, :func:`build_kernels`),
