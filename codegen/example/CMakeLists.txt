@@ -16,16 +16,19 @@
 #         -DEXAMPLE_VECTORS=$PWD/vec.txt -DEXAMPLE_TOLERANCE=5e-3
 cmake_minimum_required(VERSION 3.16)
 project(msd_example LANGUAGES C CXX)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+    set(CMAKE_BUILD_TYPE RelWithDebInfo CACHE STRING "Build type (default -O2 -g)" FORCE)
+endif()
 
 set(EXAMPLE_MODULE_DIR "" CACHE PATH "Folder of a generated module (empty: find_package(msd))")
 if(EXAMPLE_MODULE_DIR)
     add_subdirectory("${EXAMPLE_MODULE_DIR}" msd)
 else()
-    find_package(msd 0.1 CONFIG REQUIRED)
+    find_package(msd CONFIG REQUIRED)
 endif()
 message(STATUS "msd module: ${MSD_PRECISION}, description hash ${MSD_DESCRIPTION_HASH}")
 
-set(warnings -Wall -Wextra -Wpedantic -Werror)
+set(warnings -Wall -Wextra -Wpedantic -Werror)    # the example's own (a firmware chooses its own)
 add_executable(example_c main.c estimator_task.c)
 target_link_libraries(example_c PRIVATE msd::module)
 set_target_properties(example_c PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
@@ -45,7 +48,11 @@ if(CMAKE_SYSTEM_NAME STREQUAL "Generic")
     # bare metal (the toolchain file): the board's start-up code and linker
     # script; by default those of msd_casadi's QEMU board (mps2-an386), with
     # newlib's semihosting for stdio and the vector file
-    include("${MSD_HARNESS_DIR}/flags.cmake")   # MSD_FIRMWARE_*: set by the toolchain file
+    if(NOT MSD_HARNESS_DIR)     # set by msd_casadi's toolchain file
+        message(FATAL_ERROR "bare metal: pass -DMSD_HARNESS_DIR=<msd_casadi.codegen.harness_dir()> "
+                            "(its firmware/ start-up and flags.cmake)")
+    endif()
+    include("${MSD_HARNESS_DIR}/flags.cmake")   # MSD_FIRMWARE_FLAGS, MSD_FIRMWARE_LINK_FLAGS
     set(EXAMPLE_BOARD_DIR "${MSD_HARNESS_DIR}/firmware" CACHE PATH
         "Folder of the board's startup.c and mps2_an386.ld")
     set(EXAMPLE_VECTORS "" CACHE FILEPATH "Vector file, read at run time through semihosting")
