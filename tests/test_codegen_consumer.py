@@ -198,6 +198,41 @@ def test_host_consumer_by_add_subdirectory_in_c_and_cxx(work, modules, vectors):
     for prog in ("example_c", "example_cxx"):
         s = check_double(run([build / prog, vectors, DOUBLE_TOL]).stdout)
         print(prog, s)
+    # every header of the module in one C++ translation unit, calling into both APIs
+    cpp = work / "all_headers.cpp"
+    cpp.write_text(
+        '#include "msd_config.h"\n#include "msd_kernels.h"\n#include "msd_estimator.h"\n'
+        '#include "msd_controller.h"\n'
+        "int main()\n{\n    static msd_estimator_t e;\n    static msd_controller_t c;\n"
+        "    msd_real gains[MSD_CTRL_N_GAINS] = {0}, theta[MSD_N_PARAMS] = {0};\n"
+        "    return msd_estimator_init(&e, 1e-4, 0.1) != MSD_OK\n"
+        "        || msd_controller_init(&c, 1e-4, gains, theta) != MSD_OK\n"
+        "        || MSD_DESCRIPTION_HASH_U64 == 0u;\n}\n"
+    )
+    exe = work / "all_headers"
+    lib = build / "msd" / "libmsd_module.a"
+    run(
+        [
+            "g++",
+            "-std=c++11",
+            "-Wall",
+            "-Wextra",
+            "-Wpedantic",
+            "-Werror",
+            "-I",
+            modules["double"].directory,
+            cpp,
+            lib,
+            "-o",
+            exe,
+        ]
+    )
+    run([exe])
+    hash_hex = re.search(
+        r"MSD_DESCRIPTION_HASH_U64 UINT64_C\(0x([0-9a-f]{16})\)",
+        Path(modules["double"].directory, "msd_config.h").read_text(),
+    )
+    assert hash_hex and hash_hex.group(1) == modules["double"].digest
 
 
 def test_host_consumer_by_find_package_in_c_and_cxx(work, modules, vectors):
