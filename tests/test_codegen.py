@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import subprocess
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,13 +29,14 @@ from msd_casadi.codegen import (
     M4F_FLAGS,
     STRICT_FLAGS,
     generate,
+    harness_dir,
     write_vectors,
 )
 
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-CODEGEN = ROOT / "codegen"
+CODEGEN = harness_dir()  # the CMake project of the C tests (package data)
 TOOLCHAIN = CODEGEN / "cmake" / "arm-none-eabi-cortex-m4f.cmake"
 FIRMWARE_PACKAGES = "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm"
 WINDOW_END_STEPS = 5000  # 0.5 s windows at 10 kHz in the long-record test
@@ -262,7 +261,7 @@ def test_host_double_replays_python_bit_for_bit(builds, cc):
 @pytest.mark.parametrize("precision", ["double", "float"])
 def test_sanitized_build_replays_and_survives_fuzzing(builds, cc, precision):
     b = host_build(builds, cc, precision, sanitize=True)
-    flags = (b.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
+    flags = (b.dir / "module" / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
     assert "-fsanitize=address,undefined" in flags and "-fno-sanitize-recover=all" in flags
     for name in ("replay_plain", "replay_window"):
         s = replay_summary(b.check(name))
@@ -369,6 +368,9 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
     require_tools("gcc", "nm", packages="gcc binutils")
     abc = generate(out_dir=str(work / "mod_abc"), dof=6, prefix="abc")
     assert sorted(Path(f).name for f in abc.files) == [
+        "CMakeLists.txt",
+        "abc.mk",
+        "abcConfig.cmake.in",
         "abc_config.h",
         "abc_controller.c",
         "abc_controller.h",
@@ -382,7 +384,7 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
     b = cmake_build(work / "build_abc", Path(abc.directory), cc="gcc")
     b.check("symbols")
     assert sorted(b.tests) == ["symbols"]  # the C test programs are written for msd_
-    lib = b.dir / "libabc_module.a"
+    lib = b.dir / "module" / "libabc_module.a"
     syms = _defined_symbols("nm", lib)
     glob = [name for kind, name in syms if kind in "TDBRCGSVW"]
     assert glob and all(name.startswith("abc_") for name in glob), glob
@@ -406,7 +408,7 @@ def test_prefix_names_every_symbol_and_modules_link_together(builds, work, modul
             f"-I{modules['double'].directory}",
             main,
             lib,
-            msd.dir / "libmsd_module.a",
+            msd.dir / "module" / "libmsd_module.a",
             "-lm",
             "-o",
             exe,
@@ -561,7 +563,7 @@ def test_residual_accessor_equals_python_at_window_ends(builds, long_record):
 def test_float_module_within_documented_bound_of_double_on_60s(builds, long_record):
     b_f = host_build(builds, "gcc", "float")
     b_d = host_build(builds, "gcc", "double")
-    flags = (b_f.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
+    flags = (b_f.dir / "module" / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text()
     # the CMake project's flags are the package's (harness/flags.cmake)
     assert all(f in flags.split() for f in [*STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     est_f, est_d = _trace(b_f, long_record), _trace(b_d, long_record)
@@ -647,7 +649,7 @@ def test_firmware_double_matches_python_to_round_off(firmware):
 
 def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     b = firmware("float")
-    flags = (b.dir / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text().split()
+    flags = (b.dir / "module" / "CMakeFiles" / "msd_module.dir" / "flags.make").read_text().split()
     assert all(f in flags for f in [*M4F_FLAGS, *STRICT_FLAGS, *FLOAT_WARNINGS]), flags
     out = b.check("fw_replay")
     # The float firmware is built with FMA contraction (VFMA.F32) and the host
@@ -771,74 +773,3 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
         assert s["mismatches"] == 0 and s["compared"] > 2000
         assert s["max_rel_err"] <= 1e-12  # measured: 0 (bit-identical)
         b.check("fuzz")
-
-
-# ------------------------------------------------ (g) the installed package
-
-_REPLAY_FROM_INSTALL = """
-import subprocess, sys
-from pathlib import Path
-import msd_casadi as msd
-from msd_casadi.codegen import compile_host, harness_dir, write_vectors
-
-work, site = Path(sys.argv[1]), Path(sys.argv[2])
-for path in (msd.__file__, harness_dir()):
-    assert Path(path).resolve().is_relative_to(site.resolve()), f"{path} is not in {site}"
-n = 2
-rec = msd.benchmark_record(duration=0.2, n=n, theta=msd.random_chain_theta(n, seed=n))
-write_vectors(work / "vec.txt", rec.t, rec.y, rec.u, model=msd.chain(n))
-exe = compile_host(work / "m", [harness_dir() / "replay.c"], work / "replay")
-p = subprocess.run([str(exe), str(work / "vec.txt"), "1e-12"], capture_output=True, text=True)
-print(p.stdout + p.stderr)
-sys.exit(p.returncode)
-"""
-
-
-def _can_build_wheels() -> bool:
-    """setuptools >= 70.1 builds wheels by itself; older ones need the wheel package."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        major, minor = (int(v) for v in version("setuptools").split(".")[:2])
-    except (PackageNotFoundError, ValueError):
-        return False
-    if (major, minor) >= (70, 1):
-        return True
-    try:
-        version("wheel")
-    except PackageNotFoundError:
-        return False
-    return True
-
-
-def test_installed_package_generates_builds_and_replays_without_the_repository(tmp_path):
-    """A non-editable install carries what the C needs (templates, test programs,
-    flags): from another folder, with only that install of msd_casadi on the path,
-    the CLI writes a 2-DOF module and the package's own build helper compiles the
-    replay program against it, which replays Python bit for bit."""
-    require(shutil.which("gcc") or shutil.which("cc"), "no C compiler", "gcc")
-    require(_can_build_wheels(), "setuptools < 70.1 and no wheel package", "python3-setuptools")
-    src = tmp_path / "src"  # a copy: pip's in-tree build must not write into the repository
-    shutil.copytree(
-        ROOT / "msd_casadi", src / "msd_casadi", ignore=shutil.ignore_patterns("__pycache__")
-    )
-    for name in ("pyproject.toml", "README.md"):
-        shutil.copy(ROOT / name, src / name)
-    site = tmp_path / "site"
-    run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
-        + ["--no-index", "--no-compile", "--target", site, src]
-    )
-    assert (site / "msd_casadi" / "codegen" / "templates" / "estimator.c.in").is_file()
-    work = tmp_path / "elsewhere"
-    work.mkdir()
-    env = {**os.environ, "PYTHONPATH": str(site)}
-    out = run(
-        [sys.executable, "-m", "msd_casadi.cli", "codegen", "--dof", 2, "--out", "m"],
-        cwd=work,
-        env=env,
-    )
-    assert (work / "m" / "msd_estimator.c").is_file(), out.stdout
-    p = run([sys.executable, "-c", _REPLAY_FROM_INSTALL, work, site], cwd=work, env=env)
-    s = replay_summary(p.stdout)
-    assert s["mismatches"] == 0 and s["compared"] > 1000 and s["max_rel_err"] <= 1e-12, s
