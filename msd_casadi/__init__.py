@@ -8,7 +8,7 @@ generated C are all evaluated from them.
 Subpackages, in the order of the data flow: :mod:`~msd_casadi.model`,
 :mod:`~msd_casadi.plant`, :mod:`~msd_casadi.identification`,
 :mod:`~msd_casadi.control`, :mod:`~msd_casadi.analysis`,
-:mod:`~msd_casadi.codegen` (imported on demand).
+:mod:`~msd_casadi.monitoring`, :mod:`~msd_casadi.codegen` (imported on demand).
 """
 
 from ._version import __version__

@@ -75,7 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="print nothing on stdout (errors and verdicts still go to stderr)",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for add in (_add_simulate, _add_identify, _add_codegen, _add_sensitivity, _add_demo):
+    for add in (
+        _add_simulate,
+        _add_identify,
+        _add_monitor,
+        _add_codegen,
+        _add_sensitivity,
+        _add_demo,
+    ):
         add(sub, common)
     return p
 
@@ -148,6 +155,50 @@ def _add_simulate(sub, common):
         type=_nonneg(int),
         default=0,
         help="seed of excitation, initial state, noise (and parameters when dof != 6)",
+    )
+    s.add_argument(
+        "--change",
+        action="append",
+        default=[],
+        metavar="NAME:REL[%]@AT[+RAMP]",
+        help="a parameter change during the record, e.g. k3:-5%%@25 (a 5 %% loss of k3 at "
+        "t = 25 s) or c2:0.3@10+2 (+30 %% over 2 s from t = 10 s); repeatable",
+    )
+
+
+def _add_monitor(sub, common):
+    w = sub.add_parser(
+        "monitor",
+        parents=[common],
+        help="identify every window of a record and detect parameter changes",
+    )
+    w.add_argument("data", help="a record, as for identify")
+    _record_options(w)
+    w.add_argument("--window", type=_positive(), required=True, help="estimation window, s")
+    _estimator_options(w)
+    w.add_argument(
+        "--false-alarms",
+        type=_positive(),
+        default=0.01,
+        metavar="PER_HOUR",
+        help="expected false alarms per hour of an unchanged structure (default 0.01); "
+        "the detector's threshold follows from it",
+    )
+    w.add_argument(
+        "--baseline",
+        type=_positive(int),
+        default=40,
+        help="windows that define the healthy state, again after each event (default 40)",
+    )
+    w.add_argument(
+        "--longest",
+        type=_positive(int),
+        default=8,
+        help="longest run of windows the test averages (default 8)",
+    )
+    w.add_argument("--out", default=None, help="write windows and events as JSON ('-': to stdout)")
+    w.add_argument(
+        "--plot", default=None, help="write a figure of the parameter tracks and the events"
     )
 
 
@@ -298,7 +349,7 @@ def main(argv=None) -> int:
     # the report's stream: stdout; stderr under --out - with -v; nowhere with -q
     # or --out - alone (stdout then carries the JSON only)
     args.stdout = sys.stdout
-    to_stdout = getattr(args, "out", None) == "-" and args.command == "identify"
+    to_stdout = getattr(args, "out", None) == "-" and args.command in ("identify", "monitor")
     report, devnull = sys.stdout, None
     if args.quiet or (to_stdout and not args.verbose):
         report = devnull = open(os.devnull, "w")
@@ -309,6 +360,7 @@ def main(argv=None) -> int:
             return {
                 "simulate": cmd_simulate,
                 "identify": cmd_identify,
+                "monitor": cmd_monitor,
                 "codegen": cmd_codegen,
                 "sensitivity": cmd_sensitivity,
                 "demo": cmd_demo,
@@ -333,13 +385,16 @@ def _params_path(csv_path):
 def cmd_simulate(args) -> int:
     from .io import check_outputs, write_csv, write_json
     from .model import chain
-    from .plant import benchmark_record, random_chain_theta
+    from .plant import benchmark_record, parse_change, random_chain_theta, theta_schedule
 
     check_outputs(files=[args.out, _params_path(args.out)])
     n = args.dof
     if args.duration < 8 * args.dt:
         raise InputError(f"--duration {args.duration} s is shorter than 8 samples of {args.dt} s")
+    model = chain(n)
+    changes = [parse_change(text) for text in args.change]
     theta = None if n == 6 else random_chain_theta(n, seed=args.seed)
+    theta_schedule(model, theta if theta is not None else np.ones(model.n_params), changes, [0.0])
     rec = benchmark_record(
         duration=args.duration,
         dt=args.dt,
@@ -348,13 +403,20 @@ def cmd_simulate(args) -> int:
         seed=args.seed,
         n=n,
         theta=theta,
+        changes=changes,
     )
     write_csv(args.out, rec.t, rec.y, rec.u)
-    model = chain(n)
+    extra = {}
+    if changes:
+        extra = {
+            "changes": [dataclasses.asdict(c) for c in changes],
+            "parameters_final": model.split(rec.theta_t[-1]),
+        }
     write_json(
         _params_path(args.out),
         {
             "parameters": model.split(rec.theta),
+            **extra,
             "names": model.names,
             "dt": args.dt,
             "duration": args.duration,
@@ -366,6 +428,76 @@ def cmd_simulate(args) -> int:
         },
     )
     print(f"wrote {args.out} ({rec.t.size} samples, {n} DOF) and {_params_path(args.out)}")
+    return EXIT_OK
+
+
+# -- monitor ----------------------------------------------------------------------
+def cmd_monitor(args) -> int:
+    from .io import check_outputs, load_record, write_json
+    from .monitoring import DetectorSettings, monitor
+
+    to_stdout = args.out == "-"
+    check_outputs(
+        files=[None if to_stdout else args.out, args.plot],
+        inputs=[args.data],
+        figures=[args.plot],
+    )
+    detector = DetectorSettings(
+        false_alarms_per_hour=args.false_alarms, baseline=args.baseline, longest=args.longest
+    )
+    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+    if len(rec.segments) > 1:
+        raise InputError(
+            f"{args.data}: {len(rec.segments) - 1} gap(s) in the time stamps; monitor needs "
+            "one uninterrupted record (split it, or identify the segments)"
+        )
+    if rec.y.shape[1] != rec.u.shape[1]:
+        raise InputError(
+            f"{args.data}: {rec.y.shape[1]} position columns but {rec.u.shape[1]} force "
+            "columns; the chain needs one force per carriage"
+        )
+    duration = rec.dt * (rec.t.size - 1)
+    need = (args.baseline + 2) * args.window
+    if duration < need:
+        raise InputError(
+            f"{args.data}: {duration:.6g} s of record gives {int(duration // args.window)} "
+            f"windows of {args.window:g} s; the detector needs {args.baseline} (--baseline) to "
+            f"learn the healthy state and 2 to test: at least {need:.6g} s"
+        )
+    t0 = time.perf_counter()
+    res = monitor(rec.t, rec.y, rec.u, args.window, settings=_settings(args), detector=detector)
+    elapsed = time.perf_counter() - t0
+    used = sum(w["used"] for w in res.windows)
+    print(
+        f"{rec.y.shape[1]}-DOF chain, {rec.t.size} samples at dt = {rec.dt:.6g} s, "
+        f"{len(res.windows)} windows of {args.window:g} s ({used} used), threshold "
+        f"|T| > {res.threshold:.3g} for {args.false_alarms:g} false alarms per hour, "
+        f"{elapsed:.2f} s"
+    )
+    for ev in res.events:
+        what = ", ".join(f"{k} {100 * v:+.2f} %" for k, v in ev.parameters.items())
+        print(f"event at t = {ev.t_detect:.6g} s (change at ~{ev.t_change:.6g} s): {what}")
+    if not res.events:
+        print("no change detected")
+    if used < args.baseline + 2:
+        print(
+            f"msd-casadi monitor: not_ready (insufficient_excitation): only {used} of "
+            f"{len(res.windows)} windows gave a usable estimate (ready, physical, not "
+            f"rejected); the detector needs {args.baseline + 2}",
+            file=sys.stderr,
+        )
+        return EXIT_NOT_READY
+    if args.plot:
+        from .plots import plot_monitor
+
+        plot_monitor(res, path=args.plot)
+    if args.out:
+        doc = res.as_dict()
+        if to_stdout:
+            args.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+            args.stdout.flush()
+        else:
+            write_json(args.out, doc)
     return EXIT_OK
 
 

@@ -207,3 +207,76 @@ def plot_sensitivity(
         fig.savefig(path, dpi=110)
         plt.close(fig)
     return fig
+
+
+def plot_monitor(result, parameters=None, truth=None, path=None):
+    """Figure of monitored parameter tracks, their bands and the events.
+
+    One panel per parameter: the estimate of every used window, the band
+    +-2 std around the baseline mean (the window-to-window spread the
+    detector learnt; blank while it learns), and vertical lines at each
+    event's estimated change time (dashed) and detection time (solid).
+
+    Parameters
+    ----------
+    result : MonitorResult
+        From :func:`msd_casadi.monitoring.monitor`.
+    parameters : sequence of str, optional
+        Parameters to draw (default: those named by the events, else the
+        first three).
+    truth : tuple (t, theta_t), optional
+        True parameters over time (e.g. ``rec.t, rec.theta_t`` of a
+        simulation with changes), drawn dashed.
+    path : str or os.PathLike, optional
+        Save the figure there (PNG at 120 dpi) and close it.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    names = list(result.names)
+    if parameters is None:
+        parameters = list(dict.fromkeys(k for e in result.events for k in e.parameters))
+        parameters = parameters or names[:3]
+    for p in parameters:
+        if p not in names:
+            raise InputError(f"no parameter {p!r} (the model has {', '.join(names)})")
+    fig, axes = plt.subplots(len(parameters), 1, figsize=(8, 2.6 * len(parameters)), sharex=True)
+    axes = np.atleast_1d(axes)
+    for ax, name in zip(axes, parameters):
+        t, est, sd = result.track(name)
+        mean = _baseline_means(result, name)
+        ax.plot(t, est, ".", ms=3, color="C0", label=f"{name}, window estimates")
+        ax.fill_between(t, mean - 2 * sd, mean + 2 * sd, color="C0", alpha=0.2, label="+-2 std")
+        if truth is not None:
+            tt, th = truth
+            ax.plot(tt, np.asarray(th)[:, names.index(name)], "k--", lw=0.8, label="true")
+        for k, ev in enumerate(result.events):
+            ax.axvline(ev.t_change, color="r", ls="--", lw=0.8, label="change" if k == 0 else None)
+            ax.axvline(ev.t_detect, color="r", lw=1.0, label="detected" if k == 0 else None)
+        ax.set_ylabel(f"{name} [{unit_of(name)}]")
+        ax.legend(fontsize=7, loc="lower left")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time [s]")
+    axes[0].set_title(f"Monitoring: {len(result.events)} event(s)")
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+    return fig
+
+
+def _baseline_means(result, name):
+    """The baseline mean in effect at every window (NaN while learning)."""
+    i = result.names.index(name)
+    out = np.full(len(result.windows), np.nan)
+    for k, w in enumerate(result.windows):
+        if w.get("mean") is not None:
+            out[k] = w["mean"][result.names[i]]
+    return out

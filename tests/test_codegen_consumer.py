@@ -174,8 +174,9 @@ def check_double(out: str) -> dict:
 
 def check_float(out: str) -> dict:
     s = summary(out)
-    # ready from sample ~2235 (readiness floor rcond > 0.048): measured 7,765 compared
-    assert s["samples"] == 10001 and s["compared"] >= 7500, s
+    # reported from sample ~5200 (a first window from rcond > RCOND_REPLACE_FLOOR,
+    # 0.18 in float): measured 4,800 compared
+    assert s["samples"] == 10001 and s["compared"] >= 4500, s
     assert s["max_rel_err"] <= FLOAT_TOL and s["last_status"] == 0, s
     return s
 

@@ -26,6 +26,7 @@ MODULES = [
     "msd_casadi.identification",
     "msd_casadi.control",
     "msd_casadi.analysis",
+    "msd_casadi.monitoring",
     "msd_casadi.codegen",
     "msd_casadi.io",
     "msd_casadi.plots",

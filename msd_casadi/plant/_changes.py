@@ -64,7 +64,19 @@ class Change:
             raise InputError(f"change of {self.parameter}: at and ramp must be >= 0")
 
     def factor(self, t) -> np.ndarray:
-        """The multiplier ``1 + relative * progress(t)`` at times ``t``."""
+        """The multiplier ``1 + relative * progress(t)`` at times ``t``.
+
+        Parameters
+        ----------
+        t : array_like
+            Times, s.
+
+        Returns
+        -------
+        numpy.ndarray
+            The factor at each time (1 before ``at``, ``1 + relative`` after
+            the ramp).
+        """
         t = np.asarray(t, dtype=float)
         if self.ramp > 0:
             progress = np.clip((t - self.at) / self.ramp, 0.0, 1.0)
@@ -84,6 +96,20 @@ def parse_change(text: str) -> Change:
 
     ``k3:-5%@25`` is a 5 % loss of k3 at t = 25 s; ``c2:0.3@10+2`` raises c2
     by 30 % over the two seconds from t = 10 s.
+
+    Parameters
+    ----------
+    text : str
+        The specification.
+
+    Returns
+    -------
+    Change
+
+    Raises
+    ------
+    InputError
+        When the text does not have that form.
 
     Examples
     --------
@@ -108,10 +134,27 @@ def parse_change(text: str) -> Change:
 
 
 def theta_schedule(model, theta, changes, t) -> np.ndarray:
-    """True parameters at every time of ``t``: (len(t), p).
+    """True parameters at every time of ``t``.
 
     Changes of one parameter compound (each multiplies the value the
-    parameter has at that time)."""
+    parameter has at that time).
+
+    Parameters
+    ----------
+    model : Model
+        The model (its parameter names).
+    theta : array_like (p,)
+        Parameters before any change.
+    changes : sequence of Change
+        The schedule.
+    t : array_like (N,)
+        Times, s.
+
+    Returns
+    -------
+    numpy.ndarray (N, p)
+        The parameters in effect at each time.
+    """
     t = np.asarray(t, dtype=float)
     th = np.broadcast_to(np.asarray(theta, dtype=float), (t.size, len(theta))).copy()
     names = list(model.names)
