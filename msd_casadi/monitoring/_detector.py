@@ -136,6 +136,9 @@ class ChangeDetector:
         False-alarm rate, baseline and longest run (defaults).
     skipped : int, default 0
         Count of windows skipped as unusable (updated by :meth:`step`).
+    statistic : float or None
+        Largest ``|T|`` of the last tested window (None before the first
+        test, and for a window not tested).
 
     Examples
     --------
@@ -157,6 +160,7 @@ class ChangeDetector:
     window: float
     settings: DetectorSettings = field(default_factory=DetectorSettings)
     skipped: int = 0
+    statistic: float | None = None
 
     def __post_init__(self):
         self.names = list(self.names)
@@ -213,6 +217,7 @@ class ChangeDetector:
             The event this window declares, if any.
         """
         theta = np.asarray(theta, dtype=float)
+        self.statistic = None
         if not usable or theta.shape != (len(self.names),) or not np.isfinite(theta).all():
             self.skipped += 1
             return None
@@ -227,6 +232,7 @@ class ChangeDetector:
             return None
         self._recent = (self._recent + [w])[-self.settings.longest :]
         stat = self._statistic()
+        self.statistic = float(stat.max())
         crossed = stat.max() > self.threshold
         event = None
         if crossed and self._crossed:

@@ -26,7 +26,8 @@ class MonitorResult:
         non-physical or rejected), ``parameters`` {name: estimate} and
         ``mean`` and ``std`` {name: the baseline's mean and window-to-window
         std in effect at that window, None while a baseline is being
-        learnt}.
+        learnt}, and ``statistic``, the largest ``|T|`` the window's test
+        gave (None when not tested).
     events : list of ChangeEvent
         Detected changes, in time order.
     threshold : float
@@ -140,6 +141,7 @@ def monitor(t, y, u, window, model=None, settings=None, detector=None) -> Monito
                 "parameters": {n: float(v) for n, v in zip(names, w.theta)},
                 "mean": None if base is None else {n: float(m) for n, m in zip(names, base[0])},
                 "std": None if base is None else {n: float(s) for n, s in zip(names, base[1])},
+                "statistic": det.statistic,
             }
         )
         if ev is not None:
