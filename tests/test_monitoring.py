@@ -21,6 +21,7 @@ from msd_casadi.errors import InputError
 from msd_casadi.monitoring import (
     ChangeDetector,
     DetectorSettings,
+    Monitor,
     monitor,
     t_two_sided,
     t_two_sided_inverse,
@@ -166,6 +167,29 @@ def test_an_unchanged_record_gives_no_event(k3_loss):
     quiet = monitor(rec.t[: n + 1], rec.y[: n + 1], rec.u[: n + 1], window=0.5)
     assert quiet.events == []
     assert len(quiet.windows) == 50
+
+
+def test_chunks_give_the_same_simulation_and_the_same_monitoring(k3_loss):
+    # a continuous simulation in two chunks that share their boundary sample
+    # (x0 = the first chunk's state_end) is the one-piece simulation, and a
+    # Monitor fed the two chunks gives monitor()'s windows and events
+    rec, res = k3_loss
+    model, u = msd.chain(6), (lambda tt: msd.multisine(tt, 6, seed=0))
+    x0 = rec.x0
+    a = msd.simulate(model, rec.theta, rec.t[:50_001], u, x0=x0)
+    b = msd.simulate(model, rec.theta, rec.t[50_000:100_001], u, x0=a.state_end)
+    whole = msd.simulate(model, rec.theta, rec.t[:100_001], u, x0=x0)
+    # not bit for bit: each chunk takes dt = t[1] - t[0] from its own times (at t = 5 s
+    # that differs by ~1e-12 relative); measured 7e-12 m over 5 s against ~1e-3 m of
+    # motion; a chunk started from rest instead of state_end is ~1e-3 m off
+    np.testing.assert_allclose(np.vstack([a.x, b.x[1:]]), whole.x, rtol=0, atol=1e-10)
+    mon = Monitor(0.5)
+    k = 200_000  # 20 s: 40 windows
+    assert mon.feed(rec.t[: k + 1], rec.y[: k + 1], rec.u[: k + 1]) == []
+    events = mon.feed(rec.t[k:], rec.y[k:], rec.u[k:])
+    got = mon.result()
+    assert [w["parameters"] for w in got.windows] == [w["parameters"] for w in res.windows]
+    assert [e.as_dict() for e in events] == [e.as_dict() for e in res.events]
 
 
 def test_monitor_cli_writes_windows_and_events(tmp_path, capsys):

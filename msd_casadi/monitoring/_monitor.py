@@ -10,7 +10,7 @@ from ..errors import InputError, is_number
 from ..identification import AlgebraicEstimator, parameter_bounds
 from ._detector import ChangeDetector, ChangeEvent, DetectorSettings
 
-__all__ = ["MonitorResult", "monitor"]
+__all__ = ["Monitor", "MonitorResult", "monitor"]
 
 
 @dataclass
@@ -82,6 +82,103 @@ class MonitorResult:
         return t, est, sd
 
 
+class Monitor:
+    """Window-by-window identification and change detection over a record
+    given in consecutive chunks (a long record, or a live acquisition).
+
+    Each :meth:`feed` identifies the windows of one chunk (the chunk starts
+    a window; a chunk that is not a whole number of windows ends with a
+    short one, which is identified too) and steps the detector with them,
+    in time order; the detector's state carries over from chunk to chunk.
+    Consecutive chunks should share their boundary sample (the last of one
+    is the first of the next), as windows do.
+
+    Parameters
+    ----------
+    window : float
+        Estimation window, s.
+    model : Model, optional
+        Default: the chain of the first chunk's ``y.shape[1]`` carriages.
+    settings : EstimatorSettings or str, optional
+        Estimator settings (default preset).
+    detector : DetectorSettings, optional
+        False-alarm rate, baseline and longest run.
+    """
+
+    def __init__(self, window, model=None, settings=None, detector=None):
+        if not (is_number(window) and window > 0):
+            raise InputError(f"window must be a length in s > 0, got {window!r}")
+        self.window = float(window)
+        self._model, self._settings = model, settings
+        self._detector_settings = detector or DetectorSettings()
+        self._est = self._det = None
+        self.windows: list = []
+        self.events: list = []
+
+    def feed(self, t, y, u) -> list:
+        """Identify the windows of one chunk and test them.
+
+        Parameters
+        ----------
+        t, y, u : array_like
+            The chunk (uniform times in s on the record's clock, positions in
+            m, forces in N).
+
+        Returns
+        -------
+        list of ChangeEvent
+            The events the chunk's windows declared.
+        """
+        t = np.asarray(t, dtype=float)
+        y = np.asarray(y, dtype=float)
+        if self._est is None:
+            self._est = AlgebraicEstimator(self._model, window=self.window, settings=self._settings)
+        est = self._est
+        est.fit(t, y, u, verdict=False, record_every=max(1, y.shape[0]))
+        names = list(est.model.names)
+        if self._det is None:
+            self._det = ChangeDetector(names, window=self.window, settings=self._detector_settings)
+            self._names = names
+            self._lower, self._strict = parameter_bounds(est.model)
+        det, t0, new = self._det, float(t[0]), []
+        for w in est.windows_:
+            theta = w.theta
+            physical = bool(
+                np.isfinite(theta).all()
+                and not np.where(self._strict, theta <= self._lower, theta < self._lower).any()
+            )
+            used = bool(w.ready and physical and not w.rejected)
+            base = det.baseline
+            ev: ChangeEvent | None = det.step(t0 + w.t_start, t0 + w.t_end, theta, usable=used)
+            self.windows.append(
+                {
+                    "t_start": t0 + float(w.t_start),
+                    "t_end": t0 + float(w.t_end),
+                    "used": used,
+                    "parameters": {n: float(v) for n, v in zip(names, theta)},
+                    "mean": None if base is None else dict(zip(names, base[0].tolist())),
+                    "std": None if base is None else dict(zip(names, base[1].tolist())),
+                    "statistic": det.statistic,
+                }
+            )
+            if ev is not None:
+                new.append(ev)
+        self.events += new
+        return new
+
+    def result(self) -> MonitorResult:
+        """Everything fed so far.
+
+        Returns
+        -------
+        MonitorResult
+        """
+        if self._det is None:
+            raise InputError("nothing fed yet: call feed(t, y, u) with a chunk of the record")
+        det = self._det
+        return MonitorResult(self._names, self.windows, self.events, det.threshold, det.settings)
+
+
 def monitor(t, y, u, window, model=None, settings=None, detector=None) -> MonitorResult:
     """Identify every window of a record and detect parameter changes.
 
@@ -116,34 +213,6 @@ def monitor(t, y, u, window, model=None, settings=None, detector=None) -> Monito
     >>> [(e.t_detect, {k: round(v, 3) for k, v in e.parameters.items()}) for e in res.events]
     [(26.0, {'k3': -0.05})]
     """
-    if not (is_number(window) and window > 0):
-        raise InputError(f"window must be a length in s > 0, got {window!r}")
-    est = AlgebraicEstimator(model, window=window, settings=settings)
-    y_arr = np.asarray(y, dtype=float)
-    est.fit(t, y_arr, u, verdict=False, record_every=max(1, y_arr.shape[0]))
-    names = list(est.model.names)
-    lower, strict = parameter_bounds(est.model)
-    det = ChangeDetector(names, window=window, settings=detector or DetectorSettings())
-    windows, events = [], []
-    for w in est.windows_:
-        physical = bool(
-            np.isfinite(w.theta).all()
-            and not np.where(strict, w.theta <= lower, w.theta < lower).any()
-        )
-        used = bool(w.ready and physical and not w.rejected)
-        base = det.baseline
-        ev: ChangeEvent | None = det.step(w.t_start, w.t_end, w.theta, usable=used)
-        windows.append(
-            {
-                "t_start": float(w.t_start),
-                "t_end": float(w.t_end),
-                "used": used,
-                "parameters": {n: float(v) for n, v in zip(names, w.theta)},
-                "mean": None if base is None else {n: float(m) for n, m in zip(names, base[0])},
-                "std": None if base is None else {n: float(s) for n, s in zip(names, base[1])},
-                "statistic": det.statistic,
-            }
-        )
-        if ev is not None:
-            events.append(ev)
-    return MonitorResult(names, windows, events, det.threshold, det.settings)
+    mon = Monitor(window, model=model, settings=settings, detector=detector)
+    mon.feed(t, y, u)
+    return mon.result()

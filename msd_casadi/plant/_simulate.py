@@ -149,6 +149,9 @@ class Record:
         With parameter changes (:class:`~msd_casadi.plant.Change`): the true
         parameters in effect at every sample (``theta`` is then the initial
         set); None when they never change.
+    state_end : numpy.ndarray (2n,) or None
+        Positions and velocities at the last sample (the ``x0`` that
+        continues the simulation from there, e.g. chunk by chunk).
     """
 
     t: np.ndarray
@@ -159,6 +162,7 @@ class Record:
     theta: np.ndarray
     x0: np.ndarray
     theta_t: np.ndarray | None = None
+    state_end: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -284,7 +288,17 @@ def simulate(
     rng = np.random.default_rng(seed)
     y = x + noise_y * rng.standard_normal(x.shape) if noise_y > 0 else x.copy()
     um = u + noise_u * rng.standard_normal(u.shape) if noise_u > 0 else u.copy()
-    return Record(t=t, y=y, u=um, x=x, u_applied=u, theta=th, x0=X[0].copy(), theta_t=theta_t)
+    return Record(
+        t=t,
+        y=y,
+        u=um,
+        x=x,
+        u_applied=u,
+        theta=th,
+        x0=X[0].copy(),
+        theta_t=theta_t,
+        state_end=X[-1].copy(),
+    )
 
 
 def _propagate_schedule(model, schedule, h, x0, u):
