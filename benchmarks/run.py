@@ -528,6 +528,12 @@ def main(argv=None):
     sensitivity_figures(tab, results, quick, log=_log)
     _log("sensitivity done")
 
+    # ---- (j) structural health monitoring: false alarms over an hour, detection ---------------
+    from monitor_bench import monitor_figures
+
+    monitor_figures(tab, results, quick, log=_log)
+    _log("monitoring done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())
