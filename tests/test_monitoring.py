@@ -244,3 +244,36 @@ def test_detector_settings_refuse_nonsense():
     with pytest.raises(InputError, match="window"):
         ChangeDetector(["a"], window=-1.0)
     assert math.isfinite(ChangeDetector(["a"], window=0.5).threshold)
+
+
+def test_forgetting_follows_a_change_and_is_exact_noise_free():
+    # exponential forgetting of the normal equations (issue 13, item 4), T_f = 1 s:
+    # noise-free the estimate stays exact (any weighting of exact equations is);
+    # after a 5 % loss of k3 at t = 2 s it moves to the new value with a memory of
+    # about T_f: measured 62 % of the way 1 s after, 0.17 % off 5 s after
+    rec = msd.benchmark_record(duration=8.0, oversample=1, changes=[Change("k3", -0.05, at=2.0)])
+    est = msd.AlgebraicEstimator(forgetting=1.0).fit(rec.t, rec.y, rec.u, verdict=False)
+    th, t = est.history_["theta"], est.history_["t_theta"]
+    at = lambda s: th[np.searchsorted(t, s)]  # noqa: E731
+    before, after = rec.theta_t[0], rec.theta_t[-1]
+    # measured 4.4e-6 at 1.9 s; the package's noise-free target is 1e-5
+    assert np.max(np.abs(at(1.9) / before - 1)) < 1e-5
+    k3 = est.model.names.index("k3")
+    moved = (before[k3] - at(3.0)[k3]) / (before[k3] - after[k3])
+    assert 0.5 < moved < 0.95  # one time constant: most of the way, not all
+    assert np.max(np.abs(at(7.0) / after - 1)) < 5e-3  # measured 1.7e-3 (5 T_f)
+    # without forgetting the one growing window mixes the two states: 1.5 % off
+    grow = msd.AlgebraicEstimator().fit(rec.t, rec.y, rec.u, verdict=False)
+    assert abs(grow.theta_[k3] / after[k3] - 1) > 0.01
+
+
+def test_forgetting_needs_filters_and_is_not_in_c_yet(tmp_path, capsys):
+    with pytest.raises(InputError, match="needs filters"):
+        msd.EstimatorSettings(forgetting=1.0, filter_rate=0.0)
+    with pytest.raises(InputError, match="not in the generated C"):
+        from msd_casadi.codegen import generate
+
+        generate(dof=2, out_dir=str(tmp_path / "c"), settings=msd.EstimatorSettings(forgetting=1.0))
+    assert not (tmp_path / "c").exists()
+    code = main(["codegen", "--dof", "2", "--out", str(tmp_path / "c2"), "--forgetting", "1"])
+    assert code == 2 and "not in the generated C" in capsys.readouterr().err

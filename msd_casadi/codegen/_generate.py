@@ -218,6 +218,11 @@ def generate(
         modulation=modulation,
         min_rcond=min_rcond,
     )
+    if st.forgetting > 0:
+        raise InputError(
+            f"forgetting = {st.forgetting:g} s is not in the generated C yet: generate with "
+            "windows (forgetting = 0)"
+        )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
     kernels_c = kernel_sources(built.functions, options.prefix, options.precision)

@@ -402,13 +402,19 @@ class Regressors:
         # A + (h w) * sum of row terms: the form the generated C's row loop
         # for large models recognises (codegen RowAccumulate)
         hw = h * row_weight(tau_new, self.weight_power, self.weight_floor)
+        old = [Anz, bv, cv]
+        if self.settings.forgetting > 0:
+            # exponential forgetting: the sums so far fade by exp(-dt / T_f) per
+            # step (dt = h T in seconds); without it the expression is untouched
+            keep = ca.exp(-h * T / self.settings.forgetting)
+            old = [keep * v for v in old]
         kernels["accumulate"] = ca.Function(
             "msd_kernel_accumulate",
             [zc, Anz, bv, cv, xn, un, sidx, h, T],
             [
-                Anz + hw * project_nonzeros(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
-                bv + hw * ca.mtimes(Pn.T, Qn),
-                cv + hw * ca.sumsqr(Qn),
+                old[0] + hw * project_nonzeros(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
+                old[1] + hw * ca.mtimes(Pn.T, Qn),
+                old[2] + hw * ca.sumsqr(Qn),
             ],
             ["z", "A", "b", "c", "x", "u", "s", "h", "T"],
             ["A_next", "b_next", "c_next"],

@@ -62,6 +62,13 @@ class EstimatorSettings:
         Discrete update of the chains.
     min_rcond : float, default 1e-5
         Readiness threshold on the conditioning figure, in (0, 1).
+    forgetting : float, default 0
+        Time constant T_f of exponential forgetting of the normal equations,
+        s (0: none): every step multiplies them by ``exp(-dt / T_f)``, so the
+        estimate follows parameters that change with a memory of about T_f,
+        an alternative to windows for unbounded runs.  Needs filters
+        (``filter_rate > 0``: pure integrators grow without bound); not in
+        the generated C yet.
 
     Raises
     ------
@@ -114,6 +121,14 @@ class EstimatorSettings:
         default=1e-5,
         metadata=_doc("readiness threshold on the conditioning figure, in (0, 1)", "R"),
     )
+    forgetting: float = field(
+        default=0.0,
+        metadata=_doc(
+            "time constant of exponential forgetting of the normal equations, s (0: none; "
+            "needs filters)",
+            "T_F",
+        ),
+    )
 
     def __post_init__(self):
         set_ = object.__setattr__
@@ -126,6 +141,7 @@ class EstimatorSettings:
             ("weight_power", 0.0, False, math.inf, True),
             ("weight_floor", 0.0, True, 1.0, False),
             ("min_rcond", 0.0, True, 1.0, True),
+            ("forgetting", 0.0, False, math.inf, True),
         ):
             v = getattr(self, name)
             ok = is_number(v) and (v > lo if lo_open else v >= lo)
@@ -141,6 +157,11 @@ class EstimatorSettings:
             raise InputError(
                 f"modulation must be 'auto' or {_alternatives(MODULATIONS)}, "
                 f"got {self.modulation!r}"
+            )
+        if self.forgetting > 0 and self.filter_rate == 0:
+            raise InputError(
+                "forgetting needs filters (filter_rate > 0): the chains of pure integrators "
+                "grow without bound in one unending window"
             )
         if self.modulation != "auto" and MODULATIONS[self.modulation].needs_filter:
             if self.filter_rate == 0:
@@ -169,10 +190,13 @@ class EstimatorSettings:
             if self.filter_rate > 0
             else "pure integrators"
         )
-        return (
+        text = (
             f"nu = {self.extra_integrations}, {filt}, weight power {self.weight_power:g}, "
             f"modulation {self.resolved_modulation}, {self.quadrature}"
         )
+        if self.forgetting > 0:
+            text += f", forgetting {self.forgetting:g} s"
+        return text
 
     def key(self) -> str:
         """Stable text key of every field (for caches and content hashes).

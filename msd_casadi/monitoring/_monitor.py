@@ -83,10 +83,9 @@ class MonitorResult:
 
 
 class Monitor:
-    """Window-by-window identification and change detection over a record
-    given in consecutive chunks (a long record, or a live acquisition).
+    """Window-by-window identification and change detection, chunk by chunk.
 
-    Each :meth:`feed` identifies the windows of one chunk (the chunk starts
+    For a long record, or a live acquisition, given in consecutive chunks.  Each :meth:`feed` identifies the windows of one chunk (the chunk starts
     a window; a chunk that is not a whole number of windows ends with a
     short one, which is identified too) and steps the detector with them,
     in time order; the detector's state carries over from chunk to chunk.
