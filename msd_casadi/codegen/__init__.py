@@ -17,6 +17,7 @@ from ._controller import controller_kernels, controller_sizes, reference_segment
 from ._generate import GeneratedModule, generate
 from ._kernels import kernel_sources
 from ._loops import BlockSolve, RowAccumulate, chain_block
+from ._monitor import generate_monitor
 from ._options import CodegenOptions
 from ._vectors import write_controller_vectors, write_vectors
 
@@ -38,6 +39,7 @@ __all__ = [
     "CodegenOptions",
     "GeneratedModule",
     "generate",
+    "generate_monitor",
     "kernel_sources",
     "write_vectors",
     "BlockSolve",

@@ -9,6 +9,7 @@ and the time of the change.
 """
 
 from ._detector import ChangeDetector, ChangeEvent, DetectorSettings
+from ._functions import detector_functions
 from ._monitor import Monitor, MonitorResult, monitor
 from ._student import t_two_sided, t_two_sided_inverse
 
@@ -16,6 +17,7 @@ __all__ = [
     "ChangeDetector",
     "ChangeEvent",
     "DetectorSettings",
+    "detector_functions",
     "Monitor",
     "MonitorResult",
     "monitor",

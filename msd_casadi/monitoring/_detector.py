@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError, is_number
+from ._functions import detector_functions
 from ._student import t_two_sided_inverse
 
 __all__ = ["ChangeDetector", "ChangeEvent", "DetectorSettings"]
@@ -73,6 +74,10 @@ class DetectorSettings:
             v = getattr(self, name)
             if not (is_number(v) and int(v) == v and v >= low):
                 raise InputError(f"{name} must be an integer >= {low}, got {v!r}")
+        if self.longest >= self.baseline:
+            raise InputError(
+                f"longest ({self.longest}) must be shorter than the baseline ({self.baseline})"
+            )
 
 
 @dataclass
@@ -139,6 +144,8 @@ class ChangeDetector:
     statistic : float or None
         Largest ``|T|`` of the last tested window (None before the first
         test, and for a window not tested).
+    statistic2 : float or None
+        Its square, as the Function (and the generated C) computes it.
 
     Examples
     --------
@@ -161,6 +168,7 @@ class ChangeDetector:
     settings: DetectorSettings = field(default_factory=DetectorSettings)
     skipped: int = 0
     statistic: float | None = None
+    statistic2: float | None = None
 
     def __post_init__(self):
         self.names = list(self.names)
@@ -171,11 +179,28 @@ class ChangeDetector:
         self.alpha_window = min(alpha, 0.5)
         p = len(self.names)
         self.threshold = t_two_sided_inverse(self.alpha_window / (p * s.longest), s.baseline - 1)
-        self._base: list[_Window] = []
+        #: the threshold on T^2, as the C compares it
+        self.threshold2 = self.threshold * self.threshold
+        fns = detector_functions(p, s.baseline)
+        self._welford = fns["monitor_welford"]
+        self._t2 = fns["monitor_t2"].map(p)
         self._recent: list[_Window] = []
-        self._mu = self._sd = None
+        self._reset_baseline()
         self._crossed = False
         self._last_before = None  # the last window consistent with the baseline
+
+    def _reset_baseline(self):
+        p = len(self.names)
+        self._mean, self._m2, self._n = np.zeros(p), np.zeros(p), 0
+        self._ready = False
+
+    def _learn(self, w):
+        self._n += 1
+        mean, m2 = self._welford(self._mean, self._m2, float(self._n), w.theta)
+        self._mean, self._m2 = np.asarray(mean).ravel(), np.asarray(m2).ravel()
+        if self._n == self.settings.baseline:
+            self._ready = True
+            self._last_before = w
 
     @property
     def ready(self) -> bool:
@@ -185,7 +210,7 @@ class ChangeDetector:
         -------
         bool
         """
-        return self._mu is not None
+        return self._ready
 
     @property
     def baseline(self):
@@ -196,7 +221,9 @@ class ChangeDetector:
         tuple of numpy.ndarray or None
             ``(mean, std)``, None while the baseline is being learnt.
         """
-        return None if self._mu is None else (self._mu.copy(), self._sd.copy())
+        if not self._ready:
+            return None
+        return self._mean.copy(), np.sqrt(self._m2 / (self.settings.baseline - 1))
 
     def step(self, t_start, t_end, theta, usable=True) -> ChangeEvent | None:
         """Take one window's estimate.
@@ -217,23 +244,19 @@ class ChangeDetector:
             The event this window declares, if any.
         """
         theta = np.asarray(theta, dtype=float)
-        self.statistic = None
+        self.statistic = self.statistic2 = None
         if not usable or theta.shape != (len(self.names),) or not np.isfinite(theta).all():
             self.skipped += 1
             return None
         w = _Window(float(t_start), float(t_end), theta)
-        if self._mu is None:
-            self._base.append(w)
-            if len(self._base) == self.settings.baseline:
-                th = np.array([b.theta for b in self._base])
-                self._mu, self._sd = th.mean(axis=0), th.std(axis=0, ddof=1)
-                self._sd = np.where(self._sd > 0, self._sd, np.finfo(float).tiny)
-                self._last_before = self._base[-1]
+        if not self._ready:
+            self._learn(w)
             return None
         self._recent = (self._recent + [w])[-self.settings.longest :]
         stat = self._statistic()
-        self.statistic = float(stat.max())
-        crossed = stat.max() > self.threshold
+        self.statistic2 = float(stat.max())
+        self.statistic = float(np.sqrt(self.statistic2))
+        crossed = stat.max() > self.threshold2
         event = None
         if crossed and self._crossed:
             event = self._event(stat)
@@ -243,36 +266,40 @@ class ChangeDetector:
         return event
 
     def _statistic(self) -> np.ndarray:
-        """``|T|`` per run length (rows) and parameter (columns)."""
-        B = self.settings.baseline
-        th = np.array([w.theta for w in self._recent])[::-1]  # latest first
-        L = np.arange(1, th.shape[0] + 1)[:, None]
-        means = np.cumsum(th, axis=0) / L
-        return np.abs(means - self._mu) / (self._sd * np.sqrt(1.0 / L + 1.0 / B))
+        """``T^2`` per run length (rows) and parameter (columns), from the
+        Function the C is generated from (the running sums added in the same
+        order as the C)."""
+        total = np.zeros(len(self.names))
+        rows = []
+        for count, w in enumerate(reversed(self._recent), 1):  # latest first
+            total = total + w.theta
+            rows.append(np.asarray(self._t2(total, float(count), self._mean, self._m2)).ravel())
+        return np.array(rows)
 
     def _event(self, stat) -> ChangeEvent:
         latest = self._recent[-1]
         one = stat[0]
-        changed = np.flatnonzero(one > self.threshold)
+        changed = np.flatnonzero(one > self.threshold2)
         if changed.size == 0:  # only the averaged runs cross: the largest run's view
             changed = np.array([int(np.argmax(stat.max(axis=0)))])
-        shift = latest.theta / self._mu - 1.0
+        shift = latest.theta / self._mean - 1.0
         parameters = {self.names[i]: float(shift[i]) for i in changed}
         t_change = self._change_time(changed, latest)
         event = ChangeEvent(
             t_detect=latest.t_end,
             t_change=t_change,
             parameters=parameters,
-            statistic=float(stat.max()),
+            statistic=float(np.sqrt(stat.max())),
             threshold=self.threshold,
         )
-        # learn the new state: the windows after the change are the new baseline
+        # learn the new state: the windows after the change start the new
+        # baseline (fewer than B of them: longest < baseline)
         after = [w for w in self._recent if w.t_start >= t_change]
-        self._base, self._recent = after, []
-        self._mu = self._sd = None
+        self._recent = []
+        self._reset_baseline()
+        for w in after:
+            self._learn(w)
         self._crossed = False
-        if len(self._base) >= self.settings.baseline:  # pragma: no cover - longest < baseline
-            self._base = self._base[-self.settings.baseline :]
         return event
 
     def _change_time(self, changed, latest) -> float:
@@ -281,9 +308,9 @@ class ChangeDetector:
         first = later[0] if later else latest
         if first is latest:
             return first.t_start
-        i = changed[int(np.argmax(np.abs(latest.theta[changed] - self._mu[changed])))]
-        full = latest.theta[i] - self._mu[i]
-        part = first.theta[i] - self._mu[i]
+        i = changed[int(np.argmax(np.abs(latest.theta[changed] - self._mean[changed])))]
+        full = latest.theta[i] - self._mean[i]
+        part = first.theta[i] - self._mean[i]
         share = min(1.0, max(0.0, part / full)) if full != 0 and math.isfinite(part) else 0.0
         # the window's estimate is about (1 - share) before + share after
         return first.t_end - share * (first.t_end - first.t_start)

@@ -251,25 +251,7 @@ def simulate(
     if not (is_number(oversample) and int(oversample) == oversample and oversample >= 1):
         raise InputError(f"oversample must be an integer >= 1, got {oversample!r}")
     r = int(oversample)
-    if callable(u):
-        t_fine = t[0] + np.arange((t.size - 1) * r + 1) * (dt / r)
-        u_fine = as_floats(u(t_fine), "u(t)")
-        if u_fine.size % t_fine.size:
-            raise InputError(
-                f"u(t) returned {u_fine.size} values for {t_fine.size} times: "
-                f"expected ({t_fine.size}, {m})"
-            )
-        u_fine = u_fine.reshape(t_fine.size, -1)
-        u = u_fine[::r]
-    else:
-        if r != 1:
-            raise InputError("oversample > 1 needs the force as a function of time")
-        u = as_floats(u, "u")
-        if u.ndim == 1:
-            u = u[:, None]
-        u_fine = u
-    if u.shape != (t.size, m):
-        raise InputError(f"u has shape {u.shape}, expected {(t.size, m)}")
+    u, u_fine = _forces(u, t, dt, r, m)
     xs = np.zeros(2 * n) if x0 is None else as_floats(x0, "x0").reshape(-1)
     if xs.size != 2 * n:
         raise InputError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
@@ -299,6 +281,31 @@ def simulate(
         theta_t=theta_t,
         state_end=X[-1].copy(),
     )
+
+
+def _forces(u, t, dt, r, m):
+    """The force at the samples and on the internal grid (``r`` steps per
+    sample): a record (N, m), or a function of time evaluated on the grid."""
+    if callable(u):
+        t_fine = t[0] + np.arange((t.size - 1) * r + 1) * (dt / r)
+        u_fine = as_floats(u(t_fine), "u(t)")
+        if u_fine.size % t_fine.size:
+            raise InputError(
+                f"u(t) returned {u_fine.size} values for {t_fine.size} times: "
+                f"expected ({t_fine.size}, {m})"
+            )
+        u_fine = u_fine.reshape(t_fine.size, -1)
+        u = u_fine[::r]
+    else:
+        if r != 1:
+            raise InputError("oversample > 1 needs the force as a function of time")
+        u = as_floats(u, "u")
+        if u.ndim == 1:
+            u = u[:, None]
+        u_fine = u
+    if u.shape != (t.size, m):
+        raise InputError(f"u has shape {u.shape}, expected {(t.size, m)}")
+    return u, u_fine
 
 
 def _propagate_schedule(model, schedule, h, x0, u):
