@@ -267,13 +267,37 @@ def test_forgetting_follows_a_change_and_is_exact_noise_free():
     assert abs(grow.theta_[k3] / after[k3] - 1) > 0.01
 
 
-def test_forgetting_needs_filters_and_is_not_in_c_yet(tmp_path, capsys):
+def test_forgetting_in_double_c_is_python_bit_for_bit(tmp_path, capsys):
+    import subprocess
+
+    from msd_casadi.codegen import compile_host, generate, harness_dir
+
     with pytest.raises(InputError, match="needs filters"):
         msd.EstimatorSettings(forgetting=1.0, filter_rate=0.0)
-    with pytest.raises(InputError, match="not in the generated C"):
-        from msd_casadi.codegen import generate
-
-        generate(dof=2, out_dir=str(tmp_path / "c"), settings=msd.EstimatorSettings(forgetting=1.0))
-    assert not (tmp_path / "c").exists()
-    code = main(["codegen", "--dof", "2", "--out", str(tmp_path / "c2"), "--forgetting", "1"])
-    assert code == 2 and "not in the generated C" in capsys.readouterr().err
+    st = msd.EstimatorSettings(forgetting=0.5)
+    with pytest.raises(InputError, match="float"):
+        generate(dof=6, out_dir=str(tmp_path / "f"), settings=st, precision="float")
+    assert not (tmp_path / "f").exists()
+    code = main(["codegen", "--dof", "2", "--out", str(tmp_path / "f2"), "--forgetting", "1",
+                 "--precision", "float"])  # fmt: skip
+    assert code == 2 and "float" in capsys.readouterr().err
+    # double: the forgetting factor is exp_neg (no libm) inside the accumulate kernel
+    mod = generate(dof=6, out_dir=str(tmp_path / "d"), settings=st)
+    exe = compile_host(mod, [harness_dir() / "stream.c"], tmp_path / "stream")
+    rec = msd.benchmark_record(duration=0.6, noise_y=1e-6, oversample=1)
+    script = tmp_path / "s.bin"
+    np.column_stack([np.zeros(rec.t.size), rec.y, rec.u]).astype("<f8").tofile(script)
+    p = subprocess.run(
+        [str(exe), str(script), "0.0001", "0.0", "1"], capture_output=True, text=True
+    )
+    assert p.returncode == 0, p.stderr
+    lines = [line.split() for line in p.stdout.splitlines() if not line.startswith("rejected")]
+    est = msd.AlgebraicEstimator(dt=1e-4, settings=st)
+    compared = 0
+    for k, (status, _steps, _samples, _dropped, *theta) in enumerate(lines):
+        r = est.update(rec.y[k], rec.u[k])
+        assert int(status) == r.status.code
+        if theta:
+            assert np.array_equal([float.fromhex(v) for v in theta], r.theta)
+            compared += 1
+    assert compared > 5000  # reported from ~32 ms of the 0.6 s

@@ -218,10 +218,10 @@ def generate(
         modulation=modulation,
         min_rcond=min_rcond,
     )
-    if st.forgetting > 0:
+    if st.forgetting > 0 and options.precision == "float":
         raise InputError(
-            f"forgetting = {st.forgetting:g} s is not in the generated C yet: generate with "
-            "windows (forgetting = 0)"
+            f"forgetting = {st.forgetting:g} s needs one unending window, which float modules "
+            "refuse (their sums lose accuracy): generate it in double"
         )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)

@@ -87,7 +87,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..model import Model
-from ._modulation import MODULATIONS
+from ._modulation import MODULATIONS, exp_neg
 from ._normal import project_nonzeros, row_weight, solve_expression
 from ._quadrature import QUADRATURES
 from ._settings import EstimatorSettings, settings_from
@@ -406,7 +406,7 @@ class Regressors:
         if self.settings.forgetting > 0:
             # exponential forgetting: the sums so far fade by exp(-dt / T_f) per
             # step (dt = h T in seconds); without it the expression is untouched
-            keep = ca.exp(-h * T / self.settings.forgetting)
+            keep = exp_neg(h * T / self.settings.forgetting)  # no libm in the C
             old = [keep * v for v in old]
         kernels["accumulate"] = ca.Function(
             "msd_kernel_accumulate",

@@ -67,8 +67,9 @@ class EstimatorSettings:
         s (0: none): every step multiplies them by ``exp(-dt / T_f)``, so the
         estimate follows parameters that change with a memory of about T_f,
         an alternative to windows for unbounded runs.  Needs filters
-        (``filter_rate > 0``: pure integrators grow without bound); not in
-        the generated C yet.
+        (``filter_rate > 0``: pure integrators grow without bound).  In the
+        generated C in double (bit for bit), with window 0; float modules
+        refuse one unending window.
 
     Raises
     ------
