@@ -164,6 +164,13 @@ def _add_simulate(sub, common):
         help="a parameter change during the record, e.g. k3:-5%%@25 (a 5 %% loss of k3 at "
         "t = 25 s) or c2:0.3@10+2 (+30 %% over 2 s from t = 10 s); repeatable",
     )
+    s.add_argument(
+        "--changes",
+        default=None,
+        metavar="FILE",
+        help='a schedule of changes as JSON: [{"parameter": "k3", "relative": -0.05, '
+        '"at": 25, "ramp": 0}, ...] (with --change: both apply)',
+    )
 
 
 def _add_monitor(sub, common):
@@ -387,12 +394,16 @@ def cmd_simulate(args) -> int:
     from .model import chain
     from .plant import benchmark_record, parse_change, random_chain_theta, theta_schedule
 
-    check_outputs(files=[args.out, _params_path(args.out)])
+    check_outputs(
+        files=[args.out, _params_path(args.out)], inputs=[args.changes] if args.changes else ()
+    )
     n = args.dof
     if args.duration < 8 * args.dt:
         raise InputError(f"--duration {args.duration} s is shorter than 8 samples of {args.dt} s")
     model = chain(n)
     changes = [parse_change(text) for text in args.change]
+    if args.changes:
+        changes += _read_changes(args.changes)
     theta = None if n == 6 else random_chain_theta(n, seed=args.seed)
     theta_schedule(model, theta if theta is not None else np.ones(model.n_params), changes, [0.0])
     rec = benchmark_record(
@@ -429,6 +440,32 @@ def cmd_simulate(args) -> int:
     )
     print(f"wrote {args.out} ({rec.t.size} samples, {n} DOF) and {_params_path(args.out)}")
     return EXIT_OK
+
+
+def _read_changes(path):
+    """The schedule file of ``simulate --changes``."""
+    from .plant import Change
+
+    try:
+        with open(path) as fh:
+            items = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read the change schedule {path}: {exc}") from None
+    if not isinstance(items, list):
+        raise InputError(f"{path}: a change schedule is a JSON list of changes")
+    out = []
+    for k, item in enumerate(items):
+        if not isinstance(item, dict) or not {"parameter", "relative", "at"} <= set(item):
+            raise InputError(
+                f"{path}: change {k + 1} needs parameter, relative and at (and may give ramp)"
+            )
+        extra = set(item) - {"parameter", "relative", "at", "ramp"}
+        if extra:
+            raise InputError(f"{path}: change {k + 1} has unknown keys {sorted(extra)}")
+        out.append(
+            Change(str(item["parameter"]), item["relative"], item["at"], item.get("ramp", 0.0))
+        )
+    return out
 
 
 # -- monitor ----------------------------------------------------------------------

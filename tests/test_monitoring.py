@@ -228,6 +228,16 @@ def test_monitor_cli_writes_windows_and_events(tmp_path, capsys):
     assert main([*args[:3], "5", "--baseline", "40", "--out", str(short)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--baseline" in err[0] and not short.exists()
+    # the same change from a schedule file gives the same record
+    sched = tmp_path / "sched.json"
+    sched.write_text(json.dumps([{"parameter": "k2", "relative": 0.1, "at": 10}]))
+    data2 = tmp_path / "d2.csv"
+    base = ["simulate", "--dof", "2", "--duration", "12", "--noise-y", "1e-6"]
+    assert main([*base, "--out", str(data2), "--changes", str(sched)]) == 0
+    assert data2.read_bytes() == data.read_bytes()
+    sched.write_text(json.dumps([{"parameter": "k2", "at": 10}]))
+    assert main([*base, "--out", str(tmp_path / "d3.csv"), "--changes", str(sched)]) == 2
+    assert "needs parameter, relative and at" in capsys.readouterr().err
     # a bad change spec and an unknown parameter: exit 2, one line
     for spec, what in (("k2+10%", "NAME:REL"), ("k9:1%@1", "no such parameter")):
         code = main(["simulate", "--dof", "2", "--out", str(tmp_path / "x.csv"), "--change", spec])
