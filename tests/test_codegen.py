@@ -339,6 +339,33 @@ def test_template_renderer_substitutes_keeps_blocks_and_refuses_unknown_names():
             render_text(bad, {}, {"a": True}, "t")
 
 
+def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work):
+    import casadi as ca
+
+    from msd_casadi.codegen._kernels import in_place, kernel_sources
+
+    z = ca.SX.sym("z", 3)
+    fns = {
+        # each element read before its own write: one array may hold z and z_next
+        "fwd": ca.Function(
+            "fwd", [z], [ca.vertcat(z[0], z[0] + z[1], z[1] * z[2])], ["z"], ["z_next"]
+        ),
+        # z_next[0] = z[1] is written before z[0] is read: in place would read the new z[0]
+        "swap": ca.Function("swap", [z], [ca.vertcat(z[1], z[0], z[2])], ["z"], ["z_next"]),
+    }
+    c = kernel_sources(fns, "msd", "double")
+    assert in_place(c, "msd", "fwd", fns["fwd"], [("z", "z_next")])
+    assert not in_place(c, "msd", "swap", fns["swap"], [("z", "z_next")])
+    # the default 6-DOF module updates its chains and normal equations in place
+    # (one bank each); the loop forms keep two banks
+    sizes = generate(out_dir=work / "banks_default", dof=6).sizes
+    assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 1)
+    sizes = generate(
+        out_dir=work / "banks_loops", dof=6, loop_chains=True, loop_accumulate=True
+    ).sizes
+    assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (2, 2)
+
+
 def test_public_functions_have_numpydoc_sections_and_their_examples_run():
     import doctest
     import inspect

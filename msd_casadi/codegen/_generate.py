@@ -62,13 +62,21 @@ from ..model import Model, chain
 from ..status import Status
 from ._build import compiler_flags
 from ._controller import controller_kernels, controller_sizes
-from ._kernels import kernel_sources
+from ._kernels import in_place, kernel_sources
 from ._layout import template_values
 from ._loops import BlockSolve, RowAccumulate, chain_loop_c
 from ._options import CodegenOptions
 from ._render import render
 
-__all__ = ["generate", "GeneratedModule", "Kernels", "build_kernels", "describe", "render_files"]
+__all__ = [
+    "generate",
+    "GeneratedModule",
+    "Kernels",
+    "build_kernels",
+    "choose_banks",
+    "describe",
+    "render_files",
+]
 
 #: kernels declared by the fixed part of <prefix>_kernels.h
 _CORE_KERNELS = ("init", "start", "rebuild_chain", "advance", "integrand", "accumulate", "solve")
@@ -129,6 +137,10 @@ class Kernels:
         The row loop of the normal equations, if used.
     solve : BlockSolve or None
         The block loops of the solve, if used.
+    z_banks, a_banks : int
+        Banks of the chains ``z`` and of the normal equations ``A, b, c`` in
+        the estimator's struct: 1 when every kernel that updates them was
+        checked to do so in place (:func:`choose_banks`), else 2.
     """
 
     reg: object
@@ -138,6 +150,29 @@ class Kernels:
     chain_loop: str = ""
     accumulate: RowAccumulate | None = None
     solve: BlockSolve | None = None
+    z_banks: int = 2
+    a_banks: int = 2
+
+
+def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
+    """Set ``built.z_banks`` and ``built.a_banks`` to 1 where the kernels may
+    update their state in place (:func:`~msd_casadi.codegen._kernels.in_place`
+    on their C): the unrolled chain update (``advance``, and ``start``) for
+    ``z``, the unrolled ``accumulate`` for ``A``, ``b``, ``c``.  The loop forms
+    read and write through buffers and partial sums: they keep two banks.
+    One bank halves that part of the state and changes no operation.
+    """
+    fns = built.functions
+
+    def ok(name, pairs):
+        return name in fns and in_place(kernels_c, prefix, name, fns[name], pairs)
+
+    z_pair = [("z", "z_next")]
+    z_ok = not built.loop_chains and ok("advance", z_pair)
+    z_ok = z_ok and ("start" not in fns or ok("start", z_pair))
+    built.z_banks = 1 if z_ok else 2
+    a_pairs = [("A", "A_next"), ("b", "b_next"), ("c", "c_next")]
+    built.a_banks = 1 if built.accumulate is None and ok("accumulate", a_pairs) else 2
 
 
 def generate(
@@ -221,6 +256,7 @@ def generate(
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
     kernels_c = kernel_sources(built.functions, options.prefix, options.precision)
+    choose_banks(built, kernels_c, options.prefix)
     ctrl_c = (
         kernel_sources(built.controller, options.prefix, options.precision)
         if built.controller
@@ -243,7 +279,7 @@ def generate(
         precision=options.precision,
         files=written,
         digest=digest,
-        sizes=_sizes(model, reg, options),
+        sizes=_sizes(model, built, options),
         functions={**built.functions, **built.controller},
     )
 
@@ -413,6 +449,7 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"chain_block={o.chain_block}",
             f"loop_solve={built.solve is not None}",
             f"acc_rows={o.acc_rows}",
+            f"banks={built.z_banks},{built.a_banks}",
             f"controller={bool(built.controller)}",
             f"integrals={o.integrals}",
             ctrl_c,
@@ -423,7 +460,8 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
     )
 
 
-def _sizes(model, reg, options) -> dict:
+def _sizes(model, built, options) -> dict:
+    reg = built.reg
     return dict(
         N_DOF=model.n,
         N_INPUTS=model.n_inputs,
@@ -434,6 +472,8 @@ def _sizes(model, reg, options) -> dict:
         N_HIST=reg.depth,
         N_A=reg.A_sparsity.nnz(),
         N_START=reg.n_start,
+        Z_BANKS=built.z_banks,
+        A_BANKS=built.a_banks,
         SOLVE_EVERY=options.solve_every,
         FILTER_RATE=repr(reg.filter_rate),
         WEIGHT_POWER=repr(reg.weight_power),
@@ -482,7 +522,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         min_rcond=repr(settings.min_rcond),
         lit="f" if options.precision == "float" else "",
         **_safety_values(model, options),
-        **_sizes(model, built.reg, options),
+        **_sizes(model, built, options),
         **(controller_sizes(model, options.integrals) if built.controller else {}),
         **template_values(p),
         status_codes=status_codes(options.upper),

@@ -8,7 +8,7 @@ import tempfile
 
 import casadi as ca
 
-__all__ = ["kernel_sources"]
+__all__ = ["kernel_sources", "in_place"]
 
 
 def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
@@ -132,3 +132,59 @@ def _float_literals(body: str) -> str:
         return (m.group(1) if float(m.group(1)) < 3.4e38 else "3.40282347e+38") + "f"
 
     return _FLOAT_LIT.sub(fix, body)
+
+
+def in_place(kernels_c: str, prefix: str, name: str, fn, pairs) -> bool:
+    """Whether kernel ``name`` of ``kernels_c`` may write outputs over inputs.
+
+    For each ``(input, output)`` pair of names the two must have the same
+    number of nonzeros, and the kernel's C must read every element ``j`` of the
+    input (``arg[i][j]``) only before it first writes element ``j`` of the
+    output (``res[o][j]=``), reads within a statement counting as before its
+    write: then passing one array as both gives the same results, operation
+    for operation.  Any other use of that input or output (a pointer passed on,
+    a computed index) answers no.
+
+    Parameters
+    ----------
+    kernels_c : str
+        The kernels' C (:func:`kernel_sources`).
+    prefix : str
+        Prefix of the C symbols.
+    name : str
+        The kernel (``<prefix>_kernel_<name>``).
+    fn : casadi.Function
+        Its Function (the names and sizes of its inputs and outputs).
+    pairs : iterable of (str, str)
+        Input and output names to share one array.
+
+    Returns
+    -------
+    bool
+        True if every pair may share its array.
+    """
+    m = re.search(
+        rf"\nvoid {prefix}_kernel_{name}\(const {prefix}_real \*\*arg, {prefix}_real \*\*res\) "
+        r"\{\n(.*?)\n\}\n",
+        kernels_c,
+        re.S,
+    )
+    if m is None:
+        return False
+    statements = m.group(1).split(";")
+    for in_name, out_name in pairs:
+        i, o = fn.name_in().index(in_name), fn.name_out().index(out_name)
+        if fn.nnz_in(i) != fn.nnz_out(o):
+            return False
+        read_use = re.compile(rf"\barg\[{i}\](\[(\d+)\])?")
+        write_use = re.compile(rf"\bres\[{o}\](\[(\d+)\](=(?!=))?)?")
+        written = set()
+        for st in statements:
+            for r in read_use.finditer(st):
+                if r.group(2) is None or int(r.group(2)) in written:
+                    return False
+            for w in write_use.finditer(st):
+                if w.group(3) is None:  # not a plain store res[o][j]=...
+                    return False
+                written.add(int(w.group(2)))
+    return True

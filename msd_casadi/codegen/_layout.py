@@ -1,8 +1,11 @@
 """Where the estimator wrapper keeps what its kernels read and write.
 
-``<prefix>_estimator_t`` (``templates/estimator.h.in``) holds two banks of
-the integral chains ``z`` (current: ``e->zbank``) and of the normal
-equations ``A``, ``b``, ``c`` (current: ``e->bank``), and a ring of integrand
+``<prefix>_estimator_t`` (``templates/estimator.h.in``) holds the integral
+chains ``z`` (current bank: ``e->zbank``) and the normal equations ``A``,
+``b``, ``c`` (current bank: ``e->bank``), each in ``<P>_Z_BANKS`` /
+``<P>_A_BANKS`` banks: one when the kernel that updates them was checked to
+do so in place (:func:`~msd_casadi.codegen._kernels.in_place`; the bank index
+is then always 0), two otherwise (the loop forms), and a ring of integrand
 samples ``hist`` (the latest at ``e->ring``; ``<prefix>_slot(e, k)`` is the
 slot ``k`` samples back).  The wrapper (``templates/estimator.c.in``) and the
 loop forms (:mod:`._loops`) pass these to the kernels through the C
@@ -33,7 +36,8 @@ ARGS = {
     "T": "&e->T",  # window length (s; 1 for a single window)
 }
 
-#: kernel outputs by name: the state after the new sample
+#: kernel outputs by name: the state after the new sample, with two banks
+#: (the loop forms of :mod:`._loops` always have two)
 RESULTS = {
     "z_next": "e->z[1 - e->zbank]",
     "f_next": "e->hist[next]",
@@ -49,10 +53,12 @@ def integrand(prefix: str, back: str) -> str:
 
 
 def template_values(prefix: str) -> dict:
-    """The table as values of ``templates/estimator.c.in``."""
+    """The table as values of ``templates/estimator.c.in`` (any number of banks)."""
+    P = prefix.upper()
     return {
         **ARGS,
         **RESULTS,
+        "z_next": f"e->z[{P}_Z_BANKS - 1 - e->zbank]",
         "f_k": integrand(prefix, "k"),
         "f_3_minus_k": integrand(prefix, "3 - k"),
     }
