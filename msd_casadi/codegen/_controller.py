@@ -1,7 +1,9 @@
 """The GPI controller as static-memory C (``<prefix>_controller.h/.c``).
 
-Kernels: ``msd_gpi_step`` and ``msd_gpi_transfer`` of
-:mod:`msd_casadi.control`, and one rest-to-rest reference segment whose
+Kernels: ``msd_gpi_core`` and ``msd_gpi_shift`` of :mod:`msd_casadi.control`
+(the step and the bumpless transfer of ``msd_gpi_step`` and
+``msd_gpi_transfer`` without their per-input finiteness tests, which the
+wrapper makes with one loop), and one rest-to-rest reference segment whose
 polynomial is :data:`msd_casadi.plant.PSI` (the same coefficients the
 Python reference evaluates).  The wrapper keeps the controller state, the
 parameters, the gains and up to ``MAX_SEGMENTS`` reference segments per
@@ -13,7 +15,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..control import gpi_function, gpi_transfer_function
+from ..control import gpi_core_function, gpi_function, gpi_shift_function
 from ..plant import PSI
 
 MAX_SEGMENTS = 8
@@ -69,8 +71,9 @@ def controller_kernels(model, integrals: int = 1) -> dict:
     Returns
     -------
     dict
-        ``gpi_step``, ``gpi_transfer`` (:func:`msd_casadi.control.gpi_function`,
-        :func:`msd_casadi.control.gpi_transfer_function`) and ``ref_segment``
+        ``gpi_core``, ``gpi_shift`` (:func:`msd_casadi.control.gpi_core_function`,
+        :func:`msd_casadi.control.gpi_shift_function`; the transfer is two
+        core steps and the shift) and ``ref_segment``
         (:func:`reference_segment_function`), as CasADi Functions.
 
     Raises
@@ -79,8 +82,8 @@ def controller_kernels(model, integrals: int = 1) -> dict:
         The model's positions are not flat outputs.
     """
     return {
-        "gpi_step": gpi_function(model, integrals),
-        "gpi_transfer": gpi_transfer_function(model, integrals),
+        "gpi_core": gpi_core_function(model, integrals),
+        "gpi_shift": gpi_shift_function(model, integrals),
         "ref_segment": reference_segment_function(),
     }
 

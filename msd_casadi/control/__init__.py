@@ -12,7 +12,13 @@ from ._closedloop import (
 from ._common import MAX_POLE_DT
 from ._flatness import Flatness, FlatnessController, flat_function
 from ._gains import Gains, closed_loop_poles, flat_gains, gpi_gains, hurwitz_gains
-from ._gpi import GPIController, gpi_function, gpi_transfer_function
+from ._gpi import (
+    GPIController,
+    gpi_core_function,
+    gpi_function,
+    gpi_shift_function,
+    gpi_transfer_function,
+)
 
 __all__ = [
     "ClosedLoopResult",
@@ -31,6 +37,8 @@ __all__ = [
     "gpi_gains",
     "hurwitz_gains",
     "GPIController",
+    "gpi_core_function",
     "gpi_function",
+    "gpi_shift_function",
     "gpi_transfer_function",
 ]

@@ -78,7 +78,13 @@ from ..model import Model
 from ._common import _FN_CACHE, _check_flat, _check_theta, _finite, _ref, _vector
 from ._gains import Gains, _check_gains, _integrals
 
-__all__ = ["GPIController", "gpi_function", "gpi_transfer_function"]
+__all__ = [
+    "GPIController",
+    "gpi_core_function",
+    "gpi_function",
+    "gpi_shift_function",
+    "gpi_transfer_function",
+]
 
 
 def _layout(n, m, q):
@@ -147,6 +153,67 @@ def gpi_function(model: Model, integrals: int = 1) -> ca.Function:
     fn = _FN_CACHE.get(key)
     if fn is not None:
         return fn
+    ins, (u, xi_next, v_hat, e) = _gpi_step(model, q)
+    ok = _finite(*ins[:7], ca.vec(ins[7]), ins[8])
+    m = model.n_inputs
+    fn = ca.Function(
+        "msd_gpi_step",
+        ins,
+        [ca.if_else(ok, u, ca.DM.nan(m)), ca.if_else(ok, xi_next, ins[0]), v_hat, e, ok],
+        ["xi", "y", "r", "dr", "ddr", "u_ext", "theta", "k", "h"],
+        ["u", "xi_next", "v_hat", "e", "status"],
+    )
+    _FN_CACHE[key] = fn
+    return fn
+
+
+def gpi_core_function(model: Model, integrals: int = 1) -> ca.Function:
+    """The GPI step without its input check, for the generated C.
+
+    ``msd_gpi_core(xi, y, r, dr, ddr, u_ext, theta, k, h) -> u, xi_next``:
+    the expressions of :func:`gpi_function`'s ``u`` and ``xi_next`` where its
+    ``status`` is 1 (the same operations, so the same bits).  The C wrapper
+    checks the inputs' finiteness itself (a loop instead of one comparison
+    per input in the kernel) and refuses the step when one is not.
+
+    Parameters
+    ----------
+    model : Model
+        Any topology with a square, invertible ``B``.
+    integrals : int, default 1
+        ``q``, the number of integrals of the tracking error.
+
+    Returns
+    -------
+    casadi.Function
+        ``msd_gpi_core``, built once per model structure and ``q``.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.control import gpi_core_function
+    >>> print(gpi_core_function(msd.chain(1)))
+    msd_gpi_core:(xi[7],y,r,dr,ddr,u_ext,theta[3],k[3],h)->(u,xi_next[7]) SXFunction
+    """
+    q = _integrals(integrals)
+    key = ("gpi_core", q, model.key())
+    fn = _FN_CACHE.get(key)
+    if fn is None:
+        ins, (u, xi_next, _, _) = _gpi_step(model, q)
+        fn = ca.Function(
+            "msd_gpi_core",
+            ins,
+            [u, xi_next],
+            ["xi", "y", "r", "dr", "ddr", "u_ext", "theta", "k", "h"],
+            ["u", "xi_next"],
+        )
+        _FN_CACHE[key] = fn
+    return fn
+
+
+def _gpi_step(model: Model, q: int):
+    """Inputs ``[xi, y, r, dr, ddr, u_ext, theta, k, h]`` and the step's
+    ``(u, xi_next, v_hat, e)`` before the input check (:func:`gpi_function`)."""
     Binv = ca.DM(_check_flat(model))
     B = ca.DM(model.B)
     n, m, th = model.n, model.n_inputs, model.theta
@@ -161,7 +228,6 @@ def gpi_function(model: Model, integrals: int = 1) -> ca.Function:
     u_ext = ca.SX.sym("u_ext", m)
     k = ca.SX.sym("k", q + 2, n)
     h = ca.SX.sym("h")
-    ok = _finite(xi, y, r, dr, ddr, u_ext, th, ca.vec(k), h)
 
     e = y - r
     y0 = ca.if_else(started, y_init, y)
@@ -177,15 +243,7 @@ def gpi_function(model: Model, integrals: int = 1) -> ca.Function:
         w = w - kr[q - 1 - j] * Se_n[j]
     u = ca.mtimes(Binv, ca.mtimes(M, w) + ca.mtimes(C, v_hat) + ca.mtimes(K, y)) + u_ext
     xi_next = ca.vertcat(Su + h * u, Sy_n, *Se_n, y, e, y0, 1)
-    fn = ca.Function(
-        "msd_gpi_step",
-        [xi, y, r, dr, ddr, u_ext, th, k, h],
-        [ca.if_else(ok, u, ca.DM.nan(m)), ca.if_else(ok, xi_next, xi), v_hat, e, ok],
-        ["xi", "y", "r", "dr", "ddr", "u_ext", "theta", "k", "h"],
-        ["u", "xi_next", "v_hat", "e", "status"],
-    )
-    _FN_CACHE[key] = fn
-    return fn
+    return [xi, y, r, dr, ddr, u_ext, th, k, h], (u, xi_next, v_hat, e)
 
 
 def gpi_transfer_function(model: Model, integrals: int = 1) -> ca.Function:
@@ -237,11 +295,7 @@ def gpi_transfer_function(model: Model, integrals: int = 1) -> ca.Function:
     h = ca.SX.sym("h")
     u_old, _, _, _, ok_old = step(xi, y, r, dr, ddr, u_ext, th_old, k, h)
     u_new, _, _, _, ok_new = step(xi, y, r, dr, ddr, u_ext, th_new, k, h)
-    M_new = ca.substitute(model.M, model.theta, th_new)
-    du = u_new - u_old
-    shift = ca.solve(M_new, ca.mtimes(ca.DM(model.B), du)) / k[0, :].T
-    inner = L["Se"][-1]
-    xi_new = ca.vertcat(xi[: inner.start], xi[inner] + shift, xi[inner.stop :])
+    xi_new, du, shift = _shift(model, q, xi, u_old, u_new, th_new, k)
     ok = ok_old * ok_new * _finite(shift)
     fn = ca.Function(
         "msd_gpi_transfer",
@@ -252,6 +306,67 @@ def gpi_transfer_function(model: Model, integrals: int = 1) -> ca.Function:
     )
     _FN_CACHE[key] = fn
     return fn
+
+
+def gpi_shift_function(model: Model, integrals: int = 1) -> ca.Function:
+    """The state shift of the bumpless transfer, for the generated C.
+
+    ``msd_gpi_shift(xi, u_old, u_new, theta_new, k) -> xi_new, status``: the
+    expressions of :func:`gpi_transfer_function` after its two steps, with the
+    forces of the old and new parameters as inputs (the C computes them with
+    :func:`gpi_core_function`); ``status`` is 1 when the shift is finite.  With
+    finite inputs, ``xi_new`` equals the transfer's, bit for bit.
+
+    Parameters
+    ----------
+    model : Model
+        Any topology with a square, invertible ``B``.
+    integrals : int, default 1
+        ``q``, the number of integrals of the tracking error.
+
+    Returns
+    -------
+    casadi.Function
+        ``msd_gpi_shift``, built once per model structure and ``q``.
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.control import gpi_shift_function
+    >>> print(gpi_shift_function(msd.chain(1)))
+    msd_gpi_shift:(xi[7],u_old,u_new,theta_new[3],k[3])->(xi_new[7],status) SXFunction
+    """
+    q = _integrals(integrals)
+    key = ("gpi_shift", q, model.key())
+    fn = _FN_CACHE.get(key)
+    if fn is None:
+        _check_flat(model)
+        n, m, p = model.n, model.n_inputs, model.n_params
+        xi = ca.SX.sym("xi", _layout(n, m, q)["size"])
+        u_old, u_new = ca.SX.sym("u_old", m), ca.SX.sym("u_new", m)
+        th_new, k = ca.SX.sym("theta_new", p), ca.SX.sym("k", q + 2, n)
+        xi_new, _, shift = _shift(model, q, xi, u_old, u_new, th_new, k)
+        fn = ca.Function(
+            "msd_gpi_shift",
+            [xi, u_old, u_new, th_new, k],
+            [xi_new, _finite(shift)],
+            ["xi", "u_old", "u_new", "theta_new", "k"],
+            ["xi_new", "status"],
+        )
+        _FN_CACHE[key] = fn
+    return fn
+
+
+def _shift(model, q, xi, u_old, u_new, th_new, k):
+    """``xi`` with its innermost error integral shifted so that ``th_new``
+    gives ``u_old`` (see :func:`gpi_transfer_function`); also ``du`` and the shift."""
+    L = _layout(model.n, model.n_inputs, q)
+    M_new = ca.substitute(model.M, model.theta, th_new)
+    du = u_new - u_old
+    shift = ca.solve(M_new, ca.mtimes(ca.DM(model.B), du)) / k[0, :].T
+    inner = L["Se"][-1]
+    xi_new = ca.vertcat(xi[: inner.start], xi[inner] + shift, xi[inner.stop :])
+    return xi_new, du, shift
 
 
 class GPIController:
