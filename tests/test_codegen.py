@@ -357,13 +357,14 @@ def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work)
     assert in_place(c, "msd", "fwd", fns["fwd"], [("z", "z_next")])
     assert not in_place(c, "msd", "swap", fns["swap"], [("z", "z_next")])
     # the default 6-DOF module updates its chains and normal equations in place
-    # (one bank each); the loop forms keep two banks
+    # (one bank each), the chain loop's blocks too; the row loop of the normal
+    # equations carries partial sums and keeps two banks
     sizes = generate(out_dir=work / "banks_default", dof=6).sizes
     assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 1)
     sizes = generate(
         out_dir=work / "banks_loops", dof=6, loop_chains=True, loop_accumulate=True
     ).sizes
-    assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (2, 2)
+    assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 2)
 
 
 def test_public_functions_have_numpydoc_sections_and_their_examples_run():

@@ -157,9 +157,9 @@ class Kernels:
 def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
     """Set ``built.z_banks`` and ``built.a_banks`` to 1 where the kernels may
     update their state in place (:func:`~msd_casadi.codegen._kernels.in_place`
-    on their C): the unrolled chain update (``advance``, and ``start``) for
-    ``z``, the unrolled ``accumulate`` for ``A``, ``b``, ``c``.  The loop forms
-    read and write through buffers and partial sums: they keep two banks.
+    on their C): the chain update (``advance`` or the chain loop's block
+    kernels, and ``start``) for ``z``, the unrolled ``accumulate`` for ``A``,
+    ``b``, ``c`` (its row loop carries partial sums: two banks).
     One bank halves that part of the state and changes no operation.
     """
     fns = built.functions
@@ -168,7 +168,10 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
         return name in fns and in_place(kernels_c, prefix, name, fns[name], pairs)
 
     z_pair = [("z", "z_next")]
-    z_ok = not built.loop_chains and ok("advance", z_pair)
+    if built.loop_chains:  # blocks of consecutive chains: each block in place
+        z_ok = all(ok(k, z_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    else:
+        z_ok = ok("advance", z_pair)
     z_ok = z_ok and ("start" not in fns or ok("start", z_pair))
     built.z_banks = 1 if z_ok else 2
     a_pairs = [("A", "A_next"), ("b", "b_next"), ("c", "c_next")]

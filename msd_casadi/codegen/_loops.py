@@ -600,7 +600,7 @@ def chain_loop_c(
             advance_args="\n".join(advance_args),
             strides="\n".join(f"            arg[{j}] += {B * s};" for j, s in step.items()),
             block_stride=B * levels,
-            z_next=RESULTS["z_next"],
+            z_next=f"e->z[{P}_Z_BANKS - 1 - e->zbank]",  # in place when checked
             f_next=RESULTS["f_next"],
         ),
         dict(remainder=rem),
