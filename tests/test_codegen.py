@@ -724,17 +724,28 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     # FMA); now 2,942, max 3,960 (the 1 s window's end at the last sample): +83 for
     # the plausibility check of every new estimate, +40 for the 64-bit counters, and
     # the subnormal flush, which also replaced the finiteness check of the inputs (one
-    # pass on the bit patterns: +59; the first version, compares on the values, +143)
+    # pass on the bit patterns: +59; the first version, compares on the values, +143);
+    # issue 14 item 4: 2,962, max 4,120 (the wrapper compiled -Os: +14; +6 for the
+    # window helpers and the solve kept out of update()).  3,000 is item 4's budget.
     assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
+    ctrl = int(fig["controller_flash"])
     print(
         f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
-        f"({fig['stack_path']}), calls {fig['calls']}"
+        f"({fig['stack_path']}), controller {ctrl} B, calls {fig['calls']}"
     )
     assert fig["stack_method"] == "callgraph"
-    assert flash <= 16 * 1024  # measured: 14.3 KiB
-    assert state + stack <= 4 * 1024  # measured: 2,636 + 544 = 3,180 B
+    # Issue 14 item 4 (measured 2026-12-17, arm-none-eabi-gcc 12.2.1): flash 15,520 B
+    # (was 15,868; the target, 8 KiB, is not met: codegen/README.md "Size"), state
+    # 2,128 B (was 2,720: chains and normal equations in place; target 1.5 KiB not
+    # met), stack 512 B (was 600; the target, 0.5 KiB), controller 4,344 B (was
+    # 30,576; the target, 8 KiB).  The flash and state bounds are 2 % above the
+    # measured figures: a regression, not a toolchain's noise, crosses them.
+    assert flash <= 15_840
+    assert state <= 2_176
+    assert stack <= 512
+    assert ctrl <= 8 * 1024
     assert "__aeabi_d" not in fig["calls"]  # no software double in the float module
 
 

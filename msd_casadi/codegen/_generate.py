@@ -453,6 +453,7 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"loop_solve={built.solve is not None}",
             f"acc_rows={o.acc_rows}",
             f"banks={built.z_banks},{built.a_banks}",
+            f"size_wrapper={o.size_wrapper}",
             f"controller={bool(built.controller)}",
             f"integrals={o.integrals}",
             ctrl_c,
@@ -545,6 +546,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         loop_solve=built.solve is not None,
         controller=bool(built.controller),
         float=options.precision == "float",
+        size_wrapper=options.size_wrapper,
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:

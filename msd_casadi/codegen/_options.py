@@ -77,6 +77,12 @@ class CodegenOptions:
         (square, invertible B); default: write it when they are.
     integrals : int
         Integrals of the tracking error in the controller (>= 1).
+    size_wrapper : bool
+        Compile ``<prefix>_estimator.c`` (the wrapper, not the kernels) for
+        size with gcc (``#pragma GCC optimize("Os")`` in the file; other
+        compilers use the build's flags).  On the Cortex-M4F, 6-DOF float:
+        352 B less flash and 8 B less stack, about 20 instructions more per
+        update (``codegen/README.md``, "Size").
 
     Examples
     --------
@@ -99,6 +105,7 @@ class CodegenOptions:
     loop_solve: bool | None = None
     controller: bool | None = None
     integrals: int = 1
+    size_wrapper: bool = True
 
     def __post_init__(self):
         if self.precision not in ("double", "float"):
@@ -110,6 +117,9 @@ class CodegenOptions:
             )
         for name in ("solve_every", "chain_block", "acc_rows", "integrals"):
             object.__setattr__(self, name, _count(name, getattr(self, name)))
+        if not _is_bool(self.size_wrapper):
+            raise InputError(f"size_wrapper must be True or False, got {self.size_wrapper!r}")
+        object.__setattr__(self, "size_wrapper", bool(self.size_wrapper))
         for name in ("loop_chains", "loop_accumulate", "loop_solve", "controller"):
             value = getattr(self, name)
             if value is None:
