@@ -361,6 +361,16 @@ def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work)
     # equations carries partial sums and keeps two banks
     sizes = generate(out_dir=work / "banks_default", dof=6).sizes
     assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 1)
+    # and the new integrand overwrites the oldest of the N_HIST = 3 it reads
+    assert (sizes["N_HIST"], sizes["N_RING"]) == (3, 3)
+    # interleaved outputs: the chain update stores f_next[j] with z_next[j], not
+    # every z_next first (which keeps them all live: spills)
+    for interleave, together in ((True, True), (False, False)):
+        mod = generate(out_dir=work / f"mixed_{interleave}", dof=6, interleave_outputs=interleave)
+        text = Path(mod.directory, "msd_kernels.c").read_text()
+        body = text[text.index("void msd_kernel_advance(") :]
+        body = body[: body.index("\n}\n")]
+        assert (body.index("res[1][0]=") < body.index("res[0][1]=")) is together
     sizes = generate(
         out_dir=work / "banks_loops", dof=6, loop_chains=True, loop_accumulate=True
     ).sizes

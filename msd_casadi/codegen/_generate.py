@@ -141,6 +141,9 @@ class Kernels:
         Banks of the chains ``z`` and of the normal equations ``A, b, c`` in
         the estimator's struct: 1 when every kernel that updates them was
         checked to do so in place (:func:`choose_banks`), else 2.
+    ring : int
+        Slots of the integrand history: ``N_HIST`` when the new integrand
+        may overwrite the oldest in place, else ``N_HIST + 1``.
     """
 
     reg: object
@@ -152,6 +155,7 @@ class Kernels:
     solve: BlockSolve | None = None
     z_banks: int = 2
     a_banks: int = 2
+    ring: int = 0
 
 
 def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
@@ -174,6 +178,18 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
         z_ok = ok("advance", z_pair)
     z_ok = z_ok and ("start" not in fns or ok("start", z_pair))
     built.z_banks = 1 if z_ok else 2
+    # the integrand ring: the new sample's slot is the oldest one the chain
+    # update reads (f<N_HIST-1>) when it reads each element before writing it;
+    # the start-up steps read only f0, the rebuild gets t0 from e->first
+    depth = built.reg.depth
+    f_pair = [(f"f{depth - 1}", "f_next")]
+    if built.loop_chains:
+        f_ok = all(ok(k, f_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    else:
+        f_ok = ok("advance", f_pair)
+    if "start" in fns:
+        f_ok = f_ok and depth == 3  # the rebuild of templates/estimator.c.in: t0..t3
+    built.ring = depth if f_ok else depth + 1
     a_pairs = [("A", "A_next"), ("b", "b_next"), ("c", "c_next")]
     built.a_banks = 1 if built.accumulate is None and ok("accumulate", a_pairs) else 2
 
@@ -258,7 +274,9 @@ def generate(
     )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
-    kernels_c = kernel_sources(built.functions, options.prefix, options.precision)
+    kernels_c = kernel_sources(
+        built.functions, options.prefix, options.precision, options.interleave_outputs
+    )
     choose_banks(built, kernels_c, options.prefix)
     ctrl_c = (
         kernel_sources(built.controller, options.prefix, options.precision)
@@ -453,7 +471,9 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"loop_solve={built.solve is not None}",
             f"acc_rows={o.acc_rows}",
             f"banks={built.z_banks},{built.a_banks}",
+            f"ring={built.ring}",
             f"size_wrapper={o.size_wrapper}",
+            f"interleave_outputs={o.interleave_outputs}",
             f"controller={bool(built.controller)}",
             f"integrals={o.integrals}",
             ctrl_c,
@@ -476,6 +496,7 @@ def _sizes(model, built, options) -> dict:
         N_HIST=reg.depth,
         N_A=reg.A_sparsity.nnz(),
         N_START=reg.n_start,
+        N_RING=built.ring,
         Z_BANKS=built.z_banks,
         A_BANKS=built.a_banks,
         SOLVE_EVERY=options.solve_every,
@@ -547,6 +568,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         controller=bool(built.controller),
         float=options.precision == "float",
         size_wrapper=options.size_wrapper,
+        first=bool(built.reg.n_start) and built.ring == built.reg.depth,
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:

@@ -11,7 +11,7 @@ import casadi as ca
 __all__ = ["kernel_sources", "in_place"]
 
 
-def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
+def kernel_sources(functions: dict, prefix: str, precision: str, interleave: bool = False) -> str:
     """C source of kernels (``{name: casadi.Function}``) from CasADi's generator.
 
     CasADi writes each Function as ``static int casadi_fN(arg, res, iw, w,
@@ -30,6 +30,17 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
         Prefix of the C symbols (``<prefix>_kernel_<name>``, ``<prefix>_real``).
     precision : {"double", "float"}
         For float, literals are suffixed ``f`` (no double arithmetic).
+    interleave : bool
+        Generate a kernel whose outputs all have the same number of nonzeros
+        (the chain update's ``z_next`` and ``f_next``) from one Function of the
+        same expressions with the outputs' elements interleaved (element 0 of
+        each, then element 1...), and write its stores back to the separate
+        outputs.  CasADi's generator computes the values in the order the
+        outputs need them, so ``f_next[j]`` is then computed right after
+        ``z_next[j]`` instead of at the end, with every ``z_next`` still live:
+        the same operations (the same bits), without the compiler's spills
+        (6-DOF ``advance`` on the Cortex-M4F: 5,800 -> 4,316 B, stack 360 ->
+        32 B).
 
     Returns
     -------
@@ -42,10 +53,18 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
         CasADi's output is not what this reduction expects (work arrays,
         helpers it does not provide, a kernel not found).
     """
-    bodies = _casadi_bodies(functions, prefix)
+    gen = {k: _interleaved(fn) if interleave else None for k, fn in functions.items()}
+    bodies = _casadi_bodies({k: gen[k] or fn for k, fn in functions.items()}, prefix)
     out, helpers = [], set()
     for k, fn in functions.items():
         body = _plain_body(k, bodies[k], prefix, helpers)
+        if gen[k] is not None:  # res[0][i] of the interleaved output: output i % n, element i // n
+            n = fn.n_out()
+            body = re.sub(
+                r"\bres\[0\]\[(\d+)\]=",
+                lambda m, n=n: f"res[{int(m.group(1)) % n}][{int(m.group(1)) // n}]=",
+                body,
+            )
         if precision == "float":
             body = _float_literals(body)
         sig = f"void {prefix}_kernel_{k}(const {prefix}_real **arg, {prefix}_real **res)"
@@ -68,6 +87,22 @@ def kernel_sources(functions: dict, prefix: str, precision: str) -> str:
         )
     head += "\n" if head else ""
     return head + "\n".join(out)
+
+
+def _interleaved(fn):
+    """``fn`` with its outputs' elements interleaved into one output (the same
+    expressions), or None unless it has several outputs of one dense size."""
+    n = fn.n_out()
+    sizes = {fn.nnz_out(i) for i in range(n)}
+    if n < 2 or len(sizes) != 1 or not all(fn.sparsity_out(i).is_dense() for i in range(n)):
+        return None
+    ins = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    outs = fn.call(ins)
+    flat = [ca.vec(o) for o in outs]
+    mixed = ca.vertcat(*[flat[j][i] for i in range(sizes.pop()) for j in range(n)])
+    out = ca.Function(fn.name(), ins, [mixed], fn.name_in(), ["interleaved"])
+    # the same operations, or not at all (a re-evaluation that simplified one away)
+    return out if out.n_instructions() == fn.n_instructions() else None
 
 
 def _casadi_bodies(functions: dict, prefix: str) -> dict:

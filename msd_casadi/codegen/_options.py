@@ -83,6 +83,13 @@ class CodegenOptions:
         compilers use the build's flags).  On the Cortex-M4F, 6-DOF float:
         352 B less flash and 8 B less stack, about 20 instructions more per
         update (``codegen/README.md``, "Size").
+    interleave_outputs : bool
+        Generate the kernels whose outputs have one size (the chain update's
+        ``z_next``, ``f_next``) with their elements computed in interleaved
+        order (:func:`~msd_casadi.codegen.kernel_sources`): the same
+        operations without the register spills of keeping every ``z_next``
+        live until the ``f_next`` part (6-DOF float, Cortex-M4F: 1,484 B less
+        flash, 328 B less stack, fewer instructions).
 
     Examples
     --------
@@ -106,6 +113,7 @@ class CodegenOptions:
     controller: bool | None = None
     integrals: int = 1
     size_wrapper: bool = True
+    interleave_outputs: bool = True
 
     def __post_init__(self):
         if self.precision not in ("double", "float"):
@@ -117,9 +125,10 @@ class CodegenOptions:
             )
         for name in ("solve_every", "chain_block", "acc_rows", "integrals"):
             object.__setattr__(self, name, _count(name, getattr(self, name)))
-        if not _is_bool(self.size_wrapper):
-            raise InputError(f"size_wrapper must be True or False, got {self.size_wrapper!r}")
-        object.__setattr__(self, "size_wrapper", bool(self.size_wrapper))
+        for name in ("size_wrapper", "interleave_outputs"):
+            if not _is_bool(getattr(self, name)):
+                raise InputError(f"{name} must be True or False, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         for name in ("loop_chains", "loop_accumulate", "loop_solve", "controller"):
             value = getattr(self, name)
             if value is None:
