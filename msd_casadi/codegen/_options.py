@@ -81,15 +81,16 @@ class CodegenOptions:
         Compile ``<prefix>_estimator.c`` (the wrapper, not the kernels) for
         size with gcc (``#pragma GCC optimize("Os")`` in the file; other
         compilers use the build's flags).  On the Cortex-M4F, 6-DOF float:
-        352 B less flash and 8 B less stack, about 20 instructions more per
-        update (``codegen/README.md``, "Size").
+        386 B less flash and 8 B less stack, 10 instructions more per update
+        (``codegen/README.md``, "Size").
     interleave_outputs : bool
         Generate the kernels whose outputs have one size (the chain update's
         ``z_next``, ``f_next``) with their elements computed in interleaved
         order (:func:`~msd_casadi.codegen.kernel_sources`): the same
         operations without the register spills of keeping every ``z_next``
-        live until the ``f_next`` part (6-DOF float, Cortex-M4F: 1,484 B less
-        flash, 328 B less stack, fewer instructions).
+        live until the ``f_next`` part (6-DOF float, Cortex-M4F: 1,480 B less
+        flash, 187 instructions less per update, the chain kernel's stack
+        360 -> 32 B).
 
     Examples
     --------
