@@ -164,7 +164,17 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
     on their C): the chain update (``advance`` or the chain loop's block
     kernels, and ``start``) for ``z``, the unrolled ``accumulate`` for ``A``,
     ``b``, ``c`` (its row loop carries partial sums: two banks).
-    One bank halves that part of the state and changes no operation.
+    One bank halves that part of the state and changes no operation.  Also
+    sets ``built.ring``, the slots of the integrand history.
+
+    Parameters
+    ----------
+    built : Kernels
+        The kernels (:func:`build_kernels`); changed in place.
+    kernels_c : str
+        Their C (:func:`~msd_casadi.codegen.kernel_sources`).
+    prefix : str
+        Prefix of the C symbols.
     """
     fns = built.functions
 
