@@ -339,6 +339,44 @@ def test_template_renderer_substitutes_keeps_blocks_and_refuses_unknown_names():
             render_text(bad, {}, {"a": True}, "t")
 
 
+def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work):
+    import casadi as ca
+
+    from msd_casadi.codegen._kernels import in_place, kernel_sources
+
+    z = ca.SX.sym("z", 3)
+    fns = {
+        # each element read before its own write: one array may hold z and z_next
+        "fwd": ca.Function(
+            "fwd", [z], [ca.vertcat(z[0], z[0] + z[1], z[1] * z[2])], ["z"], ["z_next"]
+        ),
+        # z_next[0] = z[1] is written before z[0] is read: in place would read the new z[0]
+        "swap": ca.Function("swap", [z], [ca.vertcat(z[1], z[0], z[2])], ["z"], ["z_next"]),
+    }
+    c = kernel_sources(fns, "msd", "double")
+    assert in_place(c, "msd", "fwd", fns["fwd"], [("z", "z_next")])
+    assert not in_place(c, "msd", "swap", fns["swap"], [("z", "z_next")])
+    # the default 6-DOF module updates its chains and normal equations in place
+    # (one bank each), the chain loop's blocks too; the row loop of the normal
+    # equations carries partial sums and keeps two banks
+    sizes = generate(out_dir=work / "banks_default", dof=6).sizes
+    assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 1)
+    # and the new integrand overwrites the oldest of the N_HIST = 3 it reads
+    assert (sizes["N_HIST"], sizes["N_RING"]) == (3, 3)
+    # interleaved outputs: the chain update stores f_next[j] with z_next[j], not
+    # every z_next first (which keeps them all live: spills)
+    for interleave, together in ((True, True), (False, False)):
+        mod = generate(out_dir=work / f"mixed_{interleave}", dof=6, interleave_outputs=interleave)
+        text = Path(mod.directory, "msd_kernels.c").read_text()
+        body = text[text.index("void msd_kernel_advance(") :]
+        body = body[: body.index("\n}\n")]
+        assert (body.index("res[1][0]=") < body.index("res[0][1]=")) is together
+    sizes = generate(
+        out_dir=work / "banks_loops", dof=6, loop_chains=True, loop_accumulate=True
+    ).sizes
+    assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 2)
+
+
 def test_public_functions_have_numpydoc_sections_and_their_examples_run():
     import doctest
     import inspect
@@ -696,17 +734,28 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     # FMA); now 2,942, max 3,960 (the 1 s window's end at the last sample): +83 for
     # the plausibility check of every new estimate, +40 for the 64-bit counters, and
     # the subnormal flush, which also replaced the finiteness check of the inputs (one
-    # pass on the bit patterns: +59; the first version, compares on the values, +143)
+    # pass on the bit patterns: +59; the first version, compares on the values, +143);
+    # issue 14 item 4: 2,765, max 3,840 (the chain update's outputs interleaved, no
+    # spills: -187; the wrapper at -Os: +10).  3,000 is item 4's budget.
     assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
+    ctrl = int(fig["controller_flash"])
     print(
         f"float module: flash {flash} B, state {state} B + stack {stack} B = {state + stack} B "
-        f"({fig['stack_path']}), calls {fig['calls']}"
+        f"({fig['stack_path']}), controller {ctrl} B, calls {fig['calls']}"
     )
     assert fig["stack_method"] == "callgraph"
-    assert flash <= 16 * 1024  # measured: 14.3 KiB
-    assert state + stack <= 4 * 1024  # measured: 2,636 + 544 = 3,180 B
+    # Issue 14 item 4 (measured 2026-12-17, arm-none-eabi-gcc 12.2.1): flash 14,024 B
+    # (was 15,868; the target, 8 KiB, is not met: codegen/README.md "Size"), state
+    # 1,912 B (was 2,720: state updated in place; the target, 1.5 KiB, is not met),
+    # stack 504 B (was 600; the target, 0.5 KiB), controller 4,344 B (was 30,576; the
+    # target, 8 KiB).  The flash and state bounds are 2 % above the measured figures:
+    # a regression, not a toolchain's noise, crosses them.
+    assert flash <= 14_300
+    assert state <= 1_950
+    assert stack <= 512
+    assert ctrl <= 8 * 1024
     assert "__aeabi_d" not in fig["calls"]  # no software double in the float module
 
 

@@ -62,13 +62,21 @@ from ..model import Model, chain
 from ..status import Status
 from ._build import compiler_flags
 from ._controller import controller_kernels, controller_sizes
-from ._kernels import kernel_sources
+from ._kernels import in_place, kernel_sources
 from ._layout import template_values
 from ._loops import BlockSolve, RowAccumulate, chain_loop_c
 from ._options import CodegenOptions
 from ._render import render
 
-__all__ = ["generate", "GeneratedModule", "Kernels", "build_kernels", "describe", "render_files"]
+__all__ = [
+    "generate",
+    "GeneratedModule",
+    "Kernels",
+    "build_kernels",
+    "choose_banks",
+    "describe",
+    "render_files",
+]
 
 #: kernels declared by the fixed part of <prefix>_kernels.h
 _CORE_KERNELS = ("init", "start", "rebuild_chain", "advance", "integrand", "accumulate", "solve")
@@ -129,6 +137,13 @@ class Kernels:
         The row loop of the normal equations, if used.
     solve : BlockSolve or None
         The block loops of the solve, if used.
+    z_banks, a_banks : int
+        Banks of the chains ``z`` and of the normal equations ``A, b, c`` in
+        the estimator's struct: 1 when every kernel that updates them was
+        checked to do so in place (:func:`choose_banks`), else 2.
+    ring : int
+        Slots of the integrand history: ``N_HIST`` when the new integrand
+        may overwrite the oldest in place, else ``N_HIST + 1``.
     """
 
     reg: object
@@ -138,6 +153,55 @@ class Kernels:
     chain_loop: str = ""
     accumulate: RowAccumulate | None = None
     solve: BlockSolve | None = None
+    z_banks: int = 2
+    a_banks: int = 2
+    ring: int = 0
+
+
+def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
+    """Set ``built.z_banks`` and ``built.a_banks`` to 1 where the kernels may
+    update their state in place (:func:`~msd_casadi.codegen._kernels.in_place`
+    on their C): the chain update (``advance`` or the chain loop's block
+    kernels, and ``start``) for ``z``, the unrolled ``accumulate`` for ``A``,
+    ``b``, ``c`` (its row loop carries partial sums: two banks).
+    One bank halves that part of the state and changes no operation.  Also
+    sets ``built.ring``, the slots of the integrand history.
+
+    Parameters
+    ----------
+    built : Kernels
+        The kernels (:func:`build_kernels`); changed in place.
+    kernels_c : str
+        Their C (:func:`~msd_casadi.codegen.kernel_sources`).
+    prefix : str
+        Prefix of the C symbols.
+    """
+    fns = built.functions
+
+    def ok(name, pairs):
+        return name in fns and in_place(kernels_c, prefix, name, fns[name], pairs)
+
+    z_pair = [("z", "z_next")]
+    if built.loop_chains:  # blocks of consecutive chains: each block in place
+        z_ok = all(ok(k, z_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    else:
+        z_ok = ok("advance", z_pair)
+    z_ok = z_ok and ("start" not in fns or ok("start", z_pair))
+    built.z_banks = 1 if z_ok else 2
+    # the integrand ring: the new sample's slot is the oldest one the chain
+    # update reads (f<N_HIST-1>) when it reads each element before writing it;
+    # the start-up steps read only f0, the rebuild gets t0 from e->first
+    depth = built.reg.depth
+    f_pair = [(f"f{depth - 1}", "f_next")]
+    if built.loop_chains:
+        f_ok = all(ok(k, f_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    else:
+        f_ok = ok("advance", f_pair)
+    if "start" in fns:
+        f_ok = f_ok and depth == 3  # the rebuild of templates/estimator.c.in: t0..t3
+    built.ring = depth if f_ok else depth + 1
+    a_pairs = [("A", "A_next"), ("b", "b_next"), ("c", "c_next")]
+    built.a_banks = 1 if built.accumulate is None and ok("accumulate", a_pairs) else 2
 
 
 def generate(
@@ -225,7 +289,10 @@ def generate(
         )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
-    kernels_c = kernel_sources(built.functions, options.prefix, options.precision)
+    kernels_c = kernel_sources(
+        built.functions, options.prefix, options.precision, options.interleave_outputs
+    )
+    choose_banks(built, kernels_c, options.prefix)
     ctrl_c = (
         kernel_sources(built.controller, options.prefix, options.precision)
         if built.controller
@@ -248,7 +315,7 @@ def generate(
         precision=options.precision,
         files=written,
         digest=digest,
-        sizes=_sizes(model, reg, options),
+        sizes=_sizes(model, built, options),
         functions={**built.functions, **built.controller},
     )
 
@@ -418,6 +485,10 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"chain_block={o.chain_block}",
             f"loop_solve={built.solve is not None}",
             f"acc_rows={o.acc_rows}",
+            f"banks={built.z_banks},{built.a_banks}",
+            f"ring={built.ring}",
+            f"size_wrapper={o.size_wrapper}",
+            f"interleave_outputs={o.interleave_outputs}",
             f"controller={bool(built.controller)}",
             f"integrals={o.integrals}",
             ctrl_c,
@@ -428,7 +499,8 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
     )
 
 
-def _sizes(model, reg, options) -> dict:
+def _sizes(model, built, options) -> dict:
+    reg = built.reg
     return dict(
         N_DOF=model.n,
         N_INPUTS=model.n_inputs,
@@ -439,6 +511,9 @@ def _sizes(model, reg, options) -> dict:
         N_HIST=reg.depth,
         N_A=reg.A_sparsity.nnz(),
         N_START=reg.n_start,
+        N_RING=built.ring,
+        Z_BANKS=built.z_banks,
+        A_BANKS=built.a_banks,
         SOLVE_EVERY=options.solve_every,
         FILTER_RATE=repr(reg.filter_rate),
         WEIGHT_POWER=repr(reg.weight_power),
@@ -487,7 +562,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         min_rcond=repr(settings.min_rcond),
         lit="f" if options.precision == "float" else "",
         **_safety_values(model, options),
-        **_sizes(model, built.reg, options),
+        **_sizes(model, built, options),
         **(controller_sizes(model, options.integrals) if built.controller else {}),
         **template_values(p),
         status_codes=status_codes(options.upper),
@@ -507,6 +582,8 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         loop_solve=built.solve is not None,
         controller=bool(built.controller),
         float=options.precision == "float",
+        size_wrapper=options.size_wrapper,
+        first=bool(built.reg.n_start) and built.ring == built.reg.depth,
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:

@@ -77,6 +77,20 @@ class CodegenOptions:
         (square, invertible B); default: write it when they are.
     integrals : int
         Integrals of the tracking error in the controller (>= 1).
+    size_wrapper : bool
+        Compile ``<prefix>_estimator.c`` (the wrapper, not the kernels) for
+        size with gcc (``#pragma GCC optimize("Os")`` in the file; other
+        compilers use the build's flags).  On the Cortex-M4F, 6-DOF float:
+        386 B less flash and 8 B less stack, 10 instructions more per update
+        (``codegen/README.md``, "Size").
+    interleave_outputs : bool
+        Generate the kernels whose outputs have one size (the chain update's
+        ``z_next``, ``f_next``) with their elements computed in interleaved
+        order (:func:`~msd_casadi.codegen.kernel_sources`): the same
+        operations without the register spills of keeping every ``z_next``
+        live until the ``f_next`` part (6-DOF float, Cortex-M4F: 1,480 B less
+        flash, 187 instructions less per update, the chain kernel's stack
+        360 -> 32 B).
 
     Examples
     --------
@@ -99,6 +113,8 @@ class CodegenOptions:
     loop_solve: bool | None = None
     controller: bool | None = None
     integrals: int = 1
+    size_wrapper: bool = True
+    interleave_outputs: bool = True
 
     def __post_init__(self):
         if self.precision not in ("double", "float"):
@@ -110,6 +126,10 @@ class CodegenOptions:
             )
         for name in ("solve_every", "chain_block", "acc_rows", "integrals"):
             object.__setattr__(self, name, _count(name, getattr(self, name)))
+        for name in ("size_wrapper", "interleave_outputs"):
+            if not _is_bool(getattr(self, name)):
+                raise InputError(f"{name} must be True or False, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         for name in ("loop_chains", "loop_accumulate", "loop_solve", "controller"):
             value = getattr(self, name)
             if value is None:
