@@ -32,17 +32,21 @@ def unchanged_hours(minutes, log=print):
     from msd_casadi.monitoring import Monitor
 
     model, theta = msd.chain(6), msd.BENCHMARK_THETA
-    force = lambda tt: msd.multisine(tt, 6, seed=0)  # noqa: E731 - a function of absolute time
     chunk, dt = 30.0, 1e-4
     steps = int(round(chunk / dt))
+    local = np.arange(steps + 1) * dt  # each chunk on its own clock: uniform to 1e-9
     mon = Monitor(0.5)
     x0 = msd.benchmark_record(duration=2 * dt, oversample=1).x0
     t0 = time.perf_counter()
     for c in range(int(round(minutes * 60 / chunk))):
-        t = (c * steps + np.arange(steps + 1)) * dt
-        rec = msd.simulate(model, theta, t, force, x0=x0, noise_y=1e-5, seed=1000 + c)
+        start = c * chunk
+
+        def force(tt, start=start):  # the multisine at the record's time
+            return msd.multisine(tt + start, 6, seed=0)
+
+        rec = msd.simulate(model, theta, local, force, x0=x0, noise_y=1e-5, seed=1000 + c)
         x0 = rec.state_end
-        mon.feed(rec.t, rec.y, rec.u)
+        mon.feed(start + rec.t, rec.y, rec.u)
         if c % 20 == 19:
             log(f"monitor: {(c + 1) * chunk / 60:.0f} min of unchanged data")
     return mon.result(), time.perf_counter() - t0
