@@ -232,6 +232,19 @@ def _add_identify(sub, common):
     )
     i.add_argument("--plot", default=None, help="write a PNG of the estimates against time")
     i.add_argument(
+        "--refine",
+        action="store_true",
+        help="also run the output-error (Gauss-Newton) refinement over the reported window "
+        "and report its estimate and covariance",
+    )
+    i.add_argument(
+        "--report",
+        default=None,
+        metavar="DIR",
+        help="write figures into DIR: simulated vs measured positions, residual "
+        "autocorrelation, FRF, parameter convergence with +-2 std bands",
+    )
+    i.add_argument(
         "--truth",
         default=None,
         help="JSON of true parameters (as written by simulate) to print relative errors",
@@ -516,17 +529,28 @@ def _load_truth(path, names):
     return np.asarray(flat, dtype=float)
 
 
-def format_table(names, theta, truth=None) -> str:
-    """A readable table of estimates (and errors against the truth)."""
+def format_table(names, theta, truth=None, std=None, refined=None) -> str:
+    """A readable table of estimates (and errors against the truth).
+
+    ``std``: predicted standard deviations (a column); ``refined``: the
+    output-error refinement's ``(theta, std)`` (two columns)."""
     from .model import unit_of
 
     head = f"{'parameter':<16}{'estimate':>14}"
+    if std is not None:
+        head += f"{'std':>11}"
+    if refined is not None:
+        head += f"{'refined':>14}{'ref. std':>11}"
     if truth is not None:
         head += f"{'true':>14}{'rel. error':>12}"
     lines = [head, "-" * len(head)]
     for j, name in enumerate(names):
         est = "not ready" if not np.isfinite(theta[j]) else f"{theta[j]:.6g}"
         line = f"{name + ' [' + unit_of(name) + ']':<16}{est:>14}"
+        if std is not None:
+            line += f"{std[j]:>11.3g}"
+        if refined is not None:
+            line += f"{refined[0][j]:>14.6g}{refined[1][j]:>11.3g}"
         if truth is not None:
             err = theta[j] / truth[j] - 1 if truth[j] != 0 else theta[j] - truth[j]
             line += f"{truth[j]:>14.6g}{err:>12.2e}"
@@ -536,10 +560,13 @@ def format_table(names, theta, truth=None) -> str:
 
 def cmd_identify(args) -> int:
     from .io import check_outputs, load_record, write_json
+    from .report import REPORT_FIGURES
 
     to_stdout = args.out == "-"
+    report_files = [os.path.join(args.report, f) for f in REPORT_FIGURES] if args.report else []
     check_outputs(
-        files=[None if to_stdout else args.out, args.plot],
+        files=[None if to_stdout else args.out, args.plot, *report_files],
+        folders=[args.report],
         inputs=[args.data, args.truth],
         figures=[args.plot],
     )
@@ -565,6 +592,9 @@ def cmd_identify(args) -> int:
         )
         return EXIT_NOT_READY
     samples = _length(rec, main_i)
+    seg = rec.segment(main_i)
+    extra = _assess(est, *seg, refine_it=args.refine)
+    status, reasons, codes = _combined_verdict(est, extra)
     print(
         f"{n}-DOF chain, {samples} samples at dt = {est.dt:.6g} s, "
         f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
@@ -584,7 +614,17 @@ def cmd_identify(args) -> int:
         )
     if args.verbose:
         _print_input(rec, args)
-    print(format_table(est.model.names, est.theta_, truth))
+    bars, refined = extra["bars"], extra["refined"]
+    print(
+        format_table(
+            est.model.names,
+            est.theta_,
+            truth,
+            std=None if bars is None else bars.std,
+            refined=None if refined is None else (refined.theta, refined.std),
+        )
+    )
+    _print_assessment(extra, est)
     condition = 1 / est.rcond_ if est.rcond_ > 0 else math.inf
     ready = "no time of readiness" if est.t_ready_ is None else f"ready at t = {est.t_ready_:.4g} s"
     print(
@@ -592,28 +632,171 @@ def cmd_identify(args) -> int:
         f"residual {verdict.residual_ratio if verdict.residual_ratio is not None else math.nan:.3g}"
         f" x the noise's, {elapsed:.2f} s"
     )
+    if status != est.status_.value:
+        print(f"status after validation: {status}")
     if args.verbose and len(rec.segments) > 1:
         _print_segments(rec, fits, main_i)
-    if verdict.reasons:  # one line: the codes, the first reason, how many more
-        codes = ", ".join(dict.fromkeys(str(c) for c in verdict.reason_codes))
-        more = len(verdict.reasons) - 1
+    if reasons:  # one line: the codes, the first reason, how many more
+        joined = ", ".join(dict.fromkeys(codes))
+        more = len(reasons) - 1
         tail = f" (and {more} more reason{'s' * (more > 1)}: see --out)" if more else ""
         print(
-            f"msd-casadi identify: {est.status_} ({codes}): {verdict.reasons[0]}{tail}",
+            f"msd-casadi identify: {status} ({joined}): {reasons[0]}{tail}",
             file=sys.stderr,
         )
     if args.plot:
         from .plots import plot_estimates
 
         plot_estimates(est, truth=truth, path=args.plot)
+    if args.report and extra["validation"] is not None:
+        from .report import write_report
+
+        paths = write_report(args.report, est, seg[0], seg[1], extra["validation"], bars)
+        print(f"wrote {', '.join(paths)}")
     if args.out:
         doc = _identify_record(rec, fits, main_i, args, settings)
+        doc.update(_assessment_json(est, extra, float(rec.t[rec.segments[main_i][0]])))
+        doc.update(status=status, reasons=list(reasons), reason_codes=list(codes))
         if to_stdout:
             args.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
             args.stdout.flush()
         else:
             write_json(args.out, doc)
-    return EXIT_CODES[est.status_.value]
+    return EXIT_CODES[status]
+
+
+#: Samples of the reported window the output-error refinement runs over
+#: (its last ones): its Jacobian holds N x n x (p + 2n) numbers (35 MB for
+#: the 6-DOF chain).
+REFINE_MAX_SAMPLES = 20_000
+
+
+def _assess(est, t, y, u, refine_it=False) -> dict:
+    """Error bars, modes, validation (and the refinement) of a fitted segment;
+    an entry is None when it cannot be computed, with the reason in ``notes``."""
+    from .analysis import error_bars, modes, refine, validate
+    from .analysis._assess import reported_window, window_span
+
+    out = {"bars": None, "modes": None, "validation": None, "refined": None, "notes": []}
+    try:
+        out["bars"] = error_bars(est, t, y, u)
+    except (InputError, np.linalg.LinAlgError) as exc:
+        out["notes"].append(f"no error bars: {exc}")
+    bars = out["bars"]
+    try:
+        out["modes"] = modes(est.model, est.theta_, None if bars is None else bars.cov)
+    except (InputError, np.linalg.LinAlgError) as exc:
+        out["notes"].append(f"no modes: {exc}")
+    try:
+        out["validation"] = validate(
+            est.model, est.theta_, t, y, u, noise_y=None if bars is None else bars.noise_y
+        )
+    except (InputError, np.linalg.LinAlgError) as exc:
+        out["notes"].append(f"no validation: {exc}")
+    if refine_it:
+        w = reported_window(est)
+        a, b = window_span(est, w) if w is not None else (0, t.size)
+        b = min(b, t.size)
+        a = max(a, b - REFINE_MAX_SAMPLES)
+        try:
+            res = refine(est.model, t[a:b] - t[a], y[a:b], u[a:b], est.theta_)
+            res.t_start, res.t_end = float(t[a] - t[0]), float(t[b - 1] - t[0])
+            out["refined"] = res
+        except (InputError, np.linalg.LinAlgError) as exc:
+            out["notes"].append(f"no refinement: {exc}")
+    return out
+
+
+def _combined_verdict(est, extra):
+    """The estimator's verdict with the validation's: ``(status, reasons, codes)``
+    as JSON strings; an inadequate model makes an ``ok`` estimate a ``mismatch``
+    (reason code ``residual``); ``implausible`` stays (the graver status)."""
+    from .status import Reason, Status
+
+    v = est.verdict_
+    status = est.status_.value
+    reasons = list(v.reasons)
+    codes = [str(c) for c in v.reason_codes]
+    val = extra["validation"]
+    if val is not None and not val.adequate:
+        reasons += val.reasons
+        codes += [Reason.RESIDUAL.value] * len(val.reasons)
+        if est.status_ is Status.OK:
+            status = Status.MISMATCH.value
+    return status, tuple(reasons), tuple(codes)
+
+
+def _print_assessment(extra, est):
+    """The modes and the validation, after the table."""
+    bars, ms, val = extra["bars"], extra["modes"], extra["validation"]
+    if bars is not None:
+        what = (
+            "the reported window"
+            if bars.basis == "window"
+            else f"a representative window (the last {bars.samples} samples of the reported one)"
+        )
+        print(
+            f"std: first order, from the noise the record shows and the Jacobians of "
+            f"{what}, t = {bars.t_start:.6g}-{bars.t_end:.6g} s ({bars.seconds:.2f} s)"
+        )
+    if extra["refined"] is not None:
+        r = extra["refined"]
+        print(
+            f"refined: output-error Gauss-Newton over t = {r.t_start:.6g}-{r.t_end:.6g} s, "
+            f"{r.iterations} iterations, {'converged' if r.converged else 'not converged'}, "
+            f"residual std {r.sigma:.3g} m"
+        )
+    if ms:
+        head = f"{'mode':<6}{'f [Hz]':>12}{'std':>10}{'zeta [-]':>12}{'std':>10}"
+        lines = [head, "-" * len(head)]
+        for i, md in enumerate(ms):
+            sf = "-" if md.std_frequency is None else f"{md.std_frequency:.3g}"
+            sz = "-" if md.std_damping_ratio is None else f"{md.std_damping_ratio:.3g}"
+            lines.append(
+                f"{i + 1:<6}{md.frequency:>12.6g}{sf:>10}{md.damping_ratio:>12.4g}{sz:>10}"
+            )
+        print("\n".join(lines))
+    if val is not None:
+        fits = ", ".join(f"y{i + 1} {f:.2f}" for i, f in enumerate(val.fit))
+        print(
+            f"validation: fit % {fits} (the noise allows {val.fit_noise.min():.2f}-"
+            f"{val.fit_noise.max():.2f}); simulation error {val.error_ratio.min():.3g}-"
+            f"{val.error_ratio.max():.3g} x the noise; error autocorrelation outside its 99 % "
+            f"band at {val.acf_outside.min()}-{val.acf_outside.max()} of "
+            f"{val.acf.shape[0] - 1} lags; adequate {'yes' if val.adequate else 'no'}"
+        )
+    for note in extra["notes"]:
+        print(note)
+
+
+def _assessment_json(est, extra, offset) -> dict:
+    """The JSON fields of the error bars, modes, validation and refinement
+    (times on the record's clock: ``offset`` is the segment's start)."""
+    bars, ms, val, ref = extra["bars"], extra["modes"], extra["validation"], extra["refined"]
+    doc = {"std": None, "error_bars": None, "modes": None, "validation": None}
+    if bars is not None:
+        doc["std"] = est.model.split(bars.std)
+        eb = bars.as_dict()
+        eb.update(t_start=eb["t_start"] + offset, t_end=eb["t_end"] + offset)
+        doc["error_bars"] = eb
+    if ms is not None:
+        doc["modes"] = [md.as_dict() for md in ms]
+    if val is not None:
+        doc["validation"] = val.as_dict()
+    doc["adequate"] = None if val is None else bool(val.adequate)
+    if ref is not None:
+        doc["refined"] = {
+            "parameters": est.model.split(ref.theta),
+            "std": est.model.split(ref.std),
+            "cov": ref.cov.tolist(),
+            "sigma": ref.sigma,
+            "iterations": ref.iterations,
+            "converged": bool(ref.converged),
+            "t_start": ref.t_start + offset,
+            "t_end": ref.t_end + offset,
+        }
+    doc["notes"] = list(extra["notes"])
+    return doc
 
 
 def _length(rec, i) -> int:

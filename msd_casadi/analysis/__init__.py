@@ -3,6 +3,17 @@ Jacobians of the window estimate), Monte Carlo, the Cramer-Rao bound,
 output-error refinement and sensitivity tables."""
 
 from ._accuracy import assert_accuracy
+from ._assess import (
+    ErrorBars,
+    Mode,
+    Validation,
+    error_bars,
+    fit_percent,
+    h1_frf,
+    model_frf,
+    modes,
+    validate,
+)
 from ._crlb import OutputErrorModel, crlb
 from ._experiment import Experiment
 from ._groups import group_max
@@ -25,6 +36,15 @@ from ._tables import (
 
 __all__ = [
     "assert_accuracy",
+    "ErrorBars",
+    "Mode",
+    "Validation",
+    "error_bars",
+    "fit_percent",
+    "h1_frf",
+    "model_frf",
+    "modes",
+    "validate",
     "OutputErrorModel",
     "crlb",
     "Experiment",
