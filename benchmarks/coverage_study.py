@@ -61,6 +61,77 @@ def coverage(kw, window, seeds):
     return float(np.mean(np.abs(z) <= 2.0)), z, float(np.mean(secs))
 
 
+def _verdict_study():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).with_name("verdict_study.py")
+    spec = importlib.util.spec_from_file_location("verdict_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def validation_ratios(seeds):
+    """Largest simulation error over noise (per record) of ``validate`` on the
+    verdict study's matched cases and its two model-error cases."""
+    from msd_casadi.analysis import validate
+
+    vs = _verdict_study()
+
+    def ratio(t, y, u, window):
+        est = msd.AlgebraicEstimator(window=window).fit(t, y, u)
+        v = validate(est.model, est.theta_, t, y, u)
+        return float(v.error_ratio.max()), bool(v.adequate)
+
+    out = {"matched": [], "rayleigh": [], "cubic": []}
+    for kw, window in vs.MATCHED.values():
+        for seed in seeds:
+            rec = vs.matched_record(kw, seed)
+            out["matched"].append(ratio(rec.t, rec.y, rec.u, window))
+    for seed in seeds:
+        out["rayleigh"].append(ratio(*vs.rayleigh_record(seed=seed), 0.5))
+        out["cubic"].append(ratio(*vs.cubic_record(seed=seed), 0.5))
+    return out
+
+
+def identify_figures(tab, results, quick, log=print):
+    """Section j of benchmarks/run.py: coverage of identify's error bars and
+    the validation's simulation error on matched and mismatched records."""
+    seeds = range(3 if quick else 20)
+    res = {}
+    for label, (kw, window) in CASES.items():
+        share, z, secs = coverage(kw, window, seeds)
+        res[label] = dict(within_2_std=share, parameters=int(z.size), jacobian_seconds=secs)
+        tab.add(
+            "j",
+            f"error bars within 2 std of the truth, {label}, {len(seeds)} seeds",
+            f"{100 * share:.1f} % of {z.size} (rms z {np.sqrt(np.mean(z**2)):.2f}); "
+            f"Jacobians {secs:.2f} s per record",
+            "90-98 %",
+            None if quick else 0.90 <= share <= 0.98,
+        )
+        log(f"coverage {label}: {100 * share:.1f} %")
+    vseeds = range(2 if quick else 5)
+    ratios = validation_ratios(vseeds)
+    res["validation"] = ratios
+    from msd_casadi.analysis import FIT_RATIO_LIMIT
+
+    for case, target in (("matched", "adequate"), ("rayleigh", "not"), ("cubic", "not")):
+        r = np.array([v[0] for v in ratios[case]])
+        ok = np.array([v[1] for v in ratios[case]])
+        flagged = int(np.sum(~ok))
+        tab.add(
+            "j",
+            f"validation, {case} records ({r.size}): simulation error / noise, largest output",
+            f"{r.min():.3g}-{r.max():.3g}; not adequate {flagged} / {r.size} "
+            f"(limit {FIT_RATIO_LIMIT:g})",
+            "all adequate" if target == "adequate" else "all not adequate",
+            flagged == 0 if target == "adequate" else flagged == r.size,
+        )
+    results["identify"] = res
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=40, help="seeds per case")

@@ -528,6 +528,12 @@ def main(argv=None):
     sensitivity_figures(tab, results, quick, log=_log)
     _log("sensitivity done")
 
+    # ---- (j) the error bars and validation identify reports (issue 15) ---------------------------
+    from coverage_study import identify_figures
+
+    identify_figures(tab, results, quick, log=_log)
+    _log("identify error bars and validation done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())

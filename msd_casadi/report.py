@@ -99,23 +99,37 @@ def _acf(plt, est, t, y, v, bars):
 
 
 def _frf(plt, est, t, y, v, bars):
+    from .analysis import modes
+
     n, m = v.H.shape[1], v.H.shape[2]
     pairs = [(i, i if m == n else 0) for i in range(n)]
-    fig, axes = plt.subplots(2, n, figsize=(3.2 * n + 1, 5.5), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(max(3.2 * n + 1, 6.5), 5.5), sharex=True, squeeze=False)
+    # up to 3x the fastest mode, and at least 10 samples per period
+    ms = modes(est.model, est.theta_)
+    top = 1.0 / (10 * float(t[1] - t[0]))
+    if ms:
+        top = min(top, 3 * ms[-1].frequency)
+    shown = v.f <= top
+    measured = 0
     for col, (i, j) in enumerate(pairs):
-        Hm, H = v.H_model[:, i, j], v.H[:, i, j]
-        ok = np.isfinite(H) & (v.coherence[:, i] > 0)
+        Hm, H = v.H_model[shown, i, j], v.H[shown, i, j]
+        f = v.f[shown]
+        ok = np.isfinite(H) & (v.coherence[shown, i] >= 0.5)
+        measured += int(ok.sum())
         ax, axp = axes[0, col], axes[1, col]
-        ax.loglog(v.f, np.abs(Hm), label="model")
-        ax.loglog(v.f[ok], np.abs(H[ok]), ".", ms=3, label="measured H1")
-        axp.semilogx(v.f, np.degrees(np.angle(Hm)))
-        axp.semilogx(v.f[ok], np.degrees(np.angle(H[ok])), ".", ms=3)
+        ax.loglog(f, np.abs(Hm), label="model")
+        ax.loglog(f[ok], np.abs(H[ok]), ".", ms=3, label="measured H1 (coherence >= 0.5)")
+        axp.semilogx(f, np.degrees(np.angle(Hm)))
+        axp.semilogx(f[ok], np.degrees(np.angle(H[ok])), ".", ms=3)
         ax.set_title(f"y{i + 1} / u{j + 1}", fontsize=9)
         axp.set_xlabel("frequency [Hz]")
         ax.set_ylabel("|H| [m/N]")
         axp.set_ylabel("phase [deg]")
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle("frequency response: measured (H1, Welch) and identified model")
+    title = "frequency response: measured (H1, Welch) and identified model"
+    if not measured:
+        title += "\n(no measured H1: the forces are not independent at any frequency)"
+    fig.suptitle(title)
     fig.tight_layout()
     return fig
 

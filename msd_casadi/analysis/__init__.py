@@ -4,6 +4,9 @@ output-error refinement and sensitivity tables."""
 
 from ._accuracy import assert_accuracy
 from ._assess import (
+    FIT_FLOOR,
+    FIT_RATIO_LIMIT,
+    STD_BUDGET,
     ErrorBars,
     Mode,
     Validation,
@@ -36,6 +39,9 @@ from ._tables import (
 
 __all__ = [
     "assert_accuracy",
+    "FIT_FLOOR",
+    "FIT_RATIO_LIMIT",
+    "STD_BUDGET",
     "ErrorBars",
     "Mode",
     "Validation",

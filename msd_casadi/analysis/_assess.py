@@ -87,6 +87,10 @@ FIT_FLOOR = 1e-3
 #: Samples used to fit the initial state of the validation simulation.
 X0_SAMPLES = 20_000
 
+#: Smallest ratio of the singular values of the force cross-spectrum for the
+#: H1 estimate at a frequency (a power ratio: 1e3 in amplitude).
+SUU_RCOND = 1e-6
+
 #: Lags of the residual autocorrelation.
 ACF_LAGS = 50
 
@@ -130,7 +134,14 @@ class ErrorBars:
     seconds: float = 0.0
 
     def as_dict(self) -> dict:
-        """JSON-ready fields (``std``, ``cov``, span, ``basis``, ``seconds``)."""
+        """The error bars as JSON-ready fields.
+
+        Returns
+        -------
+        dict
+            ``std``, ``cov`` (lists), ``t_start``, ``t_end``, ``samples``,
+            ``basis`` and ``seconds``.
+        """
         return {
             "std": self.std.tolist(),
             "cov": self.cov.tolist(),
@@ -384,7 +395,15 @@ class Mode:
     std_damping_ratio: float | None = None
 
     def as_dict(self) -> dict:
-        """JSON-ready fields."""
+        """The mode as JSON-ready fields.
+
+        Returns
+        -------
+        dict
+            ``frequency_hz``, ``damping_ratio``, ``damped_frequency_hz``,
+            ``std_frequency_hz``, ``std_damping_ratio`` (None without a
+            covariance).
+        """
         return dict(
             frequency_hz=self.frequency,
             damping_ratio=self.damping_ratio,
@@ -490,7 +509,7 @@ def fit_percent(y, y_sim) -> np.ndarray:
     >>> import numpy as np
     >>> from msd_casadi.analysis import fit_percent
     >>> y = np.sin(np.linspace(0, 10, 1000))[:, None]
-    >>> fit_percent(y, 0.9 * y).round(6).tolist()
+    >>> fit_percent(y, y + 0.1 * (y - y.mean())).round(6).tolist()
     [90.0]
     """
     y = np.asarray(y, dtype=float)
@@ -538,8 +557,9 @@ def h1_frf(t, y, u, segments: int = 8):
     f : numpy.ndarray (F,)
         Frequencies, Hz (0 excluded).
     H : numpy.ndarray (F, n, m)
-        H1 estimate, m/N (NaN where ``S_uu`` is singular: fewer independent
-        force spectra than forces at that frequency).
+        H1 estimate, m/N (NaN where ``S_uu`` is singular, its singular values
+        spanning more than ``1 / SUU_RCOND``: fewer independent force spectra
+        than forces at that frequency, as under multisines on the same lines).
     coherence : numpy.ndarray (F, n)
         Multiple coherence of each output with all forces (0..1).
     """
@@ -557,7 +577,7 @@ def h1_frf(t, y, u, segments: int = 8):
     coh = np.zeros((F, n))
     for k in range(1, F):
         s = np.linalg.svd(Suu[k], compute_uv=False)
-        if s[-1] <= 1e-8 * max(s[0], 1e-300):
+        if s[-1] <= SUU_RCOND * max(s[0], 1e-300):  # the forces are not independent here
             continue
         H[k] = np.linalg.solve(Suu[k].T, Syu[k].T).T
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -566,7 +586,22 @@ def h1_frf(t, y, u, segments: int = 8):
 
 
 def model_frf(model: Model, theta, f) -> np.ndarray:
-    """Frequency response of the model, ``(K - w^2 M + j w C)^-1 B`` (F, n, m), m/N."""
+    """Frequency response of the model, ``(K - w^2 M + j w C)^-1 B``.
+
+    Parameters
+    ----------
+    model : Model
+        The model.
+    theta : array_like (p,)
+        Parameters, SI units.
+    f : array_like (F,)
+        Frequencies, Hz.
+
+    Returns
+    -------
+    numpy.ndarray (F, n, m)
+        Complex receptance, m/N.
+    """
     M, C, K = (np.asarray(a, dtype=float) for a in model.matrices(theta))
     B = np.asarray(model.B, dtype=float)
     w = 2 * np.pi * np.asarray(f, dtype=float)
@@ -628,7 +663,16 @@ class Validation:
     reasons: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
-        """JSON-ready summary (no time series)."""
+        """The validation as JSON-ready fields (no time series).
+
+        Returns
+        -------
+        dict
+            ``fit_percent``, ``fit_percent_noise``, ``error_over_noise`` and
+            ``frf_error`` (per output, None where not finite), ``x0``,
+            ``whiteness`` (``lags``, ``band_99``, ``outside`` per output),
+            ``adequate`` and ``reasons``.
+        """
 
         def num(a):
             return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]
@@ -706,7 +750,12 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
     acf = acf / np.where(den > 0, den, 1.0)
     band = gaussian_quantile(0.01) / math.sqrt(N)
     outside = np.sum(np.abs(acf[1:]) > band, axis=0)
-    f, H, coh = h1_frf(t, y, u)
+    # Welch segments of at most a third of the slowest mode's frequency
+    # resolution, 8 at most (15 averages), 1 when the record is that short
+    ms = modes(model, theta)
+    per_resolution = N * float(t[1] - t[0]) * ms[0].frequency / 3 if ms else 8.0
+    segments = int(min(max(math.floor(per_resolution), 1), 8))
+    f, H, coh = h1_frf(t, y, u, segments=segments)
     Hm = model_frf(model, theta, f)
     frf_err = np.full(y.shape[1], np.nan)
     # the continuous model against sampled data: only well below Nyquist, at
