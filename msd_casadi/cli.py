@@ -674,24 +674,51 @@ REFINE_MAX_SAMPLES = 20_000
 def _assess(est, t, y, u, refine_it=False) -> dict:
     """Error bars, modes, validation (and the refinement) of a fitted segment;
     an entry is None when it cannot be computed, with the reason in ``notes``."""
+
+    out = {"bars": None, "modes": None, "validation": None, "refined": None, "notes": []}
+    # extreme records (values near the float range) give overflows: they end as a note
+    with np.errstate(all="ignore"):
+        _assess_parts(est, t, y, u, refine_it, out)
+    return out
+
+
+def _finite(*arrays) -> bool:
+    return all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in arrays)
+
+
+def _assess_parts(est, t, y, u, refine_it, out):
     from .analysis import error_bars, modes, refine, validate
     from .analysis._assess import reported_window, window_span
 
-    out = {"bars": None, "modes": None, "validation": None, "refined": None, "notes": []}
+    failures = (InputError, np.linalg.LinAlgError, ValueError, OverflowError)
     try:
-        out["bars"] = error_bars(est, t, y, u)
-    except (InputError, np.linalg.LinAlgError) as exc:
+        bars = error_bars(est, t, y, u)
+        if _finite(bars.cov):
+            out["bars"] = bars
+        else:
+            out["notes"].append("no error bars: the covariance is not finite")
+    except failures as exc:
         out["notes"].append(f"no error bars: {exc}")
     bars = out["bars"]
     try:
-        out["modes"] = modes(est.model, est.theta_, None if bars is None else bars.cov)
-    except (InputError, np.linalg.LinAlgError) as exc:
+        ms = modes(est.model, est.theta_, None if bars is None else bars.cov)
+        values = [[m.frequency, m.damping_ratio, m.damped_frequency] for m in ms]
+        stds = [[m.std_frequency or 0.0, m.std_damping_ratio or 0.0] for m in ms]
+        if _finite(values, stds) if ms else True:
+            out["modes"] = ms
+        else:
+            out["notes"].append("no modes: the eigenvalues are not finite")
+    except failures as exc:
         out["notes"].append(f"no modes: {exc}")
     try:
-        out["validation"] = validate(
+        val = validate(
             est.model, est.theta_, t, y, u, noise_y=None if bars is None else bars.noise_y
         )
-    except (InputError, np.linalg.LinAlgError) as exc:
+        if _finite(val.y_sim):
+            out["validation"] = val
+        else:
+            out["notes"].append("no validation: the simulation is not finite")
+    except failures as exc:
         out["notes"].append(f"no validation: {exc}")
     if refine_it:
         w = reported_window(est)
@@ -700,11 +727,13 @@ def _assess(est, t, y, u, refine_it=False) -> dict:
         a = max(a, b - REFINE_MAX_SAMPLES)
         try:
             res = refine(est.model, t[a:b] - t[a], y[a:b], u[a:b], est.theta_)
-            res.t_start, res.t_end = float(t[a] - t[0]), float(t[b - 1] - t[0])
-            out["refined"] = res
-        except (InputError, np.linalg.LinAlgError) as exc:
+            if _finite(res.theta, res.cov):
+                res.t_start, res.t_end = float(t[a] - t[0]), float(t[b - 1] - t[0])
+                out["refined"] = res
+            else:
+                out["notes"].append("no refinement: its estimate is not finite")
+        except failures as exc:
             out["notes"].append(f"no refinement: {exc}")
-    return out
 
 
 def _combined_verdict(est, extra):

@@ -196,6 +196,7 @@ def _adjoint_functions(reg):
         ["lam_start", "gx", "gu"],
     )
     fns = {
+        "forward": reg.step.mapaccum(CHUNK),
         "one": one,
         "chunk": chunk,
         "init": reg.init.reverse(p),
@@ -243,9 +244,23 @@ def window_jacobians(reg, y, u, dt, T):
     if K < 1:
         raise InputError(f"a window needs at least {ns + 2} samples, got {N}")
     s_idx = np.arange(ns, ns + K, dtype=float)[None, :]
-    S_all = reg.step.mapaccum(K)(S[-1], y[ns + 1 :].T, u[ns + 1 :].T, s_idx, h, T)
-    theta, rcond, res = reg.solve(S_all[:, -1])
     adj = _adjoint_functions(reg)
+    # forward, keeping every state: CHUNK steps per call (one Function for
+    # any length), then the last ones one at a time
+    parts, state, j = [], S[-1], 0
+    Xs, Us = y[ns + 1 :].T, u[ns + 1 :].T
+    while K - j >= CHUNK:
+        sl = slice(j, j + CHUNK)
+        block = adj["forward"](state, Xs[:, sl], Us[:, sl], s_idx[:, sl], h, T)
+        parts.append(block)
+        state = block[:, -1]
+        j += CHUNK
+    while j < K:
+        state = reg.step(state, Xs[:, j], Us[:, j], s_idx[0, j], h, T)
+        parts.append(state)
+        j += 1
+    S_all = ca.horzcat(*parts)  # S_all[:, j] = state after step j
+    theta, rcond, res = reg.solve(S_all[:, -1])
     zeros = np.zeros((1, p))
     # one output: the call returns the matrix itself
     lam = adj["solve"](S_all[:, -1], theta, rcond, res, np.eye(p), zeros, zeros)
