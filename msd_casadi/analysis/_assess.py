@@ -70,12 +70,13 @@ STD_BUDGET = 800_000
 
 #: Simulation error over the record's noise (RMS, per output) above which the
 #: model does not explain the data.  A matched model leaves the noise and the
-#: simulated effect of its own parameter error: measured 1.00-1.15 (largest
-#: output) on 20 records of the four matched cases of
-#: ``benchmarks/verdict_study.py``, 0.2-2 s windows, 1e-5 to 1e-4 m.  The
-#: cubic spring of that study (5 % of the force) gives 3.3-5.9 and Rayleigh
-#: damping fitted as dampers to ground 15-28 (seeds 1-5); EMPS, a real axis
-#: with Coulomb friction, 3e5 (its noise is the encoder's quantisation).
+#: simulated effect of its own parameter error: 1.00-1.15 (largest output) on
+#: 20 records of the four matched cases of ``benchmarks/verdict_study.py``
+#: (0.2-2 s windows, 1e-5 to 1e-4 m; seeds 0-4).  The cubic spring of that
+#: study (5 % of the force) gives 3.3-6.6 and Rayleigh damping fitted as
+#: dampers to ground 15-28 (seeds 0-4; benchmarks/README.md, section j);
+#: EMPS, a real axis with Coulomb friction, 3.3e5 (its noise is the encoder's
+#: quantisation).
 FIT_RATIO_LIMIT = 2.0
 
 #: Relative simulation error (|y - y_sim| / |y - mean(y)|) below which no
