@@ -79,7 +79,7 @@ STD_BUDGET = 800_000
 #: quantisation).
 FIT_RATIO_LIMIT = 2.0
 
-#: Relative simulation error (|y - y_sim| / |y - mean(y)|) below which no
+#: Relative simulation error, ``|y - y_sim| / |y - mean(y)|``, below which no
 #: misfit is claimed whatever the noise: a fit of 99.9 %.  Noise-free records
 #: have no noise to compare with; the estimator's own quadrature error stays
 #: below 1e-5 there.
