@@ -653,6 +653,8 @@ def cmd_identify(args) -> int:
 
         paths = write_report(args.report, est, seg[0], seg[1], extra["validation"], bars)
         print(f"wrote {', '.join(paths)}")
+    elif args.report:
+        print(f"no figures in {args.report}: the identified model could not be simulated")
     if args.out:
         doc = _identify_record(rec, fits, main_i, args, settings)
         doc.update(_assessment_json(est, extra, float(rec.t[rec.segments[main_i][0]])))
@@ -687,8 +689,7 @@ def _finite(*arrays) -> bool:
 
 
 def _assess_parts(est, t, y, u, refine_it, out):
-    from .analysis import error_bars, modes, refine, validate
-    from .analysis._assess import reported_window, window_span
+    from .analysis import error_bars, modes, refine, reported_window, validate, window_span
 
     failures = (InputError, np.linalg.LinAlgError, ValueError, OverflowError)
     try:

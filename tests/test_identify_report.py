@@ -19,14 +19,15 @@ import pytest
 
 import msd_casadi as msd
 from msd_casadi.analysis import (
+    FIT_RATIO_LIMIT,
     error_bars,
     fit_percent,
     model_frf,
     modes,
     validate,
+    window_jacobians,
     window_sensitivity,
 )
-from msd_casadi.analysis._assess import FIT_RATIO_LIMIT, window_jacobians
 from msd_casadi.cli import main
 from msd_casadi.plant import random_chain_theta
 from msd_casadi.report import REPORT_FIGURES

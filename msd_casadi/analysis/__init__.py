@@ -15,7 +15,10 @@ from ._assess import (
     h1_frf,
     model_frf,
     modes,
+    reported_window,
     validate,
+    window_jacobians,
+    window_span,
 )
 from ._crlb import OutputErrorModel, crlb
 from ._experiment import Experiment
@@ -50,7 +53,10 @@ __all__ = [
     "h1_frf",
     "model_frf",
     "modes",
+    "reported_window",
     "validate",
+    "window_jacobians",
+    "window_span",
     "OutputErrorModel",
     "crlb",
     "Experiment",

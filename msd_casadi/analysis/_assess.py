@@ -38,9 +38,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..identification import data_noise
-from ..identification._verdict import MIN_SAMPLES_PER_PERIOD, gaussian_quantile
 from ..model import Model
-from ..plant._simulate import _propagate, foh_discretize
+from ..plant import foh_discretize
 from ._refine import initial_state
 
 __all__ = [
@@ -91,6 +90,14 @@ X0_SAMPLES = 20_000
 #: Smallest ratio of the singular values of the force cross-spectrum for the
 #: H1 estimate at a frequency (a power ratio: 1e3 in amplitude).
 SUU_RCOND = 1e-6
+
+#: z with P(|N(0, 1)| > z) = 1 %: the 99 % band of a white sequence's
+#: autocorrelation is z / sqrt(N).
+Z_99 = 2.5758293035489004
+
+#: Samples per period below which the continuous model's FRF is not compared
+#: with the sampled record's (the verdict's ``beyond_bandwidth`` limit).
+MIN_SAMPLES_PER_PERIOD = 10.0
 
 #: Lags of the residual autocorrelation.
 ACF_LAGS = 50
@@ -303,7 +310,19 @@ def window_jacobians(reg, y, u, dt, T):
 
 
 def reported_window(est):
-    """The window of a fitted estimator whose estimate is reported, or None."""
+    """The window of a fitted estimator whose estimate is reported.
+
+    Parameters
+    ----------
+    est : AlgebraicEstimator
+        A fitted estimator.
+
+    Returns
+    -------
+    WindowResult or None
+        The last ready window whose estimate is ``est.theta_`` (None when
+        there is no estimate).
+    """
     for w in reversed(est.windows_):
         if w.ready and np.array_equal(w.theta, est.theta_):
             return w
@@ -311,7 +330,20 @@ def reported_window(est):
 
 
 def window_span(est, w) -> tuple[int, int]:
-    """Sample indices ``[a, b)`` of a window of a fitted estimator."""
+    """Sample indices of a window of a fitted estimator.
+
+    Parameters
+    ----------
+    est : AlgebraicEstimator
+        The fitted estimator (its ``dt``).
+    w : WindowResult
+        One of its ``windows_``.
+
+    Returns
+    -------
+    tuple of int
+        ``(a, b)``: the window's samples are ``a .. b - 1`` of the record.
+    """
     a = int(round(w.t_start / est.dt))
     return a, a + int(w.steps) + 1
 
@@ -624,6 +656,17 @@ def model_frf(model: Model, theta, f) -> np.ndarray:
     return np.array([np.linalg.solve(K - wk**2 * M + 1j * wk * C, B) for wk in w])
 
 
+def _simulate(Ad, G1, G2, x0, u):
+    """States of ``x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)`` (first-order hold)."""
+    X = np.empty((u.shape[0], x0.size))
+    X[0] = x0
+    drive = u[:-1] @ (G1 - G2).T + u[1:] @ G2.T
+    AdT = Ad.T
+    for k in range(u.shape[0] - 1):
+        X[k + 1] = X[k] @ AdT + drive[k]
+    return X
+
+
 @dataclass
 class Validation:
     """The identified model against the record (:func:`validate`).
@@ -750,7 +793,7 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
     x0 = initial_state(model, t[:L], y[:L], u[:L], theta)
     A, B, _, _ = model.state_space(theta)
     Ad, G1, G2 = foh_discretize(A, B, float(t[1] - t[0]))
-    y_sim = _propagate(Ad, G1, G2, x0, u)[:, : model.n]
+    y_sim = _simulate(Ad, G1, G2, x0, u)[:, : model.n]
     fit = fit_percent(y, y_sim)
     e = y - y_sim
     spread = np.linalg.norm(y - y.mean(axis=0), axis=0)
@@ -764,7 +807,7 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
     den = np.sum(ec**2, axis=0)
     acf = np.array([np.sum(ec[k:] * ec[: N - k], axis=0) for k in range(lags + 1)])
     acf = acf / np.where(den > 0, den, 1.0)
-    band = gaussian_quantile(0.01) / math.sqrt(N)
+    band = Z_99 / math.sqrt(N)
     outside = np.sum(np.abs(acf[1:]) > band, axis=0)
     # Welch segments of at most a third of the slowest mode's frequency
     # resolution, 8 at most (15 averages), 1 when the record is that short
