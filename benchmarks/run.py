@@ -534,6 +534,12 @@ def main(argv=None):
     monitor_figures(tab, results, quick, log=_log)
     _log("monitoring done")
 
+    # ---- (k) the error bars and validation identify reports (issue 15) ---------------------------
+    from coverage_study import identify_figures
+
+    identify_figures(tab, results, quick, log=_log)
+    _log("identify error bars and validation done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())

@@ -3,6 +3,23 @@ Jacobians of the window estimate), Monte Carlo, the Cramer-Rao bound,
 output-error refinement and sensitivity tables."""
 
 from ._accuracy import assert_accuracy
+from ._assess import (
+    FIT_FLOOR,
+    FIT_RATIO_LIMIT,
+    STD_BUDGET,
+    ErrorBars,
+    Mode,
+    Validation,
+    error_bars,
+    fit_percent,
+    h1_frf,
+    model_frf,
+    modes,
+    reported_window,
+    validate,
+    window_jacobians,
+    window_span,
+)
 from ._crlb import OutputErrorModel, crlb
 from ._experiment import Experiment
 from ._groups import group_max
@@ -25,6 +42,21 @@ from ._tables import (
 
 __all__ = [
     "assert_accuracy",
+    "FIT_FLOOR",
+    "FIT_RATIO_LIMIT",
+    "STD_BUDGET",
+    "ErrorBars",
+    "Mode",
+    "Validation",
+    "error_bars",
+    "fit_percent",
+    "h1_frf",
+    "model_frf",
+    "modes",
+    "reported_window",
+    "validate",
+    "window_jacobians",
+    "window_span",
     "OutputErrorModel",
     "crlb",
     "Experiment",
