@@ -7,7 +7,8 @@
   and, on the same window estimates, at higher settings where the measured
   rate can be compared with the setting.
 * Detection of a 5 % loss of one mass, one damper and one spring (m3, c3,
-  k3) at t = 25 s, windows of 0.25, 0.5 and 1 s: the delay, the element
+  k3) 50.3 windows into the record (after the baseline), windows of 0.25,
+  0.5 and 1 s: the delay, the element
   named, the size; and the smallest change the test can see per element,
   ``h s_i sqrt(1/L + 1/B) / mu_i`` from the baseline each run learnt (L = 1:
   one window; L = 8: the longest run).
@@ -67,8 +68,11 @@ def false_alarms(res, settings=SETTINGS_PER_HOUR):
     return out
 
 
-def detection(window, element, duration=40.0, at=25.0):
-    """Monitor a 5 % loss of ``element`` at ``at``: (event or None, result)."""
+def detection(window, element, baseline=40):
+    """Monitor a 5 % loss of ``element`` after the baseline and ten more
+    windows: (event or None, result, time of the change)."""
+    at = (baseline + 10) * window + 0.3 * window  # mid-window
+    duration = at + 15 * window
     import msd_casadi as msd
     from msd_casadi.monitoring import monitor
     from msd_casadi.plant import Change
@@ -77,7 +81,7 @@ def detection(window, element, duration=40.0, at=25.0):
         duration=duration, noise_y=1e-5, oversample=1, changes=[Change(element, -0.05, at=at)]
     )
     res = monitor(rec.t, rec.y, rec.u, window=window)
-    return (res.events[0] if res.events else None), res
+    return (res.events[0] if res.events else None), res, at
 
 
 def smallest_change(res, B=40, longest=8):
@@ -122,18 +126,19 @@ def monitor_figures(tab, results, quick, log=print):
     for W in windows:
         row = []
         for element in ("m3", "c3", "k3"):
-            ev, r = detection(W, element)
+            ev, r, at = detection(W, element)
             ok = (
                 ev is not None
                 and list(ev.parameters) == [element]
-                and ev.t_detect - 25.0 <= 1.5
+                and ev.t_detect - at <= 1.5
                 and abs(100 * ev.parameters[element] + 5) <= 2
             )
             one, run = smallest_change(r)
             rec = dict(
                 window=W,
                 element=element,
-                delay=None if ev is None else ev.t_detect - 25.0,
+                at=at,
+                delay=None if ev is None else ev.t_detect - at,
                 named=None if ev is None else list(ev.parameters),
                 size=None if ev is None else ev.parameters.get(element),
                 smallest_one={g: float(np.max(one[s])) for g, s in GROUPS.items()},
@@ -154,7 +159,7 @@ def monitor_figures(tab, results, quick, log=print):
         )
         tab.add(
             "j",
-            f"5 % loss at 25 s, window {W:g} s: delay, element named, size",
+            f"5 % loss at {row[0]['at']:g} s, window {W:g} s: delay, element named, size",
             desc,
             "<= 1.5 s, right element, +-2 pp" if W == 0.5 else "",
             all(r["ok"] for r in row) if W == 0.5 else None,
