@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import InputError
 from ..identification import data_noise
 from ..model import Model
-from ..plant import foh_discretize
+from ..plant import foh_discretize, propagate_foh
 from ._refine import initial_state
 
 __all__ = [
@@ -656,17 +656,6 @@ def model_frf(model: Model, theta, f) -> np.ndarray:
     return np.array([np.linalg.solve(K - wk**2 * M + 1j * wk * C, B) for wk in w])
 
 
-def _simulate(Ad, G1, G2, x0, u):
-    """States of ``x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)`` (first-order hold)."""
-    X = np.empty((u.shape[0], x0.size))
-    X[0] = x0
-    drive = u[:-1] @ (G1 - G2).T + u[1:] @ G2.T
-    AdT = Ad.T
-    for k in range(u.shape[0] - 1):
-        X[k + 1] = X[k] @ AdT + drive[k]
-    return X
-
-
 @dataclass
 class Validation:
     """The identified model against the record (:func:`validate`).
@@ -793,7 +782,7 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
     x0 = initial_state(model, t[:L], y[:L], u[:L], theta)
     A, B, _, _ = model.state_space(theta)
     Ad, G1, G2 = foh_discretize(A, B, float(t[1] - t[0]))
-    y_sim = _simulate(Ad, G1, G2, x0, u)[:, : model.n]
+    y_sim = propagate_foh(Ad, G1, G2, x0, u)[:, : model.n]
     fit = fit_percent(y, y_sim)
     e = y - y_sim
     spread = np.linalg.norm(y - y.mean(axis=0), axis=0)

@@ -12,7 +12,7 @@ from ._benchmark import (
 from ._changes import Change, parse_change, theta_schedule
 from ._excitation import multisine
 from ._reference import MAX_ORDER, PSI, PSI_PEAK_RATE, Multisine, Reference, Segment, psi
-from ._simulate import Record, expm, foh_discretize, simulate
+from ._simulate import Record, expm, foh_discretize, propagate_foh, simulate
 
 __all__ = [
     "BENCHMARK_THETA",
@@ -35,5 +35,6 @@ __all__ = [
     "Record",
     "expm",
     "foh_discretize",
+    "propagate_foh",
     "simulate",
 ]

@@ -264,7 +264,7 @@ def simulate(
     else:
         A, B, _, _ = model.state_space(th)
         Ad, G1, G2 = foh_discretize(A, B, dt / r)
-        X = _propagate(Ad, G1, G2, xs, u_fine)[::r]
+        X = propagate_foh(Ad, G1, G2, xs, u_fine)[::r]
         theta_t = None
     x = X[:, :n]
     rng = np.random.default_rng(seed)
@@ -309,7 +309,7 @@ def _forces(u, t, dt, r, m):
 
 
 def _propagate_schedule(model, schedule, h, x0, u):
-    """:func:`_propagate` with the parameters ``schedule[k]`` on step k -> k+1:
+    """:func:`propagate_foh` with the parameters ``schedule[k]`` on step k -> k+1:
     one exact discretisation per stretch of constant parameters."""
     X = np.empty((u.shape[0], x0.size))
     X[0] = x0
@@ -319,12 +319,30 @@ def _propagate_schedule(model, schedule, h, x0, u):
     for a, b in zip(edges[:-1], edges[1:]):
         A, B, _, _ = model.state_space(schedule[a])
         Ad, G1, G2 = foh_discretize(A, B, h)
-        X[a : b + 1] = _propagate(Ad, G1, G2, X[a], u[a : b + 1])
+        X[a : b + 1] = propagate_foh(Ad, G1, G2, X[a], u[a : b + 1])
     return X
 
 
-def _propagate(Ad, G1, G2, x0, u):
-    """States at every input sample of x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)."""
+def propagate_foh(Ad, G1, G2, x0, u):
+    """States of the first-order-hold recursion at every input sample.
+
+    ``x_{k+1} = Ad x_k + G1 u_k + G2 (u_{k+1} - u_k)``, the matrices of
+    :func:`foh_discretize`.
+
+    Parameters
+    ----------
+    Ad, G1, G2 : numpy.ndarray
+        Discretised state, input and input-slope matrices.
+    x0 : numpy.ndarray (nx,)
+        State at the first sample.
+    u : numpy.ndarray (N, nu)
+        Inputs at every sample.
+
+    Returns
+    -------
+    numpy.ndarray (N, nx)
+        The state at every sample.
+    """
     X = np.empty((u.shape[0], x0.size))
     X[0] = x0
     drive = u[:-1] @ (G1 - G2).T + u[1:] @ G2.T
