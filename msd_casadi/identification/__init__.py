@@ -27,6 +27,7 @@ from ._runner import (
     REJECT_FLOOR,
     REJECT_MEMORY,
     WindowResult,
+    outside_bounds,
     parameter_bounds,
 )
 from ._settings import PRESETS, EstimatorSettings, add_arguments, from_arguments, settings_from
@@ -52,6 +53,7 @@ __all__ = [
     "Verdict",
     "data_noise",
     "RESIDUAL_RATIO_LIMIT",
+    "outside_bounds",
     "parameter_bounds",
     "RCOND_GROWTH",
     "RCOND_FLOOR",

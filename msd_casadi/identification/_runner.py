@@ -49,6 +49,7 @@ __all__ = [
     "REJECT_MEMORY",
     "REJECT_FLOOR",
     "parameter_bounds",
+    "outside_bounds",
 ]
 
 _OK, _NOT_READY, _IMPLAUSIBLE = Status.OK.code, Status.NOT_READY.code, Status.IMPLAUSIBLE.code
@@ -109,6 +110,25 @@ RCOND_REPLACE_FLOOR = max(RCOND_REPLACE_MIN, RCOND_REPLACE_GROWTH * float(np.fin
 #: normal equations stays within 1 % up to about 3e5 samples (measured 0.28 %
 #: at 2e5, 0.37 % at 3e5, 2.6 % at 6e5 on noise-free records).
 FLOAT_MAX_WINDOW_STEPS = 2**18
+
+
+def outside_bounds(theta, lower, strict) -> np.ndarray:
+    """Whether estimates leave the physical range of :func:`parameter_bounds`.
+
+    Parameters
+    ----------
+    theta : numpy.ndarray (..., p)
+        Estimates (one per row).
+    lower, strict : numpy.ndarray (p,)
+        The bounds and whether each is strict (``theta > lower``) or not.
+
+    Returns
+    -------
+    numpy.ndarray of bool (...)
+        True where any parameter is outside (NaN compares as inside).
+    """
+    with np.errstate(invalid="ignore"):
+        return np.where(strict, theta <= lower, theta < lower).any(axis=-1)
 
 
 def parameter_bounds(model) -> tuple[np.ndarray, np.ndarray]:
@@ -220,9 +240,7 @@ class ReportPolicy:
         if held is not None and self.last_rejected:
             status[finite & held] = _MISMATCH
         if self.lower is not None:
-            with np.errstate(invalid="ignore"):
-                bad = np.where(self.strict, rep <= self.lower, rep < self.lower).any(axis=1)
-            status[finite & bad] = _IMPLAUSIBLE
+            status[finite & outside_bounds(rep, self.lower, self.strict)] = _IMPLAUSIBLE
         return status
 
     def status_of(self, theta) -> Status:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError, is_number
-from ..identification import AlgebraicEstimator, parameter_bounds
+from ..identification import AlgebraicEstimator, outside_bounds, parameter_bounds
 from ._detector import ChangeDetector, ChangeEvent, DetectorSettings
 
 __all__ = ["Monitor", "MonitorResult", "monitor"]
@@ -143,8 +143,7 @@ class Monitor:
         for w in est.windows_:
             theta = w.theta
             physical = bool(
-                np.isfinite(theta).all()
-                and not np.where(self._strict, theta <= self._lower, theta < self._lower).any()
+                np.isfinite(theta).all() and not outside_bounds(theta, self._lower, self._strict)
             )
             used = bool(w.ready and physical and not w.rejected)
             base = det.baseline
