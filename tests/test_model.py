@@ -48,7 +48,11 @@ def test_topology_known_and_unknown_elements():
         (dict(n=2, inputs=[3]), "input on carriage 3"),
         (
             dict(
-                n=2, elements=[Element("spring", 0, 1, name="k"), Element("damper", 0, 1, name="k")]
+                n=2,
+                elements=[
+                    Element("spring", 0, 1, name="k"),
+                    Element("spring", 1, GROUND, name="k"),
+                ],
             ),
             "used twice",
         ),

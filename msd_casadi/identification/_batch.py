@@ -85,7 +85,7 @@ def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
     fn = _BLOCK_CACHE.get(key)
     if fn is not None:
         return fn
-    n, m = reg.model.n, reg.model.n_inputs
+    n, m = reg.model.n, reg.n_u
     S = ca.MX.sym("S", reg.n_state)
     X, U = ca.MX.sym("X", n, K), ca.MX.sym("U", m, K)
     s, h, T = ca.MX.sym("s", 1, K), ca.MX.sym("h"), ca.MX.sym("T")

@@ -106,6 +106,7 @@ class _Stream:
     k: int = -1
     started: bool = False
     restart: bool = False
+    y_prev: np.ndarray | None = None  # the last sample's positions (None after a gap)
 
 
 class AlgebraicEstimator:
@@ -318,10 +319,14 @@ class AlgebraicEstimator:
         t = st.k * self.dt
         if not (np.all(np.isfinite(y)) and np.all(np.isfinite(u))):
             st.restart = st.restart or st.started
+            st.y_prev = None
             return self._first_report(t)
         tiny = np.finfo(float).tiny
         y = np.where(np.abs(y) < tiny, 0.0, y)
         u = np.where(np.abs(u) < tiny, 0.0, u)
+        y_prev, st.y_prev = st.y_prev, y
+        if not self.model.is_linear:  # the forces, then the nonlinear signals
+            u = self.regressors.chain_inputs(y[None, :], u[None, :], y_prev)[0]
         runner = st.runner
         if not st.started or st.restart:
             if st.restart:
@@ -398,7 +403,7 @@ class AlgebraicEstimator:
     def _ensure_stream(self) -> _Stream:
         if self._stream is None:
             reg = self.regressors
-            block = BlockRunner(reg.step_solve, reg, reg.model.n, reg.model.n_inputs, block=1)
+            block = BlockRunner(reg.step_solve, reg, reg.model.n, reg.n_u, block=1)
             self._stream = _Stream(runner=self._runner(self.dt, block))
         return self._stream
 
@@ -448,10 +453,10 @@ class AlgebraicEstimator:
         self.dt = dt
         reg = self.regressors
         runner = self._runner(
-            dt, BlockRunner(self._block_function(t.size), reg, y.shape[1], u.shape[1])
+            dt, BlockRunner(self._block_function(t.size), reg, y.shape[1], reg.n_u)
         )
         hist = _History(t - t[0], self.model.n_params, int(record_every))
-        self.windows_ = _run_record(runner, hist, y, u)
+        self.windows_ = _run_record(runner, hist, y, reg.chain_inputs(y, u))
         self.history_ = hist.as_dict()
         self.theta_ = hist.theta[-1].copy()
         ready = hist.status != Status.NOT_READY.code  # an estimate, ok or implausible
@@ -517,10 +522,18 @@ class AlgebraicEstimator:
         rng = np.random.default_rng(20261216)
         t = np.arange(steps + 1) * self.dt
         total, runs = 0.0, noise_runs(steps)
+        # the nonlinear signals of a model get no noise here (the noise of the
+        # positions reaches them through their slope at the record's own
+        # motion: 0 for Coulomb friction and offsets; a cubic spring's
+        # 3 r^2 e is left out)
+        pad = np.zeros((steps + 1, reg.n_u - m))
         for _ in range(runs):
             Y = rng.standard_normal((steps + 1, n)) * sigma_y
             U = rng.standard_normal((steps + 1, m)) * sigma_u
-            runner = self._runner(self.dt, BlockRunner(self._block_function(t.size), reg, n, m))
+            U = np.hstack([U, pad])
+            runner = self._runner(
+                self.dt, BlockRunner(self._block_function(t.size), reg, n, reg.n_u)
+            )
             runner.W = None
             _run_record(runner, _History(t, self.model.n_params, steps + 1), Y, U)
             A, b, c = runner.normal()

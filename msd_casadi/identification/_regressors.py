@@ -111,6 +111,10 @@ class Regressors:
 
     Attributes
     ----------
+    n_u : int
+        Size of the input ``u`` of every Function below: the model's forces,
+        then its nonlinear signals ``w`` (:meth:`chain_inputs`), which enter
+        the chains like forces and the identity through ``N``.
     ode : casadi.Function
         ``msd_chain_ode(tau, z, x, u, T) -> dz``: continuous chain dynamics
         in normalised time (T enters through the filter rate ``l T`` only).
@@ -176,7 +180,10 @@ class Regressors:
         self.chain_layout = self.modulation_.layout(st.filter_rate)
         self.n_start = self.quadrature_.n_start
         self.depth = self.quadrature_.depth  # integrand samples kept in the state
-        n, m = model.n, model.n_inputs
+        # the chains' inputs: the forces, then the model's nonlinear signals
+        # w(x, x_prev) (:attr:`Model.signals`), which enter like forces
+        self.n_u = model.n_inputs + model.n_signals
+        n, m = model.n, self.n_u
         L = self.nu + 2  # order of G(s): integrations (or filters) per channel
         self.order = L
         self.chains = self.chain_layout.chains(n, m, L, self.modulation_.force_factor)
@@ -244,7 +251,8 @@ class Regressors:
         )
         a, b, d = self.chain_layout.channels(self, tau, z, x, u, lam)
         L, key = self.order, self.modulation_.force_factor
-        q = ca.vertcat(*[z[self.index("u", i, key, L)] for i in range(model.n_inputs)])
+        q = ca.vertcat(*[z[self.index("u", i, key, L)] for i in range(self.n_u)])
+        mu = model.n_inputs  # q = [forces' channel; nonlinear signals' channel]
         self.channels = ca.Function(
             "msd_channels",
             [tau, z, x, u, T],
@@ -257,8 +265,10 @@ class Regressors:
             ca.mtimes(model.M, a) / T**2
             + ca.mtimes(model.C, b) / T
             + ca.mtimes(model.K, d)
-            - ca.mtimes(ca.DM(model.B), q)
+            - ca.mtimes(ca.DM(model.B), q[:mu, 0])
         )
+        if model.n_signals:
+            r = r + ca.mtimes(model.N, q[mu:, 0])
         P = ca.jacobian(r, theta)
         Q = -ca.substitute(r, theta, ca.DM.zeros(p))
         if ca.depends_on(P, theta):
@@ -374,7 +384,7 @@ class Regressors:
     def _build_kernels(self, P):
         """The estimator split into the parts the generated C calls."""
         nz, depth, L = self.n_z, self.depth, self.levels
-        n, m, p = self.model.n, self.model.n_inputs, self.model.n_params
+        n, m, p = self.model.n, self.n_u, self.model.n_params
         # sparsity of the normal matrix: upper triangle of P^T P
         self.A_sparsity = ca.triu(ca.mtimes(P.T, P)).sparsity()
         nnzA = self.A_sparsity.nnz()
@@ -503,7 +513,7 @@ class Regressors:
     def _build_state_functions(self):
         """The kernels composed on one state vector S (Python, batch)."""
         kernels, nz, depth, L = self.kernels, self.n_z, self.depth, self.levels
-        n, m, p = self.model.n, self.model.n_inputs, self.model.n_params
+        n, m, p = self.model.n, self.n_u, self.model.n_params
         nnzA = self.A_sparsity.nnz()
         xn, un = ca.SX.sym("x", n), ca.SX.sym("u", m)
         sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
@@ -564,6 +574,37 @@ class Regressors:
         )
 
     # -- helpers ------------------------------------------------------------
+    def chain_inputs(self, y, u, y_before=None) -> np.ndarray:
+        """The chains' inputs of a block of samples: the forces, then the
+        model's nonlinear signals (:attr:`Model.signals`).
+
+        Parameters
+        ----------
+        y : array_like (N, n)
+            Positions, m.
+        u : array_like (N, n_inputs)
+            Forces, N.
+        y_before : array_like (n,), optional
+            The positions at the sample before the block (default: the
+            block's first sample, i.e. no motion before it).  Where the
+            previous sample is not finite (a gap), the sample itself stands
+            for it: the Coulomb signal is 0 at the first sample after a gap.
+
+        Returns
+        -------
+        numpy.ndarray (N, n_u)
+            ``u`` itself for a linear model; else ``[u, w]``.
+        """
+        u = np.asarray(u, dtype=float)
+        if self.model.is_linear:
+            return u
+        y = np.atleast_2d(np.asarray(y, dtype=float))
+        first = y[:1] if y_before is None else np.asarray(y_before, dtype=float).reshape(1, -1)
+        prev = np.vstack([first, y[:-1]])
+        prev = np.where(np.isfinite(prev), prev, y)
+        w = np.array(self.model.signals.map(y.shape[0])(y.T, prev.T)).T
+        return np.hstack([u.reshape(y.shape[0], -1), w])
+
     def normal_matrix(self, S) -> np.ndarray:
         """Full symmetric normal matrix A from an estimator state (numpy).
 

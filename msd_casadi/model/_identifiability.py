@@ -63,8 +63,8 @@ def _carriages(rows) -> str:
     return ("carriage " if len(rows) == 1 else "carriages ") + _and(rows)
 
 
-def structural_identifiability(M, C, K, theta, B, names) -> Identifiability:
-    """Structural identifiability of ``M x'' + C x' + K x = B u`` in theta.
+def structural_identifiability(M, C, K, theta, B, names, N=None) -> Identifiability:
+    """Structural identifiability of ``M x'' + C x' + K x + N w = B u`` in theta.
 
     Parameters
     ----------
@@ -76,6 +76,10 @@ def structural_identifiability(M, C, K, theta, B, names) -> Identifiability:
         Input matrix (n x n_u).
     names : list of str
         Parameter names, in the order of ``theta``.
+    N : casadi.SX, optional
+        n x r matrix of the nonlinear forces, affine in ``theta`` (its
+        signals are distinct functions of the motion, so each of its columns
+        is a channel of its own, like ``a``, ``b`` and ``d``).
 
     Returns
     -------
@@ -87,17 +91,19 @@ def structural_identifiability(M, C, K, theta, B, names) -> Identifiability:
         return Identifiability((), ())
     # J = d[vec M; vec C; vec K]/dtheta (3 n^2 x p, exact constants), kept
     # sparse: each column as its sorted (row of J, value) nonzeros
+    mats = (M, C, K) if N is None or N.shape[1] == 0 else (M, C, K, N)
     cols: list[list] = [[] for _ in range(p)]
-    for b, mat in enumerate((M, C, K)):
+    acts: list[set] = [set() for _ in range(p)]  # carriages each parameter acts on
+    offset = 0
+    for mat in mats:
         jac = ca.evalf(ca.jacobian(ca.vec(mat), theta))
         rows, cs = jac.sparsity().get_triplet()
         for r, c, v in zip(rows, cs, jac.nonzeros()):
             if v != 0:
-                cols[c].append((b * n * n + r, v + 0.0))
+                cols[c].append((offset + r, v + 0.0))
+                acts[c].add(r % n)  # vec is column-major: row r % n of the matrix
+        offset += mat.numel()
     cols = [tuple(sorted(c)) for c in cols]
-    # carriages on which each parameter acts (vec is column-major: row r of the
-    # matrix at index r + n * column)
-    acts = [{(k % (n * n)) % n for k, _ in c} for c in cols]
     messages: list[str] = []
 
     by_column: dict[tuple, list[int]] = {}
@@ -116,10 +122,11 @@ def structural_identifiability(M, C, K, theta, B, names) -> Identifiability:
     absent = [names[j] for j in range(p) if not cols[j]]
     if absent:
         verb = "does" if len(absent) == 1 else "do"
-        messages.append(f"{_and(absent)} {verb} not enter M, C or K: cannot be identified")
+        where = "M, C or K" if len(mats) == 3 else "M, C, K or the nonlinear forces"
+        messages.append(f"{_and(absent)} {verb} not enter {where}: cannot be identified")
 
     messages += _dependences(cols, groups, names)
-    messages += _unreached(M, C, K, theta, B, acts, names)
+    messages += _unreached(mats, theta, B, acts, names)
     return Identifiability(tuple(tuple(names[j] for j in g) for g in parallel), tuple(messages))
 
 
@@ -155,11 +162,11 @@ def _dependences(cols, groups, names) -> list[str]:
     ]
 
 
-def _unreached(M, C, K, theta, B, acts, names) -> list[str]:
+def _unreached(mats, theta, B, acts, names) -> list[str]:
     """Groups of carriages that no force and no known element reaches."""
-    n, p = M.shape[0], theta.numel()
+    n, p = mats[0].shape[0], theta.numel()
     # rows with a term that does not depend on theta: known elements and masses
-    const = [ca.evalf(ca.substitute(m, theta, ca.DM.zeros(p))).full() for m in (M, C, K)]
+    const = [ca.evalf(ca.substitute(m, theta, ca.DM.zeros(p))).full() for m in mats]
     anchored = {int(r) for r in np.flatnonzero(np.any(B != 0, axis=1))}
     anchored |= {int(r) for m in const for r in np.flatnonzero(np.any(m != 0, axis=1))}
     parent = list(range(n))

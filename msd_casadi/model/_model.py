@@ -34,9 +34,12 @@ __all__ = ["Model"]
 
 
 class Model:
-    """A linear mechanical model ``M x'' + C x' + K x = B u``, affine in theta.
+    """A mechanical model ``M x'' + C x' + K x + N w(x) = B u``, affine in theta.
 
     Built by :func:`chain` or :meth:`Topology.build` rather than directly.
+    ``N w(x)`` holds the forces that are nonlinear in the motion but linear
+    in their parameter (cubic springs, Coulomb friction, offsets; see
+    :class:`~msd_casadi.model.Element`); a linear model has none.
 
     Parameters
     ----------
@@ -49,6 +52,13 @@ class Model:
         Input matrix (n x n_u), numeric.
     names : sequence of str
         Parameter names, in the order of ``theta``.
+    N : casadi.SX, optional
+        n x r matrix, affine in ``theta``: column e distributes the force of
+        nonlinear signal e over the carriages (default: no column).
+    signals : sequence of tuple, optional
+        ``(kind, a, b)`` per column of ``N``: ``"cubic_spring"`` (signal
+        ``(x_a - x_b)^3``), ``"coulomb"`` (``sign(r[k] - r[k-1])`` with
+        ``r = x_a - x_b``) or ``"offset"`` (1); ``b = -1`` for the ground.
 
     Attributes
     ----------
@@ -58,6 +68,14 @@ class Model:
         n x n symmetric matrices, affine in ``theta``.
     B : numpy.ndarray
         n x n_u input matrix.
+    N : casadi.SX
+        n x r matrix of the nonlinear forces (r = :attr:`n_signals`).
+    signals : casadi.Function
+        ``msd_signals(x, x_prev) -> w``: the r nonlinear signals at a sample
+        from the positions there and at the previous sample (the Coulomb
+        elements' sign of the velocity is taken from their difference).
+    signal_kinds : tuple of tuple
+        ``(kind, a, b)`` per signal.
     names : list of str
         Parameter names, in the order of ``theta``.
     kind : str
@@ -93,7 +111,7 @@ class Model:
     [[300.0, -200.0], [-200.0, 300.0]]
     """
 
-    def __init__(self, theta, M, C, K, B, names):
+    def __init__(self, theta, M, C, K, B, names, N=None, signals=()):
         self.theta = theta
         self.M = ca.SX(M)
         self.C = ca.SX(C)
@@ -103,6 +121,16 @@ class Model:
         self.kind = "general"
         self._key: str | None = None
         n = self.M.shape[0]
+        self.signal_kinds = tuple(tuple(s) for s in signals)
+        self.N = ca.SX.zeros(n, 0) if N is None else ca.SX(N)
+        if self.N.shape != (n, len(self.signal_kinds)):
+            raise InputError(
+                f"N is {self.N.shape}, expected {(n, len(self.signal_kinds))} "
+                "(one column per nonlinear signal)"
+            )
+        if ca.depends_on(ca.jacobian(ca.vec(self.N), theta), theta):
+            raise InputError("N(theta) is not affine in theta")
+        self.signals = _signals_function(n, self.signal_kinds)
         # sizes as ints, once (the properties are read at every streaming sample)
         self._n, self._n_inputs, self._n_params = n, self.B.shape[1], theta.numel()
         if len(self.names) != theta.numel():
@@ -123,7 +151,7 @@ class Model:
             "msd_matrices", [theta], [self.M, self.C, self.K], ["theta"], ["M", "C", "K"]
         )
         self._identifiability = structural_identifiability(
-            self.M, self.C, self.K, theta, self.B, self.names
+            self.M, self.C, self.K, theta, self.B, self.names, self.N
         )
 
     # -- sizes -------------------------------------------------------------
@@ -141,6 +169,16 @@ class Model:
     def n_params(self) -> int:
         """Number of unknown parameters ``p``."""
         return self._n_params
+
+    @property
+    def n_signals(self) -> int:
+        """Number of nonlinear signals ``r`` (columns of :attr:`N`; 0: a linear model)."""
+        return len(self.signal_kinds)
+
+    @property
+    def is_linear(self) -> bool:
+        """True when the model has no nonlinear element (``N`` has no column)."""
+        return not self.signal_kinds
 
     # -- structural identifiability ----------------------------------------
     @property
@@ -234,6 +272,8 @@ class Model:
                     str(self.K),
                     self.B.tobytes().hex(),
                     ",".join(self.names),
+                    str(self.N),
+                    repr(self.signal_kinds),
                 ]
             )
         return self._key
@@ -370,6 +410,28 @@ class Model:
         return (
             f"Model(kind={self.kind!r}, n={self.n}, n_inputs={self.n_inputs}, params={self.names})"
         )
+
+
+def _signals_function(n: int, kinds) -> ca.Function:
+    """``msd_signals(x, x_prev) -> w`` for the nonlinear elements ``kinds``."""
+    x, xp = ca.SX.sym("x", n), ca.SX.sym("x_prev", n)
+
+    def rel(v, a, b):
+        return v[a] - (v[b] if b >= 0 else 0)
+
+    w = []
+    for kind, a, b in kinds:
+        if kind == "cubic_spring":
+            w.append(rel(x, a, b) ** 3)
+        elif kind == "coulomb":
+            w.append(ca.sign(rel(x, a, b) - rel(xp, a, b)))
+        elif kind == "offset":
+            w.append(ca.SX(1))
+        else:
+            raise InputError(f"unknown nonlinear signal kind {kind!r}")
+    return ca.Function(
+        "msd_signals", [x, xp], [ca.vertcat(*w) if w else ca.SX(0, 1)], ["x", "x_prev"], ["w"]
+    )
 
 
 def _check_mass_matrix(M):

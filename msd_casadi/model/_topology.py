@@ -10,7 +10,8 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InputError, as_floats, is_number
-from ._elements import GROUND, Element
+from ._elements import GROUND, NONLINEAR_KINDS, Element
+from ._kinds import KIND_OF_ELEMENT
 from ._model import Model
 
 __all__ = ["Topology", "chain"]
@@ -68,8 +69,9 @@ class Topology:
     def build(self) -> Model:
         """Build the symbolic model of this topology.
 
-        The unknown parameters are ordered masses, dampers, springs (each in
-        the order of :attr:`elements`).
+        The unknown parameters are ordered masses, dampers, springs, cubic
+        springs, Coulomb frictions, offsets (each in the order of
+        :attr:`elements`).
 
         Returns
         -------
@@ -120,15 +122,14 @@ class Topology:
         unknown_masses = [i for i in range(n) if masses[i] is None]
         for i in unknown_masses:
             new_symbol(mnames[i])
-        ordered = [e for e in self.elements if e.kind == "damper"] + [
-            e for e in self.elements if e.kind == "spring"
-        ]
-        counters = {"damper": 0, "spring": 0}
+        order = ("damper", "spring", *NONLINEAR_KINDS)
+        ordered = [e for kind in order for e in self.elements if e.kind == kind]
+        counters = dict.fromkeys(order, 0)
         element_names = {}
         for e in ordered:
             counters[e.kind] += 1
             if e.value is None:
-                default = ("c" if e.kind == "damper" else "k") + str(counters[e.kind])
+                default = KIND_OF_ELEMENT[e.kind] + str(counters[e.kind])
                 element_names[id(e)] = new_symbol(e.name or default)
         theta = ca.SX.sym("theta", len(names))
         sym_of = {nm: theta[j] for j, nm in enumerate(names)}
@@ -138,8 +139,21 @@ class Topology:
             M[i, i] = sym_of[mnames[i]] if masses[i] is None else float(masses[i])
         Cm = ca.SX.zeros(n, n)
         Km = ca.SX.zeros(n, n)
+        nonlinear = [e for e in ordered if e.kind in NONLINEAR_KINDS]
+        Nm = ca.SX.zeros(n, len(nonlinear))
+        signals = []
         for e in ordered:
             val = sym_of[element_names[id(e)]] if e.value is None else float(e.value)
+            if e.kind in NONLINEAR_KINDS:
+                # the force of end a is -val w, of end b +val w (w: the signal
+                # of r = x_a - x_b); an offset acts on its one carriage
+                col = len(signals)
+                a, b = (e.a, e.b) if e.kind != "offset" or e.a != GROUND else (e.b, e.a)
+                signals.append((e.kind, a, b))
+                Nm[a, col] += val
+                if b != GROUND:
+                    Nm[b, col] -= val
+                continue
             target = Cm if e.kind == "damper" else Km
             ends = [end for end in (e.a, e.b) if end != GROUND]
             for i in ends:
@@ -160,7 +174,7 @@ class Topology:
                 if not (is_number(i) and int(i) == i and 0 <= i < n):
                     raise InputError(f"input on carriage {i}, valid are 0..{n - 1}")
                 B[int(i), col] = 1.0
-        return Model(theta, M, Cm, Km, B, names)
+        return Model(theta, M, Cm, Km, B, names, Nm, signals)
 
 
 def chain(n: int) -> Model:
