@@ -113,7 +113,15 @@ def version_line() -> str:
 
 
 def _record_options(parser):
-    """How to read a record: column mapping, delimiter, sample rate."""
+    """How to read a record: the model, column mapping, delimiter, sample rate."""
+    parser.add_argument(
+        "--model",
+        default=None,
+        metavar="FILE",
+        help="JSON model file: any topology of masses, dampers, springs, cubic springs, "
+        "Coulomb friction and offsets, the carriages with a measured force (in the order of "
+        "the u columns) and known values (default: the chain, one force per carriage)",
+    )
     parser.add_argument(
         "--columns",
         default=None,
@@ -489,9 +497,10 @@ def cmd_monitor(args) -> int:
     to_stdout = args.out == "-"
     check_outputs(
         files=[None if to_stdout else args.out, args.plot],
-        inputs=[args.data],
+        inputs=[args.data, args.model],
         figures=[args.plot],
     )
+    model = _read_model(args)
     detector = DetectorSettings(
         false_alarms_per_hour=args.false_alarms, baseline=args.baseline, longest=args.longest
     )
@@ -501,11 +510,7 @@ def cmd_monitor(args) -> int:
             f"{args.data}: {len(rec.segments) - 1} gap(s) in the time stamps; monitor needs "
             "one uninterrupted record (split it, or identify the segments)"
         )
-    if rec.y.shape[1] != rec.u.shape[1]:
-        raise InputError(
-            f"{args.data}: {rec.y.shape[1]} position columns but {rec.u.shape[1]} force "
-            "columns; the chain needs one force per carriage"
-        )
+    _check_against_model(rec, model, args)
     duration = rec.dt * (rec.t.size - 1)
     need = (args.baseline + 2) * args.window
     if duration < need:
@@ -515,11 +520,13 @@ def cmd_monitor(args) -> int:
             f"learn the healthy state and 2 to test: at least {need:.6g} s"
         )
     t0 = time.perf_counter()
-    res = monitor(rec.t, rec.y, rec.u, args.window, settings=_settings(args), detector=detector)
+    res = monitor(
+        rec.t, rec.y, rec.u, args.window, model=model, settings=_settings(args), detector=detector
+    )
     elapsed = time.perf_counter() - t0
     used = sum(w["used"] for w in res.windows)
     print(
-        f"{rec.y.shape[1]}-DOF chain, {rec.t.size} samples at dt = {rec.dt:.6g} s, "
+        f"{_describe_model(model, rec.y.shape[1])}, {rec.t.size} samples at dt = {rec.dt:.6g} s, "
         f"{len(res.windows)} windows of {args.window:g} s ({used} used), threshold "
         f"|T| > {res.threshold:.3g} for {args.false_alarms:g} false alarms per hour, "
         f"{elapsed:.2f} s"
@@ -551,13 +558,63 @@ def cmd_monitor(args) -> int:
     return EXIT_OK
 
 
+def _read_model(args):
+    """The model of ``--model`` (None: the chain of the record's size)."""
+    if args.model is None:
+        return None
+    from .model import load_model
+
+    return load_model(args.model)
+
+
+def _check_against_model(rec, model, args):
+    """The record's columns against the model (or the chain's one force per carriage)."""
+    ny, nu = rec.y.shape[1], rec.u.shape[1]
+    if model is None:
+        if ny != nu:
+            raise InputError(
+                f"{args.data}: {ny} position columns but {nu} force columns; the chain "
+                "needs one force per carriage (describe another layout with --model)"
+            )
+        return
+    if ny != model.n or nu != model.n_inputs:
+        raise InputError(
+            f"{args.data}: {ny} position and {nu} force columns, but the model {args.model} "
+            f"has {model.n} carriages and {model.n_inputs} measured force(s) ('forces')"
+        )
+
+
+def _model_json(path):
+    """The JSON's ``model``: None for the chain, else the file, its hash and what it holds."""
+    if path is None:
+        return None
+    from .io import _sha256
+
+    with open(path, encoding="utf-8-sig") as fh:
+        content = json.load(fh)
+    return {"path": os.path.abspath(path), "sha256": _sha256(path), "content": content}
+
+
+def _describe_model(model, n) -> str:
+    """One phrase: the chain, or a model file's size and nonlinear elements."""
+    if model is None:
+        return f"{n}-DOF chain"
+    extra = ""
+    if model.n_signals:
+        kinds = sorted({k for k, _, _ in model.signal_kinds})
+        extra = " with " + ", ".join(k.replace("_", " ") for k in kinds)
+    return f"{model.n}-carriage model{extra} ({model.n_params} parameters)"
+
+
 # -- identify ---------------------------------------------------------------------
 def _load_truth(path, names):
+    from .model import parameter_kind
+
     try:
         with open(path) as fh:
             obj = json.load(fh)
         flat = []
-        for key in ("m", "c", "k"):
+        for key in dict.fromkeys(parameter_kind(nm) for nm in names):
             flat += obj["parameters"][key]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"cannot read true parameters from {path}: {exc}") from None
@@ -604,18 +661,20 @@ def cmd_identify(args) -> int:
     check_outputs(
         files=[None if to_stdout else args.out, args.plot, *report_files],
         folders=[args.report],
-        inputs=[args.data, args.truth],
+        inputs=[args.data, args.truth, args.model],
         figures=[args.plot],
     )
-    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
-    if rec.y.shape[1] != rec.u.shape[1]:
+    model = _read_model(args)
+    if args.refine and model is not None and not model.is_linear:
         raise InputError(
-            f"{args.data}: {rec.y.shape[1]} position columns but {rec.u.shape[1]} force "
-            "columns; the chain needs one force per carriage"
+            "--refine: the output-error refinement simulates a linear model exactly; "
+            f"{args.model} has nonlinear elements"
         )
+    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+    _check_against_model(rec, model, args)
     settings = _settings(args)
     t0 = time.perf_counter()
-    fits = _fit_segments(rec, args.window, settings)
+    fits = _fit_segments(rec, args.window, settings, model)
     elapsed = time.perf_counter() - t0
     main_i = max((i for i, f in enumerate(fits) if f is not None), key=lambda i: _length(rec, i))
     est = fits[main_i]
@@ -633,7 +692,7 @@ def cmd_identify(args) -> int:
     extra = _assess(est, *seg, refine_it=args.refine)
     status, reasons, codes = _combined_verdict(est, extra)
     print(
-        f"{n}-DOF chain, {samples} samples at dt = {est.dt:.6g} s, "
+        f"{_describe_model(model, n)}, {samples} samples at dt = {est.dt:.6g} s, "
         f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
         f"{settings.describe()}"
     )
@@ -871,7 +930,7 @@ def _length(rec, i) -> int:
     return b - a
 
 
-def _fit_segments(rec, window, settings):
+def _fit_segments(rec, window, settings, model=None):
     """One fitted estimator per segment of the record (None for a segment of
     fewer than 8 samples, which nothing identifies)."""
     from .identification import AlgebraicEstimator
@@ -882,7 +941,7 @@ def _fit_segments(rec, window, settings):
             fits.append(None)
             continue
         t, y, u = rec.segment(i)
-        est = AlgebraicEstimator(window=window, settings=settings)
+        est = AlgebraicEstimator(model=model, window=window, settings=settings)
         fits.append(est.fit(t, y, u, record_every=max(1, t.size // 20000)))
     if all(f is None for f in fits):
         raise InputError(
@@ -937,6 +996,7 @@ def _identify_record(rec, fits, main_i, args, settings) -> dict:
         segments=segments,
         segment=main_i,
         window=args.window,
+        model=_model_json(args.model),
         preset=args.preset,
         settings=dataclasses.asdict(settings),
         input={

@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import InputError
 from ..identification import data_noise
 from ..model import Model
-from ..plant import foh_discretize, propagate_foh
+from ..plant import foh_discretize, propagate_foh, simulate_nonlinear
 from ._refine import initial_state
 
 __all__ = [
@@ -178,7 +178,7 @@ def _adjoint_functions(reg):
     if fns is not None and fns[0] is reg:
         return fns[1]
     p, nS = reg.model.n_params, reg.step.size1_in(0)
-    n, m = reg.model.n, reg.model.n_inputs
+    n, m = reg.model.n, reg.n_u
     lam = ca.SX.sym("lam", nS, p)
     S, x, u = ca.SX.sym("S", nS), ca.SX.sym("x", n), ca.SX.sym("u", m)
     si, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
@@ -241,6 +241,8 @@ def window_jacobians(reg, y, u, dt, T):
     Jy : numpy.ndarray (p, N, n)
     Ju : numpy.ndarray (p, N, m)
     """
+    forces = u
+    u = reg.chain_inputs(y, u)  # the forces, then a nonlinear model's signals
     N, n = y.shape
     m = u.shape[1]
     p, ns = reg.model.n_params, reg.n_start
@@ -306,7 +308,29 @@ def window_jacobians(reg, y, u, dt, T):
     out = adj["init"](y[0], u[0], S[0], lam)
     Jy[:, 0, :] = np.array(out[0]).T
     Ju[:, 0, :] = np.array(out[1]).T
-    return np.array(theta).ravel(), Jy, Ju
+    mu = forces.shape[1]
+    if m > mu:
+        _fold_signals(reg.model, y, Jy, Ju[:, :, mu:])
+    return np.array(theta).ravel(), Jy, Ju[:, :, :mu]
+
+
+def _fold_signals(model, y, Jy, Jw):
+    """Add to ``Jy`` the paths through the nonlinear signals ``w_k = w(y_k,
+    y_(k-1))`` (``Jw``: the Jacobian in ``w``, p x N x r), in place: the
+    chain rule of :meth:`Regressors.chain_inputs` (the window's first
+    sample is its own previous one)."""
+    N = y.shape[0]
+    x, xp = ca.SX.sym("x", model.n), ca.SX.sym("xp", model.n)
+    w = model.signals(x, xp)
+    dw = ca.Function("msd_signals_jac", [x, xp], [ca.jacobian(w, x), ca.jacobian(w, xp)])
+    prev = np.vstack([y[:1], y[:-1]])
+    Dx, Dp = dw.map(N)(y.T, prev.T)
+    r, n = Jw.shape[2], model.n
+    Dx = np.array(Dx).reshape(r, N, n)  # [i, k, j]: dw_k[i] / dy_k[j]
+    Dp = np.array(Dp).reshape(r, N, n)
+    Jy += np.einsum("pkr,rkn->pkn", Jw, Dx)
+    Jy[:, :-1] += np.einsum("pkr,rkn->pkn", Jw[:, 1:], Dp[:, 1:])
+    Jy[:, 0] += np.einsum("pr,rn->pn", Jw[:, 0], Dp[:, 0])
 
 
 def reported_window(est):
@@ -741,8 +765,23 @@ class Validation:
         }
 
 
+def _start_of_motion(t, y) -> np.ndarray:
+    """Positions and velocities at ``t[0]`` from a quadratic least-squares
+    fit to the first samples (the nonlinear models' start of simulation)."""
+    s = t - t[0]
+    V = np.vander(s, 3, increasing=True)
+    coef, *_ = np.linalg.lstsq(V, y, rcond=None)
+    return np.concatenate([coef[0], coef[1]])
+
+
 def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
     """Simulate the identified model against the measured positions.
+
+    A linear model is simulated exactly (first-order hold) from the initial
+    state that fits the first samples best; a model with nonlinear elements
+    by Runge-Kutta (:func:`~msd_casadi.plant.simulate_nonlinear`) from a
+    quadratic fit of the first samples.  The modes and the model's FRF are
+    those of its linear part (``M``, ``C``, ``K``).
 
     Parameters
     ----------
@@ -779,10 +818,14 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
         raise InputError(f"validation needs at least 16 samples, got {N}")
     sig = data_noise(y) if noise_y is None else np.asarray(noise_y, dtype=float).reshape(-1)
     L = min(N, X0_SAMPLES)
-    x0 = initial_state(model, t[:L], y[:L], u[:L], theta)
-    A, B, _, _ = model.state_space(theta)
-    Ad, G1, G2 = foh_discretize(A, B, float(t[1] - t[0]))
-    y_sim = propagate_foh(Ad, G1, G2, x0, u)[:, : model.n]
+    if model.is_linear:
+        x0 = initial_state(model, t[:L], y[:L], u[:L], theta)
+        A, B, _, _ = model.state_space(theta)
+        Ad, G1, G2 = foh_discretize(A, B, float(t[1] - t[0]))
+        y_sim = propagate_foh(Ad, G1, G2, x0, u)[:, : model.n]
+    else:  # no exact sampled solution: Runge-Kutta on the model's expressions
+        x0 = _start_of_motion(t[:L], y[:L])
+        y_sim = simulate_nonlinear(model, theta, t, u, x0)[:, : model.n]
     fit = fit_percent(y, y_sim)
     e = y - y_sim
     spread = np.linalg.norm(y - y.mean(axis=0), axis=0)

@@ -70,6 +70,14 @@ def _state_space_expressions(model: Model):
     return A, B
 
 
+def _nonlinear_parameters(model: Model) -> list[int]:
+    """Indices of the parameters that enter the model's nonlinear forces ``N``."""
+    if not model.n_signals:
+        return []
+    jac = ca.evalf(ca.jacobian(ca.vec(model.N), model.theta))
+    return sorted({int(c) for c in jac.sparsity().get_col()})
+
+
 class OutputErrorModel:
     """Exact sampled outputs of a :class:`Model` and their exact sensitivities.
 
@@ -92,8 +100,8 @@ class OutputErrorModel:
     Raises
     ------
     InputError
-        Fewer than two samples, non-uniform times, or a force record of the
-        wrong shape or not finite.
+        A model with nonlinear elements, fewer than two samples, non-uniform
+        times, or a force record of the wrong shape or not finite.
 
     Examples
     --------
@@ -114,6 +122,13 @@ class OutputErrorModel:
     """
 
     def __init__(self, model: Model, t, u):
+        if not model.is_linear:
+            nonlinear = [model.names[j] for j in _nonlinear_parameters(model)] or ["known ones"]
+            raise InputError(
+                "the output-error model (the CRLB, the refinement) is the exact sampled "
+                "solution of a linear model; this model has nonlinear elements "
+                f"({', '.join(nonlinear)}): use the algebraic estimate and its error bars"
+            )
         self.model = model
         t = as_floats(t, "t").reshape(-1)
         u = as_floats(u, "u")

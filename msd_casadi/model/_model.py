@@ -74,6 +74,9 @@ class Model:
         ``msd_signals(x, x_prev) -> w``: the r nonlinear signals at a sample
         from the positions there and at the previous sample (the Coulomb
         elements' sign of the velocity is taken from their difference).
+    motion_signals : casadi.Function
+        ``msd_motion_signals(x, v) -> w``: the same signals of the continuous
+        motion (the Coulomb sign from the velocity), for simulation.
     signal_kinds : tuple of tuple
         ``(kind, a, b)`` per signal.
     names : list of str
@@ -131,6 +134,7 @@ class Model:
         if ca.depends_on(ca.jacobian(ca.vec(self.N), theta), theta):
             raise InputError("N(theta) is not affine in theta")
         self.signals = _signals_function(n, self.signal_kinds)
+        self.motion_signals = _signals_function(n, self.signal_kinds, sampled=False)
         # sizes as ints, once (the properties are read at every streaming sample)
         self._n, self._n_inputs, self._n_params = n, self.B.shape[1], theta.numel()
         if len(self.names) != theta.numel():
@@ -412,9 +416,11 @@ class Model:
         )
 
 
-def _signals_function(n: int, kinds) -> ca.Function:
-    """``msd_signals(x, x_prev) -> w`` for the nonlinear elements ``kinds``."""
-    x, xp = ca.SX.sym("x", n), ca.SX.sym("x_prev", n)
+def _signals_function(n: int, kinds, sampled: bool = True) -> ca.Function:
+    """``msd_signals(x, x_prev) -> w`` for the nonlinear elements ``kinds``
+    (``sampled=False``: ``msd_motion_signals(x, v) -> w``, the Coulomb
+    elements' sign taken from the velocity ``v``)."""
+    x, xp = ca.SX.sym("x", n), ca.SX.sym("x_prev" if sampled else "v", n)
 
     def rel(v, a, b):
         return v[a] - (v[b] if b >= 0 else 0)
@@ -424,14 +430,14 @@ def _signals_function(n: int, kinds) -> ca.Function:
         if kind == "cubic_spring":
             w.append(rel(x, a, b) ** 3)
         elif kind == "coulomb":
-            w.append(ca.sign(rel(x, a, b) - rel(xp, a, b)))
+            w.append(ca.sign(rel(x, a, b) - rel(xp, a, b) if sampled else rel(xp, a, b)))
         elif kind == "offset":
             w.append(ca.SX(1))
         else:
             raise InputError(f"unknown nonlinear signal kind {kind!r}")
-    return ca.Function(
-        "msd_signals", [x, xp], [ca.vertcat(*w) if w else ca.SX(0, 1)], ["x", "x_prev"], ["w"]
-    )
+    name, second = ("msd_signals", "x_prev") if sampled else ("msd_motion_signals", "v")
+    w = ca.vertcat(*w) if w else ca.SX(0, 1)
+    return ca.Function(name, [x, xp], [w], ["x", second], ["w"])
 
 
 def _check_mass_matrix(M):

@@ -11,6 +11,7 @@ from ._benchmark import (
 )
 from ._changes import Change, parse_change, theta_schedule
 from ._excitation import multisine
+from ._nonlinear import simulate_nonlinear
 from ._reference import MAX_ORDER, PSI, PSI_PEAK_RATE, Multisine, Reference, Segment, psi
 from ._simulate import Record, expm, foh_discretize, propagate_foh, simulate
 
@@ -37,4 +38,5 @@ __all__ = [
     "foh_discretize",
     "propagate_foh",
     "simulate",
+    "simulate_nonlinear",
 ]
