@@ -254,7 +254,8 @@ def generate(
     ------
     msd_casadi.InputError
         A bad option or setting, or a model that does not allow what was
-        asked (``controller=True``, ``loop_solve=True``...).
+        asked (``controller=True``, ``loop_solve=True``...), or a model with
+        nonlinear elements (the C covers linear models).
 
     Examples
     --------
@@ -273,6 +274,12 @@ def generate(
         if dof is None:
             raise InputError("generate needs a model or dof")
         model = chain(dof)
+    if not model.is_linear:
+        names = ", ".join(f"{k} on carriage {a + 1}" for k, a, _ in model.signal_kinds)
+        raise InputError(
+            f"the generated C covers linear models; this one has nonlinear elements ({names}): "
+            "identify it in Python (AlgebraicEstimator, msd-casadi identify --model)"
+        )
     st = settings_from(
         settings,
         extra_integrations=extra_integrations,
