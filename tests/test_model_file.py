@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -311,10 +312,60 @@ def test_identify_refuses_what_a_model_file_does_not_fit(tmp_path, capsys):
     assert "--refine" in capsys.readouterr().err
 
 
-def test_what_covers_linear_models_only_says_so():
+def test_the_output_error_model_covers_linear_models_only_and_says_so():
     model = load_model(EMPS_MODEL)
     t = np.arange(100) * 1e-3
     with pytest.raises(InputError, match="nonlinear elements \\(fc1, fo1\\)"):
         OutputErrorModel(model, t, np.zeros((100, 1)))
-    with pytest.raises(InputError, match="the generated C covers linear models"):
-        generate(model=model, out_dir="/nonexistent/never-written")
+
+
+# -- the generated C --------------------------------------------------------------
+NONLINEAR_2DOF = {
+    "carriages": 2,
+    "elements": [
+        {"name": "m1", "kind": "mass", "at": 1},
+        {"name": "m2", "kind": "mass", "at": 2},
+        {"name": "c1", "kind": "damper", "between": [1, 0]},
+        {"name": "k1", "kind": "spring", "between": [1, 0]},
+        {"name": "k2", "kind": "spring", "between": [1, 2]},
+        {"name": "q1", "kind": "cubic_spring", "between": [1, 2]},
+        {"name": "fc1", "kind": "coulomb", "between": [2, 0]},
+        {"name": "fo1", "kind": "offset", "at": 1},
+    ],
+    "forces": [1, 2],
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_generated_c_with_nonlinear_elements_replays_python(tmp_path, precision):
+    """The signals are a kernel of the module (y_prev in its state): double C
+    replays Python bit for bit; float within its tolerance."""
+    from _tools import require_tools
+    from test_codegen import cmake_build, replay_summary
+
+    from msd_casadi.codegen import write_vectors
+
+    model = load_model(NONLINEAR_2DOF)
+    theta = np.array([1.0, 1.5, 0.8, 900.0, 400.0, 3e5, 2.0, -1.5])
+    t = np.arange(20001) * 1e-4
+    u = np.column_stack([msd.multisine(t, 1, seed=s, f_max=20)[:, 0] * 20 for s in (4, 5)])
+    X = simulate_nonlinear(model, theta, t, u, [0.0, 0.0, 0.0, 0.0], substeps=2)
+    y = X[:, :2]
+    vec = tmp_path / "nl.txt"
+    # 1 s windows: rcond 0.06 and 0.12 at their ends, beyond the float
+    # module's readiness floor 0.048 (0.25 s windows stay below it in float)
+    write_vectors(vec, t, y, u, model=model, window=1.0)
+    mod = generate(model, str(tmp_path / "mod_nl"), precision=precision)
+    assert mod.sizes["N_SIGNALS"] == 3 and mod.sizes["N_CHAIN_INPUTS"] == 5
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    b = cmake_build(tmp_path / "build", Path(mod.directory), cc="gcc", vectors=(vec,))
+    s = replay_summary(b.check("replay"))
+    assert s["compared"] > (15_000 if precision == "double" else 1_000)
+    if precision == "double":
+        assert s["mismatches"] == 0 and s["max_rel_err"] <= 1e-12  # measured: 0
+    else:  # float is ready later (its readiness floor): statuses differ until then
+        # where both report, float within the 1 % an OK promises (measured:
+        # 10,001 compared, 6.4e-4)
+        assert s["max_rel_err"] < 1e-2
+    b.check("fuzz")

@@ -254,8 +254,7 @@ def generate(
     ------
     msd_casadi.InputError
         A bad option or setting, or a model that does not allow what was
-        asked (``controller=True``, ``loop_solve=True``...), or a model with
-        nonlinear elements (the C covers linear models).
+        asked (``controller=True``, ``loop_solve=True``...).
 
     Examples
     --------
@@ -274,12 +273,6 @@ def generate(
         if dof is None:
             raise InputError("generate needs a model or dof")
         model = chain(dof)
-    if not model.is_linear:
-        names = ", ".join(f"{k} on carriage {a + 1}" for k, a, _ in model.signal_kinds)
-        raise InputError(
-            f"the generated C covers linear models; this one has nonlinear elements ({names}): "
-            "identify it in Python (AlgebraicEstimator, msd-casadi identify --model)"
-        )
     st = settings_from(
         settings,
         extra_integrations=extra_integrations,
@@ -423,6 +416,8 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         functions.update(built.solve.functions())
     else:
         functions["solve"] = reg.kernels["solve"]
+    if model.n_signals:  # w(y, y_prev): the chains' inputs after the forces
+        functions["signals"] = model.signals
     built.controller = _controller(model, options)
     return built
 
@@ -511,6 +506,8 @@ def _sizes(model, built, options) -> dict:
     return dict(
         N_DOF=model.n,
         N_INPUTS=model.n_inputs,
+        N_SIGNALS=model.n_signals,
+        N_CHAIN_INPUTS=reg.n_u,
         N_PARAMS=model.n_params,
         N_Z=reg.n_z,
         N_CHAINS=reg.n_chains,
@@ -591,6 +588,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         float=options.precision == "float",
         size_wrapper=options.size_wrapper,
         first=bool(built.reg.n_start) and built.ring == built.reg.depth,
+        signals=bool(model.n_signals),
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:
@@ -662,6 +660,7 @@ def _safety_values(model, options) -> dict:
         exp_mask="0x7F800000u" if single else "0x7FF0000000000000u",
         MAX_WINDOW_STEPS=str(FLOAT_MAX_WINDOW_STEPS if single else 2**53),
         physical_test=_physical_test(lower, kinds, lit),
+        param_bounds=", ".join(map(str, kinds)),
     )
 
 

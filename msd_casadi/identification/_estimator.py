@@ -383,6 +383,8 @@ class AlgebraicEstimator:
         st = self._ensure_stream()
         st.k += int(n)
         st.restart = st.started and (st.restart or n > 0)
+        if n > 0:
+            st.y_prev = None  # the next good sample is its own previous one
         return self._first_report(max(st.k, 0) * self.dt)
 
     def _sample(self, y, u):

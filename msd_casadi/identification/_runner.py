@@ -134,8 +134,9 @@ def outside_bounds(theta, lower, strict) -> np.ndarray:
 def parameter_bounds(model) -> tuple[np.ndarray, np.ndarray]:
     """Physical lower bounds of a model's parameters, from their kinds.
 
-    Every element of the models is declared positive: a mass must be > 0, a
-    damper or a spring >= 0; other kinds of parameter have no bound.
+    A mass must be > 0, a damper, a spring or a Coulomb friction >= 0 (they
+    dissipate or store energy); a cubic spring (softening or hardening), an
+    offset and other kinds of parameter have no bound.
 
     Parameters
     ----------
@@ -158,7 +159,7 @@ def parameter_bounds(model) -> tuple[np.ndarray, np.ndarray]:
     ([0.0, 0.0, 0.0], [True, False, False])
     """
     kinds = [parameter_kind(name) for name in model.names]
-    lower = np.array([0.0 if k in ("m", "c", "k") else -np.inf for k in kinds])
+    lower = np.array([0.0 if k in ("m", "c", "k", "fc") else -np.inf for k in kinds])
     strict = np.array([k == "m" for k in kinds])
     return lower, strict
 

@@ -273,7 +273,7 @@ def _local_noise(d3):
 
 def non_physical(model, theta) -> list[str]:
     """One sentence per parameter outside its physical range: a mass <= 0,
-    a damper or spring < 0."""
+    a damper, spring or Coulomb friction < 0."""
     found = []
     for name, v in zip(model.names, theta):
         kind = parameter_kind(name)
@@ -283,6 +283,8 @@ def non_physical(model, theta) -> list[str]:
             found.append(f"{name} = {v:.4g} N s/m is not physical (a damper must be >= 0)")
         elif kind == "k" and v < 0:
             found.append(f"{name} = {v:.4g} N/m is not physical (a spring must be >= 0)")
+        elif kind == "fc" and v < 0:
+            found.append(f"{name} = {v:.4g} N is not physical (a Coulomb friction must be >= 0)")
     return found
 
 

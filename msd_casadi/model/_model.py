@@ -428,9 +428,11 @@ def _signals_function(n: int, kinds, sampled: bool = True) -> ca.Function:
     w = []
     for kind, a, b in kinds:
         if kind == "cubic_spring":
-            w.append(rel(x, a, b) ** 3)
+            r = rel(x, a, b)
+            w.append(r * r * r)  # products and comparisons: plain C when generated
         elif kind == "coulomb":
-            w.append(ca.sign(rel(x, a, b) - rel(xp, a, b) if sampled else rel(xp, a, b)))
+            d = rel(x, a, b) - rel(xp, a, b) if sampled else rel(xp, a, b)
+            w.append((d > 0) - (d < 0))  # sign(d), 0 at 0
         elif kind == "offset":
             w.append(ca.SX(1))
         else:

@@ -140,8 +140,10 @@ static void fz_check_report(void)
             fz_fail("parameters() returned an estimate that is not finite");
         }
         for (i = 0; i < MSD_N_PARAMS; ++i) {
-            /* the chain's parameter order: n masses first */
-            if (i < MSD_N_DOF ? !(theta[i] > (msd_real)0.0) : theta[i] < (msd_real)0.0) {
+            /* the bound of each parameter's kind: > 0, >= 0 or none */
+            static const int bounds[MSD_N_PARAMS] = MSD_PARAM_BOUNDS;
+            if (bounds[i] == 2 ? !(theta[i] > (msd_real)0.0)
+                               : bounds[i] == 1 && theta[i] < (msd_real)0.0) {
                 physical = 0;
             }
         }
