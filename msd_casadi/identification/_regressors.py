@@ -575,8 +575,9 @@ class Regressors:
 
     # -- helpers ------------------------------------------------------------
     def chain_inputs(self, y, u, y_before=None) -> np.ndarray:
-        """The chains' inputs of a block of samples: the forces, then the
-        model's nonlinear signals (:attr:`Model.signals`).
+        """The chains' inputs of a block of samples: the forces, then the nonlinear signals.
+
+        The signals are the model's :attr:`~msd_casadi.model.Model.signals`.
 
         Parameters
         ----------
