@@ -52,7 +52,7 @@ from .identification import (
     WindowResult,
 )
 from .io import check_record, read_record, write_csv
-from .model import GROUND, Element, Model, Topology, chain
+from .model import GROUND, Element, Model, Topology, chain, load_model
 from .plant import (
     BENCHMARK_THETA,
     Multisine,
@@ -112,6 +112,7 @@ __all__ = [
     "Element",
     "Model",
     "Topology",
+    "load_model",
     "chain",
     "BENCHMARK_THETA",
     "Multisine",

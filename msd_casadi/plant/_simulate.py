@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import InputError, as_floats, is_number
 from ..model import Model
 from ._changes import theta_schedule
+from ._nonlinear import simulate_nonlinear
 
 __all__ = ["expm", "foh_discretize", "simulate", "Record"]
 
@@ -184,6 +185,11 @@ def simulate(
 ) -> Record:
     """Simulate the model exactly at the sample instants.
 
+    A model with nonlinear elements (cubic springs, Coulomb friction,
+    offsets) has no exact sampled solution: it is integrated by
+    :func:`~msd_casadi.plant.simulate_nonlinear` (fourth-order Runge-Kutta,
+    4 steps per internal step).
+
     Parameters
     ----------
     model : Model
@@ -224,7 +230,7 @@ def simulate(
     ------
     InputError
         Non-uniform times, wrong shapes, ``oversample`` with a sampled
-        force, or a singular ``M(theta)``.
+        force, a singular ``M(theta)``, or ``changes`` for a nonlinear model.
 
     Examples
     --------
@@ -256,7 +262,13 @@ def simulate(
     if xs.size != 2 * n:
         raise InputError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
     changes = tuple(changes or ())
-    if changes:
+    if not model.is_linear:  # no exact sampled solution: Runge-Kutta, 4 steps per grid step
+        if changes:
+            raise InputError("parameter changes are simulated for linear models only")
+        t_fine = t[0] + np.arange(u_fine.shape[0]) * (dt / r)
+        X = simulate_nonlinear(model, th, t_fine, u_fine, xs)[::r]
+        theta_t = None
+    elif changes:
         t_fine = t[0] + np.arange(u_fine.shape[0]) * (dt / r)
         schedule = theta_schedule(model, th, changes, t_fine)
         X = _propagate_schedule(model, schedule, dt / r, xs, u_fine)[::r]
