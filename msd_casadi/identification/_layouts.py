@@ -30,9 +30,19 @@ One class per layout; a modulating function names the layout it uses.
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 
-__all__ = ["ChainLayout", "INTEGRAL", "FILTERED", "MODULATED", "modulated_forms", "tau2_forms"]
+__all__ = [
+    "ChainLayout",
+    "INTEGRAL",
+    "FILTERED",
+    "MODULATED",
+    "Sensed",
+    "modulated_forms",
+    "tau2_forms",
+]
 
 
 class ChainLayout:
@@ -199,6 +209,128 @@ class _Modulated(ChainLayout):
 
         n = reg.model.n
         return tuple(ca.vertcat(*[_combine(coef[r], vals(i)) for i in range(n)]) for r in range(3))
+
+
+class Sensed(ChainLayout):
+    """Velocities and accelerations (and mixes with positions), exponential modulation.
+
+    A carriage measured as the k-th derivative of its position (``y``: 0,
+    ``v``: 1, ``a``: 2) gives ``s = x^(k)``.  With ``D`` the largest k, the
+    model differentiated D times, ``M x^(2+D) + C x^(1+D) + K x^(D) =
+    B u^(D)``, holds the measured signals only: ``x^(p) = s^(p-k)``.  Every
+    term is then ``G[phi g^(p)] = sum_r (-1)^r C(p, r) s^(p-r) G[phi^(r) g]``
+    (integration by parts), which carries no initial value when ``phi`` and
+    its first ``p - 1`` derivatives vanish at the window's start.  So phi has
+    ``K = 2 + D - min k`` vanishing derivatives, ``phi = 1 - E P_K(l tau)``
+    with ``P_K`` the Taylor polynomial of ``e^(l tau)`` of degree ``K - 1``
+    (``K = 2``: the default modulation), and ``G = 1/(s + l)^L``, ``L = nu +
+    K``.  Each derivative is ``phi^(r) = E p_r(tau)`` (``r >= 1``) with
+    ``p_(r+1) = p_r' - l p_r``, and ``F^j[tau^k E g] = sum_q C(k, q)
+    tau^(k-q) (-1)^q j (j+1) .. (j+q-1) F^(j+q)[E g]``: per signal a chain
+    of ``g`` (L levels) and one of ``E g`` (L + K - 1 levels).  The forces
+    get the same two chains (their channel is ``G[phi u^(D)]``).  All
+    positions (D = 0) is :data:`MODULATED`.
+
+    In normalised time the row of carriage j scales by ``T^(k_j)``
+    (:meth:`time_powers`): ``M T^(k-2) a + C T^(k-1) b + K T^k d = B q``.
+
+    Parameters
+    ----------
+    sensors : sequence of str
+        ``"y"``, ``"v"`` or ``"a"`` per carriage.
+    """
+
+    name = "sensed"
+
+    def __init__(self, sensors):
+        from ..model._model import SENSOR_ORDER
+
+        self.sensors = tuple(sensors)
+        self.k = [SENSOR_ORDER[s] for s in self.sensors]
+        self.D = max(self.k)
+        self.K = 2 + self.D - min(self.k)
+
+    def chains(self, n, m, L, force_factor):
+        long = L + self.K - 1
+        return (
+            [("x", i, 0, L) for i in range(n)]
+            + [("x", i, "e", long) for i in range(n)]
+            + [("u", i, 0, L) for i in range(m)]
+            + [("u", i, "e", long) for i in range(m)]
+        )
+
+    def levels(self, L):
+        return L + self.K - 1
+
+    def time_powers(self) -> list:
+        """``k_j`` per carriage: its row of the identity is scaled by ``T^(k_j)``."""
+        return list(self.k)
+
+    def _operators(self, reg, tau, lam):
+        """The operator ``O_p`` (p = 0 .. K) as coefficient rows on a signal's
+        ``[F^0 .. F^L of g, F^0 .. F^(L+K-1) of E g]``."""
+        L, K = reg.order, self.K
+        fg = ca.SX.sym("Fg", L + 1)
+        fe = ca.SX.sym("Fe", L + K)
+        # p_r: phi^(r) = [r == 0] + E p_r(tau), coefficients of tau^0, tau^1, ...
+        polys = [[-(lam**i) / math.factorial(i) for i in range(K)]]
+        for _ in range(K):
+            prev = polys[-1]
+            deriv = [i * prev[i] for i in range(1, len(prev))] + [0]
+            polys.append([deriv[i] - lam * prev[i] for i in range(len(prev))])
+
+        def f_tau_e(kk, j):  # F^j[tau^kk E g]
+            total = 0
+            for q in range(kk + 1):
+                rising = math.prod(range(j, j + q))  # j (j+1) .. (j+q-1); 1 for q = 0
+                if rising == 0 and q > 0:
+                    continue
+                total += math.comb(kk, q) * tau ** (kk - q) * (-1) ** q * rising * fe[j + q]
+            return total
+
+        def f_phi(r, j):  # F^j[phi^(r) g]
+            val = fg[j] if r == 0 else 0
+            for kk, c in enumerate(polys[r]):
+                if not (isinstance(c, (int, float)) and c == 0):
+                    val = val + c * f_tau_e(kk, j)
+            return val
+
+        def s_pow(q, r):  # s^q F^L[phi^(r) g] = sum_i C(q, i) (-l)^i F^(L-q+i)
+            return sum(math.comb(q, i) * (-lam) ** i * f_phi(r, L - q + i) for i in range(q + 1))
+
+        syms = ca.vertcat(fg, fe)
+        ops = []
+        for p_ in range(K + 1):
+            op = sum((-1) ** r * math.comb(p_, r) * s_pow(p_ - r, r) for r in range(p_ + 1))
+            ops.append(ca.jacobian(op, syms))
+        return ops
+
+    def _values(self, reg, z, kind, i, sample, E):
+        L = reg.order
+        cg, ce = reg.index(kind, i, 0, 1), reg.index(kind, i, "e", 1)
+        return (
+            [sample]
+            + [z[cg + j] for j in range(L)]
+            + [E * sample]
+            + [z[ce + j] for j in range(L + self.K - 1)]
+        )
+
+    def channels(self, reg, tau, z, x, u, lam):
+        ops = self._operators(reg, tau, lam)
+        E = reg.modulation_.factors(tau, lam)["e"]
+        D, rows = self.D, ([], [], [])
+        for i in range(reg.model.n):
+            vals = self._values(reg, z, "x", i, x[i], E)
+            for r, p_ in enumerate((2 + D - self.k[i], 1 + D - self.k[i], D - self.k[i])):
+                rows[r].append(_combine(ops[p_], vals))
+        self._q = ca.vertcat(
+            *[_combine(ops[D], self._values(reg, z, "u", i, u[i], E)) for i in range(u.numel())]
+        )
+        return tuple(ca.vertcat(*r) for r in rows)
+
+    def force_channel(self, reg, tau, z, u, lam):
+        """``G[phi u^(D)]`` of every force (after :meth:`channels`)."""
+        return self._q
 
 
 INTEGRAL = _Integral()

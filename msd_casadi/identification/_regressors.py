@@ -87,6 +87,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..model import Model
+from ._layouts import Sensed
 from ._modulation import MODULATIONS, exp_neg
 from ._normal import project_nonzeros, row_weight, solve_expression
 from ._quadrature import QUADRATURES
@@ -178,13 +179,22 @@ class Regressors:
         self.modulation_ = MODULATIONS[st.resolved_modulation]
         self.quadrature_ = QUADRATURES[st.quadrature]
         self.chain_layout = self.modulation_.layout(st.filter_rate)
+        extra = 0  # vanishing derivatives of phi beyond the two of positions
+        if model.sensed:
+            if self.modulation_.name != "exp":
+                raise InputError(
+                    "velocities and accelerations need the exponential modulation with filters "
+                    f"(modulation='exp', filter_rate > 0), not {self.modulation_.name!r}"
+                )
+            self.chain_layout = Sensed(model.sensors)
+            extra = self.chain_layout.K - 2
         self.n_start = self.quadrature_.n_start
         self.depth = self.quadrature_.depth  # integrand samples kept in the state
         # the chains' inputs: the forces, then the model's nonlinear signals
         # w(x, x_prev) (:attr:`Model.signals`), which enter like forces
         self.n_u = model.n_inputs + model.n_signals
         n, m = model.n, self.n_u
-        L = self.nu + 2  # order of G(s): integrations (or filters) per channel
+        L = self.nu + 2 + extra  # order of G(s): integrations (or filters) per channel
         self.order = L
         self.chains = self.chain_layout.chains(n, m, L, self.modulation_.force_factor)
         self.levels = self.chain_layout.levels(L)
@@ -251,7 +261,12 @@ class Regressors:
         )
         a, b, d = self.chain_layout.channels(self, tau, z, x, u, lam)
         L, key = self.order, self.modulation_.force_factor
-        q = ca.vertcat(*[z[self.index("u", i, key, L)] for i in range(self.n_u)])
+        if model.sensed:  # each carriage's row in T^(its sensor's order)
+            q = self.chain_layout.force_channel(self, tau, z, u, lam)
+            scale = ca.vertcat(*[T**k for k in self.chain_layout.time_powers()])
+            a, b, d = a * scale, b * scale, d * scale
+        else:
+            q = ca.vertcat(*[z[self.index("u", i, key, L)] for i in range(self.n_u)])
         mu = model.n_inputs  # q = [forces' channel; nonlinear signals' channel]
         self.channels = ca.Function(
             "msd_channels",

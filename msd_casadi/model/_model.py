@@ -133,6 +133,7 @@ class Model:
             )
         if ca.depends_on(ca.jacobian(ca.vec(self.N), theta), theta):
             raise InputError("N(theta) is not affine in theta")
+        self.sensors = ("y",) * n  # what measures each carriage (with_sensors)
         self.signals = _signals_function(n, self.signal_kinds)
         self.motion_signals = _signals_function(n, self.signal_kinds, sampled=False)
         # sizes as ints, once (the properties are read at every streaming sample)
@@ -255,6 +256,55 @@ class Model:
         msgs = self._identifiability.messages
         return "; ".join(msgs) if msgs else None
 
+    # -- sensors ------------------------------------------------------------
+    def with_sensors(self, sensors) -> Model:
+        """The same model measured by other sensors.
+
+        Parameters
+        ----------
+        sensors : str or sequence of str
+            One kind per carriage: ``"y"`` position (m), ``"v"`` velocity
+            (m/s) or ``"a"`` acceleration (m/s^2); a string such as
+            ``"yyyaaa"``, ``"y,y,a"`` or a list.  One letter for every
+            carriage alike.
+
+        Returns
+        -------
+        Model
+            A copy whose :attr:`sensors` are these (the estimator's measured
+            vector is then, per carriage, that quantity).
+
+        Raises
+        ------
+        InputError
+            An unknown kind, the wrong number of kinds, or velocities or
+            accelerations with nonlinear elements (their signals need the
+            positions).
+
+        Examples
+        --------
+        >>> import msd_casadi as msd
+        >>> msd.chain(3).with_sensors("yya").sensors
+        ('y', 'y', 'a')
+        """
+        import copy
+
+        kinds = parse_sensors(sensors, self.n)
+        if any(k != "y" for k in kinds) and self.n_signals:
+            raise InputError(
+                "nonlinear elements (cubic springs, Coulomb friction, offsets) need positions "
+                "on every carriage: their signals are functions of the positions"
+            )
+        out = copy.copy(self)
+        out.sensors = kinds
+        out._key = None
+        return out
+
+    @property
+    def sensed(self) -> bool:
+        """True when some carriage is measured by velocity or acceleration."""
+        return any(k != "y" for k in self.sensors)
+
     def key(self) -> str:
         """Stable text key of the model's structure.
 
@@ -279,6 +329,7 @@ class Model:
                     str(self.N),
                     repr(self.signal_kinds),
                 ]
+                + ([",".join(self.sensors)] if self.sensed else [])
             )
         return self._key
 
@@ -411,9 +462,35 @@ class Model:
         return out
 
     def __repr__(self):
+        sensors = f", sensors={''.join(self.sensors)!r}" if self.sensed else ""
         return (
-            f"Model(kind={self.kind!r}, n={self.n}, n_inputs={self.n_inputs}, params={self.names})"
+            f"Model(kind={self.kind!r}, n={self.n}, n_inputs={self.n_inputs}, "
+            f"params={self.names}{sensors})"
         )
+
+
+#: Sensor kinds: the derivative of the position each measures.
+SENSOR_ORDER = {"y": 0, "v": 1, "a": 2}
+
+
+def parse_sensors(sensors, n: int) -> tuple:
+    """Sensor kinds per carriage from ``"yya"``, ``"y,y,a"`` or a list (see
+    :meth:`Model.with_sensors`); one letter stands for every carriage."""
+    if isinstance(sensors, str):
+        items = [c for c in sensors.replace(",", " ").split()] if "," in sensors else list(sensors)
+    else:
+        items = list(sensors)
+    items = [str(k).strip() for k in items if str(k).strip()]
+    if len(items) == 1 and n > 1:
+        items = items * n
+    bad = [k for k in items if k not in SENSOR_ORDER]
+    if bad:
+        raise InputError(
+            f"sensor kind {bad[0]!r} is not y (position), v (velocity) or a (acceleration)"
+        )
+    if len(items) != n:
+        raise InputError(f"{len(items)} sensor kinds for {n} carriages")
+    return tuple(items)
 
 
 def _signals_function(n: int, kinds, sampled: bool = True) -> ca.Function:

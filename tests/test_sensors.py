@@ -1,0 +1,122 @@
+"""Velocity and acceleration sensors, and mixes with positions (issue 12).
+
+Truth is the exact modal solution of the linear system (eigen-decomposition
+of the state matrix for the free part, the complex frequency response for
+the sines of the force), independent of the package's simulator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import msd_casadi as msd
+from msd_casadi import InputError
+
+
+def exact_response(model, theta, t, freqs, amps, phases, z0):
+    """Positions, velocities and accelerations of ``M x'' + C x' + K x = B u``
+    for ``u_j = sum_k amps[j, k] sin(2 pi freqs[j, k] t + phases[j, k])`` from
+    the state ``z0 = [x(0), x'(0)]``: the steady state of each sine from the
+    complex frequency response plus the free response ``V e^(Lambda t) V^-1``
+    that matches the initial state."""
+    A, B, _, _ = model.state_space(theta)
+    n = model.n
+    lam, V = np.linalg.eig(A)
+    Vinv = np.linalg.inv(V)
+    zp = np.zeros((t.size, 2 * n), dtype=complex)  # steady state, e^(i w t) form
+    dzp = np.zeros_like(zp)
+    for j in range(freqs.shape[0]):
+        for k in range(freqs.shape[1]):
+            w = 2 * np.pi * freqs[j, k]
+            # sin(w t + p) = Im(e^(i (w t + p))): response Im(Z e^(i w t))
+            Z = (
+                np.linalg.solve(1j * w * np.eye(2 * n) - A, B[:, j])
+                * amps[j, k]
+                * np.exp(1j * phases[j, k])
+            )
+            e = np.exp(1j * w * t)[:, None]
+            zp += Z[None, :] * e
+            dzp += 1j * w * Z[None, :] * e
+    zp, dzp = zp.imag, dzp.imag
+    c = Vinv @ (z0 - zp[0])
+    zh = (V[None, :, :] * (np.exp(np.outer(t, lam))[:, None, :] * c[None, None, :])).sum(axis=2)
+    dzh = (V[None, :, :] * (lam * np.exp(np.outer(t, lam)) * c)[:, None, :]).sum(axis=2)
+    z, dz = (zp + zh).real, (dzp + dzh).real
+    return z[:, :n], z[:, n:], dz[:, n:]
+
+
+def forces(t, freqs, amps, phases):
+    return np.stack(
+        [np.sum(amps[j] * np.sin(2 * np.pi * np.outer(t, freqs[j]) + phases[j]), axis=1)
+         for j in range(freqs.shape[0])],
+        axis=1,
+    )  # fmt: skip
+
+
+def excitation(n, seed, f_max=20.0):
+    rng = np.random.default_rng(seed)
+    freqs = np.exp(rng.uniform(np.log(0.5), np.log(f_max), (n, 5)))
+    return freqs, np.ones((n, 5)), rng.uniform(0, 2 * np.pi, (n, 5))
+
+
+@pytest.fixture(scope="module")
+def benchmark6():
+    """The 6-DOF benchmark, 1 s at 10 kHz, from a random initial state."""
+    model, theta = msd.chain(6), msd.BENCHMARK_THETA
+    t = np.arange(10001) * 1e-4
+    ex = excitation(6, seed=11)
+    z0 = np.random.default_rng(5).standard_normal(12) * np.r_[1e-3 * np.ones(6), 1e-2 * np.ones(6)]
+    x, v, a = exact_response(model, theta, t, *ex, z0)
+    return model, theta, t, {"y": x, "v": v, "a": a}, forces(t, *ex)
+
+
+def test_the_exact_response_satisfies_the_equations_of_motion(benchmark6):
+    model, theta, t, sig, u = benchmark6
+    M, C, K = model.matrices(theta)
+    res = sig["a"] @ M.T + sig["v"] @ C.T + sig["y"] @ K.T - u @ model.B.T
+    assert np.abs(res).max() < 1e-9 * np.abs(u).max()
+    # and its derivatives are each other's: central differences, O(h^2)
+    h = t[1] - t[0]
+    dv = (sig["y"][2:] - sig["y"][:-2]) / (2 * h)
+    assert np.abs(dv - sig["v"][1:-1]).max() < 1e-5 * np.abs(sig["v"]).max()
+
+
+@pytest.mark.parametrize("kinds", ["aaaaaa", "vvvvvv", "yyyaaa", "yyyvvv", "avyavy"])
+def test_noise_free_benchmark_from_any_sensors_is_exact(benchmark6, kinds):
+    """Issue 12's target: within 1e-5 relative from accelerations only, from
+    velocities only and from y1-y3 + a4-a6 (and other mixes)."""
+    model, theta, t, sig, u = benchmark6
+    meas = np.column_stack([sig[k][:, i] for i, k in enumerate(kinds)])
+    est = msd.AlgebraicEstimator(model=model.with_sensors(kinds)).fit(t, meas, u)
+    assert est.status_ == "ok"
+    # measured: 9e-11 (positions) to 1.1e-9 (the mixes, of higher order)
+    assert np.abs(est.theta_ / theta - 1).max() < 1e-5
+
+
+def test_sensors_need_the_exponential_modulation_and_positions_for_nonlinear_elements():
+    model = msd.chain(2).with_sensors("ya")
+    with pytest.raises(InputError, match="exponential modulation"):
+        msd.AlgebraicEstimator(model=model, settings="plain").regressors  # noqa: B018
+    duffing = msd.load_model(
+        {"carriages": 1, "elements": [{"kind": "mass", "at": 1},
+                                      {"kind": "cubic_spring", "between": [1, 0]}]}
+    )  # fmt: skip
+    with pytest.raises(InputError, match="need positions on every carriage"):
+        duffing.with_sensors("a")
+    with pytest.raises(InputError, match="'x' is not y"):
+        msd.chain(2).with_sensors("yx")
+    with pytest.raises(InputError, match="3 sensor kinds for 2 carriages"):
+        msd.chain(2).with_sensors("yya")
+
+
+def test_streaming_equals_batch_with_accelerometers(benchmark6):
+    model, theta, t, sig, u = benchmark6
+    m = model.with_sensors("aaaaaa")
+    k = 2000
+    est = msd.AlgebraicEstimator(model=m, window=0.1).fit(t[:k], sig["a"][:k], u[:k])
+    stream = msd.AlgebraicEstimator(model=m, dt=1e-4, window=0.1)
+    for i in range(k):
+        last = stream.update(sig["a"][i], u[i])
+    assert np.isfinite(last.theta).all()
+    assert np.array_equal(last.theta, est.history_["theta"][-1])
