@@ -477,7 +477,7 @@ def parse_sensors(sensors, n: int) -> tuple:
     """Sensor kinds per carriage from ``"yya"``, ``"y,y,a"`` or a list (see
     :meth:`Model.with_sensors`); one letter stands for every carriage."""
     if isinstance(sensors, str):
-        items = [c for c in sensors.replace(",", " ").split()] if "," in sensors else list(sensors)
+        items = sensors.replace(",", " ").split() if "," in sensors else list(sensors)
     else:
         items = list(sensors)
     items = [str(k).strip() for k in items if str(k).strip()]
