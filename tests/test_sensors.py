@@ -120,3 +120,33 @@ def test_streaming_equals_batch_with_accelerometers(benchmark6):
         last = stream.update(sig["a"][i], u[i])
     assert np.isfinite(last.theta).all()
     assert np.array_equal(last.theta, est.history_["theta"][-1])
+
+
+@pytest.mark.parametrize("kinds", ["vv", "aa", "ya"])
+def test_the_output_error_model_measures_what_the_sensors_measure(kinds):
+    """The CRLB's outputs and sensitivities for velocity and acceleration
+    sensors: against the exact response (to the first-order hold's O(h^2)
+    on the sines) and against finite differences."""
+    from msd_casadi.analysis import OutputErrorModel
+
+    model, theta = msd.chain(2), msd.random_chain_theta(2, 3)
+    t = np.arange(2001) * 1e-4
+    ex = excitation(2, seed=11)
+    z0 = np.array([1e-3, -1e-3, 1e-2, 0.0])
+    x, v, a = exact_response(model, theta, t, *ex, z0)
+    sig = {"y": x, "v": v, "a": a}
+    meas = np.column_stack([sig[k][:, i] for i, k in enumerate(kinds)])
+    oe = OutputErrorModel(model.with_sensors(kinds), t, forces(t, *ex))
+    y, S = oe.sensitivities(theta, z0)
+    # the force linear between samples against the exact sines: measured 2.1e-6
+    assert np.abs(y - meas).max() < 1e-5 * np.abs(meas).max()
+    for w, step in ((0, 1e-6 * theta[0]), (4, 1e-6 * theta[4]), (model.n_params + 1, 1e-7)):
+        th2, z2 = theta.copy(), z0.copy()
+        if w < model.n_params:
+            th2[w] += step
+        else:
+            z2[w - model.n_params] += step
+        fd = (oe.outputs(th2, z2) - oe.outputs(theta, z0)) / step
+        assert np.abs(fd - S[:, :, w]).max() < 1e-4 * np.abs(S[:, :, w]).max()  # measured 2e-6
+    b = msd.crlb(model.with_sensors(kinds), theta, t, oe.u, z0, noise_y=1e-3)
+    assert np.all(np.isfinite(b["std"])) and np.all(b["std"] > 0)

@@ -250,7 +250,7 @@ class OutputErrorModel:
         return _recursion(Ad, x0, drive)
 
     def outputs(self, theta, x0) -> np.ndarray:
-        """Positions along the record from an initial state.
+        """The measured signals along the record from an initial state.
 
         Parameters
         ----------
@@ -262,9 +262,24 @@ class OutputErrorModel:
         Returns
         -------
         numpy.ndarray (N, n)
-            Positions ``y_k``, m.
+            Per carriage what its sensor measures (:attr:`Model.sensors`):
+            position (m), velocity (m/s) or acceleration (m/s^2).
         """
-        return self.states(theta, x0)[:, : self.model.n]
+        z = self.states(theta, x0)
+        if not self.model.sensed:
+            return z[:, : self.model.n]
+        A, B = (np.array(v) for v in self.matrices(self.model.check_theta(theta))[:2])
+        return self._measured(z, z @ A.T + self.u @ B.T)
+
+    def _measured(self, z, dz):
+        """Per carriage the sensor's row: ``z`` (position, velocity) or ``dz``
+        (``dz/dt = A z + B u``: the acceleration), along the first axis."""
+        n = self.model.n
+        rows = []
+        for i, kind in enumerate(self.model.sensors):
+            src, r = {"y": (z, i), "v": (z, n + i), "a": (dz, n + i)}[kind]
+            rows.append(src[:, r])
+        return np.stack(rows, axis=1)
 
     def sensitivities(self, theta, x0):
         """Outputs and their exact Jacobian with respect to the parameters and the initial state.
@@ -295,10 +310,26 @@ class OutputErrorModel:
         G = np.concatenate([Phi, Gam1, Gam2], axis=2)  # (p, 2n, 2n + 2m)
         G = G.transpose(2, 1, 0).reshape(nx + 2 * m, nx * p)
         E = (np.hstack([z[:-1], self.u[:-1], self._du]) @ G).reshape(-1, nx, p)
-        S = np.empty((z.shape[0], n, self.n_w))
-        S[:, :, :p] = _recursion(Ad, np.zeros((nx, p)), E)[:, :n, :]
-        S[:, :, p:] = _powers(Ad, z.shape[0])[:, :n, :]  # d z_k / d z0 = Ad^k
-        return z[:, :n], S
+        if not self.model.sensed:
+            S = np.empty((z.shape[0], n, self.n_w))
+            S[:, :, :p] = _recursion(Ad, np.zeros((nx, p)), E)[:, :n, :]
+            S[:, :, p:] = _powers(Ad, z.shape[0])[:, :n, :]  # d z_k / d z0 = Ad^k
+            return z[:, :n], S
+        # velocities and accelerations: the whole state's sensitivities, then
+        # a = rows n.. of A z + B u, whose derivative in theta_j is
+        # dA_j z + A dz/dtheta_j + dB_j u, and in z0: A Ad^k
+        Sz = np.empty((z.shape[0], nx, self.n_w))
+        Sz[:, :, :p] = _recursion(Ad, np.zeros((nx, p)), E)
+        Sz[:, :, p:] = _powers(Ad, z.shape[0])
+        A, B, dA, dB = (np.array(v) for v in self.matrices(self.model.check_theta(theta)))
+        dSz = np.einsum("ab,kbw->kaw", A, Sz)
+        for j in range(p):
+            dSz[:, :, j] += (
+                z @ dA[:, j * nx : (j + 1) * nx].T + self.u @ dB[:, j * m : (j + 1) * m].T
+            )
+        y = self._measured(z, z @ A.T + self.u @ B.T)
+        S = np.stack([self._measured(Sz[:, :, w], dSz[:, :, w]) for w in range(self.n_w)], axis=2)
+        return y, S
 
     def impulse_energy(self, theta) -> np.ndarray:
         """Energy of each position's response to unit force samples over the record.
@@ -400,8 +431,10 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     x0 : array_like (2n,)
         Initial positions and velocities (m, m/s), a nuisance parameter.
     noise_y : float
-        Standard deviation of the white position noise, m (may be 0 if
-        ``noise_u > 0``).
+        Standard deviation of the white noise on every measured signal: m
+        for positions (may be 0 if ``noise_u > 0``), m/s or m/s^2 for a
+        model whose :attr:`~msd_casadi.model.Model.sensors` are velocities
+        or accelerations (there one kind per model).
     noise_u : float, default 0
         Standard deviation of white force noise, N (approximate treatment:
         see the module notes).
@@ -441,6 +474,10 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     th = model.check_theta(theta)
     _, S = oe.sensitivities(th, x0)
     sigma = np.full(model.n, float(noise_y))
+    if noise_u > 0 and model.sensed:
+        raise InputError(
+            "the CRLB with force noise is computed for position sensors only: give noise_u = 0"
+        )
     if noise_u > 0:
         sigma = np.sqrt(noise_y**2 + noise_u**2 * oe.impulse_energy(th))
     F = sum(S[:, i, :].T @ S[:, i, :] / sigma[i] ** 2 for i in range(model.n))
