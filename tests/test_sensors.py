@@ -150,3 +150,21 @@ def test_the_output_error_model_measures_what_the_sensors_measure(kinds):
         assert np.abs(fd - S[:, :, w]).max() < 1e-4 * np.abs(S[:, :, w]).max()  # measured 2e-6
     b = msd.crlb(model.with_sensors(kinds), theta, t, oe.u, z0, noise_y=1e-3)
     assert np.all(np.isfinite(b["std"])) and np.all(b["std"] > 0)
+
+
+def test_an_accelerometer_bias_is_removed_exactly(benchmark6):
+    """Upper-case kinds: a constant offset per channel, removed by one more
+    derivative (issue 12, item 4)."""
+    model, theta, t, sig, u = benchmark6
+    rms = np.sqrt(np.mean(sig["a"] ** 2))
+    bias = np.array([0.05, -0.02, 0.1, 0.0, 0.03, -0.07]) * rms
+    biased = sig["a"] + bias
+    plain = msd.AlgebraicEstimator(model=model.with_sensors("aaaaaa")).fit(t, biased, u)
+    # ignored, a 5 % bias moves the estimate by a factor (measured 4.6) and
+    # the verdict says the model does not fit
+    assert np.abs(plain.theta_ / theta - 1).max() > 0.5 and plain.status_ == "mismatch"
+    est = msd.AlgebraicEstimator(model=model.with_sensors("AAAAAA")).fit(t, biased, u)
+    assert est.status_ == "ok" and np.abs(est.theta_ / theta - 1).max() < 1e-5  # measured 9e-10
+    mixed = np.column_stack([sig["y"][:, :3] + 1e-4, biased[:, 3:]])  # offsets on positions too
+    est = msd.AlgebraicEstimator(model=model.with_sensors("YYYAAA")).fit(t, mixed, u)
+    assert est.status_ == "ok" and np.abs(est.theta_ / theta - 1).max() < 1e-5

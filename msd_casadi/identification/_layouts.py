@@ -220,7 +220,10 @@ class Sensed(ChainLayout):
     B u^(D)``, holds the measured signals only: ``x^(p) = s^(p-k)``.  Every
     term is then ``G[phi g^(p)] = sum_r (-1)^r C(p, r) s^(p-r) G[phi^(r) g]``
     (integration by parts), which carries no initial value when ``phi`` and
-    its first ``p - 1`` derivatives vanish at the window's start.  So phi has
+    its first ``p - 1`` derivatives vanish at the window's start.  A sensor
+    with an unknown constant offset (upper case, an accelerometer's bias)
+    raises D to at least k + 1: every term of its signal is then a
+    derivative, in which the constant vanishes exactly.  So phi has
     ``K = 2 + D - min k`` vanishing derivatives, ``phi = 1 - E P_K(l tau)``
     with ``P_K`` the Taylor polynomial of ``e^(l tau)`` of degree ``K - 1``
     (``K = 2``: the default modulation), and ``G = 1/(s + l)^L``, ``L = nu +
@@ -247,7 +250,9 @@ class Sensed(ChainLayout):
 
         self.sensors = tuple(sensors)
         self.k = [SENSOR_ORDER[s] for s in self.sensors]
-        self.D = max(self.k)
+        # a sensor with an offset (upper case) needs every term of its signal
+        # differentiated at least once: D >= k + 1 removes the constant
+        self.D = max(k + s.isupper() for k, s in zip(self.k, self.sensors))
         self.K = 2 + self.D - min(self.k)
 
     def chains(self, n, m, L, force_factor):

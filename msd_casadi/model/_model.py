@@ -264,9 +264,11 @@ class Model:
         ----------
         sensors : str or sequence of str
             One kind per carriage: ``"y"`` position (m), ``"v"`` velocity
-            (m/s) or ``"a"`` acceleration (m/s^2); a string such as
-            ``"yyyaaa"``, ``"y,y,a"`` or a list.  One letter for every
-            carriage alike.
+            (m/s) or ``"a"`` acceleration (m/s^2), in upper case (``"A"``)
+            the same sensor with an unknown constant offset (a bias, removed
+            exactly at the cost of one more derivative in the identity); a
+            string such as ``"yyyaaa"``, ``"y,y,a"`` or a list.  One letter
+            for every carriage alike.
 
         Returns
         -------
@@ -469,8 +471,10 @@ class Model:
         )
 
 
-#: Sensor kinds: the derivative of the position each measures.
-SENSOR_ORDER = {"y": 0, "v": 1, "a": 2}
+#: Sensor kinds: the derivative of the position each measures.  Upper case:
+#: the same sensor with an unknown constant offset (an accelerometer's bias),
+#: which the identity removes exactly (one more derivative of that signal).
+SENSOR_ORDER = {"y": 0, "v": 1, "a": 2, "Y": 0, "V": 1, "A": 2}
 
 
 def parse_sensors(sensors, n: int) -> tuple:
@@ -486,7 +490,8 @@ def parse_sensors(sensors, n: int) -> tuple:
     bad = [k for k in items if k not in SENSOR_ORDER]
     if bad:
         raise InputError(
-            f"sensor kind {bad[0]!r} is not y (position), v (velocity) or a (acceleration)"
+            f"sensor kind {bad[0]!r} is not y (position), v (velocity) or a (acceleration), "
+            "or Y, V, A: the same with an unknown constant offset (bias)"
         )
     if len(items) != n:
         raise InputError(f"{len(items)} sensor kinds for {n} carriages")
