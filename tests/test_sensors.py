@@ -168,3 +168,36 @@ def test_an_accelerometer_bias_is_removed_exactly(benchmark6):
     mixed = np.column_stack([sig["y"][:, :3] + 1e-4, biased[:, 3:]])  # offsets on positions too
     est = msd.AlgebraicEstimator(model=model.with_sensors("YYYAAA")).fit(t, mixed, u)
     assert est.status_ == "ok" and np.abs(est.theta_ / theta - 1).max() < 1e-5
+
+
+def test_the_simulator_records_what_the_sensors_measure(benchmark6):
+    """benchmark_record(sensors=...) against the exact modal solution of the
+    same plant (the package's simulator: exact sampled positions, first-order
+    hold of the smooth force on a grid 8 times finer)."""
+    rec = msd.benchmark_record(duration=0.2, sensors="yva" * 2)
+    model = msd.chain(6)
+    M, C, K = model.matrices(rec.theta)
+    acc = np.linalg.solve(M, (rec.u_applied @ model.B.T - rec.v @ C.T - rec.x @ K.T).T).T
+    # the accelerations satisfy the equations of motion with the recorded states
+    assert np.allclose(rec.y[:, 2], acc[:, 2], rtol=0, atol=1e-12 * np.abs(acc).max())
+    assert np.array_equal(rec.y[:, 0], rec.x[:, 0]) and np.array_equal(rec.y[:, 1], rec.v[:, 1])
+    # velocities are the positions' derivative (central differences, O(h^2))
+    h = rec.dt
+    dv = (rec.x[2:] - rec.x[:-2]) / (2 * h)
+    assert np.abs(dv - rec.v[1:-1]).max() < 1e-4 * np.abs(rec.v).max()
+    est = msd.AlgebraicEstimator(model=model.with_sensors("yva" * 2)).fit(rec.t, rec.y, rec.u)
+    assert np.abs(est.theta_ / rec.theta - 1).max() < 1e-5
+
+
+def test_sensitivity_prediction_with_accelerometers_matches_a_monte_carlo():
+    """The first-order std of the estimate from accelerations (Experiment with
+    a sensed model) against 40 noisy runs."""
+    from msd_casadi.analysis import monte_carlo, predict
+
+    model = msd.chain(2).with_sensors("aa")
+    exp = msd.Experiment(dof=2, window=0.3, model=model, noise_y=0.05)
+    pred = predict(exp)
+    mc = monte_carlo(exp, runs=40, seed=3, n_workers=1, progress=False)
+    ratio = mc.std / pred.std
+    # 40 runs: the std of a std estimate is about 11 %; 0.6-1.5 is 4 of them
+    assert np.all((ratio > 0.6) & (ratio < 1.5)), ratio

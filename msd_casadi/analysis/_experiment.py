@@ -204,14 +204,16 @@ class Experiment:
                 raise InputError(f"window {self.window} s is only {W} samples of {dt} s")
             return t[: W + 1] - t[0], y[: W + 1], u[: W + 1]
         th = self.true_theta() if theta is None else as_floats(theta, "theta")
+        model = self.get_model()
         rec = benchmark_record(
             duration=self.window_steps() * self.dt,
             dt=self.dt,
             seed=self.seed,
             n=int(self.dof),
             theta=th,
+            sensors=model.sensors if model.sensed else None,
         )
-        return rec.t, rec.x, rec.u
+        return rec.t, rec.y_clean, rec.u  # what the sensors measure (positions by default)
 
     def regressors(self) -> Regressors:
         """The estimator's regressors for this experiment's model and settings.

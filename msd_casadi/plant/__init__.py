@@ -13,7 +13,7 @@ from ._changes import Change, parse_change, theta_schedule
 from ._excitation import multisine
 from ._nonlinear import simulate_nonlinear
 from ._reference import MAX_ORDER, PSI, PSI_PEAK_RATE, Multisine, Reference, Segment, psi
-from ._simulate import Record, expm, foh_discretize, propagate_foh, simulate
+from ._simulate import Record, expm, foh_discretize, propagate_foh, sensor_signals, simulate
 
 __all__ = [
     "BENCHMARK_THETA",
@@ -37,6 +37,7 @@ __all__ = [
     "expm",
     "foh_discretize",
     "propagate_foh",
+    "sensor_signals",
     "simulate",
     "simulate_nonlinear",
 ]

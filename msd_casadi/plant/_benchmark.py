@@ -90,6 +90,7 @@ def benchmark_record(
     noise_seed: int | None = None,
     oversample: int = 8,
     changes=(),
+    sensors=None,
 ) -> Record:
     """Simulate the benchmark experiment.
 
@@ -126,6 +127,11 @@ def benchmark_record(
     changes : sequence of Change, optional
         Parameter changes during the record (:class:`Change`), e.g.
         ``[Change("k3", -0.05, at=25.0)]``; see :func:`simulate`.
+    sensors : str or sequence of str, optional
+        What measures each carriage (:meth:`~msd_casadi.model.Model.with_sensors`,
+        e.g. ``"aaaaaa"``): ``y`` is then those signals (noise ``noise_y`` in
+        their units), ``x`` and ``v`` the positions and velocities.  Default:
+        positions.
 
     Returns
     -------
@@ -141,7 +147,7 @@ def benchmark_record(
     """
     if duration <= 0 or dt <= 0 or duration < 2 * dt:
         raise InputError(f"need duration >= 2 dt > 0, got duration={duration}, dt={dt}")
-    model = chain(n)
+    model = chain(n) if sensors is None else chain(n).with_sensors(sensors)
     th = benchmark_theta(n) if theta is None else np.asarray(theta, dtype=float)
     N = int(round(duration / dt)) + 1
     t = np.arange(N) * dt

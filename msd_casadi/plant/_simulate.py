@@ -17,7 +17,7 @@ from ..model import Model
 from ._changes import theta_schedule
 from ._nonlinear import simulate_nonlinear
 
-__all__ = ["expm", "foh_discretize", "simulate", "Record"]
+__all__ = ["expm", "foh_discretize", "simulate", "sensor_signals", "Record"]
 
 
 def expm(A: np.ndarray) -> np.ndarray:
@@ -153,6 +153,12 @@ class Record:
     state_end : numpy.ndarray (2n,) or None
         Positions and velocities at the last sample (the ``x0`` that
         continues the simulation from there, e.g. chunk by chunk).
+    v : numpy.ndarray (N, n) or None
+        Exact velocities, m/s.
+    y_clean : numpy.ndarray (N, n) or None
+        What the sensors measure without noise (:func:`sensor_signals`):
+        ``x`` for position sensors.  With velocity or acceleration sensors
+        (:attr:`Model.sensors`) ``y`` is this plus noise, in their units.
     """
 
     t: np.ndarray
@@ -164,6 +170,8 @@ class Record:
     x0: np.ndarray
     theta_t: np.ndarray | None = None
     state_end: np.ndarray | None = None
+    v: np.ndarray | None = None
+    y_clean: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -207,7 +215,9 @@ def simulate(
         Initial positions and velocities ``[x, x']`` (m, m/s); default zero.
     noise_y, noise_u : float
         Standard deviations of additive white Gaussian noise on the measured
-        positions (m) and on the recorded forces (N).  The plant receives
+        signals (positions in m; for a model whose
+        :attr:`~msd_casadi.model.Model.sensors` are velocities or
+        accelerations, in m/s or m/s^2) and on the recorded forces (N).  The plant receives
         the noise-free forces; the noise models the sensors.
     seed : int or None
         Seed of the noise generator.
@@ -278,9 +288,12 @@ def simulate(
         Ad, G1, G2 = foh_discretize(A, B, dt / r)
         X = propagate_foh(Ad, G1, G2, xs, u_fine)[::r]
         theta_t = None
-    x = X[:, :n]
+    x, vel = X[:, :n], X[:, n:]
+    clean = (
+        sensor_signals(model, th if theta_t is None else theta_t, x, vel, u) if model.sensed else x
+    )
     rng = np.random.default_rng(seed)
-    y = x + noise_y * rng.standard_normal(x.shape) if noise_y > 0 else x.copy()
+    y = clean + noise_y * rng.standard_normal(x.shape) if noise_y > 0 else clean.copy()
     um = u + noise_u * rng.standard_normal(u.shape) if noise_u > 0 else u.copy()
     return Record(
         t=t,
@@ -292,7 +305,56 @@ def simulate(
         x0=X[0].copy(),
         theta_t=theta_t,
         state_end=X[-1].copy(),
+        v=vel.copy(),
+        y_clean=clean,
     )
+
+
+def sensor_signals(model: Model, theta, x, v, u) -> np.ndarray:
+    """What a model's sensors measure along a motion.
+
+    Parameters
+    ----------
+    model : Model
+        A linear model; its :attr:`~msd_casadi.model.Model.sensors` say what
+        each carriage's sensor measures.
+    theta : array_like (p,) or (N, p)
+        Parameters (SI units), or the parameters at every sample.
+    x, v : array_like (N, n)
+        Positions (m) and velocities (m/s).
+    u : array_like (N, m)
+        Forces applied, N.
+
+    Returns
+    -------
+    numpy.ndarray (N, n)
+        Per carriage its position, velocity or acceleration
+        ``M^-1 (B u - C v - K x)`` (m, m/s, m/s^2); an offset (upper-case
+        kind) is not added.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.plant import sensor_signals
+    >>> model = msd.chain(1).with_sensors("a")
+    >>> sensor_signals(model, [2.0, 0.5, 100.0], [[0.01]], [[0.2]], [[3.0]]).tolist()
+    [[0.95]]
+    """
+    x, v, u = (np.atleast_2d(as_floats(a, name)) for a, name in ((x, "x"), (v, "v"), (u, "u")))
+    th = as_floats(theta, "theta")
+    if th.ndim == 1:
+        M, C, K = model.matrices(th)
+        acc = np.linalg.solve(M, (u @ model.B.T - v @ C.T - x @ K.T).T).T
+    else:  # per sample (parameter changes)
+        acc = np.empty_like(x)
+        for k in range(x.shape[0]):
+            M, C, K = model.matrices(th[k])
+            acc[k] = np.linalg.solve(M, model.B @ u[k] - C @ v[k] - K @ x[k])
+    out = np.empty_like(x)
+    for i, kind in enumerate(model.sensors):
+        out[:, i] = {"y": x, "v": v, "a": acc}[kind.lower()][:, i]
+    return out
 
 
 def _forces(u, t, dt, r, m):
