@@ -540,6 +540,12 @@ def main(argv=None):
     identify_figures(tab, results, quick, log=_log)
     _log("identify error bars and validation done")
 
+    # ---- (m) velocity and acceleration sensors (issue 12) ----------------------------------------
+    from sensors_bench import sensor_figures
+
+    sensor_figures(tab, results, quick, log=_log)
+    _log("sensors done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())

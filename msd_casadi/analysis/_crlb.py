@@ -430,11 +430,12 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
         Force record, N (linear between samples).
     x0 : array_like (2n,)
         Initial positions and velocities (m, m/s), a nuisance parameter.
-    noise_y : float
+    noise_y : float or array_like (n,)
         Standard deviation of the white noise on every measured signal: m
         for positions (may be 0 if ``noise_u > 0``), m/s or m/s^2 for a
         model whose :attr:`~msd_casadi.model.Model.sensors` are velocities
-        or accelerations (there one kind per model).
+        or accelerations; an array (n,): one per channel (e.g. mixed
+        sensors, in their units).
     noise_u : float, default 0
         Standard deviation of white force noise, N (approximate treatment:
         see the module notes).
@@ -464,16 +465,22 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     >>> bool(b["rel_std"][:6].max() < 1e-3)
     True
     """
-    if not (is_number(noise_y) and noise_y >= 0):
+    sig_y = np.asarray(noise_y, dtype=float).reshape(-1) if np.ndim(noise_y) else None
+    if sig_y is not None:
+        if sig_y.size != model.n or not np.all(np.isfinite(sig_y) & (sig_y > 0)):
+            raise InputError(f"noise_y per channel must be {model.n} standard deviations > 0")
+    elif not (is_number(noise_y) and noise_y >= 0):
         raise InputError(f"noise_y must be a standard deviation >= 0, got {noise_y!r}")
     if not (is_number(noise_u) and noise_u >= 0):
         raise InputError(f"noise_u must be >= 0, got {noise_u!r}")
-    if noise_y == 0 and noise_u == 0:
+    if sig_y is None and noise_y == 0 and noise_u == 0:
         raise InputError("noise-free data: the bound is zero; give noise_y > 0 or noise_u > 0")
+    if sig_y is not None and noise_u > 0:
+        raise InputError("noise_y per channel: give noise_u = 0")
     oe = OutputErrorModel(model, t, u)
     th = model.check_theta(theta)
     _, S = oe.sensitivities(th, x0)
-    sigma = np.full(model.n, float(noise_y))
+    sigma = np.full(model.n, float(noise_y)) if sig_y is None else sig_y
     if noise_u > 0 and model.sensed:
         raise InputError(
             "the CRLB with force noise is computed for position sensors only: give noise_u = 0"
