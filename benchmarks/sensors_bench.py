@@ -9,6 +9,9 @@
   at 10 kHz): the relative bias it causes, noise-free.
 - A constant accelerometer bias of 5 % of the RMS: ignored (kinds ``a``)
   and removed (kinds ``A``).
+- An independent structural engine: the chain in OpenSees (openseespy, the
+  ``bench`` extra), its nodal positions, velocities and accelerations
+  identified (skipped when openseespy is not installed).
 
 Standalone: ``python benchmarks/sensors_bench.py [--quick]``.
 """
@@ -86,6 +89,71 @@ def bias_case():
     return res
 
 
+def opensees_chain(theta, t, u, sub=10):
+    """Positions, velocities and accelerations of the 6-DOF chain from
+    OpenSees (openseespy, the bench extra): zero-length elastic and viscous
+    elements, nodal masses, Newmark average acceleration at dt / sub, the
+    forces as linear Path series.  OpenSees starts with zero acceleration,
+    so the forces must start at 0 (``u(0) = 0``), or Newmark carries the
+    inconsistent first acceleration as an undamped oscillation."""
+    import openseespy.opensees as ops
+
+    n = 6
+    m, c, k = theta[:n], theta[n : 2 * n], theta[2 * n :]
+    ops.wipe()
+    ops.model("basic", "-ndm", 1, "-ndf", 1)
+    ops.node(0, 0.0)
+    ops.fix(0, 1)
+    ops.node(n + 1, 0.0)
+    ops.fix(n + 1, 1)
+    for i in range(1, n + 1):
+        ops.node(i, 0.0)
+        ops.mass(i, float(m[i - 1]))
+    tag = 1
+    for i in range(1, n + 2):  # k_i between node i-1 and i (0 and n+1: the ground)
+        ops.uniaxialMaterial("Elastic", tag, float(k[i - 1]))
+        ops.element("zeroLength", tag, i - 1, i, "-mat", tag, "-dir", 1)
+        tag += 1
+    for i in range(1, n + 1):  # c_i from the ground to node i, linear (alpha = 1)
+        ops.uniaxialMaterial("Viscous", tag, float(c[i - 1]), 1.0)
+        ops.element("zeroLength", tag, 0, i, "-mat", tag, "-dir", 1)
+        tag += 1
+    for i in range(1, n + 1):
+        ops.timeSeries("Path", i, "-dt", float(t[1] - t[0]), "-values", *map(float, u[:, i - 1]))
+        ops.pattern("Plain", i, i)
+        ops.load(i, 1.0)
+    ops.constraints("Plain")
+    ops.numberer("Plain")
+    ops.system("FullGeneral")
+    ops.test("NormDispIncr", 1e-14, 20)
+    ops.algorithm("Linear")
+    ops.integrator("Newmark", 0.5, 0.25)
+    ops.analysis("Transient")
+    out = np.zeros((3, t.size, n))
+    for kk in range(t.size):
+        if kk:
+            for _ in range(sub):
+                ops.analyze(1, float(t[1] - t[0]) / sub)
+        for i in range(n):
+            out[:, kk, i] = ops.nodeDisp(i + 1, 1), ops.nodeVel(i + 1, 1), ops.nodeAccel(i + 1, 1)
+    ops.wipe()
+    return out
+
+
+def opensees_case(duration=1.0):
+    """The largest relative error from OpenSees' motion per sensor mix."""
+    rec = msd.benchmark_record(duration=duration, oversample=1)
+    u = rec.u * np.minimum(1.0, rec.t / 0.05)[:, None]  # from rest: u(0) = 0
+    X, V, A = opensees_chain(rec.theta, rec.t, u)
+    sig = {"y": X, "v": V, "a": A}
+    res = {}
+    for kinds in ("yyyyyy", "aaaaaa", "vvvvvv", "yyyaaa"):
+        meas = np.column_stack([sig[kd][:, i] for i, kd in enumerate(kinds)])
+        est = msd.AlgebraicEstimator(model=msd.chain(6).with_sensors(kinds)).fit(rec.t, meas, u)
+        res[kinds] = float(np.max(np.abs(est.theta_ / rec.theta - 1)))
+    return res
+
+
 def sensor_figures(tab, results, quick, log=print):
     """Section m: the figures above into the bench table."""
     res = {}
@@ -117,6 +185,16 @@ def sensor_figures(tab, results, quick, log=print):
     tab.add("m", "5 % accelerometer bias: kinds a / A, max rel. error",
             f"{b['aaaaaa'][0]:.2g} ({b['aaaaaa'][1]}) / {b['AAAAAA'][0]:.2g} ({b['AAAAAA'][1]})",
             "A: 1e-5", None if quick else b["AAAAAA"][0] <= 1e-5)  # fmt: skip
+    try:
+        import openseespy.opensees  # noqa: F401
+    except ImportError:
+        log("openseespy not installed (the bench extra): no OpenSees comparison")
+    else:
+        osr = opensees_case(duration=0.5 if quick else 1.0)
+        res["opensees"] = osr
+        text = ", ".join(f"{k} {v:.1e}" for k, v in osr.items())
+        tab.add("m", "OpenSees (Newmark, dt/10) motion, max rel. error per sensor mix", text,
+                "1e-4", None if quick else max(osr.values()) <= 1e-4)  # fmt: skip
     results["sensors"] = res
 
 
