@@ -201,3 +201,23 @@ def test_sensitivity_prediction_with_accelerometers_matches_a_monte_carlo():
     ratio = mc.std / pred.std
     # 40 runs: the std of a std estimate is about 11 %; 0.6-1.5 is 4 of them
     assert np.all((ratio > 0.6) & (ratio < 1.5)), ratio
+
+
+def test_an_unmeasured_carriage_is_refused_by_name_and_refine_fits_the_others():
+    """Issue 12, item 3: a carriage without a sensor (``-``).  The algebraic
+    identity needs every carriage's motion; the message names the carriage,
+    the rows its motion enters and its parameters.  The output-error
+    refinement on the measured channels identifies the chain (forces on every
+    carriage): from 10 % off, noise-free, to the truth."""
+    theta = msd.random_chain_theta(3, 2)
+    model = msd.chain(3).with_sensors("y-a")
+    with pytest.raises(InputError) as info:
+        msd.AlgebraicEstimator(model=model)
+    text = str(info.value)
+    assert "carriage 2 has no sensor" in text and "m2, c2, k2, k3" in text and "refine" in text
+    rec = msd.benchmark_record(duration=1.0, n=3, theta=theta, oversample=1, sensors="yva")
+    y = rec.y[:, [0, 2]]  # carriage 2's column dropped
+    res = msd.refine(model, rec.t, y, rec.u, theta * 1.1)
+    assert res.converged and np.abs(res.theta / theta - 1).max() < 1e-8
+    with pytest.raises(InputError, match="expected \\(10001, 2\\)"):
+        msd.refine(model, rec.t, rec.y, rec.u, theta)

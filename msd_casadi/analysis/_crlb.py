@@ -261,9 +261,10 @@ class OutputErrorModel:
 
         Returns
         -------
-        numpy.ndarray (N, n)
-            Per carriage what its sensor measures (:attr:`Model.sensors`):
-            position (m), velocity (m/s) or acceleration (m/s^2).
+        numpy.ndarray (N, n_measured)
+            Per measured carriage what its sensor measures
+            (:attr:`Model.sensors`; a carriage marked ``"-"`` has no
+            column): position (m), velocity (m/s) or acceleration (m/s^2).
         """
         z = self.states(theta, x0)
         if not self.model.sensed:
@@ -277,7 +278,9 @@ class OutputErrorModel:
         n = self.model.n
         rows = []
         for i, kind in enumerate(self.model.sensors):
-            src, r = {"y": (z, i), "v": (z, n + i), "a": (dz, n + i)}[kind]
+            if kind == "-":  # no sensor: no output
+                continue
+            src, r = {"y": (z, i), "v": (z, n + i), "a": (dz, n + i)}[kind.lower()]
             rows.append(src[:, r])
         return np.stack(rows, axis=1)
 
@@ -467,8 +470,10 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     """
     sig_y = np.asarray(noise_y, dtype=float).reshape(-1) if np.ndim(noise_y) else None
     if sig_y is not None:
-        if sig_y.size != model.n or not np.all(np.isfinite(sig_y) & (sig_y > 0)):
-            raise InputError(f"noise_y per channel must be {model.n} standard deviations > 0")
+        if sig_y.size != len(model.measured) or not np.all(np.isfinite(sig_y) & (sig_y > 0)):
+            raise InputError(
+                f"noise_y per channel must be {len(model.measured)} standard deviations > 0"
+            )
     elif not (is_number(noise_y) and noise_y >= 0):
         raise InputError(f"noise_y must be a standard deviation >= 0, got {noise_y!r}")
     if not (is_number(noise_u) and noise_u >= 0):
@@ -480,14 +485,15 @@ def crlb(model: Model, theta, t, u, x0, noise_y: float, noise_u: float = 0.0) ->
     oe = OutputErrorModel(model, t, u)
     th = model.check_theta(theta)
     _, S = oe.sensitivities(th, x0)
-    sigma = np.full(model.n, float(noise_y)) if sig_y is None else sig_y
+    n_out = len(model.measured)
+    sigma = np.full(n_out, float(noise_y)) if sig_y is None else sig_y
     if noise_u > 0 and model.sensed:
         raise InputError(
             "the CRLB with force noise is computed for position sensors only: give noise_u = 0"
         )
     if noise_u > 0:
         sigma = np.sqrt(noise_y**2 + noise_u**2 * oe.impulse_energy(th))
-    F = sum(S[:, i, :].T @ S[:, i, :] / sigma[i] ** 2 for i in range(model.n))
+    F = sum(S[:, i, :].T @ S[:, i, :] / sigma[i] ** 2 for i in range(n_out))
     cov_full = _inverse_scaled(F, oe.names)
     p = model.n_params
     cov = cov_full[:p, :p]

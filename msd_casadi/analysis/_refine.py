@@ -99,8 +99,9 @@ def _check(model, t, y, u):
         y = y[:, None]
     if u.ndim == 1:
         u = u[:, None]
-    if y.shape != (t.size, model.n):
-        raise InputError(f"y has shape {y.shape}, expected {(t.size, model.n)}")
+    n_out = len(model.measured)  # carriages with a sensor (Model.sensors)
+    if y.shape != (t.size, n_out):
+        raise InputError(f"y has shape {y.shape}, expected {(t.size, n_out)}")
     if not np.all(np.isfinite(y)):
         raise InputError("y contains NaN or Inf")
     return t, y, u
@@ -134,6 +135,13 @@ def initial_state(model: Model, t, y, u, theta, oe: OutputErrorModel | None = No
     """
     t, y, u = _check(model, t, y, u)
     oe = oe or OutputErrorModel(model, t, u)
+    if model.sensed:  # the outputs are affine in z0: y = y(theta, 0) + (dy/dz0) z0
+        forced, S = oe.sensitivities(theta, np.zeros(oe.n_x))
+        Obs = S[:, :, model.n_params :]
+        H = sum(Obs[:, i, :].T @ Obs[:, i, :] for i in range(Obs.shape[1]))
+        g = np.einsum("kri,kr->i", Obs, y - forced)
+        names = oe.names[model.n_params :]
+        return _inverse_scaled(H, names, "the information on the initial state") @ g
     Ad, G1, G2 = oe.discretize(theta, sensitivities=False)
     forced = oe.states(theta, np.zeros(oe.n_x), (Ad, G1, G2))[:, : model.n]
     Obs = _powers(Ad, t.size)[:, : model.n, :]
@@ -165,8 +173,10 @@ def refine(
         The model (any topology).
     t : array_like (N,)
         Uniform sample times of the window, s.
-    y : array_like (N, n)
-        Measured positions, m.
+    y : array_like (N, n_measured)
+        Measured positions, m: or what the model's sensors measure
+        (:attr:`~msd_casadi.model.Model.sensors`), one column per carriage
+        with a sensor (``"-"``: none).
     u : array_like (N, m)
         Recorded forces, N (taken linear between samples).
     theta0 : array_like (p,)

@@ -180,6 +180,8 @@ class Regressors:
         self.quadrature_ = QUADRATURES[st.quadrature]
         self.chain_layout = self.modulation_.layout(st.filter_rate)
         extra = 0  # vanishing derivatives of phi beyond the two of positions
+        if model.measured != list(range(model.n)):
+            raise InputError(_unmeasured_message(model))
         if model.sensed:
             if self.modulation_.name != "exp":
                 raise InputError(
@@ -638,6 +640,33 @@ class Regressors:
         S = np.asarray(S, dtype=float).reshape(-1)
         Au = np.array(ca.DM(self.A_sparsity, S[self.layout["A"]]))
         return Au + Au.T - np.diag(np.diag(Au))
+
+
+def _unmeasured_message(model: Model) -> str:
+    """Why carriages without a sensor stop the algebraic identity, and what does not."""
+    gone = [i for i in range(model.n) if i not in model.measured]
+    parts = []
+    for i in gone:
+        rows = [
+            j + 1
+            for j in range(model.n)
+            if any(
+                not ca.is_equal(mat[j, i], ca.SX(0)) and not mat[j, i].is_zero()
+                for mat in (model.M, model.C, model.K)
+            )
+        ]
+        parts.append(
+            f"carriage {i + 1} has no sensor, and its motion enters the rows of carriage(s) "
+            f"{', '.join(map(str, rows))}: {', '.join(model.parameters_on(i))} cannot be "
+            "separated from it"
+        )
+    return (
+        "; ".join(parts)
+        + ". The algebraic estimator needs every carriage measured (position, velocity or "
+        "acceleration); with some unmeasured, fit the measured channels by the output-error "
+        "refinement from a starting guess: msd.refine(model, t, y, u, theta0) with the "
+        "model's sensors marking them '-'"
+    )
 
 
 _REG_CACHE: dict = {}

@@ -268,7 +268,10 @@ class Model:
             the same sensor with an unknown constant offset (a bias, removed
             exactly at the cost of one more derivative in the identity); a
             string such as ``"yyyaaa"``, ``"y,y,a"`` or a list.  One letter
-            for every carriage alike.
+            for every carriage alike.  ``"-"``: the carriage has no sensor
+            (the algebraic estimator refuses such a model, naming what it
+            cannot separate; :func:`~msd_casadi.analysis.refine` fits the
+            measured channels).
 
         Returns
         -------
@@ -304,8 +307,33 @@ class Model:
 
     @property
     def sensed(self) -> bool:
-        """True when some carriage is measured by velocity or acceleration."""
+        """True when some carriage is not measured by a plain position sensor."""
         return any(k != "y" for k in self.sensors)
+
+    @property
+    def measured(self) -> list[int]:
+        """Carriages (0-based) that carry a sensor, in order."""
+        return [i for i, k in enumerate(self.sensors) if k != NO_SENSOR]
+
+    def parameters_on(self, carriage: int) -> list[str]:
+        """Names of the parameters that act on a carriage (enter its row of M, C, K or N).
+
+        Parameters
+        ----------
+        carriage : int
+            0-based carriage index.
+
+        Returns
+        -------
+        list of str
+            In the order of :attr:`names`.
+        """
+        rows = ca.vertcat(self.M[carriage, :].T, self.C[carriage, :].T, self.K[carriage, :].T)
+        if self.n_signals:
+            rows = ca.vertcat(rows, self.N[carriage, :].T)
+        jac = ca.evalf(ca.jacobian(rows, self.theta))
+        cols = {int(c) for c, v in zip(jac.sparsity().get_col(), jac.nonzeros()) if v != 0}
+        return [nm for j, nm in enumerate(self.names) if j in cols]
 
     def key(self) -> str:
         """Stable text key of the model's structure.
@@ -476,6 +504,9 @@ class Model:
 #: which the identity removes exactly (one more derivative of that signal).
 SENSOR_ORDER = {"y": 0, "v": 1, "a": 2, "Y": 0, "V": 1, "A": 2}
 
+#: The kind of a carriage without a sensor (its motion is not measured).
+NO_SENSOR = "-"
+
 
 def parse_sensors(sensors, n: int) -> tuple:
     """Sensor kinds per carriage from ``"yya"``, ``"y,y,a"`` or a list (see
@@ -487,11 +518,11 @@ def parse_sensors(sensors, n: int) -> tuple:
     items = [str(k).strip() for k in items if str(k).strip()]
     if len(items) == 1 and n > 1:
         items = items * n
-    bad = [k for k in items if k not in SENSOR_ORDER]
+    bad = [k for k in items if k not in SENSOR_ORDER and k != NO_SENSOR]
     if bad:
         raise InputError(
             f"sensor kind {bad[0]!r} is not y (position), v (velocity) or a (acceleration), "
-            "or Y, V, A: the same with an unknown constant offset (bias)"
+            "Y, V, A (the same with an unknown constant offset, a bias) or - (no sensor)"
         )
     if len(items) != n:
         raise InputError(f"{len(items)} sensor kinds for {n} carriages")
