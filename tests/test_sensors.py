@@ -221,3 +221,27 @@ def test_an_unmeasured_carriage_is_refused_by_name_and_refine_fits_the_others():
     assert res.converged and np.abs(res.theta / theta - 1).max() < 1e-8
     with pytest.raises(InputError, match="expected \\(10001, 2\\)"):
         msd.refine(model, rec.t, rec.y, rec.u, theta)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kinds", ["aaaaaa", "yyyaaa"])
+def test_generated_c_from_accelerometers_replays_python_bit_for_bit(tmp_path, kinds):
+    """The kinds are fixed at generation (the model's sensors): the module
+    takes the measured vector; double C replays Python to the bit."""
+    from pathlib import Path
+
+    from _tools import require_tools
+    from test_codegen import cmake_build, replay_summary
+
+    from msd_casadi.codegen import generate, write_vectors
+
+    model = msd.chain(6).with_sensors(kinds)
+    rec = msd.benchmark_record(duration=1.0, sensors=kinds)
+    vec = tmp_path / "vec.txt"
+    write_vectors(vec, rec.t, rec.y, rec.u, model=model, window=0.25)
+    mod = generate(model, str(tmp_path / "mod"))
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    b = cmake_build(tmp_path / "build", Path(mod.directory), cc="gcc", vectors=(vec,))
+    s = replay_summary(b.check("replay"))
+    assert s["mismatches"] == 0 and s["compared"] > 9000 and s["max_rel_err"] <= 1e-12
+    b.check("fuzz")

@@ -563,6 +563,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         real_is_float=int(options.precision == "float"),
         casadi=ca.__version__,
         names=", ".join(model.names),
+        sensors="".join(model.sensors),
         min_rcond=repr(settings.min_rcond),
         lit="f" if options.precision == "float" else "",
         **_safety_values(model, options),
