@@ -123,6 +123,14 @@ def _record_options(parser):
         "the u columns) and known values (default: the chain, one force per carriage)",
     )
     parser.add_argument(
+        "--sensors",
+        default=None,
+        metavar="KINDS",
+        help="the kind of each carriage's column, overriding the names y<i>/v<i>/a<i>: "
+        "e.g. AAAAAA for accelerometers with an unknown constant bias (upper case: an "
+        "offset removed exactly), - for a carriage without a sensor",
+    )
+    parser.add_argument(
         "--columns",
         default=None,
         metavar="MAP",
@@ -157,6 +165,15 @@ def _add_simulate(sub, common):
     s.add_argument("--duration", type=_positive(), default=1.0, help="s (default 1)")
     s.add_argument("--dt", type=_positive(), default=1e-4, help="sample time, s (default 1e-4)")
     s.add_argument("--noise-y", type=_nonneg(), default=0.0, help="position noise std, m")
+    s.add_argument(
+        "--sensors",
+        default=None,
+        metavar="KINDS",
+        help="what measures each carriage, e.g. yyyaaa: y position (m), v velocity (m/s), "
+        "a acceleration (m/s^2); the columns are named y<i>, v<i>, a<i> (default: positions)",
+    )
+    s.add_argument("--noise-v", type=_nonneg(), default=0.0, help="velocity noise std, m/s")
+    s.add_argument("--noise-a", type=_nonneg(), default=0.0, help="acceleration noise std, m/s^2")
     s.add_argument("--noise-u", type=_nonneg(), default=0.0, help="force noise std, N")
     s.add_argument(
         "--seed",
@@ -427,17 +444,22 @@ def cmd_simulate(args) -> int:
         changes += _read_changes(args.changes)
     theta = None if n == 6 else random_chain_theta(n, seed=args.seed)
     theta_schedule(model, theta if theta is not None else np.ones(model.n_params), changes, [0.0])
+    kinds = model.with_sensors(args.sensors).sensors if args.sensors else ("y",) * n
+    if "-" in kinds:
+        raise InputError("--sensors: simulate writes a column for every carriage (no '-')")
+    noise = {"y": args.noise_y, "v": args.noise_v, "a": args.noise_a}
     rec = benchmark_record(
         duration=args.duration,
         dt=args.dt,
-        noise_y=args.noise_y,
+        noise_y=np.array([noise[k.lower()] for k in kinds]),
         noise_u=args.noise_u,
         seed=args.seed,
         n=n,
         theta=theta,
         changes=changes,
+        sensors=args.sensors,
     )
-    write_csv(args.out, rec.t, rec.y, rec.u)
+    write_csv(args.out, rec.t, rec.y, rec.u, sensors=kinds)
     extra = {}
     if changes:
         extra = {
@@ -453,6 +475,9 @@ def cmd_simulate(args) -> int:
             "dt": args.dt,
             "duration": args.duration,
             "noise_y": args.noise_y,
+            "noise_v": args.noise_v,
+            "noise_a": args.noise_a,
+            "sensors": "".join(kinds),
             "noise_u": args.noise_u,
             "seed": args.seed,
             "x0": rec.x0.tolist(),
@@ -510,7 +535,7 @@ def cmd_monitor(args) -> int:
             f"{args.data}: {len(rec.segments) - 1} gap(s) in the time stamps; monitor needs "
             "one uninterrupted record (split it, or identify the segments)"
         )
-    _check_against_model(rec, model, args)
+    model = _check_against_model(rec, model, args)
     duration = rec.dt * (rec.t.size - 1)
     need = (args.baseline + 2) * args.window
     if duration < need:
@@ -568,20 +593,33 @@ def _read_model(args):
 
 
 def _check_against_model(rec, model, args):
-    """The record's columns against the model (or the chain's one force per carriage)."""
-    ny, nu = rec.y.shape[1], rec.u.shape[1]
+    """The record's columns against the model (or the chain's one force per
+    carriage); returns the model with the record's sensors (None: the chain
+    of positions, as the estimator infers it)."""
+    from .model import chain
+
+    kinds = rec.sensors  # per carriage: y, v, a from the column names, - for none
+    if getattr(args, "sensors", None):
+        from .model._model import parse_sensors
+
+        kinds = parse_sensors(args.sensors, len(kinds))
+    n, nu = len(kinds), rec.u.shape[1]
     if model is None:
-        if ny != nu:
+        if n != nu:
             raise InputError(
-                f"{args.data}: {ny} position columns but {nu} force columns; the chain "
+                f"{args.data}: {n} carriage columns but {nu} force columns; the chain "
                 "needs one force per carriage (describe another layout with --model)"
             )
-        return
-    if ny != model.n or nu != model.n_inputs:
+        if all(k == "y" for k in kinds):
+            return None
+        model = chain(n)
+    elif n > model.n or nu != model.n_inputs:
         raise InputError(
-            f"{args.data}: {ny} position and {nu} force columns, but the model {args.model} "
+            f"{args.data}: {n} position and {nu} force columns, but the model {args.model} "
             f"has {model.n} carriages and {model.n_inputs} measured force(s) ('forces')"
         )
+    kinds = tuple(kinds) + ("-",) * (model.n - n)  # trailing carriages without a column
+    return model if all(k == "y" for k in kinds) else model.with_sensors(kinds)
 
 
 def _model_json(path):
@@ -599,11 +637,14 @@ def _describe_model(model, n) -> str:
     """One phrase: the chain, or a model file's size and nonlinear elements."""
     if model is None:
         return f"{n}-DOF chain"
+    sensors = f", sensors {''.join(model.sensors)}" if model.sensed else ""
+    if model.kind == "chain":
+        return f"{model.n}-DOF chain{sensors}"
     extra = ""
     if model.n_signals:
         kinds = sorted({k for k, _, _ in model.signal_kinds})
         extra = " with " + ", ".join(k.replace("_", " ") for k in kinds)
-    return f"{model.n}-carriage model{extra} ({model.n_params} parameters)"
+    return f"{model.n}-carriage model{extra} ({model.n_params} parameters){sensors}"
 
 
 # -- identify ---------------------------------------------------------------------
@@ -671,7 +712,7 @@ def cmd_identify(args) -> int:
             f"{args.model} has nonlinear elements"
         )
     rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
-    _check_against_model(rec, model, args)
+    model = _check_against_model(rec, model, args)
     settings = _settings(args)
     t0 = time.perf_counter()
     fits = _fit_segments(rec, args.window, settings, model)
@@ -883,7 +924,9 @@ def _print_assessment(extra, est):
             )
         print("\n".join(lines))
     if val is not None:
-        fits = ", ".join(f"y{i + 1} {f:.2f}" for i, f in enumerate(val.fit))
+        from .analysis._assess import _channel
+
+        fits = ", ".join(f"{_channel(est.model, i)} {f:.2f}" for i, f in enumerate(val.fit))
         print(
             f"validation: fit % {fits} (the noise allows {val.fit_noise.min():.2f}-"
             f"{val.fit_noise.max():.2f}); simulation error {val.error_ratio.min():.3g}-"

@@ -82,7 +82,8 @@ class MeasuredRecord:
         they are uniform to :data:`UNIFORM_TIME_RTOL` without gaps, otherwise
         the fitted grid (each segment uniform at ``dt``).
     y : numpy.ndarray (N, n)
-        Positions, m.
+        Measured signals: per carriage its position (m), velocity (m/s) or
+        acceleration (m/s^2), as :attr:`sensors` says.
     u : numpy.ndarray (N, m)
         Forces, N.
     dt : float
@@ -124,6 +125,14 @@ class MeasuredRecord:
     def samples(self) -> int:
         """Number of samples N."""
         return int(self.t.size)
+
+    @property
+    def sensors(self) -> tuple:
+        """Per carriage what its column measures, from the names read: ``"y"``
+        (``y<i>``, position, m), ``"v"`` (velocity, m/s), ``"a"``
+        (acceleration, m/s^2) or ``"-"`` (no column); ``y`` holds the
+        measured carriages' columns in order."""
+        return _sensor_kinds(list(self.columns), "the record")
 
     def segment(self, i: int):
         """Segment ``i`` as ``(t, y, u)``, its time from its own first sample.
@@ -177,9 +186,11 @@ def parse_columns(columns) -> dict | None:
     Raises
     ------
     InputError
-        A name that is not ``t``, ``y<i>`` or ``u<j>`` (``a<i>``, ``v<i>``:
-        not supported yet), an entry without ``=``, a name given twice, or
-        positions / forces not numbered 1..n without holes.
+        A name that is not ``t``, ``y<i>``, ``v<i>``, ``a<i>`` or ``u<j>``,
+        an entry without ``=``, a name given twice, two sensors on one
+        carriage, or forces not numbered 1..m without holes (a carriage
+        without a sensor is allowed: the estimator says what it then cannot
+        identify).
 
     Examples
     --------
@@ -212,29 +223,43 @@ def parse_columns(columns) -> dict | None:
         mt = _TARGET.fullmatch(key)
         if not mt or (mt.group(1) == "t") != (mt.group(2) == "") or mt.group(2)[:1] == "0":
             raise InputError(
-                f"--columns: unknown name {key!r}; the names are t, y1..yN (position, m) "
-                "and u1..uM (force, N)"
-            )
-        if mt.group(1) in "av":
-            kind = "acceleration" if mt.group(1) == "a" else "velocity"
-            raise InputError(
-                f"--columns: {key} ({kind}) is not supported yet: the estimator takes "
-                "positions y1..yN and forces u1..uM"
+                f"--columns: unknown name {key!r}; the names are t, y<i> (position, m), "
+                "v<i> (velocity, m/s) or a<i> (acceleration, m/s^2) per carriage i, and "
+                "u1..uM (force, N)"
             )
         if key in out:
             raise InputError(f"--columns names {key} twice")
         if not value:
             raise InputError(f"--columns: {key} maps to an empty column name")
         out[key] = (value, None)
-    for kind in "yu":
-        idx = sorted(int(k[1:]) for k in out if k[0] == kind)
-        if idx and idx != list(range(1, len(idx) + 1)):
-            missing = sorted(set(range(1, max(idx) + 1)) - set(idx))
-            raise InputError(
-                f"--columns maps {', '.join(f'{kind}{i}' for i in idx)} but not "
-                f"{', '.join(f'{kind}{i}' for i in missing)}: number them from 1 without holes"
-            )
+    idx = sorted(int(k[1:]) for k in out if k[0] == "u")
+    if idx and idx != list(range(1, len(idx) + 1)):
+        missing = sorted(set(range(1, max(idx) + 1)) - set(idx))
+        raise InputError(
+            f"--columns maps {', '.join(f'u{i}' for i in idx)} but not "
+            f"{', '.join(f'u{i}' for i in missing)}: number them from 1 without holes"
+        )
+    _sensor_kinds(list(out), "--columns")  # one sensor per carriage
     return out
+
+
+def _sensor_kinds(names, where) -> tuple:
+    """Per carriage the kind of its column among ``names`` (``y<i>`` position,
+    ``v<i>`` velocity, ``a<i>`` acceleration; ``-``: none), carriages 1..the
+    largest index; InputError for two sensors on one carriage."""
+    seen: dict = {}
+    for nm in names:
+        mt = re.fullmatch(r"([yva])([1-9]\d*)", nm)
+        if not mt:
+            continue
+        i = int(mt.group(2))
+        if i in seen:
+            raise InputError(
+                f"{where}: carriage {i} has two sensors ({seen[i]}{i} and {nm}); "
+                "give one column per carriage"
+            )
+        seen[i] = mt.group(1)
+    return tuple(seen.get(i, "-") for i in range(1, max(seen, default=0) + 1))
 
 
 def _resolve(names, mapping, fs, where, ordered=True):
@@ -266,10 +291,14 @@ def _resolve(names, mapping, fs, where, ordered=True):
         if len(hits) > 1:
             raise InputError(f"{where}: {len(hits)} columns are named {col!r} (for {key})")
         found[key] = (hits[0], scale)
-    ys = [found[f"y{i}"] for i in range(1, 1 + sum(k[0] == "y" for k in found))]
+    kinds = _sensor_kinds(list(found), where)
+    ys = [found[f"{k}{i + 1}"] for i, k in enumerate(kinds) if k != "-"]
     us = [found[f"u{j}"] for j in range(1, 1 + sum(k[0] == "u" for k in found))]
     if not ys:
-        raise InputError(f"{where}: --columns maps no position y1 (a column of positions, m)")
+        raise InputError(
+            f"{where}: --columns maps no sensor y1, v1 or a1 (position m, velocity m/s, "
+            "acceleration m/s^2)"
+        )
     if not us:
         raise InputError(f"{where}: --columns maps no force u1 (a column of forces, N)")
     t = found.get("t")
@@ -279,7 +308,8 @@ def _resolve(names, mapping, fs, where, ordered=True):
 
 
 def _strict(names, fs, where, ordered):
-    """The header ``t,y1..yN,u1..uM`` exactly (``t`` optional with ``fs``)."""
+    """The header ``t,y1..yN,u1..uM`` exactly (``t`` optional with ``fs``); each
+    ``y<i>`` may be ``v<i>`` (velocity) or ``a<i>`` (acceleration) instead."""
     if not names or all(not nm for nm in names):
         raise InputError(f"{where}: empty header")
     has_t = names[0] == "t" if ordered else "t" in names
@@ -291,17 +321,19 @@ def _strict(names, fs, where, ordered):
     rest = [nm for nm in names if nm != "t"] if not ordered else names[1 if has_t else 0 :]
     ys, us = [], []
     for name in rest:
-        mt = re.fullmatch(r"([yu])([1-9]\d*)", name)
+        mt = re.fullmatch(r"([yvau])([1-9]\d*)", name)
         if not mt:
             raise InputError(
-                f"{where}: unexpected column {name!r}; expected t,y1..yN,u1..uM; " + _OPTION_HINT
+                f"{where}: unexpected column {name!r}; expected t,y1..yN,u1..uM (v<i> or a<i> "
+                "for a velocity or an acceleration); " + _OPTION_HINT
             )
-        (ys if mt.group(1) == "y" else us).append(int(mt.group(2)))
+        (us if mt.group(1) == "u" else ys).append(int(mt.group(2)))
     if not ys:
         raise InputError(f"{where}: no position columns y1..yN; " + _OPTION_HINT)
     if not us:
         raise InputError(f"{where}: no force columns u1..uM; " + _OPTION_HINT)
-    want_y = [f"y{i}" for i in range(1, len(ys) + 1)]
+    kinds = _sensor_kinds(rest, where)
+    want_y = [f"{k}{i + 1}" for i, k in enumerate(kinds) if k != "-"]
     want_u = [f"u{i}" for i in range(1, len(us) + 1)]
     if ordered and rest != want_y + want_u:
         raise InputError(
@@ -575,7 +607,7 @@ def _used(names, t_src, ys, us, mapping) -> dict:
     if mapping is not None:
         return {k: v for k, (v, _) in mapping.items() if k != "t" or t_src is not None}
     out = {} if t_src is None else {"t": names[t_src[0]]}
-    out.update({f"y{i + 1}": names[e[0]] for i, e in enumerate(ys)})
+    out.update({names[e[0]]: names[e[0]] for e in ys})  # the header's names: y1, a2...
     out.update({f"u{j + 1}": names[e[0]] for j, e in enumerate(us)})
     return out
 
@@ -877,7 +909,7 @@ def _jitter(tr, dt) -> float:
     return float(np.max(np.abs(dev)) / dt)
 
 
-def write_csv(path, t, y, u):
+def write_csv(path, t, y, u, sensors=None):
     """Write a record as CSV ``t,y1..yN,u1..uM`` with full double precision.
 
     The file is written under a temporary name and renamed, so a failure
@@ -893,6 +925,10 @@ def write_csv(path, t, y, u):
         Positions, m.
     u : array_like (N, m)
         Forces, N.
+    sensors : sequence of str, optional
+        Per column of ``y`` its kind (``"y"``, ``"v"``, ``"a"``; upper case
+        taken as lower): the header names ``v<i>`` and ``a<i>`` the
+        velocity and acceleration columns.  Default: positions.
     """
     t = as_floats(t, "t").reshape(-1)
     y, u = (a[:, None] if a.ndim == 1 else a for a in (as_floats(y, "y"), as_floats(u, "u")))
@@ -900,8 +936,13 @@ def write_csv(path, t, y, u):
         raise InputError(
             f"t, y and u must be (N,), (N, n) and (N, m), got shapes {t.shape}, {y.shape}, {u.shape}"
         )
+    kinds = ["y"] * y.shape[1] if sensors is None else [str(k).lower() for k in sensors]
+    if len(kinds) != y.shape[1] or any(k not in "yva" for k in kinds):
+        raise InputError(f"sensors must give y, v or a for each of the {y.shape[1]} columns")
     header = (
-        ["t"] + [f"y{i + 1}" for i in range(y.shape[1])] + [f"u{i + 1}" for i in range(u.shape[1])]
+        ["t"]
+        + [f"{k}{i + 1}" for i, k in enumerate(kinds)]
+        + [f"u{i + 1}" for i in range(u.shape[1])]
     )
     data = np.column_stack([t, y, u])
     with _atomic(path) as fh:

@@ -64,15 +64,31 @@ def write_report(folder, est, t, y, validation, bars=None) -> list[str]:
     return paths
 
 
+#: Per sensor kind: the plotted scale, its unit and the FRF's unit.
+_KIND_UNITS = {"y": (1e3, "mm", "m/N"), "v": (1e3, "mm/s", "m/s/N"), "a": (1.0, "m/s^2", "m/s^2/N")}
+
+
+def _channels(est, n):
+    """Per measured column: its name (y1, a4...) and the kind's units."""
+    model = est.model
+    if not model.sensed:
+        return [(f"y{i + 1}", *_KIND_UNITS["y"]) for i in range(n)]
+    out = []
+    for j in model.measured:
+        kind = model.sensors[j].lower()
+        out.append((f"{kind}{j + 1}", *_KIND_UNITS[kind]))
+    return out
+
+
 def _simulation(plt, est, t, y, v, bars):
     n = y.shape[1]
     fig, axes = plt.subplots(n, 1, figsize=(9, 1.8 * n + 1), sharex=True, squeeze=False)
-    for i, ax in enumerate(axes[:, 0]):
-        ax.plot(t, 1e3 * y[:, i], lw=0.8, label="measured")
-        ax.plot(t, 1e3 * v.y_sim[:, i], lw=0.8, ls="--", label="simulated")
-        ax.set_ylabel(f"y{i + 1} [mm]")
+    for i, (ax, (name, scale, unit, _)) in enumerate(zip(axes[:, 0], _channels(est, n))):
+        ax.plot(t, scale * y[:, i], lw=0.8, label="measured")
+        ax.plot(t, scale * v.y_sim[:, i], lw=0.8, ls="--", label="simulated")
+        ax.set_ylabel(f"{name} [{unit}]")
         ax.set_title(
-            f"y{i + 1}: fit {v.fit[i]:.2f} % (noise allows {v.fit_noise[i]:.2f} %)", fontsize=9
+            f"{name}: fit {v.fit[i]:.2f} % (noise allows {v.fit_noise[i]:.2f} %)", fontsize=9
         )
     axes[0, 0].legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("time from the first sample [s]")
@@ -86,11 +102,11 @@ def _acf(plt, est, t, y, v, bars):
     lags = np.arange(v.acf.shape[0])
     dt = float(t[1] - t[0])
     fig, axes = plt.subplots(n, 1, figsize=(7, 1.6 * n + 1), sharex=True, squeeze=False)
-    for i, ax in enumerate(axes[:, 0]):
+    for i, (ax, ch) in enumerate(zip(axes[:, 0], _channels(est, n))):
         ax.vlines(1e3 * dt * lags[1:], 0, v.acf[1:, i], lw=1.2)
         ax.axhspan(-v.acf_band, v.acf_band, color="C1", alpha=0.25, label="99 % band (white)")
         ax.axhline(0, color="k", lw=0.5)
-        ax.set_ylabel(f"y{i + 1} error\nautocorr. [-]", fontsize=8)
+        ax.set_ylabel(f"{ch[0]} error\nautocorr. [-]", fontsize=8)
     axes[0, 0].legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("lag [ms]")
     fig.suptitle("autocorrelation of the simulation error")
@@ -121,9 +137,10 @@ def _frf(plt, est, t, y, v, bars):
         ax.loglog(f[ok], np.abs(H[ok]), ".", ms=3, label="measured H1 (coherence >= 0.5)")
         axp.semilogx(f, np.degrees(np.angle(Hm)))
         axp.semilogx(f[ok], np.degrees(np.angle(H[ok])), ".", ms=3)
-        ax.set_title(f"y{i + 1} / u{j + 1}", fontsize=9)
+        name, _, _, frf_unit = _channels(est, n)[i]
+        ax.set_title(f"{name} / u{j + 1}", fontsize=9)
         axp.set_xlabel("frequency [Hz]")
-        ax.set_ylabel("|H| [m/N]")
+        ax.set_ylabel(f"|H| [{frf_unit}]")
         axp.set_ylabel("phase [deg]")
     axes[0, 0].legend(fontsize=8)
     title = "frequency response: measured (H1, Welch) and identified model"

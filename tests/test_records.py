@@ -122,9 +122,8 @@ def test_a_scale_in_the_mapping_converts_units(rec, tmp_path):
 @pytest.mark.parametrize(
     "columns, message",
     [
-        ("t=t,y1=y1,a2=acc,u1=u1", r"a2 \(acceleration\) is not supported yet"),
-        ("t=t,v1=vel,u1=u1", r"v1 \(velocity\) is not supported yet"),
-        ("t=t,y1=y1,y3=y2,u1=u1", "but not y2: number them from 1"),
+        ("t=t,y1=y1,a1=y2,u1=u1", "carriage 1 has two sensors \\(y1 and a1\\)"),
+        ("t=t,y1=y1,u1=u1,u3=y2", "but not u2: number them from 1"),
         ("t=t,x1=y1,u1=u1", "unknown name 'x1'"),
         ("t=t,y1=y1,u1", "has no '='"),
         ("t=t,y1=nope,u1=u1", "no column 'nope' \\(for y1\\); the columns are 't', 'y1'"),

@@ -245,3 +245,39 @@ def test_generated_c_from_accelerometers_replays_python_bit_for_bit(tmp_path, ki
     s = replay_summary(b.check("replay"))
     assert s["mismatches"] == 0 and s["compared"] > 9000 and s["max_rel_err"] <= 1e-12
     b.check("fuzz")
+
+
+def test_the_command_line_reads_and_writes_sensor_columns(tmp_path, capsys):
+    """Issue 12, item 2: simulate --sensors writes y<i>/v<i>/a<i> columns with
+    noise per kind; identify infers the kinds from the header, validates
+    what the sensors see, and --sensors declares a bias (upper case)."""
+    import json
+
+    from msd_casadi.cli import main
+
+    data = tmp_path / "s.csv"
+    assert main(["simulate", "--dof", "3", "--sensors", "yva", "--noise-y", "1e-6",
+                 "--noise-v", "1e-5", "--noise-a", "1e-3", "--out", str(data),
+                 "--duration", "0.5", "-q"]) == 0  # fmt: skip
+    header = data.read_text().splitlines()[0]
+    assert header == "t,y1,v2,a3,u1,u2,u3"
+    params = json.loads((tmp_path / "s.params.json").read_text())
+    assert params["sensors"] == "yva" and params["noise_a"] == 1e-3
+    out = tmp_path / "r.json"
+    code = main(["identify", str(data), "--out", str(out), "--truth",
+                 str(tmp_path / "s.params.json")])  # fmt: skip
+    text = capsys.readouterr().out
+    assert code == 0 and "3-DOF chain, sensors yva" in text and "a3 " in text
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "ok" and min(doc["validation"]["fit_percent"]) > 99
+    # noise of 1e-3 m/s^2 on a3 (and its peers): the std says how far the truth is
+    theta = np.concatenate([doc["parameters"][k] for k in "mck"])
+    truth = np.concatenate([params["parameters"][k] for k in "mck"])
+    std = np.concatenate([doc["std"][k] for k in "mck"])
+    assert np.all(np.abs(theta - truth) < 5 * std)
+    # the kinds overridden: a bias on the accelerometer is removed exactly
+    assert main(["identify", str(data), "--sensors", "yvA", "-q"]) == 0
+    # a carriage without a column: one line naming it
+    cols = "t=t,y1=y1,a3=a3,u1=u1,u2=u2,u3=u3"
+    assert main(["identify", str(data), "--columns", cols]) == 2
+    assert "carriage 2 has no sensor" in capsys.readouterr().err

@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import InputError
 from ..identification import data_noise
 from ..model import Model
-from ..plant import foh_discretize, propagate_foh, simulate_nonlinear
+from ..plant import foh_discretize, propagate_foh, sensor_signals, simulate_nonlinear
 from ._refine import initial_state
 
 __all__ = [
@@ -672,12 +672,21 @@ def model_frf(model: Model, theta, f) -> np.ndarray:
     Returns
     -------
     numpy.ndarray (F, n, m)
-        Complex receptance, m/N.
+        Complex receptance, m/N; for a model with other sensors, per measured
+        carriage what its sensor sees: mobility (m/s/N) or accelerance
+        (m/s^2/N).
     """
     M, C, K = (np.asarray(a, dtype=float) for a in model.matrices(theta))
     B = np.asarray(model.B, dtype=float)
     w = 2 * np.pi * np.asarray(f, dtype=float)
-    return np.array([np.linalg.solve(K - wk**2 * M + 1j * wk * C, B) for wk in w])
+    H = np.array([np.linalg.solve(K - wk**2 * M + 1j * wk * C, B) for wk in w])
+    if model.sensed:  # mobility (i w H) and accelerance (-w^2 H) for those sensors
+        from ..model._model import SENSOR_ORDER
+
+        rows = model.measured
+        order = np.array([SENSOR_ORDER[model.sensors[i]] for i in rows])
+        H = H[:, rows, :] * ((1j * w)[:, None] ** order[None, :])[:, :, None]
+    return H
 
 
 @dataclass
@@ -765,6 +774,12 @@ class Validation:
         }
 
 
+def _channel(model: Model, i: int) -> str:
+    """Name of measured column i: y<j>, v<j> or a<j> of its carriage j."""
+    j = model.measured[i]
+    return f"{model.sensors[j].lower()}{j + 1}"
+
+
 def _start_of_motion(t, y) -> np.ndarray:
     """Positions and velocities at ``t[0]`` from a quadratic least-squares
     fit to the first samples (the nonlinear models' start of simulation)."""
@@ -822,7 +837,11 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
         x0 = initial_state(model, t[:L], y[:L], u[:L], theta)
         A, B, _, _ = model.state_space(theta)
         Ad, G1, G2 = foh_discretize(A, B, float(t[1] - t[0]))
-        y_sim = propagate_foh(Ad, G1, G2, x0, u)[:, : model.n]
+        X = propagate_foh(Ad, G1, G2, x0, u)
+        y_sim = X[:, : model.n]
+        if model.sensed:  # what the sensors see of the simulated motion
+            meas = sensor_signals(model, theta, X[:, : model.n], X[:, model.n :], u)
+            y_sim = meas[:, model.measured]
     else:  # no exact sampled solution: Runge-Kutta on the model's expressions
         x0 = _start_of_motion(t[:L], y[:L])
         y_sim = simulate_nonlinear(model, theta, t, u, x0)[:, : model.n]
@@ -861,7 +880,7 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
     for i in range(y.shape[1]):
         if rel[i] > FIT_FLOOR and ratio[i] > FIT_RATIO_LIMIT:
             reasons.append(
-                f"the simulated y{i + 1} fits {fit[i]:.4g} % where the noise allows "
+                f"the simulated {_channel(model, i)} fits {fit[i]:.4g} % where the noise allows "
                 f"{fit_noise[i]:.4g} %: its error is {ratio[i]:.3g} times the noise std "
                 f"{sig[i]:.3g} m (limit {FIT_RATIO_LIMIT:g}): the model does not explain "
                 "the motion"

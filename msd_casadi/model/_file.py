@@ -127,78 +127,26 @@ def model_from_dict(doc: dict, where: str = "the model") -> Model:
     if not isinstance(known, dict):
         raise InputError(f"{where}: 'known' must be an object {{name: value}}")
 
-    def carriage(label, v, ground_ok):
-        lo = 0 if ground_ok else 1
-        if not (is_number(v) and not isinstance(v, bool) and int(v) == v and lo <= v <= n):
-            valid = f"1..{n}" + (" or 0 for the ground" if ground_ok else "")
-            raise InputError(f"{label}: carriage {v!r} does not exist (valid: {valid})")
-        return int(v) - 1 if v else GROUND
-
     masses: list = [None] * n
     mass_names: list = [None] * n
     elements = []
     names_seen: dict = {}
     for idx, item in enumerate(items):
-        label = f"{where}: elements[{idx}]"
-        if not isinstance(item, dict):
-            raise InputError(f"{label} is not an object")
-        if "name" in item:
-            label += f" ({item['name']})"
-        bad = sorted(set(item) - _ELEMENT_KEYS)
-        if bad:
-            raise InputError(
-                f"{label}: unknown key(s) {', '.join(bad)}; an element has "
-                f"{', '.join(sorted(_ELEMENT_KEYS))}"
-            )
-        kind = item.get("kind")
-        if kind not in ("mass", *ELEMENT_KINDS):
-            raise InputError(
-                f"{label}: kind {kind!r} is not one of mass, {', '.join(ELEMENT_KINDS)}"
-            )
-        name = item.get("name")
-        if name is not None:
-            if not isinstance(name, str) or not name:
-                raise InputError(f"{label}: 'name' must be a non-empty string")
-            if name in names_seen:
-                raise InputError(f"{label}: the name {name!r} is used twice")
-            names_seen[name] = idx
-        value = item.get("value")
-        if name is not None and name in known:
-            if value is not None:
-                raise InputError(f"{label}: a value both in the element and in 'known'")
-            value = known[name]
-        if value is not None and not (is_number(value) and not isinstance(value, bool)):
-            raise InputError(f"{label}: the value {value!r} is not a finite number")
-        single = kind in ("mass", "offset")
-        if single:
-            if "at" not in item or "between" in item:
-                raise InputError(f"{label}: a {kind} takes 'at': the carriage it acts on")
-            i = carriage(label, item["at"], ground_ok=False)
-        else:
-            ends = item.get("between")
-            if "at" in item or not (isinstance(ends, list) and len(ends) == 2):
-                raise InputError(
-                    f"{label}: a {kind} takes 'between': [carriage, carriage or 0 for ground]"
-                )
-            a, b = (carriage(label, e, ground_ok=True) for e in ends)
-            if a == b:
-                raise InputError(f"{label}: both ends on {'the ground' if a < 0 else a + 1}")
+        kind, label, name, value, ends = _element(item, idx, where, n, known, names_seen)
         if kind == "mass":
+            i = ends
             if mass_names[i] is not None or masses[i] is not None:
                 raise InputError(f"{label}: carriage {i + 1} has a mass already")
-            prefix = KIND_OF_ELEMENT["mass"]
             mass_names[i] = name or f"m{i + 1}"
-            if not mass_names[i].startswith(prefix):
+            if not mass_names[i].startswith(KIND_OF_ELEMENT["mass"]):
                 raise InputError(f"{label}: the name of a mass must start with 'm' (e.g. m1)")
             masses[i] = None if value is None else float(value)
             if value is not None and not value > 0:
                 raise InputError(f"{label}: a mass must be > 0 kg, got {value!r}")
             continue
+        a, b = (ends, GROUND) if kind == "offset" else ends
         try:
-            if single:
-                elements.append(Element(kind, i, GROUND, value=value, name=name))
-            else:
-                elements.append(Element(kind, a, b, value=value, name=name))
+            elements.append(Element(kind, a, b, value=value, name=name))
         except InputError as exc:
             raise InputError(f"{label}: {exc}") from None
     missing = [i + 1 for i in range(n) if mass_names[i] is None]
@@ -213,7 +161,9 @@ def model_from_dict(doc: dict, where: str = "the model") -> Model:
     forces = doc.get("forces", list(range(1, n + 1)))
     if not isinstance(forces, list):
         raise InputError(f"{where}: 'forces' must be a list of carriages (1..{n})")
-    inputs = [carriage(f"{where}: forces[{j}]", f, ground_ok=False) for j, f in enumerate(forces)]
+    inputs = [
+        _carriage(f"{where}: forces[{j}]", f, n, ground_ok=False) for j, f in enumerate(forces)
+    ]
     model = Topology(n, masses=masses, elements=elements, inputs=inputs, mass_names=mass_names)
     try:
         built = model.build()
@@ -221,3 +171,56 @@ def model_from_dict(doc: dict, where: str = "the model") -> Model:
         raise InputError(f"{where}: {exc}") from None
     built.kind = "file"
     return built
+
+
+def _carriage(label, v, n, ground_ok):
+    """0-based carriage of a file's 1-based number (0: the ground, GROUND)."""
+    lo = 0 if ground_ok else 1
+    if not (is_number(v) and not isinstance(v, bool) and int(v) == v and lo <= v <= n):
+        valid = f"1..{n}" + (" or 0 for the ground" if ground_ok else "")
+        raise InputError(f"{label}: carriage {v!r} does not exist (valid: {valid})")
+    return int(v) - 1 if v else GROUND
+
+
+def _element(item, idx, where, n, known, names_seen):
+    """One entry of ``elements``, checked: ``(kind, label, name, value, ends)``
+    with ``ends`` the carriage of a mass or an offset, else the pair."""
+    label = f"{where}: elements[{idx}]"
+    if not isinstance(item, dict):
+        raise InputError(f"{label} is not an object")
+    if "name" in item:
+        label += f" ({item['name']})"
+    bad = sorted(set(item) - _ELEMENT_KEYS)
+    if bad:
+        raise InputError(
+            f"{label}: unknown key(s) {', '.join(bad)}; an element has "
+            f"{', '.join(sorted(_ELEMENT_KEYS))}"
+        )
+    kind = item.get("kind")
+    if kind not in ("mass", *ELEMENT_KINDS):
+        raise InputError(f"{label}: kind {kind!r} is not one of mass, {', '.join(ELEMENT_KINDS)}")
+    name = item.get("name")
+    if name is not None:
+        if not isinstance(name, str) or not name:
+            raise InputError(f"{label}: 'name' must be a non-empty string")
+        if name in names_seen:
+            raise InputError(f"{label}: the name {name!r} is used twice")
+        names_seen[name] = idx
+    value = item.get("value")
+    if name is not None and name in known:
+        if value is not None:
+            raise InputError(f"{label}: a value both in the element and in 'known'")
+        value = known[name]
+    if value is not None and not (is_number(value) and not isinstance(value, bool)):
+        raise InputError(f"{label}: the value {value!r} is not a finite number")
+    if kind in ("mass", "offset"):
+        if "at" not in item or "between" in item:
+            raise InputError(f"{label}: a {kind} takes 'at': the carriage it acts on")
+        return kind, label, name, value, _carriage(label, item["at"], n, ground_ok=False)
+    ends = item.get("between")
+    if "at" in item or not (isinstance(ends, list) and len(ends) == 2):
+        raise InputError(f"{label}: a {kind} takes 'between': [carriage, carriage or 0 for ground]")
+    a, b = (_carriage(label, e, n, ground_ok=True) for e in ends)
+    if a == b:
+        raise InputError(f"{label}: both ends on {'the ground' if a < 0 else a + 1}")
+    return kind, label, name, value, (a, b)

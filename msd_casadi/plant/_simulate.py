@@ -217,7 +217,8 @@ def simulate(
         Standard deviations of additive white Gaussian noise on the measured
         signals (positions in m; for a model whose
         :attr:`~msd_casadi.model.Model.sensors` are velocities or
-        accelerations, in m/s or m/s^2) and on the recorded forces (N).  The plant receives
+        accelerations, in m/s or m/s^2; ``noise_y`` may be one per carriage)
+        and on the recorded forces (N).  The plant receives
         the noise-free forces; the noise models the sensors.
     seed : int or None
         Seed of the noise generator.
@@ -256,9 +257,14 @@ def simulate(
     th = model.check_theta(theta)
     t = as_floats(t, "t").reshape(-1)
     n, m = model.n, model.n_inputs
-    for name, v in (("noise_y", noise_y), ("noise_u", noise_u)):
-        if not (is_number(v) and v >= 0):
-            raise InputError(f"{name} must be a standard deviation >= 0, got {v!r}")
+    if np.ndim(noise_y):  # one standard deviation per measured signal
+        noise_y = as_floats(noise_y, "noise_y").reshape(-1)
+        if noise_y.size != n or not np.all(noise_y >= 0):
+            raise InputError(f"noise_y per channel must be {n} standard deviations >= 0")
+    elif not (is_number(noise_y) and noise_y >= 0):
+        raise InputError(f"noise_y must be a standard deviation >= 0, got {noise_y!r}")
+    if not (is_number(noise_u) and noise_u >= 0):
+        raise InputError(f"noise_u must be a standard deviation >= 0, got {noise_u!r}")
     if t.size < 2:
         raise InputError("simulate needs at least two sample times")
     dt = t[1] - t[0]
@@ -293,7 +299,8 @@ def simulate(
         sensor_signals(model, th if theta_t is None else theta_t, x, vel, u) if model.sensed else x
     )
     rng = np.random.default_rng(seed)
-    y = clean + noise_y * rng.standard_normal(x.shape) if noise_y > 0 else clean.copy()
+    noisy = np.any(np.asarray(noise_y) > 0)
+    y = clean + noise_y * rng.standard_normal(x.shape) if noisy else clean.copy()
     um = u + noise_u * rng.standard_normal(u.shape) if noise_u > 0 else u.copy()
     return Record(
         t=t,
