@@ -287,7 +287,21 @@ def _add_codegen(sub, common):
     g = sub.add_parser(
         "codegen", parents=[common], help="write the estimator as static-memory C for firmware"
     )
-    g.add_argument("--dof", type=_positive(int), required=True, help="carriages of the chain")
+    g.add_argument("--dof", type=_positive(int), default=None, help="carriages of the chain")
+    g.add_argument(
+        "--model",
+        default=None,
+        metavar="FILE",
+        help="JSON model file (any topology, nonlinear elements) instead of the chain of --dof",
+    )
+    g.add_argument(
+        "--sensors",
+        default=None,
+        metavar="KINDS",
+        help="what the measured vector holds per carriage, fixed in the module: y position, "
+        "v velocity, a acceleration (upper case: with an unknown offset), e.g. yyyaaa "
+        "(default: positions)",
+    )
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--precision", choices=["double", "float"], default="double")
     g.add_argument("--prefix", default="msd", help="prefix of every C symbol (default msd)")
@@ -416,6 +430,9 @@ def main(argv=None) -> int:
     except InputError as exc:
         print(f"msd-casadi {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BrokenPipeError:  # the reader stopped (| head): no traceback, no more output
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115  (the interpreter's flush at exit)
+        return EXIT_OK
     finally:
         if devnull is not None:
             devnull.close()
@@ -1096,9 +1113,18 @@ def cmd_codegen(args) -> int:
     from .codegen import generate
     from .io import check_outputs
 
-    check_outputs(folders=[args.out])
+    check_outputs(folders=[args.out], inputs=[args.model])
+    if (args.dof is None) == (args.model is None):
+        raise InputError("codegen needs --dof N (the chain) or --model FILE, one of them")
+    model = _read_model(args)
+    if model is None:
+        from .model import chain
+
+        model = chain(args.dof)
+    if args.sensors:
+        model = model.with_sensors(args.sensors)
     mod = generate(
-        dof=args.dof,
+        model,
         out_dir=args.out,
         precision=args.precision,
         prefix=args.prefix,
@@ -1107,7 +1133,7 @@ def cmd_codegen(args) -> int:
     )
     sz = mod.sizes
     print(
-        f"{args.dof}-DOF chain estimator, {args.precision}, prefix {args.prefix}, "
+        f"{_describe_model(model, model.n)} estimator, {args.precision}, prefix {args.prefix}, "
         f"hash {mod.digest}: {sz['N_PARAMS']} parameters, {sz['N_Z']} chain states, "
         f"{sz['N_A']} normal-matrix nonzeros"
     )

@@ -281,3 +281,14 @@ def test_the_command_line_reads_and_writes_sensor_columns(tmp_path, capsys):
     cols = "t=t,y1=y1,a3=a3,u1=u1,u2=u2,u3=u3"
     assert main(["identify", str(data), "--columns", cols]) == 2
     assert "carriage 2 has no sensor" in capsys.readouterr().err
+
+
+def test_codegen_fixes_the_sensors_in_the_module(tmp_path, capsys):
+    from msd_casadi.cli import main
+
+    assert main(["codegen", "--dof", "2", "--sensors", "ya", "--out", str(tmp_path / "m")]) == 0
+    config = (tmp_path / "m" / "msd_config.h").read_text()
+    assert '#define MSD_SENSORS "ya"' in config
+    assert "2-DOF chain, sensors ya estimator" in capsys.readouterr().out
+    assert main(["codegen", "--out", str(tmp_path / "n")]) == 2
+    assert "--dof N (the chain) or --model FILE" in capsys.readouterr().err
