@@ -64,7 +64,7 @@ from ._build import compiler_flags
 from ._controller import controller_kernels, controller_sizes
 from ._kernels import in_place, kernel_sources
 from ._layout import template_values
-from ._loops import BlockSolve, RowAccumulate, chain_loop_c
+from ._loops import BlockSolve, CarriageAdvance, RowAccumulate, chain_loop_c
 from ._options import CodegenOptions
 from ._render import render
 
@@ -133,6 +133,9 @@ class Kernels:
         The chain update is a loop over block kernels.
     chain_loop : str
         Its C (empty when unrolled).
+    carriage : CarriageAdvance or None
+        The chain update as one kernel looping over the carriages, if used
+        (its C replaces the unrolled ``advance``'s, same interface).
     accumulate : RowAccumulate or None
         The row loop of the normal equations, if used.
     solve : BlockSolve or None
@@ -151,6 +154,7 @@ class Kernels:
     controller: dict
     loop_chains: bool
     chain_loop: str = ""
+    carriage: CarriageAdvance | None = None
     accumulate: RowAccumulate | None = None
     solve: BlockSolve | None = None
     z_banks: int = 2
@@ -182,8 +186,11 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
         return name in fns and in_place(kernels_c, prefix, name, fns[name], pairs)
 
     z_pair = [("z", "z_next")]
+    car = built.carriage.carriage if built.carriage is not None else None
     if built.loop_chains:  # blocks of consecutive chains: each block in place
         z_ok = all(ok(k, z_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    elif car is not None:  # carriages: disjoint elements, each carriage in place
+        z_ok = in_place(kernels_c, prefix, "advance_carriage", car, z_pair)
     else:
         z_ok = ok("advance", z_pair)
     z_ok = z_ok and ("start" not in fns or ok("start", z_pair))
@@ -195,6 +202,8 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
     f_pair = [(f"f{depth - 1}", "f_next")]
     if built.loop_chains:
         f_ok = all(ok(k, f_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    elif car is not None:
+        f_ok = in_place(kernels_c, prefix, "advance_carriage", car, f_pair)
     else:
         f_ok = ok("advance", f_pair)
     if "start" in fns:
@@ -289,10 +298,13 @@ def generate(
         )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
+    extra = {"advance_carriage": built.carriage.carriage} if built.carriage is not None else {}
     kernels_c = kernel_sources(
-        built.functions, options.prefix, options.precision, options.interleave_outputs
+        {**built.functions, **extra}, options.prefix, options.precision, options.interleave_outputs
     )
     choose_banks(built, kernels_c, options.prefix)
+    if built.carriage is not None:  # the loop over the carriages replaces advance's C
+        kernels_c = built.carriage.rewrite(kernels_c, options.prefix)
     ctrl_c = (
         kernel_sources(built.controller, options.prefix, options.precision)
         if built.controller
@@ -388,6 +400,15 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *update) if k in reg.kernels
     }
     built = Kernels(reg, functions, {}, loop)
+    if not loop:
+        built.carriage = _loop_form(
+            "loop_carriages",
+            options.loop_carriages,
+            False,
+            lambda: CarriageAdvance(reg),
+        )
+        if built.carriage is not None:
+            functions["advance_shared"] = built.carriage.shared
     if loop:
         built.chain_loop, blocks = chain_loop_c(
             reg.kernels["integrand"],
@@ -481,6 +502,7 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"solve_every={o.solve_every}",
             f"min_rcond={settings.min_rcond!r}",
             f"loop_chains={built.loop_chains}",
+            *(["loop_carriages=True"] if built.carriage is not None else []),
             f"loop_accumulate={built.accumulate is not None}",
             f"chain_block={o.chain_block}",
             f"loop_solve={built.solve is not None}",

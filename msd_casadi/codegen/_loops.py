@@ -35,6 +35,8 @@ the kernel they produce.
 
 from __future__ import annotations
 
+import re
+
 import casadi as ca
 import numpy as np
 
@@ -42,7 +44,7 @@ from ._layout import ARGS, RESULTS
 from ._layout import integrand as _integrand
 from ._render import render
 
-__all__ = ["chain_block", "RowAccumulate", "SCALAR_ARGS"]
+__all__ = ["chain_block", "CarriageAdvance", "RowAccumulate", "SCALAR_ARGS"]
 
 #: C expression of the wrapper's scalar kernel arguments, by input name (from _layout)
 SCALAR_ARGS = {n: ARGS[n] for n in ("h", "T", "s")}
@@ -1174,3 +1176,151 @@ def _moves(rows, local, glob, start, p, tables, name, load):
         f"            {lo} = {gl};" if load else f"            {gl} = {lo};",
         "        }",
     ]
+
+
+# ------------------------------------------------ the chain update by carriage
+
+
+class CarriageAdvance:
+    """The chain update ``advance`` as one kernel that loops over the carriages.
+
+    :meth:`Regressors.carriage_functions` splits ``advance`` into what every
+    chain shares at a sample (``advance_shared(s, h, T) -> co``: the
+    modulation's input and flush factors) and the update of one carriage's
+    chains (``advance_carriage``: one chain of every kind, the quadrature's
+    coefficients computed in it).  The C keeps the interface of the unrolled
+    ``<prefix>_kernel_advance`` (the same arguments, in place the same way):
+    it calls the shared kernel once, into a small array on its stack, then
+    runs CasADi's body of ``advance_carriage`` in a loop over the carriages,
+    its element ``j`` of kind ``q`` read at ``kinds[q] * L + j + L * i`` of
+    the estimator's arrays (``L`` levels a chain).  One carriage's code
+    instead of every carriage's: less flash for a few instructions per
+    carriage.
+
+    ``ok`` is False (``why`` says why) unless the split reproduces
+    ``advance`` bit for bit on random inputs (checked here, in CasADi's
+    evaluation of the same expressions) and the model has one chain of
+    every kind per carriage.
+
+    Parameters
+    ----------
+    reg : Regressors
+        The regressors (``advance``, ``carriage_functions``).
+    check : int
+        Random inputs the split is checked on.
+    """
+
+    def __init__(self, reg, check: int = 4):
+        self.ok, self.why = False, ""
+        self.reg = reg
+        parts = reg.carriage_functions()
+        if parts is None:
+            self.why = "the chains are not one of every kind per carriage"
+            return
+        self.shared, self.carriage, self.kinds = parts
+        self.advance = reg.kernels["advance"]
+        self.n, self.levels = reg.model.n, reg.levels
+        self.ok = self._check(check)
+        if not self.ok:
+            self.why = "the carriage loop does not reproduce advance bit for bit"
+
+    def functions(self) -> dict:
+        """The kernels whose C the loop form is made of (by kernel name)."""
+        return {"advance_shared": self.shared, "advance_carriage": self.carriage}
+
+    def _index(self, j: int) -> int:
+        """Element j of a carriage's chains in the estimator's array, carriage 0."""
+        return self.kinds[j // self.levels] * self.levels + j % self.levels
+
+    def _check(self, trials) -> bool:
+        adv, car, L = self.advance, self.carriage, self.levels
+        names = adv.name_in()
+        rng = np.random.default_rng(2024)
+        idx = [[self._index(j) + L * i for j in range(car.nnz_in(0))] for i in range(self.n)]
+        for t in range(trials):
+            v = {n: rng.standard_normal(adv.nnz_in(k)) for k, n in enumerate(names)}
+            v["s"] = np.array([float(rng.integers(3, 5000)) if t else 3.0])
+            v["h"] = np.array([rng.uniform(1e-5, 1e-3) if t < trials - 1 else 0.05])
+            v["T"] = np.array([rng.uniform(0.1, 2.0)])
+            ref = [np.array(o).ravel() for o in adv(*[v[n] for n in names])]
+            co = self.shared(v["s"], v["h"], v["T"])
+            got = [np.zeros_like(r) for r in ref]
+            for i in range(self.n):
+                args = [v["z"][idx[i]]]
+                args += [v[n][idx[i]] for n in car.name_in() if n.startswith("f")]
+                args += [v["x"][i], v["u"][i], v["h"], v["T"], co]
+                for o, val in zip(got, car(*args)):
+                    o[idx[i]] = np.array(val).ravel()
+            if not all(np.array_equal(a, b) for a, b in zip(ref, got)):
+                return False
+        return True
+
+    def rewrite(self, kernels_c: str, p: str) -> str:
+        """``kernels_c`` with the unrolled ``<p>_kernel_advance`` and
+        ``<p>_kernel_advance_carriage`` replaced by the loop form (named
+        ``<p>_kernel_advance``, the wrapper's call unchanged)."""
+        car, adv = self.carriage, self.advance
+
+        def cut(text, name):
+            m = re.search(
+                rf"/\* [^\n]*\*/\nvoid {p}_kernel_{name}\(const {p}_real \*\*arg, "
+                rf"{p}_real \*\*res\) \{{\n(.*?)\n\}}\n",
+                text,
+                re.S,
+            )
+            if m is None:  # a bug of the package: kernel_sources changed
+                raise RuntimeError(f"kernel {name} not found in the kernels' C")
+            return text[: m.start()] + text[m.end() :], m.group(1)
+
+        text, _ = cut(kernels_c, "advance")
+        text, body = cut(text, "advance_carriage")
+        a_in = {n: k for k, n in enumerate(adv.name_in())}
+        c_in = car.name_in()
+        L = self.levels
+
+        def arg(m):
+            k, j = int(m.group(1)), int(m.group(2))
+            nm = c_in[k]
+            if nm == "co":
+                return f"co[{j}]"
+            if nm in ("x", "u"):
+                return f"arg[{a_in[nm]}][i]"
+            if nm in ("h", "T"):
+                return f"arg[{a_in[nm]}][{j}]"
+            return f"arg[{a_in[nm]}][{self._index(j)} + {L} * i]"
+
+        lines = body.split("\n")
+        decl, stmts = lines[0], lines[1:]
+        if not re.fullmatch(rf"\s*{p}_real [\w, ]+;", decl):
+            raise RuntimeError(f"unexpected first line of the carriage kernel: {decl!r}")
+        stmts = [re.sub(r"\barg\[(\d+)\]\[(\d+)\]", arg, s) for s in stmts]
+        stmts = [
+            re.sub(
+                r"\bres\[(\d+)\]\[(\d+)\]",
+                lambda m: f"res[{m.group(1)}][{self._index(int(m.group(2)))} + {L} * i]",
+                s,
+            )
+            for s in stmts
+        ]
+        sh = self.shared
+        doc = (
+            f"/* {adv.name()}: ({', '.join(f'{n}[{adv.nnz_in(i)}]' for i, n in enumerate(adv.name_in()))})"
+            f" -> ({', '.join(f'{n}[{adv.nnz_out(i)}]' for i, n in enumerate(adv.name_out()))}),\n"
+            f" * one carriage at a time: {car.name()} in a loop, with the values of\n"
+            f" * {sh.name()} computed once */"
+        )
+        loop = (
+            f"{doc}\nvoid {p}_kernel_advance(const {p}_real **arg, {p}_real **res) {{\n"
+            f"{decl}\n"
+            f"  {p}_real co[{sh.nnz_out(0)}];\n"
+            f"  const {p}_real *sarg[{sh.n_in()}];\n"
+            f"  {p}_real *sres[1];\n"
+            f"  int i;\n"
+            + "".join(f"  sarg[{k}] = arg[{a_in[n]}];\n" for k, n in enumerate(sh.name_in()))
+            + f"  sres[0] = co;\n"
+            f"  {p}_kernel_advance_shared(sarg, sres);\n"
+            f"  for (i = 0; i < {self.n}; ++i) {{\n"
+            + "\n".join("  " + s for s in stmts)
+            + "\n  }\n}\n"
+        )
+        return text.rstrip("\n") + "\n\n" + loop

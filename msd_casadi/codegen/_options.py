@@ -42,6 +42,14 @@ class CodegenOptions:
         in all (above 12 carriages for the chain).
     chain_block : int
         With ``loop_chains``: chains per call of the generated chain kernel.
+    loop_carriages : bool, optional
+        Without ``loop_chains``: the chain update as one kernel that runs one
+        carriage's chains in a loop over the carriages
+        (:class:`~msd_casadi.codegen.CarriageAdvance`), the modulation's
+        factors computed once per sample; the same operations as the
+        unrolled kernel (checked bit for bit at generation).  Needs one chain
+        of every kind per carriage (the chain model, every carriage forced).
+        Default: not used; ``True`` raises if the model does not allow it.
     loop_accumulate : bool, optional
         Update the normal equations in a loop over the rows of the regressor
         instead of one unrolled kernel: row kernels derived from the
@@ -108,6 +116,7 @@ class CodegenOptions:
     solve_every: int = 1
     loop_chains: bool | None = None
     chain_block: int = 16
+    loop_carriages: bool | None = None
     loop_accumulate: bool | None = None
     acc_rows: int = 8
     loop_solve: bool | None = None
@@ -130,7 +139,13 @@ class CodegenOptions:
             if not _is_bool(getattr(self, name)):
                 raise InputError(f"{name} must be True or False, got {getattr(self, name)!r}")
             object.__setattr__(self, name, bool(getattr(self, name)))
-        for name in ("loop_chains", "loop_accumulate", "loop_solve", "controller"):
+        for name in (
+            "loop_chains",
+            "loop_carriages",
+            "loop_accumulate",
+            "loop_solve",
+            "controller",
+        ):
             value = getattr(self, name)
             if value is None:
                 continue

@@ -500,6 +500,101 @@ class Regressors:
             )
         return out
 
+    def carriage_functions(self):
+        """``advance`` split into what every chain shares and one carriage.
+
+        The chain update's per-sample values shared by every chain (the
+        quadrature's coefficients, the filter rate ``l T``, the modulation's
+        input factors and flush factors: functions of ``s, h, T`` only) as
+        one Function, and the update of one carriage's chains (one chain of
+        every kind, see below) with those values as an input: the
+        expressions of :meth:`_advance`, built by the same
+        :meth:`_advance_chain`, so that the shared values computed once and
+        the carriages updated one after another perform the unrolled
+        kernel's operations (a loop of the generated C over the carriages).
+
+        Returns
+        -------
+        tuple or None
+            ``(shared, carriage, kinds)``: ``shared(s, h, T) -> co``;
+            ``carriage(z, f0.., x, u, h, T, co) -> z_next, f_next`` with ``z``,
+            ``f<r>`` the ``levels`` values of each kind's chain of one carriage
+            (kinds in order), ``x``, ``u`` that carriage's position and force;
+            ``kinds`` the index of the first chain of every kind (kind ``q``
+            of carriage ``i`` is chain ``kinds[q] + i``).  None unless every
+            kind of chain has one chain per position, in position order and
+            consecutive (the chain model with every carriage forced).
+        """
+        n, L, depth = self.model.n, self.levels, self.depth
+        kinds, seen = [], {}
+        for c, (kind, i, k, active) in enumerate(self.chains):
+            key = (kind, k, active)
+            if i == 0 and key not in seen:
+                seen[key] = len(kinds)
+                kinds.append(c)
+            q = seen.get(key)
+            if q is None or c != kinds[q] + i:
+                return None
+        if len(kinds) * n != self.n_chains or self.model.n_inputs != n:
+            return None
+        sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
+        lam = self._lam(T)
+        tau_new = (sidx + 1) * h
+        fac = self.modulation_.factors(tau_new, lam)
+        keep = self.modulation_.keep(tau_new, lam, self.chains)
+        shared, co = [], []
+
+        def hoist(v):  # a symbol of co for a value of the sample, or v as it is
+            if v is None or ca.SX(v).is_constant():
+                return v
+            shared.append(v)
+            co.append(ca.SX.sym(f"co{len(co)}"))
+            return co[-1]
+
+        # the quadrature's coefficients are computed in the carriage's kernel
+        # (a few operations per carriage): hoisted, CasADi's simplifications
+        # of their products (gain * z is z / (1 + w_0 h lam)) would differ
+        hc, Tc = ca.SX.sym("h"), ca.SX.sym("T")
+        lam_c = self._lam(Tc)
+        coef_c = self.quadrature_.step_coefficients(hc, lam_c)
+        used = []
+        for c in kinds:
+            k = self.chains[c][2]
+            if k not in used:
+                used.append(k)
+        fac_c = {k: hoist(fac[k]) for k in used}
+        keep_c = [hoist(keep[c]) for c in kinds]
+        zl = ca.SX.sym("z", len(kinds) * L)
+        Fl = [ca.SX.sym(f"f{r}", len(kinds) * L) for r in range(depth)]
+        xi, ui = ca.SX.sym("x"), ca.SX.sym("u")
+        z_new, f_new = [], []
+        for q, c in enumerate(kinds):
+            kind, _, k, active = self.chains[c]
+            sl = slice(q * L, (q + 1) * L)
+            g = fac_c[k] * (xi if kind == "x" else ui)  # as _integrand's level 1
+            z1, f1 = self._advance_chain(
+                zl[sl], [Fr[sl] for Fr in Fl], g, coef_c, lam_c, active, keep_c[q]
+            )
+            z_new.append(z1)
+            f_new.append(f1)
+        f_names = [f"f{r}" for r in range(depth)]
+        shared_fn = ca.Function(
+            "msd_kernel_advance_shared",
+            [sidx, h, T],
+            [ca.vertcat(*shared)],
+            ["s", "h", "T"],
+            ["co"],
+        )
+        cov = ca.vertcat(*co)
+        carriage_fn = ca.Function(
+            "msd_kernel_advance_carriage",
+            [zl, *Fl, xi, ui, hc, Tc, cov],
+            [ca.vertcat(*z_new), ca.vertcat(*f_new)],
+            ["z", *f_names, "x", "u", "h", "T", "co"],
+            ["z_next", "f_next"],
+        )
+        return shared_fn, carriage_fn, kinds
+
     def _build_state_functions(self):
         """The kernels composed on one state vector S (Python, batch)."""
         kernels, nz, depth, L = self.kernels, self.n_z, self.depth, self.levels
