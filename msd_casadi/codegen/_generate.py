@@ -298,7 +298,7 @@ def generate(
         )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
-    extra = {"advance_carriage": built.carriage.carriage} if built.carriage is not None else {}
+    extra = built.carriage.functions() if built.carriage is not None else {}
     kernels_c = kernel_sources(
         {**built.functions, **extra}, options.prefix, options.precision, options.interleave_outputs
     )

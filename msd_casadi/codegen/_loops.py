@@ -1182,30 +1182,32 @@ def _moves(rows, local, glob, start, p, tables, name, load):
 
 
 class CarriageAdvance:
-    """The chain update ``advance`` as one kernel that loops over the carriages.
+    """The chain update ``advance`` (and the start-up step ``start``) as one
+    kernel that loops over the carriages.
 
     :meth:`Regressors.carriage_functions` splits ``advance`` into what every
     chain shares at a sample (``advance_shared(s, h, T) -> co``: the
     modulation's input and flush factors) and the update of one carriage's
     chains (``advance_carriage``: one chain of every kind, the quadrature's
-    coefficients computed in it).  The C keeps the interface of the unrolled
-    ``<prefix>_kernel_advance`` (the same arguments, in place the same way):
-    it calls the shared kernel once, into a small array on its stack, then
-    runs CasADi's body of ``advance_carriage`` in a loop over the carriages,
-    its element ``j`` of kind ``q`` read at ``kinds[q] * L + j + L * i`` of
-    the estimator's arrays (``L`` levels a chain).  One carriage's code
-    instead of every carriage's: less flash for a few instructions per
-    carriage.
+    coefficients computed in it), and ``start`` likewise
+    (``start_carriage``).  The C keeps the interface of the unrolled
+    ``<prefix>_kernel_advance`` and ``<prefix>_kernel_start`` (the same
+    arguments, in place the same way): each calls the shared kernel once,
+    into a small array on its stack, then runs CasADi's body of the
+    carriage's kernel in a loop over the carriages, its element ``j`` of
+    kind ``q`` read and written at ``kinds[q] * L + j % L + L * i`` of the
+    estimator's arrays (``L`` levels a chain).  One carriage's code instead
+    of every carriage's: less flash for a few instructions per carriage.
 
-    ``ok`` is False (``why`` says why) unless the split reproduces
-    ``advance`` bit for bit on random inputs (checked here, in CasADi's
+    ``ok`` is False (``why`` says why) unless the split reproduces the
+    kernels bit for bit on random inputs (checked here, in CasADi's
     evaluation of the same expressions) and the model has one chain of
     every kind per carriage.
 
     Parameters
     ----------
     reg : Regressors
-        The regressors (``advance``, ``carriage_functions``).
+        The regressors (``advance``, ``start``, ``carriage_functions``).
     check : int
         Random inputs the split is checked on.
     """
@@ -1217,38 +1219,53 @@ class CarriageAdvance:
         if parts is None:
             self.why = "the chains are not one of every kind per carriage"
             return
-        self.shared, self.carriage, self.kinds = parts
-        self.advance = reg.kernels["advance"]
+        self.shared, self.kinds = parts["shared"], parts["kinds"]
+        #: kernel name -> the Function of one carriage that replaces its C
+        self.carriages = {"advance": parts["advance"]}
+        if parts["start"] is not None:
+            self.carriages["start"] = parts["start"]
         self.n, self.levels = reg.model.n, reg.levels
-        self.ok = self._check(check)
+        self.ok = all(self._check(k, check) for k in self.carriages)
         if not self.ok:
             self.why = "the carriage loop does not reproduce advance bit for bit"
 
+    @property
+    def carriage(self) -> ca.Function:
+        """The carriage's kernel of ``advance``."""
+        return self.carriages["advance"]
+
     def functions(self) -> dict:
-        """The kernels whose C the loop form is made of (by kernel name)."""
-        return {"advance_shared": self.shared, "advance_carriage": self.carriage}
+        """The carriages' kernels by name (C replaced by :meth:`rewrite`)."""
+        return {f"{k}_carriage": fn for k, fn in self.carriages.items()}
 
     def _index(self, j: int) -> int:
         """Element j of a carriage's chains in the estimator's array, carriage 0."""
         return self.kinds[j // self.levels] * self.levels + j % self.levels
 
-    def _check(self, trials) -> bool:
-        adv, car, L = self.advance, self.carriage, self.levels
-        names = adv.name_in()
+    def _check(self, kernel, trials) -> bool:
+        full, car, L = self.reg.kernels[kernel], self.carriages[kernel], self.levels
+        names = full.name_in()
         rng = np.random.default_rng(2024)
-        idx = [[self._index(j) + L * i for j in range(car.nnz_in(0))] for i in range(self.n)]
+        idx = [[self._index(j) + L * i for j in range(car.nnz_out(0))] for i in range(self.n)]
         for t in range(trials):
-            v = {n: rng.standard_normal(adv.nnz_in(k)) for k, n in enumerate(names)}
-            v["s"] = np.array([float(rng.integers(3, 5000)) if t else 3.0])
+            v = {n: rng.standard_normal(full.nnz_in(k)) for k, n in enumerate(names)}
+            v["s"] = np.array([float(rng.integers(3, 5000)) if t else 0.0])
             v["h"] = np.array([rng.uniform(1e-5, 1e-3) if t < trials - 1 else 0.05])
             v["T"] = np.array([rng.uniform(0.1, 2.0)])
-            ref = [np.array(o).ravel() for o in adv(*[v[n] for n in names])]
+            ref = [np.array(o).ravel() for o in full(*[v[n] for n in names])]
             co = self.shared(v["s"], v["h"], v["T"])
             got = [np.zeros_like(r) for r in ref]
             for i in range(self.n):
-                args = [v["z"][idx[i]]]
-                args += [v[n][idx[i]] for n in car.name_in() if n.startswith("f")]
-                args += [v["x"][i], v["u"][i], v["h"], v["T"], co]
+                args = []
+                for n in car.name_in():
+                    if n == "co":
+                        args.append(co)
+                    elif n in ("x", "u"):
+                        args.append(v[n][i])
+                    elif n in ("h", "T"):
+                        args.append(v[n])
+                    else:
+                        args.append(v[n][idx[i]])
                 for o, val in zip(got, car(*args)):
                     o[idx[i]] = np.array(val).ravel()
             if not all(np.array_equal(a, b) for a, b in zip(ref, got)):
@@ -1256,27 +1273,31 @@ class CarriageAdvance:
         return True
 
     def rewrite(self, kernels_c: str, p: str) -> str:
-        """``kernels_c`` with the unrolled ``<p>_kernel_advance`` and
-        ``<p>_kernel_advance_carriage`` replaced by the loop form (named
-        ``<p>_kernel_advance``, the wrapper's call unchanged)."""
-        car, adv = self.carriage, self.advance
+        """``kernels_c`` with the unrolled kernels replaced by their loop forms
+        (named as the unrolled ones: the wrapper's calls unchanged) and the
+        carriages' own kernels removed."""
+        for name in self.carriages:
+            kernels_c = self._rewrite(kernels_c, p, name)
+        return kernels_c
 
-        def cut(text, name):
+    def _rewrite(self, kernels_c, p, name):
+        car, full, L = self.carriages[name], self.reg.kernels[name], self.levels
+
+        def cut(text, kname):
             m = re.search(
-                rf"/\* [^\n]*\*/\nvoid {p}_kernel_{name}\(const {p}_real \*\*arg, "
+                rf"/\* [^\n]*\*/\nvoid {p}_kernel_{kname}\(const {p}_real \*\*arg, "
                 rf"{p}_real \*\*res\) \{{\n(.*?)\n\}}\n",
                 text,
                 re.S,
             )
             if m is None:  # a bug of the package: kernel_sources changed
-                raise RuntimeError(f"kernel {name} not found in the kernels' C")
+                raise RuntimeError(f"kernel {kname} not found in the kernels' C")
             return text[: m.start()] + text[m.end() :], m.group(1)
 
-        text, _ = cut(kernels_c, "advance")
-        text, body = cut(text, "advance_carriage")
-        a_in = {n: k for k, n in enumerate(adv.name_in())}
+        text, _ = cut(kernels_c, name)
+        text, body = cut(text, f"{name}_carriage")
+        a_in = {n: k for k, n in enumerate(full.name_in())}
         c_in = car.name_in()
-        L = self.levels
 
         def arg(m):
             k, j = int(m.group(1)), int(m.group(2))
@@ -1289,38 +1310,35 @@ class CarriageAdvance:
                 return f"arg[{a_in[nm]}][{j}]"
             return f"arg[{a_in[nm]}][{self._index(j)} + {L} * i]"
 
+        def res(m):
+            return f"res[{m.group(1)}][{self._index(int(m.group(2)))} + {L} * i]"
+
         lines = body.split("\n")
-        decl, stmts = lines[0], lines[1:]
-        if not re.fullmatch(rf"\s*{p}_real [\w, ]+;", decl):
+        decl, stmts = (lines[0], lines[1:]) if "=" not in lines[0] else ("", lines)
+        if decl and not re.fullmatch(rf"\s*{p}_real [\w, ]+;", decl):
             raise RuntimeError(f"unexpected first line of the carriage kernel: {decl!r}")
-        stmts = [re.sub(r"\barg\[(\d+)\]\[(\d+)\]", arg, s) for s in stmts]
-        stmts = [
-            re.sub(
-                r"\bres\[(\d+)\]\[(\d+)\]",
-                lambda m: f"res[{m.group(1)}][{self._index(int(m.group(2)))} + {L} * i]",
-                s,
-            )
-            for s in stmts
-        ]
+        stmts = [re.sub(r"\barg\[(\d+)\]\[(\d+)\]", arg, st) for st in stmts]
+        stmts = [re.sub(r"\bres\[(\d+)\]\[(\d+)\]", res, st) for st in stmts]
         sh = self.shared
+        ins = ", ".join(f"{n}[{full.nnz_in(i)}]" for i, n in enumerate(full.name_in()))
+        outs = ", ".join(f"{n}[{full.nnz_out(i)}]" for i, n in enumerate(full.name_out()))
         doc = (
-            f"/* {adv.name()}: ({', '.join(f'{n}[{adv.nnz_in(i)}]' for i, n in enumerate(adv.name_in()))})"
-            f" -> ({', '.join(f'{n}[{adv.nnz_out(i)}]' for i, n in enumerate(adv.name_out()))}),\n"
+            f"/* {full.name()}: ({ins}) -> ({outs}),\n"
             f" * one carriage at a time: {car.name()} in a loop, with the values of\n"
             f" * {sh.name()} computed once */"
         )
         loop = (
-            f"{doc}\nvoid {p}_kernel_advance(const {p}_real **arg, {p}_real **res) {{\n"
-            f"{decl}\n"
-            f"  {p}_real co[{sh.nnz_out(0)}];\n"
+            f"{doc}\nvoid {p}_kernel_{name}(const {p}_real **arg, {p}_real **res) {{\n"
+            + (f"{decl}\n" if decl else "")
+            + f"  {p}_real co[{sh.nnz_out(0)}];\n"
             f"  const {p}_real *sarg[{sh.n_in()}];\n"
             f"  {p}_real *sres[1];\n"
             f"  int i;\n"
             + "".join(f"  sarg[{k}] = arg[{a_in[n]}];\n" for k, n in enumerate(sh.name_in()))
-            + f"  sres[0] = co;\n"
+            + "  sres[0] = co;\n"
             f"  {p}_kernel_advance_shared(sarg, sres);\n"
             f"  for (i = 0; i < {self.n}; ++i) {{\n"
-            + "\n".join("  " + s for s in stmts)
+            + "\n".join("  " + st for st in stmts)
             + "\n  }\n}\n"
         )
         return text.rstrip("\n") + "\n\n" + loop

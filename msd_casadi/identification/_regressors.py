@@ -515,12 +515,14 @@ class Regressors:
 
         Returns
         -------
-        tuple or None
-            ``(shared, carriage, kinds)``: ``shared(s, h, T) -> co``;
+        dict or None
+            ``"shared"``: ``shared(s, h, T) -> co``; ``"advance"``:
             ``carriage(z, f0.., x, u, h, T, co) -> z_next, f_next`` with ``z``,
             ``f<r>`` the ``levels`` values of each kind's chain of one carriage
             (kinds in order), ``x``, ``u`` that carriage's position and force;
-            ``kinds`` the index of the first chain of every kind (kind ``q``
+            ``"start"``: the same for the ``start`` kernel,
+            ``(x, u, co) -> z_next, f_next`` (None without start-up steps);
+            ``"kinds"``: the index of the first chain of every kind (kind ``q``
             of carriage ``i`` is chain ``kinds[q] + i``).  None unless every
             kind of chain has one chain per position, in position order and
             consecutive (the chain model with every carriage forced).
@@ -593,7 +595,21 @@ class Regressors:
             ["z", *f_names, "x", "u", "h", "T", "co"],
             ["z_next", "f_next"],
         )
-        return shared_fn, carriage_fn, kinds
+        out = {"shared": shared_fn, "advance": carriage_fn, "start": None, "kinds": kinds}
+        if self.n_start:  # the start-up steps: each chain's level-1 input, zeros elsewhere
+            f_tr = []
+            for c in kinds:
+                kind, _, k, _ = self.chains[c]
+                g = fac_c[k] * (xi if kind == "x" else ui)
+                f_tr += [g] + [ca.SX(0)] * (L - 1)
+            out["start"] = ca.Function(
+                "msd_kernel_start_carriage",
+                [xi, ui, cov],
+                [ca.SX.zeros(len(kinds) * L), ca.vertcat(*f_tr)],
+                ["x", "u", "co"],
+                ["z_next", "f_next"],
+            )
+        return out
 
     def _build_state_functions(self):
         """The kernels composed on one state vector S (Python, batch)."""
