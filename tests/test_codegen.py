@@ -370,7 +370,9 @@ def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work)
         text = Path(mod.directory, "msd_kernels.c").read_text()
         body = text[text.index("void msd_kernel_advance(") :]
         body = body[: body.index("\n}\n")]
-        assert (body.index("res[1][0]=") < body.index("res[0][1]=")) is together
+        # (the carriage loop's stores: res[1][0 + 3 * i]= in the first carriage's terms)
+        f0, z1 = (re.search(rf"res\[{o}\]\[{j}[\] ]", body).start() for o, j in ((1, 0), (0, 1)))
+        assert (f0 < z1) is together
     sizes = generate(
         out_dir=work / "banks_loops", dof=6, loop_chains=True, loop_accumulate=True
     ).sizes

@@ -136,6 +136,9 @@ class Kernels:
     carriage : CarriageAdvance or None
         The chain update as one kernel looping over the carriages, if used
         (its C replaces the unrolled ``advance``'s, same interface).
+    compact : list or None
+        Per element of the chains its index in the C's arrays when they
+        hold only the active levels (-1: inactive), None when they hold all.
     accumulate : RowAccumulate or None
         The row loop of the normal equations, if used.
     solve : BlockSolve or None
@@ -155,6 +158,7 @@ class Kernels:
     loop_chains: bool
     chain_loop: str = ""
     carriage: CarriageAdvance | None = None
+    compact: list | None = None
     accumulate: RowAccumulate | None = None
     solve: BlockSolve | None = None
     z_banks: int = 2
@@ -404,7 +408,7 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         built.carriage = _loop_form(
             "loop_carriages",
             options.loop_carriages,
-            False,
+            True,  # wherever the chain loop is not used: less flash, same operations
             lambda: CarriageAdvance(reg),
         )
         if built.carriage is not None:
@@ -430,6 +434,7 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         functions.update(built.accumulate.functions())
     else:
         functions["accumulate"] = reg.kernels["accumulate"]
+    _compact(built, options)
     built.solve = _loop_form(
         "loop_solve", options.loop_solve, model.n_params > 37, lambda: BlockSolve(reg, prefix)
     )
@@ -439,6 +444,49 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         functions["solve"] = reg.kernels["solve"]
     built.controller = _controller(model, options)
     return built
+
+
+def _compact(built, options) -> None:
+    """The chains without their inactive levels in the C (``built.compact``),
+    where the carriage loop is used, the normal equations are unrolled and
+    some level is inactive: ``init`` and ``accumulate`` read and write the
+    active levels only (the same expressions: an inactive level is read by
+    nothing, checked here), the carriage loop addresses them directly and the
+    start-up's rebuild copies a chain's active levels."""
+    asked = options.compact_chains
+    car = built.carriage
+    possible = car is not None and built.accumulate is None
+    if asked is False or (asked is None and not possible):
+        return
+    if not possible:
+        raise InputError("compact_chains needs loop_carriages and the unrolled accumulate")
+    index = car.compact_index()
+    keep = sorted((j for j, at in enumerate(index) if at >= 0), key=index.__getitem__)
+    if len(keep) == len(index):
+        return  # every level active: nothing to drop
+    fns = built.functions
+    acc, init = fns["accumulate"], fns["init"]
+    nz = len(index)
+    z = ca.SX.sym("z", nz)
+    dropped = z[[j for j, at in enumerate(index) if at < 0]]
+    if ca.depends_on(ca.vertcat(*acc.call([z, *acc.sx_in()[1:]])), dropped):
+        if asked:
+            raise InputError("compact_chains: the normal equations read an inactive level")
+        return
+    zc = ca.SX.sym("z", len(keep))
+    full = [ca.SX(0)] * nz
+    for j in keep:
+        full[j] = zc[index[j]]
+    ins = [zc, *acc.sx_in()[1:]]
+    fns["accumulate"] = ca.Function(
+        acc.name(), ins, acc.call([ca.vertcat(*full), *ins[1:]]), acc.name_in(), acc.name_out()
+    )
+    xu = init.sx_in()
+    fns["init"] = ca.Function(
+        init.name(), xu, [init.call(xu)[0][keep]], init.name_in(), init.name_out()
+    )
+    car.compact = index
+    built.compact = index
 
 
 def _loop_form(name, asked, large, make):
@@ -503,6 +551,7 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"min_rcond={settings.min_rcond!r}",
             f"loop_chains={built.loop_chains}",
             *(["loop_carriages=True"] if built.carriage is not None else []),
+            *(["compact_chains=True"] if built.compact is not None else []),
             f"loop_accumulate={built.accumulate is not None}",
             f"chain_block={o.chain_block}",
             f"loop_solve={built.solve is not None}",
@@ -527,7 +576,7 @@ def _sizes(model, built, options) -> dict:
         N_DOF=model.n,
         N_INPUTS=model.n_inputs,
         N_PARAMS=model.n_params,
-        N_Z=reg.n_z,
+        N_Z=reg.n_z if built.compact is None else sum(i >= 0 for i in built.compact),
         N_CHAINS=reg.n_chains,
         N_LEVELS=reg.levels,
         N_HIST=reg.depth,
@@ -596,6 +645,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         ),
         acc_loop=built.accumulate.c_code(p) if built.accumulate is not None else "",
         solve_loop=built.solve.c_code(p) if built.solve is not None else "",
+        **_chain_tables(built),
     )
     flags = dict(
         start=bool(built.reg.n_start),
@@ -606,6 +656,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         float=options.precision == "float",
         size_wrapper=options.size_wrapper,
         first=bool(built.reg.n_start) and built.ring == built.reg.depth,
+        compact=built.compact is not None,
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:
@@ -619,6 +670,18 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
     files = {name: banner + text for name, text in files.items()}
     files.update(_build_files(p, options, values, list(files)))
     return files
+
+
+def _chain_tables(built) -> dict:
+    """Where each chain starts in the C's arrays and its levels there (the
+    start-up's rebuild), as C initialisers."""
+    L, n = built.reg.levels, built.reg.n_chains
+    if built.compact is None:
+        at, levels = [c * L for c in range(n)], [L] * n
+    else:
+        at = [built.compact[c * L] for c in range(n)]
+        levels = [sum(i >= 0 for i in built.compact[c * L : (c + 1) * L]) for c in range(n)]
+    return dict(chain_at=", ".join(map(str, at)), chain_levels=", ".join(map(str, levels)))
 
 
 def _build_files(p, options, values, names) -> dict:

@@ -1225,6 +1225,8 @@ class CarriageAdvance:
         if parts["start"] is not None:
             self.carriages["start"] = parts["start"]
         self.n, self.levels = reg.model.n, reg.levels
+        #: compact_index() when the C's chains hold only active levels (set by codegen)
+        self.compact = None
         self.ok = all(self._check(k, check) for k in self.carriages)
         if not self.ok:
             self.why = "the carriage loop does not reproduce advance bit for bit"
@@ -1239,8 +1241,33 @@ class CarriageAdvance:
         return {f"{k}_carriage": fn for k, fn in self.carriages.items()}
 
     def _index(self, j: int) -> int:
-        """Element j of a carriage's chains in the estimator's array, carriage 0."""
+        """Element j of a carriage's chains in the Python layout, carriage 0."""
         return self.kinds[j // self.levels] * self.levels + j % self.levels
+
+    def compact_index(self) -> list:
+        """Per element of the chains (Python layout) its index in the C's
+        arrays when they hold only the active levels (-1: an inactive
+        level, always zero and read by nothing): carriage by carriage, each
+        carriage's chains in the order of the kinds with their active
+        levels (one stride for every array of the carriage loop)."""
+        active = [self.reg.chains[c][3] for c in self.kinds]
+        width = sum(active)
+        out = []
+        for c, (_, i, _, _) in enumerate(self.reg.chains):
+            q = max(k for k, first in enumerate(self.kinds) if first <= c)
+            at = i * width + sum(active[:q])
+            out += [at + j if j < active[q] else -1 for j in range(self.levels)]
+        return out
+
+    def _c_index(self, j: int):
+        """Element j of a carriage's chains in the C's arrays: (index for the
+        first carriage, stride per carriage), None for an inactive level."""
+        if self.compact is None:
+            return self._index(j), self.levels
+        q, lev = divmod(j, self.levels)
+        first = self.compact[self.kinds[q] * self.levels + lev]
+        width = sum(self.reg.chains[c][3] for c in self.kinds)
+        return (first, width) if first >= 0 else None
 
     def _check(self, kernel, trials) -> bool:
         full, car, L = self.reg.kernels[kernel], self.carriages[kernel], self.levels
@@ -1281,7 +1308,7 @@ class CarriageAdvance:
         return kernels_c
 
     def _rewrite(self, kernels_c, p, name):
-        car, full, L = self.carriages[name], self.reg.kernels[name], self.levels
+        car, full = self.carriages[name], self.reg.kernels[name]
 
         def cut(text, kname):
             m = re.search(
@@ -1308,10 +1335,14 @@ class CarriageAdvance:
                 return f"arg[{a_in[nm]}][i]"
             if nm in ("h", "T"):
                 return f"arg[{a_in[nm]}][{j}]"
-            return f"arg[{a_in[nm]}][{self._index(j)} + {L} * i]"
+            at = self._c_index(j)
+            if at is None:  # a bug: an inactive level is read by nothing
+                raise RuntimeError(f"{car.name()} reads the inactive element {nm}[{j}]")
+            return f"arg[{a_in[nm]}][{at[0]} + {at[1]} * i]"
 
         def res(m):
-            return f"res[{m.group(1)}][{self._index(int(m.group(2)))} + {L} * i]"
+            at = self._c_index(int(m.group(2)))
+            return "" if at is None else f"res[{m.group(1)}][{at[0]} + {at[1]} * i]"
 
         lines = body.split("\n")
         decl, stmts = (lines[0], lines[1:]) if "=" not in lines[0] else ("", lines)
@@ -1319,6 +1350,8 @@ class CarriageAdvance:
             raise RuntimeError(f"unexpected first line of the carriage kernel: {decl!r}")
         stmts = [re.sub(r"\barg\[(\d+)\]\[(\d+)\]", arg, st) for st in stmts]
         stmts = [re.sub(r"\bres\[(\d+)\]\[(\d+)\]", res, st) for st in stmts]
+        # the stores of inactive levels (zeros) are dropped with their element
+        stmts = [st for st in stmts if not re.match(r"\s*=", st)]
         sh = self.shared
         ins = ", ".join(f"{n}[{full.nnz_in(i)}]" for i, n in enumerate(full.name_in()))
         outs = ", ".join(f"{n}[{full.nnz_out(i)}]" for i, n in enumerate(full.name_out()))

@@ -49,7 +49,15 @@ class CodegenOptions:
         factors computed once per sample; the same operations as the
         unrolled kernel (checked bit for bit at generation).  Needs one chain
         of every kind per carriage (the chain model, every carriage forced).
-        Default: not used; ``True`` raises if the model does not allow it.
+        Default: used whenever ``loop_chains`` is not and the model allows it
+        (6-DOF float on the Cortex-M4F: 4,056 B less flash, 79 instructions
+        more per update); ``True`` raises if the model does not allow it.
+    compact_chains : bool, optional
+        With the carriage loop and the unrolled normal equations: the C's
+        chains and integrand ring hold only the active levels (the filtered
+        layouts' force and plain position chains use 3 of their 4), the
+        kernels address them directly; no operation changes.  6-DOF float:
+        192 B less state.  Default: wherever possible.
     loop_accumulate : bool, optional
         Update the normal equations in a loop over the rows of the regressor
         instead of one unrolled kernel: row kernels derived from the
@@ -117,6 +125,7 @@ class CodegenOptions:
     loop_chains: bool | None = None
     chain_block: int = 16
     loop_carriages: bool | None = None
+    compact_chains: bool | None = None
     loop_accumulate: bool | None = None
     acc_rows: int = 8
     loop_solve: bool | None = None
