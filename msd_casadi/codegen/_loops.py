@@ -1195,8 +1195,9 @@ class CarriageAdvance:
     arguments, in place the same way): each calls the shared kernel once,
     into a small array on its stack, then runs CasADi's body of the
     carriage's kernel in a loop over the carriages, its element ``j`` of
-    kind ``q`` read and written at ``kinds[q] * L + j % L + L * i`` of the
-    estimator's arrays (``L`` levels a chain).  One carriage's code instead
+    kind ``q`` read and written at ``(kinds[q] + strides[q] * i) * L + j % L``
+    of the estimator's arrays (``L`` levels a chain), or, with the chains
+    compacted, at the active level's place (:meth:`compact_index`).  One carriage's code instead
     of every carriage's: less flash for a few instructions per carriage.
 
     ``ok`` is False (``why`` says why) unless the split reproduces the
@@ -1219,7 +1220,7 @@ class CarriageAdvance:
         if parts is None:
             self.why = "the chains are not one of every kind per carriage"
             return
-        self.shared, self.kinds = parts["shared"], parts["kinds"]
+        self.shared, self.kinds, self.strides = parts["shared"], parts["kinds"], parts["strides"]
         #: kernel name -> the Function of one carriage that replaces its C
         self.carriages = {"advance": parts["advance"]}
         if parts["start"] is not None:
@@ -1240,9 +1241,10 @@ class CarriageAdvance:
         """The carriages' kernels by name (C replaced by :meth:`rewrite`)."""
         return {f"{k}_carriage": fn for k, fn in self.carriages.items()}
 
-    def _index(self, j: int) -> int:
-        """Element j of a carriage's chains in the Python layout, carriage 0."""
-        return self.kinds[j // self.levels] * self.levels + j % self.levels
+    def _index(self, j: int, i: int = 0) -> int:
+        """Element j of carriage i's chains in the Python layout."""
+        q, lev = divmod(j, self.levels)
+        return (self.kinds[q] + self.strides[q] * i) * self.levels + lev
 
     def compact_index(self) -> list:
         """Per element of the chains (Python layout) its index in the C's
@@ -1252,9 +1254,14 @@ class CarriageAdvance:
         levels (one stride for every array of the carriage loop)."""
         active = [self.reg.chains[c][3] for c in self.kinds]
         width = sum(active)
+        kind_of = {
+            f + s * i: q
+            for q, (f, s) in enumerate(zip(self.kinds, self.strides))
+            for i in range(self.n)
+        }
         out = []
         for c, (_, i, _, _) in enumerate(self.reg.chains):
-            q = max(k for k, first in enumerate(self.kinds) if first <= c)
+            q = kind_of[c]
             at = i * width + sum(active[:q])
             out += [at + j if j < active[q] else -1 for j in range(self.levels)]
         return out
@@ -1263,17 +1270,17 @@ class CarriageAdvance:
         """Element j of a carriage's chains in the C's arrays: (index for the
         first carriage, stride per carriage), None for an inactive level."""
         if self.compact is None:
-            return self._index(j), self.levels
+            return self._index(j), self.strides[j // self.levels] * self.levels
         q, lev = divmod(j, self.levels)
         first = self.compact[self.kinds[q] * self.levels + lev]
         width = sum(self.reg.chains[c][3] for c in self.kinds)
         return (first, width) if first >= 0 else None
 
     def _check(self, kernel, trials) -> bool:
-        full, car, L = self.reg.kernels[kernel], self.carriages[kernel], self.levels
+        full, car = self.reg.kernels[kernel], self.carriages[kernel]
         names = full.name_in()
         rng = np.random.default_rng(2024)
-        idx = [[self._index(j) + L * i for j in range(car.nnz_out(0))] for i in range(self.n)]
+        idx = [[self._index(j, i) for j in range(car.nnz_out(0))] for i in range(self.n)]
         for t in range(trials):
             v = {n: rng.standard_normal(full.nnz_in(k)) for k, n in enumerate(names)}
             v["s"] = np.array([float(rng.integers(3, 5000)) if t else 0.0])

@@ -522,20 +522,24 @@ class Regressors:
             (kinds in order), ``x``, ``u`` that carriage's position and force;
             ``"start"``: the same for the ``start`` kernel,
             ``(x, u, co) -> z_next, f_next`` (None without start-up steps);
-            ``"kinds"``: the index of the first chain of every kind (kind ``q``
-            of carriage ``i`` is chain ``kinds[q] + i``).  None unless every
-            kind of chain has one chain per position, in position order and
-            consecutive (the chain model with every carriage forced).
+            ``"kinds"``, ``"strides"``: the first chain of every kind and the
+            step to the next carriage's (kind ``q`` of carriage ``i`` is chain
+            ``kinds[q] + strides[q] * i``).  None unless every kind of chain
+            has one chain per position, in position order at a constant step
+            (the chain model with every carriage forced).
         """
         n, L, depth = self.model.n, self.levels, self.depth
-        kinds, seen = [], {}
+        kinds, strides, seen = [], [], {}
         for c, (kind, i, k, active) in enumerate(self.chains):
             key = (kind, k, active)
             if i == 0 and key not in seen:
                 seen[key] = len(kinds)
                 kinds.append(c)
+                strides.append(1)
             q = seen.get(key)
-            if q is None or c != kinds[q] + i:
+            if q is not None and i == 1:
+                strides[q] = c - kinds[q]
+            if q is None or c != kinds[q] + strides[q] * i:
                 return None
         if len(kinds) * n != self.n_chains or self.model.n_inputs != n:
             return None
@@ -595,7 +599,13 @@ class Regressors:
             ["z", *f_names, "x", "u", "h", "T", "co"],
             ["z_next", "f_next"],
         )
-        out = {"shared": shared_fn, "advance": carriage_fn, "start": None, "kinds": kinds}
+        out = {
+            "shared": shared_fn,
+            "advance": carriage_fn,
+            "start": None,
+            "kinds": kinds,
+            "strides": strides,
+        }
         if self.n_start:  # the start-up steps: each chain's level-1 input, zeros elsewhere
             f_tr = []
             for c in kinds:
