@@ -464,6 +464,12 @@ def _compact(built, options) -> None:
     keep = sorted((j for j, at in enumerate(index) if at >= 0), key=index.__getitem__)
     if len(keep) == len(index):
         return  # every level active: nothing to drop
+    # the rebuild writes every level of a chain: the chain stored last must have them all
+    last = max(range(len(index)), key=index.__getitem__) // built.reg.levels
+    if built.reg.n_start and built.reg.chains[last][3] != built.reg.levels:
+        if asked:
+            raise InputError("compact_chains: no chain with every level to store last")
+        return
     fns = built.functions
     acc, init = fns["accumulate"], fns["init"]
     nz = len(index)
@@ -673,15 +679,13 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
 
 
 def _chain_tables(built) -> dict:
-    """Where each chain starts in the C's arrays and its levels there (the
-    start-up's rebuild), as C initialisers."""
+    """Where the chains start in the C's compacted arrays, in the order they
+    are stored (the start-up's rebuild and the window's first inputs), as a
+    C initialiser."""
     L, n = built.reg.levels, built.reg.n_chains
     if built.compact is None:
-        at, levels = [c * L for c in range(n)], [L] * n
-    else:
-        at = [built.compact[c * L] for c in range(n)]
-        levels = [sum(i >= 0 for i in built.compact[c * L : (c + 1) * L]) for c in range(n)]
-    return dict(chain_at=", ".join(map(str, at)), chain_levels=", ".join(map(str, levels)))
+        return dict(chain_at="")
+    return dict(chain_at=", ".join(str(a) for a in sorted(built.compact[c * L] for c in range(n))))
 
 
 def _build_files(p, options, values, names) -> dict:

@@ -1251,9 +1251,13 @@ class CarriageAdvance:
         arrays when they hold only the active levels (-1: an inactive
         level, always zero and read by nothing): carriage by carriage, each
         carriage's chains in the order of the kinds with their active
-        levels (one stride for every array of the carriage loop)."""
+        levels (one stride for every array of the carriage loop), the kinds
+        with fewer active levels first (the start-up's rebuild writes every
+        level of a chain: the extra one lands on the next chain stored)."""
         active = [self.reg.chains[c][3] for c in self.kinds]
         width = sum(active)
+        order = sorted(range(len(active)), key=active.__getitem__)
+        before = {q: sum(active[r] for r in order[: order.index(q)]) for q in order}
         kind_of = {
             f + s * i: q
             for q, (f, s) in enumerate(zip(self.kinds, self.strides))
@@ -1262,7 +1266,7 @@ class CarriageAdvance:
         out = []
         for c, (_, i, _, _) in enumerate(self.reg.chains):
             q = kind_of[c]
-            at = i * width + sum(active[:q])
+            at = i * width + before[q]
             out += [at + j if j < active[q] else -1 for j in range(self.levels)]
         return out
 
