@@ -764,6 +764,42 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
 # ------------------------------------------- (f) large models: loop paths
 
 
+def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
+    """At small n the chain update and the start-up step are one kernel that
+    loops over the carriages (``loop_carriages``, issue 14 item 4), and the C's
+    chains hold only their active levels (``compact_chains``).  The same
+    operations as the unrolled kernels: the double C of the default and of
+    the plain estimator (whose integral layout steps 3 chains from one
+    carriage's to the next) replays Python bit for bit, with 0.2 s windows
+    (a start-up rebuild at every window)."""
+    from msd_casadi import InputError
+
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    r = bench_1s
+    for name, kw in (("default", {}), ("plain", {"settings": "plain"})):
+        mod = generate(out_dir=str(work / f"mod_car_{name}"), dof=6, **kw)
+        text = Path(mod.directory, "msd_kernels.c").read_text()
+        assert text.count("one carriage at a time") == 2  # advance and start
+        assert "for (i = 0; i < 6; ++i)" in text
+        vec = work / f"car_{name}.txt"
+        write_vectors(vec, r.t, r.y, r.u, window=0.2, **kw)
+        b = cmake_build(work / f"build_car_{name}", Path(mod.directory), cc="gcc", vectors=(vec,))
+        s = replay_summary(b.check("replay"))
+        assert s["mismatches"] == 0 and s["compared"] > 9000 and s["max_rel_err"] == 0
+        b.check("fuzz")
+    # the default: 60 of the 72 chain levels active (force and plain position
+    # chains use 3 of their 4), carriage by carriage
+    assert generate(out_dir=str(work / "mod_car_sizes"), dof=6).sizes["N_Z"] == 60
+    unrolled = generate(out_dir=str(work / "mod_car_off"), dof=6, loop_carriages=False)
+    assert unrolled.sizes["N_Z"] == 72
+    text = Path(unrolled.directory, "msd_kernels.c").read_text()
+    assert "one carriage at a time" not in text and "msd_kernel_advance(" in text
+    with pytest.raises(InputError, match="compact_chains"):
+        generate(
+            out_dir=str(work / "mod_car_bad"), dof=6, loop_accumulate=True, compact_chains=True
+        )
+
+
 def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     """Above 12 carriages the chain update and the solve run as loops over small
     kernels (automatic); ``loop_accumulate=True`` also loops the normal
@@ -774,7 +810,7 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
 
     n = 24
     small = Path(generate(out_dir=str(work / "mod_loop6"), dof=6).directory, "msd_kernels.c")
-    assert "msd_kernel_advance(" in small.read_text()
+    assert "msd_kernel_advance(" in small.read_text()  # the carriage loop (test above)
     assert "advance_block" not in small.read_text() and "acc_row" not in small.read_text()
     rec = benchmark_record(duration=0.3, n=n, theta=random_chain_theta(n, seed=n), oversample=1)
     vec = work / "chain24.txt"
