@@ -1182,10 +1182,9 @@ def _moves(rows, local, glob, start, p, tables, name, load):
 
 
 class CarriageAdvance:
-    """The chain update ``advance`` (and the start-up step ``start``) as one
-    kernel that loops over the carriages.
+    """The chain update and the start-up step as kernels that loop over the carriages.
 
-    :meth:`Regressors.carriage_functions` splits ``advance`` into what every
+    ``advance`` and ``start``: :meth:`Regressors.carriage_functions` splits ``advance`` into what every
     chain shares at a sample (``advance_shared(s, h, T) -> co``: the
     modulation's input and flush factors) and the update of one carriage's
     chains (``advance_carriage``: one chain of every kind, the quadrature's
@@ -1238,7 +1237,13 @@ class CarriageAdvance:
         return self.carriages["advance"]
 
     def functions(self) -> dict:
-        """The carriages' kernels by name (C replaced by :meth:`rewrite`)."""
+        """The carriages' kernels by name (C replaced by :meth:`rewrite`).
+
+        Returns
+        -------
+        dict
+            ``<kernel>_carriage`` -> casadi.Function of one carriage.
+        """
         return {f"{k}_carriage": fn for k, fn in self.carriages.items()}
 
     def _index(self, j: int, i: int = 0) -> int:
@@ -1247,13 +1252,21 @@ class CarriageAdvance:
         return (self.kinds[q] + self.strides[q] * i) * self.levels + lev
 
     def compact_index(self) -> list:
-        """Per element of the chains (Python layout) its index in the C's
-        arrays when they hold only the active levels (-1: an inactive
-        level, always zero and read by nothing): carriage by carriage, each
-        carriage's chains in the order of the kinds with their active
-        levels (one stride for every array of the carriage loop), the kinds
-        with fewer active levels first (the start-up's rebuild writes every
-        level of a chain: the extra one lands on the next chain stored)."""
+        """Where the C keeps each chain element when it keeps only the active levels.
+
+        Carriage by carriage, each carriage's chains in the order of the
+        kinds with their active levels (one stride for every array of the
+        carriage loop), the kinds with fewer active levels first (the
+        start-up's rebuild writes every level of a chain: the extra one
+        lands on the next chain stored).
+
+        Returns
+        -------
+        list of int
+            Per element of the chains (Python layout, ``chain * levels +
+            level``) its index in the C's arrays; -1 for an inactive level
+            (always zero, read by nothing).
+        """
         active = [self.reg.chains[c][3] for c in self.kinds]
         width = sum(active)
         order = sorted(range(len(active)), key=active.__getitem__)
@@ -1311,9 +1324,25 @@ class CarriageAdvance:
         return True
 
     def rewrite(self, kernels_c: str, p: str) -> str:
-        """``kernels_c`` with the unrolled kernels replaced by their loop forms
-        (named as the unrolled ones: the wrapper's calls unchanged) and the
-        carriages' own kernels removed."""
+        """The kernels' C with the unrolled kernels replaced by their loop forms.
+
+        The loop forms are named as the unrolled kernels (the wrapper's
+        calls unchanged); the carriages' own kernels are removed (their
+        bodies are the loops').
+
+        Parameters
+        ----------
+        kernels_c : str
+            The kernels' C (:func:`~msd_casadi.codegen.kernel_sources`),
+            with the carriages' kernels among them.
+        p : str
+            Prefix of the C symbols.
+
+        Returns
+        -------
+        str
+            The C with the loop forms.
+        """
         for name in self.carriages:
             kernels_c = self._rewrite(kernels_c, p, name)
         return kernels_c
