@@ -449,10 +449,12 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
 def _compact(built, options) -> None:
     """The chains without their inactive levels in the C (``built.compact``),
     where the carriage loop is used, the normal equations are unrolled and
-    some level is inactive: ``init`` and ``accumulate`` read and write the
-    active levels only (the same expressions: an inactive level is read by
-    nothing, checked here), the carriage loop addresses them directly and the
-    start-up's rebuild copies a chain's active levels."""
+    some level is inactive.  The kernels that read or write the chains
+    (``init``, ``accumulate``, and ``advance``, ``start`` whose C is the
+    carriage loop's) become the same expressions on the active levels, the
+    C's interface of each (an inactive level is read by nothing, checked
+    here); the carriage loop addresses them directly and the start-up's
+    rebuild writes each chain's levels in storage order."""
     asked = options.compact_chains
     car = built.carriage
     possible = car is not None and built.accumulate is None
@@ -471,28 +473,55 @@ def _compact(built, options) -> None:
             raise InputError("compact_chains: no chain with every level to store last")
         return
     fns = built.functions
-    acc, init = fns["accumulate"], fns["init"]
-    nz = len(index)
-    z = ca.SX.sym("z", nz)
-    dropped = z[[j for j, at in enumerate(index) if at < 0]]
-    if ca.depends_on(ca.vertcat(*acc.call([z, *acc.sx_in()[1:]])), dropped):
+    names = [k for k in ("init", "advance", "start", "accumulate") if k in fns]
+    compacted = {k: _on_active(fns[k], index, keep) for k in names}
+    if any(fn is None for fn in compacted.values()):
         if asked:
-            raise InputError("compact_chains: the normal equations read an inactive level")
+            raise InputError("compact_chains: a kernel reads an inactive chain level")
         return
-    zc = ca.SX.sym("z", len(keep))
-    full = [ca.SX(0)] * nz
-    for j in keep:
-        full[j] = zc[index[j]]
-    ins = [zc, *acc.sx_in()[1:]]
-    fns["accumulate"] = ca.Function(
-        acc.name(), ins, acc.call([ca.vertcat(*full), *ins[1:]]), acc.name_in(), acc.name_out()
-    )
-    xu = init.sx_in()
-    fns["init"] = ca.Function(
-        init.name(), xu, [init.call(xu)[0][keep]], init.name_in(), init.name_out()
-    )
+    fns.update(compacted)
     car.compact = index
     built.compact = index
+
+
+def _is_chain_array(name: str) -> bool:
+    """Inputs and outputs holding a value per chain level (z, the integrand samples)."""
+    return name in ("z", "z_next", "f_next") or (name[:1] == "f" and name[1:].isdigit())
+
+
+def _on_active(fn, index, keep):
+    """``fn`` with its chain arrays holding only the active levels (in the C's
+    order ``index``), or None if it reads an inactive level: the same
+    expressions, the inactive levels (always zero) neither read nor written."""
+    nz = len(index)
+    ins, call, dropped = [], [], []
+    for k, name in enumerate(fn.name_in()):
+        if _is_chain_array(name) and fn.nnz_in(k) == nz:
+            full = ca.SX.sym(name, nz)
+            dropped.append(full[[j for j, at in enumerate(index) if at < 0]])
+            ins.append(ca.SX.sym(name, len(keep)))
+            call.append(full)
+        else:
+            ins.append(ca.SX.sym(name, fn.sparsity_in(k)))
+            call.append(ins[-1])
+    outs = fn.call(call)
+    if dropped and ca.depends_on(ca.vertcat(*[ca.vec(o) for o in outs]), ca.vertcat(*dropped)):
+        return None
+    args = []
+    for sym, full in zip(ins, call):
+        if sym is full:
+            args.append(sym)
+            continue
+        vals = [ca.SX(0)] * nz
+        for j in keep:
+            vals[j] = sym[index[j]]
+        args.append(ca.vertcat(*vals))
+    outs = fn.call(args)
+    outs = [
+        o[keep] if _is_chain_array(nm) and fn.nnz_out(k) == nz else o
+        for k, (nm, o) in enumerate(zip(fn.name_out(), outs))
+    ]
+    return ca.Function(fn.name(), ins, outs, fn.name_in(), fn.name_out())
 
 
 def _loop_form(name, asked, large, make):
