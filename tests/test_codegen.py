@@ -370,7 +370,9 @@ def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work)
         text = Path(mod.directory, "msd_kernels.c").read_text()
         body = text[text.index("void msd_kernel_advance(") :]
         body = body[: body.index("\n}\n")]
-        assert (body.index("res[1][0]=") < body.index("res[0][1]=")) is together
+        # (the carriage loop's stores: res[1][0 + 3 * i]= in the first carriage's terms)
+        f0, z1 = (re.search(rf"res\[{o}\]\[{j}[\] ]", body).start() for o, j in ((1, 0), (0, 1)))
+        assert (f0 < z1) is together
     sizes = generate(
         out_dir=work / "banks_loops", dof=6, loop_chains=True, loop_accumulate=True
     ).sizes
@@ -736,7 +738,8 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     # the subnormal flush, which also replaced the finiteness check of the inputs (one
     # pass on the bit patterns: +59; the first version, compares on the values, +143);
     # issue 14 item 4: 2,765, max 3,840 (the chain update's outputs interleaved, no
-    # spills: -187; the wrapper at -Os: +10).  3,000 is item 4's budget.
+    # spills: -187; the wrapper at -Os: +10); 2,819, max 3,840 with the carriage loop
+    # (+79) and the compacted chains (-25).  3,000 is item 4's budget.
     assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
@@ -746,20 +749,58 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
         f"({fig['stack_path']}), controller {ctrl} B, calls {fig['calls']}"
     )
     assert fig["stack_method"] == "callgraph"
-    # Issue 14 item 4 (measured 2026-12-17, arm-none-eabi-gcc 12.2.1): flash 14,024 B
-    # (was 15,868; the target, 8 KiB, is not met: codegen/README.md "Size"), state
-    # 1,912 B (was 2,720: state updated in place; the target, 1.5 KiB, is not met),
-    # stack 504 B (was 600; the target, 0.5 KiB), controller 4,344 B (was 30,576; the
-    # target, 8 KiB).  The flash and state bounds are 2 % above the measured figures:
-    # a regression, not a toolchain's noise, crosses them.
-    assert flash <= 14_300
-    assert state <= 1_950
+    # Issue 14 item 4 (measured 2026-12-17, arm-none-eabi-gcc 12.2.1): flash 9,948 B
+    # (was 15,868, then 14,024; the carriage loop of the chain update and the start-up
+    # step: -4,056; the target, 8 KiB, is not met: codegen/README.md "Size"), state
+    # 1,720 B (was 2,720: state updated in place, 1,912; the inactive chain levels
+    # dropped: -192; the target, 1.5 KiB, is not met), stack 504 B (was 600; the
+    # target, 0.5 KiB), controller 4,344 B (was 30,576; the target, 8 KiB).  The flash
+    # and state bounds are 2 % above the measured figures: a regression, not a
+    # toolchain's noise, crosses them.
+    assert flash <= 10_150
+    assert state <= 1_755
     assert stack <= 512
     assert ctrl <= 8 * 1024
     assert "__aeabi_d" not in fig["calls"]  # no software double in the float module
 
 
 # ------------------------------------------- (f) large models: loop paths
+
+
+def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
+    """At small n the chain update and the start-up step are one kernel that
+    loops over the carriages (``loop_carriages``, issue 14 item 4), and the C's
+    chains hold only their active levels (``compact_chains``).  The same
+    operations as the unrolled kernels: the double C of the default and of
+    the plain estimator (whose integral layout steps 3 chains from one
+    carriage's to the next) replays Python bit for bit, with 0.2 s windows
+    (a start-up rebuild at every window)."""
+    from msd_casadi import InputError
+
+    require_tools("cmake", "gcc", packages="cmake gcc")
+    r = bench_1s
+    for name, kw in (("default", {}), ("plain", {"settings": "plain"})):
+        mod = generate(out_dir=str(work / f"mod_car_{name}"), dof=6, **kw)
+        text = Path(mod.directory, "msd_kernels.c").read_text()
+        assert text.count("one carriage at a time") == 2  # advance and start
+        assert "for (i = 0; i < 6; ++i)" in text
+        vec = work / f"car_{name}.txt"
+        write_vectors(vec, r.t, r.y, r.u, window=0.2, **kw)
+        b = cmake_build(work / f"build_car_{name}", Path(mod.directory), cc="gcc", vectors=(vec,))
+        s = replay_summary(b.check("replay"))
+        assert s["mismatches"] == 0 and s["compared"] > 9000 and s["max_rel_err"] == 0
+        b.check("fuzz")
+    # the default: 60 of the 72 chain levels active (force and plain position
+    # chains use 3 of their 4), carriage by carriage
+    assert generate(out_dir=str(work / "mod_car_sizes"), dof=6).sizes["N_Z"] == 60
+    unrolled = generate(out_dir=str(work / "mod_car_off"), dof=6, loop_carriages=False)
+    assert unrolled.sizes["N_Z"] == 72
+    text = Path(unrolled.directory, "msd_kernels.c").read_text()
+    assert "one carriage at a time" not in text and "msd_kernel_advance(" in text
+    with pytest.raises(InputError, match="compact_chains"):
+        generate(
+            out_dir=str(work / "mod_car_bad"), dof=6, loop_accumulate=True, compact_chains=True
+        )
 
 
 def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
@@ -772,7 +813,7 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
 
     n = 24
     small = Path(generate(out_dir=str(work / "mod_loop6"), dof=6).directory, "msd_kernels.c")
-    assert "msd_kernel_advance(" in small.read_text()
+    assert "msd_kernel_advance(" in small.read_text()  # the carriage loop (test above)
     assert "advance_block" not in small.read_text() and "acc_row" not in small.read_text()
     rec = benchmark_record(duration=0.3, n=n, theta=random_chain_theta(n, seed=n), oversample=1)
     vec = work / "chain24.txt"

@@ -64,7 +64,7 @@ from ._build import compiler_flags
 from ._controller import controller_kernels, controller_sizes
 from ._kernels import in_place, kernel_sources
 from ._layout import template_values
-from ._loops import BlockSolve, RowAccumulate, chain_loop_c
+from ._loops import BlockSolve, CarriageAdvance, RowAccumulate, chain_loop_c
 from ._options import CodegenOptions
 from ._render import render
 
@@ -133,6 +133,12 @@ class Kernels:
         The chain update is a loop over block kernels.
     chain_loop : str
         Its C (empty when unrolled).
+    carriage : CarriageAdvance or None
+        The chain update as one kernel looping over the carriages, if used
+        (its C replaces the unrolled ``advance``'s, same interface).
+    compact : list or None
+        Per element of the chains its index in the C's arrays when they
+        hold only the active levels (-1: inactive), None when they hold all.
     accumulate : RowAccumulate or None
         The row loop of the normal equations, if used.
     solve : BlockSolve or None
@@ -151,6 +157,8 @@ class Kernels:
     controller: dict
     loop_chains: bool
     chain_loop: str = ""
+    carriage: CarriageAdvance | None = None
+    compact: list | None = None
     accumulate: RowAccumulate | None = None
     solve: BlockSolve | None = None
     z_banks: int = 2
@@ -182,8 +190,11 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
         return name in fns and in_place(kernels_c, prefix, name, fns[name], pairs)
 
     z_pair = [("z", "z_next")]
+    car = built.carriage.carriage if built.carriage is not None else None
     if built.loop_chains:  # blocks of consecutive chains: each block in place
         z_ok = all(ok(k, z_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    elif car is not None:  # carriages: disjoint elements, each carriage in place
+        z_ok = in_place(kernels_c, prefix, "advance_carriage", car, z_pair)
     else:
         z_ok = ok("advance", z_pair)
     z_ok = z_ok and ("start" not in fns or ok("start", z_pair))
@@ -195,6 +206,8 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
     f_pair = [(f"f{depth - 1}", "f_next")]
     if built.loop_chains:
         f_ok = all(ok(k, f_pair) for k in ("advance_block", "advance_rem") if k in fns)
+    elif car is not None:
+        f_ok = in_place(kernels_c, prefix, "advance_carriage", car, f_pair)
     else:
         f_ok = ok("advance", f_pair)
     if "start" in fns:
@@ -289,10 +302,13 @@ def generate(
         )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
+    extra = built.carriage.functions() if built.carriage is not None else {}
     kernels_c = kernel_sources(
-        built.functions, options.prefix, options.precision, options.interleave_outputs
+        {**built.functions, **extra}, options.prefix, options.precision, options.interleave_outputs
     )
     choose_banks(built, kernels_c, options.prefix)
+    if built.carriage is not None:  # the loop over the carriages replaces advance's C
+        kernels_c = built.carriage.rewrite(kernels_c, options.prefix)
     ctrl_c = (
         kernel_sources(built.controller, options.prefix, options.precision)
         if built.controller
@@ -388,6 +404,15 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         k: reg.kernels[k] for k in ("init", "start", "rebuild_chain", *update) if k in reg.kernels
     }
     built = Kernels(reg, functions, {}, loop)
+    if not loop:
+        built.carriage = _loop_form(
+            "loop_carriages",
+            options.loop_carriages,
+            True,  # wherever the chain loop is not used: less flash, same operations
+            lambda: CarriageAdvance(reg),
+        )
+        if built.carriage is not None:
+            functions["advance_shared"] = built.carriage.shared
     if loop:
         built.chain_loop, blocks = chain_loop_c(
             reg.kernels["integrand"],
@@ -409,6 +434,7 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         functions.update(built.accumulate.functions())
     else:
         functions["accumulate"] = reg.kernels["accumulate"]
+    _compact(built, options)
     built.solve = _loop_form(
         "loop_solve", options.loop_solve, model.n_params > 37, lambda: BlockSolve(reg, prefix)
     )
@@ -420,6 +446,84 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         functions["signals"] = model.signals
     built.controller = _controller(model, options)
     return built
+
+
+def _compact(built, options) -> None:
+    """The chains without their inactive levels in the C (``built.compact``),
+    where the carriage loop is used, the normal equations are unrolled and
+    some level is inactive.  The kernels that read or write the chains
+    (``init``, ``accumulate``, and ``advance``, ``start`` whose C is the
+    carriage loop's) become the same expressions on the active levels, the
+    C's interface of each (an inactive level is read by nothing, checked
+    here); the carriage loop addresses them directly and the start-up's
+    rebuild writes each chain's levels in storage order."""
+    asked = options.compact_chains
+    car = built.carriage
+    possible = car is not None and built.accumulate is None
+    if asked is False or (asked is None and not possible):
+        return
+    if not possible:
+        raise InputError("compact_chains needs loop_carriages and the unrolled accumulate")
+    index = car.compact_index()
+    keep = sorted((j for j, at in enumerate(index) if at >= 0), key=index.__getitem__)
+    if len(keep) == len(index):
+        return  # every level active: nothing to drop
+    # the rebuild writes every level of a chain: the chain stored last must have them all
+    last = max(range(len(index)), key=index.__getitem__) // built.reg.levels
+    if built.reg.n_start and built.reg.chains[last][3] != built.reg.levels:
+        if asked:
+            raise InputError("compact_chains: no chain with every level to store last")
+        return
+    fns = built.functions
+    names = [k for k in ("init", "advance", "start", "accumulate") if k in fns]
+    compacted = {k: _on_active(fns[k], index, keep) for k in names}
+    if any(fn is None for fn in compacted.values()):
+        if asked:
+            raise InputError("compact_chains: a kernel reads an inactive chain level")
+        return
+    fns.update(compacted)
+    car.compact = index
+    built.compact = index
+
+
+def _is_chain_array(name: str) -> bool:
+    """Inputs and outputs holding a value per chain level (z, the integrand samples)."""
+    return name in ("z", "z_next", "f_next") or (name[:1] == "f" and name[1:].isdigit())
+
+
+def _on_active(fn, index, keep):
+    """``fn`` with its chain arrays holding only the active levels (in the C's
+    order ``index``), or None if it reads an inactive level: the same
+    expressions, the inactive levels (always zero) neither read nor written."""
+    nz = len(index)
+    ins, call, dropped = [], [], []
+    for k, name in enumerate(fn.name_in()):
+        if _is_chain_array(name) and fn.nnz_in(k) == nz:
+            full = ca.SX.sym(name, nz)
+            dropped.append(full[[j for j, at in enumerate(index) if at < 0]])
+            ins.append(ca.SX.sym(name, len(keep)))
+            call.append(full)
+        else:
+            ins.append(ca.SX.sym(name, fn.sparsity_in(k)))
+            call.append(ins[-1])
+    outs = fn.call(call)
+    if dropped and ca.depends_on(ca.vertcat(*[ca.vec(o) for o in outs]), ca.vertcat(*dropped)):
+        return None
+    args = []
+    for sym, full in zip(ins, call):
+        if sym is full:
+            args.append(sym)
+            continue
+        vals = [ca.SX(0)] * nz
+        for j in keep:
+            vals[j] = sym[index[j]]
+        args.append(ca.vertcat(*vals))
+    outs = fn.call(args)
+    outs = [
+        o[keep] if _is_chain_array(nm) and fn.nnz_out(k) == nz else o
+        for k, (nm, o) in enumerate(zip(fn.name_out(), outs))
+    ]
+    return ca.Function(fn.name(), ins, outs, fn.name_in(), fn.name_out())
 
 
 def _loop_form(name, asked, large, make):
@@ -483,6 +587,8 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"solve_every={o.solve_every}",
             f"min_rcond={settings.min_rcond!r}",
             f"loop_chains={built.loop_chains}",
+            *(["loop_carriages=True"] if built.carriage is not None else []),
+            *(["compact_chains=True"] if built.compact is not None else []),
             f"loop_accumulate={built.accumulate is not None}",
             f"chain_block={o.chain_block}",
             f"loop_solve={built.solve is not None}",
@@ -509,7 +615,7 @@ def _sizes(model, built, options) -> dict:
         N_SIGNALS=model.n_signals,
         N_CHAIN_INPUTS=reg.n_u,
         N_PARAMS=model.n_params,
-        N_Z=reg.n_z,
+        N_Z=reg.n_z if built.compact is None else sum(i >= 0 for i in built.compact),
         N_CHAINS=reg.n_chains,
         N_LEVELS=reg.levels,
         N_HIST=reg.depth,
@@ -579,6 +685,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         ),
         acc_loop=built.accumulate.c_code(p) if built.accumulate is not None else "",
         solve_loop=built.solve.c_code(p) if built.solve is not None else "",
+        **_chain_tables(built),
     )
     flags = dict(
         start=bool(built.reg.n_start),
@@ -590,6 +697,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         size_wrapper=options.size_wrapper,
         first=bool(built.reg.n_start) and built.ring == built.reg.depth,
         signals=bool(model.n_signals),
+        compact=built.compact is not None,
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:
@@ -603,6 +711,16 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
     files = {name: banner + text for name, text in files.items()}
     files.update(_build_files(p, options, values, list(files)))
     return files
+
+
+def _chain_tables(built) -> dict:
+    """Where the chains start in the C's compacted arrays, in the order they
+    are stored (the start-up's rebuild and the window's first inputs), as a
+    C initialiser."""
+    L, n = built.reg.levels, built.reg.n_chains
+    if built.compact is None:
+        return dict(chain_at="")
+    return dict(chain_at=", ".join(str(a) for a in sorted(built.compact[c * L] for c in range(n))))
 
 
 def _build_files(p, options, values, names) -> dict:

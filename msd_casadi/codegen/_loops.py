@@ -35,6 +35,8 @@ the kernel they produce.
 
 from __future__ import annotations
 
+import re
+
 import casadi as ca
 import numpy as np
 
@@ -42,7 +44,7 @@ from ._layout import ARGS, RESULTS
 from ._layout import integrand as _integrand
 from ._render import render
 
-__all__ = ["chain_block", "RowAccumulate", "SCALAR_ARGS"]
+__all__ = ["chain_block", "CarriageAdvance", "RowAccumulate", "SCALAR_ARGS"]
 
 #: C expression of the wrapper's scalar kernel arguments, by input name (from _layout)
 SCALAR_ARGS = {n: ARGS[n] for n in ("h", "T", "s")}
@@ -1174,3 +1176,242 @@ def _moves(rows, local, glob, start, p, tables, name, load):
         f"            {lo} = {gl};" if load else f"            {gl} = {lo};",
         "        }",
     ]
+
+
+# ------------------------------------------------ the chain update by carriage
+
+
+class CarriageAdvance:
+    """The chain update and the start-up step as kernels that loop over the carriages.
+
+    ``advance`` and ``start``: :meth:`Regressors.carriage_functions` splits ``advance`` into what every
+    chain shares at a sample (``advance_shared(s, h, T) -> co``: the
+    modulation's input and flush factors) and the update of one carriage's
+    chains (``advance_carriage``: one chain of every kind, the quadrature's
+    coefficients computed in it), and ``start`` likewise
+    (``start_carriage``).  The C keeps the interface of the unrolled
+    ``<prefix>_kernel_advance`` and ``<prefix>_kernel_start`` (the same
+    arguments, in place the same way): each calls the shared kernel once,
+    into a small array on its stack, then runs CasADi's body of the
+    carriage's kernel in a loop over the carriages, its element ``j`` of
+    kind ``q`` read and written at ``(kinds[q] + strides[q] * i) * L + j % L``
+    of the estimator's arrays (``L`` levels a chain), or, with the chains
+    compacted, at the active level's place (:meth:`compact_index`).  One carriage's code instead
+    of every carriage's: less flash for a few instructions per carriage.
+
+    ``ok`` is False (``why`` says why) unless the split reproduces the
+    kernels bit for bit on random inputs (checked here, in CasADi's
+    evaluation of the same expressions) and the model has one chain of
+    every kind per carriage.
+
+    Parameters
+    ----------
+    reg : Regressors
+        The regressors (``advance``, ``start``, ``carriage_functions``).
+    check : int
+        Random inputs the split is checked on.
+    """
+
+    def __init__(self, reg, check: int = 4):
+        self.ok, self.why = False, ""
+        self.reg = reg
+        parts = reg.carriage_functions()
+        if parts is None:
+            self.why = "the chains are not one of every kind per carriage"
+            return
+        self.shared, self.kinds, self.strides = parts["shared"], parts["kinds"], parts["strides"]
+        #: kernel name -> the Function of one carriage that replaces its C
+        self.carriages = {"advance": parts["advance"]}
+        if parts["start"] is not None:
+            self.carriages["start"] = parts["start"]
+        self.n, self.levels = reg.model.n, reg.levels
+        #: compact_index() when the C's chains hold only active levels (set by codegen)
+        self.compact = None
+        self.ok = all(self._check(k, check) for k in self.carriages)
+        if not self.ok:
+            self.why = "the carriage loop does not reproduce advance bit for bit"
+
+    @property
+    def carriage(self) -> ca.Function:
+        """The carriage's kernel of ``advance``."""
+        return self.carriages["advance"]
+
+    def functions(self) -> dict:
+        """The carriages' kernels by name (C replaced by :meth:`rewrite`).
+
+        Returns
+        -------
+        dict
+            ``<kernel>_carriage`` -> casadi.Function of one carriage.
+        """
+        return {f"{k}_carriage": fn for k, fn in self.carriages.items()}
+
+    def _index(self, j: int, i: int = 0) -> int:
+        """Element j of carriage i's chains in the Python layout."""
+        q, lev = divmod(j, self.levels)
+        return (self.kinds[q] + self.strides[q] * i) * self.levels + lev
+
+    def compact_index(self) -> list:
+        """Where the C keeps each chain element when it keeps only the active levels.
+
+        Carriage by carriage, each carriage's chains in the order of the
+        kinds with their active levels (one stride for every array of the
+        carriage loop), the kinds with fewer active levels first (the
+        start-up's rebuild writes every level of a chain: the extra one
+        lands on the next chain stored).
+
+        Returns
+        -------
+        list of int
+            Per element of the chains (Python layout, ``chain * levels +
+            level``) its index in the C's arrays; -1 for an inactive level
+            (always zero, read by nothing).
+        """
+        active = [self.reg.chains[c][3] for c in self.kinds]
+        width = sum(active)
+        order = sorted(range(len(active)), key=active.__getitem__)
+        before = {q: sum(active[r] for r in order[: order.index(q)]) for q in order}
+        kind_of = {
+            f + s * i: q
+            for q, (f, s) in enumerate(zip(self.kinds, self.strides))
+            for i in range(self.n)
+        }
+        out = []
+        for c, (_, i, _, _) in enumerate(self.reg.chains):
+            q = kind_of[c]
+            at = i * width + before[q]
+            out += [at + j if j < active[q] else -1 for j in range(self.levels)]
+        return out
+
+    def _c_index(self, j: int):
+        """Element j of a carriage's chains in the C's arrays: (index for the
+        first carriage, stride per carriage), None for an inactive level."""
+        if self.compact is None:
+            return self._index(j), self.strides[j // self.levels] * self.levels
+        q, lev = divmod(j, self.levels)
+        first = self.compact[self.kinds[q] * self.levels + lev]
+        width = sum(self.reg.chains[c][3] for c in self.kinds)
+        return (first, width) if first >= 0 else None
+
+    def _check(self, kernel, trials) -> bool:
+        full, car = self.reg.kernels[kernel], self.carriages[kernel]
+        names = full.name_in()
+        rng = np.random.default_rng(2024)
+        idx = [[self._index(j, i) for j in range(car.nnz_out(0))] for i in range(self.n)]
+        for t in range(trials):
+            v = {n: rng.standard_normal(full.nnz_in(k)) for k, n in enumerate(names)}
+            v["s"] = np.array([float(rng.integers(3, 5000)) if t else 0.0])
+            v["h"] = np.array([rng.uniform(1e-5, 1e-3) if t < trials - 1 else 0.05])
+            v["T"] = np.array([rng.uniform(0.1, 2.0)])
+            ref = [np.array(o).ravel() for o in full(*[v[n] for n in names])]
+            co = self.shared(v["s"], v["h"], v["T"])
+            got = [np.zeros_like(r) for r in ref]
+            for i in range(self.n):
+                args = []
+                for n in car.name_in():
+                    if n == "co":
+                        args.append(co)
+                    elif n in ("x", "u"):
+                        args.append(v[n][i])
+                    elif n in ("h", "T"):
+                        args.append(v[n])
+                    else:
+                        args.append(v[n][idx[i]])
+                for o, val in zip(got, car(*args)):
+                    o[idx[i]] = np.array(val).ravel()
+            if not all(np.array_equal(a, b) for a, b in zip(ref, got)):
+                return False
+        return True
+
+    def rewrite(self, kernels_c: str, p: str) -> str:
+        """The kernels' C with the unrolled kernels replaced by their loop forms.
+
+        The loop forms are named as the unrolled kernels (the wrapper's
+        calls unchanged); the carriages' own kernels are removed (their
+        bodies are the loops').
+
+        Parameters
+        ----------
+        kernels_c : str
+            The kernels' C (:func:`~msd_casadi.codegen.kernel_sources`),
+            with the carriages' kernels among them.
+        p : str
+            Prefix of the C symbols.
+
+        Returns
+        -------
+        str
+            The C with the loop forms.
+        """
+        for name in self.carriages:
+            kernels_c = self._rewrite(kernels_c, p, name)
+        return kernels_c
+
+    def _rewrite(self, kernels_c, p, name):
+        car, full = self.carriages[name], self.reg.kernels[name]
+
+        def cut(text, kname):
+            m = re.search(
+                rf"/\* [^\n]*\*/\nvoid {p}_kernel_{kname}\(const {p}_real \*\*arg, "
+                rf"{p}_real \*\*res\) \{{\n(.*?)\n\}}\n",
+                text,
+                re.S,
+            )
+            if m is None:  # a bug of the package: kernel_sources changed
+                raise RuntimeError(f"kernel {kname} not found in the kernels' C")
+            return text[: m.start()] + text[m.end() :], m.group(1)
+
+        text, _ = cut(kernels_c, name)
+        text, body = cut(text, f"{name}_carriage")
+        a_in = {n: k for k, n in enumerate(full.name_in())}
+        c_in = car.name_in()
+
+        def arg(m):
+            k, j = int(m.group(1)), int(m.group(2))
+            nm = c_in[k]
+            if nm == "co":
+                return f"co[{j}]"
+            if nm in ("x", "u"):
+                return f"arg[{a_in[nm]}][i]"
+            if nm in ("h", "T"):
+                return f"arg[{a_in[nm]}][{j}]"
+            at = self._c_index(j)
+            if at is None:  # a bug: an inactive level is read by nothing
+                raise RuntimeError(f"{car.name()} reads the inactive element {nm}[{j}]")
+            return f"arg[{a_in[nm]}][{at[0]} + {at[1]} * i]"
+
+        def res(m):
+            at = self._c_index(int(m.group(2)))
+            return "" if at is None else f"res[{m.group(1)}][{at[0]} + {at[1]} * i]"
+
+        lines = body.split("\n")
+        decl, stmts = (lines[0], lines[1:]) if "=" not in lines[0] else ("", lines)
+        if decl and not re.fullmatch(rf"\s*{p}_real [\w, ]+;", decl):
+            raise RuntimeError(f"unexpected first line of the carriage kernel: {decl!r}")
+        stmts = [re.sub(r"\barg\[(\d+)\]\[(\d+)\]", arg, st) for st in stmts]
+        stmts = [re.sub(r"\bres\[(\d+)\]\[(\d+)\]", res, st) for st in stmts]
+        # the stores of inactive levels (zeros) are dropped with their element
+        stmts = [st for st in stmts if not re.match(r"\s*=", st)]
+        sh = self.shared
+        ins = ", ".join(f"{n}[{full.nnz_in(i)}]" for i, n in enumerate(full.name_in()))
+        outs = ", ".join(f"{n}[{full.nnz_out(i)}]" for i, n in enumerate(full.name_out()))
+        doc = (
+            f"/* {full.name()}: ({ins}) -> ({outs}),\n"
+            f" * one carriage at a time: {car.name()} in a loop, with the values of\n"
+            f" * {sh.name()} computed once */"
+        )
+        loop = (
+            f"{doc}\nvoid {p}_kernel_{name}(const {p}_real **arg, {p}_real **res) {{\n"
+            + (f"{decl}\n" if decl else "")
+            + f"  {p}_real co[{sh.nnz_out(0)}];\n"
+            f"  const {p}_real *sarg[{sh.n_in()}];\n"
+            f"  {p}_real *sres[1];\n"
+            f"  int i;\n"
+            + "".join(f"  sarg[{k}] = arg[{a_in[n]}];\n" for k, n in enumerate(sh.name_in()))
+            + "  sres[0] = co;\n"
+            f"  {p}_kernel_advance_shared(sarg, sres);\n"
+            f"  for (i = 0; i < {self.n}; ++i) {{\n"
+            + "\n".join("  " + st for st in stmts)
+            + "\n  }\n}\n"
+        )
+        return text.rstrip("\n") + "\n\n" + loop
