@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -255,6 +256,14 @@ def _add_identify(sub, common):
         "--truth",
         default=None,
         help="JSON of true parameters (as written by simulate) to print relative errors",
+    )
+    i.add_argument(
+        "--stream",
+        choices=["auto", "always", "never"],
+        default="auto",
+        help="read a text record chunk by chunk in bounded memory (auto: above 64 MiB); the "
+        "error bars, validation, --refine, --report and --plot then use the last "
+        f"{EXCERPT_SAMPLES} samples of the reported segment (the JSON's 'excerpt')",
     )
 
 
@@ -607,20 +616,19 @@ def cmd_identify(args) -> int:
         inputs=[args.data, args.truth],
         figures=[args.plot],
     )
-    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
-    if rec.y.shape[1] != rec.u.shape[1]:
-        raise InputError(
-            f"{args.data}: {rec.y.shape[1]} position columns but {rec.u.shape[1]} force "
-            "columns; the chain needs one force per carriage"
-        )
     settings = _settings(args)
     t0 = time.perf_counter()
-    fits = _fit_segments(rec, args.window, settings)
+    if _streamed(args):
+        rec, fits = _stream_segments(args, settings)
+    else:
+        rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+        _check_chain(args.data, rec.y.shape[1], rec.u.shape[1])
+        fits = _fit_segments(rec, args.window, settings)
     elapsed = time.perf_counter() - t0
     main_i = max((i for i, f in enumerate(fits) if f is not None), key=lambda i: _length(rec, i))
     est = fits[main_i]
     truth = _load_truth(args.truth, est.model.names) if args.truth else None
-    n = rec.y.shape[1]
+    n = est.model.n
     verdict = est.verdict_
     if est.status_ == "not_ready":
         print(
@@ -630,13 +638,21 @@ def cmd_identify(args) -> int:
         return EXIT_NOT_READY
     samples = _length(rec, main_i)
     seg = rec.segment(main_i)
-    extra = _assess(est, *seg, refine_it=args.refine)
+    start = getattr(rec, "excerpt_start", 0)
+    extra = _assess(est, *seg, refine_it=args.refine, start=start)
     status, reasons, codes = _combined_verdict(est, extra)
     print(
         f"{n}-DOF chain, {samples} samples at dt = {est.dt:.6g} s, "
         f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
         f"{settings.describe()}"
     )
+    if isinstance(rec, _StreamedRecord):
+        print(
+            f"streamed: {rec.samples} samples read in chunks, {rec.samples / elapsed:.3g} "
+            f"samples/s; error bars, validation and figures from the last {seg[0].size} "
+            f"samples of the reported segment (t = {rec.t[rec.excerpt_abs]:.6g}-"
+            f"{rec.t[rec.segments[main_i][1] - 1]:.6g} s)"
+        )
     if rec.on_grid and not args.verbose:
         print(
             f"time stamps put on their fitted grid: dt = {rec.dt:.9g} s, the largest "
@@ -694,7 +710,10 @@ def cmd_identify(args) -> int:
         print(f"no figures in {args.report}: the identified model could not be simulated")
     if args.out:
         doc = _identify_record(rec, fits, main_i, args, settings)
-        doc.update(_assessment_json(est, extra, float(rec.t[rec.segments[main_i][0]])))
+        offset = float(rec.t[rec.segments[main_i][0]])
+        doc.update(_assessment_json(est, extra, offset))
+        if isinstance(rec, _StreamedRecord):
+            doc.update(rec.as_json(main_i, offset))
         doc.update(status=status, reasons=list(reasons), reason_codes=list(codes))
         if to_stdout:
             args.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
@@ -710,14 +729,16 @@ def cmd_identify(args) -> int:
 REFINE_MAX_SAMPLES = 20_000
 
 
-def _assess(est, t, y, u, refine_it=False) -> dict:
-    """Error bars, modes, validation (and the refinement) of a fitted segment;
-    an entry is None when it cannot be computed, with the reason in ``notes``."""
+def _assess(est, t, y, u, refine_it=False, start=0) -> dict:
+    """Error bars, modes, validation (and the refinement) of a fitted segment
+    (or of its excerpt from sample ``start`` on: ``t`` then counts from the
+    segment's start too); an entry is None when it cannot be computed, with
+    the reason in ``notes``."""
 
     out = {"bars": None, "modes": None, "validation": None, "refined": None, "notes": []}
     # extreme records (values near the float range) give overflows: they end as a note
     with np.errstate(all="ignore"):
-        _assess_parts(est, t, y, u, refine_it, out)
+        _assess_parts(est, t, y, u, refine_it, out, start)
     return out
 
 
@@ -725,12 +746,12 @@ def _finite(*arrays) -> bool:
     return all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in arrays)
 
 
-def _assess_parts(est, t, y, u, refine_it, out):
+def _assess_parts(est, t, y, u, refine_it, out, start=0):
     from .analysis import error_bars, modes, refine, reported_window, validate, window_span
 
     failures = (InputError, np.linalg.LinAlgError, ValueError, OverflowError)
     try:
-        bars = error_bars(est, t, y, u)
+        bars = error_bars(est, t, y, u, start=start)
         if _finite(bars.cov):
             out["bars"] = bars
         else:
@@ -760,13 +781,13 @@ def _assess_parts(est, t, y, u, refine_it, out):
         out["notes"].append(f"no validation: {exc}")
     if refine_it:
         w = reported_window(est)
-        a, b = window_span(est, w) if w is not None else (0, t.size)
-        b = min(b, t.size)
-        a = max(a, b - REFINE_MAX_SAMPLES)
+        a, b = window_span(est, w) if w is not None else (start, start + t.size)
+        b = min(b - start, t.size)
+        a = max(a - start, b - REFINE_MAX_SAMPLES, 0)
         try:
             res = refine(est.model, t[a:b] - t[a], y[a:b], u[a:b], est.theta_)
             if _finite(res.theta, res.cov):
-                res.t_start, res.t_end = float(t[a] - t[0]), float(t[b - 1] - t[0])
+                res.t_start, res.t_end = float(t[a]), float(t[b - 1])
                 out["refined"] = res
             else:
                 out["notes"].append("no refinement: its estimate is not finite")
@@ -864,6 +885,183 @@ def _assessment_json(est, extra, offset) -> dict:
         }
     doc["notes"] = list(extra["notes"])
     return doc
+
+
+#: Samples at the end of the reported segment of a streamed record that are
+#: kept for its assessment (error bars, modes, validation, FRF, --refine,
+#: --report, --plot): 52 s at 10 kHz, 50 MB for the 6-DOF chain.
+EXCERPT_SAMPLES = 1 << 19
+
+
+def _check_chain(source, n_y, n_u):
+    if n_y != n_u:
+        raise InputError(
+            f"{source}: {n_y} position columns but {n_u} force "
+            "columns; the chain needs one force per carriage"
+        )
+
+
+def _streamed(args) -> bool:
+    """Whether ``identify`` streams the record (``--stream``; auto: a text
+    file above :data:`~msd_casadi.io.STREAM_MIN_BYTES`)."""
+    from .io import STREAM_MIN_BYTES
+
+    mode = getattr(args, "stream", "auto")
+    text = os.path.splitext(args.data)[1].lower() not in (".npz", ".mat")
+    if mode == "always" and not text:
+        raise InputError(f"{args.data}: --stream always reads delimited text only, not NPZ/MAT")
+    if mode != "auto":
+        return mode == "always"
+    return text and os.path.isfile(args.data) and os.path.getsize(args.data) > STREAM_MIN_BYTES
+
+
+class _Tail:
+    """The last ``size`` samples of a segment (a ring buffer)."""
+
+    def __init__(self, size, n, m):
+        self.y, self.u = np.empty((size, n)), np.empty((size, m))
+        self.size, self.count = size, 0
+
+    def add(self, y, u):
+        K = y.shape[0]
+        if K >= self.size:
+            idx = (self.count + K - self.size + np.arange(self.size)) % self.size
+            self.y[idx], self.u[idx] = y[-self.size :], u[-self.size :]
+            self.count += K
+            return
+        i = self.count % self.size
+        first = min(K, self.size - i)
+        self.y[i : i + first], self.u[i : i + first] = y[:first], u[:first]
+        self.y[: K - first], self.u[: K - first] = y[first:], u[first:]
+        self.count += K
+
+    def arrays(self):
+        """``(start, y, u)``: the samples kept in time order, ``start`` the index
+        of the first in the segment."""
+        kept = min(self.count, self.size)
+        order = (np.arange(kept) + (self.count - kept)) % self.size
+        return self.count - kept, self.y[order], self.u[order]
+
+
+class _Summary:
+    """What the JSON and the -v lines need of a segment that is not reported."""
+
+    def __init__(self, est):
+        self.status_, self.verdict_ = est.status_, est.verdict_
+        self.t_ready_, self.theta_ = est.t_ready_, est.theta_
+
+
+class _Times:
+    """``rec.t[k]`` of a streamed record: the time of sample k (s from the
+    first stamp) on its segment's grid."""
+
+    def __init__(self, rec):
+        self.rec = rec
+
+    def __getitem__(self, k):
+        for (a, b), (ta, _) in zip(self.rec.segments, self.rec.segment_times):
+            if a <= k < b:
+                return ta + (k - a) * self.rec.dt
+        raise IndexError(k)
+
+
+class _StreamedRecord:
+    """A record identified chunk by chunk: what ``identify`` reads of a
+    :class:`~msd_casadi.io.MeasuredRecord`, from the stream, plus the excerpt
+    kept of the reported segment."""
+
+    def __init__(self, stream):
+        self.source, self.dt, self.t0 = stream.source, stream.dt, stream.t0
+        self.dt_fitted, self.time_jitter = stream.dt_fitted, stream.time_jitter
+        self.samples, self.sha256 = stream.samples, stream.sha256
+        self.columns, self.delimiter = stream.columns, stream.delimiter
+        self.segments = [tuple(s) for s in stream.segments]
+        self.segment_times = [tuple(s) for s in stream.segment_times]
+        self.on_grid = False
+        self.t = _Times(self)
+        self.excerpt = None  # (segment, start in it, y, u)
+        self.excerpt_start = 0
+        self.excerpt_abs = 0
+
+    def segments_info(self):
+        return [
+            {"t_start": ta, "t_end": tb, "samples": int(b - a)}
+            for (a, b), (ta, tb) in zip(self.segments, self.segment_times)
+        ]
+
+    def segment(self, i):
+        """The excerpt kept of segment ``i`` (the reported one) as ``(t, y, u)``,
+        ``t`` from the segment's first sample."""
+        seg, start, y, u = self.excerpt
+        if seg != i:
+            raise InputError(f"segment {i + 1} was not kept")
+        return (start + np.arange(y.shape[0])) * self.dt, y, u
+
+    def as_json(self, main_i, offset) -> dict:
+        seg, start, y, _ = self.excerpt
+        a = self.segments[seg][0]
+        return {
+            "streamed": True,
+            "dt_fitted": self.dt_fitted,
+            "excerpt": {
+                "t_start": offset + start * self.dt,
+                "t_end": offset + (start + y.shape[0] - 1) * self.dt,
+                "samples": int(y.shape[0]),
+                "first_sample": int(a + start),
+                "note": "streamed record: the estimate, windows and verdict cover the whole "
+                "record; std/error_bars, modes, validation, refined and the figures are from "
+                "this excerpt, the end of the reported segment",
+            },
+        }
+
+
+def _stream_segments(args, settings):
+    """Identify a text record chunk by chunk: ``(record, fits)`` as
+    :func:`_fit_segments` gives them, the reported (longest) segment's
+    estimator in full and the others as summaries; memory bounded by a
+    chunk, the estimator's state and :data:`EXCERPT_SAMPLES` samples."""
+    from .identification import AlgebraicEstimator
+    from .io import open_stream
+
+    stream = open_stream(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+    n = sum(k[0] == "y" for k in stream.columns)
+    m = sum(k[0] == "u" for k in stream.columns)
+    _check_chain(args.data, n, m)
+    every = max(1, stream.samples_estimate // 20000)
+    fits, best, best_len = [], None, -1
+    for seg, group in itertools.groupby(stream, key=lambda c: c[0]):
+        tail = _Tail(EXCERPT_SAMPLES, n, m)
+
+        def chunks(group=group, tail=tail):
+            for _, y, u in group:  # noqa: B031 (one pass)
+                tail.add(y, u)
+                yield y, u
+
+        est = AlgebraicEstimator(window=args.window, settings=settings)
+        try:
+            est.fit_stream(chunks(), stream.dt, record_every=every, samples=stream.samples_estimate)
+        except InputError:
+            if tail.count >= 8:
+                raise
+            fits.append(None)
+            continue
+        if tail.count > best_len:
+            if best is not None:
+                fits[best[0]] = _Summary(fits[best[0]])
+            best, best_len = (seg, *tail.arrays()), tail.count
+            fits.append(est)
+        else:
+            fits.append(_Summary(est))
+    rec = _StreamedRecord(stream)
+    if best is None:
+        raise InputError(
+            f"{args.data}: every segment between the gaps has fewer than 8 samples "
+            f"(the longest {max(b - a for a, b in rec.segments)})"
+        )
+    rec.excerpt = best
+    rec.excerpt_start = best[1]
+    rec.excerpt_abs = rec.segments[best[0]][0] + best[1]
+    return rec, fits
 
 
 def _length(rec, i) -> int:

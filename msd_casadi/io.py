@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import hashlib
+import io
 import itertools
 import json
 import math
@@ -55,6 +56,9 @@ __all__ = [
     "UNIFORM_TIME_RTOL",
     "TIME_JITTER_TOL",
     "CSV_BLOCK",
+    "open_stream",
+    "RecordStream",
+    "STREAM_MIN_BYTES",
 ]
 
 #: Relative tolerance on the sample spacing of a record given to the estimator.
@@ -1092,3 +1096,370 @@ def check_record(t, y, u):
             f"mean {float(dt)!r} s (tolerance {UNIFORM_TIME_RTOL:g} relative)"
         )
     return t, y, u, float(dt)
+
+
+# -- streaming ---------------------------------------------------------------------
+#: Text records larger than this (bytes) are streamed by ``msd-casadi identify``
+#: (``--stream auto``): read and identified chunk by chunk in bounded memory.
+STREAM_MIN_BYTES = 64 << 20
+
+
+class _Hashing(io.RawIOBase):
+    """A binary file that updates a SHA-256 with every byte read through it."""
+
+    def __init__(self, fh):
+        self.fh, self.h, self.nbytes = fh, hashlib.sha256(), 0
+
+    def readable(self):
+        return True
+
+    def readinto(self, b):
+        n = self.fh.readinto(b)
+        if n:
+            self.h.update(memoryview(b)[:n])
+            self.nbytes += n
+        return n
+
+    def close(self):
+        self.fh.close()
+        super().close()
+
+
+class RecordStream:
+    """A delimited-text record read in chunks (:func:`open_stream`).
+
+    Iterating gives ``(segment, y, u)`` chunks in time order: ``segment``
+    the index of the gap-free segment the chunk belongs to (a gap ends a
+    chunk), ``y`` (K, n) positions in m, ``u`` (K, m) forces in N.  Only one
+    chunk of text and its numbers are in memory at a time.
+
+    The time axis is checked as :func:`load_record` checks it, chunk by
+    chunk, with the same tolerance and messages (the sample numbers count
+    from the first sample of the file): time strictly increasing, every
+    stamp within :data:`TIME_JITTER_TOL` of the step from a uniform grid, a
+    step of 2 dt or more a gap.  The step ``dt`` the samples are taken at is
+    fitted on the *lead* (the first :data:`CSV_BLOCK` samples, exactly as
+    :func:`load_record` fits a record of that length); the grid every later
+    stamp is compared with is the least-squares fit (one step, one offset
+    per segment) of all the stamps read so far, kept as running sums.
+
+    Attributes
+    ----------
+    dt : float
+        Sample time, s: the lead's fitted step (or ``1 / fs``).
+    dt_fitted : float
+        The step fitted on every stamp read so far (after the iteration: on
+        the whole record).  It differs from ``dt`` by the lead's fitting
+        error only (a relative 1e-9 for 1 % jitter).
+    t0 : float
+        The first time stamp as read, s (0 with ``fs``).
+    time_jitter : float
+        Largest ``|stamp - grid| / dt`` found so far.
+    samples : int
+        Samples read so far (after the iteration: all).
+    samples_estimate : int
+        The file's size over the lead's bytes per line: the record's length
+        before it is read.
+    segments : list of (int, int)
+        ``(start, stop)`` sample ranges without gaps read so far.
+    segment_times : list of (float, float)
+        First and last stamp of each segment, s from ``t0``.
+    source, columns, delimiter
+        As :class:`MeasuredRecord`.
+    sha256 : str or None
+        SHA-256 of the file's bytes, once the iteration has read them all.
+    """
+
+    def __init__(self, path, mapping, delimiter, fs, chunk):
+        self.source, self.fs, self.chunk = path, fs, int(chunk)
+        self.dt = self.dt_fitted = None
+        self.t0, self.time_jitter, self.samples = 0.0, 0.0, 0
+        self.segments, self.segment_times = [], []
+        self.sha256 = None
+        self._started = False
+        try:
+            raw = open(path, "rb")
+        except OSError as exc:
+            raise InputError(f"cannot read {path}: {exc.strerror}") from None
+        self._hash = _Hashing(raw)
+        self._fh = io.TextIOWrapper(io.BufferedReader(self._hash), "utf-8-sig", newline=None)
+        try:
+            self._header(mapping, delimiter, fs)
+            self._lead = self._block()
+            if self._lead is None or self._lead.shape[0] < 8:
+                n = 0 if self._lead is None else self._lead.shape[0]
+                raise InputError(f"{path}: too few samples: {n} (at least 8 are needed)")
+            size = os.path.getsize(path)
+            self.samples_estimate = max(
+                self._lead.shape[0], int(size / max(self._hash.nbytes / max(self._lineno, 1), 1))
+            )
+            self._lead_axis()
+        except UnicodeDecodeError as exc:
+            self.close()
+            raise InputError(
+                f"cannot read {path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x})"
+            ) from None
+        except BaseException:
+            self.close()
+            raise
+
+    # -- reading -----------------------------------------------------------------
+    def _header(self, mapping, delimiter, fs):
+        path, header, self._lineno = self.source, None, 0
+        for line in self._fh:
+            self._lineno += 1
+            text = line.strip()
+            if text and not text.startswith("#"):
+                header = line
+                break
+        if header is None:
+            raise InputError(f"{path} is empty")
+        delim = _delimiter(delimiter, header)
+        names = [nm.strip().strip('"') for nm in _split(header.split("#")[0], delim)]
+        if len(names) < 2:
+            shown = "whitespace" if delim is None else repr(delim)
+            raise InputError(
+                f"{path}: the header {header.strip()[:60]!r} is one column when split at "
+                f"{shown}; give the delimiter with --delimiter (, ; tab space)"
+            )
+        t_src, ys, us = _resolve(names, mapping, fs, path, ordered=True)
+        self._entries = ([t_src] if t_src is not None else []) + ys + us
+        self._cols = [i for i, _ in self._entries]
+        self._names, self._delim = names, delim
+        self._has_t, self._ny = t_src is not None, len(ys)
+        self.columns = _used(names, t_src, ys, us, mapping)
+        self.delimiter = delim
+
+    def _block(self):
+        """The next block of rows (scaled), or None at the end of the file."""
+        lines = list(itertools.islice(self._fh, self.chunk))
+        if not lines:
+            return None
+        rows = _parse_block(
+            lines, self._delim, len(self._names), self._cols, self._names, self.source,
+            self._lineno + 1,
+        )  # fmt: skip
+        self._lineno += len(lines)
+        for k, (_, scale) in enumerate(self._entries):
+            if scale is not None:
+                rows[:, k] *= scale
+        return rows
+
+    def close(self):
+        """Close the file (also done at the end of the iteration)."""
+        with contextlib.suppress(Exception):
+            self._fh.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- the time axis ---------------------------------------------------------------
+    def _where(self):
+        return f"{self.source}: "
+
+    def _lead_axis(self):
+        """The step from the lead (as :func:`load_record` on it) and the running sums."""
+        rows = self._lead
+        if not np.isfinite(rows).all():
+            bad = np.argwhere(~np.isfinite(rows))[0]
+            name = (
+                "t"
+                if self._has_t and bad[1] == 0
+                else "y"
+                if bad[1] < self._off() + self._ny
+                else "u"
+            )
+            raise InputError(
+                f"{self._where()}{name} contains NaN or Inf (first at sample {bad[0]})"
+            )
+        if not self._has_t:
+            self.dt = self.dt_fitted = 1.0 / self.fs
+            return
+        self.t0 = float(rows[0, 0])
+        tr = rows[:, 0] - self.t0
+        axis = _time_axis(tr, self._where())
+        self.dt = self.dt_fitted = float(axis["dt"])
+        self.time_jitter = float(axis["jitter"])
+        self._sums = []  # per segment: [n, sum k, sum r, sum k^2, sum k r], r = tr - tr_s - k dt
+        self._seg_first = None  # (tr of the segment's first stamp, its k base)
+
+    def _off(self):
+        return 1 if self._has_t else 0
+
+    def _check_times(self, tr, k0):
+        """Split the stamps ``tr`` (from t0) of samples ``k0 ..`` into gap-free
+        parts and check them; returns the parts as (start, stop) indices into ``tr``
+        with a flag: a new segment starts there."""
+        where, dt, tol = self._where(), self.dt, TIME_JITTER_TOL
+        prev = self._prev_tr
+        d = np.diff(tr, prepend=prev) if prev is not None else np.diff(tr, prepend=np.nan)
+        with np.errstate(invalid="ignore"):
+            bad = d <= 0
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(
+                f"{where}time is not strictly increasing (at sample {k0 + i}: "
+                f"t = {float(tr[i]):.9g} s from the first)"
+            )
+        with np.errstate(invalid="ignore"):
+            steps = np.maximum(np.rint(d / dt), 1)
+        if prev is None:
+            steps[0] = 1  # the first sample: no step before it
+        cuts = np.flatnonzero(steps > 1)
+        for c in cuts:
+            if d[c] < (2 - 2 * tol) * dt:
+                raise InputError(
+                    f"{where}time step at sample {k0 + c} is {float(d[c] / dt):.3g} steps of "
+                    f"{dt:.6g} s: neither jitter (within {tol:g}) nor a gap (2 steps "
+                    "or more); give --fs HZ to take the samples as uniform"
+                )
+        bounds = [0, *cuts.tolist(), tr.size]
+        parts = []
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            fresh = a > 0 or prev is None
+            if fresh:
+                self._sums.append(np.zeros(5))
+                self._seg_first = float(tr[a])
+                kk = np.concatenate([[0.0], np.cumsum(steps[a + 1 : b])])
+            else:
+                kk = self._seg_k + np.cumsum(steps[a:b])
+            r = tr[a:b] - self._seg_first - kk * dt
+            self._sums[-1] += [b - a, kk.sum(), r.sum(), (kk * kk).sum(), (kk * r).sum()]
+            self._seg_k = float(kk[-1])
+            parts.append((a, b, fresh, kk, r))
+        # the grid from every stamp so far, and this block's deviations from it
+        num = sum(s[4] - s[1] * s[2] / s[0] for s in self._sums)
+        den = sum(s[3] - s[1] ** 2 / s[0] for s in self._sums)
+        delta = num / den if den > 0 else 0.0
+        self.dt_fitted = dt + delta
+        worst, where_k = 0.0, None
+        n_seg = len(self._sums)
+        for j, (a, _, _, kk, r) in enumerate(parts):
+            s = self._sums[n_seg - len(parts) + j]
+            off = (s[2] - delta * s[1]) / s[0]
+            dev = np.abs(r - off - delta * kk)
+            i = int(np.argmax(dev))
+            if dev[i] > worst:
+                worst, where_k = float(dev[i]), a + i
+        jitter = worst / dt
+        if not jitter <= tol:
+            raise InputError(
+                f"{where}time is not uniformly sampled: sample {k0 + where_k} (t = "
+                f"{float(tr[where_k]):.9g} s from the first) is {100 * jitter:.2f} % of the "
+                f"step ({dt:.6g} s) off the fitted grid (tolerance {100 * tol:g} %); give "
+                "--fs HZ to take the samples as uniform, or resample the record"
+            )
+        self.time_jitter = max(self.time_jitter, jitter)
+        self._prev_tr = float(tr[-1])
+        return [(a, b, fresh) for a, b, fresh, _, _ in parts]
+
+    # -- iteration -------------------------------------------------------------------
+    def __iter__(self):
+        if self._started:
+            raise InputError(f"{self.source}: a record stream is read once")
+        self._started = True
+        self._prev_tr = None
+        try:
+            rows = self._lead
+            self._lead = None
+            while rows is not None:
+                yield from self._chunks(rows)
+                rows = self._block()
+            self._fh.read()  # the rest of the bytes, for the hash
+            self.sha256 = self._hash.h.hexdigest()
+        except UnicodeDecodeError as exc:
+            raise InputError(
+                f"cannot read {self.source}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x})"
+            ) from None
+        except OSError as exc:
+            raise InputError(f"cannot read {self.source}: {exc.strerror}") from None
+        finally:
+            self.close()
+
+    def _chunks(self, rows):
+        k0, off, ny = self.samples, self._off(), self._ny
+        bad = ~np.isfinite(rows)
+        if bad.any():
+            row, col = (int(v) for v in np.argwhere(bad)[0])
+            name = "t" if self._has_t and col == 0 else "y" if col < off + ny else "u"
+            raise InputError(
+                f"{self._where()}{name} contains NaN or Inf (first at sample {k0 + row})"
+            )
+        if not self._has_t:
+            parts = [(0, rows.shape[0], k0 == 0)]
+        else:
+            tr = rows[:, 0] - self.t0
+            if not np.isfinite(tr[-1]):
+                raise InputError(f"{self._where()}the time span t[-1] - t[0] overflows a double")
+            parts = self._check_times(tr, k0)
+        for a, b, fresh in parts:
+            if fresh:
+                self.segments.append([k0 + a, k0 + a])
+                t_a = 0.0 if not self._has_t else float(rows[a, 0] - self.t0)
+                self.segment_times.append([t_a, t_a])
+            self.segments[-1][1] = k0 + b
+            self.segment_times[-1][1] = (
+                float(rows[b - 1, 0] - self.t0) if self._has_t else (k0 + b - 1) * self.dt
+            )
+            self.samples = k0 + b
+            yield len(self.segments) - 1, rows[a:b, off : off + ny], rows[a:b, off + ny :]
+
+
+def open_stream(path, columns=None, delimiter=None, fs=None, chunk=CSV_BLOCK) -> RecordStream:
+    """Open a delimited-text record to be read in chunks, in bounded memory.
+
+    The header, the column mapping and the first chunk (the *lead*) are
+    read and checked at once, so ``dt`` is known before the iteration;
+    iterating reads the rest, chunk by chunk.  Reading, the checks and the
+    messages are those of :func:`load_record` (see :class:`RecordStream`
+    for how the time axis is followed).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A CSV or other delimited text file (not NPZ or MAT).
+    columns, delimiter, fs
+        As :func:`load_record`.
+    chunk : int, optional
+        Lines per chunk (default :data:`CSV_BLOCK`).
+
+    Returns
+    -------
+    RecordStream
+        Iterate it once for the ``(segment, y, u)`` chunks.
+
+    Raises
+    ------
+    InputError
+        As :func:`load_record`, during the iteration for what comes after
+        the lead (the line or sample named).
+
+    Examples
+    --------
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from msd_casadi.io import open_stream, write_csv
+    >>> t = np.arange(1000) * 1e-3
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     path = os.path.join(tmp, "data.csv")
+    ...     write_csv(path, t, np.sin(t)[:, None], np.cos(t)[:, None])
+    ...     stream = open_stream(path, chunk=300)
+    ...     sizes = [y.shape[0] for _, y, u in stream]
+    >>> sizes, stream.samples, stream.segments, round(stream.dt, 9)
+    ([300, 300, 300, 100], 1000, [[0, 1000]], 0.001)
+    """
+    if fs is not None and not (isinstance(fs, (int, float)) and math.isfinite(fs) and fs > 0):
+        raise InputError(f"fs must be a positive number of Hz, got {fs!r}")
+    if not (isinstance(chunk, int) and chunk >= 8):
+        raise InputError(f"chunk must be an integer >= 8, got {chunk!r}")
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise InputError(f"cannot read {path}: it is a directory, not a record file")
+    if not os.path.isfile(path):
+        raise InputError(f"cannot read {path}: no such file")
+    if os.path.splitext(path)[1].lower() in (".npz", ".mat"):
+        raise InputError(f"{path}: only delimited text is streamed; NPZ and MAT are read whole")
+    return RecordStream(path, parse_columns(columns), delimiter, fs, chunk)

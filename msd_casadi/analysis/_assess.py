@@ -348,7 +348,7 @@ def window_span(est, w) -> tuple[int, int]:
     return a, a + int(w.steps) + 1
 
 
-def error_bars(est, t, y, u, max_samples: int | None = None) -> ErrorBars:
+def error_bars(est, t, y, u, max_samples: int | None = None, start: int = 0) -> ErrorBars:
     """First-order standard deviations of a fitted estimator's reported estimate.
 
     Parameters
@@ -360,6 +360,11 @@ def error_bars(est, t, y, u, max_samples: int | None = None) -> ErrorBars:
     max_samples : int, optional
         Longest span the Jacobians are taken over (default
         :data:`STD_BUDGET` over the number of parameters).
+    start : int, default 0
+        Index in the fitted record of the first sample of ``t, y, u``
+        (an excerpt of a streamed record): a reported window that begins
+        before it gets the error bars of its last ``max_samples`` samples
+        in the excerpt, as a representative window.
 
     Returns
     -------
@@ -391,10 +396,14 @@ def error_bars(est, t, y, u, max_samples: int | None = None) -> ErrorBars:
         max_samples = max(64, STD_BUDGET // est.model.n_params)
     t = np.asarray(t, dtype=float).reshape(-1)
     a, b = window_span(est, w)
-    b = min(b, y.shape[0])
+    a, b = a - start, min(b - start, y.shape[0])
     basis, T = "window", est.T
-    if b - a > max_samples:
-        a, basis = b - int(max_samples), "representative"
+    if b - a > max_samples or a < 0:
+        a, basis = max(0, b - int(max_samples)), "representative"
+        if b - a < 64:
+            raise InputError(
+                "the reported window ends before the samples kept of the record: no error bars"
+            )
         T = (b - a - 1) * est.dt
     sig_y, sig_u = data_noise(y), data_noise(u)
     t0 = time.perf_counter()
@@ -409,8 +418,8 @@ def error_bars(est, t, y, u, max_samples: int | None = None) -> ErrorBars:
     return ErrorBars(
         std=np.sqrt(np.diag(cov)),
         cov=cov,
-        t_start=float(a * est.dt),
-        t_end=float((b - 1) * est.dt),
+        t_start=float((start + a) * est.dt),
+        t_end=float((start + b - 1) * est.dt),
         samples=b - a,
         basis=basis,
         noise_y=sig_y,

@@ -60,6 +60,11 @@ __all__ = ["AlgebraicEstimator", "StepResult", "WindowResult"]
 #: Records longer than this use the just-in-time compiled batch path ("auto").
 JIT_MIN_SAMPLES = 200_000
 
+#: Samples of noise drawn at a time for the verdict's noise-only runs: a
+#: window up to this long gets its noise in one draw, a longer one (a long
+#: record streamed as one window) in chunks, so memory stays bounded.
+NOISE_CHUNK = 1 << 20
+
 
 @dataclass(frozen=True)
 class StepResult:
@@ -440,10 +445,7 @@ class AlgebraicEstimator:
             ``self``, with the fitted attributes set.
         """
         t, y, u, dt = check_record(t, y, u)
-        if not (
-            is_number(record_every) and int(record_every) == record_every and record_every >= 1
-        ):
-            raise InputError(f"record_every must be an integer >= 1, got {record_every!r}")
+        _check_every(record_every)
         self._ensure_model(y.shape[1], u.shape[1])
         self.dt = dt
         reg = self.regressors
@@ -451,25 +453,127 @@ class AlgebraicEstimator:
             dt, BlockRunner(self._block_function(t.size), reg, y.shape[1], u.shape[1])
         )
         hist = _History(t - t[0], self.model.n_params, int(record_every))
-        self.windows_ = _run_record(runner, hist, y, u)
+        run = _Run(runner, hist)
+        run.feed(t - t[0], y, u)
+        self.windows_ = run.finish()
+        self._fitted(hist, _RecordStats.of(t - t[0], y, u) if verdict else None)
+        return self
+
+    def fit_stream(
+        self,
+        chunks,
+        dt: float,
+        record_every: int = 1,
+        verdict: bool = True,
+        samples: int | None = None,
+    ) -> AlgebraicEstimator:
+        """Run the estimator over a record given in consecutive chunks.
+
+        The same windows, blocks and Functions as :meth:`fit`, so the
+        estimates are those of :meth:`fit` on the concatenated record (bit
+        for bit with the same backend), but nothing grows with the length
+        of the record except ``windows_``: ``history_`` keeps every
+        ``record_every``-th sample only (and the last), and the verdict is
+        built from running statistics of the chunks.
+
+        Parameters
+        ----------
+        chunks : iterable of tuple
+            ``(y, u)`` chunks, ``y`` (K, n) positions in m and ``u`` (K, m)
+            forces in N, in time order, uniformly ``dt`` apart without gaps
+            (a chunk may have any length >= 1).
+        dt : float
+            Sample time, s.
+        record_every : int
+            Keep every this many samples in ``history_`` (status, rcond,
+            residual and the reported estimate).
+        verdict : bool, default True
+            Judge the record as :meth:`fit` does, with the noise level the
+            median over the chunks of each chunk's (:func:`data_noise`), and
+            outliers searched chunk by chunk (each chunk with the three
+            samples before it) at the threshold of the whole record's
+            length (``samples``, or the samples seen).
+        samples : int, optional
+            The record's length if known beforehand (an estimate will do):
+            it chooses the backend as :meth:`fit` does and sets the outlier
+            threshold of each chunk.
+
+        Returns
+        -------
+        AlgebraicEstimator
+            ``self``, with the fitted attributes set.
+
+        Raises
+        ------
+        InputError
+            Chunks of the wrong shape or with NaN/Inf, fewer than 8 samples
+            in all, or a bad ``dt``.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> import msd_casadi as msd
+        >>> rec = msd.benchmark_record(duration=0.5, dt=1e-4)
+        >>> parts = ((rec.y[a:a + 999], rec.u[a:a + 999]) for a in range(0, rec.t.size, 999))
+        >>> est = msd.AlgebraicEstimator(window=0.1).fit_stream(parts, dt=1e-4)
+        >>> ref = msd.AlgebraicEstimator(window=0.1).fit(rec.t, rec.y, rec.u)
+        >>> print(est.status_, bool(np.array_equal(est.theta_, ref.theta_)))
+        ok True
+        """
+        if not (is_number(dt) and dt > 0):
+            raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
+        _check_every(record_every)
+        self.dt = float(dt)
+        run = stats = None
+        k = 0
+        for y, u in chunks:
+            y, u = _chunk(y, u, k)
+            if run is None:
+                self._ensure_model(y.shape[1], u.shape[1])
+                reg = self.regressors
+                fn = self._block_function(samples if samples is not None else 0)
+                runner = self._runner(self.dt, BlockRunner(fn, reg, y.shape[1], u.shape[1]))
+                hist = _StreamHistory(self.model.n_params, int(record_every))
+                run = _Run(runner, hist)
+                stats = _RecordStats(samples) if verdict else None
+            elif y.shape[1] != self.model.n or u.shape[1] != self.model.n_inputs:
+                raise InputError(
+                    f"a chunk at sample {k} has {y.shape[1]} positions and {u.shape[1]} "
+                    f"forces, the first had {self.model.n} and {self.model.n_inputs}"
+                )
+            if y.shape[0] == 0:
+                continue
+            t = (k + np.arange(y.shape[0])) * self.dt
+            run.feed(t, y, u)
+            if stats is not None:
+                stats.add(t, y, u)
+            k += y.shape[0]
+        if k < 8:
+            raise InputError(f"too few samples: {k} (at least 8 are needed)")
+        self.windows_ = run.finish()
+        self._fitted(run.hist, stats)
+        return self
+
+    def _fitted(self, hist, stats):
+        """Set the fitted attributes from a finished run (``stats`` None: no verdict)."""
         self.history_ = hist.as_dict()
-        self.theta_ = hist.theta[-1].copy()
-        ready = hist.status != Status.NOT_READY.code  # an estimate, ok or implausible
-        self.t_ready_ = float(hist.t[np.argmax(ready)]) if ready.any() else None
-        self.rcond_ = float(hist.rcond[-1])
-        if verdict:
-            self.verdict_ = self._judge(t, y, u)
+        self.theta_ = hist.theta_last.copy()
+        self.t_ready_ = hist.t_ready
+        self.rcond_ = float(hist.rcond_last)
+        self._rcond_finite = hist.rcond_finite
+        if stats is not None:
+            self.verdict_ = self._judge(stats)
         else:
-            self.verdict_ = Verdict(Status.from_code(hist.status[-1]))
+            self.verdict_ = Verdict(Status.from_code(hist.status_last))
         self.status_ = self.verdict_.status
         if self.status_ is Status.NOT_READY:  # no numbers without an estimate
             self.theta_ = np.full(self.model.n_params, np.nan)
-        return self
 
     # -- verdict -------------------------------------------------------------------
-    def _judge(self, t, y, u) -> Verdict:
-        """The verdict on the reported estimate (see :mod:`._verdict`)."""
-        sig_y, sig_u = data_noise(y), data_noise(u)
+    def _judge(self, stats) -> Verdict:
+        """The verdict on the reported estimate (see :mod:`._verdict`), from
+        the record's statistics (:class:`_RecordStats`)."""
+        sig_y, sig_u = stats.noise()
         theta = self.theta_
         ready = bool(np.isfinite(theta).all())
         ratio, residual = None, math.nan
@@ -488,13 +592,14 @@ class AlgebraicEstimator:
                 f"over {REJECT_FACTOR:g} times the previous windows' (a wrong sample or a "
                 "change the model cannot follow); the estimate reported is an earlier window's"
             )
+        t, y, u = stats.summary()
         status, reasons, codes = judge(
             model=self.model,
             theta=theta,
             ready=ready,
             reasons_not_ready=not_ready_reasons(self, t, y, u, ready),
             dt=self.dt,
-            outlier_reasons=outliers(y, t, sig_y),
+            outlier_reasons=stats.outliers(sig_y),
             rejected_reasons=rejected,
             ratio=ratio,
             residual=residual,
@@ -515,14 +620,23 @@ class AlgebraicEstimator:
         through the estimator's own Functions."""
         reg, n, m = self.regressors, self.model.n, self.model.n_inputs
         rng = np.random.default_rng(20261216)
-        t = np.arange(steps + 1) * self.dt
         total, runs = 0.0, noise_runs(steps)
         for _ in range(runs):
-            Y = rng.standard_normal((steps + 1, n)) * sigma_y
-            U = rng.standard_normal((steps + 1, m)) * sigma_u
-            runner = self._runner(self.dt, BlockRunner(self._block_function(t.size), reg, n, m))
+            runner = self._runner(self.dt, BlockRunner(self._block_function(steps + 1), reg, n, m))
             runner.W = None
-            _run_record(runner, _History(t, self.model.n_params, steps + 1), Y, U)
+            run = _Run(runner, _StreamHistory(self.model.n_params, steps + 1))
+            if steps + 1 <= NOISE_CHUNK:  # one draw, as always
+                Y = rng.standard_normal((steps + 1, n)) * sigma_y
+                U = rng.standard_normal((steps + 1, m)) * sigma_u
+                run.feed(np.arange(steps + 1) * self.dt, Y, U)
+            else:  # a long window: its noise in chunks (two streams), memory bounded
+                ry, ru = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(2))
+                for a in range(0, steps + 1, NOISE_CHUNK):
+                    K = min(NOISE_CHUNK, steps + 1 - a)
+                    Y = ry.standard_normal((K, n)) * sigma_y
+                    U = ru.standard_normal((K, m)) * sigma_u
+                    run.feed((a + np.arange(K)) * self.dt, Y, U)
+            run.finish()
             A, b, c = runner.normal()
             total += fit_error(A, b, c, theta)
         return float(total / runs)
@@ -598,6 +712,34 @@ class AlgebraicEstimator:
         }
 
 
+def _check_every(record_every):
+    if not (is_number(record_every) and int(record_every) == record_every and record_every >= 1):
+        raise InputError(f"record_every must be an integer >= 1, got {record_every!r}")
+
+
+def _chunk(y, u, k):
+    """One chunk of :meth:`AlgebraicEstimator.fit_stream` as float (K, n), (K, m)
+    arrays, checked (``k``: the index of its first sample in the record)."""
+    try:
+        y = np.asarray(y, dtype=float)
+        u = np.asarray(u, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"a chunk at sample {k} is not numeric ({exc})") from None
+    y = y[:, None] if y.ndim == 1 else y
+    u = u[:, None] if u.ndim == 1 else u
+    if y.ndim != 2 or u.ndim != 2 or y.shape[0] != u.shape[0]:
+        raise InputError(
+            f"a chunk at sample {k}: y and u must be (K, n) and (K, m) arrays, got shapes "
+            f"{y.shape} and {u.shape}"
+        )
+    for name, arr in (("y", y), ("u", u)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise InputError(f"{name} contains NaN or Inf (first at sample {k + row})")
+    return y, u
+
+
 class _History:
     """Per-sample records of a batch fit: status codes, rcond and residual at
     every sample, the reported estimate every ``record_every`` samples and at
@@ -615,8 +757,14 @@ class _History:
         self.theta = np.full((int(self.keep.sum()), p), np.nan)
         self.pos = np.cumsum(self.keep) - 1
 
-    def store(self, k0, rep):
-        """Samples ``k0 .. k0 + K - 1`` of a :class:`Report`."""
+    def first(self, theta, status):
+        """Sample 0 (a window's first sample: nothing estimated yet)."""
+        self.status[0] = status
+        if self.keep[0]:
+            self.theta[0] = theta
+
+    def store(self, k0, t, rep):
+        """Samples ``k0 .. k0 + K - 1`` (times ``t``) of a :class:`Report`."""
         sl = slice(k0, k0 + rep.rcond.size)
         self.status[sl], self.rcond[sl], self.residual[sl] = rep.status, rep.rcond, rep.residual
         sel = self.keep[sl]
@@ -627,6 +775,27 @@ class _History:
         self.status[k] = status.code
         if self.keep[k]:
             self.theta[self.pos[k]] = theta
+
+    @property
+    def theta_last(self):
+        return self.theta[-1]
+
+    @property
+    def status_last(self):
+        return int(self.status[-1])
+
+    @property
+    def rcond_last(self):
+        return self.rcond[-1]
+
+    @property
+    def rcond_finite(self):
+        return bool(np.isfinite(self.rcond).all())
+
+    @property
+    def t_ready(self):
+        ready = self.status != Status.NOT_READY.code  # an estimate, ok or implausible
+        return float(self.t[np.argmax(ready)]) if ready.any() else None
 
     def as_dict(self) -> dict:
         return dict(
@@ -639,31 +808,216 @@ class _History:
         )
 
 
-def _run_record(runner: WindowRunner, hist: _History, y, u) -> list[WindowResult]:
-    """Every window of a record through the runner; fills ``hist`` and
-    returns the windows (complete ones and the last, partial one)."""
-    N, t, p = hist.t.size, hist.t, hist.theta.shape[1]
-    windows = []
-    rep0 = runner.policy.block(np.full((1, p), np.nan), np.array([False]))
-    hist.status[0] = rep0[1][0]
-    if hist.keep[0]:
-        hist.theta[0] = rep0[0][0]
-    runner.begin(y[0], u[0], 0.0)
-    k = 1
-    while k < N:
-        # the start-up steps and then a whole block (the last block of a
-        # window or of the record may be short)
-        K = BLOCK + runner.startup_left
-        K = min(K, N - k) if runner.remaining is None else min(K, N - k, runner.remaining)
-        hist.store(k, runner.feed(y[k : k + K], u[k : k + K], t[k : k + K]))
-        k += K
-        if runner.full:
-            result, last = runner.close(t[k - 1])
-            windows.append(result)
-            if last is not None:  # the boundary sample reports the closed window
-                hist.set_reported(k - 1, last, runner.policy.status_of(last))
-            if k < N:
-                runner.begin(y[k - 1], u[k - 1], t[k - 1])
-    if not runner.full:
-        windows.append(runner.close(t[-1])[0])
-    return windows
+class _StreamHistory:
+    """The records of a streamed fit, kept every ``record_every`` samples
+    (and at the last sample): memory N / record_every, whatever N; the time
+    of readiness, the last sample and whether every rcond was finite are
+    followed at every sample."""
+
+    def __init__(self, p, record_every):
+        self.p, self.every = p, record_every
+        self.rows = []  # (t, status, rcond, residual, theta) of the kept samples
+        self.t_ready = None
+        self.rcond_finite = True
+        self.last = None  # the last sample's row
+        self.last_k = -1
+
+    def _row(self, k, t, status, rcond, residual, theta):
+        row = (float(t), int(status), float(rcond), float(residual), np.array(theta))
+        if k % self.every == 0:
+            self.rows.append(row)
+        self.last, self.last_k = row, k
+
+    def first(self, theta, status):
+        self._row(0, 0.0, status, 0.0, 1.0, theta)
+        if status != Status.NOT_READY.code and self.t_ready is None:
+            self.t_ready = 0.0
+
+    def store(self, k0, t, rep):
+        K = rep.rcond.size
+        if self.t_ready is None:
+            ready = rep.status != Status.NOT_READY.code
+            if ready.any():
+                self.t_ready = float(t[int(np.argmax(ready))])
+        self.rcond_finite = self.rcond_finite and bool(np.isfinite(rep.rcond).all())
+        for i in range((-k0) % self.every, K, self.every):
+            self.rows.append(
+                (
+                    float(t[i]),
+                    int(rep.status[i]),
+                    float(rep.rcond[i]),
+                    float(rep.residual[i]),
+                    rep.theta[i].copy(),
+                )
+            )
+        self.last = (
+            float(t[-1]),
+            int(rep.status[-1]),
+            float(rep.rcond[-1]),
+            float(rep.residual[-1]),
+            rep.theta[-1].copy(),
+        )
+        self.last_k = k0 + K - 1
+
+    def set_reported(self, k, theta, status: Status):
+        tk, _, rc, rs, _ = self.last
+        self.last = (tk, status.code, rc, rs, np.array(theta))
+        if self.rows and k % self.every == 0:
+            self.rows[-1] = self.last
+        if self.t_ready is None and status is not Status.NOT_READY:
+            self.t_ready = tk
+
+    @property
+    def theta_last(self):
+        return self.last[4]
+
+    @property
+    def status_last(self):
+        return self.last[1]
+
+    @property
+    def rcond_last(self):
+        return self.last[2]
+
+    def as_dict(self) -> dict:
+        rows = list(self.rows)
+        if self.last_k % self.every != 0:
+            rows.append(self.last)
+        t = np.array([r[0] for r in rows])
+        return dict(
+            t=t,
+            status=np.array([r[1] for r in rows], dtype=np.int8),
+            rcond=np.array([r[2] for r in rows]),
+            residual=np.array([r[3] for r in rows]),
+            t_theta=t,
+            theta=np.array([r[4] for r in rows]).reshape(-1, self.p),
+        )
+
+
+class _Run:
+    """Every window of a record through the runner, fed in consecutive
+    chunks (the whole record as one chunk in :meth:`AlgebraicEstimator.fit`):
+    fills the history and collects the windows (complete ones, and at
+    :meth:`finish` the last, partial one).  The blocks are those of one
+    pass over the concatenated record, cut at the chunks' ends: the same
+    Functions step by step, so the same numbers."""
+
+    def __init__(self, runner: WindowRunner, hist):
+        self.runner, self.hist = runner, hist
+        self.windows: list[WindowResult] = []
+        self.k = 0  # samples consumed
+        self.last = None  # the last sample consumed: (y, u, t)
+        self.pending = False  # a window closed at the last sample: begin there
+
+    def feed(self, t, y, u):
+        runner, hist = self.runner, self.hist
+        N, i = t.size, 0
+        if N == 0:
+            return
+        if self.k == 0:
+            p = hist.p if hasattr(hist, "p") else hist.theta.shape[1]
+            rep0 = runner.policy.block(np.full((1, p), np.nan), np.array([False]))
+            hist.first(rep0[0][0], rep0[1][0])
+            runner.begin(y[0], u[0], float(t[0]))
+            i, self.k = 1, 1
+        while i < N:
+            if self.pending:  # the boundary sample starts the next window
+                runner.begin(*self.last)
+                self.pending = False
+            # the start-up steps and then a whole block (the last block of a
+            # window, a chunk or the record may be short)
+            K = BLOCK + runner.startup_left
+            K = min(K, N - i) if runner.remaining is None else min(K, N - i, runner.remaining)
+            hist.store(self.k, t[i : i + K], runner.feed(y[i : i + K], u[i : i + K], t[i : i + K]))
+            i += K
+            self.k += K
+            self.last = (y[i - 1], u[i - 1], float(t[i - 1]))
+            if runner.full:
+                result, held = runner.close(float(t[i - 1]))
+                self.windows.append(result)
+                if held is not None:  # the boundary sample reports the closed window
+                    hist.set_reported(self.k - 1, held, runner.policy.status_of(held))
+                self.pending = True
+        self.last = (y[-1].copy(), u[-1].copy(), float(t[-1]))
+
+    def finish(self) -> list[WindowResult]:
+        if not self.runner.full:
+            self.windows.append(self.runner.close(self.last[2])[0])
+        return self.windows
+
+
+class _RecordStats:
+    """What the verdict needs of the record: its noise, outliers, and for
+    the ``not_ready`` reasons its duration and range.  :meth:`of` holds a
+    whole record; a streamed one is added chunk by chunk (:meth:`add`) and
+    keeps per chunk only its noise level, the first outlier sentence per
+    position column, and running extremes."""
+
+    def __init__(self, samples=None):
+        self.samples = samples
+        self.whole = None
+        self.seen = 0
+        self.noise_chunks = []
+        self.found = {}
+        self.tail = None  # the last 3 samples (t, y): third differences across chunks
+        self.t_last = 0.0
+        self.y_range = self.u_range = None
+
+    @classmethod
+    def of(cls, t, y, u):
+        st = cls()
+        st.whole = (t, y, u)
+        return st
+
+    def add(self, t, y, u):
+        self.seen += t.size
+        self.t_last = float(t[-1])
+        lo_hi = (
+            np.vstack([y.min(axis=0), y.max(axis=0)]),
+            np.vstack([u.min(axis=0), u.max(axis=0)]),
+        )
+        if self.y_range is None:
+            self.y_range, self.u_range = lo_hi
+        else:
+            self.y_range = np.vstack(
+                [np.minimum(self.y_range[0], lo_hi[0][0]), np.maximum(self.y_range[1], lo_hi[0][1])]
+            )
+            self.u_range = np.vstack(
+                [np.minimum(self.u_range[0], lo_hi[1][0]), np.maximum(self.u_range[1], lo_hi[1][1])]
+            )
+        if self.tail is not None:
+            tt, ty, tu = self.tail
+            t, y, u = np.concatenate([tt, t]), np.concatenate([ty, y]), np.concatenate([tu, u])
+        self.tail = (t[-3:].copy(), y[-3:].copy(), u[-3:].copy())
+        if t.size < 8:
+            return
+        sig_y, sig_u = data_noise(y), data_noise(u)
+        self.noise_chunks.append((t.size, sig_y, sig_u))
+        count = max(self.samples or 0, self.seen)
+        for j, text in outliers(y, t, sig_y, count=count, origin=0.0, columns=True):
+            self.found.setdefault(j, text)
+
+    def noise(self):
+        """Noise std per position and force column (:func:`data_noise`; of a
+        streamed record the median over its chunks)."""
+        if self.whole is not None:
+            return data_noise(self.whole[1]), data_noise(self.whole[2])
+        if not self.noise_chunks:
+            return np.zeros(self.y_range.shape[1]), np.zeros(self.u_range.shape[1])
+        return (
+            np.median([c[1] for c in self.noise_chunks], axis=0),
+            np.median([c[2] for c in self.noise_chunks], axis=0),
+        )
+
+    def outliers(self, sig_y):
+        if self.whole is not None:
+            t, y, _ = self.whole
+            return outliers(y, t, sig_y)
+        return [self.found[j] for j in sorted(self.found)]
+
+    def summary(self):
+        """``(t, y, u)`` for :func:`not_ready_reasons`: the record, or for a
+        streamed one its first and last times and per column its extremes."""
+        if self.whole is not None:
+            return self.whole
+        return np.array([0.0, self.t_last]), self.y_range, self.u_range

@@ -185,7 +185,7 @@ def gaussian_quantile(tail: float) -> float:
     return hi
 
 
-def outliers(y, t, sigma) -> list[str]:
+def outliers(y, t, sigma, count=None, origin=None, columns=False) -> list:
     """One sentence per position column with a sample beyond the noise.
 
     A sample is an outlier when a third difference through it exceeds the
@@ -194,11 +194,18 @@ def outliers(y, t, sigma) -> list[str]:
     the larger of the record's (``sigma``) and the local one (the median
     over :data:`LOCAL_BLOCK` samples around it: measured records are often
     noisier in places, e.g. positions stored with a fixed number of
-    significant digits)."""
+    significant digits).
+
+    ``count``: the samples of the whole record when ``y`` is one chunk of
+    it (the threshold is the whole record's); ``origin``: the time the
+    sentences count from (default ``t[0]``); ``columns``: return ``(j,
+    sentence)`` pairs, j the position column."""
     N, n = y.shape
     if N < 8:
         return []
-    z = gaussian_quantile(OUTLIER_FALSE_ALARM / max(1, (N - 3) * n))
+    count = N if count is None else max(int(count), N)
+    origin = t[0] if origin is None else origin
+    z = gaussian_quantile(OUTLIER_FALSE_ALARM / max(1, (count - 3) * n))
     with np.errstate(over="ignore", invalid="ignore"):
         d3 = np.abs(np.diff(y, n=3, axis=0))
     found = []
@@ -221,11 +228,14 @@ def outliers(y, t, sigma) -> list[str]:
             with np.errstate(over="ignore"):
                 times = jump / noise
             found.append(
-                f"y{j + 1} at t = {t[i] - t[0]:.6g} s is off its neighbours by about "
-                f"{jump:.3g} m, {times:.3g} times the noise std {noise:.3g} m "
-                f"(an outlier: {bad.size} third differences beyond {z:.3g} std)"
+                (
+                    j,
+                    f"y{j + 1} at t = {t[i] - origin:.6g} s is off its neighbours by about "
+                    f"{jump:.3g} m, {times:.3g} times the noise std {noise:.3g} m "
+                    f"(an outlier: {bad.size} third differences beyond {z:.3g} std)",
+                )
             )
-    return found
+    return found if columns else [text for _, text in found]
 
 
 #: Share of the second differences around a sample that the pattern of a
@@ -404,7 +414,8 @@ def _not_ready(est, t, y, u):
         )
     hist = est.history_
     windows = est.windows_
-    if not all(np.isfinite(w.energy) for w in windows) or not np.isfinite(hist["rcond"]).all():
+    finite = np.isfinite(hist["rcond"]).all() and getattr(est, "_rcond_finite", True)
+    if not all(np.isfinite(w.energy) for w in windows) or not finite:
         scale = max(float(np.max(np.abs(y))), float(np.max(np.abs(u))))
         return Reason.NUMERICAL, (
             f"the normal equations overflowed (largest sample magnitude {scale:.3g}): "
