@@ -216,8 +216,10 @@ def _add_identify(sub, common):
     )
     i.add_argument(
         "data",
+        nargs="+",
         help="CSV (or other delimited text) with header t,y1..yN,u1..uN or mapped by "
-        "--columns; NPZ with t, y, u; MATLAB .mat (v5/v7, needs scipy)",
+        "--columns; NPZ with t, y, u; MATLAB .mat (v5/v7, needs scipy); several files "
+        "or a folder: a batch (--out-dir)",
     )
     _record_options(i)
     i.add_argument(
@@ -256,6 +258,27 @@ def _add_identify(sub, common):
         "--truth",
         default=None,
         help="JSON of true parameters (as written by simulate) to print relative errors",
+    )
+    i.add_argument(
+        "--out-dir",
+        default=None,
+        metavar="DIR",
+        help="several records (files and/or folders): write <stem>.json per record and "
+        "summary.json / summary.csv into DIR (nothing existing is overwritten)",
+    )
+    i.add_argument(
+        "--jobs",
+        type=_positive(int),
+        default=None,
+        metavar="N",
+        help="several records: local processes (default: every core)",
+    )
+    i.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="several records: run on this Dask scheduler (tcp://host:8786; needs "
+        "dask.distributed, and the files readable by the workers)",
     )
     i.add_argument(
         "--stream",
@@ -604,9 +627,40 @@ def format_table(names, theta, truth=None, std=None, refined=None) -> str:
     return "\n".join(lines)
 
 
+def _identify_many(args, paths) -> int:
+    """``identify`` of several records (:mod:`msd_casadi.batch`)."""
+    from .batch import run_batch
+
+    for flag, value in (
+        ("--out", args.out),
+        ("--plot", args.plot),
+        ("--report", args.report),
+        ("--truth", args.truth),
+    ):
+        if value is not None:
+            raise InputError(
+                f"{flag} is for one record; with several, --out-dir DIR gets one JSON each "
+                "and the summary"
+            )
+    if args.out_dir is None:
+        raise InputError(
+            "several records (or a folder) need --out-dir DIR for their JSON and the summary"
+        )
+    options = {k: v for k, v in vars(args).items() if k not in ("stdout", "data")}
+    options.update(out_dir=None, jobs=None, scheduler=None)
+    return run_batch(paths, args.out_dir, options, jobs=args.jobs, scheduler=args.scheduler)
+
+
 def cmd_identify(args) -> int:
     from .io import check_outputs, load_record, write_json
     from .report import REPORT_FIGURES
+
+    paths = args.data if isinstance(args.data, list) else [args.data]
+    if len(paths) > 1 or os.path.isdir(paths[0]) or getattr(args, "out_dir", None) is not None:
+        return _identify_many(args, paths)
+    if getattr(args, "jobs", None) is not None or getattr(args, "scheduler", None) is not None:
+        raise InputError("--jobs and --scheduler are for several records (with --out-dir)")
+    args.data = paths[0]
 
     to_stdout = args.out == "-"
     report_files = [os.path.join(args.report, f) for f in REPORT_FIGURES] if args.report else []
