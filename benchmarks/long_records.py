@@ -96,7 +96,12 @@ def throughput(folder, rows, log=print):
         "status": doc.get("status"),
         "stderr": err.strip()[-300:],
         "m1": (doc.get("parameters") or {}).get("m", [None])[0],
+        # the pass (read, identify, verdict) and the fixed-size assessment of the excerpt
+        "pass_seconds": (doc.get("timing") or {}).get("read_and_identify_s"),
+        "assess_seconds": (doc.get("timing") or {}).get("assess_s"),
     }
+    if res["pass_seconds"]:
+        res["pass_rows_per_s"] = rows / res["pass_seconds"]
     log(f"long records: {rows} rows: {res['rows_per_s']:.3g} rows/s, peak {peak:.0f} MB, "
         f"exit {code}, status {res['status']}")  # fmt: skip
     return res

@@ -540,6 +540,12 @@ def main(argv=None):
     identify_figures(tab, results, quick, log=_log)
     _log("identify error bars and validation done")
 
+    # ---- (l) long records and many records (issue 15, item 6) ---------------------------------
+    from long_records import long_record_figures
+
+    long_record_figures(tab, results, quick, log=_log)
+    _log("long records done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())

@@ -693,7 +693,9 @@ def cmd_identify(args) -> int:
     samples = _length(rec, main_i)
     seg = rec.segment(main_i)
     start = getattr(rec, "excerpt_start", 0)
+    t_assess = time.perf_counter()
     extra = _assess(est, *seg, refine_it=args.refine, start=start)
+    t_assess = time.perf_counter() - t_assess
     status, reasons, codes = _combined_verdict(est, extra)
     print(
         f"{n}-DOF chain, {samples} samples at dt = {est.dt:.6g} s, "
@@ -769,6 +771,7 @@ def cmd_identify(args) -> int:
         if isinstance(rec, _StreamedRecord):
             doc.update(rec.as_json(main_i, offset))
         doc.update(status=status, reasons=list(reasons), reason_codes=list(codes))
+        doc["timing"] = {"read_and_identify_s": elapsed, "assess_s": t_assess}
         if to_stdout:
             args.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
             args.stdout.flush()

@@ -1143,6 +1143,19 @@ class RecordStream:
     stamp is compared with is the least-squares fit (one step, one offset
     per segment) of all the stamps read so far, kept as running sums.
 
+    Parameters
+    ----------
+    path : str
+        The text file (use :func:`open_stream`, which checks it first).
+    mapping : dict or None
+        The column mapping (:func:`parse_columns`).
+    delimiter : str or None
+        As :func:`load_record`.
+    fs : float or None
+        As :func:`load_record`.
+    chunk : int
+        Lines per chunk.
+
     Attributes
     ----------
     dt : float
