@@ -206,6 +206,13 @@ def run_batch(items, out_dir: str, options: dict, jobs=None, scheduler=None) -> 
     from .io import check_outputs, write_json
 
     paths = expand_records(items)
+    if scheduler is not None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise InputError(
+                "--scheduler needs dask.distributed: pip install 'msd_casadi[dask]' (or use --jobs)"
+            ) from None
     names = {}
     for path in paths:
         name = _json_name(path)
