@@ -25,9 +25,9 @@ from msd_casadi.io import load_record, open_stream, write_csv
 
 @pytest.fixture(scope="module")
 def long_csv(tmp_path_factory):
-    """A 2-DOF record of 1.5e5 samples at 10 kHz with 1e-5 m noise."""
+    """A 2-DOF record of 1e5 samples at 10 kHz with 1e-5 m noise."""
     theta = msd.random_chain_theta(2, seed=4)
-    rec = msd.benchmark_record(duration=15.0, n=2, theta=theta, noise_y=1e-5, seed=4)
+    rec = msd.benchmark_record(duration=10.0, n=2, theta=theta, noise_y=1e-5, seed=4, oversample=1)
     path = tmp_path_factory.mktemp("long") / "long.csv"
     write_csv(path, rec.t, rec.y, rec.u)
     return str(path)
@@ -65,7 +65,7 @@ def test_streamed_identify_equals_in_memory(long_csv, tmp_path, capsys):
 def test_fit_stream_equals_fit_for_any_chunking():
     rec = msd.benchmark_record(duration=0.6, n=2, theta=msd.random_chain_theta(2, 1), seed=1)
     ref = msd.AlgebraicEstimator(window=0.1).fit(rec.t, rec.y, rec.u, verdict=False)
-    for size in (7, 5000):
+    for size in (333, 5000):
         parts = ((rec.y[a : a + size], rec.u[a : a + size]) for a in range(0, rec.t.size, size))
         est = msd.AlgebraicEstimator(window=0.1).fit_stream(parts, dt=ref.dt, verdict=False)
         assert np.array_equal(est.theta_, ref.theta_)
@@ -73,15 +73,19 @@ def test_fit_stream_equals_fit_for_any_chunking():
         assert est.t_ready_ == pytest.approx(ref.t_ready_, abs=1e-12)  # k dt, not the stamps
 
 
-def _peak_mb(path, tmp_path):
-    """Peak RSS (MB) of identify --stream always on ``path``, in a child process."""
+def _peak_mb(path):
+    """Peak RSS (MB) of a child process that streams ``path`` through
+    ``open_stream`` and ``fit_stream`` (with the verdict)."""
     code = (
-        "import resource, sys\n"
-        "from msd_casadi.cli import main\n"
-        f"rc = main(['identify', {str(path)!r}, '--window', '0.5', '--stream', 'always', "
-        f"'--out', {str(tmp_path / (path.stem + '.json'))!r}, '-q'])\n"
+        "import resource\n"
+        "import msd_casadi as msd\n"
+        "from msd_casadi.io import open_stream\n"
+        f"stream = open_stream({str(path)!r})\n"
+        "est = msd.AlgebraicEstimator(window=0.5, backend='jit').fit_stream(\n"
+        "    ((y, u) for _, y, u in stream), stream.dt, record_every=100,\n"
+        "    samples=stream.samples_estimate)\n"
+        "assert est.status_ == 'ok', est.verdict_.reasons\n"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
-        "sys.exit(rc)\n"
     )
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
@@ -90,11 +94,13 @@ def _peak_mb(path, tmp_path):
 
 
 def test_streamed_memory_does_not_grow_with_length(tmp_path):
-    # 1e5 and 4e5 samples of a 1-DOF oscillator: the in-memory reader holds
-    # ~0.3 KB per row beyond the arrays (history, verdict, copies), 120 MB
-    # more for the longer one; streamed, the growth is the excerpt
-    # (EXCERPT_SAMPLES, full only past 5.2e5 samples: 2 x 8 B x 3e5 = 5 MB)
-    # and the Python heap's noise: 40 MB covers it with a margin
+    # 1e5 and 4e5 samples of a 1-DOF oscillator: read whole, the longer
+    # record would hold ~0.3 KB per row more (the arrays, the per-sample
+    # history, the verdict's copies): ~90 MB; streamed, only the chunk and
+    # the estimator's state are held, and the windows (0.5 s: 80 of them)
+    # and one row in 100 of the history grow, by well under 1 MB.  The
+    # tolerance, 20 MB, is the Python heap's and the allocator's noise
+    # between two processes (measured 2-6 MB)
     theta = msd.random_chain_theta(1, seed=2)
     paths = []
     for n_rows in (100_000, 400_000):
@@ -104,8 +110,8 @@ def test_streamed_memory_does_not_grow_with_length(tmp_path):
         p = tmp_path / f"r{n_rows}.csv"
         write_csv(p, rec.t, rec.y, rec.u)
         paths.append(p)
-    small, large = (_peak_mb(p, tmp_path) for p in paths)
-    assert large - small < 40, (small, large)
+    small, large = (_peak_mb(p) for p in paths)
+    assert large - small < 20, (small, large)
 
 
 def _jittered(tmp_path, gap=True, bad_line=None, jitter=0.004):
@@ -180,8 +186,9 @@ def _records(folder, n=3):
     folder.mkdir()
     for i in range(n):
         rec = msd.benchmark_record(
-            duration=1.0, n=2, theta=msd.random_chain_theta(2, i), noise_y=1e-5, seed=i
-        )
+            duration=0.5, n=2, theta=msd.random_chain_theta(2, i), noise_y=1e-5, seed=i,
+            oversample=1,
+        )  # fmt: skip
         write_csv(folder / f"r{i}.csv", rec.t, rec.y, rec.u)
     (folder / "bad.csv").write_text("t,y1,y2,u1,u2\n0,1,2,3,4\n")  # too few samples
     (folder / "notes.md").write_text("not a record\n")

@@ -481,7 +481,9 @@ class AlgebraicEstimator:
         chunks : iterable of tuple
             ``(y, u)`` chunks, ``y`` (K, n) positions in m and ``u`` (K, m)
             forces in N, in time order, uniformly ``dt`` apart without gaps
-            (a chunk may have any length >= 1).
+            (a chunk may have any length >= 1; each costs at least one
+            block of 1024 steps, so chunks of thousands of samples are the
+            efficient ones).
         dt : float
             Sample time, s.
         record_every : int
