@@ -139,11 +139,11 @@ def long_record_figures(tab, results, quick, log=print, keep=None):
     for r in res["throughput"]:
         tab.add(
             "l",
-            f"identify --stream, {r['rows']:.0e} rows 6-DOF: rows/s",
+            f"identify --stream, {r['rows']:.3g} rows 6-DOF: rows/s",
             f"{r['rows_per_s']:.3g}",
             "",
         )
-        tab.add("l", f"identify --stream, {r['rows']:.0e} rows: peak RSS MB", f"{r['peak_rss_mb']:.0f}",
+        tab.add("l", f"identify --stream, {r['rows']:.3g} rows: peak RSS MB", f"{r['peak_rss_mb']:.0f}",
                 "< 1000", r["peak_rss_mb"] < 1000 and r["exit"] == 0)  # fmt: skip
     p = res["parallel"]
     tab.add(
