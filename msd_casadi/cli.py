@@ -8,6 +8,12 @@ written); 3 not_ready, no estimate (one stderr line with the reason code:
 ``mismatch`` (one stderr line per reason, with its code; the table is
 printed and ``--out`` is still written, with ``reasons`` and
 ``reason_codes``); 1 an unexpected failure (a bug).
+
+``identify`` streams a text record above 64 MiB (``--stream``): bounded
+memory for any length, the error bars and validation on the last
+:data:`EXCERPT_SAMPLES` samples.  Several records (files, folders) with
+``--out-dir`` are a batch (:mod:`msd_casadi.batch`): one JSON each, a
+summary, and the exit code of the gravest record (1 > 2 > 3 > 4 > 0).
 """
 
 from __future__ import annotations
@@ -643,6 +649,12 @@ def _identify_many(args, paths) -> int:
                 "and the summary"
             )
     if args.out_dir is None:
+        folders = [p for p in paths if os.path.isdir(p)]
+        if folders:
+            raise InputError(
+                f"cannot read {folders[0]}: it is a directory, not a record file; to identify "
+                "the records in a folder, give --out-dir DIR for their JSON and the summary"
+            )
         raise InputError(
             "several records (or a folder) need --out-dir DIR for their JSON and the summary"
         )
