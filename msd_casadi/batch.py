@@ -105,7 +105,7 @@ def _json_name(path) -> str:
     return os.path.splitext(os.path.basename(path))[0] + ".json"
 
 
-def identify_one(path: str, options: dict) -> dict:
+def identify_one(path: str, options: dict, identify) -> dict:
     """Identify one record as ``msd-casadi identify PATH`` would, quietly.
 
     Parameters
@@ -115,6 +115,10 @@ def identify_one(path: str, options: dict) -> dict:
     options : dict
         The parsed options of ``identify`` (``vars(args)``); ``--out``,
         ``--plot``, ``--report``, ``--truth`` and ``-v`` are not used.
+    identify : callable
+        ``identify(args) -> exit code``, writing the JSON to ``args.stdout``
+        under ``args.out == "-"`` (:func:`msd_casadi.cli.cmd_identify`; a
+        module-level function, so that it pickles by name).
 
     Returns
     -------
@@ -125,8 +129,6 @@ def identify_one(path: str, options: dict) -> dict:
         stderr, empty when ok), ``samples``, ``seconds`` and ``doc`` (the
         JSON of ``identify --out``, None when there is none).
     """
-    from .cli import cmd_identify
-
     args = argparse.Namespace(**options)
     buf, err = io.StringIO(), io.StringIO()
     args.data, args.out, args.stdout = path, "-", buf
@@ -137,7 +139,7 @@ def identify_one(path: str, options: dict) -> dict:
     try:
         with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
             with contextlib.redirect_stderr(err):
-                code = cmd_identify(args)
+                code = identify(args)
     except NotReadyError as exc:  # before InputError, its base class
         code, message = EXIT_CODES["not_ready"], f"not_ready: {exc}"
     except InputError as exc:
@@ -173,7 +175,9 @@ def identify_one(path: str, options: dict) -> dict:
     }
 
 
-def run_batch(items, out_dir: str, options: dict, jobs=None, scheduler=None) -> int:
+def run_batch(
+    items, out_dir: str, options: dict, identify, versions=None, jobs=None, scheduler=None
+) -> int:
     """Identify many records; write one JSON each and the summary; print the table.
 
     Parameters
@@ -185,6 +189,10 @@ def run_batch(items, out_dir: str, options: dict, jobs=None, scheduler=None) -> 
         JSON, ``summary.json`` and ``summary.csv``; none may exist already.
     options : dict
         The options of ``identify`` (:func:`identify_one`).
+    identify : callable
+        What identifies one record (:func:`identify_one`).
+    versions : dict, optional
+        The versions the results depend on, for ``summary.json``.
     jobs : int, optional
         Local processes (default: every core; 1: in this process).
     scheduler : str, optional
@@ -202,7 +210,6 @@ def run_batch(items, out_dir: str, options: dict, jobs=None, scheduler=None) -> 
         is an input, two records with the same name, or no dask.distributed
         (or no scheduler at that address) with ``scheduler``.
     """
-    from .cli import versions
     from .io import check_outputs, write_json
 
     paths = expand_records(items)
@@ -244,18 +251,18 @@ def run_batch(items, out_dir: str, options: dict, jobs=None, scheduler=None) -> 
         print(f"[{len(rows)}/{len(paths)}] {row['record']}: {row['status']}", file=sys.stderr)
 
     if scheduler is not None:
-        workers = _run_dask(paths, options, scheduler, collect)
+        workers = _run_dask(paths, options, identify, scheduler, collect)
     else:
         workers = min(int(jobs) if jobs else (os.cpu_count() or 1), len(paths))
         if workers == 1:
             for path in paths:
-                collect(identify_one(path, options))
+                collect(identify_one(path, options, identify))
         else:
             import concurrent.futures as cf
             import multiprocessing as mp
 
             with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context()) as pool:
-                futs = [pool.submit(identify_one, path, options) for path in paths]
+                futs = [pool.submit(identify_one, path, options, identify) for path in paths]
                 for fut in cf.as_completed(futs):
                     collect(fut.result())
     order = {p: i for i, p in enumerate(paths)}
@@ -272,7 +279,7 @@ def run_batch(items, out_dir: str, options: dict, jobs=None, scheduler=None) -> 
         "workers": workers,
         "scheduler": scheduler,
         "seconds": seconds,
-        "versions": versions(),
+        "versions": versions or {},
     }
     write_json(os.path.join(out_dir, "summary.json"), summary)
     _write_csv(os.path.join(out_dir, "summary.csv"), rows)
@@ -316,7 +323,7 @@ def _write_csv(path, rows):
             )  # fmt: skip
 
 
-def _run_dask(paths, options, scheduler, collect) -> int:
+def _run_dask(paths, options, identify, scheduler, collect) -> int:
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -333,7 +340,8 @@ def _run_dask(paths, options, scheduler, collect) -> int:
         client = scheduler
     try:
         workers = max(1, len(client.scheduler_info().get("workers", {})))
-        futs = client.map(identify_one, paths, [options] * len(paths), pure=False)
+        n = len(paths)
+        futs = client.map(identify_one, paths, [options] * n, [identify] * n, pure=False)
         for fut in as_completed(futs):
             collect(fut.result())
     finally:

@@ -660,11 +660,19 @@ def _identify_many(args, paths) -> int:
         )
     options = {k: v for k, v in vars(args).items() if k not in ("stdout", "data")}
     options.update(out_dir=None, jobs=None, scheduler=None)
-    return run_batch(paths, args.out_dir, options, jobs=args.jobs, scheduler=args.scheduler)
+    return run_batch(
+        paths,
+        args.out_dir,
+        options,
+        cmd_identify,
+        versions=versions(),
+        jobs=args.jobs,
+        scheduler=args.scheduler,
+    )
 
 
 def cmd_identify(args) -> int:
-    from .io import check_outputs, load_record, write_json
+    from .io import check_outputs, write_json
     from .report import REPORT_FIGURES
 
     paths = args.data if isinstance(args.data, list) else [args.data]
@@ -684,12 +692,7 @@ def cmd_identify(args) -> int:
     )
     settings = _settings(args)
     t0 = time.perf_counter()
-    if _streamed(args):
-        rec, fits = _stream_segments(args, settings)
-    else:
-        rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
-        _check_chain(args.data, rec.y.shape[1], rec.u.shape[1])
-        fits = _fit_segments(rec, args.window, settings)
+    rec, fits = _read_and_fit(args, settings)
     elapsed = time.perf_counter() - t0
     main_i = max((i for i, f in enumerate(fits) if f is not None), key=lambda i: _length(rec, i))
     est = fits[main_i]
@@ -715,12 +718,7 @@ def cmd_identify(args) -> int:
         f"{settings.describe()}"
     )
     if isinstance(rec, _StreamedRecord):
-        print(
-            f"streamed: {rec.samples} samples read in chunks, {rec.samples / elapsed:.3g} "
-            f"samples/s; error bars, validation and figures from the last {seg[0].size} "
-            f"samples of the reported segment (t = {rec.t[rec.excerpt_abs]:.6g}-"
-            f"{rec.t[rec.segments[main_i][1] - 1]:.6g} s)"
-        )
+        rec.print_stream(main_i, elapsed)
     if rec.on_grid and not args.verbose:
         print(
             f"time stamps put on their fitted grid: dt = {rec.dt:.9g} s, the largest "
@@ -962,6 +960,17 @@ def _assessment_json(est, extra, offset) -> dict:
 EXCERPT_SAMPLES = 1 << 19
 
 
+def _read_and_fit(args, settings):
+    """The record (streamed, or read whole) and one fitted estimator per segment."""
+    from .io import load_record
+
+    if _streamed(args):
+        return _stream_segments(args, settings)
+    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+    _check_chain(args.data, rec.y.shape[1], rec.u.shape[1])
+    return rec, _fit_segments(rec, args.window, settings)
+
+
 def _check_chain(source, n_y, n_u):
     if n_y != n_u:
         raise InputError(
@@ -1065,6 +1074,16 @@ class _StreamedRecord:
         if seg != i:
             raise InputError(f"segment {i + 1} was not kept")
         return (start + np.arange(y.shape[0])) * self.dt, y, u
+
+    def print_stream(self, main_i, elapsed):
+        """The line saying the record was streamed and what the excerpt is."""
+        kept = self.excerpt[2].shape[0]
+        print(
+            f"streamed: {self.samples} samples read in chunks, {self.samples / elapsed:.3g} "
+            f"samples/s; error bars, validation and figures from the last {kept} "
+            f"samples of the reported segment (t = {self.t[self.excerpt_abs]:.6g}-"
+            f"{self.t[self.segments[main_i][1] - 1]:.6g} s)"
+        )
 
     def as_json(self, main_i, offset) -> dict:
         seg, start, y, _ = self.excerpt
