@@ -65,13 +65,16 @@ def write_record(path, rows, seed=0, log=print):
 
 
 def run_measured(cmd):
-    """Run ``cmd``; its wall time, exit code and own peak RSS (MB, ``os.wait4``)."""
+    """Run ``cmd``; its wall time, exit code, own peak RSS (MB, ``os.wait4``)
+    and, as ``run_measured.cpu``, the CPU seconds of it and its waited-for
+    children (a process pool's workers)."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
     seconds = time.perf_counter() - t0
     err = proc.stderr.read().decode()
     proc.returncode = os.waitstatus_to_exitcode(status)
+    run_measured.cpu = usage.ru_utime + usage.ru_stime
     return seconds, proc.returncode, usage.ru_maxrss / 1024.0, err
 
 
@@ -121,9 +124,14 @@ def speedup(folder, records=8, seconds_each=10.0, log=print):
         dest = os.path.join(folder, f"out_jobs{jobs}")
         cmd = [sys.executable, "-m", "msd_casadi.cli", "identify", src, "--window", "1",
                "--out-dir", dest, "--jobs", str(jobs), "-q"]  # fmt: skip
+        load = os.getloadavg()[0]
         sec, code, _, _ = run_measured(cmd)
-        out[jobs] = {"seconds": sec, "exit": code}
-        log(f"many records: {records} x {seconds_each:g} s on {jobs} job(s): {sec:.2f} s")
+        # cpu / wall: the cores the batch actually got (the machine may be shared)
+        cores = run_measured.cpu / sec
+        out[jobs] = {"seconds": sec, "exit": code, "cpu_seconds": run_measured.cpu,
+                     "cores_used": cores, "load_before": load}  # fmt: skip
+        log(f"many records: {records} x {seconds_each:g} s on {jobs} job(s): {sec:.2f} s, "
+            f"{cores:.2f} cores' worth of CPU (load average before {load:.1f})")  # fmt: skip
     out["speedup"] = out[1]["seconds"] / out[2]["seconds"]
     out["records"], out["samples_each"] = records, int(round(seconds_each / DT)) + 1
     return out
