@@ -540,6 +540,12 @@ def main(argv=None):
     identify_figures(tab, results, quick, log=_log)
     _log("identify error bars and validation done")
 
+    # ---- (l) long records and many records (issue 15, item 6) ---------------------------------
+    from long_records import long_record_figures
+
+    long_record_figures(tab, results, quick, log=_log)
+    _log("long records done")
+
     # ---- (m) velocity and acceleration sensors (issue 12) ----------------------------------------
     from sensors_bench import sensor_figures
 

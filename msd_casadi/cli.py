@@ -8,6 +8,12 @@ written); 3 not_ready, no estimate (one stderr line with the reason code:
 ``mismatch`` (one stderr line per reason, with its code; the table is
 printed and ``--out`` is still written, with ``reasons`` and
 ``reason_codes``); 1 an unexpected failure (a bug).
+
+``identify`` streams a text record above 64 MiB (``--stream``): bounded
+memory for any length, the error bars and validation on the last
+:data:`EXCERPT_SAMPLES` samples.  Several records (files, folders) with
+``--out-dir`` are a batch (:mod:`msd_casadi.batch`): one JSON each, a
+summary, and the exit code of the gravest record (1 > 2 > 3 > 4 > 0).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -240,8 +247,10 @@ def _add_identify(sub, common):
     )
     i.add_argument(
         "data",
+        nargs="+",
         help="CSV (or other delimited text) with header t,y1..yN,u1..uN or mapped by "
-        "--columns; NPZ with t, y, u; MATLAB .mat (v5/v7, needs scipy)",
+        "--columns; NPZ with t, y, u; MATLAB .mat (v5/v7, needs scipy); several files "
+        "or a folder: a batch (--out-dir)",
     )
     _record_options(i)
     i.add_argument(
@@ -280,6 +289,35 @@ def _add_identify(sub, common):
         "--truth",
         default=None,
         help="JSON of true parameters (as written by simulate) to print relative errors",
+    )
+    i.add_argument(
+        "--out-dir",
+        default=None,
+        metavar="DIR",
+        help="several records (files and/or folders): write <stem>.json per record and "
+        "summary.json / summary.csv into DIR (nothing existing is overwritten)",
+    )
+    i.add_argument(
+        "--jobs",
+        type=_positive(int),
+        default=None,
+        metavar="N",
+        help="several records: local processes (default: every core)",
+    )
+    i.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="several records: run on this Dask scheduler (tcp://host:8786; needs "
+        "dask.distributed, and the files readable by the workers)",
+    )
+    i.add_argument(
+        "--stream",
+        choices=["auto", "always", "never"],
+        default="auto",
+        help="read a text record chunk by chunk in bounded memory (auto: above 64 MiB); the "
+        "error bars, validation, --refine, --report and --plot then use the last "
+        f"{EXCERPT_SAMPLES} samples of the reported segment (the JSON's 'excerpt')",
     )
 
 
@@ -552,7 +590,7 @@ def cmd_monitor(args) -> int:
             f"{args.data}: {len(rec.segments) - 1} gap(s) in the time stamps; monitor needs "
             "one uninterrupted record (split it, or identify the segments)"
         )
-    model = _check_against_model(rec, model, args)
+    model = _check_against_model(rec.sensors, rec.u.shape[1], model, args)
     duration = rec.dt * (rec.t.size - 1)
     need = (args.baseline + 2) * args.window
     if duration < need:
@@ -609,18 +647,18 @@ def _read_model(args):
     return load_model(args.model)
 
 
-def _check_against_model(rec, model, args):
-    """The record's columns against the model (or the chain's one force per
-    carriage); returns the model with the record's sensors (None: the chain
-    of positions, as the estimator infers it)."""
+def _check_against_model(kinds, nu, model, args):
+    """The record's columns (``kinds``: per carriage y, v, a from the column
+    names, - for none; ``nu`` forces) against the model (or the chain's one
+    force per carriage); returns the model with the record's sensors (None:
+    the chain of positions, as the estimator infers it)."""
     from .model import chain
 
-    kinds = rec.sensors  # per carriage: y, v, a from the column names, - for none
     if getattr(args, "sensors", None):
         from .model._model import parse_sensors
 
         kinds = parse_sensors(args.sensors, len(kinds))
-    n, nu = len(kinds), rec.u.shape[1]
+    n = len(kinds)
     if model is None:
         if n != nu:
             raise InputError(
@@ -710,9 +748,54 @@ def format_table(names, theta, truth=None, std=None, refined=None) -> str:
     return "\n".join(lines)
 
 
+def _identify_many(args, paths) -> int:
+    """``identify`` of several records (:mod:`msd_casadi.batch`)."""
+    from .batch import run_batch
+
+    for flag, value in (
+        ("--out", args.out),
+        ("--plot", args.plot),
+        ("--report", args.report),
+        ("--truth", args.truth),
+    ):
+        if value is not None:
+            raise InputError(
+                f"{flag} is for one record; with several, --out-dir DIR gets one JSON each "
+                "and the summary"
+            )
+    if args.out_dir is None:
+        folders = [p for p in paths if os.path.isdir(p)]
+        if folders:
+            raise InputError(
+                f"cannot read {folders[0]}: it is a directory, not a record file; to identify "
+                "the records in a folder, give --out-dir DIR for their JSON and the summary"
+            )
+        raise InputError(
+            "several records (or a folder) need --out-dir DIR for their JSON and the summary"
+        )
+    options = {k: v for k, v in vars(args).items() if k not in ("stdout", "data")}
+    options.update(out_dir=None, jobs=None, scheduler=None)
+    return run_batch(
+        paths,
+        args.out_dir,
+        options,
+        cmd_identify,
+        versions=versions(),
+        jobs=args.jobs,
+        scheduler=args.scheduler,
+    )
+
+
 def cmd_identify(args) -> int:
-    from .io import check_outputs, load_record, write_json
+    from .io import check_outputs, write_json
     from .report import REPORT_FIGURES
+
+    paths = args.data if isinstance(args.data, list) else [args.data]
+    if len(paths) > 1 or os.path.isdir(paths[0]) or getattr(args, "out_dir", None) is not None:
+        return _identify_many(args, paths)
+    if getattr(args, "jobs", None) is not None or getattr(args, "scheduler", None) is not None:
+        raise InputError("--jobs and --scheduler are for several records (with --out-dir)")
+    args.data = paths[0]
 
     to_stdout = args.out == "-"
     report_files = [os.path.join(args.report, f) for f in REPORT_FIGURES] if args.report else []
@@ -728,16 +811,14 @@ def cmd_identify(args) -> int:
             "--refine: the output-error refinement simulates a linear model exactly; "
             f"{args.model} has nonlinear elements"
         )
-    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
-    model = _check_against_model(rec, model, args)
     settings = _settings(args)
     t0 = time.perf_counter()
-    fits = _fit_segments(rec, args.window, settings, model)
+    rec, fits, model = _read_and_fit(args, settings, model)
     elapsed = time.perf_counter() - t0
     main_i = max((i for i, f in enumerate(fits) if f is not None), key=lambda i: _length(rec, i))
     est = fits[main_i]
     truth = _load_truth(args.truth, est.model.names) if args.truth else None
-    n = rec.y.shape[1]
+    n = est.model.n
     verdict = est.verdict_
     if est.status_ == "not_ready":
         print(
@@ -747,13 +828,18 @@ def cmd_identify(args) -> int:
         return EXIT_NOT_READY
     samples = _length(rec, main_i)
     seg = rec.segment(main_i)
-    extra = _assess(est, *seg, refine_it=args.refine)
+    start = getattr(rec, "excerpt_start", 0)
+    t_assess = time.perf_counter()
+    extra = _assess(est, *seg, refine_it=args.refine, start=start)
+    t_assess = time.perf_counter() - t_assess
     status, reasons, codes = _combined_verdict(est, extra)
     print(
         f"{_describe_model(model, n)}, {samples} samples at dt = {est.dt:.6g} s, "
         f"window {'whole record' if args.window is None else f'{args.window:g} s'}, "
         f"{settings.describe()}"
     )
+    if isinstance(rec, _StreamedRecord):
+        rec.print_stream(main_i, elapsed)
     if rec.on_grid and not args.verbose:
         print(
             f"time stamps put on their fitted grid: dt = {rec.dt:.9g} s, the largest "
@@ -811,8 +897,12 @@ def cmd_identify(args) -> int:
         print(f"no figures in {args.report}: the identified model could not be simulated")
     if args.out:
         doc = _identify_record(rec, fits, main_i, args, settings)
-        doc.update(_assessment_json(est, extra, float(rec.t[rec.segments[main_i][0]])))
+        offset = float(rec.t[rec.segments[main_i][0]])
+        doc.update(_assessment_json(est, extra, offset))
+        if isinstance(rec, _StreamedRecord):
+            doc.update(rec.as_json(main_i, offset))
         doc.update(status=status, reasons=list(reasons), reason_codes=list(codes))
+        doc["timing"] = {"read_and_identify_s": elapsed, "assess_s": t_assess}
         if to_stdout:
             args.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
             args.stdout.flush()
@@ -827,14 +917,16 @@ def cmd_identify(args) -> int:
 REFINE_MAX_SAMPLES = 20_000
 
 
-def _assess(est, t, y, u, refine_it=False) -> dict:
-    """Error bars, modes, validation (and the refinement) of a fitted segment;
-    an entry is None when it cannot be computed, with the reason in ``notes``."""
+def _assess(est, t, y, u, refine_it=False, start=0) -> dict:
+    """Error bars, modes, validation (and the refinement) of a fitted segment
+    (or of its excerpt from sample ``start`` on: ``t`` then counts from the
+    segment's start too); an entry is None when it cannot be computed, with
+    the reason in ``notes``."""
 
     out = {"bars": None, "modes": None, "validation": None, "refined": None, "notes": []}
     # extreme records (values near the float range) give overflows: they end as a note
     with np.errstate(all="ignore"):
-        _assess_parts(est, t, y, u, refine_it, out)
+        _assess_parts(est, t, y, u, refine_it, out, start)
     return out
 
 
@@ -842,12 +934,12 @@ def _finite(*arrays) -> bool:
     return all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in arrays)
 
 
-def _assess_parts(est, t, y, u, refine_it, out):
+def _assess_parts(est, t, y, u, refine_it, out, start=0):
     from .analysis import error_bars, modes, refine, reported_window, validate, window_span
 
     failures = (InputError, np.linalg.LinAlgError, ValueError, OverflowError)
     try:
-        bars = error_bars(est, t, y, u)
+        bars = error_bars(est, t, y, u, start=start)
         if _finite(bars.cov):
             out["bars"] = bars
         else:
@@ -877,13 +969,13 @@ def _assess_parts(est, t, y, u, refine_it, out):
         out["notes"].append(f"no validation: {exc}")
     if refine_it:
         w = reported_window(est)
-        a, b = window_span(est, w) if w is not None else (0, t.size)
-        b = min(b, t.size)
-        a = max(a, b - REFINE_MAX_SAMPLES)
+        a, b = window_span(est, w) if w is not None else (start, start + t.size)
+        b = min(b - start, t.size)
+        a = max(a - start, b - REFINE_MAX_SAMPLES, 0)
         try:
             res = refine(est.model, t[a:b] - t[a], y[a:b], u[a:b], est.theta_)
             if _finite(res.theta, res.cov):
-                res.t_start, res.t_end = float(t[a] - t[0]), float(t[b - 1] - t[0])
+                res.t_start, res.t_end = float(t[a]), float(t[b - 1])
                 out["refined"] = res
             else:
                 out["notes"].append("no refinement: its estimate is not finite")
@@ -983,6 +1075,198 @@ def _assessment_json(est, extra, offset) -> dict:
         }
     doc["notes"] = list(extra["notes"])
     return doc
+
+
+#: Samples at the end of the reported segment of a streamed record that are
+#: kept for its assessment (error bars, modes, validation, FRF, --refine,
+#: --report, --plot): 52 s at 10 kHz, 50 MB for the 6-DOF chain.
+EXCERPT_SAMPLES = 1 << 19
+
+
+def _read_and_fit(args, settings, model=None):
+    """The record (streamed, or read whole), one fitted estimator per segment,
+    and the model with the record's sensors (None: the chain of positions)."""
+    from .io import load_record
+
+    if _streamed(args):
+        return _stream_segments(args, settings, model)
+    rec = load_record(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+    model = _check_against_model(rec.sensors, rec.u.shape[1], model, args)
+    return rec, _fit_segments(rec, args.window, settings, model), model
+
+
+def _streamed(args) -> bool:
+    """Whether ``identify`` streams the record (``--stream``; auto: a text
+    file above :data:`~msd_casadi.io.STREAM_MIN_BYTES`)."""
+    from .io import STREAM_MIN_BYTES
+
+    mode = getattr(args, "stream", "auto")
+    text = os.path.splitext(args.data)[1].lower() not in (".npz", ".mat")
+    if mode == "always" and not text:
+        raise InputError(f"{args.data}: --stream always reads delimited text only, not NPZ/MAT")
+    if mode != "auto":
+        return mode == "always"
+    return text and os.path.isfile(args.data) and os.path.getsize(args.data) > STREAM_MIN_BYTES
+
+
+class _Tail:
+    """The last ``size`` samples of a segment (a ring buffer)."""
+
+    def __init__(self, size, n, m):
+        self.y, self.u = np.empty((size, n)), np.empty((size, m))
+        self.size, self.count = size, 0
+
+    def add(self, y, u):
+        K = y.shape[0]
+        if K >= self.size:
+            idx = (self.count + K - self.size + np.arange(self.size)) % self.size
+            self.y[idx], self.u[idx] = y[-self.size :], u[-self.size :]
+            self.count += K
+            return
+        i = self.count % self.size
+        first = min(K, self.size - i)
+        self.y[i : i + first], self.u[i : i + first] = y[:first], u[:first]
+        self.y[: K - first], self.u[: K - first] = y[first:], u[first:]
+        self.count += K
+
+    def arrays(self):
+        """``(start, y, u)``: the samples kept in time order, ``start`` the index
+        of the first in the segment."""
+        kept = min(self.count, self.size)
+        order = (np.arange(kept) + (self.count - kept)) % self.size
+        return self.count - kept, self.y[order], self.u[order]
+
+
+class _Summary:
+    """What the JSON and the -v lines need of a segment that is not reported."""
+
+    def __init__(self, est):
+        self.status_, self.verdict_ = est.status_, est.verdict_
+        self.t_ready_, self.theta_ = est.t_ready_, est.theta_
+
+
+class _Times:
+    """``rec.t[k]`` of a streamed record: the time of sample k (s from the
+    first stamp) on its segment's grid."""
+
+    def __init__(self, rec):
+        self.rec = rec
+
+    def __getitem__(self, k):
+        for (a, b), (ta, _) in zip(self.rec.segments, self.rec.segment_times):
+            if a <= k < b:
+                return ta + (k - a) * self.rec.dt
+        raise IndexError(k)
+
+
+class _StreamedRecord:
+    """A record identified chunk by chunk: what ``identify`` reads of a
+    :class:`~msd_casadi.io.MeasuredRecord`, from the stream, plus the excerpt
+    kept of the reported segment."""
+
+    def __init__(self, stream):
+        self.source, self.dt, self.t0 = stream.source, stream.dt, stream.t0
+        self.dt_fitted, self.time_jitter = stream.dt_fitted, stream.time_jitter
+        self.samples, self.sha256 = stream.samples, stream.sha256
+        self.columns, self.delimiter = stream.columns, stream.delimiter
+        self.segments = [tuple(s) for s in stream.segments]
+        self.segment_times = [tuple(s) for s in stream.segment_times]
+        self.on_grid = False
+        self.t = _Times(self)
+        self.excerpt = None  # (segment, start in it, y, u)
+        self.excerpt_start = 0
+        self.excerpt_abs = 0
+
+    def segments_info(self):
+        return [
+            {"t_start": ta, "t_end": tb, "samples": int(b - a)}
+            for (a, b), (ta, tb) in zip(self.segments, self.segment_times)
+        ]
+
+    def segment(self, i):
+        """The excerpt kept of segment ``i`` (the reported one) as ``(t, y, u)``,
+        ``t`` from the segment's first sample."""
+        seg, start, y, u = self.excerpt
+        if seg != i:
+            raise InputError(f"segment {i + 1} was not kept")
+        return (start + np.arange(y.shape[0])) * self.dt, y, u
+
+    def print_stream(self, main_i, elapsed):
+        """The line saying the record was streamed and what the excerpt is."""
+        kept = self.excerpt[2].shape[0]
+        print(
+            f"streamed: {self.samples} samples read in chunks, {self.samples / elapsed:.3g} "
+            f"samples/s; error bars, validation and figures from the last {kept} "
+            f"samples of the reported segment (t = {self.t[self.excerpt_abs]:.6g}-"
+            f"{self.t[self.segments[main_i][1] - 1]:.6g} s)"
+        )
+
+    def as_json(self, main_i, offset) -> dict:
+        seg, start, y, _ = self.excerpt
+        a = self.segments[seg][0]
+        return {
+            "streamed": True,
+            "dt_fitted": self.dt_fitted,
+            "excerpt": {
+                "t_start": offset + start * self.dt,
+                "t_end": offset + (start + y.shape[0] - 1) * self.dt,
+                "samples": int(y.shape[0]),
+                "first_sample": int(a + start),
+                "note": "streamed record: the estimate, windows and verdict cover the whole "
+                "record; std/error_bars, modes, validation, refined and the figures are from "
+                "this excerpt, the end of the reported segment",
+            },
+        }
+
+
+def _stream_segments(args, settings, model=None):
+    """Identify a text record chunk by chunk: ``(record, fits)`` as
+    :func:`_fit_segments` gives them, the reported (longest) segment's
+    estimator in full and the others as summaries; memory bounded by a
+    chunk, the estimator's state and :data:`EXCERPT_SAMPLES` samples."""
+    from .identification import AlgebraicEstimator
+    from .io import _sensor_kinds, open_stream
+
+    stream = open_stream(args.data, columns=args.columns, delimiter=args.delimiter, fs=args.fs)
+    kinds = _sensor_kinds(list(stream.columns), args.data)
+    n = sum(k != "-" for k in kinds)  # measured columns
+    m = sum(k[0] == "u" for k in stream.columns)
+    model = _check_against_model(kinds, m, model, args)
+    every = max(1, stream.samples_estimate // 20000)
+    fits, best, best_len = [], None, -1
+    for seg, group in itertools.groupby(stream, key=lambda c: c[0]):
+        tail = _Tail(EXCERPT_SAMPLES, n, m)
+
+        def chunks(group=group, tail=tail):
+            for _, y, u in group:  # noqa: B031 (one pass)
+                tail.add(y, u)
+                yield y, u
+
+        est = AlgebraicEstimator(model=model, window=args.window, settings=settings)
+        try:
+            est.fit_stream(chunks(), stream.dt, record_every=every, samples=stream.samples_estimate)
+        except InputError:
+            if tail.count >= 8:
+                raise
+            fits.append(None)
+            continue
+        if tail.count > best_len:
+            if best is not None:
+                fits[best[0]] = _Summary(fits[best[0]])
+            best, best_len = (seg, *tail.arrays()), tail.count
+            fits.append(est)
+        else:
+            fits.append(_Summary(est))
+    rec = _StreamedRecord(stream)
+    if best is None:
+        raise InputError(
+            f"{args.data}: every segment between the gaps has fewer than 8 samples "
+            f"(the longest {max(b - a for a, b in rec.segments)})"
+        )
+    rec.excerpt = best
+    rec.excerpt_start = best[1]
+    rec.excerpt_abs = rec.segments[best[0]][0] + best[1]
+    return rec, fits, model
 
 
 def _length(rec, i) -> int:
