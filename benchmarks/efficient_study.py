@@ -54,7 +54,11 @@ stream   Window to window, one IV step per window (fixed cost per sample):
          data with the prefilter and auxiliary model of window w-1's estimate,
          the auxiliary model's state at the window start carried from window
          w-1 (its fitted initial state propagated through window w-1).
+         Window 2 is a warm-up: it only fits the auxiliary model's state (with window 1's
+         estimate as the model) and reports its own ``alg``; IV steps from window 3.
 stream_d The same with the diagonal prefilter.
+stream0  ``stream`` without the warm-up: window 2 takes an IV step with the auxiliary model
+         started from rest (the first version; it fails, see benchmarks/README.md).
 
 The filters are exact first-order-hold discretisations (the signals are taken
 linear between samples, as the simulator and the CRLB take the force), run in
@@ -286,21 +290,30 @@ def diag_batch(theta0, y, u, dt, iters):
 
 
 # ------------------------------------------------------------------ streaming
-def stream(thetas_alg, wins, dt, diag=False):
+def stream(thetas_alg, wins, dt, diag=False, warmup=True):
     """Window to window: one IV step per window from the previous window's estimate; the
     auxiliary model's state at the window start carried over.  ``wins``: [(y, u)] per
-    window, consecutive (the last sample of one is the first of the next)."""
+    window, consecutive (the last sample of one is the first of the next).
+
+    ``warmup`` (the default, "stream"): window 2 only fits the auxiliary model's state (least
+    squares with window 1's estimate as the model, accumulated on-line and solved at the
+    window's end) and reports its own algebraic estimate; the IV steps start in window 3.
+    Without it ("stream0"), window 2 already takes an IV step with the auxiliary model
+    started from rest, which is what went wrong (see benchmarks/README.md)."""
     out = [thetas_alg[0]]
     th = thetas_alg[0]
     z_start = None  # auxiliary model state at the window start (unknown at first)
     for w in range(1, len(wins)):
         y, u = wins[w]
         n = y.shape[1]
-        z_aux = np.zeros(2 * n) if z_start is None else z_start
-        step = diag_step if diag else sriv_step
         th = physical(th, n)
-        th_new = step(th, y, u, dt, z0=z_aux)
-        th_new = th_new if diag else th_new[0]
+        if z_start is None and warmup:
+            th_new = thetas_alg[w]
+        else:
+            z_aux = np.zeros(2 * n) if z_start is None else z_start
+            th_new = (
+                diag_step(th, y, u, dt, z0=z_aux) if diag else sriv_step(th, y, u, dt, z_aux)[0]
+            )
         # the window's initial state for the carried auxiliary model: least squares with the
         # prefilter model (accumulated on-line, solved at the window's end), propagated to
         # the window's end
@@ -444,10 +457,14 @@ def run_cell(case, T, sigmas, seeds, iters, methods, log):
                         times[meth] += time.perf_counter() - c0
                         counts[meth] += b - a
                         errs[meth].append(th / theta - 1)
-            for meth, diag in (("stream", False), ("stream_d", True)):
+            for meth, diag, warm in (
+                ("stream", False, True),
+                ("stream_d", True, True),
+                ("stream0", False, False),
+            ):
                 if meth in methods:
                     c0 = time.perf_counter()
-                    st = stream(alg, wins, dt, diag=diag)
+                    st = stream(alg, wins, dt, diag=diag, warmup=warm)
                     times[meth] += time.perf_counter() - c0
                     counts[meth] += 4 * NT
                     errs[meth] += [th / theta - 1 for th in st[2:5]]
@@ -492,7 +509,7 @@ def run_cell(case, T, sigmas, seeds, iters, methods, log):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="smoke run: 3 seeds, T = 0.2 s, 1e-4 m")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 2 seeds, T = 0.2 s, 1e-4 m")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--cases", default="bench,hard")
     ap.add_argument("--windows", default="0.2,0.5,2")
@@ -502,7 +519,7 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     if a.quick:
-        a.seeds, a.windows, a.sigmas = 3, "0.2", "1e-4"
+        a.seeds, a.windows, a.sigmas = 2, "0.2", "1e-4"
     windows = [float(v) for v in a.windows.split(",")]
     sigmas = [float(v) for v in a.sigmas.split(",")]
     methods = a.methods.split(",")
@@ -524,9 +541,9 @@ def main(argv=None):
         for T in windows:
             r = run_cell(case, T, sigmas, range(1, a.seeds + 1), a.iters, methods, print)
             out[f"{case} T={T:g}"] = {f"{s:g}": v for s, v in r.items()}
+            if a.out:  # after every cell
+                Path(a.out).write_text(json.dumps(out, indent=1))
     print(f"# total {time.perf_counter() - t0:.0f} s")
-    if a.out:
-        Path(a.out).write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
