@@ -57,6 +57,16 @@ stream   Window to window, one IV step per window (fixed cost per sample):
          Window 2 is a warm-up: it only fits the auxiliary model's state (with window 1's
          estimate as the model) and reports its own ``alg``; IV steps from window 3.
 stream_d The same with the diagonal prefilter.
+sriv_dec ``sriv`` on decimated data: y and u both through the same trailing moving average
+         of D + 1 samples (causal, as on-line; a centred one padded with zeros spoiled the
+         record's last window) (``--decimate``, default 10), then every D-th sample, the window's
+         sriv at the sample time D h (the same LTI filter on y and u leaves the model between
+         them unchanged), except the force's zero-state response x_u, computed at the fine rate
+         (the force's interpolation between coarse samples biased a first try by 80-100x the
+         bound; y's interpolation cancels exactly).  Fine-rate work: the moving averages and
+         the auxiliary model (8 n^2 per sample); the filter banks and the normal equations at
+         1/D.
+         The question: does the IV part keep its accuracy at 1/D of the cost?
 stream0  ``stream`` without the warm-up: window 2 takes an IV step with the auxiliary model
          started from rest (the first version; it fails, see benchmarks/README.md).
 
@@ -188,14 +198,15 @@ def _solve(G, g):
 
 
 # ------------------------------------------------------------------ SRIVC, MIMO prefilter
-def aux_output(theta, u, dt, y=None, z0=None):
-    """Auxiliary model: zero-state response xu, free-response matrix F, and the output x_hat
-    with the initial state z0 (given, or least squares on y)."""
-    n = u.shape[1]
+def aux_output(theta, u, dt, y=None, z0=None, xu=None):
+    """Auxiliary model: zero-state response xu (or the one given), free-response matrix F, and
+    the output x_hat with the initial state z0 (given, or least squares on y)."""
+    n = y.shape[1] if u is None else u.shape[1]
     m, c, K = chain_mats(theta, n)
     f = ModalFilter(m, c, K, dt)
-    xu = f.run(u[:, :, None])[0][..., 0]
-    F = f.free(u.shape[0])
+    if xu is None:
+        xu = f.run(u[:, :, None])[0][..., 0]
+    F = f.free(xu.shape[0])
     if z0 is None:
         z0 = np.linalg.lstsq(F.reshape(-1, 2 * n), (y - xu).ravel(), rcond=None)[0]
     return f, xu, F, xu + F @ z0, z0
@@ -213,12 +224,13 @@ def mimo_columns(f, sig):
     return np.concatenate([acc[..., :n], vel[..., :n], pos[..., n:]], axis=2)
 
 
-def sriv_step(theta, y, u, dt, z0=None):
+def sriv_step(theta, y, u, dt, z0=None, xu=None):
     """One MIMO SRIVC iteration: returns the new theta and the fitted initial state (of the
-    filter model theta) of the window."""
+    filter model theta) of the window.  ``xu``: the zero-state response to the force, if
+    computed elsewhere (sriv_dec: at the fine rate)."""
     n = y.shape[1]
     p = 3 * n + 1
-    f, xu, F, xh, z0 = aux_output(theta, u, dt, y, z0)
+    f, xu, F, xh, z0 = aux_output(theta, u, dt, y, z0, xu)
     Phi = np.concatenate([mimo_columns(f, y), -F], axis=2)
     Z = np.concatenate([mimo_columns(f, xh), F], axis=2)
     G = np.einsum("knp,knq->pq", Z, Phi)
@@ -245,6 +257,20 @@ def sriv_batch(theta0, y, u, dt, iters):
     th = theta0
     for _ in range(iters):
         th = sriv_step(physical(th, y.shape[1]), y, u, dt)[0]
+    return th
+
+
+def dec_batch(theta0, y_fine, u_fine, dt, D, iters):
+    """sriv on every D-th sample of (averaged) y; the force's response x_u from the fine-rate
+    auxiliary model (the force's interpolation between coarse samples is what would bias it;
+    y's cancels, P_hat^-1 P = I)."""
+    n = y_fine.shape[1]
+    th = theta0
+    for _ in range(iters):
+        th = physical(th, n)
+        m, c, K = chain_mats(th, n)
+        xu = ModalFilter(m, c, K, dt).run(u_fine[:, :, None])[0][::D, :, 0]
+        th = sriv_step(th, y_fine[::D], None, dt * D, xu=xu)[0]
     return th
 
 
@@ -408,7 +434,7 @@ def window_method(meth, model, t, y, u, theta0, dt, iters, sigma):
     return refine(model, t, y, u, theta0, None, sigma).theta
 
 
-def run_cell(case, T, sigmas, seeds, iters, methods, log):
+def run_cell(case, T, sigmas, seeds, iters, methods, log, decimate=10):
     import msd_casadi as msd
 
     n, dt, theta, t, x, u, Z = make_case(case, T)
@@ -440,17 +466,24 @@ def run_cell(case, T, sigmas, seeds, iters, methods, log):
                 skipped += 1  # a window never ready: the seed is left out for every method
                 continue
             wins = [(y[a:b], u[a:b]) for a, b in bounds]
+            if "sriv_dec" in methods:  # trailing moving average of D + 1 samples, y and u alike
+                ker = np.ones(decimate + 1) / (decimate + 1)
+                ya = np.stack([np.convolve(c, ker)[: t.size] for c in y.T], axis=1)
+                ua = np.stack([np.convolve(c, ker)[: t.size] for c in u.T], axis=1)
             for w in range(2, 5):
                 if "alg" in methods:
                     errs["alg"].append(alg[w] / theta - 1)
                 a, b = bounds[w]
                 yw, uw = wins[w]
                 tw, th0 = t[a:b] - t[a], alg[w]
-                for meth in ("rls", "sriv", "sriv_d", "refine"):
+                for meth in ("rls", "sriv", "sriv_d", "refine", "sriv_dec"):
                     if meth in methods:
                         c0 = time.perf_counter()
                         try:
-                            th = window_method(meth, model, tw, yw, uw, th0, dt, iters, sig)
+                            if meth == "sriv_dec":
+                                th = dec_batch(th0, ya[a:b], ua[a:b], dt, decimate, iters)
+                            else:
+                                th = window_method(meth, model, tw, yw, uw, th0, dt, iters, sig)
                         except Exception as exc:  # count it, keep going
                             log(f"  {meth} failed: {exc!r}")
                             th = np.full(theta.size, np.nan)
@@ -515,6 +548,7 @@ def main(argv=None):
     ap.add_argument("--windows", default="0.2,0.5,2")
     ap.add_argument("--sigmas", default="1e-5,1e-4")
     ap.add_argument("--iters", type=int, default=3)
+    ap.add_argument("--decimate", type=int, default=10, help="D of sriv_dec")
     ap.add_argument("--methods", default="alg,rls,sriv,sriv_d,stream,stream_d")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
@@ -539,7 +573,9 @@ def main(argv=None):
     out = {}
     for case in a.cases.split(","):
         for T in windows:
-            r = run_cell(case, T, sigmas, range(1, a.seeds + 1), a.iters, methods, print)
+            r = run_cell(
+                case, T, sigmas, range(1, a.seeds + 1), a.iters, methods, print, a.decimate
+            )
             out[f"{case} T={T:g}"] = {f"{s:g}": v for s, v in r.items()}
             if a.out:  # after every cell
                 Path(a.out).write_text(json.dumps(out, indent=1))
