@@ -644,7 +644,13 @@ def _read_model(args):
         return None
     from .model import load_model
 
-    return load_model(args.model)
+    model = load_model(args.model)
+    if getattr(args, "refine", False) and not model.is_linear:
+        raise InputError(
+            "--refine: the output-error refinement simulates a linear model exactly; "
+            f"{args.model} has nonlinear elements"
+        )
+    return model
 
 
 def _check_against_model(kinds, nu, model, args):
@@ -655,14 +661,14 @@ def _check_against_model(kinds, nu, model, args):
     from .model import chain
 
     if getattr(args, "sensors", None):
-        from .model._model import parse_sensors
+        from .model import parse_sensors
 
         kinds = parse_sensors(args.sensors, len(kinds))
     n = len(kinds)
     if model is None:
         if n != nu:
             raise InputError(
-                f"{args.data}: {n} carriage columns but {nu} force columns; the chain "
+                f"{args.data}: {n} position columns but {nu} force columns; the chain "
                 "needs one force per carriage (describe another layout with --model)"
             )
         if all(k == "y" for k in kinds):
@@ -805,15 +811,9 @@ def cmd_identify(args) -> int:
         inputs=[args.data, args.truth, args.model],
         figures=[args.plot],
     )
-    model = _read_model(args)
-    if args.refine and model is not None and not model.is_linear:
-        raise InputError(
-            "--refine: the output-error refinement simulates a linear model exactly; "
-            f"{args.model} has nonlinear elements"
-        )
     settings = _settings(args)
     t0 = time.perf_counter()
-    rec, fits, model = _read_and_fit(args, settings, model)
+    rec, fits, model = _read_and_fit(args, settings, _read_model(args))
     elapsed = time.perf_counter() - t0
     main_i = max((i for i, f in enumerate(fits) if f is not None), key=lambda i: _length(rec, i))
     est = fits[main_i]
@@ -1033,9 +1033,8 @@ def _print_assessment(extra, est):
             )
         print("\n".join(lines))
     if val is not None:
-        from .analysis._assess import _channel
-
-        fits = ", ".join(f"{_channel(est.model, i)} {f:.2f}" for i, f in enumerate(val.fit))
+        names = est.model.channel_names
+        fits = ", ".join(f"{names[i]} {f:.2f}" for i, f in enumerate(val.fit))
         print(
             f"validation: fit % {fits} (the noise allows {val.fit_noise.min():.2f}-"
             f"{val.fit_noise.max():.2f}); simulation error {val.error_ratio.min():.3g}-"

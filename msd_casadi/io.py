@@ -132,11 +132,15 @@ class MeasuredRecord:
 
     @property
     def sensors(self) -> tuple:
-        """Per carriage what its column measures, from the names read: ``"y"``
-        (``y<i>``, position, m), ``"v"`` (velocity, m/s), ``"a"``
-        (acceleration, m/s^2) or ``"-"`` (no column); ``y`` holds the
-        measured carriages' columns in order."""
-        return _sensor_kinds(list(self.columns), "the record")
+        """Per carriage what its column measures, from the names read.
+
+        ``"y"`` (``y<i>``, position, m), ``"v"`` (velocity, m/s), ``"a"``
+        (acceleration, m/s^2) or ``"-"`` (no column); :attr:`y` holds the
+        measured carriages' columns in order.  An array ``y`` of an NPZ or
+        MAT file holds positions.
+        """
+        kinds = _sensor_kinds(list(self.columns), "the record")
+        return kinds if kinds else ("y",) * self.y.shape[1]
 
     def segment(self, i: int):
         """Segment ``i`` as ``(t, y, u)``, its time from its own first sample.

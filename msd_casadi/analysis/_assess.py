@@ -690,7 +690,7 @@ def model_frf(model: Model, theta, f) -> np.ndarray:
     w = 2 * np.pi * np.asarray(f, dtype=float)
     H = np.array([np.linalg.solve(K - wk**2 * M + 1j * wk * C, B) for wk in w])
     if model.sensed:  # mobility (i w H) and accelerance (-w^2 H) for those sensors
-        from ..model._model import SENSOR_ORDER
+        from ..model import SENSOR_ORDER
 
         rows = model.measured
         order = np.array([SENSOR_ORDER[model.sensors[i]] for i in rows])
@@ -781,12 +781,6 @@ class Validation:
             "adequate": bool(self.adequate),
             "reasons": list(self.reasons),
         }
-
-
-def _channel(model: Model, i: int) -> str:
-    """Name of measured column i: y<j>, v<j> or a<j> of its carriage j."""
-    j = model.measured[i]
-    return f"{model.sensors[j].lower()}{j + 1}"
 
 
 def _start_of_motion(t, y) -> np.ndarray:
@@ -889,7 +883,7 @@ def validate(model: Model, theta, t, y, u, noise_y=None) -> Validation:
     for i in range(y.shape[1]):
         if rel[i] > FIT_FLOOR and ratio[i] > FIT_RATIO_LIMIT:
             reasons.append(
-                f"the simulated {_channel(model, i)} fits {fit[i]:.4g} % where the noise allows "
+                f"the simulated {model.channel_names[i]} fits {fit[i]:.4g} % where the noise allows "
                 f"{fit_noise[i]:.4g} %: its error is {ratio[i]:.3g} times the noise std "
                 f"{sig[i]:.3g} m (limit {FIT_RATIO_LIMIT:g}): the model does not explain "
                 "the motion"

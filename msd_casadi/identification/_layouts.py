@@ -246,7 +246,7 @@ class Sensed(ChainLayout):
     name = "sensed"
 
     def __init__(self, sensors):
-        from ..model._model import SENSOR_ORDER
+        from ..model import SENSOR_ORDER
 
         self.sensors = tuple(sensors)
         self.k = [SENSOR_ORDER[s] for s in self.sensors]

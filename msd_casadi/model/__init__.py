@@ -5,7 +5,7 @@ every other part is derived from."""
 from ._elements import ELEMENT_KINDS, GROUND, NONLINEAR_KINDS, Element
 from ._file import load_model, model_from_dict
 from ._kinds import KIND_OF_ELEMENT, UNITS, parameter_kind, unit_of
-from ._model import Model
+from ._model import NO_SENSOR, SENSOR_ORDER, Model, parse_sensors
 from ._topology import Topology, chain
 
 __all__ = [
@@ -15,6 +15,9 @@ __all__ = [
     "KIND_OF_ELEMENT",
     "Element",
     "Model",
+    "NO_SENSOR",
+    "SENSOR_ORDER",
+    "parse_sensors",
     "Topology",
     "chain",
     "load_model",

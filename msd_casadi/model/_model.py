@@ -315,6 +315,11 @@ class Model:
         """Carriages (0-based) that carry a sensor, in order."""
         return [i for i, k in enumerate(self.sensors) if k != NO_SENSOR]
 
+    @property
+    def channel_names(self) -> list[str]:
+        """Names of the measured columns: ``y<i>``, ``v<i>`` or ``a<i>`` of each carriage i with a sensor."""
+        return [f"{self.sensors[i].lower()}{i + 1}" for i in self.measured]
+
     def parameters_on(self, carriage: int) -> list[str]:
         """Names of the parameters that act on a carriage (enter its row of M, C, K or N).
 
@@ -509,8 +514,32 @@ NO_SENSOR = "-"
 
 
 def parse_sensors(sensors, n: int) -> tuple:
-    """Sensor kinds per carriage from ``"yya"``, ``"y,y,a"`` or a list (see
-    :meth:`Model.with_sensors`); one letter stands for every carriage."""
+    """Sensor kinds per carriage from ``"yya"``, ``"y,y,a"`` or a list.
+
+    Parameters
+    ----------
+    sensors : str or sequence of str
+        The kinds (see :meth:`Model.with_sensors`); one letter stands for
+        every carriage.
+    n : int
+        Number of carriages.
+
+    Returns
+    -------
+    tuple of str
+        One kind per carriage.
+
+    Raises
+    ------
+    InputError
+        An unknown kind, or not one (or n) kinds.
+
+    Examples
+    --------
+    >>> from msd_casadi.model import parse_sensors
+    >>> parse_sensors("y,y,A", 3), parse_sensors("a", 2)
+    (('y', 'y', 'A'), ('a', 'a'))
+    """
     if isinstance(sensors, str):
         items = sensors.replace(",", " ").split() if "," in sensors else list(sensors)
     else:

@@ -257,14 +257,7 @@ def simulate(
     th = model.check_theta(theta)
     t = as_floats(t, "t").reshape(-1)
     n, m = model.n, model.n_inputs
-    if np.ndim(noise_y):  # one standard deviation per measured signal
-        noise_y = as_floats(noise_y, "noise_y").reshape(-1)
-        if noise_y.size != n or not np.all(noise_y >= 0):
-            raise InputError(f"noise_y per channel must be {n} standard deviations >= 0")
-    elif not (is_number(noise_y) and noise_y >= 0):
-        raise InputError(f"noise_y must be a standard deviation >= 0, got {noise_y!r}")
-    if not (is_number(noise_u) and noise_u >= 0):
-        raise InputError(f"noise_u must be a standard deviation >= 0, got {noise_u!r}")
+    noise_y = _check_noise(noise_y, noise_u, n)
     if t.size < 2:
         raise InputError("simulate needs at least two sample times")
     dt = t[1] - t[0]
@@ -277,7 +270,26 @@ def simulate(
     xs = np.zeros(2 * n) if x0 is None else as_floats(x0, "x0").reshape(-1)
     if xs.size != 2 * n:
         raise InputError(f"x0 has {xs.size} entries, expected {2 * n} (positions and velocities)")
-    changes = tuple(changes or ())
+    X, theta_t = _states(model, th, t, dt, r, u_fine, xs, tuple(changes or ()))
+    x, vel = X[:, :n], X[:, n:]
+    clean, y, um = _measure(model, th if theta_t is None else theta_t, X, u, noise_y, noise_u, seed)
+    return Record(
+        t=t,
+        y=y,
+        u=um,
+        x=x,
+        u_applied=u,
+        theta=th,
+        x0=X[0].copy(),
+        theta_t=theta_t,
+        state_end=X[-1].copy(),
+        v=vel.copy(),
+        y_clean=clean,
+    )
+
+
+def _states(model, th, t, dt, r, u_fine, xs, changes):
+    """States at the samples (and the parameters at each sample with changes)."""
     if not model.is_linear:  # no exact sampled solution: Runge-Kutta, 4 steps per grid step
         if changes:
             raise InputError("parameter changes are simulated for linear models only")
@@ -294,27 +306,32 @@ def simulate(
         Ad, G1, G2 = foh_discretize(A, B, dt / r)
         X = propagate_foh(Ad, G1, G2, xs, u_fine)[::r]
         theta_t = None
-    x, vel = X[:, :n], X[:, n:]
-    clean = (
-        sensor_signals(model, th if theta_t is None else theta_t, x, vel, u) if model.sensed else x
-    )
+    return X, theta_t
+
+
+def _measure(model, theta, X, u, noise_y, noise_u, seed):
+    """What the sensors see without and with noise, and the recorded forces."""
+    n = model.n
+    x = X[:, :n]
+    clean = sensor_signals(model, theta, x, X[:, n:], u) if model.sensed else x
     rng = np.random.default_rng(seed)
     noisy = np.any(np.asarray(noise_y) > 0)
     y = clean + noise_y * rng.standard_normal(x.shape) if noisy else clean.copy()
     um = u + noise_u * rng.standard_normal(u.shape) if noise_u > 0 else u.copy()
-    return Record(
-        t=t,
-        y=y,
-        u=um,
-        x=x,
-        u_applied=u,
-        theta=th,
-        x0=X[0].copy(),
-        theta_t=theta_t,
-        state_end=X[-1].copy(),
-        v=vel.copy(),
-        y_clean=clean,
-    )
+    return clean, y, um
+
+
+def _check_noise(noise_y, noise_u, n):
+    """``noise_y`` as a float or one per carriage, both checked."""
+    if np.ndim(noise_y):  # one standard deviation per measured signal
+        noise_y = as_floats(noise_y, "noise_y").reshape(-1)
+        if noise_y.size != n or not np.all(noise_y >= 0):
+            raise InputError(f"noise_y per channel must be {n} standard deviations >= 0")
+    elif not (is_number(noise_y) and noise_y >= 0):
+        raise InputError(f"noise_y must be a standard deviation >= 0, got {noise_y!r}")
+    if not (is_number(noise_u) and noise_u >= 0):
+        raise InputError(f"noise_u must be a standard deviation >= 0, got {noise_u!r}")
+    return noise_y
 
 
 def sensor_signals(model: Model, theta, x, v, u) -> np.ndarray:
