@@ -34,6 +34,7 @@ from ._sensitivity import (
     window_sensitivity,
 )
 from ._tables import (
+    anti_alias_table,
     format_sensitivity_table,
     quantization_table,
     sensitivity_table,
@@ -77,4 +78,5 @@ __all__ = [
     "quantization_table",
     "sensitivity_table",
     "unmodelled_spring",
+    "anti_alias_table",
 ]

@@ -22,6 +22,7 @@ __all__ = [
     "format_sensitivity_table",
     "quantization_table",
     "unmodelled_spring",
+    "anti_alias_table",
 ]
 
 
@@ -239,6 +240,72 @@ def unmodelled_spring(experiment: Experiment, k_extra, between=(1, 3)) -> list[d
                 residual=float(resid),
                 theta=th,
                 theta_first_order=fo,
+            )
+        )
+    return rows
+
+
+def anti_alias_table(experiment: Experiment, cutoffs) -> list[dict]:
+    """Bias of the estimate when every measured signal passes a first-order low-pass.
+
+    Sensor front ends (an accelerometer's anti-alias filter, a displacement
+    sensor's bandwidth) low-pass the signal before it is sampled.  Each row
+    filters the experiment's noise-free record with the exact sampled
+    first-order low-pass at ``f_c`` (``y_k = g y_(k-1) + (1 - g) s_k``,
+    ``g = exp(-2 pi f_c dt)``, started at the first sample) and estimates
+    from it; the first-order prediction applies the estimate's Jacobian to
+    the filter's change of the signals.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The experiment (its model's sensors say what is filtered: positions,
+        velocities or accelerations).
+    cutoffs : iterable of float
+        Cut-off frequencies f_c, Hz.
+
+    Returns
+    -------
+    list of dict
+        Per cut-off: ``value`` (f_c), ``rel_bias`` (actual, from the filtered
+        record, max per kind) and ``first_order`` (``theta + Jy dy``, max per
+        kind).
+
+    Examples
+    --------
+    >>> import msd_casadi as msd
+    >>> from msd_casadi.analysis import anti_alias_table
+    >>> exp = msd.Experiment(dof=2, window=0.3, model=msd.chain(2).with_sensors("aa"))
+    >>> rows = anti_alias_table(exp, [2000.0, 500.0])
+    >>> bool(rows[1]["rel_bias"]["c"] > rows[0]["rel_bias"]["c"] > 1e-4)
+    True
+    """
+    cutoffs = as_floats(cutoffs, "cutoffs").reshape(-1)
+    if not np.all(cutoffs > 0):
+        raise InputError("cut-off frequencies must be > 0 Hz")
+    exp = experiment.check()
+    truth = exp.true_theta()
+    if truth is None:
+        raise InputError("anti_alias_table needs the true parameters (theta) for the bias")
+    t, y0, u = exp.clean_record()
+    reg = exp.regressors()
+    sens = window_sensitivity(reg, t, y0, u, T=exp.window)
+    fn = window_estimate_function(reg, t.size)
+    dt = float(t[1] - t[0])
+    rows = []
+    for fc in cutoffs:
+        g = float(np.exp(-2 * np.pi * fc * dt))
+        y = np.empty_like(y0)
+        y[0] = y0[0]
+        for k in range(1, y.shape[0]):
+            y[k] = g * y[k - 1] + (1 - g) * y0[k]
+        th = np.array(fn(y.T, u.T, dt / exp.window, exp.window)[0]).ravel()
+        fo = sens.theta + sens.first_order(dy=y - y0)
+        rows.append(
+            dict(
+                value=float(fc),
+                rel_bias=group_max(sens.names, th / truth - 1),
+                first_order=group_max(sens.names, fo / truth - 1),
             )
         )
     return rows
