@@ -64,18 +64,32 @@ def write_record(path, rows, seed=0, log=print):
     return time.perf_counter() - t0
 
 
+#: The measured command runs as the only child of this small process: Linux
+#: folds the spawning process's peak RSS into a child's ``ru_maxrss`` at exec,
+#: so a command started by the benchmark process (which has simulated records
+#: of gigabytes) would report that peak (run.py's ``peak_of``, section b).
+_SPAWNER = """
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+proc = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+err = proc.stderr.read().decode()
+_, status, usage = os.wait4(proc.pid, 0)
+print(json.dumps(dict(seconds=time.perf_counter() - t0, code=os.waitstatus_to_exitcode(status),
+                      peak_mb=usage.ru_maxrss / 1024.0, cpu=usage.ru_utime + usage.ru_stime,
+                      err=err)))
+"""
+
+
 def run_measured(cmd):
-    """Run ``cmd``; its wall time, exit code, own peak RSS (MB, ``os.wait4``)
-    and, as ``run_measured.cpu``, the CPU seconds of it and its waited-for
-    children (a process pool's workers)."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    seconds = time.perf_counter() - t0
-    err = proc.stderr.read().decode()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    run_measured.cpu = usage.ru_utime + usage.ru_stime
-    return seconds, proc.returncode, usage.ru_maxrss / 1024.0, err
+    """Run ``cmd``; its wall time, exit code, own peak RSS (MB, ``os.wait4``,
+    from a small spawner process) and, as ``run_measured.cpu``, the CPU
+    seconds of it and its waited-for children (a process pool's workers)."""
+    out = subprocess.run(
+        [sys.executable, "-c", _SPAWNER, *map(str, cmd)], capture_output=True, text=True
+    )
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    run_measured.cpu = res["cpu"]
+    return res["seconds"], res["code"], res["peak_mb"], res["err"]
 
 
 def throughput(folder, rows, log=print):
