@@ -29,6 +29,7 @@ import sys
 import time
 import traceback
 
+from ._dask import dask_client
 from .errors import InputError, NotReadyError
 from .status import EXIT_CODES
 
@@ -324,27 +325,11 @@ def _write_csv(path, rows):
 
 
 def _run_dask(paths, options, identify, scheduler, collect) -> int:
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise InputError(
-            "--scheduler needs dask.distributed: pip install 'msd_casadi[dask]' (or use --jobs)"
-        ) from None
-    own = not isinstance(scheduler, Client)
-    if own:
-        try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise InputError(f"cannot connect to the Dask scheduler {scheduler!r}: {exc}") from None
-    else:
-        client = scheduler
-    try:
+    missing = "--scheduler needs dask.distributed: pip install 'msd_casadi[dask]' (or use --jobs)"
+    with dask_client(scheduler, missing) as (client, as_completed):
         workers = max(1, len(client.scheduler_info().get("workers", {})))
         n = len(paths)
         futs = client.map(identify_one, paths, [options] * n, [identify] * n, pure=False)
         for fut in as_completed(futs):
             collect(fut.result())
-    finally:
-        if own:
-            client.close()
     return workers

@@ -24,6 +24,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from .._dask import dask_client
 from ..errors import InputError
 from ..identification import AlgebraicEstimator
 from ..toolchain import c_compiler
@@ -270,21 +271,8 @@ def _chunks(runs, workers):
 
 
 def _run_dask(config, seed, runs, scheduler, collect):
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise InputError(
-            "Monte Carlo on a Dask cluster needs dask.distributed: pip install 'msd_casadi[dask]'"
-        ) from None
-    own = not isinstance(scheduler, Client)
-    if own:
-        try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise InputError(f"cannot connect to the Dask scheduler {scheduler!r}: {exc}") from None
-    else:
-        client = scheduler
-    try:
+    missing = "Monte Carlo on a Dask cluster needs dask.distributed: pip install 'msd_casadi[dask]'"
+    with dask_client(scheduler, missing) as (client, as_completed):
         workers = max(1, len(client.scheduler_info().get("workers", {})))
         chunks = _chunks(runs, workers)
         futs = client.map(
@@ -292,9 +280,6 @@ def _run_dask(config, seed, runs, scheduler, collect):
         )
         for fut in as_completed(futs):
             collect(*fut.result())
-    finally:
-        if own:
-            client.close()
     return workers
 
 
