@@ -110,12 +110,7 @@ def model_from_dict(doc: dict, where: str = "the model") -> Model:
     Model
         The model; its ``kind`` is ``"file"``.
     """
-    unknown = sorted(set(doc) - _TOP_KEYS)
-    if unknown:
-        raise InputError(
-            f"{where}: unknown key(s) {', '.join(unknown)}; the keys are "
-            f"{', '.join(sorted(_TOP_KEYS))}"
-        )
+    _known_keys(doc, _TOP_KEYS, where, "the keys are")
     n = doc.get("carriages")
     if not (is_number(n) and not isinstance(n, bool) and int(n) == n and n >= 1):
         raise InputError(f"{where}: 'carriages' must be an integer >= 1, got {n!r}")
@@ -173,6 +168,15 @@ def model_from_dict(doc: dict, where: str = "the model") -> Model:
     return built
 
 
+def _known_keys(obj, allowed, label, listing):
+    """InputError naming the keys of ``obj`` that are not ``allowed``."""
+    unknown = sorted(set(obj) - allowed)
+    if unknown:
+        raise InputError(
+            f"{label}: unknown key(s) {', '.join(unknown)}; {listing} {', '.join(sorted(allowed))}"
+        )
+
+
 def _carriage(label, v, n, ground_ok):
     """0-based carriage of a file's 1-based number (0: the ground, GROUND)."""
     lo = 0 if ground_ok else 1
@@ -190,12 +194,7 @@ def _element(item, idx, where, n, known, names_seen):
         raise InputError(f"{label} is not an object")
     if "name" in item:
         label += f" ({item['name']})"
-    bad = sorted(set(item) - _ELEMENT_KEYS)
-    if bad:
-        raise InputError(
-            f"{label}: unknown key(s) {', '.join(bad)}; an element has "
-            f"{', '.join(sorted(_ELEMENT_KEYS))}"
-        )
+    _known_keys(item, _ELEMENT_KEYS, label, "an element has")
     kind = item.get("kind")
     if kind not in ("mass", *ELEMENT_KINDS):
         raise InputError(f"{label}: kind {kind!r} is not one of mass, {', '.join(ELEMENT_KINDS)}")
