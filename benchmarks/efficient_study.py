@@ -104,14 +104,11 @@ GROUPS3 = ("m", "c", "k")
 
 # ------------------------------------------------------------------ the chain
 def chain_mats(theta, n):
-    """M, C, K of the chain (diagonal M and C; springs k_1 .. k_{n+1})."""
-    m, c, k = theta[:n], theta[n : 2 * n], theta[2 * n :]
-    K = np.zeros((n, n))
-    for i in range(n):
-        K[i, i] = k[i] + k[i + 1]
-        if i + 1 < n:
-            K[i, i + 1] = K[i + 1, i] = -k[i + 1]
-    return m, c, K
+    """m, c (the diagonals of M and C) and K of the chain: peers.chain_matrices."""
+    import peers
+
+    M, C, K = peers.chain_matrices(theta, n)
+    return np.diag(M), np.diag(C), K
 
 
 def spring_drive(sig, j):
