@@ -112,20 +112,19 @@ def window_estimate_function(reg: Regressors, N: int) -> ca.Function:
     n, m = reg.model.n, reg.model.n_inputs
     Y, U = ca.MX.sym("Y", n, N), ca.MX.sym("U", m, N)
     h, T = ca.MX.sym("h"), ca.MX.sym("T")
-    U_forces = U_in = U
-    if not reg.model.is_linear:  # the chains' inputs: the forces, then the signals
+    W = U  # the chains' inputs: the forces, then a nonlinear model's signals
+    if not reg.model.is_linear:
         Y_prev = ca.horzcat(Y[:, 0], Y[:, :-1])  # (Regressors.chain_inputs)
-        U_in = ca.vertcat(U, reg.model.signals.map(N)(Y, Y_prev))
-    U = U_in
-    S = reg.init(Y[:, 0], U[:, 0])
+        W = ca.vertcat(U, reg.model.signals.map(N)(Y, Y_prev))
+    S = reg.init(Y[:, 0], W[:, 0])
     for s in range(reg.n_start):
-        S = reg.start(S, Y[:, s + 1], U[:, s + 1], s, h, T)
+        S = reg.start(S, Y[:, s + 1], W[:, s + 1], s, h, T)
     K = N - 1 - reg.n_start
     s_idx = ca.DM(np.arange(reg.n_start, reg.n_start + K, dtype=float)).T
     S_all = reg.step.mapaccum(K)(
         S,
         Y[:, reg.n_start + 1 :],
-        U[:, reg.n_start + 1 :],
+        W[:, reg.n_start + 1 :],
         s_idx,
         ca.repmat(h, 1, K),
         ca.repmat(T, 1, K),
@@ -133,7 +132,7 @@ def window_estimate_function(reg: Regressors, N: int) -> ca.Function:
     theta, rcond, resid = reg.solve(S_all[:, -1])
     fn = ca.Function(
         "msd_window_estimate",
-        [Y, U_forces, h, T],
+        [Y, U, h, T],
         [theta, rcond, resid],
         ["Y", "U", "h", "T"],
         ["theta", "rcond", "residual"],
