@@ -771,10 +771,7 @@ def _unmeasured_message(model: Model) -> str:
         rows = [
             j + 1
             for j in range(model.n)
-            if any(
-                not ca.is_equal(mat[j, i], ca.SX(0)) and not mat[j, i].is_zero()
-                for mat in (model.M, model.C, model.K)
-            )
+            if any(not mat[j, i].is_zero() for mat in (model.M, model.C, model.K))
         ]
         parts.append(
             f"carriage {i + 1} has no sensor, and its motion enters the rows of carriage(s) "
