@@ -14,7 +14,7 @@ import numpy as np
 from ..toolchain import c_compiler
 from ._regressors import Regressors
 
-__all__ = ["BLOCK", "BlockRunner", "block_function"]
+__all__ = ["BLOCK", "BlockRunner", "block_function", "live_block_function"]
 
 #: Samples per call of the compiled batch function.
 BLOCK = 1024
@@ -93,52 +93,107 @@ def block_function(reg: Regressors, K: int, jit: bool) -> ca.Function:
     S_all, th, rc, rs = _live_step(reg).mapaccum(K)(
         S, X, U, s, ca.repmat(h, 1, K), ca.repmat(T, 1, K), live
     )
-    opts = {}
-    if jit:
-        tmp = _jit_dir()
-        opts = {
-            "jit": True,
-            "compiler": "shell",
-            "jit_cleanup": True,
-            "jit_name": f"msd_block{K}",
-            "jit_options": {
-                "compiler": c_compiler(),
-                "flags": ["-O2"],
-                "verbose": False,
-                "directory": tmp,
-            },
-        }
-    try:
-        fn = ca.Function(
-            f"msd_est_block{K}",
-            [S, X, U, s, h, T, live],
-            [S_all[:, -1], th, rc, rs],
-            ["S", "X", "U", "s", "h", "T", "live"],
-            ["S_next", "theta", "rcond", "residual"],
-            opts,
-        )
-    except RuntimeError as exc:  # compiler present but failing: use the VM
-        warnings.warn(
-            f"JIT compilation failed, using CasADi's VM ({exc})", RuntimeWarning, stacklevel=2
-        )
-        return block_function(reg, K, False)
+    fn = _compiled(
+        f"msd_est_block{K}",
+        [S, X, U, s, h, T, live],
+        [S_all[:, -1], th, rc, rs],
+        ["S", "X", "U", "s", "h", "T", "live"],
+        ["S_next", "theta", "rcond", "residual"],
+        jit,
+    )
     _BLOCK_CACHE[key] = fn
     return fn
 
 
-def _live_step(reg: Regressors) -> ca.Function:
-    """``step_solve`` with a last input ``live``: 0 keeps the state."""
-    f = reg.step_solve
+def _live_step(reg_or_fn) -> ca.Function:
+    """``step_solve`` (or a Function whose first input and output are the
+    state) with a last input ``live``: 0 keeps the state."""
+    f = reg_or_fn.step_solve if isinstance(reg_or_fn, Regressors) else reg_or_fn
     ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
     live = ca.MX.sym("live")
-    S_next, th, rc, rs = f(*ins)
+    outs = f(*ins)
+    outs = list(outs) if isinstance(outs, (list, tuple)) else [outs]
     return ca.Function(
-        "msd_est_step_live",
+        f"{f.name()}_live",
         [*ins, live],
-        [ca.if_else(live, S_next, ins[0]), th, rc, rs],
+        [ca.if_else(live, outs[0], ins[0]), *outs[1:]],
         [*f.name_in(), "live"],
         f.name_out(),
     )
+
+
+def _compiled(name, ins, outs, names_in, names_out, jit: bool) -> ca.Function:
+    """A Function of MX expressions, compiled just in time with the system C
+    compiler when ``jit`` (CasADi's VM if compilation fails, with a warning)."""
+    opts = {}
+    if jit:
+        opts = {
+            "jit": True,
+            "compiler": "shell",
+            "jit_cleanup": True,
+            "jit_name": name.replace("_est_block", "_block"),
+            "jit_options": {
+                "compiler": c_compiler(),
+                "flags": ["-O2"],
+                "verbose": False,
+                "directory": _jit_dir(),
+            },
+        }
+    try:
+        return ca.Function(name, ins, outs, names_in, names_out, opts)
+    except RuntimeError as exc:  # compiler present but failing: use the VM
+        warnings.warn(
+            f"JIT compilation failed, using CasADi's VM ({exc})", RuntimeWarning, stacklevel=3
+        )
+        return ca.Function(name, ins, outs, names_in, names_out)
+
+
+def live_block_function(step: ca.Function, K: int, jit: bool, name: str) -> ca.Function:
+    """``K`` samples of a per-sample ``step(S, y, u, P) -> S_next`` as one
+    Function ``(S, Y[n x K], U[m x K], P, live[1 x K]) -> S_K``: ``P`` is
+    the same at every sample, and a step whose ``live`` is 0 leaves the state
+    unchanged (see :func:`block_function`).
+
+    Parameters
+    ----------
+    step : casadi.Function
+        The per-sample step; its first input and output are the state.
+    K : int
+        Samples per call.
+    jit : bool
+        Compile just in time (when a C compiler is found).
+    name : str
+        Prefix of the Function's name.
+
+    Returns
+    -------
+    casadi.Function
+        The block Function (cached per step, K and jit).
+    """
+    key = (id(step), K, jit and c_compiler() is not None)
+    fn = _BLOCK_CACHE.get(key)
+    if fn is not None:
+        return fn
+    S = ca.MX.sym("S", step.sparsity_in(0))
+    Y = ca.MX.sym("Y", step.size1_in(1), K)
+    U = ca.MX.sym("U", step.size1_in(2), K)
+    P = ca.MX.sym("P", step.sparsity_in(3))
+    live = ca.MX.sym("live", 1, K)
+    S_all = _live_step(step).mapaccum(K)(S, Y, U, ca.repmat(P, 1, K), live)
+    fn = _compiled(
+        f"{name}_block{K}",
+        [S, Y, U, P, live],
+        [S_all[:, -1]],
+        ["S", "Y", "U", "P", "live"],
+        ["S_next"],
+        key[2],
+    )
+    _BLOCK_CACHE[key] = fn
+    _KEEP.append(step)  # the key holds its id: keep it alive
+    return fn
+
+
+_KEEP: list = []
 
 
 @functools.lru_cache(maxsize=1)

@@ -43,6 +43,7 @@ from ..model import Model, chain
 from ..status import Status
 from ..toolchain import c_compiler
 from ._batch import BLOCK, BlockRunner, block_function
+from ._efficient import EfficientStage
 from ._regressors import Regressors, regressors_for
 from ._runner import (
     REJECT_FACTOR,
@@ -263,7 +264,17 @@ class AlgebraicEstimator:
         if n_u != m.n_inputs:
             raise InputError(f"the data has {n_u} forces, the model has {m.n_inputs} inputs")
 
-    def _runner(self, dt, block: BlockRunner) -> WindowRunner:
+    def _runner(self, dt, block: BlockRunner, samples: int = 0, efficient: bool = True):
+        bounds = parameter_bounds(self.model)
+        iv = None
+        if efficient and self.settings.method == "efficient":
+            if self.window is None:
+                raise InputError(
+                    "method 'efficient' steps from window to window: give a window "
+                    "(e.g. window=0.5 s; its estimates start with the third window)"
+                )
+            jit = self.backend == "jit" or (self.backend == "auto" and samples > JIT_MIN_SAMPLES)
+            iv = EfficientStage(self.model, dt, bounds, jit=jit and c_compiler() is not None)
         return WindowRunner(
             reg=self.regressors,
             block=block,
@@ -271,7 +282,8 @@ class AlgebraicEstimator:
             T=self.T,
             W=self._window_steps(dt),
             min_rcond=self.min_rcond,
-            policy=ReportPolicy(self.model.n_params, self.hold, *parameter_bounds(self.model)),
+            policy=ReportPolicy(self.model.n_params, self.hold, *bounds),
+            iv=iv,
         )
 
     # -- streaming ------------------------------------------------------------
@@ -343,7 +355,7 @@ class AlgebraicEstimator:
         theta, status = rep.theta[0], Status.from_code(rep.status[0])
         if runner.full:  # the boundary sample reports the closed window
             _, last = runner.close(t)
-            runner.begin(y, u, t)
+            runner.begin(y, u, t, continuous=True)
             if last is not None:
                 theta = last.copy()
                 status = runner.policy.status_of(theta)
@@ -457,7 +469,7 @@ class AlgebraicEstimator:
         self.dt = dt
         reg = self.regressors
         runner = self._runner(
-            dt, BlockRunner(self._block_function(t.size), reg, y.shape[1], reg.n_u)
+            dt, BlockRunner(self._block_function(t.size), reg, y.shape[1], reg.n_u), t.size
         )
         hist = _History(t - t[0], self.model.n_params, int(record_every))
         run = _Run(runner, hist, reg)
@@ -541,7 +553,8 @@ class AlgebraicEstimator:
                 self._ensure_model(y.shape[1], u.shape[1])
                 reg = self.regressors
                 fn = self._block_function(samples if samples is not None else 0)
-                runner = self._runner(self.dt, BlockRunner(fn, reg, y.shape[1], reg.n_u))
+                block = BlockRunner(fn, reg, y.shape[1], reg.n_u)
+                runner = self._runner(self.dt, block, samples or 0)
                 hist = _StreamHistory(self.model.n_params, int(record_every))
                 run = _Run(runner, hist, reg)
                 stats = _RecordStats(samples) if verdict else None
@@ -636,9 +649,8 @@ class AlgebraicEstimator:
         # 3 r^2 e is left out)
         pad = np.zeros((steps + 1, reg.n_u - m))
         for _ in range(runs):
-            runner = self._runner(
-                self.dt, BlockRunner(self._block_function(steps + 1), reg, n, reg.n_u)
-            )
+            block = BlockRunner(self._block_function(steps + 1), reg, n, reg.n_u)
+            runner = self._runner(self.dt, block, efficient=False)
             runner.W = None
             run = _Run(runner, _StreamHistory(self.model.n_params, steps + 1))
             if steps + 1 <= NOISE_CHUNK:  # one draw, as always
@@ -945,7 +957,7 @@ class _Run:
             i, self.k = 1, 1
         while i < N:
             if self.pending:  # the boundary sample starts the next window
-                runner.begin(*self.last)
+                runner.begin(*self.last, continuous=True)
                 self.pending = False
             # the start-up steps and then a whole block (the last block of a
             # window, a chunk or the record may be short)

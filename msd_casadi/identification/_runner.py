@@ -200,6 +200,9 @@ class WindowResult:
     rejected : bool
         True if the window's fit error was far above the previous windows'
         (:data:`REJECT_FACTOR`): its estimate did not become the held one.
+    source : {"equation-error", "efficient"}
+        What gave ``theta``: the algebraic estimator, or the refined
+        instrumental-variable step of ``method="efficient"``.
     """
 
     t_start: float
@@ -212,6 +215,7 @@ class WindowResult:
     energy: float = 0.0
     steps: int = 0
     rejected: bool = False
+    source: str = "equation-error"
 
 
 @dataclass
@@ -347,6 +351,7 @@ class WindowRunner:
     policy: ReportPolicy
     index: int = 0
     window: _Window | None = field(default=None, repr=False)
+    iv: object = field(default=None, repr=False)  # an EfficientStage (method "efficient")
 
     @property
     def remaining(self) -> int | None:
@@ -362,10 +367,13 @@ class WindowRunner:
     def full(self) -> bool:
         return self.W is not None and self.window.steps >= self.W
 
-    def begin(self, y, u, t: float):
-        """Start a window at the sample ``(y, u)`` taken at time t."""
+    def begin(self, y, u, t: float, continuous: bool = False):
+        """Start a window at the sample ``(y, u)`` taken at time t
+        (``continuous``: the last window ended at this sample)."""
         S = np.array(self.reg.init(y, u)).ravel()
         self.window = _Window(S=S, t_start=t, theta=np.full(self.reg.model.n_params, np.nan))
+        if self.iv is not None:
+            self.iv.begin(y, u, self.policy.last_good, continuous)
 
     def feed(self, Y, U, t) -> Report:
         """The next samples of the current window: ``Y`` (K, n), ``U`` (K, m)
@@ -391,6 +399,8 @@ class WindowRunner:
         rep, status, win = self.policy.block(th, ready, rc > RCOND_REPLACE_FLOOR)
         w.last_ready, w.last_residual = bool(ready[-1]), float(rs[-1])
         w.theta, w.rcond = win[-1], float(rc[-1])
+        if self.iv is not None:
+            self.iv.feed(Y, U)
         return Report(rep, status, win, rc, rs)
 
     def normal(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -405,8 +415,15 @@ class WindowRunner:
         """End the current window: its result and the estimate now reported
         (the last completed window's, None if there is none)."""
         w = self.window
-        ready = bool(np.isfinite(w.theta).all())
         A, b, c = self.normal()
+        source = "equation-error"
+        theta_iv = None if self.iv is None else self.iv.close()
+        if theta_iv is not None:  # the window's estimate is the IV step's
+            w.theta, w.last_ready, source = theta_iv, True, "efficient"
+            self.policy.theta_window = theta_iv.copy()
+            with np.errstate(all="ignore"):
+                w.last_residual = max(fit_error(A, b, c, theta_iv), 0.0) / c if c > 0 else np.nan
+        ready = bool(np.isfinite(w.theta).all())
         with np.errstate(all="ignore"):
             J = fit_error(A, b, c, w.theta) if ready else np.nan
             residual = max(J, 0.0) / c if ready and c > 0 else np.nan
@@ -420,6 +437,7 @@ class WindowRunner:
             residual=float(residual),
             energy=float(c),
             steps=w.steps,
+            source=source,
         )
         self.index += 1
         before = self.policy.rejected

@@ -30,7 +30,17 @@ from ..errors import InputError, is_number
 from ._modulation import MODULATIONS, resolve_modulation
 from ._quadrature import QUADRATURES
 
-__all__ = ["EstimatorSettings", "PRESETS", "settings_from", "add_arguments", "from_arguments"]
+#: The estimation methods (:attr:`EstimatorSettings.method`).
+METHODS = ("equation-error", "efficient")
+
+__all__ = [
+    "EstimatorSettings",
+    "PRESETS",
+    "METHODS",
+    "settings_from",
+    "add_arguments",
+    "from_arguments",
+]
 
 
 def _doc(text: str, metavar: str | None = None, choices=None) -> dict:
@@ -47,6 +57,13 @@ class EstimatorSettings:
 
     Parameters
     ----------
+    method : {"equation-error", "efficient"}, default "equation-error"
+        "equation-error": the algebraic estimator's own estimate (least
+        squares on the identity). "efficient": the same, plus one refined
+        instrumental-variable step per window with the estimated model's
+        inverse dynamics as prefilter (:mod:`._efficient`): near the
+        Cramer-Rao bound in steady state, from the third window on; needs
+        windows, a linear model and positions on every carriage.
     extra_integrations : int, default 1
         nu: extra integrations (or filters) of both sides of the identity.
     filter_rate : float, default 2 pi 10 (62.83, i.e. 10 Hz)
@@ -87,6 +104,14 @@ class EstimatorSettings:
     2
     """
 
+    method: str = field(
+        default="equation-error",
+        metadata=_doc(
+            "estimation method: equation-error (the algebraic estimate) or efficient "
+            "(plus one refined instrumental-variable step per window)",
+            choices=METHODS,
+        ),
+    )
     extra_integrations: int = field(
         default=1,
         metadata=_doc("extra integrations nu of the identity: the chains have nu + 2 levels", "NU"),
@@ -150,6 +175,8 @@ class EstimatorSettings:
             if not ok:
                 raise InputError(f"{name} must be {_range(lo, lo_open, hi, hi_open)}, got {v!r}")
             set_(self, name, float(v))
+        if self.method not in METHODS:
+            raise InputError(f"method must be {_alternatives(METHODS)}, got {self.method!r}")
         if self.quadrature not in QUADRATURES:
             raise InputError(
                 f"quadrature must be {_alternatives(QUADRATURES)}, got {self.quadrature!r}"
@@ -158,6 +185,11 @@ class EstimatorSettings:
             raise InputError(
                 f"modulation must be 'auto' or {_alternatives(MODULATIONS)}, "
                 f"got {self.modulation!r}"
+            )
+        if self.method == "efficient" and self.forgetting > 0:
+            raise InputError(
+                "method 'efficient' steps from window to window: it needs windows, not "
+                "forgetting (use forgetting=0 and a window)"
             )
         if self.forgetting > 0 and self.filter_rate == 0:
             raise InputError(
@@ -197,6 +229,8 @@ class EstimatorSettings:
         )
         if self.forgetting > 0:
             text += f", forgetting {self.forgetting:g} s"
+        if self.method != "equation-error":
+            text = f"method {self.method}, " + text
         return text
 
     def key(self) -> str:
@@ -222,7 +256,7 @@ class EstimatorSettings:
         parts = [
             f"{f.name}={getattr(self, f.name)!r}"
             for f in dataclasses.fields(self)
-            if f.name not in ("min_rcond", "modulation")
+            if f.name not in ("min_rcond", "modulation", "method")
         ]
         return "|".join([*parts, f"modulation={self.resolved_modulation!r}"])
 
