@@ -111,7 +111,7 @@ BAD_CALLS = {
     ),
     "sensitivity table of an unknown setting": (
         lambda: sensitivity_table(msd.Experiment(), "foo", [1]),
-        "vary='foo' is neither a field of the Experiment nor an estimator setting .dof, window",
+        "vary='foo' is not a field of the Experiment or an estimator setting .dof, window",
     ),
     "unmodelled spring not numbers": (
         lambda: unmodelled_spring(msd.Experiment(window=0.01), ["a"]),

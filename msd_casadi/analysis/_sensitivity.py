@@ -505,6 +505,12 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
     {'m': '1.2e-03', 'c': '2.1e-02', 'k': '2.0e-03'}
     """
     exp = experiment.check()
+    if exp.settings.method != "equation-error":
+        raise InputError(
+            f"predict gives the std of method 'equation-error' (the Jacobians of its window "
+            f"estimate), not of method {exp.settings.method!r}: use monte_carlo, or crlb "
+            "(the efficient method's steady state is near the bound)"
+        )
     if sens is None:
         key = None
         if exp.record is None and exp.model is None:  # the benchmark: Jacobians kept

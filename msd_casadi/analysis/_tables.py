@@ -60,10 +60,13 @@ def sensitivity_table(experiment: Experiment, vary: str, values) -> list[dict]:
     | 0.0001 | 1.50e-08 | 4.79e-07 | 1.92e-08 | 1.24e-02 | 2.13e-01 | 2.01e-02 |
     """
     settings = [f.name for f in fields(Experiment) if f.name != "settings"]
-    settings += [f.name for f in fields(EstimatorSettings)]
+    # the prediction is method "equation-error"'s: the method's own fields do not vary
+    settings += [
+        f.name for f in fields(EstimatorSettings) if f.name not in ("method", "decimation")
+    ]
     if vary not in settings:
         raise InputError(
-            f"vary={vary!r} is neither a field of the Experiment nor an estimator setting "
+            f"vary={vary!r} is not a field of the Experiment or an estimator setting "
             f"({', '.join(settings)})"
         )
     rows = []

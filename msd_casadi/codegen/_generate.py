@@ -217,6 +217,20 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
     built.a_banks = 1 if built.accumulate is None and ok("accumulate", a_pairs) else 2
 
 
+def _check_settings(st, options):
+    """Settings the C cannot serve fail before anything is written."""
+    if st.method != "equation-error":
+        raise InputError(
+            f"the generated C implements method 'equation-error'; method {st.method!r} has no "
+            "C yet (generate with method='equation-error')"
+        )
+    if st.forgetting > 0 and options.precision == "float":
+        raise InputError(
+            f"forgetting = {st.forgetting:g} s needs one unending window, which float modules "
+            "refuse (their sums lose accuracy): generate it in double"
+        )
+
+
 def generate(
     model: Model | None = None,
     out_dir: str = "msd_module",
@@ -295,11 +309,7 @@ def generate(
         modulation=modulation,
         min_rcond=min_rcond,
     )
-    if st.forgetting > 0 and options.precision == "float":
-        raise InputError(
-            f"forgetting = {st.forgetting:g} s needs one unending window, which float modules "
-            "refuse (their sums lose accuracy): generate it in double"
-        )
+    _check_settings(st, options)
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
     extra = built.carriage.functions() if built.carriage is not None else {}

@@ -44,8 +44,14 @@ Window by window: the first window with an estimate held at its start is a
 warm-up (the auxiliary model's state is fitted, the window reports the
 algebraic estimate); from the next one on, each window's estimate is one IV
 step from the estimate held at its start.  A step that is not conditioned,
-not finite or not physical is not taken: the window keeps its algebraic
-estimate (``WindowResult.source`` says which).
+not finite (or a window cut to less than half its length) is not taken: the
+window keeps its algebraic estimate (``WindowResult.source`` says which).  A
+step's estimate is reported even when it is not physical (a damper below 0:
+status ``implausible``, as for the algebraic estimate); the prefilter of the
+next window is then made physical (every parameter's absolute value).  Taking
+the algebraic estimate instead would throw away the better one: on the hard
+family at T = 0.2 s most windows have a negative damper estimate, because
+the bound on the dampers is 530 %.
 
 All of it is CasADi SX, built once per model: :meth:`IVFunctions.prefilter`
 (the discretisation), ``init`` and ``step`` (per sample, fixed cost) and
@@ -62,38 +68,44 @@ import numpy as np
 from ..errors import InputError
 from ..model import Model
 from ._batch import live_block_function
-from ._runner import outside_bounds
 
-__all__ = ["IVFunctions", "EfficientStage", "iv_functions", "taylor_terms"]
+__all__ = ["IVFunctions", "EfficientStage", "iv_functions", "squarings", "decimation"]
 
 #: Smallest conditioning figure (smallest over largest |R_ii| of the QR of
 #: the equilibrated IV matrix) for which a step is taken.
 IV_MIN_RCOND = 1e-10
 
-#: Largest ``||A h||_1`` of the prefilter model the discretisation serves.
-MAX_STEP_NORM = 4.0
+#: Largest ``||A H||_1`` of the prefilter model the discretisation serves
+#: (the scaling and squaring covers any; this bounds 2^s, and a model this
+#: fast for the block rate is not one the blocks can follow).
+MAX_STEP_NORM = 1e4
 
 _CACHE: dict = {}
 
 
-def taylor_terms(rho: float) -> int:
-    """Terms of the exponential's series for ``||A h||_1 = rho``.
+def squarings(rho: float) -> int:
+    """Halvings of the step before the exponential's series is summed.
 
     Parameters
     ----------
     rho : float
-        1-norm of the prefilter model's state matrix times the sample time.
+        1-norm of the prefilter model's state matrix times the step.
 
     Returns
     -------
     int
-        The smallest multiple of 4 (at least 8) with ``rho^(N+1) / (N+1)!``
-        below 1e-17 (the remainder of the series, relative).
+        The smallest s >= 0 with ``rho / 2^s <= 1/2``: the series'
+        :data:`TAYLOR_TERMS` terms then leave a remainder below
+        ``0.5^17 / 17! = 2e-20``, and s doublings give the step.
     """
-    N = 8
-    while rho ** (N + 1) / math.factorial(N + 1) > 1e-17:
-        N += 4
-    return N
+    s = 0
+    while rho / 2**s > 0.5:
+        s += 1
+    return s
+
+
+#: Terms of the exponential's series after the scaling (:func:`squarings`).
+TAYLOR_TERMS = 16
 
 
 def _constant_jacobians(model: Model):
@@ -112,23 +124,41 @@ def _constant_jacobians(model: Model):
 class IVFunctions:
     """The CasADi Functions of the efficient method for one linear model.
 
+    Two rates: the auxiliary model's zero-state response to the forces runs at
+    every sample (first-order hold, step ``h``), and the positions and that
+    response are averaged over blocks of ``D`` samples; the prefilter banks,
+    the instruments and the IV normal equations run once per block (step
+    ``H = D h``) on the averages.  Averaging commutes with the (linear,
+    time-invariant) model, so the identity holds for the averages as it does
+    for the samples; ``D = 1`` is the method at full rate.
+
     Parameters
     ----------
     model : Model
         A linear model (no nonlinear elements), positions on every carriage.
+    D : int, default 1
+        Samples per block (the decimation).
 
     Attributes
     ----------
     groups : list of numpy.ndarray
-        The distinct force patterns ``D`` (n x n): one prefilter bank is
-        driven by ``D y`` (and one by ``D x_hat``) per pattern.
-    n_state : int
-        Length of the per-window state vector.
-    n_par : int
-        Length of the packed prefilter vector (:meth:`prefilter`).
-    init, step, solve : casadi.Function
-        ``init(y0, u0, P) -> S``, ``step(S, y, u, P) -> S``,
-        ``solve(S) -> (theta, z_next, rcond, rcond_h)``.
+        The distinct force patterns ``dM_j``, ``dC_j``, ``dK_j`` (n x n): one
+        prefilter bank is driven by ``D y`` (and one by ``D x_hat``) per
+        pattern.
+    n_state, n_fine, n_par : int
+        Lengths of the block-rate state, the sample-rate state and the packed
+        prefilter (:meth:`prefilter`).
+    fine_init, fine : casadi.Function
+        ``fine_init(y0, u0, P) -> Sf`` at a window's first sample and
+        ``fine(Sf, y, u, P) -> Sf`` at the next ones.
+    block_init, block : casadi.Function
+        ``block_init(Sf, P) -> (S, Sf)`` at the window's first complete
+        block, ``block(S, Sf, P) -> (S, Sf)`` at the next ones.
+    macro : casadi.Function
+        ``macro(X, Y, U, P) -> X``: ``D`` samples (``Y`` n D, ``U`` m D,
+        sample-major) and their block, ``X = [S; Sf]``.
+    solve : casadi.Function
+        ``solve(S, Sf, P) -> (theta, z_next, rcond, rcond_h)``.
 
     Raises
     ------
@@ -136,7 +166,7 @@ class IVFunctions:
         A nonlinear model, or one with carriages not measured by position.
     """
 
-    def __init__(self, model: Model):
+    def __init__(self, model: Model, D: int = 1):
         if not model.is_linear:
             raise InputError(
                 "method='efficient' supports linear models; this one has nonlinear elements "
@@ -147,7 +177,7 @@ class IVFunctions:
                 "method='efficient' needs positions on every carriage (use "
                 "method='equation-error' for velocities or accelerations)"
             )
-        self.model = model
+        self.model, self.D = model, int(D)
         n, p, m = model.n, model.n_params, model.n_inputs
         d, known = _constant_jacobians(model)
         self.groups: list[np.ndarray] = []
@@ -156,25 +186,32 @@ class IVFunctions:
         self._instr = sorted({g for col in self._cols for g in col if g is not None})
         self.n, self.p, self.m = n, p, m
         self.q = p + 2 * n
-        sizes = dict(
+        self.layout, self.n_state = _layout(
             xy=len(self.groups) * 2 * n,
             xx=len(self._instr) * 2 * n,
-            xu=2 * n,
             F=4 * n * n,
             yp=n,
-            up=m,
             xp=n,
             G=self.q * self.q,
             g=self.q,
             H=4 * n * n,
             h=2 * n,
         )
-        self.layout, k = {}, 0
-        for name, size in sizes.items():
-            self.layout[name] = slice(k, k + size)
-            k += size
-        self.n_state = k
-        self.n_par = 4 * n * n + 4 * n * n + 3 * n * n + 2 * n  # Phi, L0, L1, A21/A22/Minv, zc
+        self.fine_layout, self.n_fine = _layout(xu=2 * n, up=m, sy=n, sxu=n)
+        self._par_shapes = dict(
+            Phi_h=(2 * n, 2 * n),
+            L0_h=(2 * n, n),
+            L1_h=(2 * n, n),
+            Phi=(2 * n, 2 * n),
+            L0=(2 * n, n),
+            L1=(2 * n, n),
+            A21=(n, n),
+            A22=(n, n),
+            Minv=(n, n),
+            zbar=(2 * n, 1),
+            E=(2 * n, 2 * n),
+        )
+        self.n_par = sum(r * c for r, c in self._par_shapes.values())
         self._prefilters: dict = {}
         self._build()
 
@@ -188,14 +225,12 @@ class IVFunctions:
         return len(self.groups) - 1
 
     # -- the packed prefilter --------------------------------------------------
-    def _unpack_par(self, P):
-        n = self.n
-        sizes = [(2 * n, 2 * n), (2 * n, n), (2 * n, n), (n, n), (n, n), (n, n), (2 * n, 1)]
-        out, k = [], 0
-        for r, c in sizes:
-            out.append(ca.reshape(P[k : k + r * c], r, c))
+    def _unpack_par(self, P) -> dict:
+        out, k = {}, 0
+        for name, (r, c) in self._par_shapes.items():
+            out[name] = ca.reshape(P[k : k + r * c], r, c)
             k += r * c
-        return out  # Phi, L0, L1, A21, A22, Minv, zc
+        return out
 
     def prefilter(self, theta, h: float, zc) -> np.ndarray:
         """The packed prefilter of the model ``theta`` at sample time ``h``.
@@ -207,75 +242,91 @@ class IVFunctions:
         h : float
             Sample time, s.
         zc : array_like (2n,)
-            The auxiliary model's state at the window's start.
+            The auxiliary model's state at the window's first sample.
 
         Returns
         -------
         numpy.ndarray (n_par,)
-            ``Phi = e^(A h)``, the first-order-hold input matrices ``L0``,
-            ``L1``, the acceleration's ``A21 = -M^-1 K``, ``A22 = -M^-1 C``,
-            ``M^-1``, and ``zc``, packed.
+            At the sample rate ``Phi_h = e^(A h)`` and the first-order-hold
+            input matrices ``L0_h``, ``L1_h``; the same at the block rate
+            ``H = D h``; the acceleration's ``A21 = -M^-1 K``,
+            ``A22 = -M^-1 C`` and ``M^-1``; ``zbar = Psi zc`` with ``Psi``
+            the mean of ``Phi_h^i``, i < D (the block average of the free
+            response); ``E``, which carries a fitted ``Psi z`` to the state at
+            the window's last sample.  Packed in that order.
 
         Raises
         ------
         InputError
-            The model's dynamics are too fast for the sample time
-            (``||A h||_1`` over :data:`MAX_STEP_NORM`).
+            The model's dynamics are too fast for the block rate
+            (``||A H||_1`` over :data:`MAX_STEP_NORM`).
         """
         A = self.model.state_space(theta)[0]
         rho = float(np.abs(A).sum(axis=0).max() * h)
-        if not rho <= MAX_STEP_NORM:
+        if not rho * self.D <= MAX_STEP_NORM:
             raise InputError(
-                f"the prefilter model's fastest dynamics are too fast for the sample time "
-                f"(||A h|| = {rho:.3g} > {MAX_STEP_NORM:g})"
+                f"the prefilter model's fastest dynamics are too fast for the block rate "
+                f"(||A H|| = {rho * self.D:.3g} > {MAX_STEP_NORM:g})"
             )
-        N = taylor_terms(rho)
-        fn = self._prefilters.get(N)
+        key = (squarings(rho), squarings(rho * self.D))
+        fn = self._prefilters.get(key)
         if fn is None:
-            fn = self._prefilters[N] = self._prefilter_function(N)
+            fn = self._prefilters[key] = self._prefilter_function(*key)
         return np.array(fn(theta, h, zc)).ravel()
 
-    def _prefilter_function(self, N: int) -> ca.Function:
-        model, n = self.model, self.n
+    def _prefilter_function(self, s_h: int, s_H: int) -> ca.Function:
+        model, n, D = self.model, self.n, self.D
         th, h = model.theta, ca.SX.sym("h")
         zc = ca.SX.sym("zc", 2 * n)
-        M, C, K = model.M, model.C, model.K
-        if ca.is_equal(M, ca.diag(ca.diag(M)), 2) or M.sparsity().is_diag():
+        M = model.M
+        if M.sparsity().is_diag() or ca.is_equal(M, ca.diag(ca.diag(M)), 2):
             Minv = ca.diag(1.0 / ca.diag(M))
         else:
             Minv = ca.inv(M)
-        A21, A22 = -ca.mtimes(Minv, K), -ca.mtimes(Minv, C)
+        A21, A22 = -ca.mtimes(Minv, model.K), -ca.mtimes(Minv, model.C)
         A = ca.vertcat(ca.horzcat(ca.SX.zeros(n, n), ca.SX.eye(n)), ca.horzcat(A21, A22))
         Bf = ca.vertcat(ca.SX.zeros(n, n), Minv)
-        Ah = A * h
-        Pk = ca.SX.eye(2 * n)
-        Phi, S1, S2 = (
-            ca.SX.zeros(2 * n, 2 * n),
-            ca.SX.zeros(2 * n, 2 * n),
-            ca.SX.zeros(2 * n, 2 * n),
+        Phi_h, L0_h, L1_h = _foh(A, Bf, h, s_h)
+        Phi, L0, L1 = _foh(A, Bf, D * h, s_H)
+        Psi, Pk = ca.SX.zeros(2 * n, 2 * n), ca.SX.eye(2 * n)
+        for _ in range(D):
+            Psi += Pk / D
+            Pk = ca.mtimes(Pk, Phi_h)
+        # the state at the window's last sample is Phi_h^W z; after the last
+        # complete block F = Phi^(J-1), and W = J D (D > 1: the window's last
+        # sample starts a block) or W = J - 1 (D = 1)
+        E = ca.solve(Psi, Phi) if D > 1 else ca.SX.eye(2 * n)
+        parts = dict(
+            Phi_h=Phi_h,
+            L0_h=L0_h,
+            L1_h=L1_h,
+            Phi=Phi,
+            L0=L0,
+            L1=L1,
+            A21=A21,
+            A22=A22,
+            Minv=Minv,
+            zbar=ca.mtimes(Psi, zc),
+            E=E,
         )
-        for k in range(N + 1):
-            Phi += Pk / math.factorial(k)
-            S1 += Pk / math.factorial(k + 1)
-            S2 += Pk / math.factorial(k + 2)
-            Pk = ca.mtimes(Pk, Ah)
-        Gam = h * ca.mtimes(S1, Bf)  # int_0^h e^(A s) ds B
-        Lam = h * ca.mtimes(S2, Bf)  # int_0^h e^(A s) (h - s) / h ds B
-        parts = [Phi, Gam - Lam, Lam, A21, A22, Minv, zc]
-        P = ca.vertcat(*[ca.vec(x) for x in parts])
-        return ca.Function(f"msd_iv_prefilter{N}", [th, h, zc], [P], ["theta", "h", "zc"], ["P"])
+        P = ca.vertcat(*[ca.vec(parts[k]) for k in self._par_shapes])
+        return ca.Function(
+            f"msd_iv_prefilter_{s_h}_{s_H}", [th, h, zc], [P], ["theta", "h", "zc"], ["P"]
+        )
 
-    # -- per sample ----------------------------------------------------------------
-    def _columns(self, xy, xx, fy, fx, A21, A22, Minv):
+    # -- the regressor at a block ------------------------------------------------
+    def _columns(self, xy, xx, fy, fx, pr):
         """The regressor (n x p), the instruments (n x p) and the known part (n,)
-        at a sample, from the banks' states and their forces."""
+        at a block, from the banks' states and their forces."""
         n = self.n
 
         def out(xi, f, order):
             z, v = xi[:n], xi[n:]
-            return [z, v, ca.mtimes(Minv, f) + ca.mtimes(A21, z) + ca.mtimes(A22, v)][order]
+            if order == 2:  # M: the acceleration
+                return ca.mtimes(pr["Minv"], f) + ca.mtimes(pr["A21"], z) + ca.mtimes(pr["A22"], v)
+            return v if order == 1 else z  # C: the velocity, K: the position
 
-        order_of = (2, 1, 0)  # M: acceleration, C: velocity, K: position
+        order_of = (2, 1, 0)
         R, Z = [], []
         for col in self._cols:
             r, z = ca.SX.zeros(n), ca.SX.zeros(n)
@@ -294,8 +345,8 @@ class IVFunctions:
     def _split(self, S):
         n, lay = self.n, self.layout
         xy = ca.reshape(S[lay["xy"]], 2 * n, len(self.groups))
-        xx = ca.reshape(S[lay["xx"]], 2 * n, max(len(self._instr), 0))
-        parts = {k: S[lay[k]] for k in ("xu", "yp", "up", "xp", "g", "h")}
+        xx = ca.reshape(S[lay["xx"]], 2 * n, len(self._instr))
+        parts = {k: S[lay[k]] for k in ("yp", "xp", "g", "h")}
         parts["F"] = ca.reshape(S[lay["F"]], 2 * n, 2 * n)
         parts["G"] = ca.reshape(S[lay["G"]], self.q, self.q)
         parts["H"] = ca.reshape(S[lay["H"]], 2 * n, 2 * n)
@@ -305,90 +356,156 @@ class IVFunctions:
         return parts
 
     def _pack(self, s) -> ca.SX:
-        xx = [s["xx"][g] for g in self._instr]
         vals = dict(
             xy=ca.vertcat(*s["xy"]),
-            xx=ca.vertcat(*xx) if xx else ca.SX.zeros(0),
-            xu=s["xu"],
+            xx=ca.vertcat(*[s["xx"][g] for g in self._instr]),
             F=ca.vec(s["F"]),
-            yp=s["yp"],
-            up=s["up"],
-            xp=s["xp"],
             G=ca.vec(s["G"]),
-            g=s["g"],
             H=ca.vec(s["H"]),
-            h=s["h"],
         )
-        return ca.vertcat(*[vals[k] for k in self.layout])
+        return ca.vertcat(*[vals.get(k, s.get(k)) for k in self.layout])
 
-    def _accumulate(self, s, y, xh, Minv, A21, A22):
+    def _accumulate(self, s, y, xu, xh, pr):
         n = self.n
         fy = [ca.mtimes(ca.DM(D), y) for D in self.groups]
         fx = [ca.mtimes(ca.DM(D), xh) for D in self.groups]
-        R, Z, known = self._columns(s["xy"], s["xx"], fy, fx, A21, A22, Minv)
+        R, Z, known = self._columns(s["xy"], s["xx"], fy, fx, pr)
         Fp = s["F"][:n, :]
-        xu = s["xu"][:n]
         Rf, Zf = ca.horzcat(R, -Fp), ca.horzcat(Z, Fp)
         s["G"] = s["G"] + ca.mtimes(Zf.T, Rf)
         s["g"] = s["g"] + ca.mtimes(Zf.T, xu - known)
         s["H"] = s["H"] + ca.mtimes(Fp.T, Fp)
         s["h"] = s["h"] + ca.mtimes(Fp.T, y - xu)
 
+    def _block_step(self, S, Sf, pr, first: bool):
+        """The block's averages into the banks and the normal equations; the
+        sample-rate sums restart."""
+        n, D = self.n, self.D
+        f = {k: Sf[v] for k, v in self.fine_layout.items()}
+        y, xu = f["sy"] / D, f["sxu"] / D
+        if first:  # every bank at rest, F = I
+            s = self._split(ca.SX.zeros(self.n_state))
+            s["F"] = ca.SX.eye(2 * n)
+            xh = xu + pr["zbar"][:n]
+        else:
+            s = self._split(S)
+
+            def adv(xi, f0, f1):
+                return ca.mtimes(pr["Phi"], xi) + ca.mtimes(pr["L0"], f0) + ca.mtimes(pr["L1"], f1)
+
+            s["F"] = ca.mtimes(pr["Phi"], s["F"])
+            xh = xu + ca.mtimes(s["F"], pr["zbar"])[:n]
+            yp, xp = s["yp"], s["xp"]
+            s["xy"] = [
+                adv(s["xy"][g], ca.mtimes(ca.DM(G), yp), ca.mtimes(ca.DM(G), y))
+                for g, G in enumerate(self.groups)
+            ]
+            s["xx"] = [
+                adv(s["xx"][g], ca.mtimes(ca.DM(G), xp), ca.mtimes(ca.DM(G), xh))
+                if g in self._instr
+                else s["xx"][g]
+                for g, G in enumerate(self.groups)
+            ]
+        s["yp"], s["xp"] = y, xh
+        self._accumulate(s, y, xu, xh, pr)
+        f["sy"], f["sxu"] = ca.SX.zeros(n), ca.SX.zeros(n)
+        return self._pack(s), ca.vertcat(*[f[k] for k in self.fine_layout])
+
     def _build(self):
-        n, m = self.n, self.m
+        n, m, D = self.n, self.m, self.D
         B = ca.DM(self.model.B)
-        S = ca.SX.sym("S", self.n_state)
+        S, Sf = ca.SX.sym("S", self.n_state), ca.SX.sym("Sf", self.n_fine)
         P = ca.SX.sym("P", self.n_par)
         y, u = ca.SX.sym("y", n), ca.SX.sym("u", m)
-        Phi, L0, L1, A21, A22, Minv, zc = self._unpack_par(P)
-
-        # init: the window's first sample, every bank at rest, F = I
-        s = self._split(ca.SX.zeros(self.n_state))
-        s["F"] = ca.SX.eye(2 * n)
-        s["yp"], s["up"], s["xp"] = y, u, zc[:n]
-        self._accumulate(s, y, zc[:n], Minv, A21, A22)
-        self.init = ca.Function("msd_iv_init", [y, u, P], [self._pack(s)], ["y", "u", "P"], ["S"])
-
-        # step: the next sample
-        s = self._split(S)
-
-        def adv(xi, f0, f1):
-            return ca.mtimes(Phi, xi) + ca.mtimes(L0, f0) + ca.mtimes(L1, f1)
-
-        s["xu"] = adv(s["xu"], ca.mtimes(B, s["up"]), ca.mtimes(B, u))
-        s["F"] = ca.mtimes(Phi, s["F"])
-        xh = (s["xu"] + ca.mtimes(s["F"], zc))[:n]
-        s["xy"] = [
-            adv(s["xy"][g], ca.mtimes(ca.DM(D), s["yp"]), ca.mtimes(ca.DM(D), y))
-            for g, D in enumerate(self.groups)
-        ]
-        s["xx"] = [
-            adv(s["xx"][g], ca.mtimes(ca.DM(D), s["xp"]), ca.mtimes(ca.DM(D), xh))
-            if g in self._instr
-            else s["xx"][g]
-            for g, D in enumerate(self.groups)
-        ]
-        s["yp"], s["up"], s["xp"] = y, u, xh
-        self._accumulate(s, y, xh, Minv, A21, A22)
-        self.step = ca.Function(
-            "msd_iv_step", [S, y, u, P], [self._pack(s)], ["S", "y", "u", "P"], ["S_next"]
+        pr = self._unpack_par(P)
+        zero = ca.SX.zeros(n)
+        self.fine_init = ca.Function(
+            "msd_iv_fine_init",
+            [y, u, P],
+            [ca.vertcat(ca.SX.zeros(2 * n), u, y, zero)],
+            ["y", "u", "P"],
+            ["Sf"],
+        )
+        f = {k: Sf[v] for k, v in self.fine_layout.items()}
+        xu = (
+            ca.mtimes(pr["Phi_h"], f["xu"])
+            + ca.mtimes(pr["L0_h"], ca.mtimes(B, f["up"]))
+            + ca.mtimes(pr["L1_h"], ca.mtimes(B, u))
+        )
+        Sf_next = ca.vertcat(xu, u, f["sy"] + y, f["sxu"] + xu[:n])
+        self.fine = ca.Function(
+            "msd_iv_fine", [Sf, y, u, P], [Sf_next], ["Sf", "y", "u", "P"], ["Sf_next"]
+        )
+        out = self._block_step(None, Sf, pr, first=True)
+        self.block_init = ca.Function(
+            "msd_iv_block_init", [Sf, P], list(out), ["Sf", "P"], ["S", "Sf_next"]
+        )
+        out = self._block_step(S, Sf, pr, first=False)
+        self.block = ca.Function(
+            "msd_iv_block", [S, Sf, P], list(out), ["S", "Sf", "P"], ["S_next", "Sf_next"]
+        )
+        X = ca.SX.sym("X", self.n_state + self.n_fine)
+        Yc, Uc = ca.SX.sym("Y", n * D), ca.SX.sym("U", m * D)
+        Sfk = X[self.n_state :]
+        for i in range(D):
+            Sfk = self.fine(Sfk, Yc[i * n : (i + 1) * n], Uc[i * m : (i + 1) * m], P)
+        S_next, Sf_next = self.block(X[: self.n_state], Sfk, P)
+        self.macro = ca.Function(
+            "msd_iv_macro",
+            [X, Yc, Uc, P],
+            [ca.vertcat(S_next, Sf_next)],
+            ["X", "Y", "U", "P"],
+            ["X_next"],
         )
         self.solve = self._solve_function()
 
     def _solve_function(self) -> ca.Function:
-        p = self.p
-        S = ca.SX.sym("S", self.n_state)
+        S, Sf = ca.SX.sym("S", self.n_state), ca.SX.sym("Sf", self.n_fine)
+        P = ca.SX.sym("P", self.n_par)
+        pr = self._unpack_par(P)
         s = self._split(S)
         w, rc = _qr_solve(s["G"], s["g"])
-        z, rch = _qr_solve(s["H"], s["h"])
-        z_next = ca.mtimes(s["F"], z) + s["xu"]
+        z, rch = _qr_solve(s["H"], s["h"])  # Psi times the window's initial state
+        z_next = ca.mtimes(s["F"], ca.mtimes(pr["E"], z)) + Sf[self.fine_layout["xu"]]
         return ca.Function(
             "msd_iv_solve",
-            [S],
-            [w[:p], z_next, rc, rch],
-            ["S"],
+            [S, Sf, P],
+            [w[: self.p], z_next, rc, rch],
+            ["S", "Sf", "P"],
             ["theta", "z_next", "rcond", "rcond_h"],
         )
+
+
+def _layout(**sizes):
+    """Slices of consecutive named parts, and the total length."""
+    out, k = {}, 0
+    for name, size in sizes.items():
+        out[name] = slice(k, k + size)
+        k += size
+    return out, k
+
+
+def _foh(A, Bf, h, s: int):
+    """``e^(A h)`` and the first-order-hold input matrices ``L0 = Gam - Lam``,
+    ``L1 = Lam`` (``Gam = int_0^h e^(A r) dr Bf``, ``Lam = int_0^h e^(A r)
+    (h - r) / h dr Bf``): their series at ``h / 2^s``
+    (:data:`TAYLOR_TERMS` terms), then s doublings ``Phi <- Phi^2``,
+    ``Gam <- Gam + Phi Gam``, ``Lam <- (Gam + Lam + Phi Lam) / 2``."""
+    r = A.shape[0]
+    tau = h / 2**s
+    At, Pk = A * tau, ca.SX.eye(r)
+    Phi, S1, S2 = ca.SX.zeros(r, r), ca.SX.zeros(r, r), ca.SX.zeros(r, r)
+    for k in range(TAYLOR_TERMS + 1):
+        Phi += Pk / math.factorial(k)
+        S1 += Pk / math.factorial(k + 1)
+        S2 += Pk / math.factorial(k + 2)
+        Pk = ca.mtimes(Pk, At)
+    Gam, Lam = tau * ca.mtimes(S1, Bf), tau * ca.mtimes(S2, Bf)
+    for _ in range(s):
+        Lam = (Gam + Lam + ca.mtimes(Phi, Lam)) / 2
+        Gam = Gam + ca.mtimes(Phi, Gam)
+        Phi = ca.mtimes(Phi, Phi)
+    return Phi, Gam - Lam, Lam
 
 
 def _qr_solve(G, g):
@@ -412,24 +529,64 @@ def _qr_solve(G, g):
     return ca.vertcat(*x) / d, rc
 
 
-def iv_functions(model: Model) -> IVFunctions:
-    """The :class:`IVFunctions` of a model, built once per model key.
+def iv_functions(model: Model, D: int = 1) -> IVFunctions:
+    """The :class:`IVFunctions` of a model, built once per model key and ``D``.
 
     Parameters
     ----------
     model : Model
         A linear model with positions on every carriage.
+    D : int, default 1
+        Samples per block.
 
     Returns
     -------
     IVFunctions
-        Shared by every estimator of the same model.
+        Shared by every estimator of the same model and decimation.
     """
-    key = model.key()
+    key = (model.key(), int(D))
     fn = _CACHE.get(key)
     if fn is None:
-        fn = _CACHE[key] = IVFunctions(model)
+        fn = _CACHE[key] = IVFunctions(model, D)
     return fn
+
+
+def decimation(window_steps: int, dt: float, setting: int = 0) -> int:
+    """The samples per block of the efficient method.
+
+    Parameters
+    ----------
+    window_steps : int
+        Steps per window, W.
+    dt : float
+        Sample time, s.
+    setting : int, default 0
+        The settings' ``decimation`` (0: automatic).
+
+    Returns
+    -------
+    int
+        ``setting`` if given, else the largest divisor D of W with
+        ``D dt <= 1 ms`` (blocks at 1 kHz or faster; 1 at 1 kHz and below).
+
+    Raises
+    ------
+    InputError
+        A ``setting`` that does not divide W.
+    """
+    if setting:
+        if window_steps % setting:
+            raise InputError(
+                f"decimation {setting} does not divide the window's {window_steps} steps"
+            )
+        return int(setting)
+    best = 1
+    for D in range(1, window_steps + 1):
+        if D * dt > 1e-3 * (1 + 1e-9):
+            break
+        if window_steps % D == 0:
+            best = D
+    return best
 
 
 class EfficientStage:
@@ -441,9 +598,13 @@ class EfficientStage:
         The estimator's model.
     dt : float
         Sample time, s.
-    bounds : tuple
-        ``(lower, strict)`` of :func:`parameter_bounds`: a step outside them
-        is not taken.
+    D : int, default 1
+        Samples per block (:func:`decimation`).
+    jit : bool, default False
+        Compile the block Function of long records just in time.
+    W : int, optional
+        Steps per window: a window cut to fewer than ``W / 2`` steps (by a
+        gap, a restart or the record's end) takes no step.
 
     Attributes
     ----------
@@ -454,17 +615,19 @@ class EfficientStage:
         Windows whose estimate is an IV step.
     """
 
-    def __init__(self, model: Model, dt: float, bounds, jit: bool = False):
-        self.fn = iv_functions(model)
-        self.model, self.dt = model, float(dt)
-        self.lower, self.strict = bounds
+    def __init__(self, model: Model, dt: float, D: int = 1, jit: bool = False, W=None):
+        self.fn = iv_functions(model, D)
+        self.model, self.dt, self.D = model, float(dt), int(D)
         self.jit = jit
         self.mode: str | None = None
         self.zc: np.ndarray | None = None
-        self.S: np.ndarray | None = None
-        self.P: np.ndarray | None = None
+        self.S = self.Sf = self.P = None
+        self.count = 0  # samples in the block being filled
+        self.blocks = 0  # complete blocks in the window
+        self.min_blocks = 1 if W is None else max(1, (W // 2) // self.D)
         self.steps_taken = 0
-        self._block = None
+        self._macro = None
+        self._calls = None
 
     def begin(self, y, u, held, continuous: bool):
         """Start a window at the sample ``(y, u)``; ``held`` the estimate held
@@ -484,42 +647,114 @@ class EfficientStage:
             self.zc = None
             return
         self.mode = "warmup" if self.zc is None else "step"
-        self.S = np.array(self.fn.init(y, u, self.P)).ravel()
+        self.Sf = np.array(self.fn.fine_init(y, u, self.P)).ravel()
+        self.count, self.blocks = 1, 0
+        if self.count == self.D:
+            self._end_block()
+
+    def _end_block(self):
+        if self.blocks == 0:
+            S, Sf = self.fn.block_init(self.Sf, self.P)
+            self.S, self.Sf = np.array(S).ravel(), np.array(Sf).ravel()
+        else:
+            if self._calls is None:
+                self._calls = _StreamCalls(self.fn)
+            self.S, self.Sf = self._calls.block(self.S, self.Sf, self.P)
+        self.blocks += 1
+        self.count = 0
+
+    def _sample(self, y, u):
+        if self._calls is None:
+            self._calls = _StreamCalls(self.fn)
+        self.Sf = self._calls.fine(self.Sf, y, u, self.P)
+        self.count += 1
+        if self.count == self.D:
+            self._end_block()
 
     def feed(self, Y, U):
         """The window's next samples ``Y`` (K, n), ``U`` (K, m)."""
         if self.mode is None:
             return
-        K = Y.shape[0]
-        if K == 1:
-            self.S = np.array(self.fn.step(self.S, Y[0], U[0], self.P)).ravel()
-            return
-        if self._block is None:
-            self._block = live_block_function(self.fn.step, 1024, self.jit, "msd_iv")
-        B = self._block.size_in(1)[1]
-        for a in range(0, K, B):
-            k = min(B, K - a)
-            Yb, Ub = np.zeros((B, Y.shape[1])), np.zeros((B, U.shape[1]))
-            Yb[:k], Ub[:k] = Y[a : a + k], U[a : a + k]
-            live = np.zeros(B)
-            live[:k] = 1.0
-            self.S = np.array(self._block(self.S, Yb.T, Ub.T, self.P, live)).ravel()
+        K, D, i = Y.shape[0], self.D, 0
+        while i < K and (self.count != 0 or self.blocks == 0 or K - i < 2 * D):
+            self._sample(Y[i], U[i])
+            i += 1
+        nb = (K - i) // D
+        if nb:
+            if self._macro is None:
+                self._macro = live_block_function(self.fn.macro, 128, self.jit, "msd_iv")
+            B = self._macro.size_in(1)[1]
+            X = np.concatenate([self.S, self.Sf])
+            for a in range(0, nb, B):
+                k = min(B, nb - a)
+                Yb, Ub = np.zeros((B, D * Y.shape[1])), np.zeros((B, D * U.shape[1]))
+                rows = slice(i + a * D, i + (a + k) * D)
+                Yb[:k], Ub[:k] = Y[rows].reshape(k, -1), U[rows].reshape(k, -1)
+                live = np.zeros(B)
+                live[:k] = 1.0
+                X = np.array(self._macro(X, Yb.T, Ub.T, self.P, live)).ravel()
+            self.S, self.Sf = X[: self.fn.n_state], X[self.fn.n_state :]
+            self.blocks += nb
+            i += nb * D
+        for j in range(i, K):
+            self._sample(Y[j], U[j])
 
     def close(self) -> np.ndarray | None:
         """End the window: the IV step's estimate when one is taken (else
-        None), and the auxiliary model's state carried to the next window."""
-        if self.mode is None:
+        None), and the auxiliary model's state carried to the next window
+        (when the window ends where a block starts, as a full window does)."""
+        if self.mode is None or self.S is None:
+            self.mode, self.zc = None, None
             return None
-        theta, z_next, rc, rch = (np.array(v).ravel() for v in self.fn.solve(self.S))
-        ok_z = bool(rch[0] > IV_MIN_RCOND and np.isfinite(z_next).all())
+        theta, z_next, rc, rch = (
+            np.array(v).ravel() for v in self.fn.solve(self.S, self.Sf, self.P)
+        )
+        ok_z = rch[0] > IV_MIN_RCOND and np.isfinite(z_next).all()
+        ok_z = ok_z and self.count == (1 if self.D > 1 else 0)
         self.zc = z_next if ok_z else None
         mode, self.mode = self.mode, None
-        if mode != "step" or not (rc[0] > IV_MIN_RCOND and np.isfinite(theta).all()):
+        if mode != "step" or self.blocks < self.min_blocks:
             return None
-        if self.lower is not None and outside_bounds(theta[None, :], self.lower, self.strict)[0]:
+        if not (rc[0] > IV_MIN_RCOND and np.isfinite(theta).all()):
             return None
         self.steps_taken += 1
         return theta
+
+
+class _StreamCalls:
+    """``fine`` and ``block`` through CasADi's buffer interface: numpy arrays
+    in and out without conversion (what one streaming sample costs)."""
+
+    def __init__(self, fn: IVFunctions):
+        n, m = fn.n, fn.m
+        self.Sf, self.y, self.u = np.zeros(fn.n_fine), np.zeros(n), np.zeros(m)
+        self.P, self.S = np.zeros(fn.n_par), np.zeros(fn.n_state)
+        self.Sf_out, self.S_out, self.Sf_out2 = (
+            np.zeros(fn.n_fine),
+            np.zeros(fn.n_state),
+            np.zeros(fn.n_fine),
+        )
+        self._fine = self._bind(fn.fine, [self.Sf, self.y, self.u, self.P], [self.Sf_out])
+        self._block = self._bind(fn.block, [self.S, self.Sf, self.P], [self.S_out, self.Sf_out2])
+
+    @staticmethod
+    def _bind(f, args, res):
+        buf, run = f.buffer()
+        for i, a in enumerate(args):
+            buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(res):
+            buf.set_res(i, memoryview(r))
+        return buf, run
+
+    def fine(self, Sf, y, u, P):
+        self.Sf[:], self.y[:], self.u[:], self.P[:] = Sf, y, u, P
+        self._fine[1]()
+        return self.Sf_out.copy()
+
+    def block(self, S, Sf, P):
+        self.S[:], self.Sf[:], self.P[:] = S, Sf, P
+        self._block[1]()
+        return self.S_out.copy(), self.Sf_out2.copy()
 
 
 def _prefilter_model(model: Model, theta) -> np.ndarray | None:

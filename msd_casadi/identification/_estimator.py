@@ -43,7 +43,7 @@ from ..model import Model, chain
 from ..status import Status
 from ..toolchain import c_compiler
 from ._batch import BLOCK, BlockRunner, block_function
-from ._efficient import EfficientStage
+from ._efficient import EfficientStage, decimation
 from ._regressors import Regressors, regressors_for
 from ._runner import (
     REJECT_FACTOR,
@@ -274,7 +274,10 @@ class AlgebraicEstimator:
                     "(e.g. window=0.5 s; its estimates start with the third window)"
                 )
             jit = self.backend == "jit" or (self.backend == "auto" and samples > JIT_MIN_SAMPLES)
-            iv = EfficientStage(self.model, dt, bounds, jit=jit and c_compiler() is not None)
+            W = self._window_steps(dt)
+            D = decimation(W, dt, self.settings.decimation)
+            jit = jit and c_compiler() is not None
+            iv = EfficientStage(self.model, dt, D, jit=jit, W=W)
         return WindowRunner(
             reg=self.regressors,
             block=block,
@@ -698,7 +701,9 @@ class AlgebraicEstimator:
             what that noise explains), ``t_ready`` (s, or None),
             ``condition`` (``1 / rcond``, None unless rcond > 0), ``rcond``
             and ``residual`` at the last sample, and ``windows``: one
-            dictionary per :class:`WindowResult` (its fields, NaN as None).
+            dictionary per :class:`WindowResult` (its fields, NaN as None;
+            ``source`` says which method gave the window's estimate), and
+            ``method``.
 
         Raises
         ------
@@ -716,6 +721,7 @@ class AlgebraicEstimator:
         return {
             "parameters": params,
             "names": list(self.model.names),
+            "method": self.settings.method,
             "status": self.status_.value,
             "reasons": verdict["reasons"],
             "reason_codes": verdict["reason_codes"],
@@ -734,6 +740,7 @@ class AlgebraicEstimator:
                     rcond=w.rcond,
                     residual=w.residual if np.isfinite(w.residual) else None,
                     theta=[float(v) if np.isfinite(v) else None for v in w.theta],
+                    source=w.source,
                 )
                 for w in self.windows_
             ],

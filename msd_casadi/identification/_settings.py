@@ -64,6 +64,10 @@ class EstimatorSettings:
         inverse dynamics as prefilter (:mod:`._efficient`): near the
         Cramer-Rao bound in steady state, from the third window on; needs
         windows, a linear model and positions on every carriage.
+    decimation : int, default 0
+        D, for ``method="efficient"``: its instrumental-variable step runs on
+        block averages of D samples (0: automatic, the largest divisor of
+        the window's steps with D dt <= 1 ms).
     extra_integrations : int, default 1
         nu: extra integrations (or filters) of both sides of the identity.
     filter_rate : float, default 2 pi 10 (62.83, i.e. 10 Hz)
@@ -112,6 +116,14 @@ class EstimatorSettings:
             choices=METHODS,
         ),
     )
+    decimation: int = field(
+        default=0,
+        metadata=_doc(
+            "samples per block of the efficient method's IV step (0: automatic, blocks of "
+            "at most 1 ms)",
+            "D",
+        ),
+    )
     extra_integrations: int = field(
         default=1,
         metadata=_doc("extra integrations nu of the identity: the chains have nu + 2 levels", "NU"),
@@ -158,10 +170,11 @@ class EstimatorSettings:
 
     def __post_init__(self):
         set_ = object.__setattr__
-        nu = self.extra_integrations
-        if not (is_number(nu) and int(nu) == nu and nu >= 0):
-            raise InputError(f"extra_integrations must be an integer >= 0, got {nu!r}")
-        set_(self, "extra_integrations", int(nu))
+        for name in ("extra_integrations", "decimation"):
+            v = getattr(self, name)
+            if not (is_number(v) and int(v) == v and v >= 0):
+                raise InputError(f"{name} must be an integer >= 0, got {v!r}")
+            set_(self, name, int(v))
         for name, lo, lo_open, hi, hi_open in (
             ("filter_rate", 0.0, False, math.inf, True),
             ("weight_power", 0.0, False, math.inf, True),
@@ -256,7 +269,7 @@ class EstimatorSettings:
         parts = [
             f"{f.name}={getattr(self, f.name)!r}"
             for f in dataclasses.fields(self)
-            if f.name not in ("min_rcond", "modulation", "method")
+            if f.name not in ("min_rcond", "modulation", "method", "decimation")
         ]
         return "|".join([*parts, f"modulation={self.resolved_modulation!r}"])
 

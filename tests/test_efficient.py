@@ -1,0 +1,270 @@
+"""method="efficient": refined instrumental variables, window to window.
+
+Truth independent of the code under test: scipy's matrix exponential for the
+discretisation, records whose force is exactly linear between samples (so the
+method's identity is exact and a noise-free estimate must be exact), the
+research prototype of ``benchmarks/efficient_study.py`` (numpy/scipy modal
+filters, written separately) and the Cramer-Rao bound.
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+import msd_casadi as msd
+from msd_casadi.codegen import generate
+from msd_casadi.errors import InputError
+from msd_casadi.identification._efficient import (
+    EfficientStage,
+    IVFunctions,
+    decimation,
+    iv_functions,
+    squarings,
+)
+from msd_casadi.model import model_from_dict
+
+THETA2 = np.array([1.0, 2.0, 0.8, 0.5, 400.0, 300.0, 200.0])
+
+
+def foh_record(theta, duration, dt, sigma=0.0, seed=0, n=2):
+    """A record of the chain driven by a sampled random force, linear between
+    samples (what the method assumes, and what ``simulate`` integrates)."""
+    rng = np.random.default_rng(7)
+    t = np.arange(int(round(duration / dt)) + 1) * dt
+    # a smooth random force: a sum of sines with random phases, 0.5-15 Hz
+    f = np.linspace(0.5, 15.0, 12)
+    ph = rng.uniform(0, 2 * np.pi, (12, n))
+    u = np.stack([np.sin(2 * np.pi * f[:, None] * tk + ph).sum(axis=0) for tk in t])
+    rec = msd.simulate(msd.chain(n), theta, t, u, x0=np.r_[1e-3 * np.ones(n), np.zeros(n)])
+    y = rec.x + sigma * np.random.default_rng(seed).standard_normal(rec.x.shape)
+    return t, y, u, rec.x
+
+
+def unpack(fn: IVFunctions, P):
+    out, k = {}, 0
+    for name, (r, c) in fn._par_shapes.items():
+        out[name] = P[k : k + r * c].reshape(c, r).T
+        k += r * c
+    return out
+
+
+@pytest.mark.parametrize("h, D", [(1e-4, 10), (1e-3, 1), (5e-3, 4)])
+def test_discretisation_matches_scipy_expm(h, D):
+    """e^(A h) and the first-order-hold input matrices against scipy's expm of
+    the augmented matrix [[A h, B h, 0], [0, 0, I], [0, 0, 0]], at the sample
+    and the block rate; the stiffer cases need squarings."""
+    model = msd.chain(2)
+    fn = iv_functions(model, D)
+    par = unpack(fn, fn.prefilter(THETA2, h, np.zeros(4)))
+    A = model.state_space(THETA2)[0]
+    n = 2
+    Bf = np.vstack([np.zeros((n, n)), np.diag(1 / THETA2[:2])])
+    for step, suffix in ((h, "_h"), (D * h, "")):
+        X = np.zeros((4 * n, 4 * n))
+        X[: 2 * n, : 2 * n] = A * step
+        X[: 2 * n, 2 * n : 3 * n] = Bf * step
+        X[2 * n : 3 * n, 3 * n :] = np.eye(n)
+        E = sl.expm(X)
+        Phi, Gam, Lam = E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n : 3 * n], E[: 2 * n, 3 * n :]
+        # a few ulps of the largest entry: the series is summed to 2e-20 and
+        # each of the (up to 8) doublings adds rounding of order eps
+        assert np.abs(par["Phi" + suffix] - Phi).max() <= 1e-13 * np.abs(Phi).max()
+        assert np.abs(par["L1" + suffix] - Lam).max() <= 1e-13 * np.abs(Lam).max()
+        assert np.abs(par["L0" + suffix] - (Gam - Lam)).max() <= 1e-13 * np.abs(Gam).max()
+
+
+def test_squarings_and_decimation_rules():
+    assert squarings(0.5) == 0 and squarings(0.51) == 1 and squarings(8.0) == 4
+    assert decimation(5000, 1e-4) == 10  # 1 kHz blocks at 10 kHz
+    assert decimation(2000, 1e-4) == 10
+    assert decimation(500, 1e-3) == 1  # 1 kHz: full rate
+    assert decimation(999, 1e-4) == 9  # the largest divisor within 1 ms
+    assert decimation(5000, 1e-4, setting=1) == 1
+    with pytest.raises(InputError, match="does not divide"):
+        decimation(5000, 1e-4, setting=3)
+
+
+@pytest.mark.parametrize("D", [1, 4])
+def test_noise_free_windows_converge_to_the_truth(D):
+    """Noise-free, the force exactly linear between samples: the identity's
+    only error is the interpolation of y between samples (or blocks),
+    filtered by ``P_hat^-1 P - I``, so it vanishes at the truth and is
+    proportional to the prefilter's error.  Each IV step contracts the error
+    a thousandfold or more; from the fourth window on the estimate is the
+    truth to rounding (1e-11 .. 1e-10 measured from the truth itself)."""
+    dt, T = 1e-3, 0.8
+    t, y, u, _ = foh_record(THETA2, 6 * T, dt)
+    est = msd.AlgebraicEstimator(window=T, method="efficient", decimation=D).fit(t, y, u)
+    src = [w.source for w in est.windows_]
+    assert src == ["equation-error"] * 2 + ["efficient"] * 4
+    err = [np.max(np.abs(w.theta / THETA2 - 1)) for w in est.windows_]
+    assert err[2] < 1e-3 * err[1]  # measured 3.4e-4 -> 1.2e-8 (D = 1), 1.9e-7 (D = 4)
+    assert max(err[3:]) < 1e-9  # measured 7e-11 .. 4e-10
+
+
+def test_first_windows_are_the_algebraic_estimates():
+    """Cold start: the first window (and the warm-up) report exactly what
+    method 'equation-error' reports, so the readiness is unchanged."""
+    t, y, u, _ = foh_record(THETA2, 2.5, 1e-3, sigma=1e-5)
+    a = msd.AlgebraicEstimator(window=0.5).fit(t, y, u)
+    b = msd.AlgebraicEstimator(window=0.5, method="efficient").fit(t, y, u)
+    assert a.t_ready_ == b.t_ready_
+    for wa, wb in zip(a.windows_[:2], b.windows_[:2], strict=True):
+        np.testing.assert_array_equal(wa.theta, wb.theta)
+    n_ready = np.argmax(a.history_["status"] == msd.Status.OK.code)
+    np.testing.assert_array_equal(a.history_["status"][:n_ready], b.history_["status"][:n_ready])
+
+
+def test_streaming_equals_batch_bit_for_bit():
+    """update() sample by sample and fit() give the same windows and the same
+    reported estimate at every sample (the same Functions, blocks or not)."""
+    rec = msd.benchmark_record(duration=0.65, dt=1e-4, noise_y=1e-5, noise_seed=3)
+    kw = dict(window=0.2, method="efficient")
+    fit = msd.AlgebraicEstimator(**kw).fit(rec.t, rec.y, rec.u)
+    est = msd.AlgebraicEstimator(dt=rec.dt, **kw)
+    theta = np.array([est.update(y, u).theta for y, u in zip(rec.y, rec.u, strict=True)])
+    np.testing.assert_array_equal(theta[-1], fit.theta_)
+    np.testing.assert_array_equal(theta[::1000], fit.history_["theta"][::1000])
+    assert [w.source for w in fit.windows_][2] == "efficient"
+
+
+def test_matches_the_independent_prototype():
+    """At full rate (D = 1) the package's windows equal the research
+    prototype's ``stream`` (modal filters in numpy/scipy, a separate
+    implementation of the same method) on a noisy benchmark record."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    import efficient_study as es
+
+    T, dt = 0.2, 1e-4
+    rec = msd.benchmark_record(duration=4 * T, dt=dt, noise_y=1e-4, noise_seed=5)
+    est = msd.AlgebraicEstimator(window=T, method="efficient", decimation=1)
+    est.fit(rec.t, rec.y, rec.u)
+    W = int(round(T / dt))
+    wins = [(rec.y[w * W : (w + 1) * W + 1], rec.u[w * W : (w + 1) * W + 1]) for w in range(4)]
+    proto = es.stream([w.theta for w in est.windows_], wins, dt)
+    for w in (2, 3):
+        assert est.windows_[w].source == "efficient"
+        # the two differ by rounding only: the modal filters and the series
+        # with squarings, each about 1e-13 relative per step, over 2000 steps
+        # and a solve of condition 1e5
+        np.testing.assert_allclose(est.windows_[w].theta, proto[w], rtol=1e-7)
+
+
+def test_near_the_cramer_rao_bound():
+    """20 noise seeds, windows 3-5 of a 2-DOF record: the RMS error of every
+    parameter within 1.3 times the CRLB of one window (the issue's target),
+    while the equation-error estimate is further from it."""
+    dt, T, sigma = 1e-3, 0.5, 2e-5
+    t, _, u, x = foh_record(THETA2, 5 * T, dt)
+    model = msd.chain(2)
+    W = int(round(T / dt))
+    Z = msd.OutputErrorModel(model, t, u).states(THETA2, np.r_[1e-3 * np.ones(2), np.zeros(2)])
+    var = [
+        msd.crlb(model, THETA2, t[: W + 1], u[w * W : (w + 1) * W + 1], Z[w * W], noise_y=sigma)[
+            "std"
+        ]
+        ** 2
+        for w in (2, 3, 4)
+    ]
+    bound = np.sqrt(np.mean(var, axis=0))
+    err = {"equation-error": [], "efficient": []}
+    for seed in range(1, 21):
+        y = x + sigma * np.random.default_rng(seed).standard_normal(x.shape)
+        for meth, e in err.items():
+            est = msd.AlgebraicEstimator(window=T, method=meth).fit(t, y, u, verdict=False)
+            e += [w.theta - THETA2 for w in est.windows_[2:5]]
+    ratio = {k: np.sqrt(np.mean(np.square(v), axis=0)) / bound for k, v in err.items()}
+    # 60 estimates: the RMS of one parameter has a relative spread of about
+    # 9 %, so an efficient estimator's worst of 7 parameters lands near 1.15
+    assert ratio["efficient"].max() <= 1.3, ratio["efficient"]
+    assert ratio["efficient"].max() < ratio["equation-error"].max()
+    bias = np.abs(np.mean(err["efficient"], axis=0)) / np.std(err["efficient"], axis=0)
+    assert bias.max() < 0.6  # 60 estimates resolve about 0.4 std (3 sigma of 1/sqrt(60))
+
+
+def test_a_gap_restarts_the_warm_up():
+    """After a dropped sample the carried auxiliary state is forgotten: the
+    window cut short by the gap takes no step (too few samples), the next one
+    is a warm-up (its algebraic estimate), and the steps resume after it."""
+    t, y, u, _ = foh_record(THETA2, 3.0, 1e-3, sigma=1e-5)
+    est = msd.AlgebraicEstimator(window=0.4, dt=1e-3, method="efficient")
+    modes, gap = {}, 3 * 400 + 50
+    for k in range(t.size):
+        if k == gap:
+            est.skip(1)
+            continue
+        est.update(y[k], u[k])
+        modes[k] = est._stream.runner.iv.mode
+    assert modes[2 * 400 + 1] == "step" and modes[gap - 1] == "step"
+    assert modes[gap + 1] == "warmup" and modes[gap + 399] == "warmup"
+    assert modes[gap + 401] == "step"
+    # windows 3, and the three full windows after the warm-up
+    assert est._stream.runner.iv.steps_taken == 4
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(), "give a window"),
+        (dict(window=0.5, forgetting=1.0), "not forgetting"),
+        (dict(window=0.5, decimation=3), "does not divide"),
+    ],
+)
+def test_bad_use_is_refused(kw, match):
+    t, y, u, _ = foh_record(THETA2, 1.2, 1e-4)
+    with pytest.raises(InputError, match=match):
+        msd.AlgebraicEstimator(method="efficient", **kw).fit(t, y, u)
+
+
+def test_models_it_cannot_serve_are_refused(tmp_path):
+    cubic = model_from_dict(
+        {
+            "carriages": 1,
+            "elements": [
+                {"kind": "mass", "name": "m1", "at": 1},
+                {"kind": "spring", "name": "k1", "between": [1, 0]},
+                {"kind": "cubic_spring", "name": "q1", "between": [1, 0]},
+            ],
+            "forces": [1],
+        }
+    )
+    with pytest.raises(InputError, match="linear models"):
+        IVFunctions(cubic)
+    with pytest.raises(InputError, match="positions on every carriage"):
+        IVFunctions(msd.chain(2).with_sensors("y,a"))
+    efficient = msd.EstimatorSettings(method="efficient")
+    with pytest.raises(InputError, match="method 'equation-error'"):
+        msd.predict(msd.Experiment(dof=2, window=0.2, settings=efficient))
+    with pytest.raises(InputError, match="no C yet"):
+        generate(dof=2, out_dir=str(tmp_path / "m"), settings=efficient)
+    assert not (tmp_path / "m").exists()
+
+
+def test_known_parameters_are_served():
+    """A model with a known mass (its term on the right-hand side) is served
+    and exact on a noise-free record; a stage never begun takes no step."""
+    model = model_from_dict(
+        {
+            "carriages": 2,
+            "elements": [
+                {"kind": "mass", "name": "m1", "at": 1, "value": 1.0},
+                {"kind": "mass", "name": "m2", "at": 2},
+                {"kind": "damper", "name": "c1", "between": [1, 0]},
+                {"kind": "damper", "name": "c2", "between": [2, 0]},
+                {"kind": "spring", "name": "k1", "between": [1, 0]},
+                {"kind": "spring", "name": "k2", "between": [1, 2]},
+                {"kind": "spring", "name": "k3", "between": [2, 0]},
+            ],
+            "forces": [1, 2],
+        }
+    )
+    t, y, u, _ = foh_record(THETA2, 4.8, 1e-3)
+    est = msd.AlgebraicEstimator(model=model, window=0.8, method="efficient").fit(t, y, u)
+    assert [w.source for w in est.windows_[2:]] == ["efficient"] * 4
+    err = [np.max(np.abs(w.theta / THETA2[1:] - 1)) for w in est.windows_]
+    assert max(err[4:]) < 1e-8
+    stage = EfficientStage(msd.chain(2), 1e-3)
+    assert stage.close() is None  # nothing begun: no step
