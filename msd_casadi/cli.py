@@ -1011,8 +1011,13 @@ def _print_assessment(extra, est):
             if bars.basis == "window"
             else f"a representative window (the last {bars.samples} samples of the reported one)"
         )
+        how = (
+            "the instrumental-variable covariance of the efficient method over"
+            if bars.source == "efficient"
+            else "the Jacobians of"
+        )
         print(
-            f"std: first order, from the noise the record shows and the Jacobians of "
+            f"std: first order, from the noise the record shows and {how} "
             f"{what}, t = {bars.t_start:.6g}-{bars.t_end:.6g} s ({bars.seconds:.2f} s)"
         )
     if extra["refined"] is not None:

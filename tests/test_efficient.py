@@ -21,6 +21,7 @@ from msd_casadi.identification._efficient import (
     EfficientStage,
     IVFunctions,
     decimation,
+    efficient_covariance,
     iv_functions,
     squarings,
 )
@@ -268,3 +269,40 @@ def test_known_parameters_are_served():
     assert max(err[4:]) < 1e-8
     stage = EfficientStage(msd.chain(2), 1e-3)
     assert stage.close() is None  # nothing begun: no step
+
+
+def test_covariance_at_the_fixed_point_is_the_crlb():
+    """The IV step's own first-order covariance, at the true model, equals the
+    Cramer-Rao bound of the window (theory: the optimal instruments and
+    prefilter make the IV estimator efficient); the CRLB comes from the
+    output-error model's sensitivities, independent of the IV code."""
+    dt, sigma = 1e-3, 2e-5
+    t, _, u, x = foh_record(THETA2, 0.8, dt)
+    x0 = np.r_[1e-3 * np.ones(2), np.zeros(2)]
+    bound = msd.crlb(msd.chain(2), THETA2, t, u, x0, noise_y=sigma)["std"]
+    for D in (1, 4):
+        cov = efficient_covariance(msd.chain(2), dt, D, THETA2, x, u, np.full(2, sigma))
+        ratio = np.sqrt(np.diag(cov)) / bound
+        # blocks of D samples average the noise: the same information at D = 4
+        # to about 1 % (measured 1.000-1.001 on the 6-DOF benchmark at D = 10)
+        np.testing.assert_allclose(ratio, 1.0, atol=0.02 if D > 1 else 0.005)
+
+
+def test_error_bars_of_an_efficient_fit():
+    """identify's error bars of a window estimated by the IV step are that
+    step's covariance, and say so."""
+    from msd_casadi.analysis import error_bars
+
+    t, y, u, _ = foh_record(THETA2, 2.0, 1e-3, sigma=2e-5, seed=4)
+    est = msd.AlgebraicEstimator(window=0.5, method="efficient").fit(t, y, u)
+    bars = error_bars(est, t, y, u)
+    assert bars.source == "efficient" and bars.basis == "window"
+    assert bars.as_dict()["source"] == "efficient"
+    w = est.windows_[-1]
+    a = int(round(w.t_start / est.dt))
+    cov = efficient_covariance(
+        est.model, est.dt, est.decimation_, w.theta, y[a:], u[a:], bars.noise_y
+    )
+    np.testing.assert_allclose(bars.std, np.sqrt(np.diag(cov)), rtol=1e-12)
+    # and the estimate is within 4 std of the truth
+    assert np.all(np.abs(est.theta_ - THETA2) < 4 * bars.std)

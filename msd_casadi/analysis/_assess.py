@@ -37,7 +37,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InputError
-from ..identification import data_noise
+from ..identification import data_noise, efficient_covariance
 from ..model import Model
 from ..plant import foh_discretize, propagate_foh, sensor_signals, simulate_nonlinear
 from ._refine import initial_state
@@ -129,6 +129,10 @@ class ErrorBars:
         Noise std per position (m) and force (N) column used.
     seconds : float
         Wall time of the Jacobians.
+    source : {"equation-error", "efficient"}
+        What the std are of: the Jacobians of the algebraic window estimate,
+        or the covariance of ``method="efficient"``'s instrumental-variable
+        step (position noise only).
     """
 
     std: np.ndarray
@@ -140,6 +144,7 @@ class ErrorBars:
     noise_y: np.ndarray
     noise_u: np.ndarray
     seconds: float = 0.0
+    source: str = "equation-error"
 
     def as_dict(self) -> dict:
         """The error bars as JSON-ready fields.
@@ -148,7 +153,7 @@ class ErrorBars:
         -------
         dict
             ``std``, ``cov`` (lists), ``t_start``, ``t_end``, ``samples``,
-            ``basis`` and ``seconds``.
+            ``basis``, ``seconds`` and ``source``.
         """
         return {
             "std": self.std.tolist(),
@@ -158,6 +163,7 @@ class ErrorBars:
             "samples": self.samples,
             "basis": self.basis,
             "seconds": self.seconds,
+            "source": self.source,
         }
 
 
@@ -431,6 +437,8 @@ def error_bars(est, t, y, u, max_samples: int | None = None, start: int = 0) -> 
         T = (b - a - 1) * est.dt
     sig_y, sig_u = data_noise(y), data_noise(u)
     t0 = time.perf_counter()
+    if w.source == "efficient":  # the IV step's own covariance (position noise)
+        return _efficient_bars(est, w, y, u, (a, b), start, sig_y, sig_u, basis)
     _, Jy, Ju = window_jacobians(est.regressors, y[a:b], u[a:b], est.dt, T)
     p = Jy.shape[0]
     cov = np.zeros((p, p))
@@ -449,6 +457,29 @@ def error_bars(est, t, y, u, max_samples: int | None = None, start: int = 0) -> 
         noise_y=sig_y,
         noise_u=sig_u,
         seconds=time.perf_counter() - t0,
+    )
+
+
+def _efficient_bars(est, w, y, u, span, start, sig_y, sig_u, basis) -> ErrorBars:
+    """Error bars of a window estimated by ``method="efficient"``: the
+    instrumental-variable step's covariance (:func:`efficient_covariance`) over
+    the window, at its estimate."""
+    a, b = span
+    if basis != "window":
+        a = max(0, b - w.steps - 1)  # the whole window when it is in the samples given
+    t0 = time.perf_counter()
+    cov = efficient_covariance(est.model, est.dt, est.decimation_, w.theta, y[a:b], u[a:b], sig_y)
+    return ErrorBars(
+        std=np.sqrt(np.clip(np.diag(cov), 0, None)),
+        cov=cov,
+        t_start=float((start + a) * est.dt),
+        t_end=float((start + b - 1) * est.dt),
+        samples=b - a,
+        basis="window",
+        noise_y=sig_y,
+        noise_u=sig_u,
+        seconds=time.perf_counter() - t0,
+        source="efficient",
     )
 
 

@@ -11,6 +11,7 @@ whether the estimate can be used: ``ok``, ``not_ready``, ``implausible`` or
 ``mismatch``, with reasons and reason codes.
 """
 
+from ._efficient import efficient_covariance
 from ._estimator import AlgebraicEstimator, StepResult
 from ._layouts import ChainLayout
 from ._modulation import MODULATIONS, Modulation, resolve_modulation
@@ -30,15 +31,24 @@ from ._runner import (
     outside_bounds,
     parameter_bounds,
 )
-from ._settings import PRESETS, EstimatorSettings, add_arguments, from_arguments, settings_from
+from ._settings import (
+    METHODS,
+    PRESETS,
+    EstimatorSettings,
+    add_arguments,
+    from_arguments,
+    settings_from,
+)
 from ._verdict import RESIDUAL_RATIO_LIMIT, Verdict, data_noise
 
 __all__ = [
     "AlgebraicEstimator",
     "StepResult",
+    "efficient_covariance",
     "WindowResult",
     "EstimatorSettings",
     "PRESETS",
+    "METHODS",
     "settings_from",
     "add_arguments",
     "from_arguments",

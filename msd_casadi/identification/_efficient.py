@@ -69,7 +69,14 @@ from ..errors import InputError
 from ..model import Model
 from ._batch import live_block_function
 
-__all__ = ["IVFunctions", "EfficientStage", "iv_functions", "squarings", "decimation"]
+__all__ = [
+    "IVFunctions",
+    "EfficientStage",
+    "iv_functions",
+    "squarings",
+    "decimation",
+    "efficient_covariance",
+]
 
 #: Smallest conditioning figure (smallest over largest |R_ii| of the QR of
 #: the equilibrated IV matrix) for which a step is taken.
@@ -166,7 +173,7 @@ class IVFunctions:
         A nonlinear model, or one with carriages not measured by position.
     """
 
-    def __init__(self, model: Model, D: int = 1):
+    def __init__(self, model: Model, D: int = 1, cov: bool = False):
         if not model.is_linear:
             raise InputError(
                 "method='efficient' supports linear models; this one has nonlinear elements "
@@ -177,7 +184,7 @@ class IVFunctions:
                 "method='efficient' needs positions on every carriage (use "
                 "method='equation-error' for velocities or accelerations)"
             )
-        self.model, self.D = model, int(D)
+        self.model, self.D, self.cov = model, int(D), bool(cov)
         n, p, m = model.n, model.n_params, model.n_inputs
         d, known = _constant_jacobians(model)
         self.groups: list[np.ndarray] = []
@@ -196,6 +203,7 @@ class IVFunctions:
             g=self.q,
             H=4 * n * n,
             h=2 * n,
+            **({"V": self.q * self.q} if cov else {}),
         )
         self.fine_layout, self.n_fine = _layout(xu=2 * n, up=m, sy=n, sxu=n)
         self._par_shapes = dict(
@@ -210,6 +218,7 @@ class IVFunctions:
             Minv=(n, n),
             zbar=(2 * n, 1),
             E=(2 * n, 2 * n),
+            **({"Psinv": (2 * n, 2 * n), "wts": (n, 1)} if cov else {}),
         )
         self.n_par = sum(r * c for r, c in self._par_shapes.values())
         self._prefilters: dict = {}
@@ -232,7 +241,7 @@ class IVFunctions:
             k += r * c
         return out
 
-    def prefilter(self, theta, h: float, zc) -> np.ndarray:
+    def prefilter(self, theta, h: float, zc, wts=None) -> np.ndarray:
         """The packed prefilter of the model ``theta`` at sample time ``h``.
 
         Parameters
@@ -243,6 +252,9 @@ class IVFunctions:
             Sample time, s.
         zc : array_like (2n,)
             The auxiliary model's state at the window's first sample.
+        wts : array_like (n,), optional
+            With ``cov``: the variance of each channel's equation error at a
+            block (``sigma_i^2 / D`` for white position noise).
 
         Returns
         -------
@@ -272,7 +284,8 @@ class IVFunctions:
         fn = self._prefilters.get(key)
         if fn is None:
             fn = self._prefilters[key] = self._prefilter_function(*key)
-        return np.array(fn(theta, h, zc)).ravel()
+        args = (theta, h, zc) + ((np.zeros(self.n) if wts is None else wts,) if self.cov else ())
+        return np.array(fn(*args)).ravel()
 
     def _prefilter_function(self, s_h: int, s_H: int) -> ca.Function:
         model, n, D = self.model, self.n, self.D
@@ -309,10 +322,14 @@ class IVFunctions:
             zbar=ca.mtimes(Psi, zc),
             E=E,
         )
+        ins, names = [th, h, zc], ["theta", "h", "zc"]
+        if self.cov:
+            wts = ca.SX.sym("wts", n)
+            parts["Psinv"] = ca.solve(Psi, ca.SX.eye(2 * n)) if D > 1 else ca.SX.eye(2 * n)
+            parts["wts"] = wts
+            ins, names = [*ins, wts], [*names, "wts"]
         P = ca.vertcat(*[ca.vec(parts[k]) for k in self._par_shapes])
-        return ca.Function(
-            f"msd_iv_prefilter_{s_h}_{s_H}", [th, h, zc], [P], ["theta", "h", "zc"], ["P"]
-        )
+        return ca.Function(f"msd_iv_prefilter_{s_h}_{s_H}", ins, [P], names, ["P"])
 
     # -- the regressor at a block ------------------------------------------------
     def _columns(self, xy, xx, fy, fx, pr):
@@ -350,6 +367,8 @@ class IVFunctions:
         parts["F"] = ca.reshape(S[lay["F"]], 2 * n, 2 * n)
         parts["G"] = ca.reshape(S[lay["G"]], self.q, self.q)
         parts["H"] = ca.reshape(S[lay["H"]], 2 * n, 2 * n)
+        if self.cov:
+            parts["V"] = ca.reshape(S[lay["V"]], self.q, self.q)
         parts["xy"] = [xy[:, g] for g in range(len(self.groups))]
         xx_of = {g: xx[:, i] for i, g in enumerate(self._instr)}
         parts["xx"] = [xx_of.get(g, ca.SX.zeros(2 * n)) for g in range(len(self.groups))]
@@ -363,6 +382,8 @@ class IVFunctions:
             G=ca.vec(s["G"]),
             H=ca.vec(s["H"]),
         )
+        if self.cov:
+            vals["V"] = ca.vec(s["V"])
         return ca.vertcat(*[vals.get(k, s.get(k)) for k in self.layout])
 
     def _accumulate(self, s, y, xu, xh, pr):
@@ -376,6 +397,8 @@ class IVFunctions:
         s["g"] = s["g"] + ca.mtimes(Zf.T, xu - known)
         s["H"] = s["H"] + ca.mtimes(Fp.T, Fp)
         s["h"] = s["h"] + ca.mtimes(Fp.T, y - xu)
+        if self.cov:  # sum Zf^T diag(wts) Zf: the equation error's covariance, projected
+            s["V"] = s["V"] + ca.mtimes((Zf * ca.repmat(pr["wts"], 1, self.q)).T, Zf)
 
     def _block_step(self, S, Sf, pr, first: bool):
         """The block's averages into the banks and the normal equations; the
@@ -467,13 +490,11 @@ class IVFunctions:
         w, rc = _qr_solve(s["G"], s["g"])
         z, rch = _qr_solve(s["H"], s["h"])  # Psi times the window's initial state
         z_next = ca.mtimes(s["F"], ca.mtimes(pr["E"], z)) + Sf[self.fine_layout["xu"]]
-        return ca.Function(
-            "msd_iv_solve",
-            [S, Sf, P],
-            [w[: self.p], z_next, rc, rch],
-            ["S", "Sf", "P"],
-            ["theta", "z_next", "rcond", "rcond_h"],
-        )
+        outs, names = [w[: self.p], z_next, rc, rch], ["theta", "z_next", "rcond", "rcond_h"]
+        if self.cov:  # the initial state, and the matrices of the covariance
+            outs += [ca.mtimes(pr["Psinv"], z), s["G"], s["V"]]
+            names += ["z0", "G", "V"]
+        return ca.Function("msd_iv_solve", [S, Sf, P], outs, ["S", "Sf", "P"], names)
 
 
 def _layout(**sizes):
@@ -529,7 +550,7 @@ def _qr_solve(G, g):
     return ca.vertcat(*x) / d, rc
 
 
-def iv_functions(model: Model, D: int = 1) -> IVFunctions:
+def iv_functions(model: Model, D: int = 1, cov: bool = False) -> IVFunctions:
     """The :class:`IVFunctions` of a model, built once per model key and ``D``.
 
     Parameters
@@ -538,16 +559,19 @@ def iv_functions(model: Model, D: int = 1) -> IVFunctions:
         A linear model with positions on every carriage.
     D : int, default 1
         Samples per block.
+    cov : bool, default False
+        The variant that also accumulates the covariance's matrices
+        (:func:`efficient_covariance`).
 
     Returns
     -------
     IVFunctions
         Shared by every estimator of the same model and decimation.
     """
-    key = (model.key(), int(D))
+    key = (model.key(), int(D), bool(cov))
     fn = _CACHE.get(key)
     if fn is None:
-        fn = _CACHE[key] = IVFunctions(model, D)
+        fn = _CACHE[key] = IVFunctions(model, D, cov)
     return fn
 
 
@@ -605,6 +629,9 @@ class EfficientStage:
     W : int, optional
         Steps per window: a window cut to fewer than ``W / 2`` steps (by a
         gap, a restart or the record's end) takes no step.
+    wts : array_like (n,), optional
+        The covariance variant (:func:`efficient_covariance`) with these
+        block variances.
 
     Attributes
     ----------
@@ -615,8 +642,9 @@ class EfficientStage:
         Windows whose estimate is an IV step.
     """
 
-    def __init__(self, model: Model, dt: float, D: int = 1, jit: bool = False, W=None):
-        self.fn = iv_functions(model, D)
+    def __init__(self, model: Model, dt: float, D: int = 1, jit: bool = False, W=None, wts=None):
+        self.fn = iv_functions(model, D, cov=wts is not None)
+        self.wts = wts
         self.model, self.dt, self.D = model, float(dt), int(D)
         self.jit = jit
         self.mode: str | None = None
@@ -642,7 +670,7 @@ class EfficientStage:
             return
         zc = np.zeros(2 * self.model.n) if self.zc is None else self.zc
         try:
-            self.P = self.fn.prefilter(theta, self.dt, zc)
+            self.P = self.fn.prefilter(theta, self.dt, zc, self.wts)
         except InputError:
             self.zc = None
             return
@@ -719,6 +747,64 @@ class EfficientStage:
             return None
         self.steps_taken += 1
         return theta
+
+
+def efficient_covariance(model: Model, dt: float, D: int, theta, y, u, sigma_y) -> np.ndarray:
+    """First-order covariance of one window's IV step of ``method="efficient"``.
+
+    The step's estimate is ``[theta; c] = G^-1 g``; with white position noise
+    the equation error at a block is, at the fixed point, the block average
+    of that noise (variance ``sigma_i^2 / D`` on channel i, independent
+    between blocks), so ``cov = G^-1 (sum_k Zf_k^T Sigma Zf_k) G^-T``, the
+    instrumental-variable estimator's own covariance.  The window is run
+    twice through the same Functions as the estimator (a warm-up that fits
+    the auxiliary model's initial state, then the step), with ``theta`` as
+    the prefilter, i.e. at the fixed point.  Force noise is not included
+    (it reaches the equation error through the model's low-pass).
+
+    Parameters
+    ----------
+    model : Model
+        A linear model with positions on every carriage.
+    dt : float
+        Sample time, s.
+    D : int
+        Samples per block.
+    theta : array_like (p,)
+        The window's estimate.
+    y, u : numpy.ndarray
+        The window's samples, (N, n) and (N, m).
+    sigma_y : array_like (n,)
+        Std of the position noise per channel, m.
+
+    Returns
+    -------
+    numpy.ndarray (p, p)
+        The covariance of the parameters.
+
+    Raises
+    ------
+    InputError
+        The window is too short for a block, or the model too fast for it.
+    """
+    wts = np.asarray(sigma_y, dtype=float) ** 2 / D
+    st = EfficientStage(model, dt, D, wts=wts)
+    z0 = None
+    for _ in range(2):  # the warm-up, then the step from its initial state
+        st.zc = z0
+        st.begin(y[0], u[0], theta, continuous=z0 is not None)
+        if st.mode is None:
+            raise InputError("the prefilter model is not usable: no covariance")
+        st.feed(y[1:], u[1:])
+        if st.S is None:
+            raise InputError(f"the window is shorter than one block of {D} samples")
+        out = [np.array(v) for v in st.fn.solve(st.S, st.Sf, st.P)]
+        z0 = out[4].ravel()
+    G, V = out[5], out[6]
+    Gi = np.linalg.solve(G, np.eye(G.shape[0]))
+    cov = Gi @ V @ Gi.T
+    p = model.n_params
+    return 0.5 * (cov[:p, :p] + cov[:p, :p].T)
 
 
 class _StreamCalls:

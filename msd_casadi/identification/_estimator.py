@@ -170,6 +170,8 @@ class AlgebraicEstimator:
     windows_ : list of WindowResult
         Every window of the record in time order (the last one may be
         incomplete).
+    decimation_ : int
+        With ``method="efficient"``: the samples per block of its IV step.
     history_ : dict of arrays
         ``t`` (N,), ``status`` (N,: the C status codes, ``Status.OK.code``
         ...), ``rcond`` (N,), ``residual`` (N,: relative fit residual
@@ -275,7 +277,7 @@ class AlgebraicEstimator:
                 )
             jit = self.backend == "jit" or (self.backend == "auto" and samples > JIT_MIN_SAMPLES)
             W = self._window_steps(dt)
-            D = decimation(W, dt, self.settings.decimation)
+            D = self.decimation_ = decimation(W, dt, self.settings.decimation)
             jit = jit and c_compiler() is not None
             iv = EfficientStage(self.model, dt, D, jit=jit, W=W)
         return WindowRunner(
