@@ -133,25 +133,32 @@ def test_streaming_equals_batch_bit_for_bit():
 
 
 def test_matches_the_independent_prototype():
-    """At full rate (D = 1) the package's windows equal the research
-    prototype's ``stream`` (modal filters in numpy/scipy, a separate
-    implementation of the same method) on a noisy benchmark record."""
+    """At full rate (D = 1) one window's IV step equals the research
+    prototype's (``benchmarks/efficient_study.py``: modal filters in
+    numpy/scipy, a separate implementation of the same method), window after
+    window with the same prefilters and the carried auxiliary state, on a
+    noisy benchmark record."""
     sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
     import efficient_study as es
 
     T, dt = 0.2, 1e-4
     rec = msd.benchmark_record(duration=4 * T, dt=dt, noise_y=1e-4, noise_seed=5)
-    est = msd.AlgebraicEstimator(window=T, method="efficient", decimation=1)
-    est.fit(rec.t, rec.y, rec.u)
+    alg = msd.AlgebraicEstimator(window=T).fit(rec.t, rec.y, rec.u)
     W = int(round(T / dt))
     wins = [(rec.y[w * W : (w + 1) * W + 1], rec.u[w * W : (w + 1) * W + 1]) for w in range(4)]
-    proto = es.stream([w.theta for w in est.windows_], wins, dt)
-    for w in (2, 3):
-        assert est.windows_[w].source == "efficient"
-        # the two differ by rounding only: the modal filters and the series
-        # with squarings, each about 1e-13 relative per step, over 2000 steps
-        # and a solve of condition 1e5
-        np.testing.assert_allclose(est.windows_[w].theta, proto[w], rtol=1e-7)
+    proto = es.stream([w.theta for w in alg.windows_], wins, dt)
+    stage = EfficientStage(msd.chain(6), dt, D=1, W=W)
+    for w in range(1, 4):
+        y, u = wins[w]
+        stage.begin(y[0], u[0], proto[w - 1], continuous=True)
+        stage.feed(y[1:], u[1:])
+        stage.close()
+        if w >= 2:
+            # the two differ by rounding only: the modal filters and the series
+            # with squarings, each about 1e-13 relative per step, over 2000 steps
+            # and a solve of condition 1e5
+            np.testing.assert_allclose(stage.theta_iv, proto[w], rtol=1e-7)
+    assert stage.steps_taken == 2
 
 
 def test_near_the_cramer_rao_bound():
@@ -306,3 +313,30 @@ def test_error_bars_of_an_efficient_fit():
     np.testing.assert_allclose(bars.std, np.sqrt(np.diag(cov)), rtol=1e-12)
     # and the estimate is within 4 std of the truth
     assert np.all(np.abs(est.theta_ - THETA2) < 4 * bars.std)
+
+
+def test_the_safeguard_takes_the_minimum_along_the_step(monkeypatch):
+    """The prefiltered output error J is quadratic along the step from the
+    prefilter model theta_hat to the IV solution; when the full step raises J
+    beyond the noise's share the step is cut at J's minimum along it.  With
+    the tolerance forced negative every step is cut there: check the point
+    and that J there is below both ends."""
+    from msd_casadi.identification import _efficient
+
+    monkeypatch.setattr(_efficient, "SAFEGUARD_TOL", -1e12)
+    t, y, u, _ = foh_record(THETA2, 1.6, 1e-3, sigma=2e-5, seed=2)
+    stage = EfficientStage(msd.chain(2), 1e-3, D=1, W=800)
+    start = THETA2.copy()  # from the truth the minimum lies inside the step (alpha 0.87)
+    for a, b in ((0, 800), (800, 1600)):
+        stage.begin(y[a], u[a], start, continuous=True)
+        stage.feed(y[a + 1 : b + 1], u[a + 1 : b + 1])
+        theta = stage.close()
+    f = stage.last
+    alpha = np.clip(-f["slope"] / f["curv"], 0, 1)
+    assert stage.shortened == 1 and stage.alpha == alpha and 0 < alpha < 1
+    np.testing.assert_allclose(theta, start + alpha * (stage.theta_iv - start), rtol=1e-14)
+
+    def dJ(s):  # J(s) - J(0) along the step
+        return s * s * f["curv"] + 2 * s * f["slope"]
+
+    assert dJ(alpha) <= min(dJ(0.0), dJ(1.0))

@@ -82,6 +82,10 @@ __all__ = [
 #: the equilibrated IV matrix) for which a step is taken.
 IV_MIN_RCOND = 1e-10
 
+#: A step may raise the prefiltered output error by this many times p times
+#: its variance per block before the safeguard shortens it.
+SAFEGUARD_TOL = 3.0
+
 #: Largest ``||A H||_1`` of the prefilter model the discretisation serves
 #: (the scaling and squaring covers any; this bounds 2^s, and a model this
 #: fast for the block rate is not one the blocks can follow).
@@ -203,6 +207,9 @@ class IVFunctions:
             g=self.q,
             H=4 * n * n,
             h=2 * n,
+            RR=self.q * self.q,
+            Rr=self.q,
+            rr=1,
             **({"V": self.q * self.q} if cov else {}),
         )
         self.fine_layout, self.n_fine = _layout(xu=2 * n, up=m, sy=n, sxu=n)
@@ -363,7 +370,8 @@ class IVFunctions:
         n, lay = self.n, self.layout
         xy = ca.reshape(S[lay["xy"]], 2 * n, len(self.groups))
         xx = ca.reshape(S[lay["xx"]], 2 * n, len(self._instr))
-        parts = {k: S[lay[k]] for k in ("yp", "xp", "g", "h")}
+        parts = {k: S[lay[k]] for k in ("yp", "xp", "g", "h", "Rr", "rr")}
+        parts["RR"] = ca.reshape(S[lay["RR"]], self.q, self.q)
         parts["F"] = ca.reshape(S[lay["F"]], 2 * n, 2 * n)
         parts["G"] = ca.reshape(S[lay["G"]], self.q, self.q)
         parts["H"] = ca.reshape(S[lay["H"]], 2 * n, 2 * n)
@@ -381,6 +389,7 @@ class IVFunctions:
             F=ca.vec(s["F"]),
             G=ca.vec(s["G"]),
             H=ca.vec(s["H"]),
+            RR=ca.vec(s["RR"]),
         )
         if self.cov:
             vals["V"] = ca.vec(s["V"])
@@ -393,8 +402,13 @@ class IVFunctions:
         R, Z, known = self._columns(s["xy"], s["xx"], fy, fx, pr)
         Fp = s["F"][:n, :]
         Rf, Zf = ca.horzcat(R, -Fp), ca.horzcat(Z, Fp)
+        r = xu - known
         s["G"] = s["G"] + ca.mtimes(Zf.T, Rf)
-        s["g"] = s["g"] + ca.mtimes(Zf.T, xu - known)
+        s["g"] = s["g"] + ca.mtimes(Zf.T, r)
+        # the prefiltered equation error's normal equations, for the step's safeguard
+        s["RR"] = s["RR"] + ca.mtimes(Rf.T, Rf)
+        s["Rr"] = s["Rr"] + ca.mtimes(Rf.T, r)
+        s["rr"] = s["rr"] + ca.dot(r, r)
         s["H"] = s["H"] + ca.mtimes(Fp.T, Fp)
         s["h"] = s["h"] + ca.mtimes(Fp.T, y - xu)
         if self.cov:  # sum Zf^T diag(wts) Zf: the equation error's covariance, projected
@@ -483,18 +497,34 @@ class IVFunctions:
         self.solve = self._solve_function()
 
     def _solve_function(self) -> ca.Function:
+        p = self.p
         S, Sf = ca.SX.sym("S", self.n_state), ca.SX.sym("Sf", self.n_fine)
-        P = ca.SX.sym("P", self.n_par)
+        P, th0 = ca.SX.sym("P", self.n_par), ca.SX.sym("theta_hat", p)
         pr = self._unpack_par(P)
         s = self._split(S)
         w, rc = _qr_solve(s["G"], s["g"])
         z, rch = _qr_solve(s["H"], s["h"])  # Psi times the window's initial state
         z_next = ca.mtimes(s["F"], ca.mtimes(pr["E"], z)) + Sf[self.fine_layout["xu"]]
-        outs, names = [w[: self.p], z_next, rc, rch], ["theta", "z_next", "rcond", "rcond_h"]
+        # J(theta) = min_c |R [theta; c] - r|^2 = theta' Q theta - 2 theta' b + J_c: the
+        # prefiltered equation error, which at the prefilter model theta_hat is its output
+        # error over the window (sum theta_hat_j phi_j(y) = y)
+        RR, Rr = s["RR"], s["Rr"]
+        X = ca.solve(RR[p:, p:], ca.horzcat(RR[p:, :p], Rr[p:]))
+        Q = RR[:p, :p] - ca.mtimes(RR[:p, p:], X[:, :p])
+        b = Rr[:p] - ca.mtimes(RR[:p, p:], X[:, p])
+        Jc = s["rr"] - ca.dot(Rr[p:], X[:, p])
+        d = w[:p] - th0
+        J0 = ca.dot(th0, ca.mtimes(Q, th0)) - 2 * ca.dot(th0, b) + Jc
+        curv = ca.dot(d, ca.mtimes(Q, d))
+        slope = ca.dot(d, ca.mtimes(Q, th0) - b)
+        outs = [w[:p], z_next, rc, rch, J0, curv, slope]
+        names = ["theta", "z_next", "rcond", "rcond_h", "J_hat", "curv", "slope"]
         if self.cov:  # the initial state, and the matrices of the covariance
             outs += [ca.mtimes(pr["Psinv"], z), s["G"], s["V"]]
             names += ["z0", "G", "V"]
-        return ca.Function("msd_iv_solve", [S, Sf, P], outs, ["S", "Sf", "P"], names)
+        return ca.Function(
+            "msd_iv_solve", [S, Sf, P, th0], outs, ["S", "Sf", "P", "theta_hat"], names
+        )
 
 
 def _layout(**sizes):
@@ -654,6 +684,10 @@ class EfficientStage:
         self.blocks = 0  # complete blocks in the window
         self.min_blocks = 1 if W is None else max(1, (W // 2) // self.D)
         self.steps_taken = 0
+        self.shortened = 0  # steps the safeguard shortened
+        self.alpha = 1.0
+        self.theta_hat = self.theta_iv = None
+        self.last: dict = {}  # the last step's safeguard figures
         self._macro = None
         self._calls = None
 
@@ -668,6 +702,7 @@ class EfficientStage:
         if theta is None:
             self.zc = None
             return
+        self.theta_hat = theta
         zc = np.zeros(2 * self.model.n) if self.zc is None else self.zc
         try:
             self.P = self.fn.prefilter(theta, self.dt, zc, self.wts)
@@ -734,9 +769,8 @@ class EfficientStage:
         if self.mode is None or self.S is None:
             self.mode, self.zc = None, None
             return None
-        theta, z_next, rc, rch = (
-            np.array(v).ravel() for v in self.fn.solve(self.S, self.Sf, self.P)
-        )
+        out = [np.array(v).ravel() for v in self.fn.solve(self.S, self.Sf, self.P, self.theta_hat)]
+        theta, z_next, rc, rch, J0, curv, slope = out[:7]
         ok_z = rch[0] > IV_MIN_RCOND and np.isfinite(z_next).all()
         ok_z = ok_z and self.count == (1 if self.D > 1 else 0)
         self.zc = z_next if ok_z else None
@@ -746,7 +780,17 @@ class EfficientStage:
         if not (rc[0] > IV_MIN_RCOND and np.isfinite(theta).all()):
             return None
         self.steps_taken += 1
-        return theta
+        self.theta_iv = theta  # the step before the safeguard
+        # the safeguard: the step must not raise the prefiltered output error beyond
+        # what noise explains (about p times its variance per block); else the
+        # step is shortened to the minimum of that error along it
+        tol = SAFEGUARD_TOL * self.fn.p * J0[0] / max(self.blocks * self.fn.n, 1)
+        self.last = dict(J_hat=J0[0], curv=curv[0], slope=slope[0], tol=tol)
+        self.alpha = 1.0
+        if curv[0] + 2 * slope[0] > tol and curv[0] > 0:
+            self.alpha = float(np.clip(-slope[0] / curv[0], 0.0, 1.0))
+            self.shortened += 1
+        return self.theta_hat + self.alpha * (theta - self.theta_hat)
 
 
 def efficient_covariance(model: Model, dt: float, D: int, theta, y, u, sigma_y) -> np.ndarray:
@@ -798,9 +842,9 @@ def efficient_covariance(model: Model, dt: float, D: int, theta, y, u, sigma_y) 
         st.feed(y[1:], u[1:])
         if st.S is None:
             raise InputError(f"the window is shorter than one block of {D} samples")
-        out = [np.array(v) for v in st.fn.solve(st.S, st.Sf, st.P)]
-        z0 = out[4].ravel()
-    G, V = out[5], out[6]
+        out = [np.array(v) for v in st.fn.solve(st.S, st.Sf, st.P, st.theta_hat)]
+        z0 = out[7].ravel()
+    G, V = out[8], out[9]
     Gi = np.linalg.solve(G, np.eye(G.shape[0]))
     cov = Gi @ V @ Gi.T
     p = model.n_params

@@ -172,6 +172,10 @@ class AlgebraicEstimator:
         incomplete).
     decimation_ : int
         With ``method="efficient"``: the samples per block of its IV step.
+    efficient_ : dict or None
+        With ``method="efficient"``: ``decimation``, ``steps`` (windows whose
+        estimate is an IV step) and ``shortened`` (steps the safeguard
+        shortened); None otherwise.
     history_ : dict of arrays
         ``t`` (N,), ``status`` (N,: the C status codes, ``Status.OK.code``
         ...), ``rcond`` (N,), ``residual`` (N,: relative fit residual
@@ -480,6 +484,7 @@ class AlgebraicEstimator:
         run = _Run(runner, hist, reg)
         run.feed(t - t[0], y, u)
         self.windows_ = run.finish()
+        self.efficient_ = _efficient_summary(run.runner.iv)
         self._fitted(hist, _RecordStats.of(t - t[0], y, u) if verdict else None)
         return self
 
@@ -578,6 +583,7 @@ class AlgebraicEstimator:
         if k < 8:
             raise InputError(f"too few samples: {k} (at least 8 are needed)")
         self.windows_ = run.finish()
+        self.efficient_ = _efficient_summary(run.runner.iv)
         self._fitted(run.hist, stats)
         return self
 
@@ -704,8 +710,8 @@ class AlgebraicEstimator:
             ``condition`` (``1 / rcond``, None unless rcond > 0), ``rcond``
             and ``residual`` at the last sample, and ``windows``: one
             dictionary per :class:`WindowResult` (its fields, NaN as None;
-            ``source`` says which method gave the window's estimate), and
-            ``method``.
+            ``source`` says which method gave the window's estimate),
+            ``method`` and ``efficient`` (:attr:`efficient_`).
 
         Raises
         ------
@@ -724,6 +730,7 @@ class AlgebraicEstimator:
             "parameters": params,
             "names": list(self.model.names),
             "method": self.settings.method,
+            "efficient": getattr(self, "efficient_", None),
             "status": self.status_.value,
             "reasons": verdict["reasons"],
             "reason_codes": verdict["reason_codes"],
@@ -747,6 +754,13 @@ class AlgebraicEstimator:
                 for w in self.windows_
             ],
         }
+
+
+def _efficient_summary(stage) -> dict | None:
+    """What the efficient method's stage did over a fit (None: not used)."""
+    if stage is None:
+        return None
+    return {"decimation": stage.D, "steps": stage.steps_taken, "shortened": stage.shortened}
 
 
 def _check_every(record_every):
