@@ -1449,6 +1449,22 @@ def _crlb_std(model, theta, t, u, x0, noise_y, noise_u):
     return np.asarray(res["std"], dtype=float).reshape(-1)
 
 
+def _predicted_window(exp, truth, x0):
+    """The window the prediction is of, for its CRLB: ``(t, u, x0)`` of the
+    first window, or with method "efficient" of the third (its first IV step;
+    the true state at its start propagated from ``x0``)."""
+    t, _, u = exp.clean_record()
+    W = exp.window_steps()
+    if t.size <= W + 1:
+        return t, u, x0
+    a = t.size - 1 - W
+    if truth is not None and x0 is not None:
+        from .analysis import OutputErrorModel
+
+        x0 = OutputErrorModel(exp.get_model(), t, u).states(truth, x0)[a]
+    return t[a:] - t[a], u[a:], x0
+
+
 def cmd_sensitivity(args) -> int:
     from .analysis import monte_carlo, predict
     from .io import check_outputs, write_json
@@ -1480,13 +1496,13 @@ def cmd_sensitivity(args) -> int:
             scheduler=args.scheduler,
             progress=True,
         )
-    t_c, _, u_c = exp.clean_record()
     if x0 is None and args.data is None:
         from .plant import benchmark_record
 
         x0 = benchmark_record(
             duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=exp.dof, theta=truth
         ).x0
+    t_c, u_c, x0 = _predicted_window(exp, truth, x0)
     crlb = _crlb_std(exp.get_model(), truth, t_c, u_c, x0, exp.noise_y, exp.noise_u)
     ref = np.abs(pred.reference)
     _print_sensitivity(exp, pred, mc, crlb, ref, t_pred)

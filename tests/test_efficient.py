@@ -244,8 +244,8 @@ def test_models_it_cannot_serve_are_refused(tmp_path):
     with pytest.raises(InputError, match="positions on every carriage"):
         IVFunctions(msd.chain(2).with_sensors("y,a"))
     efficient = msd.EstimatorSettings(method="efficient")
-    with pytest.raises(InputError, match="method 'equation-error'"):
-        msd.predict(msd.Experiment(dof=2, window=0.2, settings=efficient))
+    with pytest.raises(InputError, match="use monte_carlo"):
+        msd.analysis.unmodelled_spring(msd.Experiment(dof=2, window=0.2, settings=efficient), [1.0])
     with pytest.raises(InputError, match="no C yet"):
         generate(dof=2, out_dir=str(tmp_path / "m"), settings=efficient)
     assert not (tmp_path / "m").exists()
@@ -340,3 +340,29 @@ def test_the_safeguard_takes_the_minimum_along_the_step(monkeypatch):
         return s * s * f["curv"] + 2 * s * f["slope"]
 
     assert dJ(alpha) <= min(dJ(0.0), dJ(1.0))
+
+
+def test_predict_and_monte_carlo_of_the_efficient_method():
+    """predict() for method 'efficient' is the third window's IV covariance at
+    the true model (the CRLB of that window, from the output-error model) and
+    the Monte Carlo (3 windows, the third's estimate) agrees with it."""
+    st = msd.EstimatorSettings(method="efficient")
+    exp = msd.Experiment(dof=2, window=0.2, noise_y=1e-5, settings=st).check()
+    pred = msd.predict(exp)
+    t, _, u = exp.clean_record()
+    W = exp.window_steps()
+    assert t.size == 3 * W + 1
+    truth = exp.true_theta()
+    x0 = msd.benchmark_record(duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=2, theta=truth).x0
+    Z = msd.OutputErrorModel(exp.get_model(), t, u).states(truth, x0)
+    bound = msd.crlb(exp.get_model(), truth, t[: W + 1], u[2 * W :], Z[2 * W], noise_y=1e-5)
+    np.testing.assert_allclose(pred.std, bound["std"], rtol=0.02)
+    assert np.abs(pred.rel_bias).max() < 1e-4  # the noise-free third window
+    mc = msd.monte_carlo(exp, runs=40, seed=3, n_workers=1, progress=False)
+    # 40 runs: the std of one parameter is known to about 11 %, and the method
+    # sits at 1.0-1.3 times the bound; measured 0.88-1.06 (20 runs, the CLI)
+    assert np.all((mc.std / pred.std > 0.6) & (mc.std / pred.std < 1.6))
+    with pytest.raises(InputError, match="white position noise"):
+        msd.predict(exp.replace(noise_u=1e-3))
+    with pytest.raises(InputError, match="monte_carlo"):
+        msd.analysis.anti_alias_table(exp, [1000.0])

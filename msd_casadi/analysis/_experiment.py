@@ -172,20 +172,23 @@ class Experiment:
         """
         return int(round(self.window / self.dt))
 
-    def clean_record(self, theta=None):
-        """Noise-free record of the first window.
+    def clean_record(self, theta=None, windows: int | None = None):
+        """Noise-free record of the first window (or windows).
 
         Parameters
         ----------
         theta : array_like (p,), optional
             True parameters to simulate with instead of :meth:`true_theta`
             (benchmark only).
+        windows : int, optional
+            Windows of record: default 1, and 3 with ``method="efficient"``
+            (whose estimate is then the third window's: its first IV step).
 
         Returns
         -------
         tuple of numpy.ndarray
-            ``(t, y, u)`` over ``N = W + 1`` samples (``W`` the window's
-            steps), ``t`` from 0.
+            ``(t, y, u)`` over ``N = windows W + 1`` samples (``W`` the
+            window's steps), ``t`` from 0.
 
         Raises
         ------
@@ -193,20 +196,24 @@ class Experiment:
             A given record shorter than the window, or a window of fewer
             than 8 samples.
         """
+        if windows is None:
+            windows = 3 if self.settings.method == "efficient" else 1
         if self.record is not None:
             t, y, u, dt = check_record(*self.record)
             W = int(round(self.window / dt))
-            if W + 1 > t.size:
+            if windows * W + 1 > t.size:
                 raise InputError(
-                    f"window {self.window} s is longer than the record ({t[-1] - t[0]:.6g} s)"
+                    f"{windows} window(s) of {self.window} s are longer than the record "
+                    f"({t[-1] - t[0]:.6g} s)"
                 )
             if W < 8:
                 raise InputError(f"window {self.window} s is only {W} samples of {dt} s")
-            return t[: W + 1] - t[0], y[: W + 1], u[: W + 1]
+            N = windows * W + 1
+            return t[:N] - t[0], y[:N], u[:N]
         th = self.true_theta() if theta is None else as_floats(theta, "theta")
         model = self.get_model()
         rec = benchmark_record(
-            duration=self.window_steps() * self.dt,
+            duration=windows * self.window_steps() * self.dt,
             dt=self.dt,
             seed=self.seed,
             n=int(self.dof),

@@ -10,8 +10,9 @@ results depend on ``(seed, i)`` only: the same on one core, on all local
 cores or on a Dask cluster, in whatever order the runs complete.
 
 Every run estimates with :class:`~msd_casadi.AlgebraicEstimator`'s batch
-``fit`` (one window of the experiment's length), the very estimator the
-predictions of :mod:`msd_casadi.analysis` differentiate.
+``fit`` (one window of the experiment's length; with ``method="efficient"``
+three, and the third window's estimate, the method's first IV step), the very
+estimator the predictions of :mod:`msd_casadi.analysis` describe.
 """
 
 from __future__ import annotations
@@ -350,7 +351,7 @@ def _run_chunk(config: Experiment, seed: int, indices):
             off = q * rng.random(y.shape[1])
             y = q * np.round((y + off) / q) - off
         est.fit(t, y, uu, verdict=False)
-        out[r] = est.windows_[0].theta
+        out[r] = est.windows_[-1].theta  # the record's last window (method "efficient": 3rd)
     return list(indices), out, tr_out
 
 

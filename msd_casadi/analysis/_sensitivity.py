@@ -51,7 +51,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InputError, NotReadyError
-from ..identification import Regressors
+from ..identification import AlgebraicEstimator, Regressors, efficient_covariance
 from ..io import check_record
 from ..model import unit_of
 from ..status import Reason
@@ -419,8 +419,9 @@ class Prediction:
         Predicted standard deviation, SI units.
     cov : numpy.ndarray (p, p)
         Predicted covariance.
-    sensitivity : WindowSensitivity
-        The Jacobians the prediction comes from.
+    sensitivity : WindowSensitivity or None
+        The Jacobians the prediction comes from (None for
+        ``method="efficient"``, whose std is its IV step's covariance).
     """
 
     names: list
@@ -428,7 +429,7 @@ class Prediction:
     theta: np.ndarray
     std: np.ndarray
     cov: np.ndarray
-    sensitivity: WindowSensitivity = field(repr=False)
+    sensitivity: WindowSensitivity | None = field(repr=False)
 
     @property
     def reference(self):
@@ -476,6 +477,38 @@ class Prediction:
 _SENS_CACHE: dict = {}
 
 
+def _predict_efficient(exp: Experiment) -> Prediction:
+    """:func:`predict` for ``method="efficient"``: the estimate is the third
+    window's (its first IV step, from the warm-up, the steady state's first
+    estimate) on the noise-free record of three windows, and the std that
+    step's first-order covariance at the true model (its fixed point), over
+    one window (:func:`~msd_casadi.identification.efficient_covariance`)."""
+    if exp.noise_y_rho > 0 or exp.noise_u > 0:
+        raise InputError(
+            "the prediction of method 'efficient' covers white position noise (and "
+            "quantisation); with noise_y_rho or noise_u use monte_carlo"
+        )
+    t, y, u = exp.clean_record(windows=3)
+    model = exp.get_model()
+    est = AlgebraicEstimator(model, window=exp.window, settings=exp.settings)
+    est.fit(t, y, u, verdict=False)
+    W = exp.window_steps()
+    truth = exp.true_theta()
+    sigma = np.full(model.n, np.sqrt(exp.noise_y**2 + exp.quantization**2 / 12.0))
+    th = truth if truth is not None else est.windows_[2].theta
+    cov = efficient_covariance(
+        model, est.dt, est.decimation_, th, y[2 * W : 3 * W + 1], u[2 * W : 3 * W + 1], sigma
+    )
+    return Prediction(
+        names=list(model.names),
+        truth=truth,
+        theta=est.windows_[2].theta,
+        std=np.sqrt(np.clip(np.diag(cov), 0, None)),
+        cov=cov,
+        sensitivity=None,
+    )
+
+
 def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Prediction:
     """Predicted bias and standard deviation of every parameter for an experiment.
 
@@ -505,12 +538,8 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
     {'m': '1.2e-03', 'c': '2.1e-02', 'k': '2.0e-03'}
     """
     exp = experiment.check()
-    if exp.settings.method != "equation-error":
-        raise InputError(
-            f"predict gives the std of method 'equation-error' (the Jacobians of its window "
-            f"estimate), not of method {exp.settings.method!r}: use monte_carlo, or crlb "
-            "(the efficient method's steady state is near the bound)"
-        )
+    if exp.settings.method == "efficient":
+        return _predict_efficient(exp)
     if sens is None:
         key = None
         if exp.record is None and exp.model is None:  # the benchmark: Jacobians kept

@@ -206,7 +206,7 @@ def unmodelled_spring(experiment: Experiment, k_extra, between=(1, 3)) -> list[d
     """
 
     k_extra = as_floats(k_extra, "k_extra").reshape(-1)
-    exp = experiment.check()
+    exp = _equation_error(experiment.check(), "unmodelled_spring")
     if exp.record is not None:
         raise InputError("unmodelled_spring simulates the benchmark: no record may be given")
     n = int(exp.dof)
@@ -214,7 +214,7 @@ def unmodelled_spring(experiment: Experiment, k_extra, between=(1, 3)) -> list[d
     if not (0 <= a < n and 0 <= b < n and a != b):
         raise InputError(f"between={between!r}: two different carriages in 0..{n - 1}")
     truth = exp.true_theta()
-    t, y0, u = exp.clean_record()
+    t, y0, u = exp.clean_record(windows=1)
     reg = exp.regressors()
     sens = window_sensitivity(reg, t, y0, u, T=exp.window)
     x0 = benchmark_record(duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=n, theta=truth).x0
@@ -286,11 +286,11 @@ def anti_alias_table(experiment: Experiment, cutoffs) -> list[dict]:
     cutoffs = as_floats(cutoffs, "cutoffs").reshape(-1)
     if not np.all(cutoffs > 0):
         raise InputError("cut-off frequencies must be > 0 Hz")
-    exp = experiment.check()
+    exp = _equation_error(experiment.check(), "anti_alias_table")
     truth = exp.true_theta()
     if truth is None:
         raise InputError("anti_alias_table needs the true parameters (theta) for the bias")
-    t, y0, u = exp.clean_record()
+    t, y0, u = exp.clean_record(windows=1)
     reg = exp.regressors()
     sens = window_sensitivity(reg, t, y0, u, T=exp.window)
     fn = window_estimate_function(reg, t.size)
@@ -312,3 +312,13 @@ def anti_alias_table(experiment: Experiment, cutoffs) -> list[dict]:
             )
         )
     return rows
+
+
+def _equation_error(exp, what: str):
+    """``exp``, if its method is the one the Jacobian tables are of."""
+    if exp.settings.method != "equation-error":
+        raise InputError(
+            f"{what} propagates through the Jacobians of method 'equation-error', not "
+            f"{exp.settings.method!r}: use monte_carlo for the efficient method"
+        )
+    return exp
