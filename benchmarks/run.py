@@ -447,6 +447,28 @@ def main(argv=None):
         f"{1e6 * t_stream:.0f} us/sample = {t_stream / DT:.2f} x the {1e6 * DT:.0f} us sample time",
     )
     _log(f"streaming {1e6 * t_stream:.0f} us/sample")
+    # both methods with 0.05 s windows (500 samples), so that the efficient method's
+    # warm-up and IV steps, its blocks and its window ends all fall in the samples timed
+    stream = {}
+    for meth in ("equation-error", "efficient"):
+        per = []
+        for _ in range(n_rep):
+            est = msd.AlgebraicEstimator(dt=DT, window=0.05, method=meth)
+            est.update(rec1.y[0], rec1.u[0])
+            t0 = time.perf_counter()
+            for k in range(1, n_stream + 1):
+                est.update(rec1.y[k], rec1.u[k])
+            per.append((time.perf_counter() - t0) / n_stream)
+        stream[meth] = min(per)
+    results["streaming_methods"] = stream
+    ratio = stream["efficient"] / stream["equation-error"]
+    tab.add(
+        "a",
+        f"streaming update(y, u), 0.05 s windows: efficient / equation-error ({n_stream} samples)",
+        f"{1e6 * stream['efficient']:.0f} / {1e6 * stream['equation-error']:.0f} us = {ratio:.2f}",
+        "<= 2",
+        ratio <= 2.0,
+    )
 
     # ---- (d) noise: RMS relative error over realisations ---------------------------------
     windows = (0.2, 0.5, 2.0)

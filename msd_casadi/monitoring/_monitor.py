@@ -146,6 +146,8 @@ class Monitor:
                 np.isfinite(theta).all() and not outside_bounds(theta, self._lower, self._strict)
             )
             used = bool(w.ready and physical and not w.rejected)
+            if est.settings.method == "efficient":  # one estimator in the baseline: the IV steps
+                used = used and w.source == "efficient"
             base = det.baseline
             ev: ChangeEvent | None = det.step(t0 + w.t_start, t0 + w.t_end, theta, usable=used)
             self.windows.append(
