@@ -872,6 +872,13 @@ def cmd_identify(args) -> int:
         f"residual {verdict.residual_ratio if verdict.residual_ratio is not None else math.nan:.3g}"
         f" x the noise's, {elapsed:.2f} s"
     )
+    eff = getattr(est, "efficient_", None)
+    if eff is not None:
+        print(
+            f"method efficient: {eff['steps']} windows from an IV step (blocks of "
+            f"{eff['decimation']} samples), {eff['shortened']} shortened by the safeguard; the "
+            "first two windows are the algebraic estimate"
+        )
     if status != est.status_.value:
         print(f"status after validation: {status}")
     if args.verbose and len(rec.segments) > 1:

@@ -7,6 +7,7 @@ research prototype of ``benchmarks/efficient_study.py`` (numpy/scipy modal
 filters, written separately) and the Cramer-Rao bound.
 """
 
+import json
 import sys
 from pathlib import Path
 
@@ -366,3 +367,28 @@ def test_predict_and_monte_carlo_of_the_efficient_method():
         msd.predict(exp.replace(noise_u=1e-3))
     with pytest.raises(InputError, match="monte_carlo"):
         msd.analysis.anti_alias_table(exp, [1000.0])
+
+
+def test_identify_on_the_command_line(tmp_path, capsys):
+    """identify --method efficient: the JSON names the method, each window's
+    source and what the stage did; the error bars say whose they are; without
+    a window the command fails with the reason."""
+    from msd_casadi.cli import EXIT_BAD_INPUT, main
+
+    rec = tmp_path / "r.csv"
+    assert main(["simulate", "-q", "--dof", "2", "--out", str(rec), "--duration", "1.0",
+                 "--noise-y", "1e-6", "--seed", "3"]) == 0  # fmt: skip
+    out = tmp_path / "o.json"
+    rc = main(
+        ["identify", str(rec), "--method", "efficient", "--window", "0.25", "--out", str(out)]
+    )
+    assert rc == 0, capsys.readouterr()
+    text = capsys.readouterr().out
+    assert "method efficient: 2 windows from an IV step" in text
+    assert "instrumental-variable covariance" in text
+    d = json.loads(out.read_text())
+    assert d["method"] == "efficient" and d["settings"]["method"] == "efficient"
+    assert [w["source"] for w in d["windows"]] == ["equation-error"] * 2 + ["efficient"] * 2
+    assert d["efficient"]["steps"] == 2 and d["error_bars"]["source"] == "efficient"
+    assert main(["identify", str(rec), "--method", "efficient"]) == EXIT_BAD_INPUT
+    assert "give a window" in capsys.readouterr().err
