@@ -872,13 +872,6 @@ def cmd_identify(args) -> int:
         f"residual {verdict.residual_ratio if verdict.residual_ratio is not None else math.nan:.3g}"
         f" x the noise's, {elapsed:.2f} s"
     )
-    eff = getattr(est, "efficient_", None)
-    if eff is not None:
-        print(
-            f"method efficient: {eff['steps']} windows from an IV step (blocks of "
-            f"{eff['decimation']} samples), {eff['shortened']} shortened by the safeguard; the "
-            "first two windows are the algebraic estimate"
-        )
     if status != est.status_.value:
         print(f"status after validation: {status}")
     if args.verbose and len(rec.segments) > 1:
@@ -1012,6 +1005,14 @@ def _combined_verdict(est, extra):
 def _print_assessment(extra, est):
     """The modes and the validation, after the table."""
     bars, ms, val = extra["bars"], extra["modes"], extra["validation"]
+    eff = getattr(est, "efficient_", None)
+    if eff is not None:
+        print(
+            f"method efficient: {eff['steps']} windows from an IV step (blocks of "
+            f"{eff['decimation']} samples), {eff['shortened']} shortened by the safeguard; the "
+            "first two windows are the algebraic estimate"
+        )
+
     if bars is not None:
         what = (
             "the reported window"
