@@ -162,15 +162,24 @@ def test_matches_the_independent_prototype():
     assert stage.steps_taken == 2
 
 
-def test_near_the_cramer_rao_bound():
-    """20 noise seeds, windows 3-5 of a 2-DOF record: the RMS error of every
-    parameter within 1.3 times the CRLB of one window (the issue's target),
-    while the equation-error estimate is further from it."""
-    dt, T, sigma = 1e-3, 0.5, 2e-5
-    t, _, u, x = foh_record(THETA2, 5 * T, dt)
-    model = msd.chain(2)
+@pytest.mark.parametrize("kind", ["y", "a"])
+def test_near_the_cramer_rao_bound(kind):
+    """20 noise seeds, windows 3-5 of a 2-DOF record, from positions and from
+    accelerations: the RMS error of every parameter within the target times
+    the CRLB of one window (positions: issue 11's 1.3; accelerations: issue
+    12's 1.5), while the equation-error estimate is further from it, and no
+    bias beyond what 60 estimates resolve.  From accelerations this chain
+    sits at 0.96-1.37 with 80 seeds (k2 the worst; on the 6-DOF benchmark at
+    10 kHz 1.12-1.23 with 10): not yet understood, recorded as measured."""
+    dt, T = 1e-3, 0.5
+    t, _, u, _ = foh_record(THETA2, 5 * T, dt)
+    x0 = np.r_[1e-3 * np.ones(2), np.zeros(2)]
+    model = msd.chain(2).with_sensors(kind * 2)
+    clean = msd.simulate(model, THETA2, t, u, x0=x0).y_clean
+    # positions: 2e-5 m; accelerations: 0.5 % of their RMS
+    sigma = 2e-5 if kind == "y" else 0.005 * np.sqrt(np.mean(clean**2, axis=0))
     W = int(round(T / dt))
-    Z = msd.OutputErrorModel(model, t, u).states(THETA2, np.r_[1e-3 * np.ones(2), np.zeros(2)])
+    Z = msd.OutputErrorModel(msd.chain(2), t, u).states(THETA2, x0)
     var = [
         msd.crlb(model, THETA2, t[: W + 1], u[w * W : (w + 1) * W + 1], Z[w * W], noise_y=sigma)[
             "std"
@@ -181,17 +190,35 @@ def test_near_the_cramer_rao_bound():
     bound = np.sqrt(np.mean(var, axis=0))
     err = {"equation-error": [], "efficient": []}
     for seed in range(1, 21):
-        y = x + sigma * np.random.default_rng(seed).standard_normal(x.shape)
+        y = clean + sigma * np.random.default_rng(seed).standard_normal(clean.shape)
         for meth, e in err.items():
-            est = msd.AlgebraicEstimator(window=T, method=meth).fit(t, y, u, verdict=False)
+            est = msd.AlgebraicEstimator(model=model, window=T, method=meth)
+            est.fit(t, y, u, verdict=False)
             e += [w.theta - THETA2 for w in est.windows_[2:5]]
     ratio = {k: np.sqrt(np.mean(np.square(v), axis=0)) / bound for k, v in err.items()}
     # 60 estimates: the RMS of one parameter has a relative spread of about
     # 9 %, so an efficient estimator's worst of 7 parameters lands near 1.15
-    assert ratio["efficient"].max() <= 1.3, ratio["efficient"]
+    assert ratio["efficient"].max() <= (1.3 if kind == "y" else 1.5), ratio["efficient"]
     assert ratio["efficient"].max() < ratio["equation-error"].max()
     bias = np.abs(np.mean(err["efficient"], axis=0)) / np.std(err["efficient"], axis=0)
     assert bias.max() < 0.6  # 60 estimates resolve about 0.4 std (3 sigma of 1/sqrt(60))
+
+
+@pytest.mark.parametrize("kind", ["v", "a"])
+def test_noise_free_from_velocities_and_accelerations(kind):
+    """The same identity with the banks driven by the measured derivative: the
+    right-hand side and the instruments are the auxiliary model's velocities
+    or accelerations (with the forces' feedthrough), the nuisance still the
+    position free responses; noise-free it converges to the truth as from
+    positions."""
+    dt, T = 1e-3, 0.8
+    t, _, u, _ = foh_record(THETA2, 6 * T, dt)
+    model = msd.chain(2).with_sensors(kind * 2)
+    y = msd.simulate(model, THETA2, t, u, x0=np.r_[1e-3 * np.ones(2), np.zeros(2)]).y_clean
+    est = msd.AlgebraicEstimator(model=model, window=T, method="efficient").fit(t, y, u)
+    assert [w.source for w in est.windows_][2:] == ["efficient"] * 4
+    err = [np.max(np.abs(w.theta / THETA2 - 1)) for w in est.windows_]
+    assert max(err[3:]) < 1e-8, err
 
 
 def test_a_gap_restarts_the_warm_up():
@@ -242,8 +269,10 @@ def test_models_it_cannot_serve_are_refused(tmp_path):
     )
     with pytest.raises(InputError, match="linear models"):
         IVFunctions(cubic)
-    with pytest.raises(InputError, match="positions on every carriage"):
+    with pytest.raises(InputError, match="one sensor kind on every carriage"):
         IVFunctions(msd.chain(2).with_sensors("y,a"))
+    with pytest.raises(InputError, match="no offsets"):
+        IVFunctions(msd.chain(2).with_sensors("A,A"))
     efficient = msd.EstimatorSettings(method="efficient")
     with pytest.raises(InputError, match="use monte_carlo"):
         msd.analysis.unmodelled_spring(msd.Experiment(dof=2, window=0.2, settings=efficient), [1.0])

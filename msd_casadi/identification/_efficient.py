@@ -183,11 +183,15 @@ class IVFunctions:
                 "method='efficient' supports linear models; this one has nonlinear elements "
                 "(use method='equation-error')"
             )
-        if model.sensed:
+        kinds = set(model.sensors)
+        if len(kinds) > 1 or not kinds <= {"y", "v", "a"}:
             raise InputError(
-                "method='efficient' needs positions on every carriage (use "
-                "method='equation-error' for velocities or accelerations)"
+                "method='efficient' needs one sensor kind on every carriage (positions, "
+                f"velocities or accelerations, no offsets), not {''.join(model.sensors)!r} "
+                "(use method='equation-error')"
             )
+        #: the derivative the sensors measure: 0 positions, 1 velocities, 2 accelerations
+        self.order = {"y": 0, "v": 1, "a": 2}[model.sensors[0]]
         self.model, self.D, self.cov = model, int(D), bool(cov)
         n, p, m = model.n, model.n_params, model.n_inputs
         d, known = _constant_jacobians(model)
@@ -366,6 +370,20 @@ class IVFunctions:
                 known += out(xy[g], fy[g], order_of[a])
         return ca.horzcat(*R), ca.horzcat(*Z), known
 
+    def _measured(self, X, pr, u=None):
+        """What the sensors see of state(s) ``X`` (2n x k) of the prefilter model
+        (with ``u`` the forces at the sample, for the accelerations'
+        feedthrough): positions, velocities or accelerations."""
+        n = self.n
+        if self.order == 0:
+            return X[:n, :]
+        if self.order == 1:
+            return X[n:, :]
+        acc = ca.mtimes(pr["A21"], X[:n, :]) + ca.mtimes(pr["A22"], X[n:, :])
+        if u is not None:
+            acc = acc + ca.mtimes(pr["Minv"], ca.mtimes(ca.DM(self.model.B), u))
+        return acc
+
     def _split(self, S):
         n, lay = self.n, self.layout
         xy = ca.reshape(S[lay["xy"]], 2 * n, len(self.groups))
@@ -400,7 +418,8 @@ class IVFunctions:
         fy = [ca.mtimes(ca.DM(D), y) for D in self.groups]
         fx = [ca.mtimes(ca.DM(D), xh) for D in self.groups]
         R, Z, known = self._columns(s["xy"], s["xx"], fy, fx, pr)
-        Fp = s["F"][:n, :]
+        Fp = s["F"][:n, :]  # the nuisance: position free responses, whatever the sensors
+        Fo = self._measured(s["F"], pr)  # the free responses as the sensors see them
         Rf, Zf = ca.horzcat(R, -Fp), ca.horzcat(Z, Fp)
         r = xu - known
         s["G"] = s["G"] + ca.mtimes(Zf.T, Rf)
@@ -409,8 +428,8 @@ class IVFunctions:
         s["RR"] = s["RR"] + ca.mtimes(Rf.T, Rf)
         s["Rr"] = s["Rr"] + ca.mtimes(Rf.T, r)
         s["rr"] = s["rr"] + ca.dot(r, r)
-        s["H"] = s["H"] + ca.mtimes(Fp.T, Fp)
-        s["h"] = s["h"] + ca.mtimes(Fp.T, y - xu)
+        s["H"] = s["H"] + ca.mtimes(Fo.T, Fo)
+        s["h"] = s["h"] + ca.mtimes(Fo.T, y - xu)
         if self.cov:  # sum Zf^T diag(wts) Zf: the equation error's covariance, projected
             s["V"] = s["V"] + ca.mtimes((Zf * ca.repmat(pr["wts"], 1, self.q)).T, Zf)
 
@@ -423,7 +442,7 @@ class IVFunctions:
         if first:  # every bank at rest, F = I
             s = self._split(ca.SX.zeros(self.n_state))
             s["F"] = ca.SX.eye(2 * n)
-            xh = xu + pr["zbar"][:n]
+            xh = xu + self._measured(pr["zbar"], pr)
         else:
             s = self._split(S)
 
@@ -431,7 +450,7 @@ class IVFunctions:
                 return ca.mtimes(pr["Phi"], xi) + ca.mtimes(pr["L0"], f0) + ca.mtimes(pr["L1"], f1)
 
             s["F"] = ca.mtimes(pr["Phi"], s["F"])
-            xh = xu + ca.mtimes(s["F"], pr["zbar"])[:n]
+            xh = xu + self._measured(ca.mtimes(s["F"], pr["zbar"]), pr)
             yp, xp = s["yp"], s["xp"]
             s["xy"] = [
                 adv(s["xy"][g], ca.mtimes(ca.DM(G), yp), ca.mtimes(ca.DM(G), y))
@@ -444,7 +463,10 @@ class IVFunctions:
                 for g, G in enumerate(self.groups)
             ]
         s["yp"], s["xp"] = y, xh
-        self._accumulate(s, y, xu, xh, pr)
+        if not (first and self.order > 0):
+            # (a derivative sensor's first block is left out: the jump of its signal
+            # at the window's start puts impulses into the identity there)
+            self._accumulate(s, y, xu, xh, pr)
         f["sy"], f["sxu"] = ca.SX.zeros(n), ca.SX.zeros(n)
         return self._pack(s), ca.vertcat(*[f[k] for k in self.fine_layout])
 
@@ -455,11 +477,10 @@ class IVFunctions:
         P = ca.SX.sym("P", self.n_par)
         y, u = ca.SX.sym("y", n), ca.SX.sym("u", m)
         pr = self._unpack_par(P)
-        zero = ca.SX.zeros(n)
         self.fine_init = ca.Function(
             "msd_iv_fine_init",
             [y, u, P],
-            [ca.vertcat(ca.SX.zeros(2 * n), u, y, zero)],
+            [ca.vertcat(ca.SX.zeros(2 * n), u, y, self._measured(ca.SX.zeros(2 * n), pr, u))],
             ["y", "u", "P"],
             ["Sf"],
         )
@@ -469,7 +490,7 @@ class IVFunctions:
             + ca.mtimes(pr["L0_h"], ca.mtimes(B, f["up"]))
             + ca.mtimes(pr["L1_h"], ca.mtimes(B, u))
         )
-        Sf_next = ca.vertcat(xu, u, f["sy"] + y, f["sxu"] + xu[:n])
+        Sf_next = ca.vertcat(xu, u, f["sy"] + y, f["sxu"] + self._measured(xu, pr, u))
         self.fine = ca.Function(
             "msd_iv_fine", [Sf, y, u, P], [Sf_next], ["Sf", "y", "u", "P"], ["Sf_next"]
         )
