@@ -146,7 +146,8 @@ class IVFunctions:
     Parameters
     ----------
     model : Model
-        A linear model (no nonlinear elements), positions on every carriage.
+        A linear model (no nonlinear elements), one sensor kind (y, v or a) on
+        every carriage.
     D : int, default 1
         Samples per block (the decimation).
 
@@ -174,7 +175,7 @@ class IVFunctions:
     Raises
     ------
     InputError
-        A nonlinear model, or one with carriages not measured by position.
+        A nonlinear model, or mixed sensor kinds, offsets or unmeasured carriages.
     """
 
     def __init__(self, model: Model, D: int = 1, cov: bool = False):
@@ -607,7 +608,7 @@ def iv_functions(model: Model, D: int = 1, cov: bool = False) -> IVFunctions:
     Parameters
     ----------
     model : Model
-        A linear model with positions on every carriage.
+        A linear model with one sensor kind on every carriage.
     D : int, default 1
         Samples per block.
     cov : bool, default False
@@ -830,7 +831,7 @@ def efficient_covariance(model: Model, dt: float, D: int, theta, y, u, sigma_y) 
     Parameters
     ----------
     model : Model
-        A linear model with positions on every carriage.
+        A linear model with one sensor kind on every carriage.
     dt : float
         Sample time, s.
     D : int

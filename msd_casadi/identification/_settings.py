@@ -63,7 +63,7 @@ class EstimatorSettings:
         instrumental-variable step per window with the estimated model's
         inverse dynamics as prefilter (:mod:`._efficient`): near the
         Cramer-Rao bound in steady state, from the third window on; needs
-        windows, a linear model and positions on every carriage.
+        windows, a linear model and one sensor kind on every carriage.
     decimation : int, default 0
         D, for ``method="efficient"``: its instrumental-variable step runs on
         block averages of D samples (0: automatic, the largest divisor of
