@@ -61,6 +61,10 @@ __all__ = ["AlgebraicEstimator", "StepResult", "WindowResult"]
 #: Records longer than this use the just-in-time compiled batch path ("auto").
 JIT_MIN_SAMPLES = 200_000
 
+#: The same for the block Function of ``method="efficient"`` (measured on this
+#: machine at 6 DOF: 83 s to compile, then 16 against 65 us per sample).
+IV_JIT_MIN_SAMPLES = 2_000_000
+
 #: Samples of noise drawn at a time for the verdict's noise-only runs: a
 #: window up to this long gets its noise in one draw, a longer one (a long
 #: record streamed as one window) in chunks, so memory stays bounded.
@@ -279,7 +283,9 @@ class AlgebraicEstimator:
                     "method 'efficient' steps from window to window: give a window "
                     "(e.g. window=0.5 s; its estimates start with the third window)"
                 )
-            jit = self.backend == "jit" or (self.backend == "auto" and samples > JIT_MIN_SAMPLES)
+            # its block Function takes about a minute to compile (36k operations at
+            # 6 DOF) and runs 4x faster compiled: "auto" compiles it past 2e6 samples
+            jit = self.backend == "jit" or (self.backend == "auto" and samples > IV_JIT_MIN_SAMPLES)
             W = self._window_steps(dt)
             D = self.decimation_ = decimation(W, dt, self.settings.decimation)
             jit = jit and c_compiler() is not None
