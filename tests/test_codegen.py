@@ -784,6 +784,9 @@ def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
         text = Path(mod.directory, "msd_kernels.c").read_text()
         assert text.count("one carriage at a time") == 2  # advance and start
         assert "for (i = 0; i < 6; ++i)" in text
+        # and the normal equations' channels (carriage_rows)
+        assert "the regressor's channels carriage by carriage" in text
+        assert "void msd_kernel_accumulate_rows(" not in text  # its body is in the loop's kernel
         vec = work / f"car_{name}.txt"
         write_vectors(vec, r.t, r.y, r.u, window=0.2, **kw)
         b = cmake_build(work / f"build_car_{name}", Path(mod.directory), cc="gcc", vectors=(vec,))
@@ -797,6 +800,9 @@ def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
     assert unrolled.sizes["N_Z"] == 72
     text = Path(unrolled.directory, "msd_kernels.c").read_text()
     assert "one carriage at a time" not in text and "msd_kernel_advance(" in text
+    assert "carriage by carriage" not in text  # carriage_rows needs the carriage loop
+    with pytest.raises(InputError, match="carriage_rows"):
+        generate(out_dir=str(work / "mod_car_bad"), dof=6, loop_carriages=False, carriage_rows=True)
     with pytest.raises(InputError, match="compact_chains"):
         generate(
             out_dir=str(work / "mod_car_bad"), dof=6, loop_accumulate=True, compact_chains=True

@@ -64,7 +64,7 @@ from ._build import compiler_flags
 from ._controller import controller_kernels, controller_sizes
 from ._kernels import in_place, kernel_sources
 from ._layout import template_values
-from ._loops import BlockSolve, CarriageAdvance, RowAccumulate, chain_loop_c
+from ._loops import BlockSolve, CarriageAccumulate, CarriageAdvance, RowAccumulate, chain_loop_c
 from ._options import CodegenOptions
 from ._render import render
 
@@ -141,6 +141,9 @@ class Kernels:
         hold only the active levels (-1: inactive), None when they hold all.
     accumulate : RowAccumulate or None
         The row loop of the normal equations, if used.
+    rows : CarriageAccumulate or None
+        The normal equations' channels computed in a loop over the carriages,
+        if used (its C replaces the unrolled ``accumulate``'s, same interface).
     solve : BlockSolve or None
         The block loops of the solve, if used.
     z_banks, a_banks : int
@@ -160,6 +163,7 @@ class Kernels:
     carriage: CarriageAdvance | None = None
     compact: list | None = None
     accumulate: RowAccumulate | None = None
+    rows: CarriageAccumulate | None = None
     solve: BlockSolve | None = None
     z_banks: int = 2
     a_banks: int = 2
@@ -214,7 +218,11 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
         f_ok = f_ok and depth == 3  # the rebuild of templates/estimator.c.in: t0..t3
     built.ring = depth if f_ok else depth + 1
     a_pairs = [("A", "A_next"), ("b", "b_next"), ("c", "c_next")]
-    built.a_banks = 1 if built.accumulate is None and ok("accumulate", a_pairs) else 2
+    if built.rows is not None:  # the rows' kernel is what updates A, b, c
+        a_ok = in_place(kernels_c, prefix, "accumulate_rows", built.rows.rows, a_pairs)
+    else:
+        a_ok = built.accumulate is None and ok("accumulate", a_pairs)
+    built.a_banks = 1 if a_ok else 2
 
 
 def generate(
@@ -302,13 +310,7 @@ def generate(
         )
     reg, lines = _estimator(model, st)
     built = build_kernels(model, reg, options)
-    extra = built.carriage.functions() if built.carriage is not None else {}
-    kernels_c = kernel_sources(
-        {**built.functions, **extra}, options.prefix, options.precision, options.interleave_outputs
-    )
-    choose_banks(built, kernels_c, options.prefix)
-    if built.carriage is not None:  # the loop over the carriages replaces advance's C
-        kernels_c = built.carriage.rewrite(kernels_c, options.prefix)
+    kernels_c = _kernels_c(built, options)
     ctrl_c = (
         kernel_sources(built.controller, options.prefix, options.precision)
         if built.controller
@@ -334,6 +336,23 @@ def generate(
         sizes=_sizes(model, built, options),
         functions={**built.functions, **built.controller},
     )
+
+
+def _kernels_c(built, options) -> str:
+    """The estimator kernels' C, the banks chosen (:func:`choose_banks`) and
+    the carriage loops' C in place of the unrolled kernels they replace."""
+    extra = built.carriage.functions() if built.carriage is not None else {}
+    if built.rows is not None:
+        extra.update(built.rows.functions())
+    kernels_c = kernel_sources(
+        {**built.functions, **extra}, options.prefix, options.precision, options.interleave_outputs
+    )
+    choose_banks(built, kernels_c, options.prefix)
+    if built.carriage is not None:  # the loop over the carriages replaces advance's C
+        kernels_c = built.carriage.rewrite(kernels_c, options.prefix)
+    if built.rows is not None:  # and the loop over the carriages' channels accumulate's
+        kernels_c = built.rows.rewrite(kernels_c, options.prefix)
+    return kernels_c
 
 
 #: what the first lines of every generated file say (banner.in, banner_hash.in)
@@ -435,6 +454,7 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
     else:
         functions["accumulate"] = reg.kernels["accumulate"]
     _compact(built, options)
+    built.rows = _carriage_rows(built, options)
     built.solve = _loop_form(
         "loop_solve", options.loop_solve, model.n_params > 37, lambda: BlockSolve(reg, prefix)
     )
@@ -484,6 +504,23 @@ def _compact(built, options) -> None:
     fns.update(compacted)
     car.compact = index
     built.compact = index
+
+
+def _carriage_rows(built, options) -> CarriageAccumulate | None:
+    """The channels of the normal equations in a loop over the carriages,
+    where the chain update's carriage loop and the unrolled normal equations
+    are used (``options.carriage_rows`` None or True) and it reproduces
+    ``accumulate`` bit for bit."""
+    asked = options.carriage_rows
+    if asked is False:
+        return None
+    if built.carriage is None or built.accumulate is not None:
+        if asked:
+            raise InputError("carriage_rows needs loop_carriages and the unrolled accumulate")
+        return None
+    return _loop_form(
+        "carriage_rows", asked, True, lambda: CarriageAccumulate(built.reg, built.carriage)
+    )
 
 
 def _is_chain_array(name: str) -> bool:
@@ -589,6 +626,7 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"loop_chains={built.loop_chains}",
             *(["loop_carriages=True"] if built.carriage is not None else []),
             *(["compact_chains=True"] if built.compact is not None else []),
+            *(["carriage_rows=True"] if built.rows is not None else []),
             f"loop_accumulate={built.accumulate is not None}",
             f"chain_block={o.chain_block}",
             f"loop_solve={built.solve is not None}",
@@ -808,15 +846,37 @@ def _reject_floor(single: bool) -> float:
 
 
 def _physical_test(lower, kinds, lit) -> str:
-    """Unrolled C statements setting ``bad`` when a parameter is outside its
-    physical range (one comparison each: no table, no loop, no branch)."""
-    lines = []
+    """C statements setting ``bad`` when a parameter is outside its physical
+    range: one comparison each, in a loop over each run of at least
+    ``_PHYSICAL_RUN`` consecutive parameters with the same bound (the chain:
+    the masses, then the dampers and springs), unrolled otherwise."""
+    tests = {2: "bad |= !(theta[{i}] > {lo});", 1: "bad |= theta[{i}] < {lo};"}
+    runs, lines = [], []
     for i, (lo, kind) in enumerate(zip(lower, kinds)):
-        if kind == 2:
-            lines.append(f"    bad |= !(theta[{i}] > {float(lo)!r}{lit});")
-        elif kind == 1:
-            lines.append(f"    bad |= theta[{i}] < {float(lo)!r}{lit};")
-    return "\n".join(lines) if lines else "    (void)theta;"
+        key = (kind, float(lo) if kind else 0.0)
+        if runs and runs[-1][0] == key:
+            runs[-1][2] = i + 1
+        else:
+            runs.append([key, i, i + 1])
+    for (kind, lo), start, stop in runs:
+        if kind == 0:
+            continue
+        test = tests[kind].replace("{lo}", f"{lo!r}{lit}")
+        if stop - start >= _PHYSICAL_RUN:
+            lines.append(f"    for (i = {start}; i < {stop}; ++i) {{")
+            lines.append("        " + test.format(i="i"))
+            lines.append("    }")
+        else:
+            lines += ["    " + test.format(i=i) for i in range(start, stop)]
+    if not lines:
+        return "    (void)theta;"
+    return "\n".join((["    int i;"] if any("for (" in ln for ln in lines) else []) + lines)
+
+
+#: The shortest run of parameters with one bound that the physical test loops
+#: over (6-DOF float on the Cortex-M4F: 19 comparisons unrolled are 340 B of
+#: flash; two loops about 40 B, for about 30 instructions more per new estimate)
+_PHYSICAL_RUN = 3
 
 
 def status_codes(P: str) -> str:

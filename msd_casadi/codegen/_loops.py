@@ -44,7 +44,7 @@ from ._layout import ARGS, RESULTS
 from ._layout import integrand as _integrand
 from ._render import render
 
-__all__ = ["chain_block", "CarriageAdvance", "RowAccumulate", "SCALAR_ARGS"]
+__all__ = ["chain_block", "CarriageAccumulate", "CarriageAdvance", "RowAccumulate", "SCALAR_ARGS"]
 
 #: C expression of the wrapper's scalar kernel arguments, by input name (from _layout)
 SCALAR_ARGS = {n: ARGS[n] for n in ("h", "T", "s")}
@@ -789,7 +789,7 @@ class BlockSolve:
         else:
             ctx.set("ST", 0, ctx.get("ST", 0) + rel)
             mn = ctx.get("ST", 1)
-            ctx.set("ST", 1, ca.if_else(rel < mn, rel, mn))
+            ctx.set("ST", 1, ca.fmin(rel, mn))
 
     def _backward_column(self, ctx, c):
         ci, row = self.lt_colind, self.lt_row
@@ -1349,20 +1349,8 @@ class CarriageAdvance:
 
     def _rewrite(self, kernels_c, p, name):
         car, full = self.carriages[name], self.reg.kernels[name]
-
-        def cut(text, kname):
-            m = re.search(
-                rf"/\* [^\n]*\*/\nvoid {p}_kernel_{kname}\(const {p}_real \*\*arg, "
-                rf"{p}_real \*\*res\) \{{\n(.*?)\n\}}\n",
-                text,
-                re.S,
-            )
-            if m is None:  # a bug of the package: kernel_sources changed
-                raise RuntimeError(f"kernel {kname} not found in the kernels' C")
-            return text[: m.start()] + text[m.end() :], m.group(1)
-
-        text, _ = cut(kernels_c, name)
-        text, body = cut(text, f"{name}_carriage")
+        text, _ = _cut_kernel(kernels_c, p, name)
+        text, body = _cut_kernel(text, p, f"{name}_carriage")
         a_in = {n: k for k, n in enumerate(full.name_in())}
         c_in = car.name_in()
 
@@ -1415,3 +1403,166 @@ class CarriageAdvance:
             + "\n  }\n}\n"
         )
         return text.rstrip("\n") + "\n\n" + loop
+
+
+def _cut_kernel(text: str, p: str, name: str) -> tuple[str, str]:
+    """``text`` without kernel ``<p>_kernel_<name>`` (and its comment), and that kernel's body."""
+    m = re.search(
+        rf"/\* [^\n]*\*/\nvoid {p}_kernel_{name}\(const {p}_real \*\*arg, "
+        rf"{p}_real \*\*res\) \{{\n(.*?)\n\}}\n",
+        text,
+        re.S,
+    )
+    if m is None:  # a bug of the package: kernel_sources changed
+        raise RuntimeError(f"kernel {name} not found in the kernels' C")
+    return text[: m.start()] + text[m.end() :], m.group(1)
+
+
+def _block(body: str, p: str, arg, res) -> str:
+    """A kernel's body as a C block, its ``arg[k][j]`` and ``res[k][j]``
+    replaced by ``arg(k, j)`` and ``res(k, j)`` (C expressions)."""
+    lines = body.split("\n")
+    decl = [ln for ln in lines if re.fullmatch(rf"\s*{p}_real [\w, ]+;", ln)]
+    stmts = [ln for ln in lines if ln not in decl]
+    stmts = [
+        re.sub(r"\barg\[(\d+)\]\[(\d+)\]", lambda m: arg(int(m.group(1)), int(m.group(2))), st)
+        for st in stmts
+    ]
+    stmts = [
+        re.sub(r"\bres\[(\d+)\]\[(\d+)\]", lambda m: res(int(m.group(1)), int(m.group(2))), st)
+        for st in stmts
+    ]
+    return "  {\n" + "\n".join("  " + ln for ln in decl + stmts) + "\n  }\n"
+
+
+class CarriageAccumulate:
+    """The normal-equation update as a loop over the carriages' channels.
+
+    :meth:`Regressors.carriage_accumulate` splits ``accumulate`` into the
+    values the channels share at a sample (``accumulate_shared(s, h, T) ->
+    co``), the channels of one carriage (``accumulate_carriage(z, x, u, co)
+    -> ch``: its ``a``, ``b``, ``d``, ``q`` from its chains) and the rows
+    they make added to the normal equations (``accumulate_rows(ch, A, b, c,
+    s, h, T)``, straight-line).  The C keeps the interface of the unrolled
+    ``<prefix>_kernel_accumulate``: the shared values once, CasADi's body of
+    the carriage's kernel in a ``for`` over the carriages (its chains read
+    where :class:`CarriageAdvance` keeps them, the channels into a small
+    array on the stack), then the rows' body; ``A``, ``b``, ``c`` in place
+    when the rows' kernel reads each element before it writes it.
+
+    ``ok`` is False (``why`` says why) unless the parts reproduce
+    ``accumulate`` bit for bit on random inputs (checked here, in CasADi's
+    evaluation).
+
+    Parameters
+    ----------
+    reg : Regressors
+        The regressors (``accumulate``, ``carriage_accumulate``).
+    advance : CarriageAdvance
+        The carriage loop of the chain update: the chains' kinds, strides
+        and, once set, their places in the C's arrays.
+    check : int
+        Random inputs the split is checked on.
+    """
+
+    def __init__(self, reg, advance, check: int = 4):
+        self.ok, self.why = False, ""
+        self.reg, self.advance = reg, advance
+        parts = reg.carriage_accumulate(advance.kinds, advance.strides)
+        if parts is None:
+            self.why = "the channels are not one carriage's chains, position and force"
+            return
+        self.shared, self.carriage, self.rows = parts["shared"], parts["carriage"], parts["rows"]
+        self.ok = self._check(check)
+        if not self.ok:
+            self.why = "the carriage loop does not reproduce accumulate bit for bit"
+
+    def functions(self) -> dict:
+        """The parts by kernel name (their C combined by :meth:`rewrite`).
+
+        Returns
+        -------
+        dict
+            ``accumulate_shared``, ``accumulate_carriage``, ``accumulate_rows``
+            -> casadi.Function.
+        """
+        return {
+            "accumulate_shared": self.shared,
+            "accumulate_carriage": self.carriage,
+            "accumulate_rows": self.rows,
+        }
+
+    def _check(self, trials) -> bool:
+        full, n, adv = self.reg.kernels["accumulate"], self.reg.model.n, self.advance
+        rng = np.random.default_rng(2025)
+        width = self.carriage.nnz_in(0)
+        for t in range(trials):
+            v = {nm: rng.standard_normal(full.nnz_in(k)) for k, nm in enumerate(full.name_in())}
+            v["s"] = np.array([float(rng.integers(3, 5000)) if t else 0.0])
+            v["h"] = np.array([rng.uniform(1e-5, 1e-3) if t < trials - 1 else 0.05])
+            v["T"] = np.array([rng.uniform(0.1, 2.0)])
+            ref = [np.array(o).ravel() for o in full(*[v[k] for k in full.name_in()])]
+            co = self.shared(v["s"], v["h"], v["T"])
+            ch = np.zeros(self.rows.nnz_in(0))
+            for i in range(n):
+                zi = v["z"][[adv._index(j, i) for j in range(width)]]
+                ch[i::n] = np.array(self.carriage(zi, v["x"][i], v["u"][i], co)).ravel()
+            got = self.rows(ch, *[v[k] for k in self.rows.name_in()[1:]])
+            if not all(np.array_equal(a, np.array(b).ravel()) for a, b in zip(ref, got)):
+                return False
+        return True
+
+    def rewrite(self, kernels_c: str, p: str) -> str:
+        """The kernels' C with ``accumulate`` replaced by its loop form.
+
+        Parameters
+        ----------
+        kernels_c : str
+            The kernels' C (:func:`~msd_casadi.codegen.kernel_sources`), with
+            the parts of :meth:`functions` among them.
+        p : str
+            Prefix of the C symbols.
+
+        Returns
+        -------
+        str
+            The C with the parts' kernels removed and ``accumulate`` the loop.
+        """
+        full, n = self.reg.kernels["accumulate"], self.reg.model.n
+        a_in = {nm: k for k, nm in enumerate(full.name_in())}
+        text, _ = _cut_kernel(kernels_c, p, "accumulate")
+        text, sh = _cut_kernel(text, p, "accumulate_shared")
+        text, car = _cut_kernel(text, p, "accumulate_carriage")
+        text, rows = _cut_kernel(text, p, "accumulate_rows")
+        sh_in, car_in, rows_in = self.shared.name_in(), self.carriage.name_in(), self.rows.name_in()
+
+        def car_arg(k, j):
+            nm = car_in[k]
+            if nm == "co":
+                return f"co[{j}]"
+            if nm in ("x", "u"):
+                return f"arg[{a_in[nm]}][i]"
+            at = self.advance._c_index(j)
+            if at is None:  # a bug: an inactive level is read by nothing
+                raise RuntimeError(f"{self.carriage.name()} reads the inactive element z[{j}]")
+            return f"arg[{a_in['z']}][{at[0]} + {at[1]} * i]"
+
+        def rows_arg(k, j):
+            return f"ch[{j}]" if rows_in[k] == "ch" else f"arg[{a_in[rows_in[k]]}][{j}]"
+
+        ins = ", ".join(f"{nm}[{full.nnz_in(i)}]" for i, nm in enumerate(full.name_in()))
+        outs = ", ".join(f"{nm}[{full.nnz_out(i)}]" for i, nm in enumerate(full.name_out()))
+        return (
+            text.rstrip("\n") + f"\n\n/* {full.name()}: ({ins}) -> ({outs}),\n"
+            f" * the regressor's channels carriage by carriage ({self.carriage.name()}\n"
+            f" * in a loop, the values of {self.shared.name()} computed once), then the\n"
+            f" * rows they make added ({self.rows.name()}) */\n"
+            f"void {p}_kernel_accumulate(const {p}_real **arg, {p}_real **res) {{\n"
+            f"  {p}_real co[{self.shared.nnz_out(0)}], ch[{self.rows.nnz_in(0)}];\n"
+            "  int i;\n"
+            + _block(sh, p, lambda k, j: f"arg[{a_in[sh_in[k]]}][{j}]", lambda k, j: f"co[{j}]")
+            + f"  for (i = 0; i < {n}; ++i)\n"
+            + _block(car, p, car_arg, lambda k, j: f"ch[{j * n} + i]")
+            + _block(rows, p, rows_arg, lambda k, j: f"res[{k}][{j}]")
+            + "}\n"
+        )

@@ -58,6 +58,14 @@ class CodegenOptions:
         layouts' force and plain position chains use 3 of their 4), the
         kernels address them directly; no operation changes.  6-DOF float:
         192 B less state.  Default: wherever possible.
+    carriage_rows : bool, optional
+        With the carriage loop and the unrolled normal equations: the
+        regressor's channels (the row of each carriage) computed in a loop
+        over the carriages, the values they share once per sample, the
+        rows' products and sums straight-line
+        (:class:`~msd_casadi.codegen.CarriageAccumulate`); the same
+        operations as the unrolled kernel (checked bit for bit at
+        generation).  Default: wherever possible.
     loop_accumulate : bool, optional
         Update the normal equations in a loop over the rows of the regressor
         instead of one unrolled kernel: row kernels derived from the
@@ -126,6 +134,7 @@ class CodegenOptions:
     chain_block: int = 16
     loop_carriages: bool | None = None
     compact_chains: bool | None = None
+    carriage_rows: bool | None = None
     loop_accumulate: bool | None = None
     acc_rows: int = 8
     loop_solve: bool | None = None
@@ -151,6 +160,8 @@ class CodegenOptions:
         for name in (
             "loop_chains",
             "loop_carriages",
+            "compact_chains",
+            "carriage_rows",
             "loop_accumulate",
             "loop_solve",
             "controller",

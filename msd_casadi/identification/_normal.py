@@ -51,11 +51,12 @@ def row_weight(sigma, power: float, floor: float):
 
 
 def _minimum(values):
-    """Minimum of SX scalars with comparisons only, so the generated C needs
-    no libm."""
+    """Minimum of SX scalars: ``fmin`` (one operation; the generated C has
+    its own, no libm).  A NaN is skipped, which the sum of solve_expression
+    catches."""
     out = values[0]
     for v in values[1:]:
-        out = ca.if_else(v < out, v, out)
+        out = ca.fmin(v, out)
     return out
 
 

@@ -252,7 +252,7 @@ class Regressors:
     # -- the identity ---------------------------------------------------------------
     def _build_identity(self, tau, z, x, u, T):
         """ode, channels, regressor and residual Functions; returns P, Q."""
-        model, p = self.model, self.model.n_params
+        model = self.model
         # integrand of every integrator: dz/dtau = f(tau, z, x, u)
         lam = self._lam(T)
         f = self._integrand(tau, z, x, u, lam)
@@ -261,15 +261,9 @@ class Regressors:
         self.ode = ca.Function(
             "msd_chain_ode", [tau, z, x, u, T], [f], ["tau", "z", "x", "u", "T"], ["dz"]
         )
-        a, b, d = self.chain_layout.channels(self, tau, z, x, u, lam)
-        L, key = self.order, self.modulation_.force_factor
-        if model.sensed:  # each carriage's row in T^(its sensor's order)
-            q = self.chain_layout.force_channel(self, tau, z, u, lam)
-            scale = ca.vertcat(*[T**k for k in self.chain_layout.time_powers()])
-            a, b, d = a * scale, b * scale, d * scale
-        else:
-            q = ca.vertcat(*[z[self.index("u", i, key, L)] for i in range(self.n_u)])
-        mu = model.n_inputs  # q = [forces' channel; nonlinear signals' channel]
+        a, b, d, q = self._channel_values(tau, z, x, u, lam)
+        a, b, d = self._time_scaled(a, b, d, T)
+        # q = [forces' channel; nonlinear signals' channel]
         self.channels = ca.Function(
             "msd_channels",
             [tau, z, x, u, T],
@@ -277,17 +271,8 @@ class Regressors:
             ["tau", "z", "x", "u", "T"],
             ["a", "b", "d", "q"],
         )
+        P, Q = self._rows(a, b, d, q, T)
         theta = model.theta
-        r = (
-            ca.mtimes(model.M, a) / T**2
-            + ca.mtimes(model.C, b) / T
-            + ca.mtimes(model.K, d)
-            - ca.mtimes(ca.DM(model.B), q[:mu, 0])
-        )
-        if model.n_signals:
-            r = r + ca.mtimes(model.N, q[mu:, 0])
-        P = ca.jacobian(r, theta)
-        Q = -ca.substitute(r, theta, ca.DM.zeros(p))
         if ca.depends_on(P, theta):
             raise InputError("the identity is not affine in theta: check the model")
         self.regressor = ca.Function(
@@ -301,6 +286,41 @@ class Regressors:
             ["r"],
         )
         return P, Q
+
+    def _channel_values(self, tau, z, x, u, lam):
+        """The channels ``a``, ``b``, ``d`` (per position) and ``q`` (per force
+        and signal) from the chains, before :meth:`_time_scaled`."""
+        a, b, d = self.chain_layout.channels(self, tau, z, x, u, lam)
+        if self.model.sensed:
+            return a, b, d, self.chain_layout.force_channel(self, tau, z, u, lam)
+        L, key = self.order, self.modulation_.force_factor
+        return a, b, d, ca.vertcat(*[z[self.index("u", i, key, L)] for i in range(self.n_u)])
+
+    def _time_scaled(self, a, b, d, T):
+        """With sensors other than positions each carriage's row in T^(its
+        sensor's order); the channels as they are otherwise."""
+        if not self.model.sensed:
+            return a, b, d
+        scale = ca.vertcat(*[T**k for k in self.chain_layout.time_powers()])
+        return a * scale, b * scale, d * scale
+
+    def _rows(self, a, b, d, q, T):
+        """The regressor rows ``P`` and right-hand side ``Q`` of the identity
+        ``M a / T^2 + C b / T + K d - B q (+ N q_signals) = 0`` from its
+        channels (expressions or symbols, one per position; ``q`` per force
+        and signal)."""
+        model, mu = self.model, self.model.n_inputs
+        theta = model.theta
+        r = (
+            ca.mtimes(model.M, a) / T**2
+            + ca.mtimes(model.C, b) / T
+            + ca.mtimes(model.K, d)
+            - ca.mtimes(ca.DM(model.B), q[:mu, 0])
+        )
+        if model.n_signals:
+            r = r + ca.mtimes(model.N, q[mu:, 0])
+        P = ca.jacobian(r, theta)
+        return P, -ca.substitute(r, theta, ca.DM.zeros(model.n_params))
 
     # -- symbolic structure -------------------------------------------------
     def _lam(self, T):
@@ -426,23 +446,10 @@ class Regressors:
         kernels.update(self._chain_kernels(f_names, h, T, lam, xn, un, sidx, zc, tau_new))
         # z here is the chains at the new sample (s + 1) h
         Pn, Qn = self.regressor(tau_new, zc, xn, un, T)
-        # A + (h w) * sum of row terms: the form the generated C's row loop
-        # for large models recognises (codegen RowAccumulate)
-        hw = h * row_weight(tau_new, self.weight_power, self.weight_floor)
-        old = [Anz, bv, cv]
-        if self.settings.forgetting > 0:
-            # exponential forgetting: the sums so far fade by exp(-dt / T_f) per
-            # step (dt = h T in seconds); without it the expression is untouched
-            keep = exp_neg(h * T / self.settings.forgetting)  # no libm in the C
-            old = [keep * v for v in old]
         kernels["accumulate"] = ca.Function(
             "msd_kernel_accumulate",
             [zc, Anz, bv, cv, xn, un, sidx, h, T],
-            [
-                old[0] + hw * project_nonzeros(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
-                old[1] + hw * ca.mtimes(Pn.T, Qn),
-                old[2] + hw * ca.sumsqr(Qn),
-            ],
+            self._normal_update(Pn, Qn, [Anz, bv, cv], h, T, tau_new),
             ["z", "A", "b", "c", "x", "u", "s", "h", "T"],
             ["A_next", "b_next", "c_next"],
         )
@@ -480,6 +487,23 @@ class Regressors:
             ["theta", "rcond", "residual"],
         )
         self.kernels = kernels
+
+    def _normal_update(self, Pn, Qn, old, h, T, tau_new) -> list:
+        """``A``, ``b``, ``c`` (``old``) with the rows ``Pn``, ``Qn`` of the
+        new sample added: ``A + (h w) * sum of row terms``, the form the
+        generated C's row loop for large models recognises (codegen
+        RowAccumulate)."""
+        hw = h * row_weight(tau_new, self.weight_power, self.weight_floor)
+        if self.settings.forgetting > 0:
+            # exponential forgetting: the sums so far fade by exp(-dt / T_f) per
+            # step (dt = h T in seconds); without it the expression is untouched
+            keep = exp_neg(h * T / self.settings.forgetting)  # no libm in the C
+            old = [keep * v for v in old]
+        return [
+            old[0] + hw * project_nonzeros(ca.triu(ca.mtimes(Pn.T, Pn)), self.A_sparsity),
+            old[1] + hw * ca.mtimes(Pn.T, Qn),
+            old[2] + hw * ca.sumsqr(Qn),
+        ]
 
     def _chain_kernels(self, f_names, h, T, lam, xn, un, sidx, zc, tau_new) -> dict:
         """``advance_chain`` (one chain at a time, for loops in the generated
@@ -647,6 +671,82 @@ class Regressors:
                 ["z_next", "f_next"],
             )
         return out
+
+    def carriage_accumulate(self, kinds, strides):
+        """``accumulate`` split into the channels of one carriage and the rest.
+
+        The regressor's channels (``a``, ``b``, ``d`` of a position, ``q`` of
+        its force) of carriage ``i`` read only that carriage's chains, its
+        position and its force: one Function computes them for any carriage
+        (its chains in the order of ``kinds``), with the values they share
+        at a sample (functions of ``s, h, T`` only, CasADi's
+        ``extract_parametric``) as an input computed once; a second Function
+        takes every carriage's channels and adds the rows they make to the
+        normal equations: :meth:`_rows` and :meth:`_normal_update` on
+        symbols instead of the channels' expressions, the same operations
+        (the generated C checks it bit for bit).
+
+        Parameters
+        ----------
+        kinds, strides : list of int
+            Chain ``kinds[q] + strides[q] * i`` is carriage ``i``'s chain of
+            kind ``q`` (:meth:`carriage_functions`).
+
+        Returns
+        -------
+        dict or None
+            ``"shared"``: ``(s, h, T) -> co``; ``"carriage"``: ``(z, x, u,
+            co) -> ch`` (``z`` the carriage's chains, ``levels`` values each;
+            ``ch = [a, b, d, q]``); ``"rows"``: ``(ch, A, b, c, s, h, T) ->
+            A_next, b_next, c_next`` (``ch`` channel by channel: every
+            carriage's ``a``, then ``b``, ``d``, ``q``).  None unless every
+            carriage has one force and the model no nonlinear signal.
+        """
+        n, L = self.model.n, self.levels
+        if self.model.n_signals or self.n_u != n:
+            return None
+        sidx, h, T = ca.SX.sym("s"), ca.SX.sym("h"), ca.SX.sym("T")
+        tau_new = (sidx + 1) * h
+        zl = ca.SX.sym("z", len(kinds) * L)
+        xi, ui = ca.SX.sym("x"), ca.SX.sym("u")
+        rest = ca.SX.sym("rest", self.n_z)  # the other carriages' chains
+        zfull = [rest[j] for j in range(self.n_z)]
+        for j in range(zl.numel()):
+            q, lev = divmod(j, L)
+            zfull[kinds[q] * L + lev] = zl[j]
+        xo, uo = ca.SX.sym("xo", n - 1), ca.SX.sym("uo", n - 1)
+        a, b, d, q = self._channel_values(
+            tau_new, ca.vertcat(*zfull), ca.vertcat(xi, xo), ca.vertcat(ui, uo), self._lam(T)
+        )
+        row = ca.vertcat(a[0], b[0], d[0], q[0])
+        if ca.depends_on(row, ca.vertcat(rest, xo, uo)):
+            return None
+        ex, co, vals = ca.extract_parametric(row, ca.vertcat(sidx, h, T))
+        co, vals = ca.vertcat(*co), ca.vertcat(*vals)
+        ch = ca.SX.sym("ch", 4 * n)
+        Anz = ca.SX.sym("A", self.A_sparsity.nnz())
+        bv, cv = ca.SX.sym("b", self.model.n_params), ca.SX.sym("c")
+        a, b, d = self._time_scaled(ch[:n], ch[n : 2 * n], ch[2 * n : 3 * n], T)
+        P, Q = self._rows(a, b, d, ch[3 * n :], T)
+        return {
+            "shared": ca.Function(
+                "msd_kernel_accumulate_shared", [sidx, h, T], [vals], ["s", "h", "T"], ["co"]
+            ),
+            "carriage": ca.Function(
+                "msd_kernel_accumulate_carriage",
+                [zl, xi, ui, co],
+                [ex],
+                ["z", "x", "u", "co"],
+                ["ch"],
+            ),
+            "rows": ca.Function(
+                "msd_kernel_accumulate_rows",
+                [ch, Anz, bv, cv, sidx, h, T],
+                self._normal_update(P, Q, [Anz, bv, cv], h, T, tau_new),
+                ["ch", "A", "b", "c", "s", "h", "T"],
+                ["A_next", "b_next", "c_next"],
+            ),
+        }
 
     def _build_state_functions(self):
         """The kernels composed on one state vector S (Python, batch)."""
