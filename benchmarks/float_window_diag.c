@@ -82,7 +82,7 @@ int main(int argc, char **argv)
         steps = (int32_t)est.steps;
         rc = (float)est.rcond;
         if (est.window_ready) {
-            ew = max_err(est.theta_buf[est.tw], truth, &arg);
+            ew = max_err(MSD_THETA_BUF(&est, est.tw), truth, &arg);
         }
         if (est.have_last) {
             el = max_err(est.theta_last, truth, NULL);

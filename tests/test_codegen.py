@@ -739,7 +739,10 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     # pass on the bit patterns: +59; the first version, compares on the values, +143);
     # issue 14 item 4: 2,765, max 3,840 (the chain update's outputs interleaved, no
     # spills: -187; the wrapper at -Os: +10); 2,819, max 3,840 with the carriage loop
-    # (+79) and the compacted chains (-25).  3,000 is item 4's budget.
+    # (+79) and the compacted chains (-25); 2,866, max 3,880 with the normal equations'
+    # channels and rows in loops over the carriages (+34, +78), the physical test as
+    # loops (+27), the pivot figure's minimum as fmin (-61) and the wrapper's one bank
+    # and byte flags (-31).  3,000 is item 4's budget.
     assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
@@ -749,16 +752,18 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
         f"({fig['stack_path']}), controller {ctrl} B, calls {fig['calls']}"
     )
     assert fig["stack_method"] == "callgraph"
-    # Issue 14 item 4 (measured 2026-12-17, arm-none-eabi-gcc 12.2.1): flash 9,948 B
-    # (was 15,868, then 14,024; the carriage loop of the chain update and the start-up
-    # step: -4,056; the target, 8 KiB, is not met: codegen/README.md "Size"), state
-    # 1,720 B (was 2,720: state updated in place, 1,912; the inactive chain levels
-    # dropped: -192; the target, 1.5 KiB, is not met), stack 504 B (was 600; the
-    # target, 0.5 KiB), controller 4,344 B (was 30,576; the target, 8 KiB).  The flash
-    # and state bounds are 2 % above the measured figures: a regression, not a
+    # Issue 14 item 4 (measured 2026-12-17, arm-none-eabi-gcc 12.2.1): flash 8,030 B
+    # (was 15,868, then 14,024, 9,948; the carriage loops of the chain update, the
+    # start-up step and the normal equations, the rebuild's level loop: codegen/README.md
+    # "Size"; the target, 8 KiB, is met), state 1,600 B (was 2,720: state updated in
+    # place, 1,912; the inactive chain levels dropped, 1,720; one estimate buffer shared
+    # with the window's first inputs and byte flags, -120; the target, 1.5 KiB, is not
+    # met), stack 512 B (was 600; the target, 0.5 KiB), controller 4,344 B (was 30,576;
+    # the target, 8 KiB).  The flash bound is the target (2 % above the measured
+    # figure), the state bound 2 % above the measured one: a regression, not a
     # toolchain's noise, crosses them.
-    assert flash <= 10_150
-    assert state <= 1_755
+    assert flash <= 8 * 1024
+    assert state <= 1_632
     assert stack <= 512
     assert ctrl <= 8 * 1024
     assert "__aeabi_d" not in fig["calls"]  # no software double in the float module

@@ -16,7 +16,15 @@ from ._build import (
 from ._controller import controller_kernels, controller_sizes, reference_segment_function
 from ._generate import GeneratedModule, generate
 from ._kernels import kernel_sources
-from ._loops import BlockSolve, CarriageAccumulate, CarriageAdvance, RowAccumulate, chain_block
+from ._loops import (
+    BlockSolve,
+    CarriageAccumulate,
+    CarriageAdvance,
+    LevelRebuild,
+    RowAccumulate,
+    RowsLoop,
+    chain_block,
+)
 from ._monitor import generate_monitor
 from ._options import CodegenOptions
 from ._vectors import write_controller_vectors, write_vectors
@@ -45,6 +53,8 @@ __all__ = [
     "BlockSolve",
     "CarriageAccumulate",
     "CarriageAdvance",
+    "LevelRebuild",
     "RowAccumulate",
+    "RowsLoop",
     "chain_block",
 ]

@@ -64,7 +64,14 @@ from ._build import compiler_flags
 from ._controller import controller_kernels, controller_sizes
 from ._kernels import in_place, kernel_sources
 from ._layout import template_values
-from ._loops import BlockSolve, CarriageAccumulate, CarriageAdvance, RowAccumulate, chain_loop_c
+from ._loops import (
+    BlockSolve,
+    CarriageAccumulate,
+    CarriageAdvance,
+    LevelRebuild,
+    RowAccumulate,
+    chain_loop_c,
+)
 from ._options import CodegenOptions
 from ._render import render
 
@@ -141,6 +148,9 @@ class Kernels:
         hold only the active levels (-1: inactive), None when they hold all.
     accumulate : RowAccumulate or None
         The row loop of the normal equations, if used.
+    rebuild : LevelRebuild or None
+        The start-up's rebuild of a chain as a loop over its levels, if used
+        (its C replaces the unrolled ``rebuild_chain``'s, same interface).
     rows : CarriageAccumulate or None
         The normal equations' channels computed in a loop over the carriages,
         if used (its C replaces the unrolled ``accumulate``'s, same interface).
@@ -164,6 +174,7 @@ class Kernels:
     compact: list | None = None
     accumulate: RowAccumulate | None = None
     rows: CarriageAccumulate | None = None
+    rebuild: LevelRebuild | None = None
     solve: BlockSolve | None = None
     z_banks: int = 2
     a_banks: int = 2
@@ -342,8 +353,9 @@ def _kernels_c(built, options) -> str:
     """The estimator kernels' C, the banks chosen (:func:`choose_banks`) and
     the carriage loops' C in place of the unrolled kernels they replace."""
     extra = built.carriage.functions() if built.carriage is not None else {}
-    if built.rows is not None:
-        extra.update(built.rows.functions())
+    for form in (built.rows, built.rebuild):
+        if form is not None:
+            extra.update(form.functions())
     kernels_c = kernel_sources(
         {**built.functions, **extra}, options.prefix, options.precision, options.interleave_outputs
     )
@@ -352,6 +364,8 @@ def _kernels_c(built, options) -> str:
         kernels_c = built.carriage.rewrite(kernels_c, options.prefix)
     if built.rows is not None:  # and the loop over the carriages' channels accumulate's
         kernels_c = built.rows.rewrite(kernels_c, options.prefix)
+    if built.rebuild is not None:  # the loop over a chain's levels rebuild_chain's
+        kernels_c = built.rebuild.rewrite(kernels_c, options.prefix)
     return kernels_c
 
 
@@ -455,6 +469,10 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
         functions["accumulate"] = reg.kernels["accumulate"]
     _compact(built, options)
     built.rows = _carriage_rows(built, options)
+    if "rebuild_chain" in functions:
+        built.rebuild = _loop_form(
+            "loop_rebuild", options.loop_rebuild, True, lambda: LevelRebuild(reg)
+        )
     built.solve = _loop_form(
         "loop_solve", options.loop_solve, model.n_params > 37, lambda: BlockSolve(reg, prefix)
     )
@@ -513,13 +531,20 @@ def _carriage_rows(built, options) -> CarriageAccumulate | None:
     ``accumulate`` bit for bit."""
     asked = options.carriage_rows
     if asked is False:
+        if options.loop_rows:
+            raise InputError("loop_rows needs carriage_rows")
         return None
     if built.carriage is None or built.accumulate is not None:
         if asked:
             raise InputError("carriage_rows needs loop_carriages and the unrolled accumulate")
         return None
+    if options.loop_rows and asked is None:
+        asked = True
     return _loop_form(
-        "carriage_rows", asked, True, lambda: CarriageAccumulate(built.reg, built.carriage)
+        "carriage_rows",
+        asked,
+        True,
+        lambda: CarriageAccumulate(built.reg, built.carriage, loop_rows=options.loop_rows),
     )
 
 
@@ -627,6 +652,8 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             *(["loop_carriages=True"] if built.carriage is not None else []),
             *(["compact_chains=True"] if built.compact is not None else []),
             *(["carriage_rows=True"] if built.rows is not None else []),
+            *(["loop_rebuild=True"] if built.rebuild is not None else []),
+            *(["loop_rows=True"] if built.rows is not None and built.rows.loop else []),
             f"loop_accumulate={built.accumulate is not None}",
             f"chain_block={o.chain_block}",
             f"loop_solve={built.solve is not None}",
@@ -713,7 +740,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         **_safety_values(model, options),
         **_sizes(model, built, options),
         **(controller_sizes(model, options.integrals) if built.controller else {}),
-        **template_values(p),
+        **template_values(p, built.z_banks, built.a_banks),
         status_codes=status_codes(options.upper),
         chain_loop=built.chain_loop,
         extra_protos="".join(
@@ -736,6 +763,8 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         first=bool(built.reg.n_start) and built.ring == built.reg.depth,
         signals=bool(model.n_signals),
         compact=built.compact is not None,
+        zbanks=built.z_banks > 1,
+        abanks=built.a_banks > 1,
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:

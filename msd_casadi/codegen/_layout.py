@@ -52,13 +52,28 @@ def integrand(prefix: str, back: str) -> str:
     return f"e->hist[{prefix}_slot(e, {back})]"
 
 
-def template_values(prefix: str) -> dict:
-    """The table as values of ``templates/estimator.c.in`` (any number of banks)."""
+def template_values(prefix: str, z_banks: int = 2, a_banks: int = 2) -> dict:
+    """The table as values of ``templates/estimator.c.in``: with one bank of
+    ``z`` (or of ``A``, ``b``, ``c``) the wrapper addresses bank 0 itself,
+    with two the current one (the loop forms of :mod:`._loops` use the
+    table above: their bank index is then 0)."""
     P = prefix.upper()
-    return {
+    values = {
         **ARGS,
         **RESULTS,
         "z_next": f"e->z[{P}_Z_BANKS - 1 - e->zbank]",
         "f_k": integrand(prefix, "k"),
         "f_3_minus_k": integrand(prefix, "3 - k"),
     }
+    if z_banks == 1:
+        values.update(z="e->z[0]", z_next="e->z[0]")
+    if a_banks == 1:
+        values.update(
+            A="e->A[0]",
+            b="e->b[0]",
+            c="&e->c[0]",
+            A_next="e->A[0]",
+            b_next="e->b[0]",
+            c_next="&e->c[0]",
+        )
+    return values

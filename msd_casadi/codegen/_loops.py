@@ -44,7 +44,15 @@ from ._layout import ARGS, RESULTS
 from ._layout import integrand as _integrand
 from ._render import render
 
-__all__ = ["chain_block", "CarriageAccumulate", "CarriageAdvance", "RowAccumulate", "SCALAR_ARGS"]
+__all__ = [
+    "chain_block",
+    "CarriageAccumulate",
+    "CarriageAdvance",
+    "LevelRebuild",
+    "RowAccumulate",
+    "RowsLoop",
+    "SCALAR_ARGS",
+]
 
 #: C expression of the wrapper's scalar kernel arguments, by input name (from _layout)
 SCALAR_ARGS = {n: ARGS[n] for n in ("h", "T", "s")}
@@ -1463,11 +1471,16 @@ class CarriageAccumulate:
         and, once set, their places in the C's arrays.
     check : int
         Random inputs the split is checked on.
+    loop_rows : bool, optional
+        The rows added in a loop (:class:`RowsLoop`) where they allow it
+        (None), always (True: ``ok`` False if they do not) or never (False).
     """
 
-    def __init__(self, reg, advance, check: int = 4):
+    def __init__(self, reg, advance, check: int = 4, loop_rows=None):
         self.ok, self.why = False, ""
         self.reg, self.advance = reg, advance
+        #: the rows' loop (:class:`RowsLoop`), if used
+        self.loop = None
         parts = reg.carriage_accumulate(advance.kinds, advance.strides)
         if parts is None:
             self.why = "the channels are not one carriage's chains, position and force"
@@ -1476,6 +1489,13 @@ class CarriageAccumulate:
         self.ok = self._check(check)
         if not self.ok:
             self.why = "the carriage loop does not reproduce accumulate bit for bit"
+            return
+        if loop_rows is not False:
+            loop = RowsLoop(reg, parts, check)
+            if loop.ok:
+                self.loop = loop
+            elif loop_rows:
+                self.ok, self.why = False, f"loop_rows: {loop.why}"
 
     def functions(self) -> dict:
         """The parts by kernel name (their C combined by :meth:`rewrite`).
@@ -1486,11 +1506,18 @@ class CarriageAccumulate:
             ``accumulate_shared``, ``accumulate_carriage``, ``accumulate_rows``
             -> casadi.Function.
         """
-        return {
+        out = {
             "accumulate_shared": self.shared,
             "accumulate_carriage": self.carriage,
             "accumulate_rows": self.rows,
         }
+        if self.loop is not None:
+            out.update(
+                accumulate_head=self.loop.head,
+                accumulate_body=self.loop.body,
+                accumulate_tail=self.loop.tail,
+            )
+        return out
 
     def _check(self, trials) -> bool:
         full, n, adv = self.reg.kernels["accumulate"], self.reg.model.n, self.advance
@@ -1550,6 +1577,11 @@ class CarriageAccumulate:
         def rows_arg(k, j):
             return f"ch[{j}]" if rows_in[k] == "ch" else f"arg[{a_in[rows_in[k]]}][{j}]"
 
+        if self.loop is None:
+            rows_c = _block(rows, p, rows_arg, lambda k, j: f"res[{k}][{j}]")
+        else:
+            text, rows_c = self.loop.c_code(text, p, a_in)
+
         ins = ", ".join(f"{nm}[{full.nnz_in(i)}]" for i, nm in enumerate(full.name_in()))
         outs = ", ".join(f"{nm}[{full.nnz_out(i)}]" for i, nm in enumerate(full.name_out()))
         return (
@@ -1563,6 +1595,482 @@ class CarriageAccumulate:
             + _block(sh, p, lambda k, j: f"arg[{a_in[sh_in[k]]}][{j}]", lambda k, j: f"co[{j}]")
             + f"  for (i = 0; i < {n}; ++i)\n"
             + _block(car, p, car_arg, lambda k, j: f"ch[{j * n} + i]")
-            + _block(rows, p, rows_arg, lambda k, j: f"res[{k}][{j}]")
+            + rows_c
             + "}\n"
         )
+
+
+class LevelRebuild:
+    """The start-up's rebuild of a chain as a loop over its levels.
+
+    :meth:`~msd_casadi.identification.AdamsMoulton4.rebuild_level_functions`
+    gives the rebuild of one level (``rebuild_first`` for the first, which
+    reads the chain's input at t0; ``rebuild_next`` for the others, whose
+    input there is 0), with the values every level shares
+    (``rebuild_shared(h, T) -> co``) as an input.  The C keeps the interface
+    of ``<prefix>_kernel_rebuild_chain``: the shared values, the first level,
+    then CasADi's body of ``rebuild_next`` in a ``for`` over the other
+    levels, each level's values at t1..t3 the next one's inputs.
+
+    ``ok`` is False (``why`` says why) unless the levels reproduce
+    ``rebuild_chain`` bit for bit on random inputs (checked here).
+
+    Parameters
+    ----------
+    reg : Regressors
+        The regressors (``rebuild_chain``, the quadrature, the filter rate).
+    check : int
+        Random inputs the split is checked on.
+    """
+
+    def __init__(self, reg, check: int = 6):
+        self.ok, self.why = False, ""
+        self.reg = reg
+        if "rebuild_chain" not in reg.kernels:
+            self.why = "the quadrature has no start-up"
+            return
+        self.parts = reg.quadrature_.rebuild_level_functions(reg._lam)
+        self.ok = self._check(check)
+        if not self.ok:
+            self.why = "the level loop does not reproduce rebuild_chain bit for bit"
+
+    def functions(self) -> dict:
+        """The parts by kernel name (their C combined by :meth:`rewrite`).
+
+        Returns
+        -------
+        dict
+            ``rebuild_shared``, ``rebuild_first``, ``rebuild_next`` ->
+            casadi.Function.
+        """
+        return {f"rebuild_{k}": fn for k, fn in self.parts.items()}
+
+    def _check(self, trials) -> bool:
+        full, L, pt = self.reg.kernels["rebuild_chain"], self.reg.levels, self.parts
+        rng = np.random.default_rng(2026)
+        for t in range(trials):
+            g = rng.standard_normal(4)
+            h, T = rng.uniform(1e-5, 1e-2 if t else 0.05), rng.uniform(0.1, 2.0)
+            ref = [np.array(o).ravel() for o in full(*g, h, T)]
+            co, gi = pt["shared"](h, T), g
+            got = [np.zeros(L) for _ in ref]
+            for j in range(L):
+                z, d = pt["first" if j == 0 else "next"](gi, co)
+                gi = np.array(z).ravel()
+                got[0][j] = gi[2]
+                for r in range(3):
+                    got[1 + r][j] = float(d[r])
+            if not all(a.tobytes() == b.tobytes() for a, b in zip(ref, got)):
+                return False
+        return True
+
+    def rewrite(self, kernels_c: str, p: str) -> str:
+        """The kernels' C with ``rebuild_chain`` replaced by its level loop.
+
+        Parameters
+        ----------
+        kernels_c : str
+            The kernels' C, with the parts of :meth:`functions` among them.
+        p : str
+            Prefix of the C symbols.
+
+        Returns
+        -------
+        str
+            The C with the parts' kernels removed and ``rebuild_chain`` the loop.
+        """
+        full, L = self.reg.kernels["rebuild_chain"], self.reg.levels
+        text, _ = _cut_kernel(kernels_c, p, "rebuild_chain")
+        text, sh = _cut_kernel(text, p, "rebuild_shared")
+        text, first = _cut_kernel(text, p, "rebuild_first")
+        text, nxt = _cut_kernel(text, p, "rebuild_next")
+        g_in = {nm: k for k, nm in enumerate(full.name_in())}
+        sh_in = self.parts["shared"].name_in()
+
+        def level_res(j):
+            return lambda k, i: f"zt[{i}]" if k == 0 else f"res[{i + 1}][{j}]"
+
+        ins = ", ".join(f"{nm}[{full.nnz_in(i)}]" for i, nm in enumerate(full.name_in()))
+        outs = ", ".join(f"{nm}[{full.nnz_out(i)}]" for i, nm in enumerate(full.name_out()))
+        return (
+            text.rstrip("\n")
+            + f"\n\n/* {full.name()}: ({ins}) -> ({outs}),\n"
+            " * one level at a time (msd_kernel_rebuild_first, then msd_kernel_rebuild_next\n"
+            " * in a loop, each level's values at t1..t3 the next one's inputs; the values\n"
+            " * of msd_kernel_rebuild_shared computed once) */\n".replace("msd_", f"{p}_")
+            + f"void {p}_kernel_rebuild_chain(const {p}_real **arg, {p}_real **res) {{\n"
+            f"  {p}_real co[{self.parts['shared'].nnz_out(0)}], g[3], zt[3];\n"
+            "  int j;\n"
+            + _block(sh, p, lambda k, i: f"arg[{g_in[sh_in[k]]}][{i}]", lambda k, i: f"co[{i}]")
+            + _block(
+                first,
+                p,
+                lambda k, i: f"arg[{g_in[f'g{i}']}][0]" if k == 0 else f"co[{i}]",
+                level_res(0),
+            )
+            + "  res[0][0] = zt[2];\n"
+            + f"  for (j = 1; j < {L}; ++j) {{\n"
+            "    g[0] = zt[0];\n    g[1] = zt[1];\n    g[2] = zt[2];\n"
+            + _block(nxt, p, lambda k, i: f"g[{i}]" if k == 0 else f"co[{i}]", level_res("j"))
+            + "    res[0][j] = zt[2];\n  }\n}\n"
+        )
+
+
+def _sum(terms):
+    """``t0 + t1 + ...`` left to right (as CasADi's products sum their terms)."""
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+class RowsLoop:
+    """The rows of :class:`CarriageAccumulate` with those of one shape in a loop.
+
+    ``accumulate_rows`` row by row: each row ``i`` of ``P`` adds its terms (``P_ij P_ik`` to ``A``, ``P_ij
+    Q_i`` to ``b``, ``Q_i^2`` to ``c``) to entries that it alone touches
+    (finished there: ``A + hw * t``), that the row before also touches
+    (``A + hw * (carry + t)``) or that the next row also touches (its term
+    carried); ``c`` is a running sum.  Where consecutive rows have the same
+    shape, their entries and channels at constant steps (the chain's
+    interior carriages), one row's code runs in a loop; the rows before and
+    after it stay straight-line (``rows_head``, ``rows_tail``).  The
+    terms are the kernel's own (``reg.carriage_accumulate``'s ``P``, ``Q``,
+    their products as CasADi's ``mtimes`` forms them); ``ok`` only if the
+    parts reproduce ``accumulate_rows`` bit for bit on random inputs.
+
+    Parameters
+    ----------
+    reg : Regressors
+        The regressors.
+    parts : dict
+        :meth:`Regressors.carriage_accumulate`'s Functions and terms.
+    check : int
+        Random inputs the loop is checked on.
+    """
+
+    def __init__(self, reg, parts, check: int = 4):
+        self.ok, self.why = False, ""
+        if reg.settings.forgetting > 0:
+            self.why = "forgetting scales the sums"
+            return
+        self.full = parts["rows"]
+        t = parts["terms"]
+        self.t = t
+        self._terms(t, reg.A_sparsity)
+        if not self._reconstructs(check):
+            self.why = "the row terms do not reproduce accumulate_rows bit for bit"
+            return
+        if not self._run():
+            self.why = "no run of identical rows"
+            return
+        self._build()
+        self.ok = self._check(check)
+        if not self.ok:
+            self.why = "the row loop does not reproduce accumulate_rows bit for bit"
+
+    def _terms(self, t, spA):
+        P, Q = t["P"], t["Q"]
+        self.n = P.shape[0]
+        self.rows, self.contrib = [], {}
+        for i in range(self.n):
+            Pi, Qi = P[i, :], Q[i]
+            TA, Tb = ca.triu(ca.mtimes(Pi.T, Pi)), ca.mtimes(Pi.T, Qi)
+            ent = [
+                ("A", spA.get_nz(r, c), v)
+                for (r, c), v in zip(zip(*TA.sparsity().get_triplet()), TA.nonzeros())
+            ]
+            ent += [("b", r, v) for r, v in zip(Tb.sparsity().get_triplet()[0], Tb.nonzeros())]
+            ent.sort(key=lambda e: (e[0], e[1]))
+            self.rows.append((ent, ca.sumsqr(Qi)))
+            for arr, k, _ in ent:
+                self.contrib.setdefault((arr, k), []).append(i)
+
+    def _final(self, key, terms):
+        arr, k = key
+        return self.t[arr][k] + self.t["hw"] * _sum(terms)
+
+    def _reconstructs(self, trials) -> bool:
+        t = self.t
+        by = {key: [] for key in self.contrib}
+        for ent, _ in self.rows:
+            for arr, k, v in ent:
+                by[(arr, k)].append(v)
+        outs = [
+            ca.vertcat(*[self._final(("A", k), by[("A", k)]) for k in range(t["A"].numel())]),
+            ca.vertcat(*[self._final(("b", k), by[("b", k)]) for k in range(t["b"].numel())]),
+            t["c"] + t["hw"] * _sum([tc for _, tc in self.rows]),
+        ]
+        if set(by) != {("A", k) for k in range(t["A"].numel())} | {
+            ("b", k) for k in range(t["b"].numel())
+        }:
+            return False
+        ins = [t[nm] for nm in self.full.name_in()]
+        rec = ca.Function("rec", ins, outs)
+        return _same(self.full, rec, self.full.name_in(), trials)
+
+    def _kind(self, i, key):
+        rows = self.contrib[key]
+        if rows == [i]:
+            return "own"
+        if rows == [i - 1, i]:
+            return "in"
+        if rows == [i, i + 1]:
+            return "out"
+        return None
+
+    def _shape(self, i):
+        ent, tc = self.rows[i]
+        kinds = tuple((arr, self._kind(i, (arr, k))) for arr, k, _ in ent)
+        deps = [
+            j
+            for j in range(self.t["ch"].numel())
+            if ca.depends_on(ca.vertcat(*[v for _, _, v in ent], tc), self.t["ch"][j])
+        ]
+        return kinds, [k for _, k, _ in ent], deps
+
+    def _run(self) -> bool:
+        shapes = [self._shape(i) for i in range(self.n)]
+        best = None
+        for lo in range(1, self.n - 1):
+            k0, e0, d0 = shapes[lo]
+            if any(kd is None for _, kd in k0):
+                continue
+            hi = lo + 1
+            while hi < self.n:
+                k1, e1, d1 = shapes[hi]
+                if k1 != k0 or len(d1) != len(d0):
+                    break
+                se = [b - a for a, b in zip(e0, shapes[lo + 1][1])]
+                sd = [b - a for a, b in zip(d0, shapes[lo + 1][2])]
+                steps = hi - lo
+                if [a + s * steps for a, s in zip(e0, se)] != e1 or [
+                    a + s * steps for a, s in zip(d0, sd)
+                ] != d1:
+                    break
+                hi += 1
+            if hi - lo >= 2 and (best is None or hi - lo > best[1] - best[0]):
+                best = (lo, hi, se, sd)
+        if best is None:
+            return False
+        self.lo, self.hi, self.e_step, self.d_step = best
+        return True
+
+    def _rows_part(self, rows, cy_in, cc_in):
+        """Finished entries (keys, values), carries out and the c partial
+        (None: c unfinished) of consecutive rows, from carries ``cy_in`` of
+        the row before and its c partial ``cc_in`` (None: the first row)."""
+        keys, vals, cc = [], [], cc_in
+        cy = list(cy_in)
+        for i in rows:
+            ent, tc = self.rows[i]
+            nxt = []
+            for arr, k, v in ent:
+                kind = self._kind(i, (arr, k))
+                if kind == "out":
+                    nxt.append(v)
+                    continue
+                keys.append((arr, k))
+                vals.append(self._final((arr, k), [cy.pop(0), v] if kind == "in" else [v]))
+            cy = nxt
+            cc = tc if cc is None else cc + tc
+        return keys, vals, cy, cc
+
+    def _build(self):
+        t, lo, hi = self.t, self.lo, self.hi
+        head = self._rows_part(range(lo), [], None)
+        self.head_keys = head[0]
+        self.n_carry = len(head[2])
+        hw, cy, cc = ca.SX.sym("hw"), ca.SX.sym("cy", self.n_carry), ca.SX.sym("cc")
+        self._head = head
+        # one row of the run: its own symbols for what it reads
+        _, _, deps = self._shape(lo)
+        x = ca.SX.sym("x", len(deps))
+        keys, vals, outs, cnew = self._rows_part([lo], [cy[k] for k in range(self.n_carry)], cc)
+        self.body_keys = keys
+        old = ca.SX.sym("old", len(keys))
+        olds = ca.vertcat(*[t[a][k] for a, k in keys])
+        expr = ca.substitute(
+            ca.substitute([ca.vertcat(*vals), ca.vertcat(*outs), cnew], [olds], [old]),
+            [ca.vertcat(*[t["ch"][j] for j in deps]), t["hw"]],
+            [x, hw],
+        )
+        # what the rows share (1 / T^2, ...): computed once, by the head
+        sizes = [0] + list(np.cumsum([e.numel() for e in expr]))
+        ex, pc, pv = ca.extract_parametric(ca.vertcat(*expr), ca.vertcat(t["s"], t["h"], t["T"]))
+        pc, pv = ca.vertcat(*pc), ca.vertcat(*pv)
+        self.body = ca.Function(
+            "msd_kernel_accumulate_body",
+            [x, old, cy, cc, hw, pc, t["s"], t["h"], t["T"]],
+            ca.vertsplit(ex, sizes),
+            ["x", "old", "cy", "cc", "hw", "pc", "s", "h", "T"],
+            ["fin", "cy_next", "cc_next"],
+        )
+        self.deps = deps
+        head = self._head
+        self.head = ca.Function(
+            "msd_kernel_accumulate_head",
+            [t["ch"], t["A"], t["b"], t["s"], t["h"], t["T"]],
+            [ca.vertcat(*head[1]), ca.vertcat(*head[2]), head[3], t["hw"], pv],
+            ["ch", "A", "b", "s", "h", "T"],
+            ["fin", "cy", "cc", "hw", "pc"],
+        )
+        tail = self._rows_part(range(hi, self.n), [cy[k] for k in range(self.n_carry)], cc)
+        self.tail_keys = tail[0]
+        fin = ca.substitute(ca.vertcat(*tail[1]), t["hw"], hw)
+        self.tail = ca.Function(
+            "msd_kernel_accumulate_tail",
+            [t["ch"], t["A"], t["b"], t["c"], cy, cc, hw, t["s"], t["h"], t["T"]],
+            [fin, t["c"] + hw * tail[3]],
+            ["ch", "A", "b", "c", "cy", "cc", "hw", "s", "h", "T"],
+            ["fin", "c_next"],
+        )
+
+    def _emulate(self, v):
+        """The parts in CasADi's evaluation on numeric inputs ``v`` (by name)."""
+        out = {"A": np.array(v["A"], float), "b": np.array(v["b"], float)}
+        fin, cy, cc, hw, pc = (
+            np.array(o).ravel() for o in self.head(*[v[k] for k in self.head.name_in()])
+        )
+        for (arr, k), val in zip(self.head_keys, fin):
+            out[arr][k] = val
+        ch = np.asarray(v["ch"], float)
+        for i in range(self.lo, self.hi):
+            step = i - self.lo
+            x = ch[[d + s * step for d, s in zip(self.deps, self.d_step)]]
+            at = [(a, k + s * step) for (a, k), s in zip(self.body_keys, self._key_steps())]
+            old = [v[a][k] for a, k in at]
+            fin, cy, cc = (
+                np.array(o).ravel()
+                for o in self.body(x, old, cy, cc, hw, pc, v["s"], v["h"], v["T"])
+            )
+            for (a, k), val in zip(at, fin):
+                out[a][k] = val
+        fin, c = self.tail(ch, v["A"], v["b"], v["c"], cy, cc, hw, v["s"], v["h"], v["T"])
+        for (arr, k), val in zip(self.tail_keys, np.array(fin).ravel()):
+            out[arr][k] = val
+        return [out["A"], out["b"], np.array(c).ravel()]
+
+    def _key_steps(self):
+        """Step per row of each of the body's finished entries."""
+        _, e0, _ = self._shape(self.lo)
+        ent = self.rows[self.lo][0]
+        steps = {(a, k): s for (a, k, _), s in zip(ent, self.e_step)}
+        return [steps[key] for key in self.body_keys]
+
+    def _check(self, trials) -> bool:
+        rng = np.random.default_rng(2027)
+        full = self.full
+        for _ in range(trials):
+            v = {nm: rng.standard_normal(full.nnz_in(k)) for k, nm in enumerate(full.name_in())}
+            v["s"] = np.array([float(rng.integers(3, 5000))])
+            v["h"] = np.array([rng.uniform(1e-5, 1e-3)])
+            v["T"] = np.array([rng.uniform(0.1, 2.0)])
+            ref = [np.array(o).ravel() for o in full(*[v[k] for k in full.name_in()])]
+            got = self._emulate(v)
+            if not all(a.tobytes() == b.tobytes() for a, b in zip(ref, got)):
+                return False
+        return True
+
+    def c_code(self, text: str, p: str, a_in: dict) -> tuple[str, str]:
+        """The C of the rows: the head, the loop over the run's rows, the tail.
+
+        Each part reads an entry of ``A`` or ``b`` only to finish it, before
+        writing it: in place as the unrolled kernel.
+
+        Parameters
+        ----------
+        text : str
+            The kernels' C, with the parts (``accumulate_head``, ``_body``,
+            ``_tail``) among them.
+        p : str
+            Prefix of the C symbols.
+        a_in : dict
+            The accumulate kernel's inputs by name (their ``arg`` index); the
+            channels are in ``ch``, on the stack.
+
+        Returns
+        -------
+        text : str
+            ``text`` without the parts' kernels.
+        rows : str
+            The C block of the rows, for the accumulate kernel.
+        """
+        text, head = _cut_kernel(text, p, "accumulate_head")
+        text, body = _cut_kernel(text, p, "accumulate_body")
+        text, tail = _cut_kernel(text, p, "accumulate_tail")
+        out = {"A": 0, "b": 1}
+        lo, hi = self.lo, self.hi
+
+        def common(name, j):
+            if name == "ch":
+                return f"ch[{j}]"
+            if name in ("cy", "pc"):
+                return f"{name}[{j}]"
+            if name in ("cc", "hw"):
+                return name
+            return f"arg[{a_in[name]}][{j}]"
+
+        def affine(first, step):
+            return f"{first - step * lo} + {step} * i" if step else str(first)
+
+        def head_res(k, j):
+            nm = self.head.name_out()[k]
+            if nm == "fin":
+                arr, e = self.head_keys[j]
+                return f"res[{out[arr]}][{e}]"
+            return common(nm, j)
+
+        def tail_res(k, j):
+            if self.tail.name_out()[k] == "c_next":
+                return "res[2][0]"
+            arr, e = self.tail_keys[j]
+            return f"res[{out[arr]}][{e}]"
+
+        steps = self._key_steps()
+
+        def body_arg(k, j):
+            nm = self.body.name_in()[k]
+            if nm == "x":
+                return f"ch[{affine(self.deps[j], self.d_step[j])}]"
+            if nm == "old":
+                arr, e = self.body_keys[j]
+                return f"arg[{a_in[arr]}][{affine(e, steps[j])}]"
+            return common(nm, j)
+
+        def body_res(k, j):
+            nm = self.body.name_out()[k]
+            if nm == "fin":
+                arr, e = self.body_keys[j]
+                return f"res[{out[arr]}][{affine(e, steps[j])}]"
+            return f"cn[{j}]" if nm == "cy_next" else "cc"
+
+        nc, npc = self.n_carry, self.head.nnz_out(4)
+        copy = "".join(f"    cy[{j}] = cn[{j}];\n" for j in range(nc))
+        c = (
+            f"  {p}_real hw, cc, cy[{max(nc, 1)}], cn[{max(nc, 1)}], pc[{max(npc, 1)}];\n"
+            + _block(head, p, lambda k, j: common(self.head.name_in()[k], j), head_res)
+            + f"  for (i = {lo}; i < {hi}; ++i) {{\n"
+            + _block(body, p, body_arg, body_res)
+            .replace("\n  ", "\n    ")
+            .replace("  {", "    {", 1)
+            + copy
+            + "  }\n"
+            + _block(tail, p, lambda k, j: common(self.tail.name_in()[k], j), tail_res)
+        )
+        return text, "  {\n" + c + "  }\n"
+
+
+def _same(f, g, names, trials) -> bool:
+    """f and g give the same bits on random inputs (the scalars s, h, T in range)."""
+    rng = np.random.default_rng(2028)
+    for _ in range(trials):
+        v = [rng.standard_normal(f.nnz_in(k)) for k in range(f.n_in())]
+        for k, nm in enumerate(names):
+            if nm == "s":
+                v[k] = np.array([float(rng.integers(3, 5000))])
+            elif nm in ("h", "T"):
+                v[k] = np.array([rng.uniform(1e-5, 1e-3) if nm == "h" else rng.uniform(0.1, 2.0)])
+        if not all(np.array(a).tobytes() == np.array(b).tobytes() for a, b in zip(f(*v), g(*v))):
+            return False
+    return True

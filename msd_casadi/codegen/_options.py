@@ -66,6 +66,21 @@ class CodegenOptions:
         (:class:`~msd_casadi.codegen.CarriageAccumulate`); the same
         operations as the unrolled kernel (checked bit for bit at
         generation).  Default: wherever possible.
+    loop_rows : bool, optional
+        With ``carriage_rows``: the rows of the normal equations that have
+        one shape (their entries of ``A`` and ``b`` and their channels at
+        constant steps: the chain's interior carriages) added in a loop over
+        one row's code, the terms an entry gets from two rows carried from
+        one to the next (:class:`~msd_casadi.codegen.RowsLoop`); the first
+        and last rows straight-line.  The same operations (checked bit for
+        bit at generation).  Default: wherever possible; ``True`` raises if
+        the structure does not allow it.
+    loop_rebuild : bool, optional
+        The start-up's rebuild of each chain (fourth-order quadrature) as a
+        loop over its levels (:class:`~msd_casadi.codegen.LevelRebuild`):
+        the same operations (checked bit for bit at generation), the values
+        the levels share computed once per chain.  Default: wherever the
+        quadrature has a start-up.
     loop_accumulate : bool, optional
         Update the normal equations in a loop over the rows of the regressor
         instead of one unrolled kernel: row kernels derived from the
@@ -135,6 +150,8 @@ class CodegenOptions:
     loop_carriages: bool | None = None
     compact_chains: bool | None = None
     carriage_rows: bool | None = None
+    loop_rows: bool | None = None
+    loop_rebuild: bool | None = None
     loop_accumulate: bool | None = None
     acc_rows: int = 8
     loop_solve: bool | None = None
@@ -162,6 +179,8 @@ class CodegenOptions:
             "loop_carriages",
             "compact_chains",
             "carriage_rows",
+            "loop_rows",
+            "loop_rebuild",
             "loop_accumulate",
             "loop_solve",
             "controller",

@@ -125,23 +125,12 @@ class AdamsMoulton4(Quadrature):
         ``I + lam h / 24 C`` with C the rules' cumulative weights)."""
         h, T = ca.SX.sym("h"), ca.SX.sym("T")
         L = levels
-        lam = lam_of(T)
+        level = self._rebuild_level(h, lam_of(T))
         g = [ca.SX.sym(f"g{r}") for r in range(4)]
-        rules = ((9, 19, -5, 1), (-1, 13, 13, -1), (1, -5, 19, 9))
-        cum = np.cumsum(np.array(rules, dtype=float), axis=0)  # rows t1..t3, cols t0..t3
-        if lam is not None:
-            Mx = ca.SX.eye(3) + (lam * h / 24) * ca.DM(cum[:, 1:])
-            Minv = _inv3(Mx)
         vals, ders = [list(g)], []  # input samples t0..t3 of each level
         for _ in range(L):
-            gi = vals[-1]
-            rhs = [h / 24 * sum(c * gv for c, gv in zip(row, gi)) for row in cum]
-            if lam is None:
-                zi = [ca.SX(0)] + rhs
-                ders.append(gi)
-            else:
-                zi = [ca.SX(0)] + [sum(Minv[r, c] * rhs[c] for c in range(3)) for r in range(3)]
-                ders.append([gv - lam * zv for gv, zv in zip(gi, zi)])
+            zi, di = level(vals[-1])
+            ders.append(di)
             vals.append(zi)  # this level at t0..t3 feeds the next level
         z3 = ca.vertcat(*[vals[j + 1][3] for j in range(L)])
         hist = [ca.vertcat(*[ders[j][r] for j in range(L)]) for r in (3, 2, 1)]
@@ -152,6 +141,69 @@ class AdamsMoulton4(Quadrature):
             ["g0", "g1", "g2", "g3", "h", "T"],
             ["z_next", "f0_next", "f1_next", "f2_next"],
         )
+
+    @staticmethod
+    def _rebuild_level(h, lam):
+        """``level(g) -> (z, d)``: one level of the rebuild from its input
+        ``g`` at t0..t3, its values ``z`` at t0..t3 (``z[0]`` = 0) and its
+        derivatives ``d`` at t0..t3 (:meth:`rebuild_chain_function`)."""
+        rules = ((9, 19, -5, 1), (-1, 13, 13, -1), (1, -5, 19, 9))
+        cum = np.cumsum(np.array(rules, dtype=float), axis=0)  # rows t1..t3, cols t0..t3
+        Minv = None
+        if lam is not None:
+            Minv = _inv3(ca.SX.eye(3) + (lam * h / 24) * ca.DM(cum[:, 1:]))
+
+        def level(gi):
+            rhs = [h / 24 * sum(c * gv for c, gv in zip(row, gi)) for row in cum]
+            if lam is None:
+                return [ca.SX(0)] + rhs, gi
+            zi = [ca.SX(0)] + [sum(Minv[r, c] * rhs[c] for c in range(3)) for r in range(3)]
+            return zi, [gv - lam * zv for gv, zv in zip(gi, zi)]
+
+        return level
+
+    def rebuild_level_functions(self, lam_of) -> dict:
+        """:meth:`rebuild_chain_function` one level at a time.
+
+        The same expressions (:meth:`_rebuild_level`) as Functions of one
+        level's input, with the values every level shares (functions of
+        ``h`` and ``T`` only: the filter's 3 x 3 inverse, ``h / 24``) hoisted
+        into an input ``co`` (CasADi's ``extract_parametric``): the first
+        level reads its input at t0, the later ones start from 0 there (the
+        level before's value at the window's start).
+
+        Parameters
+        ----------
+        lam_of : callable
+            As for :meth:`rebuild_chain_function`.
+
+        Returns
+        -------
+        dict
+            ``"shared"``: ``(h, T) -> co``; ``"first"``: ``(g[4], co) -> (z[3],
+            d[3])``; ``"next"``: ``(g[3], co) -> (z[3], d[3])``: the level's
+            values at t1..t3 (the next level's inputs) and its derivatives at
+            t3, t2, t1 (the integrand history, newest first).
+        """
+        h, T = ca.SX.sym("h"), ca.SX.sym("T")
+        level = self._rebuild_level(h, lam_of(T))
+        g4, g3 = ca.SX.sym("g", 4), ca.SX.sym("g", 3)
+        outs = []
+        for gi in ([g4[r] for r in range(4)], [ca.SX(0)] + [g3[r] for r in range(3)]):
+            zi, di = level(gi)
+            outs += [ca.vertcat(*zi[1:]), ca.vertcat(*[di[r] for r in (3, 2, 1)])]
+        ex, co, vals = ca.extract_parametric(ca.vertcat(*outs), ca.vertcat(h, T))
+        co, vals = ca.vertcat(*co), ca.vertcat(*vals)
+        parts = ca.vertsplit(ex, [0, 3, 6, 9, 12])
+        return {
+            "shared": ca.Function("msd_kernel_rebuild_shared", [h, T], [vals], ["h", "T"], ["co"]),
+            "first": ca.Function(
+                "msd_kernel_rebuild_first", [g4, co], parts[:2], ["g", "co"], ["z", "d"]
+            ),
+            "next": ca.Function(
+                "msd_kernel_rebuild_next", [g3, co], parts[2:], ["g", "co"], ["z", "d"]
+            ),
+        }
 
 
 def _inv3(M):

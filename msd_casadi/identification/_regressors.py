@@ -493,7 +493,7 @@ class Regressors:
         new sample added: ``A + (h w) * sum of row terms``, the form the
         generated C's row loop for large models recognises (codegen
         RowAccumulate)."""
-        hw = h * row_weight(tau_new, self.weight_power, self.weight_floor)
+        hw = self._row_scale(h, tau_new)
         if self.settings.forgetting > 0:
             # exponential forgetting: the sums so far fade by exp(-dt / T_f) per
             # step (dt = h T in seconds); without it the expression is untouched
@@ -504,6 +504,10 @@ class Regressors:
             old[1] + hw * ca.mtimes(Pn.T, Qn),
             old[2] + hw * ca.sumsqr(Qn),
         ]
+
+    def _row_scale(self, h, tau_new):
+        """The factor ``h w`` of the new sample's rows in the normal equations."""
+        return h * row_weight(tau_new, self.weight_power, self.weight_floor)
 
     def _chain_kernels(self, f_names, h, T, lam, xn, un, sidx, zc, tau_new) -> dict:
         """``advance_chain`` (one chain at a time, for loops in the generated
@@ -729,6 +733,10 @@ class Regressors:
         a, b, d = self._time_scaled(ch[:n], ch[n : 2 * n], ch[2 * n : 3 * n], T)
         P, Q = self._rows(a, b, d, ch[3 * n :], T)
         return {
+            # the rows' expressions, for a loop over the rows (codegen RowsLoop)
+            "terms": dict(
+                P=P, Q=Q, hw=self._row_scale(h, tau_new), ch=ch, A=Anz, b=bv, c=cv, s=sidx, h=h, T=T
+            ),
             "shared": ca.Function(
                 "msd_kernel_accumulate_shared", [sidx, h, T], [vals], ["s", "h", "T"], ["co"]
             ),
