@@ -789,9 +789,11 @@ def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
         text = Path(mod.directory, "msd_kernels.c").read_text()
         assert text.count("one carriage at a time") == 2  # advance and start
         assert "for (i = 0; i < 6; ++i)" in text
-        # and the normal equations' channels (carriage_rows)
+        # and the normal equations' channels (carriage_rows), their interior rows
+        # (loop_rows: carriages 2-5 of 6) and the rebuild's levels (loop_rebuild)
         assert "the regressor's channels carriage by carriage" in text
         assert "void msd_kernel_accumulate_rows(" not in text  # its body is in the loop's kernel
+        assert "for (i = 1; i < 5; ++i)" in text and "one level at a time" in text
         vec = work / f"car_{name}.txt"
         write_vectors(vec, r.t, r.y, r.u, window=0.2, **kw)
         b = cmake_build(work / f"build_car_{name}", Path(mod.directory), cc="gcc", vectors=(vec,))
@@ -808,6 +810,13 @@ def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
     assert "carriage by carriage" not in text  # carriage_rows needs the carriage loop
     with pytest.raises(InputError, match="carriage_rows"):
         generate(out_dir=str(work / "mod_car_bad"), dof=6, loop_carriages=False, carriage_rows=True)
+    with pytest.raises(InputError, match="loop_rows"):
+        generate(out_dir=str(work / "mod_car_bad"), dof=6, carriage_rows=False, loop_rows=True)
+    # two carriages: no interior row to loop over
+    with pytest.raises(InputError, match="loop_rows"):
+        generate(out_dir=str(work / "mod_car_bad"), dof=2, loop_rows=True)
+    two = generate(out_dir=str(work / "mod_car_two"), dof=2)
+    assert "carriage by carriage" in Path(two.directory, "msd_kernels.c").read_text()
     with pytest.raises(InputError, match="compact_chains"):
         generate(
             out_dir=str(work / "mod_car_bad"), dof=6, loop_accumulate=True, compact_chains=True
