@@ -127,6 +127,9 @@ def _vm_hwm_mb() -> float:
 def fit_child(npz_path: str, backend: str) -> None:
     """Load a record from .npz and run fit; print a JSON line of figures.
 
+    ``backend``: the plain estimator's, with ``record_every=100`` and no verdict; or
+    ``"defaults"``: ``AlgebraicEstimator().fit(t, y, u)``, every default.
+
     Runs in its own process so that its peak RSS is the batch path's alone."""
     import msd_casadi as msd
 
@@ -134,9 +137,12 @@ def fit_child(npz_path: str, backend: str) -> None:
         t, y, u = data["t"], data["y"], data["u"]
     baseline = _rss_mb()
     t0 = time.perf_counter()
-    est = msd.AlgebraicEstimator(backend=backend, settings="plain").fit(
-        t, y, u, record_every=100, verdict=False
-    )
+    if backend == "defaults":  # every default: estimator, backend, record_every=1, verdict
+        est = msd.AlgebraicEstimator().fit(t, y, u)
+    else:
+        est = msd.AlgebraicEstimator(backend=backend, settings="plain").fit(
+            t, y, u, record_every=100, verdict=False
+        )
     wall = time.perf_counter() - t0
     print(
         json.dumps(
@@ -167,6 +173,22 @@ def peak_of(cmd) -> None:
     out["peak_rusage_children_mb"] = _maxrss_mb(resource.RUSAGE_CHILDREN)
     out["spawner_peak_mb"] = _maxrss_mb(resource.RUSAGE_SELF)
     print(json.dumps(out))
+
+
+def _fresh_fit(npz: str, backend: str) -> dict:
+    """:func:`fit_child` in a fresh process started from a small spawner (:func:`peak_of`);
+    its JSON figures (without the estimate)."""
+    me = [sys.executable, str(Path(__file__).resolve())]
+    proc = subprocess.run(
+        me + ["--_peak-of"] + me + ["--_fit-child", npz, backend],
+        capture_output=True,
+        text=True,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"fit child failed:\n{proc.stderr}")
+    child = json.loads(proc.stdout.strip().splitlines()[-1])
+    child.pop("theta")
+    return child
 
 
 # -- the benchmark ---------------------------------------------------------------------
@@ -236,17 +258,10 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         npz = os.path.join(tmp, "record.npz")
         np.savez(npz, t=rec.t, y=rec.y, u=rec.u)
-        me = [sys.executable, str(Path(__file__).resolve())]
-        proc = subprocess.run(
-            me + ["--_peak-of"] + me + ["--_fit-child", npz, backend_big],
-            capture_output=True,
-            text=True,
-        )
-        if proc.returncode != 0:
-            raise RuntimeError(f"fit child failed:\n{proc.stderr}")
-        child = json.loads(proc.stdout.strip().splitlines()[-1])
-    child.pop("theta")
+        child = _fresh_fit(npz, backend_big)
+        child_def = _fresh_fit(npz, "defaults")
     results["memory_child"] = child
+    results["memory_child_defaults"] = child_def
     peak = child["peak_rusage_children_mb"]
     _log(
         f"memory child: peak {peak:.0f} MB (VmHWM {child['vm_hwm_mb']:.0f} MB), "
@@ -263,6 +278,18 @@ def main(argv=None):
     )
     tab.add(
         "b", "fit() wall time in that fresh process (incl. JIT compile)", f"{child['fit_s']:.2f} s"
+    )
+    peak_def = child_def["peak_rusage_children_mb"]
+    _log(f"memory child, every default: peak {peak_def:.0f} MB")
+    tab.add(
+        "b",
+        f"fit() peak RSS, every default (AlgebraicEstimator().fit(t, y, u): default estimator, "
+        f"backend auto, record_every=1, verdict), fresh process, {N} samples",
+        f"{peak_def:.0f} MB (baseline {child_def['baseline_mb']:.0f} MB, fit adds "
+        f"{peak_def - child_def['baseline_mb']:.0f} MB; VmHWM {child_def['vm_hwm_mb']:.0f} MB; "
+        f"{child_def['fit_s']:.2f} s, status {child_def['status']})",
+        "< 500 MB" if big else "",
+        (peak_def < 500) if big else None,
     )
 
     t0 = time.perf_counter()

@@ -67,6 +67,23 @@ def test_data_noise_is_not_moved_by_outliers_and_sees_quantisation():
     assert data_noise(q)[0] == pytest.approx(1e-6 / math.sqrt(12), rel=1e-9)
 
 
+def test_noise_records_fed_in_pieces_are_the_one_draw():
+    """The verdict's noise-only run of a window feeds its noise in pieces (memory: issue
+    11, item 5) that must be exactly the one draw of positions and then forces it replaced,
+    and leave the generator where that draw left it (the next run's noise)."""
+    from msd_casadi.identification._estimator import _one_draw
+
+    N, n, m = 10_007, 3, 2
+    ref = np.random.default_rng(7)
+    Y, U, after = ref.standard_normal((N, n)), ref.standard_normal((N, m)), ref.random(4)
+    rng = np.random.default_rng(7)
+    pieces = list(_one_draw(rng, N, n, m, piece=1000))
+    assert [a for a, _, _ in pieces] == list(range(0, N, 1000))
+    np.testing.assert_array_equal(np.vstack([p[1] for p in pieces]), Y)
+    np.testing.assert_array_equal(np.vstack([p[2] for p in pieces]), U)
+    np.testing.assert_array_equal(rng.random(4), after)
+
+
 # -- ok is a promise -----------------------------------------------------------------
 def test_matched_noisy_records_are_ok_and_their_residual_is_the_noise(study):
     """Twelve matched records of three cases: all ok, and the residual ratio

@@ -31,6 +31,7 @@ window's estimate replaces the held one from the replacement floor on.
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from dataclasses import dataclass
@@ -64,6 +65,8 @@ JIT_MIN_SAMPLES = 200_000
 #: window up to this long gets its noise in one draw, a longer one (a long
 #: record streamed as one window) in chunks, so memory stays bounded.
 NOISE_CHUNK = 1 << 20
+#: Rows per piece of the noise records that one draw feeds (memory, not numbers).
+FEED_PIECE = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -641,10 +644,12 @@ class AlgebraicEstimator:
             )
             runner.W = None
             run = _Run(runner, _StreamHistory(self.model.n_params, steps + 1))
-            if steps + 1 <= NOISE_CHUNK:  # one draw, as always
-                Y = rng.standard_normal((steps + 1, n)) * sigma_y
-                U = rng.standard_normal((steps + 1, m)) * sigma_u
-                run.feed(np.arange(steps + 1) * self.dt, Y, np.hstack([U, pad]))
+            if steps + 1 <= NOISE_CHUNK:  # one draw, as always (fed in pieces)
+                for a, Y, U in _one_draw(rng, steps + 1, n, m):
+                    K = Y.shape[0]
+                    run.feed(
+                        (a + np.arange(K)) * self.dt, Y * sigma_y, np.hstack([U * sigma_u, pad[:K]])
+                    )
             else:  # a long window: its noise in chunks (two streams), memory bounded
                 ry, ru = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(2))
                 for a in range(0, steps + 1, NOISE_CHUNK):
@@ -731,6 +736,23 @@ class AlgebraicEstimator:
 def _check_every(record_every):
     if not (is_number(record_every) and int(record_every) == record_every and record_every >= 1):
         raise InputError(f"record_every must be an integer >= 1, got {record_every!r}")
+
+
+def _one_draw(rng, N, n, m, piece=FEED_PIECE):
+    """The rows of ``rng.standard_normal((N, n))`` and then of
+    ``rng.standard_normal((N, m))``, drawn at once, as pieces ``(a, Y, U)``
+    of at most ``piece`` rows from sample ``a``: the same numbers (the
+    generator fills row by row, so consecutive draws continue one sequence),
+    without holding the N x (n + m) arrays; ``rng`` ends where the two draws
+    leave it.  A first pass over the position draws finds where the forces'
+    draw starts."""
+    starts = range(0, N, piece)
+    ry = copy.deepcopy(rng)
+    for a in starts:
+        rng.standard_normal((min(piece, N - a), n))
+    for a in starts:
+        K = min(piece, N - a)
+        yield a, ry.standard_normal((K, n)), rng.standard_normal((K, m))
 
 
 def _chunk(y, u, k):

@@ -159,11 +159,9 @@ def data_noise(x) -> np.ndarray:
     1.01e-03
     """
     x = np.asarray(x, dtype=float)
-    with np.errstate(over="ignore", invalid="ignore"):  # 1e300 samples: inf, not a warning
-        d3 = np.abs(np.diff(x, n=3, axis=0))
     out = np.zeros(x.shape[1])
-    for j in range(x.shape[1]):
-        med = float(np.median(d3[:, j]))
+    for j in range(x.shape[1]):  # column by column: the temporaries are N, not N x k
+        med = float(np.median(_third_differences(x[:, j])))
         if med > 0:
             out[j] = _MAD * med / _D3
         else:
@@ -206,24 +204,23 @@ def outliers(y, t, sigma, count=None, origin=None, columns=False) -> list:
     count = N if count is None else max(int(count), N)
     origin = t[0] if origin is None else origin
     z = gaussian_quantile(OUTLIER_FALSE_ALARM / max(1, (count - 3) * n))
-    with np.errstate(over="ignore", invalid="ignore"):
-        d3 = np.abs(np.diff(y, n=3, axis=0))
     found = []
-    for j in range(n):
-        scale = _D3 * np.maximum(sigma[j], _local_noise(d3[:, j]))
+    for j in range(n):  # column by column: the temporaries are N, not N x n
+        d3 = _third_differences(y[:, j])
+        scale = _D3 * np.maximum(sigma[j], _local_noise(d3))
         if not sigma[j] > 0:
             continue
         with np.errstate(invalid="ignore"):
-            bad = np.flatnonzero(d3[:, j] > z * scale)
+            bad = np.flatnonzero(d3 > z * scale)
         bad = _isolated(y[:, j], bad)
         if bad.size:
-            k = int(bad[np.argmax(d3[bad, j] / scale[bad])])
+            k = int(bad[np.argmax(d3[bad] / scale[bad])])
             # d3[k] = -y[k] + 3 y[k+1] - 3 y[k+2] + y[k+3]: a jump d at sample i
             # gives 3 d in d3[i-1] and d3[i-2] and d in d3[i-3] and d3[i], so the
             # sample is where the two neighbouring differences add up the most
             cand = [i for i in range(k, k + 4) if 2 <= i <= N - 2]
-            i = max(cand, key=lambda i: d3[i - 1, j] + d3[i - 2, j]) if cand else k
-            jump = (d3[i - 1, j] + d3[i - 2, j]) / 6.0 if cand else d3[k, j]
+            i = max(cand, key=lambda i: d3[i - 1] + d3[i - 2]) if cand else k
+            jump = (d3[i - 1] + d3[i - 2]) / 6.0 if cand else d3[k]
             noise = scale[k] / _D3
             with np.errstate(over="ignore"):
                 times = jump / noise
@@ -268,6 +265,12 @@ def _isolated(y, bad):
 
 #: Samples of the blocks whose median third difference is the local noise.
 LOCAL_BLOCK = 512
+
+
+def _third_differences(x) -> np.ndarray:
+    """``|Delta^3 x|`` of one column (N,) -> (N - 3,); 1e300 samples give inf, not a warning."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.abs(np.diff(x, n=3))
 
 
 def _local_noise(d3):
