@@ -257,11 +257,28 @@ class FOHSim:
         return x
 
 
-def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale):
+def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale, exact_jacobian=False):
+    """scipy's LM output-error fit; returns (theta, nfev, njev).  ``exact_jacobian``: the
+    Jacobian is refine's own (``OutputErrorModel.sensitivities``, CasADi AD through the
+    augmented matrix exponential: exact), passed as ``jac=``; otherwise scipy's 2-point
+    finite differences (31 extra simulations per Jacobian).  The residual is FOHSim's
+    either way (it equals refine's simulation to ~3e-11 relative and is 3.5x faster)."""
     from scipy.optimize import least_squares
 
     sim = FOHSim(t, u)
     p = theta_start.size
+    jac = "2-point"
+    if exact_jacobian:
+        import msd_casadi as msd
+        from msd_casadi.analysis import OutputErrorModel
+
+        oe = OutputErrorModel(msd.chain(y.shape[1]), t, u)
+        scale = np.concatenate([theta_scale, x0_scale]) / 1e-5
+
+        def jac(z):
+            th, x0 = unpack(z)
+            S = oe.sensitivities(th, x0)[1]  # d y_hat / d [theta, x0], (N, n, p + 2n)
+            return S.reshape(-1, z.size) * scale[None, :]
 
     def unpack(z):
         return z[:p] * theta_scale, z[p:] * x0_scale
@@ -277,13 +294,13 @@ def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale):
         res,
         z0,
         method="lm",
-        jac="2-point",
+        jac=jac,
         xtol=1e-12,
         ftol=1e-12,
         gtol=1e-12,
         max_nfev=200 * z0.size,
     )
-    return unpack(sol.x)[0], sol.nfev
+    return unpack(sol.x)[0], sol.nfev, (sol.njev if exact_jacobian else None)
 
 
 def oe_start(truth, x0):
@@ -306,7 +323,7 @@ def run_peers(
     sigmas=(0.0, 1e-5, 1e-4),
     n_seeds=10,
     log=print,
-    methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe", "oe_same"),
+    methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe", "oe_same", "oe_jac"),
     sindy_grid=SINDY_GRID,
     oe_seeds=3,
 ):
@@ -338,6 +355,7 @@ def run_peers(
             ests = {meth: [] for meth in methods}
             times = {meth: [] for meth in methods}
             fails = dict.fromkeys(methods, 0)
+            evals = {meth: [] for meth in methods}  # function / Jacobian evaluations per fit
             alg_th = []
             for i_rec, (t, y, u) in enumerate(rs):
                 th, w = timed(alg_fit, t, y, u)
@@ -352,6 +370,7 @@ def run_peers(
                         r, w = timed(refine, model, t, y, u, th0, None, sig if sig > 0 else None)
                         ests["refine"].append(np.asarray(r.theta) / truth - 1)
                         times["refine"].append(w)
+                        evals["refine"].append(r.n_jacobian)
                     except Exception as exc:  # report, do not crash the benchmark
                         fails["refine"] += 1
                         log(f"refine failed: {exc!r}")
@@ -364,16 +383,26 @@ def run_peers(
                     ests["sindy"].append(th / truth - 1)
                     times["sindy"].append(w)
                 if "oe" in methods and i_rec < oe_seeds:
-                    (th, nfev), w = timed(oe_fit, t, y, u, th_start, x0_start, th_scale, x0_scale)
+                    (th, nfev, _), w = timed(
+                        oe_fit, t, y, u, th_start, x0_start, th_scale, x0_scale
+                    )
                     ests["oe"].append(th / truth - 1)
                     times["oe"].append(w)
+                    evals["oe"].append((nfev, None))
                 # scipy from refine's own start (the algebraic estimate and the least-squares
                 # initial state for it): the like-for-like speed comparison with refine
-                if "oe_same" in methods and i_rec < oe_seeds and sig > 0 and alg_th[-1] is not None:
+                # and the same with refine's exact Jacobian (issue 11, item 6)
+                same = i_rec < oe_seeds and sig > 0 and alg_th[-1] is not None
+                if same and ("oe_same" in methods or "oe_jac" in methods):
                     x0_alg = msd.initial_state(model, t, y, u, alg_th[-1])
-                    (th, nfev), w = timed(oe_fit, t, y, u, alg_th[-1], x0_alg, th_scale, x0_scale)
-                    ests["oe_same"].append(th / truth - 1)
-                    times["oe_same"].append(w)
+                for meth, exact in (("oe_same", False), ("oe_jac", True)):
+                    if meth in methods and same:
+                        (th, nfev, njev), w = timed(
+                            oe_fit, t, y, u, alg_th[-1], x0_alg, th_scale, x0_scale, exact
+                        )
+                        ests[meth].append(th / truth - 1)
+                        times[meth].append(w)
+                        evals[meth].append((nfev, njev))
             if "sindy_tuned" in methods:  # window chosen by the true error, per case
                 best = None
                 for wl in sindy_grid:
@@ -394,6 +423,7 @@ def run_peers(
                         time=float(np.mean(times[meth])),
                         n=len(ests[meth]),
                         failed=fails[meth],
+                        evaluations=evals[meth],
                     )
                     if meth in ("alg", "rls"):  # per-seed errors for the paired ratio
                         case[meth]["errs"] = np.asarray(ests[meth]).tolist()
@@ -415,8 +445,11 @@ LABELS = {
     "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
     "sindy_tuned": "PySINDy, smoothing window tuned with the truth",
-    "oe": "scipy least_squares LM output error, start +-30 %",
-    "oe_same": "scipy least_squares LM output error, from refine's start (algebraic estimate)",
+    "oe": "scipy least_squares LM output error, finite-difference Jacobian, start +-30 %",
+    "oe_same": "scipy least_squares LM output error, finite-difference Jacobian, from refine's "
+    "start (algebraic estimate)",
+    "oe_jac": "scipy least_squares LM output error, exact Jacobian (refine's sensitivities as "
+    "jac=), from refine's start (algebraic estimate)",
 }
 
 
@@ -458,33 +491,7 @@ def peer_figures(tab, results, quick, log=print):
                 f"{LABELS[meth]}, T = {T:g} s: m / c / k RMS rel. err. ({runs} seeds)",
                 "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit",
             )
-    # refine's speed against scipy's output-error fit on the same records (noisy ones)
-    for other, what in (("oe", "started +-30 % off"), ("oe_same", "from refine's start")):
-        ratios = []
-        for T in windows:
-            t_r = [
-                out[(T, s)]["refine"]["time"]
-                for s in sigmas
-                if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]
-            ]
-            t_o = [
-                out[(T, s)][other]["time"]
-                for s in sigmas
-                if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]
-            ]
-            if t_r:
-                ratios.append((T, np.mean(t_o) / np.mean(t_r)))
-        if ratios:
-            lo = min(r for _, r in ratios)
-            tab.add(
-                "g",
-                f"speed-up of refine over scipy's output-error fit {what}, T = "
-                + " / ".join(f"{T:g}" for T, _ in ratios)
-                + " s (noisy records)",
-                " / ".join(f"{r:.0f}x" for _, r in ratios),
-                ">= 10x",
-                None if quick else lo >= 10,
-            )
+    speed_rows(tab, out, windows, sigmas, quick)
     # the real-time estimator against the RLS peer: the ratio of RMS errors on the same
     # records, and its spread over the seeds (paired bootstrap)
     worst = None
@@ -516,6 +523,55 @@ def peer_figures(tab, results, quick, log=print):
         )
     tab.add("g", "peer comparison wall time (whole section)", f"{total:.0f} s")
     return out
+
+
+SPEED_ROWS = (
+    ("oe", "finite-difference Jacobian (scipy's 2-point), started +-30 % off", True),
+    ("oe_same", "finite-difference Jacobian (scipy's 2-point), from refine's start", True),
+    ("oe_jac", "exact Jacobian (refine's sensitivities as jac=), from refine's start", False),
+)
+
+
+def _mean_evals(c):
+    """Mean evaluations per fit: refine's Jacobians; scipy's residuals (and Jacobians)."""
+    ev = c.get("evaluations") or []
+    if not ev:
+        return "?"
+    if not isinstance(ev[0], (list, tuple)):
+        return f"{np.mean(ev):.1f}"
+    res = f"{np.mean([e[0] for e in ev]):.1f} residuals"
+    if ev[0][1] is None:  # scipy's "lm" does not count the finite differences' residuals
+        return res + " + finite differences"
+    return res + f" + {np.mean([e[1] for e in ev]):.1f} Jacobians"
+
+
+def speed_rows(tab, out, windows, sigmas, quick):
+    """refine's speed against scipy's output-error fit on the same noisy records: with
+    finite differences (the historical ">= 10x" target) and with the same exact Jacobian
+    and start (issue 11, item 6: the like-for-like figure, no target)."""
+    for other, what, judged in SPEED_ROWS:
+        ratios, evals = [], []
+        for T in windows:
+            cs = [out[(T, s)] for s in sigmas if s > 0]
+            cs = [c for c in cs if "refine" in c and other in c]
+            if cs:
+                t_r = np.mean([c["refine"]["time"] for c in cs])
+                ratios.append((T, np.mean([c[other]["time"] for c in cs]) / t_r))
+                evals.append(f"{_mean_evals(cs[0][other])} vs {_mean_evals(cs[0]['refine'])}")
+        if not ratios:
+            continue
+        lo = min(r for _, r in ratios)
+        tab.add(
+            "g",
+            f"scipy LM output-error fit, {what}: time over refine's (Gauss-Newton, exact "
+            "Jacobian), T = " + " / ".join(f"{T:g}" for T, _ in ratios) + " s (noisy records; "
+            "per fit at the lowest noise, scipy's evaluations vs refine's Jacobians: "
+            + "; ".join(evals)
+            + ")",
+            " / ".join(f"{r:.1f}x" for _, r in ratios),
+            ">= 10x" if judged else "",
+            None if quick or not judged else lo >= 10,
+        )
 
 
 def ratio_with_spread(errs_a, errs_b, n_boot=2000, seed=0):
