@@ -82,6 +82,9 @@ hard     10 DOF, masses 0.2-5 kg (25x), springs 100-1e4 N/m (100x), dampers
          noise forces (Gaussian, 4th-order Butterworth low-pass at 60 Hz, scaled
          to about 1 mm rms positions), 1 kHz sampling, the force as a sampled
          record (so the output-error model and the CRLB are exact).
+Both are defined in ``benchmarks/cases.py`` (shared with section n and the tests).  The
+batch SRIVC peer of ``make bench`` (``peers.srivc_fit``, iterated to convergence) is the
+cleaned-up form of ``sriv`` here; this script keeps the prototypes as they were measured.
 """
 
 from __future__ import annotations
@@ -94,10 +97,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import butter, lfilter, sosfilt
+from scipy.signal import lfilter
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+import cases  # noqa: E402 (beside this file)
+from cases import hard_theta, modal_summary  # noqa: E402, F401 (the study's cases)
 
 GROUPS3 = ("m", "c", "k")
 
@@ -125,8 +130,7 @@ def spring_drive(sig, j):
     return out
 
 
-def groups(n):
-    return {"m": slice(0, n), "c": slice(n, 2 * n), "k": slice(2 * n, 3 * n + 1)}
+groups = cases.groups
 
 
 # ------------------------------------------------------------------ filters
@@ -351,70 +355,16 @@ def stream(thetas_alg, wins, dt, diag=False, warmup=True):
 def rls_svf(t, y, u, dt):
     import peers
 
-    n = y.shape[1]
-    lam = peers.LAMBDA_SVF
-    Y = peers.svf(np.hstack([y, u]), lam, dt)
-    yf, dyf, ddyf = (Z[:, :n] for Z in Y)
-    uf = Y[0][:, n:]
-    tt = t - t[0]
-    ic = np.stack([(lam * tt) ** j * np.exp(-lam * tt) for j in range(3)], axis=1)
-    return peers.chain_least_squares(ddyf, dyf, yf, uf, extra=-ic)
+    return peers.rls_svf_fit(t, y, u)
 
 
 # ------------------------------------------------------------------ cases
-def hard_theta(n=10, seed=131, scale=0.669):
-    """Masses log-spaced 0.2-5 kg and springs 100-1e4 N/m, both shuffled; dampers to ground
-    ``c_i = 2 zeta_i sqrt(K_ii m_i)``, zeta_i uniform 0.6-2.4 %, then all scaled by ``scale``:
-    seed 131 (the narrowest modal damping of seeds 0-399) and the scale put the modal
-    damping at 0.56-2.4 % (modes 0.86-29 Hz)."""
-    rng = np.random.default_rng(seed)
-    m = rng.permutation(np.geomspace(0.2, 5.0, n))
-    k = rng.permutation(np.geomspace(100.0, 1e4, n + 1))
-    _, _, K = chain_mats(np.concatenate([m, np.zeros(n), k]), n)
-    zeta = rng.uniform(0.006, 0.024, n)
-    c = scale * 2 * zeta * np.sqrt(np.diag(K) * m)
-    return np.concatenate([m, c, k])
-
-
-def modal_summary(theta, n):
-    m, c, K = chain_mats(theta, n)
-    A = np.zeros((2 * n, 2 * n))
-    A[:n, n:] = np.eye(n)
-    A[n:, :n] = -K / m[:, None]
-    A[n:, n:] = -np.diag(c / m)
-    lam = np.linalg.eigvals(A)
-    lam = lam[lam.imag > 0]
-    wn = np.abs(lam)
-    return np.sort(wn / 2 / np.pi), (-lam.real / wn)[np.argsort(wn)]
-
-
 def make_case(name, T):
-    """(model n, dt, theta, t, x (noise-free positions), u, states at the samples)."""
-    import msd_casadi as msd
-    from msd_casadi.analysis import OutputErrorModel
-
-    if name == "bench":
-        rec = msd.benchmark_record(duration=5 * T)
-        n, dt, theta = 6, rec.dt, rec.theta
-        t, u, x = rec.t, rec.u, rec.x
-        x0 = rec.x0
-    else:
-        n, dt = 10, 1e-3
-        theta = hard_theta(n)
-        N = int(round(5 * T / dt)) + 1
-        t = np.arange(N) * dt
-        rng = np.random.default_rng(11)
-        sos = butter(4, 60.0, fs=1 / dt, output="sos")
-        w = sosfilt(sos, rng.standard_normal((N + 2000, n)), axis=0)[2000:]
-        u = w / w.std(axis=0)
-        x0 = np.concatenate([1e-3 * rng.standard_normal(n), 1e-2 * rng.standard_normal(n)])
-        rec = msd.simulate(msd.chain(n), theta, t, u, x0=x0)
-        scale = 1e-3 / rec.x.std()  # about 1 mm rms positions
-        u = u * scale
-        rec = msd.simulate(msd.chain(n), theta, t, u, x0=x0)
-        x = rec.x
-    Z = OutputErrorModel(msd.chain(n), t, u).states(theta, x0)
-    return n, dt, theta, t, x, u, Z
+    """(model n, dt, theta, t, x (noise-free positions), u, states at the samples) of
+    ``cases.make_case`` (the cases live in benchmarks/cases.py, shared with section n and
+    the tests)."""
+    c = cases.make_case(name, T)
+    return c.n, c.dt, c.theta, c.t, c.x, c.u, c.Z
 
 
 # ------------------------------------------------------------------ the study

@@ -54,9 +54,14 @@ oe     ``scipy.optimize.least_squares`` (method "lm", finite-difference
 
 from __future__ import annotations
 
+import sys
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cases.py beside this file
 
 DT = 1e-4
 N_DOF = 6
@@ -76,14 +81,10 @@ def group_rms(errs):
 
 
 def chain_matrices(theta, n=N_DOF):
-    """M, C, K of the chain (numpy, by hand; same convention as msd.chain)."""
-    m, c, k = theta[:n], theta[n : 2 * n], theta[2 * n :]
-    K = np.zeros((n, n))
-    for i in range(n):
-        K[i, i] = k[i] + k[i + 1]
-        if i + 1 < n:
-            K[i, i + 1] = K[i + 1, i] = -k[i + 1]
-    return np.diag(m), np.diag(c), K
+    """M, C, K of the chain (numpy, by hand; same convention as msd.chain): ``cases.py``."""
+    from cases import chain_matrices as mats
+
+    return mats(theta, n)
 
 
 def records(windows, sigmas, seeds):
@@ -164,8 +165,9 @@ def chain_least_squares(acc, vel, pos, force, extra=None):
 
 
 def rls_svf_fit(t, y, u, lam=LAMBDA_SVF):
+    """RLS + SVF on one record (its sample time from t; any n-DOF chain)."""
     n = y.shape[1]
-    Y = svf(np.hstack([y, u]), lam)
+    Y = svf(np.hstack([y, u]), lam, float(t[1] - t[0]))
     yf, dyf, ddyf = (Z[:, :n] for Z in Y)
     uf = Y[0][:, n:]
     tt = t - t[0]
@@ -306,6 +308,191 @@ def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale, exact_jacobian
 def oe_start(truth, x0):
     s = np.random.default_rng(OE_OFFSET_SEED).choice([-1.0, 1.0], truth.size + x0.size)
     return truth * (1 + OE_OFFSET * s[: truth.size]), x0 * (1 + OE_OFFSET * s[truth.size :])
+
+
+# ---------------------------------------------------------------- (d) batch SRIVC (issue 11)
+class ModalFilter:
+    """Exact first-order-hold filter through ``m x'' + c x' + K x = w`` (m, c: vectors, the
+    diagonals of M and C), zero state at the first sample, in the modal basis of the
+    continuous system.  All modes underdamped: one of each conjugate pair is propagated
+    (``scipy.signal.lfilter``), the real part doubled.  Signals are channel-major, (n, N, S):
+    n carriages, N samples, S simulations (so that every product is one matrix product)."""
+
+    def __init__(self, m, c, K, dt):
+        n = m.size
+        self.n, self.dt, self.m, self.c, self.K = n, dt, m, c, K
+        A = np.zeros((2 * n, 2 * n))
+        A[:n, n:] = np.eye(n)
+        A[n:, :n] = -K / m[:, None]
+        A[n:, n:] = -np.diag(c / m)
+        lam, V = np.linalg.eig(A)
+        keep = lam.imag >= 0  # one of each conjugate pair (weight 2), real modes (weight 1)
+        Vi = np.linalg.inv(V)
+        self.nm = int(keep.sum())
+        self.lam = lam[keep]
+        self.V = V[:, keep] * np.where(lam[keep].imag > 0, 2.0, 1.0)[None, :]
+        self.Bm = Vi[keep][:, n:] / m[None, :]  # modal input (modes x n forces)
+        self.Vi0 = Vi[keep]  # modal coordinates of an initial state
+        self.ed = np.exp(self.lam * dt)
+        em1 = np.expm1(self.lam * dt)
+        self.g1 = em1 / self.lam
+        self.g2 = (em1 - self.lam * dt) / (self.lam**2 * dt)
+
+    def run(self, W, acc=False, eta0=None):
+        """W (n, N, S): the forces of S simulations -> positions, velocities (n, N, S)
+        [, accelerations]; ``eta0`` (modes, S): modal initial states (default zero)."""
+        from scipy.signal import lfilter
+
+        n, N, S = W.shape
+        d = (self.Bm @ W.reshape(n, N * S)).reshape(self.nm, N, S)
+        seq = np.zeros((self.nm, N, S), dtype=complex)
+        seq[:, 1:] = self.g1[:, None, None] * d[:, :-1] + self.g2[:, None, None] * (
+            d[:, 1:] - d[:, :-1]
+        )
+        if eta0 is not None:
+            seq[:, 0] = eta0
+        for r in range(self.nm):
+            seq[r] = lfilter([1.0], [1.0, -self.ed[r]], seq[r], axis=0)
+        eta = seq.reshape(self.nm, N * S)
+        z = (self.V.real @ eta.real - self.V.imag @ eta.imag).reshape(2 * n, N, S)
+        pos, vel = z[:n], z[n:]
+        if not acc:
+            return pos, vel
+        Kx = (self.K @ pos.reshape(n, N * S)).reshape(n, N, S)
+        return pos, vel, (W - self.c[:, None, None] * vel - Kx) / self.m[:, None, None]
+
+    def free(self, N):
+        """Positions of the free responses from the 2n unit initial states (n, N, 2n)."""
+        pw = self.ed[:, None] ** np.arange(N)[None, :]  # (modes, N)
+        F = np.einsum("xr,rk,rl->xkl", self.V[: self.n], pw, self.Vi0, optimize=True)
+        return F.real
+
+
+def spring_drive(sig, j):
+    """``dK/dk_j x`` for x = sig (n, N): spring j (0-based; 0 and n are the ground springs)
+    joins carriages j-1 and j."""
+    n, N = sig.shape
+    d = sig[j] if j < n else 0.0
+    d = d - (sig[j - 1] if j > 0 else 0.0)  # x_j - x_{j-1}
+    out = np.zeros((n, N))
+    if j < n:
+        out[j] = d
+    if j > 0:
+        out[j - 1] = -d
+    return out
+
+
+def _chain_filter(theta, n, dt):
+    M, C, K = chain_matrices(theta, n)
+    return ModalFilter(np.diag(M), np.diag(C), K, dt)
+
+
+def aux_output(theta, u, dt, y=None, z0=None):
+    """The auxiliary model (the chain at ``theta`` driven by u; signals (n, N)): its filter,
+    the zero-state response xu, the free responses F (n, N, 2n), the output
+    ``x_hat = xu + F z0`` with the initial state z0 (given, or least squares on y), z0."""
+    n, N = u.shape
+    f = _chain_filter(theta, n, dt)
+    xu = f.run(u[:, :, None])[0][..., 0]
+    F = f.free(N)
+    if z0 is None:
+        z0 = np.linalg.lstsq(F.reshape(-1, 2 * n), (y - xu).ravel(), rcond=None)[0]
+    return f, xu, F, xu + F @ z0, z0
+
+
+def mimo_columns(f, sig):
+    """The filtered regressor ``P_hat^-1 [dP/dtheta_j sig]`` of every parameter j (sig
+    (n, N)), as (n, N, p): a mass's column is the acceleration of the filter model driven by
+    sig_i at carriage i, a damper's its velocity, a spring's the positions driven by
+    ``dK/dk_j sig``."""
+    n, N = sig.shape
+    W = np.zeros((n, N, 2 * n + 1))
+    for i in range(n):
+        W[i, :, i] = sig[i]
+    for j in range(n + 1):
+        W[:, :, n + j] = spring_drive(sig, j)
+    pos, vel, acc = f.run(W, acc=True)
+    return np.concatenate([acc[..., :n], vel[..., :n], pos[..., n:]], axis=2)
+
+
+def _scaled_solve(G, g):
+    d = np.sqrt(np.abs(np.diag(G)))
+    d[d == 0] = 1.0
+    return np.linalg.solve(G / np.outer(d, d), g / d) / d
+
+
+def sriv_step(theta, y, u, dt, z0=None):
+    """One MIMO SRIVC iteration on a window (y, u: (N, n)) with the prefilter and the
+    auxiliary model of ``theta``: ``(theta_new, z0_new, cov)``.  ``cov`` is the IV covariance
+    estimate of theta_new, ``sigma^2 [Z^T Z]^-1`` (theta block; the 2n initial-state columns
+    are nuisance), sigma^2 from the equation error, which is the position noise at the fixed
+    point.  ``z0``: the auxiliary model's initial state (default its least squares on y)."""
+    n = y.shape[1]
+    p, P = 3 * n + 1, 5 * n + 1
+    y, u = y.T, u.T  # channel-major (n, N)
+    f, xu, F, xh, z0 = aux_output(theta, u, dt, y, z0)
+    Phi = np.concatenate([mimo_columns(f, y), -F], axis=2).reshape(-1, P)
+    Z = np.concatenate([mimo_columns(f, xh), F], axis=2).reshape(-1, P)
+    w = _scaled_solve(Z.T @ Phi, Z.T @ xu.ravel())
+    e = Phi @ w - xu.ravel()
+    var = float(e @ e) / max(e.size - P, 1)
+    ZZ = Z.T @ Z
+    d = np.sqrt(np.diag(ZZ))
+    cov = var * (np.linalg.inv(ZZ / np.outer(d, d)) / np.outer(d, d))[:p, :p]
+    return w[:p], w[p:], cov
+
+
+def physical(theta, n):
+    """``(theta', fixes)``: the prefilter needs a stable model, so masses and springs are
+    made positive (abs) and dampers at least 0.1 % of (local) critical; ``fixes`` counts
+    the entries changed."""
+    th = np.abs(theta)
+    M, _, K = chain_matrices(th, n)
+    cmin = 2e-3 * np.sqrt(np.diag(K) * np.diag(M))
+    fixes = int(np.sum(theta <= 0) + np.sum(th[n : 2 * n] < cmin))
+    th[n : 2 * n] = np.maximum(th[n : 2 * n], cmin)
+    return th, fixes
+
+
+@dataclass
+class SrivcResult:
+    """What :func:`srivc_fit` returns: the estimate, its IV covariance estimate, the
+    iterations used, whether the stopping rule was met, the physical fixes made."""
+
+    theta: np.ndarray
+    cov: np.ndarray
+    iterations: int
+    converged: bool
+    fixes: int
+
+
+def srivc_fit(t, y, u, theta0, max_iter=30, stat_tol=0.01, rtol=1e-10):
+    """Batch MIMO SRIVC (simplified refined instrumental variables, continuous time) of the
+    n-DOF chain on one window, iterated from ``theta0`` to convergence.
+
+    Each iteration is :func:`sriv_step`: the prefilter is the estimate's own inverse
+    dynamics ``P_hat(s)^-1`` (so that the equation error is the white position noise when
+    the estimate is the truth), 2n initial-state nuisance columns (the filter model's free
+    responses, which span the initial-condition term exactly), instruments from the
+    auxiliary model's output.  The stopping rule: the step of every parameter below
+    ``stat_tol`` of its IV standard deviation (noisy data: further iterations move the
+    estimate by a negligible fraction of its uncertainty) or below ``rtol`` relative
+    (noise-free data); else ``max_iter`` iterations, ``converged`` False."""
+    n = y.shape[1]
+    dt = float(t[1] - t[0])
+    th = np.asarray(theta0, dtype=float)
+    fixes, converged, it = 0, False, 0
+    for it in range(1, max_iter + 1):  # noqa: B007 (it: iterations used)
+        start, fx = physical(th, n)
+        fixes += fx
+        new, _, cov = sriv_step(start, y, u, dt)
+        step = np.abs(new - th)
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        th = new
+        if np.all(step <= stat_tol * std) or np.all(step <= rtol * np.abs(th)):
+            converged = True
+            break
+    return SrivcResult(th, cov, it, converged, fixes)
 
 
 # ---------------------------------------------------------------- the section
