@@ -579,6 +579,12 @@ def main(argv=None):
     sensor_figures(tab, results, quick, log=_log)
     _log("sensors done")
 
+    # ---- (n) on-line estimation against the CRLB and the classical peers (issue 11) -------------
+    from efficient_bench import efficient_figures
+
+    efficient_figures(tab, results, quick, log=_log)
+    _log("efficient estimation against the CRLB done")
+
     # ---- the table ----------------------------------------------------------------------------
     print(f"\nload average at end {os.getloadavg()[0]:.2f}\n")
     print(tab.render())
