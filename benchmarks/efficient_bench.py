@@ -62,8 +62,10 @@ import peers  # noqa: E402
 #: Windows (0-based) whose estimates the figures use: windows 3-5 of 5.
 USED = (2, 3, 4)
 N_BOOT = 1000
-FULL = dict(cases=cases.CASES, windows=(0.2, 0.5, 2.0), sigmas=(1e-5, 1e-4), seeds=20)
-QUICK = dict(cases=cases.CASES, windows=(0.5,), sigmas=(1e-4,), seeds=3)
+#: The grid of ``make bench``; ``skip``: (case, T, sigma) cells left out of it, for time
+#: (run them with the command-line options, which clear ``skip``).
+FULL = dict(cases=cases.CASES, windows=(0.2, 0.5, 2.0), sigmas=(1e-5, 1e-4), seeds=20, skip=())
+QUICK = dict(cases=cases.CASES, windows=(0.5,), sigmas=(1e-4,), seeds=3, skip=())
 
 
 # ------------------------------------------------------------------ the methods
@@ -278,6 +280,9 @@ def run_all(cfg, methods, log=print):
             case = cases.make_case(name, T)
             crlb_rel = window_crlb(case, msd.chain(case.n))
             for sigma in cfg["sigmas"]:
+                if (name, T, sigma) in cfg.get("skip", ()):
+                    log(f"n: {name} T={T:g} sigma={sigma:g} left out (FULL['skip'])")
+                    continue
                 seeds = range(1, cfg["seeds"] + 1)
                 out.append(run_cell(case, T, sigma, seeds, methods, crlb_rel, log))
     return out
@@ -344,6 +349,7 @@ def efficient_figures(tab, results, quick, log=print, cfg=None, methods=None):
         "n",
         f"section n wall time ({len(cells)} cells, {cfg['seeds']} seeds, methods "
         + ", ".join(methods)
+        + (f"; left out for time: {cfg['skip']}" if cfg.get("skip") else "")
         + ")",
         f"{total:.0f} s",
     )
@@ -371,11 +377,19 @@ def main(argv=None):
     for key, conv in (("cases", str), ("windows", float), ("sigmas", float)):
         if getattr(a, key):
             cfg[key] = tuple(conv(v) for v in getattr(a, key).split(","))
+            cfg["skip"] = ()  # the cells asked for are run
     from run import Table
 
     tab, results = Table(), {}
     print("# " + " ".join(["python", "benchmarks/efficient_bench.py", *sys.argv[1:]]))
-    efficient_figures(tab, results, a.quick, cfg=cfg, methods=a.methods.split(","))
+    efficient_figures(
+        tab,
+        results,
+        a.quick,
+        log=lambda m: print(m, flush=True),
+        cfg=cfg,
+        methods=a.methods.split(","),
+    )
     print(tab.render())
     if a.out:
         import json

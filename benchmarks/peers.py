@@ -344,16 +344,15 @@ class ModalFilter:
         from scipy.signal import lfilter
 
         n, N, S = W.shape
-        d = (self.Bm @ W.reshape(n, N * S)).reshape(self.nm, N, S)
-        seq = np.zeros((self.nm, N, S), dtype=complex)
-        seq[:, 1:] = self.g1[:, None, None] * d[:, :-1] + self.g2[:, None, None] * (
-            d[:, 1:] - d[:, :-1]
-        )
-        if eta0 is not None:
-            seq[:, 0] = eta0
+        d = (self.Bm @ W.reshape(n, N * S)).reshape(self.nm, N, S)  # modal forces
+        # eta_k = ed eta_k-1 + g1 d_k-1 + g2 (d_k - d_k-1) from eta_0 (zero, or eta0): one
+        # lfilter per mode, its initial condition cancelling the g2 d_0 it would add at k = 0
+        eta = np.empty((self.nm, N, S), dtype=complex)
         for r in range(self.nm):
-            seq[r] = lfilter([1.0], [1.0, -self.ed[r]], seq[r], axis=0)
-        eta = seq.reshape(self.nm, N * S)
+            zi = -self.g2[r] * d[r, :1] + (0.0 if eta0 is None else eta0[r][None, :])
+            b = [self.g2[r], self.g1[r] - self.g2[r]]
+            eta[r] = lfilter(b, [1.0, -self.ed[r]], d[r], axis=0, zi=zi)[0]
+        eta = eta.reshape(self.nm, N * S)
         z = (self.V.real @ eta.real - self.V.imag @ eta.imag).reshape(2 * n, N, S)
         pos, vel = z[:n], z[n:]
         if not acc:
@@ -535,6 +534,9 @@ def run_peers(
         return r, time.perf_counter() - t0
 
     alg_fit(*recs[(windows[0], sigmas[0])][0])  # warm up (model construction), not timed
+    import scipy.optimize  # noqa: F401 (imported before any timing: 2 s on the first fit)
+    import scipy.signal  # noqa: F401
+
     for T in windows:
         for sig in sigmas:
             rs = recs[(T, sig)]
@@ -581,14 +583,15 @@ def run_peers(
                 # and the same with refine's exact Jacobian (issue 11, item 6)
                 same = i_rec < oe_seeds and sig > 0 and alg_th[-1] is not None
                 if same and ("oe_same" in methods or "oe_jac" in methods):
-                    x0_alg = msd.initial_state(model, t, y, u, alg_th[-1])
+                    # refine computes this start itself, inside its timing: so does scipy here
+                    x0_alg, w_x0 = timed(msd.initial_state, model, t, y, u, alg_th[-1])
                 for meth, exact in (("oe_same", False), ("oe_jac", True)):
                     if meth in methods and same:
                         (th, nfev, njev), w = timed(
                             oe_fit, t, y, u, alg_th[-1], x0_alg, th_scale, x0_scale, exact
                         )
                         ests[meth].append(th / truth - 1)
-                        times[meth].append(w)
+                        times[meth].append(w + w_x0)
                         evals[meth].append((nfev, njev))
             if "sindy_tuned" in methods:  # window chosen by the true error, per case
                 best = None
