@@ -71,12 +71,15 @@ QUICK = dict(cases=cases.CASES, windows=(0.5,), sigmas=(1e-4,), seeds=3, skip=()
 # ------------------------------------------------------------------ the methods
 def online(**settings):
     """A method of the package's real-time estimator: ``AlgebraicEstimator(window=T,
-    backend="jit", **settings)`` fitted on the whole record, each window's own estimate."""
+    **settings)`` (``backend="jit"`` unless given: the VM's numbers to round-off, faster)
+    fitted on the whole record (``verdict=False``), each window's own estimate
+    (``windows_[w].theta``)."""
+    settings = {"backend": "jit", **settings}
 
     def estimates(t, y, u, T, *, windows, start=None, model=None, sigma=None):
         import msd_casadi as msd
 
-        est = msd.AlgebraicEstimator(window=T, backend="jit", **settings)
+        est = msd.AlgebraicEstimator(window=T, **settings)
         est.fit(t, y, u, record_every=t.size, verdict=False)
         return [np.asarray(est.windows_[w].theta, dtype=float) for w in windows], {}
 
