@@ -54,9 +54,14 @@ oe     ``scipy.optimize.least_squares`` (method "lm", finite-difference
 
 from __future__ import annotations
 
+import sys
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cases.py beside this file
 
 DT = 1e-4
 N_DOF = 6
@@ -76,14 +81,10 @@ def group_rms(errs):
 
 
 def chain_matrices(theta, n=N_DOF):
-    """M, C, K of the chain (numpy, by hand; same convention as msd.chain)."""
-    m, c, k = theta[:n], theta[n : 2 * n], theta[2 * n :]
-    K = np.zeros((n, n))
-    for i in range(n):
-        K[i, i] = k[i] + k[i + 1]
-        if i + 1 < n:
-            K[i, i + 1] = K[i + 1, i] = -k[i + 1]
-    return np.diag(m), np.diag(c), K
+    """M, C, K of the chain (numpy, by hand; same convention as msd.chain): ``cases.py``."""
+    from cases import chain_matrices as mats
+
+    return mats(theta, n)
 
 
 def records(windows, sigmas, seeds):
@@ -164,8 +165,9 @@ def chain_least_squares(acc, vel, pos, force, extra=None):
 
 
 def rls_svf_fit(t, y, u, lam=LAMBDA_SVF):
+    """RLS + SVF on one record (its sample time from t; any n-DOF chain)."""
     n = y.shape[1]
-    Y = svf(np.hstack([y, u]), lam)
+    Y = svf(np.hstack([y, u]), lam, float(t[1] - t[0]))
     yf, dyf, ddyf = (Z[:, :n] for Z in Y)
     uf = Y[0][:, n:]
     tt = t - t[0]
@@ -257,11 +259,28 @@ class FOHSim:
         return x
 
 
-def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale):
+def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale, exact_jacobian=False):
+    """scipy's LM output-error fit; returns (theta, nfev, njev).  ``exact_jacobian``: the
+    Jacobian is refine's own (``OutputErrorModel.sensitivities``, CasADi AD through the
+    augmented matrix exponential: exact), passed as ``jac=``; otherwise scipy's 2-point
+    finite differences (31 extra simulations per Jacobian).  The residual is FOHSim's
+    either way (it equals refine's simulation to ~3e-11 relative and is 3.5x faster)."""
     from scipy.optimize import least_squares
 
     sim = FOHSim(t, u)
     p = theta_start.size
+    jac = "2-point"
+    if exact_jacobian:
+        import msd_casadi as msd
+        from msd_casadi.analysis import OutputErrorModel
+
+        oe = OutputErrorModel(msd.chain(y.shape[1]), t, u)
+        scale = np.concatenate([theta_scale, x0_scale]) / 1e-5
+
+        def jac(z):
+            th, x0 = unpack(z)
+            S = oe.sensitivities(th, x0)[1]  # d y_hat / d [theta, x0], (N, n, p + 2n)
+            return S.reshape(-1, z.size) * scale[None, :]
 
     def unpack(z):
         return z[:p] * theta_scale, z[p:] * x0_scale
@@ -277,18 +296,202 @@ def oe_fit(t, y, u, theta_start, x0_start, theta_scale, x0_scale):
         res,
         z0,
         method="lm",
-        jac="2-point",
+        jac=jac,
         xtol=1e-12,
         ftol=1e-12,
         gtol=1e-12,
         max_nfev=200 * z0.size,
     )
-    return unpack(sol.x)[0], sol.nfev
+    return unpack(sol.x)[0], sol.nfev, (sol.njev if exact_jacobian else None)
 
 
 def oe_start(truth, x0):
     s = np.random.default_rng(OE_OFFSET_SEED).choice([-1.0, 1.0], truth.size + x0.size)
     return truth * (1 + OE_OFFSET * s[: truth.size]), x0 * (1 + OE_OFFSET * s[truth.size :])
+
+
+# ---------------------------------------------------------------- (d) batch SRIVC (issue 11)
+class ModalFilter:
+    """Exact first-order-hold filter through ``m x'' + c x' + K x = w`` (m, c: vectors, the
+    diagonals of M and C), zero state at the first sample, in the modal basis of the
+    continuous system.  All modes underdamped: one of each conjugate pair is propagated
+    (``scipy.signal.lfilter``), the real part doubled.  Signals are channel-major, (n, N, S):
+    n carriages, N samples, S simulations (so that every product is one matrix product)."""
+
+    def __init__(self, m, c, K, dt):
+        n = m.size
+        self.n, self.dt, self.m, self.c, self.K = n, dt, m, c, K
+        A = np.zeros((2 * n, 2 * n))
+        A[:n, n:] = np.eye(n)
+        A[n:, :n] = -K / m[:, None]
+        A[n:, n:] = -np.diag(c / m)
+        lam, V = np.linalg.eig(A)
+        keep = lam.imag >= 0  # one of each conjugate pair (weight 2), real modes (weight 1)
+        Vi = np.linalg.inv(V)
+        self.nm = int(keep.sum())
+        self.lam = lam[keep]
+        self.V = V[:, keep] * np.where(lam[keep].imag > 0, 2.0, 1.0)[None, :]
+        self.Bm = Vi[keep][:, n:] / m[None, :]  # modal input (modes x n forces)
+        self.Vi0 = Vi[keep]  # modal coordinates of an initial state
+        self.ed = np.exp(self.lam * dt)
+        em1 = np.expm1(self.lam * dt)
+        self.g1 = em1 / self.lam
+        self.g2 = (em1 - self.lam * dt) / (self.lam**2 * dt)
+
+    def run(self, W, acc=False, eta0=None):
+        """W (n, N, S): the forces of S simulations -> positions, velocities (n, N, S)
+        [, accelerations]; ``eta0`` (modes, S): modal initial states (default zero)."""
+        from scipy.signal import lfilter
+
+        n, N, S = W.shape
+        d = (self.Bm @ W.reshape(n, N * S)).reshape(self.nm, N, S)  # modal forces
+        # eta_k = ed eta_k-1 + g1 d_k-1 + g2 (d_k - d_k-1) from eta_0 (zero, or eta0): one
+        # lfilter per mode, its initial condition cancelling the g2 d_0 it would add at k = 0
+        eta = np.empty((self.nm, N, S), dtype=complex)
+        for r in range(self.nm):
+            zi = -self.g2[r] * d[r, :1] + (0.0 if eta0 is None else eta0[r][None, :])
+            b = [self.g2[r], self.g1[r] - self.g2[r]]
+            eta[r] = lfilter(b, [1.0, -self.ed[r]], d[r], axis=0, zi=zi)[0]
+        eta = eta.reshape(self.nm, N * S)
+        z = (self.V.real @ eta.real - self.V.imag @ eta.imag).reshape(2 * n, N, S)
+        pos, vel = z[:n], z[n:]
+        if not acc:
+            return pos, vel
+        Kx = (self.K @ pos.reshape(n, N * S)).reshape(n, N, S)
+        return pos, vel, (W - self.c[:, None, None] * vel - Kx) / self.m[:, None, None]
+
+    def free(self, N):
+        """Positions of the free responses from the 2n unit initial states (n, N, 2n)."""
+        pw = self.ed[:, None] ** np.arange(N)[None, :]  # (modes, N)
+        F = np.einsum("xr,rk,rl->xkl", self.V[: self.n], pw, self.Vi0, optimize=True)
+        return F.real
+
+
+def spring_drive(sig, j):
+    """``dK/dk_j x`` for x = sig (n, N): spring j (0-based; 0 and n are the ground springs)
+    joins carriages j-1 and j."""
+    n, N = sig.shape
+    d = sig[j] if j < n else 0.0
+    d = d - (sig[j - 1] if j > 0 else 0.0)  # x_j - x_{j-1}
+    out = np.zeros((n, N))
+    if j < n:
+        out[j] = d
+    if j > 0:
+        out[j - 1] = -d
+    return out
+
+
+def _chain_filter(theta, n, dt):
+    M, C, K = chain_matrices(theta, n)
+    return ModalFilter(np.diag(M), np.diag(C), K, dt)
+
+
+def aux_output(theta, u, dt, y=None, z0=None):
+    """The auxiliary model (the chain at ``theta`` driven by u; signals (n, N)): its filter,
+    the zero-state response xu, the free responses F (n, N, 2n), the output
+    ``x_hat = xu + F z0`` with the initial state z0 (given, or least squares on y), z0."""
+    n, N = u.shape
+    f = _chain_filter(theta, n, dt)
+    xu = f.run(u[:, :, None])[0][..., 0]
+    F = f.free(N)
+    if z0 is None:
+        z0 = np.linalg.lstsq(F.reshape(-1, 2 * n), (y - xu).ravel(), rcond=None)[0]
+    return f, xu, F, xu + F @ z0, z0
+
+
+def mimo_columns(f, sig):
+    """The filtered regressor ``P_hat^-1 [dP/dtheta_j sig]`` of every parameter j (sig
+    (n, N)), as (n, N, p): a mass's column is the acceleration of the filter model driven by
+    sig_i at carriage i, a damper's its velocity, a spring's the positions driven by
+    ``dK/dk_j sig``."""
+    n, N = sig.shape
+    W = np.zeros((n, N, 2 * n + 1))
+    for i in range(n):
+        W[i, :, i] = sig[i]
+    for j in range(n + 1):
+        W[:, :, n + j] = spring_drive(sig, j)
+    pos, vel, acc = f.run(W, acc=True)
+    return np.concatenate([acc[..., :n], vel[..., :n], pos[..., n:]], axis=2)
+
+
+def _scaled_solve(G, g):
+    d = np.sqrt(np.abs(np.diag(G)))
+    d[d == 0] = 1.0
+    return np.linalg.solve(G / np.outer(d, d), g / d) / d
+
+
+def sriv_step(theta, y, u, dt, z0=None):
+    """One MIMO SRIVC iteration on a window (y, u: (N, n)) with the prefilter and the
+    auxiliary model of ``theta``: ``(theta_new, z0_new, cov)``.  ``cov`` is the IV covariance
+    estimate of theta_new, ``sigma^2 [Z^T Z]^-1`` (theta block; the 2n initial-state columns
+    are nuisance), sigma^2 from the equation error, which is the position noise at the fixed
+    point.  ``z0``: the auxiliary model's initial state (default its least squares on y)."""
+    n = y.shape[1]
+    p, P = 3 * n + 1, 5 * n + 1
+    y, u = y.T, u.T  # channel-major (n, N)
+    f, xu, F, xh, z0 = aux_output(theta, u, dt, y, z0)
+    Phi = np.concatenate([mimo_columns(f, y), -F], axis=2).reshape(-1, P)
+    Z = np.concatenate([mimo_columns(f, xh), F], axis=2).reshape(-1, P)
+    w = _scaled_solve(Z.T @ Phi, Z.T @ xu.ravel())
+    e = Phi @ w - xu.ravel()
+    var = float(e @ e) / max(e.size - P, 1)
+    ZZ = Z.T @ Z
+    d = np.sqrt(np.diag(ZZ))
+    cov = var * (np.linalg.inv(ZZ / np.outer(d, d)) / np.outer(d, d))[:p, :p]
+    return w[:p], w[p:], cov
+
+
+def physical(theta, n):
+    """``(theta', fixes)``: the prefilter needs a stable model, so masses and springs are
+    made positive (abs) and dampers at least 0.1 % of (local) critical; ``fixes`` counts
+    the entries changed."""
+    th = np.abs(theta)
+    M, _, K = chain_matrices(th, n)
+    cmin = 2e-3 * np.sqrt(np.diag(K) * np.diag(M))
+    fixes = int(np.sum(theta <= 0) + np.sum(th[n : 2 * n] < cmin))
+    th[n : 2 * n] = np.maximum(th[n : 2 * n], cmin)
+    return th, fixes
+
+
+@dataclass
+class SrivcResult:
+    """What :func:`srivc_fit` returns: the estimate, its IV covariance estimate, the
+    iterations used, whether the stopping rule was met, the physical fixes made."""
+
+    theta: np.ndarray
+    cov: np.ndarray
+    iterations: int
+    converged: bool
+    fixes: int
+
+
+def srivc_fit(t, y, u, theta0, max_iter=30, stat_tol=0.01, rtol=1e-10):
+    """Batch MIMO SRIVC (simplified refined instrumental variables, continuous time) of the
+    n-DOF chain on one window, iterated from ``theta0`` to convergence.
+
+    Each iteration is :func:`sriv_step`: the prefilter is the estimate's own inverse
+    dynamics ``P_hat(s)^-1`` (so that the equation error is the white position noise when
+    the estimate is the truth), 2n initial-state nuisance columns (the filter model's free
+    responses, which span the initial-condition term exactly), instruments from the
+    auxiliary model's output.  The stopping rule: the step of every parameter below
+    ``stat_tol`` of its IV standard deviation (noisy data: further iterations move the
+    estimate by a negligible fraction of its uncertainty) or below ``rtol`` relative
+    (noise-free data); else ``max_iter`` iterations, ``converged`` False."""
+    n = y.shape[1]
+    dt = float(t[1] - t[0])
+    th = np.asarray(theta0, dtype=float)
+    fixes, converged, it = 0, False, 0
+    for it in range(1, max_iter + 1):  # noqa: B007 (it: iterations used)
+        start, fx = physical(th, n)
+        fixes += fx
+        new, _, cov = sriv_step(start, y, u, dt)
+        step = np.abs(new - th)
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        th = new
+        if np.all(step <= stat_tol * std) or np.all(step <= rtol * np.abs(th)):
+            converged = True
+            break
+    return SrivcResult(th, cov, it, converged, fixes)
 
 
 # ---------------------------------------------------------------- the section
@@ -306,7 +509,7 @@ def run_peers(
     sigmas=(0.0, 1e-5, 1e-4),
     n_seeds=10,
     log=print,
-    methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe", "oe_same"),
+    methods=("alg", "refine", "rls", "sindy", "sindy_tuned", "oe", "oe_same", "oe_jac"),
     sindy_grid=SINDY_GRID,
     oe_seeds=3,
 ):
@@ -331,6 +534,9 @@ def run_peers(
         return r, time.perf_counter() - t0
 
     alg_fit(*recs[(windows[0], sigmas[0])][0])  # warm up (model construction), not timed
+    import scipy.optimize  # noqa: F401 (imported before any timing: 2 s on the first fit)
+    import scipy.signal  # noqa: F401
+
     for T in windows:
         for sig in sigmas:
             rs = recs[(T, sig)]
@@ -338,6 +544,7 @@ def run_peers(
             ests = {meth: [] for meth in methods}
             times = {meth: [] for meth in methods}
             fails = dict.fromkeys(methods, 0)
+            evals = {meth: [] for meth in methods}  # function / Jacobian evaluations per fit
             alg_th = []
             for i_rec, (t, y, u) in enumerate(rs):
                 th, w = timed(alg_fit, t, y, u)
@@ -352,6 +559,7 @@ def run_peers(
                         r, w = timed(refine, model, t, y, u, th0, None, sig if sig > 0 else None)
                         ests["refine"].append(np.asarray(r.theta) / truth - 1)
                         times["refine"].append(w)
+                        evals["refine"].append(r.n_jacobian)
                     except Exception as exc:  # report, do not crash the benchmark
                         fails["refine"] += 1
                         log(f"refine failed: {exc!r}")
@@ -364,16 +572,27 @@ def run_peers(
                     ests["sindy"].append(th / truth - 1)
                     times["sindy"].append(w)
                 if "oe" in methods and i_rec < oe_seeds:
-                    (th, nfev), w = timed(oe_fit, t, y, u, th_start, x0_start, th_scale, x0_scale)
+                    (th, nfev, _), w = timed(
+                        oe_fit, t, y, u, th_start, x0_start, th_scale, x0_scale
+                    )
                     ests["oe"].append(th / truth - 1)
                     times["oe"].append(w)
+                    evals["oe"].append((nfev, None))
                 # scipy from refine's own start (the algebraic estimate and the least-squares
                 # initial state for it): the like-for-like speed comparison with refine
-                if "oe_same" in methods and i_rec < oe_seeds and sig > 0 and alg_th[-1] is not None:
-                    x0_alg = msd.initial_state(model, t, y, u, alg_th[-1])
-                    (th, nfev), w = timed(oe_fit, t, y, u, alg_th[-1], x0_alg, th_scale, x0_scale)
-                    ests["oe_same"].append(th / truth - 1)
-                    times["oe_same"].append(w)
+                # and the same with refine's exact Jacobian (issue 11, item 6)
+                same = i_rec < oe_seeds and sig > 0 and alg_th[-1] is not None
+                if same and ("oe_same" in methods or "oe_jac" in methods):
+                    # refine computes this start itself, inside its timing: so does scipy here
+                    x0_alg, w_x0 = timed(msd.initial_state, model, t, y, u, alg_th[-1])
+                for meth, exact in (("oe_same", False), ("oe_jac", True)):
+                    if meth in methods and same:
+                        (th, nfev, njev), w = timed(
+                            oe_fit, t, y, u, alg_th[-1], x0_alg, th_scale, x0_scale, exact
+                        )
+                        ests[meth].append(th / truth - 1)
+                        times[meth].append(w + w_x0)
+                        evals[meth].append((nfev, njev))
             if "sindy_tuned" in methods:  # window chosen by the true error, per case
                 best = None
                 for wl in sindy_grid:
@@ -394,6 +613,7 @@ def run_peers(
                         time=float(np.mean(times[meth])),
                         n=len(ests[meth]),
                         failed=fails[meth],
+                        evaluations=evals[meth],
                     )
                     if meth in ("alg", "rls"):  # per-seed errors for the paired ratio
                         case[meth]["errs"] = np.asarray(ests[meth]).tolist()
@@ -415,8 +635,11 @@ LABELS = {
     "rls": "RLS + SVF l^3/(s+l)^3 (l = 2 pi 10) + IC regressors",
     "sindy": "PySINDy, SmoothedFiniteDifference default (11 samples)",
     "sindy_tuned": "PySINDy, smoothing window tuned with the truth",
-    "oe": "scipy least_squares LM output error, start +-30 %",
-    "oe_same": "scipy least_squares LM output error, from refine's start (algebraic estimate)",
+    "oe": "scipy least_squares LM output error, finite-difference Jacobian, start +-30 %",
+    "oe_same": "scipy least_squares LM output error, finite-difference Jacobian, from refine's "
+    "start (algebraic estimate)",
+    "oe_jac": "scipy least_squares LM output error, exact Jacobian (refine's sensitivities as "
+    "jac=), from refine's start (algebraic estimate)",
 }
 
 
@@ -458,33 +681,7 @@ def peer_figures(tab, results, quick, log=print):
                 f"{LABELS[meth]}, T = {T:g} s: m / c / k RMS rel. err. ({runs} seeds)",
                 "; ".join(parts) + f"; {np.mean(tms):.3g} s/fit",
             )
-    # refine's speed against scipy's output-error fit on the same records (noisy ones)
-    for other, what in (("oe", "started +-30 % off"), ("oe_same", "from refine's start")):
-        ratios = []
-        for T in windows:
-            t_r = [
-                out[(T, s)]["refine"]["time"]
-                for s in sigmas
-                if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]
-            ]
-            t_o = [
-                out[(T, s)][other]["time"]
-                for s in sigmas
-                if s > 0 and "refine" in out[(T, s)] and other in out[(T, s)]
-            ]
-            if t_r:
-                ratios.append((T, np.mean(t_o) / np.mean(t_r)))
-        if ratios:
-            lo = min(r for _, r in ratios)
-            tab.add(
-                "g",
-                f"speed-up of refine over scipy's output-error fit {what}, T = "
-                + " / ".join(f"{T:g}" for T, _ in ratios)
-                + " s (noisy records)",
-                " / ".join(f"{r:.0f}x" for _, r in ratios),
-                ">= 10x",
-                None if quick else lo >= 10,
-            )
+    speed_rows(tab, out, windows, sigmas, quick)
     # the real-time estimator against the RLS peer: the ratio of RMS errors on the same
     # records, and its spread over the seeds (paired bootstrap)
     worst = None
@@ -516,6 +713,55 @@ def peer_figures(tab, results, quick, log=print):
         )
     tab.add("g", "peer comparison wall time (whole section)", f"{total:.0f} s")
     return out
+
+
+SPEED_ROWS = (
+    ("oe", "finite-difference Jacobian (scipy's 2-point), started +-30 % off", True),
+    ("oe_same", "finite-difference Jacobian (scipy's 2-point), from refine's start", True),
+    ("oe_jac", "exact Jacobian (refine's sensitivities as jac=), from refine's start", False),
+)
+
+
+def _mean_evals(c):
+    """Mean evaluations per fit: refine's Jacobians; scipy's residuals (and Jacobians)."""
+    ev = c.get("evaluations") or []
+    if not ev:
+        return "?"
+    if not isinstance(ev[0], (list, tuple)):
+        return f"{np.mean(ev):.1f}"
+    res = f"{np.mean([e[0] for e in ev]):.1f} residuals"
+    if ev[0][1] is None:  # scipy's "lm" does not count the finite differences' residuals
+        return res + " + finite differences"
+    return res + f" + {np.mean([e[1] for e in ev]):.1f} Jacobians"
+
+
+def speed_rows(tab, out, windows, sigmas, quick):
+    """refine's speed against scipy's output-error fit on the same noisy records: with
+    finite differences (the historical ">= 10x" target) and with the same exact Jacobian
+    and start (issue 11, item 6: the like-for-like figure, no target)."""
+    for other, what, judged in SPEED_ROWS:
+        ratios, evals = [], []
+        for T in windows:
+            cs = [out[(T, s)] for s in sigmas if s > 0]
+            cs = [c for c in cs if "refine" in c and other in c]
+            if cs:
+                t_r = np.mean([c["refine"]["time"] for c in cs])
+                ratios.append((T, np.mean([c[other]["time"] for c in cs]) / t_r))
+                evals.append(f"{_mean_evals(cs[0][other])} vs {_mean_evals(cs[0]['refine'])}")
+        if not ratios:
+            continue
+        lo = min(r for _, r in ratios)
+        tab.add(
+            "g",
+            f"scipy LM output-error fit, {what}: time over refine's (Gauss-Newton, exact "
+            "Jacobian), T = " + " / ".join(f"{T:g}" for T, _ in ratios) + " s (noisy records; "
+            "per fit at the lowest noise, scipy's evaluations vs refine's Jacobians: "
+            + "; ".join(evals)
+            + ")",
+            " / ".join(f"{r:.1f}x" for _, r in ratios),
+            ">= 10x" if judged else "",
+            None if quick or not judged else lo >= 10,
+        )
 
 
 def ratio_with_spread(errs_a, errs_b, n_boot=2000, seed=0):
