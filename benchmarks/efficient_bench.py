@@ -32,16 +32,13 @@ srivc    Batch MIMO SRIVC (``peers.srivc_fit``) on each window from the default'
 refine   ``msd_casadi.refine`` (output-error Gauss-Newton, exact Jacobian) on each window
          from the default's estimate: the output-error (ML) estimate.
 
-Adding the package's efficient method is one entry::
+efficient ``AlgebraicEstimator(window=T, method="efficient")`` (CasADi's VM), each
+         window's own estimate: the third window on is one IV step per window.
 
-    METHODS["efficient"] = online(method="efficient")
-    LABELS["efficient"] = "AlgebraicEstimator(window=T, method='efficient')"
-
-(``TARGETS`` already holds its issue-11 target, <= 1.3x the CRLB in every group, judged
-when the method is present.)
+``TARGETS`` holds the efficient method's issue-11 target, <= 1.3x the CRLB in every group.
 
     python benchmarks/efficient_bench.py [--quick] [--seeds N] [--cases bench,hard]
-        [--windows 0.2,0.5,2] [--sigmas 1e-5,1e-4] [--methods default,rls,srivc,refine]
+        [--windows 0.2,0.5,2] [--sigmas 1e-5,1e-4] [--methods default,efficient,rls,srivc,refine]
 """
 
 from __future__ import annotations
@@ -64,7 +61,9 @@ USED = (2, 3, 4)
 N_BOOT = 1000
 #: The grid of ``make bench``; ``skip``: (case, T, sigma) cells left out of it, for time
 #: (run them with the command-line options, which clear ``skip``).
-FULL = dict(cases=cases.CASES, windows=(0.2, 0.5, 2.0), sigmas=(1e-5, 1e-4), seeds=20, skip=())
+#: (``make bench`` runs T = 0.2 and 0.5 s, about 10-15 minutes on this machine; the
+#: whole grid, ``--windows 0.2,0.5,2``, took 79 minutes at load 3-8.)
+FULL = dict(cases=cases.CASES, windows=(0.2, 0.5), sigmas=(1e-5, 1e-4), seeds=20, skip=())
 QUICK = dict(cases=cases.CASES, windows=(0.5,), sigmas=(1e-4,), seeds=3, skip=())
 
 
@@ -122,12 +121,15 @@ def _refine(tw, yw, uw, th0, model, sigma):
 
 METHODS = {
     "default": online(),
+    # the VM: its block Function would take a minute to compile per process (IV_JIT_MIN_SAMPLES)
+    "efficient": online(method="efficient", backend="vm"),
     "rls": per_window(_rls),
     "srivc": per_window(_srivc),
     "refine": per_window(_refine),
 }
 LABELS = {
     "default": "default (AlgebraicEstimator(window=T))",
+    "efficient": "AlgebraicEstimator(window=T, method='efficient')",
     "rls": "RLS + SVF peer (per window)",
     "srivc": "batch MIMO SRIVC peer (per window, from the default's estimate)",
     "refine": "refine (output-error ML, per window, from the default's estimate)",
