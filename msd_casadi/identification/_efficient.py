@@ -881,6 +881,7 @@ class _StreamCalls:
         n, m = fn.n, fn.m
         self.Sf, self.y, self.u = np.zeros(fn.n_fine), np.zeros(n), np.zeros(m)
         self.P, self.S = np.zeros(fn.n_par), np.zeros(fn.n_state)
+        self._P_src = None
         self.Sf_out, self.S_out, self.Sf_out2 = (
             np.zeros(fn.n_fine),
             np.zeros(fn.n_state),
@@ -898,13 +899,21 @@ class _StreamCalls:
             buf.set_res(i, memoryview(r))
         return buf, run
 
+    def _par(self, P):
+        """The window's prefilter into the buffer once (the stage makes a new
+        array at each window's start and never changes it in place)."""
+        if P is not self._P_src:
+            self.P[:], self._P_src = P, P
+
     def fine(self, Sf, y, u, P):
-        self.Sf[:], self.y[:], self.u[:], self.P[:] = Sf, y, u, P
+        self._par(P)
+        self.Sf[:], self.y[:], self.u[:] = Sf, y, u
         self._fine[1]()
         return self.Sf_out.copy()
 
     def block(self, S, Sf, P):
-        self.S[:], self.Sf[:], self.P[:] = S, Sf, P
+        self._par(P)
+        self.S[:], self.Sf[:] = S, Sf
         self._block[1]()
         return self.S_out.copy(), self.Sf_out2.copy()
 
