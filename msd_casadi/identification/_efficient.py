@@ -68,6 +68,7 @@ import numpy as np
 from ..errors import InputError
 from ..model import Model
 from ._batch import live_block_function
+from ._ivbuild import TAYLOR_TERMS, build_kernels, build_programs
 
 __all__ = [
     "IVFunctions",
@@ -93,6 +94,9 @@ MAX_STEP_NORM = 1e4
 
 _CACHE: dict = {}
 
+#: k! for k = 0 .. TAYLOR_TERMS + 2: the series' coefficients (a workspace table).
+FACTORIALS = [float(math.factorial(k)) for k in range(TAYLOR_TERMS + 3)]
+
 
 def squarings(rho: float) -> int:
     """Halvings of the step before the exponential's series is summed.
@@ -113,10 +117,6 @@ def squarings(rho: float) -> int:
     while rho / 2**s > 0.5:
         s += 1
     return s
-
-
-#: Terms of the exponential's series after the scaling (:func:`squarings`).
-TAYLOR_TERMS = 16
 
 
 def _constant_jacobians(model: Model):
@@ -233,8 +233,15 @@ class IVFunctions:
             **({"Psinv": (2 * n, 2 * n), "wts": (n, 1)} if cov else {}),
         )
         self.n_par = sum(r * c for r, c in self._par_shapes.values())
+        self.par_offset, k = {}, 0
+        for name, (r, c) in self._par_shapes.items():
+            self.par_offset[name] = k
+            k += r * c
         self._prefilters: dict = {}
-        self._build()
+        self._build_fine()
+        self.kernels = build_kernels(self)
+        self.ws, self.programs = build_programs(self)
+        self._build_steps()
 
     def _group(self, D) -> int | None:
         if not np.any(D):
@@ -285,91 +292,28 @@ class IVFunctions:
             The model's dynamics are too fast for the block rate
             (``||A H||_1`` over :data:`MAX_STEP_NORM`).
         """
-        A = self.model.state_space(theta)[0]
-        rho = float(np.abs(A).sum(axis=0).max() * h)
-        if not rho * self.D <= MAX_STEP_NORM:
+        out = self.kernels["model"](theta, h)
+        rho, rho_H = float(out[5]), float(out[6])
+        if not rho_H <= MAX_STEP_NORM:
             raise InputError(
                 f"the prefilter model's fastest dynamics are too fast for the block rate "
-                f"(||A H|| = {rho * self.D:.3g} > {MAX_STEP_NORM:g})"
+                f"(||A H|| = {rho_H:.3g} > {MAX_STEP_NORM:g})"
             )
-        key = (squarings(rho), squarings(rho * self.D))
+        key = (squarings(rho), squarings(rho_H))
         fn = self._prefilters.get(key)
         if fn is None:
-            fn = self._prefilters[key] = self._prefilter_function(*key)
+            ins = {"theta": ["th0"], "h": ["h"], "zc": ["zc"]}
+            if self.cov:
+                ins["wts"] = ["wts"]
+            fn = self._prefilters[key] = self.programs["prefilter"].function(
+                f"msd_iv_prefilter_{key[0]}_{key[1]}",
+                ins,
+                {"P": ["P"]},
+                regs={"s_h": key[0], "s_H": key[1]},
+                constants={"fact": FACTORIALS},
+            )
         args = (theta, h, zc) + ((np.zeros(self.n) if wts is None else wts,) if self.cov else ())
         return np.array(fn(*args)).ravel()
-
-    def _prefilter_function(self, s_h: int, s_H: int) -> ca.Function:
-        model, n, D = self.model, self.n, self.D
-        th, h = model.theta, ca.SX.sym("h")
-        zc = ca.SX.sym("zc", 2 * n)
-        M = model.M
-        if M.sparsity().is_diag() or ca.is_equal(M, ca.diag(ca.diag(M)), 2):
-            Minv = ca.diag(1.0 / ca.diag(M))
-        else:
-            Minv = ca.inv(M)
-        A21, A22 = -ca.mtimes(Minv, model.K), -ca.mtimes(Minv, model.C)
-        A = ca.vertcat(ca.horzcat(ca.SX.zeros(n, n), ca.SX.eye(n)), ca.horzcat(A21, A22))
-        Bf = ca.vertcat(ca.SX.zeros(n, n), Minv)
-        Phi_h, L0_h, L1_h = _foh(A, Bf, h, s_h)
-        Phi, L0, L1 = _foh(A, Bf, D * h, s_H)
-        Psi, Pk = ca.SX.zeros(2 * n, 2 * n), ca.SX.eye(2 * n)
-        for _ in range(D):
-            Psi += Pk / D
-            Pk = ca.mtimes(Pk, Phi_h)
-        # the state at the window's last sample is Phi_h^W z; after the last
-        # complete block F = Phi^(J-1), and W = J D (D > 1: the window's last
-        # sample starts a block) or W = J - 1 (D = 1)
-        E = ca.solve(Psi, Phi) if D > 1 else ca.SX.eye(2 * n)
-        parts = dict(
-            Phi_h=Phi_h,
-            L0_h=L0_h,
-            L1_h=L1_h,
-            Phi=Phi,
-            L0=L0,
-            L1=L1,
-            A21=A21,
-            A22=A22,
-            Minv=Minv,
-            zbar=ca.mtimes(Psi, zc),
-            E=E,
-        )
-        ins, names = [th, h, zc], ["theta", "h", "zc"]
-        if self.cov:
-            wts = ca.SX.sym("wts", n)
-            parts["Psinv"] = ca.solve(Psi, ca.SX.eye(2 * n)) if D > 1 else ca.SX.eye(2 * n)
-            parts["wts"] = wts
-            ins, names = [*ins, wts], [*names, "wts"]
-        P = ca.vertcat(*[ca.vec(parts[k]) for k in self._par_shapes])
-        return ca.Function(f"msd_iv_prefilter_{s_h}_{s_H}", ins, [P], names, ["P"])
-
-    # -- the regressor at a block ------------------------------------------------
-    def _columns(self, xy, xx, fy, fx, pr):
-        """The regressor (n x p), the instruments (n x p) and the known part (n,)
-        at a block, from the banks' states and their forces."""
-        n = self.n
-
-        def out(xi, f, order):
-            z, v = xi[:n], xi[n:]
-            if order == 2:  # M: the acceleration
-                return ca.mtimes(pr["Minv"], f) + ca.mtimes(pr["A21"], z) + ca.mtimes(pr["A22"], v)
-            return v if order == 1 else z  # C: the velocity, K: the position
-
-        order_of = (2, 1, 0)
-        R, Z = [], []
-        for col in self._cols:
-            r, z = ca.SX.zeros(n), ca.SX.zeros(n)
-            for a, g in enumerate(col):
-                if g is not None:
-                    r += out(xy[g], fy[g], order_of[a])
-                    z += out(xx[g], fx[g], order_of[a])
-            R.append(r)
-            Z.append(z)
-        known = ca.SX.zeros(n)
-        for a, g in enumerate(self._known):
-            if g is not None:
-                known += out(xy[g], fy[g], order_of[a])
-        return ca.horzcat(*R), ca.horzcat(*Z), known
 
     def _measured(self, X, pr, u=None):
         """What the sensors see of state(s) ``X`` (2n x k) of the prefilter model
@@ -385,96 +329,10 @@ class IVFunctions:
             acc = acc + ca.mtimes(pr["Minv"], ca.mtimes(ca.DM(self.model.B), u))
         return acc
 
-    def _split(self, S):
-        n, lay = self.n, self.layout
-        xy = ca.reshape(S[lay["xy"]], 2 * n, len(self.groups))
-        xx = ca.reshape(S[lay["xx"]], 2 * n, len(self._instr))
-        parts = {k: S[lay[k]] for k in ("yp", "xp", "g", "h", "Rr", "rr")}
-        parts["RR"] = ca.reshape(S[lay["RR"]], self.q, self.q)
-        parts["F"] = ca.reshape(S[lay["F"]], 2 * n, 2 * n)
-        parts["G"] = ca.reshape(S[lay["G"]], self.q, self.q)
-        parts["H"] = ca.reshape(S[lay["H"]], 2 * n, 2 * n)
-        if self.cov:
-            parts["V"] = ca.reshape(S[lay["V"]], self.q, self.q)
-        parts["xy"] = [xy[:, g] for g in range(len(self.groups))]
-        xx_of = {g: xx[:, i] for i, g in enumerate(self._instr)}
-        parts["xx"] = [xx_of.get(g, ca.SX.zeros(2 * n)) for g in range(len(self.groups))]
-        return parts
-
-    def _pack(self, s) -> ca.SX:
-        vals = dict(
-            xy=ca.vertcat(*s["xy"]),
-            xx=ca.vertcat(*[s["xx"][g] for g in self._instr]),
-            F=ca.vec(s["F"]),
-            G=ca.vec(s["G"]),
-            H=ca.vec(s["H"]),
-            RR=ca.vec(s["RR"]),
-        )
-        if self.cov:
-            vals["V"] = ca.vec(s["V"])
-        return ca.vertcat(*[vals.get(k, s.get(k)) for k in self.layout])
-
-    def _accumulate(self, s, y, xu, xh, pr):
-        n = self.n
-        fy = [ca.mtimes(ca.DM(D), y) for D in self.groups]
-        fx = [ca.mtimes(ca.DM(D), xh) for D in self.groups]
-        R, Z, known = self._columns(s["xy"], s["xx"], fy, fx, pr)
-        Fp = s["F"][:n, :]  # the nuisance: position free responses, whatever the sensors
-        Fo = self._measured(s["F"], pr)  # the free responses as the sensors see them
-        Rf, Zf = ca.horzcat(R, -Fp), ca.horzcat(Z, Fp)
-        r = xu - known
-        s["G"] = s["G"] + ca.mtimes(Zf.T, Rf)
-        s["g"] = s["g"] + ca.mtimes(Zf.T, r)
-        # the prefiltered equation error's normal equations, for the step's safeguard
-        s["RR"] = s["RR"] + ca.mtimes(Rf.T, Rf)
-        s["Rr"] = s["Rr"] + ca.mtimes(Rf.T, r)
-        s["rr"] = s["rr"] + ca.dot(r, r)
-        s["H"] = s["H"] + ca.mtimes(Fo.T, Fo)
-        s["h"] = s["h"] + ca.mtimes(Fo.T, y - xu)
-        if self.cov:  # sum Zf^T diag(wts) Zf: the equation error's covariance, projected
-            s["V"] = s["V"] + ca.mtimes((Zf * ca.repmat(pr["wts"], 1, self.q)).T, Zf)
-
-    def _block_step(self, S, Sf, pr, first: bool):
-        """The block's averages into the banks and the normal equations; the
-        sample-rate sums restart."""
-        n, D = self.n, self.D
-        f = {k: Sf[v] for k, v in self.fine_layout.items()}
-        y, xu = f["sy"] / D, f["sxu"] / D
-        if first:  # every bank at rest, F = I
-            s = self._split(ca.SX.zeros(self.n_state))
-            s["F"] = ca.SX.eye(2 * n)
-            xh = xu + self._measured(pr["zbar"], pr)
-        else:
-            s = self._split(S)
-
-            def adv(xi, f0, f1):
-                return ca.mtimes(pr["Phi"], xi) + ca.mtimes(pr["L0"], f0) + ca.mtimes(pr["L1"], f1)
-
-            s["F"] = ca.mtimes(pr["Phi"], s["F"])
-            xh = xu + self._measured(ca.mtimes(s["F"], pr["zbar"]), pr)
-            yp, xp = s["yp"], s["xp"]
-            s["xy"] = [
-                adv(s["xy"][g], ca.mtimes(ca.DM(G), yp), ca.mtimes(ca.DM(G), y))
-                for g, G in enumerate(self.groups)
-            ]
-            s["xx"] = [
-                adv(s["xx"][g], ca.mtimes(ca.DM(G), xp), ca.mtimes(ca.DM(G), xh))
-                if g in self._instr
-                else s["xx"][g]
-                for g, G in enumerate(self.groups)
-            ]
-        s["yp"], s["xp"] = y, xh
-        if not (first and self.order > 0):
-            # (a derivative sensor's first block is left out: the jump of its signal
-            # at the window's start puts impulses into the identity there)
-            self._accumulate(s, y, xu, xh, pr)
-        f["sy"], f["sxu"] = ca.SX.zeros(n), ca.SX.zeros(n)
-        return self._pack(s), ca.vertcat(*[f[k] for k in self.fine_layout])
-
-    def _build(self):
-        n, m, D = self.n, self.m, self.D
+    def _build_fine(self):
+        n, m = self.n, self.m
         B = ca.DM(self.model.B)
-        S, Sf = ca.SX.sym("S", self.n_state), ca.SX.sym("Sf", self.n_fine)
+        Sf = ca.SX.sym("Sf", self.n_fine)
         P = ca.SX.sym("P", self.n_par)
         y, u = ca.SX.sym("y", n), ca.SX.sym("u", m)
         pr = self._unpack_par(P)
@@ -495,16 +353,43 @@ class IVFunctions:
         self.fine = ca.Function(
             "msd_iv_fine", [Sf, y, u, P], [Sf_next], ["Sf", "y", "u", "P"], ["Sf_next"]
         )
-        out = self._block_step(None, Sf, pr, first=True)
-        self.block_init = ca.Function(
-            "msd_iv_block_init", [Sf, P], list(out), ["Sf", "P"], ["S", "Sf_next"]
+
+    def _build_steps(self):
+        """``block_init``, ``block``, ``macro`` and ``solve`` from the programs."""
+        n, m, p, D, N = self.n, self.m, self.p, self.D, 2 * self.n
+        progs = self.programs
+        self.block_init = progs["block_init"].function(
+            "msd_iv_block_init", {"Sf": ["Sf"], "P": ["P"]}, {"S": ["S"], "Sf_next": ["Sf"]}
         )
-        out = self._block_step(S, Sf, pr, first=False)
-        self.block = ca.Function(
-            "msd_iv_block", [S, Sf, P], list(out), ["S", "Sf", "P"], ["S_next", "Sf_next"]
+        self.block = progs["block"].function(
+            "msd_iv_block",
+            {"S": ["S"], "Sf": ["Sf"], "P": ["P"]},
+            {"S_next": ["S"], "Sf_next": ["Sf"]},
+        )
+        outs = {
+            "theta": [("out", 0, p)],
+            "z_next": [("out", p, N)],
+            "rcond": [("out", p + N, 1)],
+            "rcond_h": [("out", p + N + 1, 1)],
+            "J_hat": [("out", p + N + 2, 1)],
+            "curv": [("out", p + N + 3, 1)],
+            "slope": [("out", p + N + 4, 1)],
+        }
+        if self.cov:  # the initial state, and the matrices of the covariance
+            lay = self.layout
+            outs.update(
+                z0=[("out", p + N + 5, N)],
+                G=[("S", lay["G"].start, self.q * self.q)],
+                V=[("S", lay["V"].start, self.q * self.q)],
+            )
+        self.solve = progs["solve"].function(
+            "msd_iv_solve",
+            {"S": ["S"], "Sf": ["Sf"], "P": ["P"], "theta_hat": ["th0"]},
+            outs,
         )
         X = ca.SX.sym("X", self.n_state + self.n_fine)
         Yc, Uc = ca.SX.sym("Y", n * D), ca.SX.sym("U", m * D)
+        P = ca.SX.sym("P", self.n_par)
         Sfk = X[self.n_state :]
         for i in range(D):
             Sfk = self.fine(Sfk, Yc[i * n : (i + 1) * n], Uc[i * m : (i + 1) * m], P)
@@ -516,37 +401,6 @@ class IVFunctions:
             ["X", "Y", "U", "P"],
             ["X_next"],
         )
-        self.solve = self._solve_function()
-
-    def _solve_function(self) -> ca.Function:
-        p = self.p
-        S, Sf = ca.SX.sym("S", self.n_state), ca.SX.sym("Sf", self.n_fine)
-        P, th0 = ca.SX.sym("P", self.n_par), ca.SX.sym("theta_hat", p)
-        pr = self._unpack_par(P)
-        s = self._split(S)
-        w, rc = _qr_solve(s["G"], s["g"])
-        z, rch = _qr_solve(s["H"], s["h"])  # Psi times the window's initial state
-        z_next = ca.mtimes(s["F"], ca.mtimes(pr["E"], z)) + Sf[self.fine_layout["xu"]]
-        # J(theta) = min_c |R [theta; c] - r|^2 = theta' Q theta - 2 theta' b + J_c: the
-        # prefiltered equation error, which at the prefilter model theta_hat is its output
-        # error over the window (sum theta_hat_j phi_j(y) = y)
-        RR, Rr = s["RR"], s["Rr"]
-        X = ca.solve(RR[p:, p:], ca.horzcat(RR[p:, :p], Rr[p:]))
-        Q = RR[:p, :p] - ca.mtimes(RR[:p, p:], X[:, :p])
-        b = Rr[:p] - ca.mtimes(RR[:p, p:], X[:, p])
-        Jc = s["rr"] - ca.dot(Rr[p:], X[:, p])
-        d = w[:p] - th0
-        J0 = ca.dot(th0, ca.mtimes(Q, th0)) - 2 * ca.dot(th0, b) + Jc
-        curv = ca.dot(d, ca.mtimes(Q, d))
-        slope = ca.dot(d, ca.mtimes(Q, th0) - b)
-        outs = [w[:p], z_next, rc, rch, J0, curv, slope]
-        names = ["theta", "z_next", "rcond", "rcond_h", "J_hat", "curv", "slope"]
-        if self.cov:  # the initial state, and the matrices of the covariance
-            outs += [ca.mtimes(pr["Psinv"], z), s["G"], s["V"]]
-            names += ["z0", "G", "V"]
-        return ca.Function(
-            "msd_iv_solve", [S, Sf, P, th0], outs, ["S", "Sf", "P", "theta_hat"], names
-        )
 
 
 def _layout(**sizes):
@@ -556,50 +410,6 @@ def _layout(**sizes):
         out[name] = slice(k, k + size)
         k += size
     return out, k
-
-
-def _foh(A, Bf, h, s: int):
-    """``e^(A h)`` and the first-order-hold input matrices ``L0 = Gam - Lam``,
-    ``L1 = Lam`` (``Gam = int_0^h e^(A r) dr Bf``, ``Lam = int_0^h e^(A r)
-    (h - r) / h dr Bf``): their series at ``h / 2^s``
-    (:data:`TAYLOR_TERMS` terms), then s doublings ``Phi <- Phi^2``,
-    ``Gam <- Gam + Phi Gam``, ``Lam <- (Gam + Lam + Phi Lam) / 2``."""
-    r = A.shape[0]
-    tau = h / 2**s
-    At, Pk = A * tau, ca.SX.eye(r)
-    Phi, S1, S2 = ca.SX.zeros(r, r), ca.SX.zeros(r, r), ca.SX.zeros(r, r)
-    for k in range(TAYLOR_TERMS + 1):
-        Phi += Pk / math.factorial(k)
-        S1 += Pk / math.factorial(k + 1)
-        S2 += Pk / math.factorial(k + 2)
-        Pk = ca.mtimes(Pk, At)
-    Gam, Lam = tau * ca.mtimes(S1, Bf), tau * ca.mtimes(S2, Bf)
-    for _ in range(s):
-        Lam = (Gam + Lam + ca.mtimes(Phi, Lam)) / 2
-        Gam = Gam + ca.mtimes(Phi, Gam)
-        Phi = ca.mtimes(Phi, Phi)
-    return Phi, Gam - Lam, Lam
-
-
-def _qr_solve(G, g):
-    """``G x = g`` by the QR factorisation of the Jacobi-equilibrated ``G``
-    (``D = sqrt|diag G|``); also the conditioning figure ``min |R_ii| /
-    max |R_ii|`` (0 when a diagonal is 0)."""
-    q = G.shape[0]
-    dg = ca.sqrt(ca.fabs(ca.diag(G)))
-    d = ca.if_else(dg > 0, dg, 1.0)
-    Gs = G / ca.mtimes(d, d.T)
-    Q, R = ca.qr(Gs)
-    c = ca.mtimes(Q.T, g / d)
-    x = [None] * q
-    for i in reversed(range(q)):
-        acc = c[i]
-        for j in range(i + 1, q):
-            acc -= R[i, j] * x[j]
-        x[i] = acc / R[i, i]
-    diag = ca.fabs(ca.diag(R))
-    rc = ca.mmin(diag) / ca.fmax(ca.mmax(diag), 1e-300)
-    return ca.vertcat(*x) / d, rc
 
 
 def iv_functions(model: Model, D: int = 1, cov: bool = False) -> IVFunctions:
@@ -866,7 +676,8 @@ def efficient_covariance(model: Model, dt: float, D: int, theta, y, u, sigma_y) 
             raise InputError(f"the window is shorter than one block of {D} samples")
         out = [np.array(v) for v in st.fn.solve(st.S, st.Sf, st.P, st.theta_hat)]
         z0 = out[7].ravel()
-    G, V = out[8], out[9]
+    q = st.fn.q
+    G, V = (out[k].reshape(q, q, order="F") for k in (8, 9))
     Gi = np.linalg.solve(G, np.eye(G.shape[0]))
     cov = Gi @ V @ Gi.T
     p = model.n_params
