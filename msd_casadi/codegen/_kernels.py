@@ -73,7 +73,7 @@ def kernel_sources(functions: dict, prefix: str, precision: str, interleave: boo
             f" -> ({', '.join(f'{n}[{fn.nnz_out(i)}]' for i, n in enumerate(fn.name_out()))}) */"
         )
         out.append(f"{doc}\n{sig} {{\n{body}\n}}\n")
-    unknown = helpers - {"sq", "fabs", "fmin"}
+    unknown = helpers - {"sq", "fabs", "fmin", "fmax"}
     if unknown:
         raise RuntimeError(
             f"kernels use CasADi helpers {sorted(unknown)} this generator does not provide"
@@ -89,6 +89,11 @@ def kernel_sources(functions: dict, prefix: str, precision: str, interleave: boo
         head += (
             f"static {prefix}_real {prefix}_fmin({prefix}_real x, {prefix}_real y) "
             "{ return x < y ? x : y; }\n"
+        )
+    if "fmax" in helpers:  # C's fmax: a NaN argument gives the other; no libm
+        head += (
+            f"static {prefix}_real {prefix}_fmax({prefix}_real x, {prefix}_real y) "
+            "{ return x != x ? y : (y != y ? x : (x > y ? x : y)); }\n"
         )
     head += "\n" if head else ""
     return head + "\n".join(out)
@@ -152,7 +157,7 @@ def _plain_body(k: str, body: str, prefix: str, helpers: set) -> str:
     body = re.sub(r"\n\s*return 0;\s*$", "", body)
     body = body.replace("casadi_real", f"{prefix}_real")
     helpers.update(re.findall(r"\bcasadi_(\w+)\(", body))
-    body = re.sub(r"\bcasadi_(sq|fabs|fmin)\(", rf"{prefix}_\1(", body)
+    body = re.sub(r"\bcasadi_(sq|fabs|fmin|fmax)\(", rf"{prefix}_\1(", body)
     body = re.sub(r"\bcasadi_nan\b", f"(({prefix}_real)NAN)", body)  # math.h macro
     if re.search(r"\b(iw|w|mem)\b", body):
         raise RuntimeError(f"kernel {k} uses CasADi work arrays; the wrapper does not provide them")

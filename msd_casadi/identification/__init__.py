@@ -11,7 +11,14 @@ whether the estimate can be used: ``ok``, ``not_ready``, ``implausible`` or
 ``mismatch``, with reasons and reason codes.
 """
 
-from ._efficient import efficient_covariance
+from ._efficient import (
+    FACTORIALS,
+    IV_MIN_RCOND,
+    MAX_STEP_NORM,
+    SAFEGUARD_TOL,
+    efficient_covariance,
+    iv_functions,
+)
 from ._estimator import AlgebraicEstimator, StepResult
 from ._layouts import ChainLayout
 from ._modulation import MODULATIONS, Modulation, resolve_modulation
@@ -45,6 +52,11 @@ __all__ = [
     "AlgebraicEstimator",
     "StepResult",
     "efficient_covariance",
+    "iv_functions",
+    "FACTORIALS",
+    "IV_MIN_RCOND",
+    "MAX_STEP_NORM",
+    "SAFEGUARD_TOL",
     "WindowResult",
     "EstimatorSettings",
     "PRESETS",
