@@ -361,7 +361,13 @@ def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work)
     # equations carries partial sums and keeps two banks
     sizes = generate(out_dir=work / "banks_default", dof=6).sizes
     assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 1)
-    # and the new integrand overwrites the oldest of the N_HIST = 3 it reads
+    # of the N_HIST = 3 integrand samples the chain update reads, the last one
+    # is kept at level 1 only (the levels above follow from the chains,
+    # implicit_newest): the ring holds the two before it, and the last one's
+    # recomputed levels overwrite the oldest; without it the new integrand
+    # overwrites the oldest of three
+    assert (sizes["N_HIST"], sizes["N_RING"]) == (3, 2)
+    sizes = generate(out_dir=work / "banks_explicit", dof=6, implicit_newest=False).sizes
     assert (sizes["N_HIST"], sizes["N_RING"]) == (3, 3)
     # interleaved outputs: the chain update stores f_next[j] with z_next[j], not
     # every z_next first (which keeps them all live: spills)

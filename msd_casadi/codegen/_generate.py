@@ -162,7 +162,12 @@ class Kernels:
         checked to do so in place (:func:`choose_banks`), else 2.
     ring : int
         Slots of the integrand history: ``N_HIST`` when the new integrand
-        may overwrite the oldest in place, else ``N_HIST + 1``.
+        may overwrite the oldest in place, else ``N_HIST + 1``; ``N_HIST - 1``
+        with ``implicit``.
+    implicit : bool
+        The carriage loop recomputes the integrand at the last sample from
+        the chains (:meth:`CarriageAdvance.enable_implicit`): the struct keeps
+        of it only the level-1 integrand of every chain (``newest``).
     """
 
     reg: object
@@ -179,6 +184,7 @@ class Kernels:
     z_banks: int = 2
     a_banks: int = 2
     ring: int = 0
+    implicit: bool = False
 
 
 def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
@@ -228,6 +234,8 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
     if "start" in fns:
         f_ok = f_ok and depth == 3  # the rebuild of templates/estimator.c.in: t0..t3
     built.ring = depth if f_ok else depth + 1
+    if built.implicit:  # the loop writes the recomputed sample after its reads
+        built.ring = depth - 1
     a_pairs = [("A", "A_next"), ("b", "b_next"), ("c", "c_next")]
     if built.rows is not None:  # the rows' kernel is what updates A, b, c
         a_ok = in_place(kernels_c, prefix, "accumulate_rows", built.rows.rows, a_pairs)
@@ -478,6 +486,7 @@ def build_kernels(model: Model, reg, options: CodegenOptions) -> Kernels:
     else:
         functions["accumulate"] = reg.kernels["accumulate"]
     _compact(built, options)
+    built.implicit = _implicit(built, options)
     built.rows = _carriage_rows(built, options)
     if "rebuild_chain" in functions:
         built.rebuild = _loop_form(
@@ -532,6 +541,22 @@ def _compact(built, options) -> None:
     fns.update(compacted)
     car.compact = index
     built.compact = index
+
+
+def _implicit(built, options) -> bool:
+    """Whether the carriage loop recomputes the integrand at the last sample
+    from the chains (``options.implicit_newest`` None or True and
+    :meth:`CarriageAdvance.enable_implicit` accepts)."""
+    asked = options.implicit_newest
+    if asked is False:
+        return False
+    if built.carriage is not None and built.carriage.enable_implicit():
+        return True
+    if asked:
+        raise InputError(
+            "implicit_newest needs loop_carriages, compact_chains and the fourth-order quadrature"
+        )
+    return False
 
 
 def _carriage_rows(built, options) -> CarriageAccumulate | None:
@@ -661,6 +686,7 @@ def describe(model, settings, lines, options, built, kernels_c, ctrl_c) -> str:
             f"loop_chains={built.loop_chains}",
             *(["loop_carriages=True"] if built.carriage is not None else []),
             *(["compact_chains=True"] if built.compact is not None else []),
+            *(["implicit_newest=True"] if built.implicit else []),
             *(["carriage_rows=True"] if built.rows is not None else []),
             *(["loop_rebuild=True"] if built.rebuild is not None else []),
             *(["loop_rows=True"] if built.rows is not None and built.rows.loop else []),
@@ -770,7 +796,8 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         controller=bool(built.controller),
         float=options.precision == "float",
         size_wrapper=options.size_wrapper,
-        first=bool(built.reg.n_start) and built.ring == built.reg.depth,
+        first=bool(built.reg.n_start) and (built.ring == built.reg.depth or built.implicit),
+        implicit=built.implicit,
         signals=bool(model.n_signals),
         compact=built.compact is not None,
         zbanks=built.z_banks > 1,

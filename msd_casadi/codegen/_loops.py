@@ -1235,6 +1235,9 @@ class CarriageAdvance:
         self.n, self.levels = reg.model.n, reg.levels
         #: compact_index() when the C's chains hold only active levels (set by codegen)
         self.compact = None
+        #: the integrand at the last sample recomputed from the chains (enable_implicit)
+        self.implicit = False
+        self.newest = reg.carriage_newest(self.kinds)
         self.ok = all(self._check(k, check) for k in self.carriages)
         if not self.ok:
             self.why = "the carriage loop does not reproduce advance bit for bit"
@@ -1252,7 +1255,90 @@ class CarriageAdvance:
         dict
             ``<kernel>_carriage`` -> casadi.Function of one carriage.
         """
-        return {f"{k}_carriage": fn for k, fn in self.carriages.items()}
+        out = {f"{k}_carriage": fn for k, fn in self.carriages.items()}
+        if self.implicit:
+            out["advance_newest"] = self.newest
+        return out
+
+    def enable_implicit(self, check: int = 6) -> bool:
+        """Keep of the integrand at the last sample only each chain's level 1.
+
+        Its other levels are recomputed in the loop from the chains
+        (:meth:`Regressors.carriage_newest`): each carriage's first reads its
+        chains and the level-1 integrands (an array of one value per chain,
+        in the order the chains are stored), then the carriage's body runs
+        on those values, stores its new level-1 integrands over the old and
+        writes the recomputed integrand where the oldest one it read was
+        (``res[2]``: the history keeps ``N_HIST - 1`` whole samples).  The
+        start-up steps store their level-1 inputs the same way, the last
+        sample's copied to ``res[2]`` first.  Used (True) only with the
+        chains compacted, a start-up and three samples kept (the
+        fourth-order rule), when the recomputed values equal what
+        ``advance`` and ``rebuild_chain`` store, on random inputs
+        (:meth:`_check_newest`).
+
+        Parameters
+        ----------
+        check : int
+            Random inputs the recomputation is checked on.
+
+        Returns
+        -------
+        bool
+            Whether the loop now recomputes the integrand (``implicit``).
+        """
+        reg = self.reg
+        if self.compact is None or reg.depth != 3 or "start" not in self.carriages:
+            return False
+        firsts = sorted(self.compact[c * self.levels] for c in range(reg.n_chains))
+        self._rank = {at: r for r, at in enumerate(firsts)}
+        if any(self._newest_index(q) is None for q in range(len(self.kinds))):
+            return False
+        self.implicit = self._check_newest(check)
+        return self.implicit
+
+    def _newest_index(self, q: int):
+        """Kind q's level-1 integrand in the array of one value per chain
+        stored: (index for the first carriage, stride), None if not affine."""
+        L = self.levels
+        at = [
+            self._rank[self.compact[(self.kinds[q] + self.strides[q] * i) * L]]
+            for i in range(self.n)
+        ]
+        step = at[1] - at[0] if self.n > 1 else 0
+        return (at[0], step) if all(a == at[0] + step * i for i, a in enumerate(at)) else None
+
+    def _check_newest(self, trials) -> bool:
+        """advance's and rebuild_chain's stored integrands, from their chains
+        and level-1 integrands by ``newest``: the same values (a flushed chain's
+        zeros may differ in sign; they multiply and add as zeros)."""
+        reg, L, nk = self.reg, self.levels, len(self.kinds)
+        full, rng = reg.kernels["advance"], np.random.default_rng(2029)
+        names = full.name_in()
+        active = [j for j in range(nk * L) if j % L < reg.chains[self.kinds[j // L]][3]]
+        for _ in range(trials):
+            v = {n: rng.standard_normal(full.nnz_in(k)) for k, n in enumerate(names)}
+            v["s"] = np.array([float(rng.integers(3, 20000))])
+            v["h"], v["T"] = np.array([rng.uniform(1e-5, 1e-3)]), np.array([rng.uniform(0.1, 2)])
+            z1, f1 = (np.array(o).ravel() for o in full(*[v[n] for n in names]))
+            for i in range(self.n):
+                idx = [self._index(j, i) for j in range(nk * L)]
+                got = np.array(self.newest(z1[idx], f1[idx][::L], v["T"])).ravel()
+                if not np.array_equal(got[active], f1[idx][active]):
+                    return False
+        rebuild = reg.kernels["rebuild_chain"]
+        for t in range(trials):
+            h, T = rng.uniform(1e-5, 1e-2 if t else 0.05), rng.uniform(0.1, 2.0)
+            zs, fs = [], []
+            for _ in range(nk):
+                z3, f3, *_ = (np.array(o).ravel() for o in rebuild(*rng.standard_normal(4), h, T))
+                zs.append(z3)
+                fs.append(f3)
+            z, f = np.concatenate(zs), np.concatenate(fs)
+            got = np.array(self.newest(z, f[::L], T)).ravel()
+            if not np.array_equal(got[active], f[active]):
+                return False
+        return True
 
     def _index(self, j: int, i: int = 0) -> int:
         """Element j of carriage i's chains in the Python layout."""
@@ -1361,12 +1447,17 @@ class CarriageAdvance:
         text, body = _cut_kernel(text, p, f"{name}_carriage")
         a_in = {n: k for k, n in enumerate(full.name_in())}
         c_in = car.name_in()
+        head, tail = "", ""
+        if self.implicit:
+            text, head, tail = self._implicit_parts(text, p, name, a_in)
 
         def arg(m):
             k, j = int(m.group(1)), int(m.group(2))
             nm = c_in[k]
             if nm == "co":
                 return f"co[{j}]"
+            if nm == "f0" and self.implicit:
+                return f"fz[{j}]"
             if nm in ("x", "u"):
                 return f"arg[{a_in[nm]}][i]"
             if nm in ("h", "T"):
@@ -1377,8 +1468,14 @@ class CarriageAdvance:
             return f"arg[{a_in[nm]}][{at[0]} + {at[1]} * i]"
 
         def res(m):
-            at = self._c_index(int(m.group(2)))
-            return "" if at is None else f"res[{m.group(1)}][{at[0]} + {at[1]} * i]"
+            k, j = int(m.group(1)), int(m.group(2))
+            if self.implicit and k == 1:  # only the level-1 integrands are stored
+                if j % self.levels:
+                    return ""
+                at = self._newest_index(j // self.levels)
+                return f"res[1][{at[0]} + {at[1]} * i]"
+            at = self._c_index(j)
+            return "" if at is None else f"res[{k}][{at[0]} + {at[1]} * i]"
 
         lines = body.split("\n")
         decl, stmts = (lines[0], lines[1:]) if "=" not in lines[0] else ("", lines)
@@ -1396,9 +1493,17 @@ class CarriageAdvance:
             f" * one carriage at a time: {car.name()} in a loop, with the values of\n"
             f" * {sh.name()} computed once */"
         )
+        if self.implicit:
+            doc = doc[:-3] + (
+                ";\n * f0 and f_next: the level-1 integrand of every chain only, the other levels\n"
+                f" * at the last sample recomputed from z ({self.newest.name()}) and stored\n"
+                " * in res[2], over the oldest sample read */"
+            )
+        fz = f"  {p}_real fz[{car.nnz_out(0)}];\n" if self.implicit and name == "advance" else ""
         loop = (
             f"{doc}\nvoid {p}_kernel_{name}(const {p}_real **arg, {p}_real **res) {{\n"
             + (f"{decl}\n" if decl else "")
+            + fz
             + f"  {p}_real co[{sh.nnz_out(0)}];\n"
             f"  const {p}_real *sarg[{sh.n_in()}];\n"
             f"  {p}_real *sres[1];\n"
@@ -1407,10 +1512,44 @@ class CarriageAdvance:
             + "  sres[0] = co;\n"
             f"  {p}_kernel_advance_shared(sarg, sres);\n"
             f"  for (i = 0; i < {self.n}; ++i) {{\n"
+            + head
             + "\n".join("  " + st for st in stmts)
-            + "\n  }\n}\n"
+            + "\n"
+            + tail
+            + "  }\n}\n"
         )
         return text.rstrip("\n") + "\n\n" + loop
+
+    def _implicit_parts(self, text, p, name, a_in):
+        """The kernels' C without ``advance_newest``, and the C before and
+        after a carriage's body in the implicit form (:meth:`enable_implicit`)."""
+        L, nk = self.levels, len(self.kinds)
+        if name == "start":  # the last sample's level-1 inputs go to res[2] first
+            head = "".join(
+                f"    res[2][{self._c_index(q * L)[0]} + {self._c_index(q * L)[1]} * i]"
+                f" = arg[1][{g[0]} + {g[1]} * i];\n"
+                for q, g in ((q, self._newest_index(q)) for q in range(nk))
+            )
+            return text, head, ""
+        text, body = _cut_kernel(text, p, "advance_newest")
+
+        def new_arg(k, j):
+            if k == 0:
+                at = self._c_index(j)
+                return f"arg[0][{at[0]} + {at[1]} * i]"
+            if k == 1:
+                at = self._newest_index(j)
+                return f"arg[1][{at[0]} + {at[1]} * i]"
+            return f"arg[{a_in['T']}][{j}]"
+
+        head = _block(body, p, new_arg, lambda k, j: f"fz[{j}]")
+        head = "".join("  " + ln + "\n" for ln in head.rstrip("\n").split("\n"))
+        tail = "".join(
+            f"    res[2][{at[0]} + {at[1]} * i] = fz[{j}];\n"
+            for j, at in ((j, self._c_index(j)) for j in range(nk * L))
+            if at is not None
+        )
+        return text, head, tail
 
 
 def _cut_kernel(text: str, p: str, name: str) -> tuple[str, str]:

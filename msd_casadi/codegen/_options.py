@@ -58,6 +58,14 @@ class CodegenOptions:
         layouts' force and plain position chains use 3 of their 4), the
         kernels address them directly; no operation changes.  6-DOF float:
         192 B less state.  Default: wherever possible.
+    implicit_newest : bool, optional
+        With the compacted chains and the fourth-order quadrature: the
+        integrand at the last sample is kept only at each chain's first
+        level; the carriage loop recomputes the other levels from the chains
+        (``z[j-1] - l T z[j]``, what the chain update stored: checked at
+        generation) and stores them where the oldest sample was, so the ring
+        keeps ``N_HIST - 1`` whole samples.  No operation of the estimate
+        changes.  6-DOF float: 168 B less state.  Default: wherever possible.
     carriage_rows : bool, optional
         With the carriage loop and the unrolled normal equations: the
         regressor's channels (the row of each carriage) computed in a loop
@@ -149,6 +157,7 @@ class CodegenOptions:
     chain_block: int = 16
     loop_carriages: bool | None = None
     compact_chains: bool | None = None
+    implicit_newest: bool | None = None
     carriage_rows: bool | None = None
     loop_rows: bool | None = None
     loop_rebuild: bool | None = None
@@ -178,6 +187,7 @@ class CodegenOptions:
             "loop_chains",
             "loop_carriages",
             "compact_chains",
+            "implicit_newest",
             "carriage_rows",
             "loop_rows",
             "loop_rebuild",

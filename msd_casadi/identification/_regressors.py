@@ -676,6 +676,50 @@ class Regressors:
             )
         return out
 
+    def carriage_newest(self, kinds) -> ca.Function:
+        """The integrand at the last sample of one carriage's chains, from the
+        chains and each chain's level-1 integrand.
+
+        Every level ``j > 1`` of a chain integrates the level before, so its
+        integrand as :meth:`_advance_chain` stores it is ``z[j-1] - lam z[j]``
+        (``z[j-1]`` without a filter) of the chains it stored: the same
+        operations on the same values while the chain's flush factor is 1 (x
+        * 1 is x), zeros of either sign once a flush has set the chain to
+        zero.  Only the level-1 integrand (a function of the sample) needs
+        keeping; the generated C recomputes the others (codegen
+        ``CarriageAdvance``, ``implicit``).
+
+        Parameters
+        ----------
+        kinds : list of int
+            The carriage's chains (:meth:`carriage_functions`).
+
+        Returns
+        -------
+        casadi.Function
+            ``newest(z, g, T) -> f0``: ``z`` the carriage's chains
+            (``levels`` values each, kinds in order), ``g`` each chain's
+            level-1 integrand, ``f0`` the integrand of every level (0 at an
+            inactive level).
+        """
+        L, Tc = self.levels, ca.SX.sym("T")
+        lam = self._lam(Tc)
+        zl, gl = ca.SX.sym("z", len(kinds) * L), ca.SX.sym("g", len(kinds))
+        f0 = []
+        for q, c in enumerate(kinds):
+            active = self.chains[c][3]
+            for j in range(L):
+                if j == 0:
+                    f0.append(gl[q])
+                elif j >= active:
+                    f0.append(ca.SX(0))
+                else:
+                    f = zl[q * L + j - 1]
+                    f0.append(f if lam is None else f - lam * zl[q * L + j])
+        return ca.Function(
+            "msd_kernel_advance_newest", [zl, gl, Tc], [ca.vertcat(*f0)], ["z", "g", "T"], ["f0"]
+        )
+
     def carriage_accumulate(self, kinds, strides):
         """``accumulate`` split into the channels of one carriage and the rest.
 
