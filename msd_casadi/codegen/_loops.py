@@ -1500,10 +1500,14 @@ class CarriageAdvance:
                 " * in res[2], over the oldest sample read */"
             )
         fz = f"  {p}_real fz[{car.nnz_out(0)}];\n" if self.implicit and name == "advance" else ""
+        loop_body, inv_decl, inv = _invariants(
+            head + "\n".join("  " + st for st in stmts) + "\n" + tail, p
+        )
         loop = (
             f"{doc}\nvoid {p}_kernel_{name}(const {p}_real **arg, {p}_real **res) {{\n"
             + (f"{decl}\n" if decl else "")
             + fz
+            + inv_decl
             + f"  {p}_real co[{sh.nnz_out(0)}];\n"
             f"  const {p}_real *sarg[{sh.n_in()}];\n"
             f"  {p}_real *sres[1];\n"
@@ -1511,11 +1515,9 @@ class CarriageAdvance:
             + "".join(f"  sarg[{k}] = arg[{a_in[n]}];\n" for k, n in enumerate(sh.name_in()))
             + "  sres[0] = co;\n"
             f"  {p}_kernel_advance_shared(sarg, sres);\n"
-            f"  for (i = 0; i < {self.n}; ++i) {{\n"
-            + head
-            + "\n".join("  " + st for st in stmts)
-            + "\n"
-            + tail
+            + inv
+            + f"  for (i = 0; i < {self.n}; ++i) {{\n"
+            + loop_body
             + "  }\n}\n"
         )
         return text.rstrip("\n") + "\n\n" + loop
@@ -1550,6 +1552,28 @@ class CarriageAdvance:
             if at is not None
         )
         return text, head, tail
+
+
+def _invariants(body: str, p: str) -> tuple[str, str, str]:
+    """A carriage loop's body with the values that are the same for every
+    carriage read once before the loop: the scalar inputs ``arg[k][0]`` (of
+    the shared ones: ``h``, ``T``) and the shared values ``co[j]`` as locals.
+    Their addresses are not taken, so the compiler may compute what depends
+    only on them once, outside the loop (the same operations on the same
+    values: the same results); read through the arrays, a store of the loop
+    might change them.  Returns the body, the locals' declaration and their
+    assignments (after the shared values are computed)."""
+    found = sorted(set(re.findall(r"\barg\[\d+\]\[0\]|\bco\[\d+\]", body)))
+    # an input read at another index is an array of the carriages, not a scalar
+    names = [
+        n for n in found if n.startswith("co") or not re.search(rf"{re.escape(n[:-3])}\[[^0]", body)
+    ]
+    if not names:
+        return body, "", ""
+    local = {n: "v_" + re.sub(r"\W+", "_", n).strip("_") for n in names}
+    body = re.sub("|".join(re.escape(n) for n in names), lambda m: local[m.group(0)], body)
+    decl = f"  {p}_real {', '.join(local.values())};\n"
+    return body, decl, "".join(f"  {v} = {n};\n" for n, v in local.items())
 
 
 def _cut_kernel(text: str, p: str, name: str) -> tuple[str, str]:
