@@ -881,6 +881,8 @@ def _safety_values(model, options) -> dict:
         min_macro="FLT_MIN" if single else "DBL_MIN",
         bits_t="uint32_t" if single else "uint64_t",
         exp_mask="0x7F800000u" if single else "0x7FF0000000000000u",
+        exp_low="0x00800000u" if single else "0x0010000000000000u",
+        sign_bit="0x80000000u" if single else "0x8000000000000000u",
         MAX_WINDOW_STEPS=str(FLOAT_MAX_WINDOW_STEPS if single else 2**53),
         physical_test=_physical_test(lower, kinds, lit),
         param_bounds=", ".join(map(str, kinds)),
