@@ -748,7 +748,10 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     # (+79) and the compacted chains (-25); 2,866, max 3,880 with the normal equations'
     # channels and rows in loops over the carriages (+34, +78), the physical test as
     # loops (+27), the pivot figure's minimum as fmin (-61) and the wrapper's one bank
-    # and byte flags (-31).  3,000 is item 4's budget.
+    # and byte flags (-31); 2,780, max 3,640 with the integrand at the last sample
+    # recomputed from the chains (implicit_newest, +15), the carriage loops' invariants
+    # read once before the loop (-48) and the input flush unrolled (-53).  3,000 is
+    # item 4's budget.
     assert 2500 <= mean <= 3000
     fig = report_figures(b.check("firmware_report"))
     flash, state, stack = int(fig["flash"]), int(fig["state"]), int(fig["stack"])
@@ -763,13 +766,14 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
     # start-up step and the normal equations, the rebuild's level loop: codegen/README.md
     # "Size"; the target, 8 KiB, is met), state 1,600 B (was 2,720: state updated in
     # place, 1,912; the inactive chain levels dropped, 1,720; one estimate buffer shared
-    # with the window's first inputs and byte flags, -120; the target, 1.5 KiB, is not
-    # met), stack 512 B (was 600; the target, 0.5 KiB), controller 4,344 B (was 30,576;
-    # the target, 8 KiB).  The flash bound is the target (2 % above the measured
-    # figure), the state bound 2 % above the measured one: a regression, not a
-    # toolchain's noise, crosses them.
+    # with the window's first inputs and byte flags, -120; the integrand at the last
+    # sample kept at level 1 only, 1,432 B: the target, 1.5 KiB, is met), stack 512 B
+    # (was 600; the target, 0.5 KiB), controller 4,344 B (was 30,576; the target,
+    # 8 KiB).  Then (branch h_c14): flash 8,120 B (+84 B for the unrolled
+    # input flush).  The flash and state bounds are the targets (1 % and 7 % above the
+    # measured figures): a regression, not a toolchain's noise, crosses them.
     assert flash <= 8 * 1024
-    assert state <= 1_632
+    assert state <= 1_536
     assert stack <= 512
     assert ctrl <= 8 * 1024
     assert "__aeabi_d" not in fig["calls"]  # no software double in the float module
