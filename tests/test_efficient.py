@@ -276,8 +276,9 @@ def test_models_it_cannot_serve_are_refused(tmp_path):
     efficient = msd.EstimatorSettings(method="efficient")
     with pytest.raises(InputError, match="use monte_carlo"):
         msd.analysis.unmodelled_spring(msd.Experiment(dof=2, window=0.2, settings=efficient), [1.0])
-    with pytest.raises(InputError, match="no C yet"):
-        generate(dof=2, out_dir=str(tmp_path / "m"), settings=efficient)
+    c_efficient = msd.EstimatorSettings(method="efficient", decimation=1)
+    with pytest.raises(InputError, match="linear models"):  # the C's refusal is the same
+        generate(cubic, out_dir=str(tmp_path / "m"), settings=c_efficient)
     assert not (tmp_path / "m").exists()
 
 

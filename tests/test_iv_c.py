@@ -119,3 +119,55 @@ def test_float_c_stays_near_python(tmp_path):
             std = msd.crlb(model, rec.theta, rec.t[sl] - rec.t[w * W], rec.u[sl], np.r_[rec.x[w * W], rec.v[w * W]],
                            noise_y=1e-5)["std"]  # fmt: skip
             assert np.max(np.abs(theta - py) / std) < 0.1  # measured 0.35 (window 3)
+
+
+@pytest.mark.parametrize("sensors, dt, D", [("y", 1e-4, 10), ("a", 1e-3, 1)])
+def test_generated_module_with_the_efficient_method_replays_python(tmp_path, sensors, dt, D):
+    """``generate(settings=method efficient)``: the whole estimator module
+    (the algebraic windows, the IV step replacing a window's estimate at its
+    end, the rejection test on its fit error, the statuses) replays Python's
+    per-sample reports bit for bit in double."""
+    from msd_casadi.codegen import compile_host, write_vectors
+
+    model = msd.chain(6) if sensors == "y" else msd.chain(6).with_sensors("a" * 6)
+    kw = {} if sensors == "y" else {"sensors": "a" * 6}
+    rec = msd.benchmark_record(duration=1.2, dt=dt, noise_y=1e-5, noise_seed=4, **kw)
+    st = msd.EstimatorSettings(method="efficient", decimation=D)
+    mod = generate(model, str(tmp_path / "mod"), settings=st)
+    vec = tmp_path / "vec.txt"
+    write_vectors(vec, rec.t, rec.y, rec.u, model=model, window=0.2, settings=st)
+    est = msd.AlgebraicEstimator(model=model, window=0.2, settings=st).fit(rec.t, rec.y, rec.u)
+    assert [w.source for w in est.windows_].count("efficient") >= 3  # the IV steps are tested
+    exe = compile_host(mod, [str(harness_dir() / "replay.c")], str(tmp_path / "replay"))
+    out = subprocess.run([str(exe), str(vec), "1e-12"], capture_output=True, text=True).stdout
+    n = rec.t.size
+    assert f"samples {n} compared" in out and "status_mismatches 0 max_rel_err 0.000e+00" in out
+
+
+def test_efficient_codegen_needs_a_fixed_decimation(tmp_path):
+    """The C's blocks are fixed at generation: without a decimation generate
+    refuses, naming what to give; init refuses a window that is not whole
+    blocks, and no window."""
+    from msd_casadi.errors import InputError
+
+    with pytest.raises(InputError, match="decimation fixed at generation"):
+        generate(
+            msd.chain(2), str(tmp_path / "m"), settings=msd.EstimatorSettings(method="efficient")
+        )
+    assert not (tmp_path / "m").exists()
+    from msd_casadi.codegen import compile_host
+
+    st = msd.EstimatorSettings(method="efficient", decimation=10)
+    mod = generate(msd.chain(2), str(tmp_path / "mod"), settings=st)
+    probe = tmp_path / "probe.c"
+    probe.write_text(
+        '#include <stdio.h>\n#include "msd_estimator.h"\nint main(void) {\n'
+        "    static msd_estimator_t e;\n"
+        '    printf("%d %d %d\\n", msd_estimator_init(&e, 1e-4, 0.2),\n'
+        "           msd_estimator_init(&e, 1e-4, 0.2001), msd_estimator_init(&e, 1e-4, 0.0));\n"
+        "    return 0;\n}\n"
+    )
+    exe = compile_host(mod, [str(probe)], str(tmp_path / "probe"))
+    out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
+    ok, bad = str(msd.Status.OK.code), str(msd.Status.BAD_INPUT.code)
+    assert out == [ok, bad, bad]  # 2000 steps: 200 blocks; 2001: not whole blocks; no window

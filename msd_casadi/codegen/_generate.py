@@ -62,6 +62,7 @@ from ..model import Model, chain
 from ..status import Status
 from ._build import compiler_flags
 from ._controller import controller_kernels, controller_sizes
+from ._iv import iv_stage_files
 from ._kernels import in_place, kernel_sources
 from ._layout import template_values
 from ._loops import (
@@ -246,10 +247,15 @@ def choose_banks(built: Kernels, kernels_c: str, prefix: str) -> None:
 
 def _check_settings(st, options):
     """Settings the C cannot serve fail before anything is written."""
-    if st.method != "equation-error":
+    if st.method not in ("equation-error", "efficient"):
         raise InputError(
-            f"the generated C implements method 'equation-error'; method {st.method!r} has no "
-            "C yet (generate with method='equation-error')"
+            f"the generated C implements methods 'equation-error' and 'efficient'; method "
+            f"{st.method!r} has no C (generate with method='equation-error')"
+        )
+    if st.method == "efficient" and not st.decimation:
+        raise InputError(
+            "method 'efficient' in C needs its decimation fixed at generation: decimation=D (--decimation D) "
+            "(blocks of D samples, D dt <= 1 ms, D dividing the window's steps; 10 at 10 kHz)"
         )
     if st.forgetting > 0 and options.precision == "float":
         raise InputError(
@@ -345,9 +351,14 @@ def generate(
         if built.controller
         else ""
     )
+    iv_files = None
+    if st.method == "efficient":
+        iv_files = iv_stage_files(model, st.decimation, options.prefix, options.precision, reg)
     description = describe(model, st, lines, options, built, kernels_c, ctrl_c)
+    if iv_files:
+        description += "".join(iv_files.values())
     digest = hashlib.sha256(description.encode()).hexdigest()[:16]
-    files = render_files(model, st, options, built, digest, kernels_c, ctrl_c)
+    files = render_files(model, st, options, built, digest, kernels_c, ctrl_c, iv_files)
     _refuse_foreign_files(out_dir, files)
     os.makedirs(out_dir, exist_ok=True)
     written = []
@@ -733,7 +744,7 @@ def _sizes(model, built, options) -> dict:
     )
 
 
-def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> dict:
+def render_files(model, settings, options, built, digest, kernels_c, ctrl_c, iv_files=None) -> dict:
     """The module's files, rendered from ``templates/``.
 
     Parameters
@@ -750,6 +761,8 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         The description's hash, written into every file.
     kernels_c, ctrl_c : str
         The kernels' C (:func:`~msd_casadi.codegen.kernel_sources`).
+    iv_files : dict, optional
+        Method "efficient": the IV stage's files (``iv_stage_files``).
 
     Returns
     -------
@@ -802,6 +815,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
         compact=built.compact is not None,
         zbanks=built.z_banks > 1,
         abanks=built.a_banks > 1,
+        efficient=bool(iv_files),
     )
     names = ["config.h", "kernels.h", "estimator.h", "estimator.c"]
     if built.controller:
@@ -811,6 +825,7 @@ def render_files(model, settings, options, built, digest, kernels_c, ctrl_c) -> 
     files[f"{p}_kernels.c"] = head + kernels_c
     if built.controller:  # a file of its own: the estimator's size stays measurable alone
         files[f"{p}_controller_kernels.c"] = head + ctrl_c
+    files.update(iv_files or {})
     banner = render("banner.in", values)
     files = {name: banner + text for name, text in files.items()}
     files.update(_build_files(p, options, values, list(files)))

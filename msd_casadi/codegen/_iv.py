@@ -14,6 +14,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
+
+from ..errors import InputError
 from ..identification import (
     FACTORIALS,
     IV_MIN_RCOND,
@@ -78,7 +81,9 @@ def _check_in_place(code, ws, kernels, kernels_c, prefix) -> None:
                     raise RuntimeError(f"kernel {k} cannot write {fn.name_out(j)} over its input")
 
 
-def iv_stage_files(model: Model, D: int, prefix: str = "msd", precision: str = "double") -> dict:
+def iv_stage_files(
+    model: Model, D: int, prefix: str = "msd", precision: str = "double", reg=None
+) -> dict:
     """The C files of the IV stage of ``model`` with blocks of ``D`` samples.
 
     Parameters
@@ -93,6 +98,9 @@ def iv_stage_files(model: Model, D: int, prefix: str = "msd", precision: str = "
         real type.
     precision : {"double", "float"}
         For float, literals are float.
+    reg : Regressors, optional
+        The estimator's: the stage then also has ``<prefix>_iv_fit_error``
+        (``reg.fit_function``), which the estimator uses at a window's end.
 
     Returns
     -------
@@ -101,6 +109,11 @@ def iv_stage_files(model: Model, D: int, prefix: str = "msd", precision: str = "
     """
     fn = iv_functions(model, D)
     ws, progs = fn.ws, fn.programs
+    if not np.isfinite(float(fn.kernels["model"](np.ones(fn.p), 1e-3)[7])):
+        raise InputError(
+            "method 'efficient' in C needs a diagonal mass matrix (the prefilter's M^-1); "
+            "this model couples its masses (use method='equation-error')"
+        )
     used = []
     for prog in progs.values():
         for k in _kernel_names(prog.code):
@@ -108,6 +121,8 @@ def iv_stage_files(model: Model, D: int, prefix: str = "msd", precision: str = "
                 used.append(k)
     kid = {k: i for i, k in enumerate(used)}
     funcs = {"iv_" + k: fn.kernels[k] for k in [*used, "fine_init", "fine"]}
+    if reg is not None:
+        funcs["iv_fit"] = reg.fit_function
     kernels_c = kernel_sources(funcs, prefix, precision)
     for prog in progs.values():
         _check_in_place(prog.code, ws, fn.kernels, kernels_c, prefix)
@@ -171,7 +186,11 @@ def iv_stage_files(model: Model, D: int, prefix: str = "msd", precision: str = "
         min_rcond=lit(float(IV_MIN_RCOND)),
         safeguard_tol_p=lit(float(SAFEGUARD_TOL * fn.p)),
     )
-    return {f"{p}_iv.h": render("iv.h.in", values), f"{p}_iv.c": render("iv.c.in", values)}
+    flags = {"fit": reg is not None}
+    return {
+        f"{p}_iv.h": render("iv.h.in", values, flags),
+        f"{p}_iv.c": render("iv.c.in", values, flags),
+    }
 
 
 def _kernel_names(code):

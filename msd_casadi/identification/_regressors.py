@@ -896,6 +896,26 @@ class Regressors:
         w = np.array(self.model.signals.map(y.shape[0])(y.T, prev.T)).T
         return np.hstack([u.reshape(y.shape[0], -1), w])
 
+    @property
+    def fit_function(self) -> ca.Function:
+        """``fit(A, b, c, theta) -> c - 2 b . theta + theta^T A theta``: a
+        window's fit error ``int w |P theta - Q|^2`` from its normal equations
+        (``A`` the upper triangle's nonzeros), as a CasADi Function: the
+        efficient method judges its IV estimate with it, in Python and in the
+        generated C alike."""
+        fn = getattr(self, "_fit_function", None)
+        if fn is None:
+            p = self.model.n_params
+            Anz = ca.SX.sym("A", self.A_sparsity.nnz())
+            b, c, th = ca.SX.sym("b", p), ca.SX.sym("c"), ca.SX.sym("theta", p)
+            Au = ca.SX(self.A_sparsity, Anz)
+            A = Au + Au.T - ca.diag(ca.diag(Au))
+            J = c - 2.0 * ca.dot(b, th) + ca.dot(th, ca.mtimes(A, th))
+            fn = self._fit_function = ca.Function(
+                "msd_fit", [Anz, b, c, th], [J], ["A", "b", "c", "theta"], ["J"]
+            )
+        return fn
+
     def normal_matrix(self, S) -> np.ndarray:
         """Full symmetric normal matrix A from an estimator state (numpy).
 

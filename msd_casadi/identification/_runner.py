@@ -421,8 +421,10 @@ class WindowRunner:
         if theta_iv is not None:  # the window's estimate is the IV step's
             w.theta, w.last_ready, source = theta_iv, True, "efficient"
             self.policy.theta_window = theta_iv.copy()
+            S, lay = w.S, self.reg.layout  # the fit error as the generated C computes it
+            J = float(self.reg.fit_function(S[lay["A"]], S[lay["b"]], S[lay["c"]], theta_iv))
             with np.errstate(all="ignore"):
-                w.last_residual = max(fit_error(A, b, c, theta_iv), 0.0) / c if c > 0 else np.nan
+                w.last_residual = max(J, 0.0) / c if c > 0 else np.nan
         ready = bool(np.isfinite(w.theta).all())
         with np.errstate(all="ignore"):
             J = fit_error(A, b, c, w.theta) if ready else np.nan
