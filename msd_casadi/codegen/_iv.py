@@ -52,6 +52,8 @@ def _encode(code, ws, kid: dict, kernels: dict) -> list[int]:
             _, rho, reg, pow2 = ins
             out += [_OPS[op], rho.at(ws), _REGS[reg], pow2.at(ws)]
         else:
+            if any(b[0] == "repeat" for b in ins[2]):
+                raise RuntimeError("the C interpreter runs repeats one level deep")
             body = _encode(ins[2], ws, kid, kernels)
             out += [_OPS[op], _REGS[ins[1]], len(body), *body]
     return out

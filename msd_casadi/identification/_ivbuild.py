@@ -8,13 +8,13 @@ interpreted) do the same operations.  The mathematics is the one written in
 :mod:`._efficient`'s docstring; here it is cut into kernels:
 
 * the prefilter model's matrices (``model``), the exponential's series term
-  (``ser``) and doublings (``sqL``, ``sqG``), matrix-vector products (``mv``);
+  (``ser``) and doublings (``h3``), matrix-vector products (``mv``);
 * a bank's advance over a block (``adv``), a bank's acceleration (``acc``,
   ``acc0``), a column of the normal equations (``cac``, of ``q`` or ``2n``
   rows);
 * the solve: Jacobi equilibration (``eqd``, ``eqs``, ``eqg``, ``eqx``),
   modified Gram-Schmidt on the system with its right-hand sides appended as
-  columns (``nrm``, ``prj``), back-substitution (``bs``) and the conditioning
+  columns (``nrm``, ``prj``), back-substitution by columns (``dv``, ``bsc``) and the conditioning
   figure (``rc``); the safeguard's quadratic (``qcol``, ``jc``, ``sg``).
 """
 
@@ -48,20 +48,6 @@ def _solve_kernels(K: dict, r: int, tag: str) -> None:
     """Equilibration, Gram-Schmidt, back-substitution and the conditioning
     figure of an r x r system (kernel names suffixed ``tag``)."""
 
-    def eqd(G):
-        dg = ca.sqrt(ca.fabs(ca.diag(_mat(G, r, r))))
-        return ca.if_else(dg > 0, dg, 1.0)
-
-    def bs(R, c):
-        R = _mat(R, r, r)
-        x = [None] * r
-        for i in reversed(range(r)):
-            acc = c[i]
-            for j in range(i + 1, r):
-                acc -= R[i, j] * x[j]
-            x[i] = acc / R[i, i]
-        return ca.vertcat(*x)
-
     def rc(R):
         diag = ca.fabs(ca.diag(_mat(R, r, r)))
         return ca.mmin(diag) / ca.fmax(ca.mmax(diag), 1e-300)
@@ -74,7 +60,6 @@ def _solve_kernels(K: dict, r: int, tag: str) -> None:
         d = ca.dot(qv, a)
         return d, a - d * qv
 
-    K["eqd" + tag] = _fn("eqd" + tag, [("G", r * r)], eqd)
     K["eqs" + tag] = _fn(
         "eqs" + tag, [("a", r), ("d", r), ("dj", 1)], lambda a, d, dj: a / (d * dj)
     )
@@ -82,7 +67,8 @@ def _solve_kernels(K: dict, r: int, tag: str) -> None:
     K["eqx" + tag] = _fn("eqx" + tag, [("x", r), ("d", r)], lambda x, d: x / d)
     K["nrm" + tag] = _fn("nrm" + tag, [("a", r)], nrm)
     K["prj" + tag] = _fn("prj" + tag, [("q", r), ("a", r)], prj)
-    K["bs" + tag] = _fn("bs" + tag, [("R", r * r), ("c", r)], bs)
+    # back-substitution by columns: c <- c - x_j R[:, j] once x_j = c_j / R_jj
+    K["bsc" + tag] = _fn("bsc" + tag, [("c", r), ("R", r), ("x", 1)], lambda c, R, x: c - x * R)
     K["rc" + tag] = _fn("rc" + tag, [("R", r * r)], rc)
 
 
@@ -122,12 +108,7 @@ def build_kernels(fn) -> dict:
         lambda phi, s1, s2, pk, f0, f1, f2: (phi + pk / f0, s1 + pk / f1, s2 + pk / f2),
     )
     add("mv", [("A", N * N), ("x", N)], lambda A_, x: ca.mtimes(_mat(A_, N, N), x))
-    add(
-        "sqL",
-        [("gam", N), ("lam", N), ("Phi", N * N)],
-        lambda g, lam, P_: (g + lam + ca.mtimes(_mat(P_, N, N), lam)) / 2,
-    )
-    add("sqG", [("gam", N), ("Phi", N * N)], lambda g, P_: g + ca.mtimes(_mat(P_, N, N), g))
+    add("h3", [("g", N), ("l", N), ("m", N)], lambda g, lam, m: (g + lam + m) / 2)
     add("subN", [("a", N), ("b", N)], lambda a, b: a - b)
     add("addN", [("a", N), ("b", N)], lambda a, b: a + b)
     add("ps", [("psi", N), ("pk", N)], lambda s, pk: s + pk / D)
@@ -174,7 +155,14 @@ def build_kernels(fn) -> dict:
     add("qcol", [("a", p), ("B", p * N), ("x", N)], lambda a, B, x: a - ca.mtimes(_mat(B, p, N), x))
     add("jc", [("rr", 1), ("a", N), ("x", N)], lambda rr, a, x: rr - ca.dot(a, x))
     add("subp", [("a", p), ("b", p)], lambda a, b: a - b)
-    add("mvp", [("Q", p * p), ("x", p)], lambda Q, x: ca.mtimes(_mat(Q, p, p), x))
+    add("dotp", [("a", p), ("x", p)], lambda a, x: ca.dot(a, x))
+    add("dv", [("c", 1), ("d", 1)], lambda c, d: c / d)
+
+    def eqd(g):
+        dg = ca.sqrt(ca.fabs(g))
+        return ca.if_else(dg > 0, dg, 1.0)
+
+    add("eqd", [("g", 1)], eqd)
     add(
         "sg",
         [("th0", p), ("Qt", p), ("b", p), ("Jc", 1), ("d", p), ("Qd", p)],
@@ -226,8 +214,8 @@ def build_programs(fn) -> tuple[Workspace, dict]:
         prog = Program(ws, fn.kernels)
         _block_program(fn, prog, R, first)
         progs["block_init" if first else "block"] = prog
-    for name, size in (("Gs", q * (q + 1)), ("GR", q * (q + 1)), ("Gd", q), ("x", q),
-                       ("Hs", N * (N + 1)), ("HR", N * (N + 1)), ("Hd", N), ("z", N),
+    gs = (("Gs", q * (q + 1)), ("GR", q * (q + 1))) if fn.cov else ()
+    for name, size in (*gs, ("Gd", q), ("x", q), ("HR", N * (N + 1)), ("Hd", N), ("z", N),
                        ("Xs", N * (N + p + 1)), ("RX", N * (N + p + 1)), ("X", N * (p + 1)),
                        ("B", p * N), ("Q", p * (p + 1)), ("Jc", 1), ("dt", p), ("Qt", p),
                        ("Qd", p), ("t", N), ("t2", N)):  # fmt: skip
@@ -239,7 +227,8 @@ def build_programs(fn) -> tuple[Workspace, dict]:
                        ("tau", 1), ("At", N * N), ("pk", N * N), ("pk2", N * N),
                        ("phi", N * N), ("s1", N * N), ("s2", N * N), ("gam", N * n),
                        ("lam", N * n), ("gam2", N * n), ("lam2", N * n), ("phi2", N * N),
-                       ("psi", N * N), ("Ms", N * 2 * N), ("RM", N * 2 * N)):  # fmt: skip
+                       ("psi", N * N), ("Ms", N * 2 * N), ("RM", N * 2 * N), ("m1", N * n),
+                       ("m2", N * n)):  # fmt: skip
         ws.add("p_" + name, size, scratch="prefilter")
     prog = Program(ws, fn.kernels)
     _prefilter_program(fn, prog, R)
@@ -361,45 +350,56 @@ def _accumulate_program(fn, prog: Program, R: _Refs, b) -> None:
         prog.call("cacq", [R.S("V", 0, q), b("Wz"), b("Zf", 0, n)], [R.S("V", 0, q)], q)
 
 
-def _gram_schmidt(prog, A: str, Rm: str, r: int, cols: int, tag: str) -> None:
-    """Modified Gram-Schmidt on the r x cols array ``A`` (column-major): its
-    first r columns become Q, ``Rm`` (r x cols) their R and the rest Q^T
-    times the appended columns."""
+def _at(r: Ref, off: int, stride: int = 0) -> Ref:
+    return Ref(r.array, r.off + off, stride)
+
+
+def _gram_schmidt(prog, A: Ref, Rm: Ref, r: int, cols: int, tag: str) -> None:
+    """Modified Gram-Schmidt on the r x cols matrix at ``A`` (column-major):
+    its first r columns become Q (in place), ``Rm`` (r x cols) their R and
+    the rest Q^T times the appended columns."""
     for j in range(r):
-        prog.call("nrm" + tag, [Ref(A, j * r)], [Ref(Rm, j * r + j), Ref(A, j * r)])
+        prog.call("nrm" + tag, [_at(A, j * r)], [_at(Rm, j * r + j), _at(A, j * r)])
         k = cols - j - 1
-        prog.call("prj" + tag, [Ref(A, j * r), Ref(A, (j + 1) * r, r)],
-                  [Ref(Rm, (j + 1) * r + j, r), Ref(A, (j + 1) * r, r)], k)  # fmt: skip
+        prog.call("prj" + tag, [_at(A, j * r), _at(A, (j + 1) * r, r)],
+                  [_at(Rm, (j + 1) * r + j, r), _at(A, (j + 1) * r, r)], k)  # fmt: skip
 
 
-def _equilibrated_solve(prog, G: Ref, g: Ref, r: int, tag: str, pre: str, x: Ref, rc: Ref):
+def _back_substitute(prog, Rm: Ref, r: int, nrhs: int, X: Ref, tag: str) -> None:
+    """``X`` (r x nrhs) = R^-1 C for the r x (r + nrhs) result ``Rm`` of
+    :func:`_gram_schmidt` (R, then C = Q^T B), column by column of R: x_j =
+    c_j / R_jj, then c <- c - x_j R[:, j] (C is overwritten; the rows below j
+    it changes are already used)."""
+    for j in reversed(range(r)):
+        prog.call("dv", [_at(Rm, r * r + j, r), _at(Rm, j * r + j)], [_at(X, j, r)], nrhs)
+        if j > 0:
+            prog.call("bsc" + tag, [_at(Rm, r * r, r), _at(Rm, j * r), _at(X, j, r)],
+                      [_at(Rm, r * r, r)], nrhs)  # fmt: skip
+
+
+def _equilibrated_solve(prog, A: Ref, r: int, tag: str, Rm: Ref, d: Ref, x: Ref, rc: Ref):
     """``x`` = the solution of ``G x = g`` (r x r) by the QR factorisation of
     the Jacobi-equilibrated ``G`` (``d = sqrt|diag G|``); ``rc`` = min |R_ii|
-    / max |R_ii|."""
-    As, Rm, d = f"{pre}s", f"{pre}R", f"{pre}d"
-    prog.call("eqd" + tag, [G], [Ref(d)])
-    prog.call("eqs" + tag, [Ref(G.array, G.off, r), Ref(d), Ref(d, 0, 1)], [Ref(As, 0, r)], r)
-    prog.call("eqg" + tag, [g, Ref(d)], [Ref(As, r * r)])
-    _gram_schmidt(prog, As, Rm, r, r + 1, tag)
-    prog.call("bs" + tag, [Ref(Rm), Ref(Rm, r * r)], [x])
-    prog.call("eqx" + tag, [x, Ref(d)], [x])
-    prog.call("rc" + tag, [Ref(Rm)], [rc])
+    / max |R_ii|.  ``A`` holds ``[G, g]`` (r x (r + 1)) and is overwritten."""
+    prog.call("eqd", [_at(A, 0, r + 1)], [_at(d, 0, 1)], r)
+    prog.call("eqs" + tag, [_at(A, 0, r), d, _at(d, 0, 1)], [_at(A, 0, r)], r)
+    prog.call("eqg" + tag, [_at(A, r * r), d], [_at(A, r * r)])
+    _gram_schmidt(prog, A, Rm, r, r + 1, tag)
+    _back_substitute(prog, Rm, r, 1, x, tag)
+    prog.call("eqx" + tag, [x, d], [x])
+    prog.call("rc" + tag, [Rm], [rc])
 
 
 def _solve_program(fn, prog: Program, R: _Refs) -> None:
     """The window's IV solve, the auxiliary state's fit and the safeguard's
     quadratic; outputs in ``out``: theta (p), z_next (2n), rcond, rcond_h,
-    J_hat, curv, slope, and with ``cov`` z0 (2n)."""
+    J_hat, curv, slope, and with ``cov`` z0 (2n).  The solves work in place
+    on the window's state (the next window starts from zero): ``[G, g]`` and
+    ``[H, h]`` become Q, the IV solve's R goes where ``[RR, Rr]`` was once the
+    safeguard's quadratic is formed (with ``cov`` G is kept: copies)."""
     p, q, N = fn.p, fn.q, 2 * fn.n
     s = lambda name, off=0, stride=0: Ref("s_" + name, off, stride)  # noqa: E731
     o = lambda off: Ref("out", off)  # noqa: E731
-    _equilibrated_solve(prog, R.S("G"), R.S("g"), q, "q", "s_G", s("x"), o(p + N))
-    prog.copy(o(0), s("x"), p)
-    # Psi times the window's initial state
-    _equilibrated_solve(prog, R.S("H"), R.S("h"), N, "N", "s_H", s("z"), o(p + N + 1))
-    prog.call("mv", [R.P("E"), s("z")], [s("t")])
-    prog.call("mv", [R.S("F"), s("t")], [s("t2")])
-    prog.call("addN", [s("t2"), R.Sf("xu")], [o(p)])
     # J(theta) = min_c |R [theta; c] - r|^2 = theta' Q theta - 2 theta' b + J_c: the
     # prefiltered equation error, which at the prefilter model theta_hat is its output
     # error over the window (sum theta_hat_j phi_j(y) = y)
@@ -407,15 +407,28 @@ def _solve_program(fn, prog: Program, R: _Refs) -> None:
     prog.copy(s("Xs", 0, N), R.S("RR", pN + p, q), N, N)  # RR[p:, p:]
     prog.copy(s("Xs", N * N, N), R.S("RR", p, q), N, p)  # RR[p:, :p]
     prog.copy(s("Xs", N * (N + p)), R.S("Rr", p), N)  # Rr[p:]
-    _gram_schmidt(prog, "s_Xs", "s_RX", N, N + p + 1, "N")
-    prog.call("bsN", [s("RX"), s("RX", N * N, N)], [s("X", 0, N)], p + 1)
+    _gram_schmidt(prog, s("Xs"), s("RX"), N, N + p + 1, "N")
+    _back_substitute(prog, s("RX"), N, p + 1, s("X"), "N")
     prog.copy(s("B", 0, p), R.S("RR", pN, q), p, N)  # RR[:p, p:]
     prog.call("qcol", [R.S("RR", 0, q), s("B"), s("X", 0, N)], [s("Q", 0, p)], p)
     prog.call("qcol", [R.S("Rr"), s("B"), s("X", p * N)], [s("Q", p * p)])  # b
     prog.call("jc", [R.S("rr"), R.S("Rr", p), s("X", p * N)], [s("Jc")])
+    # the IV step
+    if fn.cov:
+        prog.copy(s("Gs"), R.S("G"), q * (q + 1))
+        A, Rm = s("Gs"), s("GR")
+    else:
+        A, Rm = R.S("G"), R.S("RR")  # [G, g] and [RR, Rr]: q x (q + 1) each
+    _equilibrated_solve(prog, A, q, "q", Rm, s("Gd"), s("x"), o(p + N))
+    prog.copy(o(0), s("x"), p)
+    # Psi times the window's initial state
+    _equilibrated_solve(prog, R.S("H"), N, "N", s("HR"), s("Hd"), s("z"), o(p + N + 1))
+    prog.call("mv", [R.P("E"), s("z")], [s("t")])
+    prog.call("mv", [R.S("F"), s("t")], [s("t2")])
+    prog.call("addN", [s("t2"), R.Sf("xu")], [o(p)])
     prog.call("subp", [o(0), Ref("th0")], [s("dt")])
-    prog.call("mvp", [s("Q"), Ref("th0")], [s("Qt")])
-    prog.call("mvp", [s("Q"), s("dt")], [s("Qd")])
+    prog.call("dotp", [s("Q", 0, p), Ref("th0")], [s("Qt", 0, 1)], p)  # Q^T theta_hat
+    prog.call("dotp", [s("Q", 0, p), s("dt")], [s("Qd", 0, 1)], p)
     prog.call("sg", [Ref("th0"), s("Qt"), s("Q", p * p), s("Jc"), s("dt"), s("Qd")],
               [o(p + N + 2), o(p + N + 3), o(p + N + 4)])  # fmt: skip
     if fn.cov:
@@ -447,8 +460,10 @@ def _foh_program(prog, R: _Refs, fn, tau_kernel: str, reg: str, k: int, dst: tup
         prog.call("mv", [c(S_), c("Bf", 0, N)], [c(G_, 0, N)], n)
         prog.call("sc", [c(G_, 0, N), c("tau")], [c(G_, 0, N)], n)
     with prog.repeat(reg):
-        prog.call("sqL", [c("gam", 0, N), c("lam", 0, N), c("phi")], [c("lam2", 0, N)], n)
-        prog.call("sqG", [c("gam", 0, N), c("phi")], [c("gam2", 0, N)], n)
+        prog.call("mv", [c("phi"), c("lam", 0, N)], [c("m1", 0, N)], n)
+        prog.call("h3", [c("gam", 0, N), c("lam", 0, N), c("m1", 0, N)], [c("lam2", 0, N)], n)
+        prog.call("mv", [c("phi"), c("gam", 0, N)], [c("m2", 0, N)], n)
+        prog.call("addN", [c("gam", 0, N), c("m2", 0, N)], [c("gam2", 0, N)], n)
         prog.call("mv", [c("phi"), c("phi", 0, N)], [c("phi2", 0, N)], N)
         prog.copy(c("lam"), c("lam2"), N * n)
         prog.copy(c("gam"), c("gam2"), N * n)
@@ -503,5 +518,5 @@ def _psi_solve(prog, fn, c, rhs: Ref, dst: Ref) -> None:
     N = 2 * fn.n
     prog.copy(c("Ms"), c("psi"), N * N)
     prog.copy(c("Ms", N * N), rhs, N * N)
-    _gram_schmidt(prog, "p_Ms", "p_RM", N, 2 * N, "N")
-    prog.call("bsN", [c("RM"), c("RM", N * N, N)], [Ref(dst.array, dst.off, N)], N)
+    _gram_schmidt(prog, c("Ms"), c("RM"), N, 2 * N, "N")
+    _back_substitute(prog, c("RM"), N, N, dst, "N")
