@@ -331,3 +331,53 @@ def safety_figures(tab, results, quick):
                 "<= 1.2",
                 ratio <= 1.2,
             )
+
+
+def efficient_c_figures(tab, results, quick):
+    """Method "efficient" in C (issue 11 item 4): host double cost per sample
+    against the equation-error module on the same record, and the Cortex-M4F
+    float build (benchmarks/fw_size.py) against issue 11's budgets."""
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        tab.add("e", "generated C, method efficient", "skipped: no C compiler")
+        return
+    res = results.setdefault("c_efficient", {})
+    eff = msd.EstimatorSettings(method="efficient", decimation=10)
+    rec = msd.benchmark_record(duration=1.0 if quick else 5.0, dt=1e-4, noise_y=1e-5)
+    with tempfile.TemporaryDirectory() as tmp:
+        ns = {}
+        for name, st in (("equation-error", None), ("efficient", eff)):
+            mod = generate(dof=6, out_dir=str(Path(tmp) / name), settings=st)
+            ns[name] = _trace_ns(mod, rec, tmp, name.replace("-", "_"))
+    res["host_ns"] = ns
+    tab.add(
+        "e",
+        "C per sample, host double, 6-DOF, efficient / equation-error (0.5 s windows, D = 10)",
+        f"{ns['efficient']:.0f} / {ns['equation-error']:.0f} ns "
+        f"= {ns['efficient'] / ns['equation-error']:.2f}",
+        "efficient <= 1.5 us",
+        ns["efficient"] <= 1500,
+    )
+    if toolchain_missing():
+        return
+    from fw_size import measure
+
+    figs = {}
+    for kind, sensors in (("positions", None), ("accelerations", "aaaaaa")):
+        f = measure(sensors, duration=2.5, window=0.5, settings=eff)
+        mean, most = (int(v) for v in f["instructions"].split(" / "))
+        figs[kind] = dict(flash=int(f["flash"]), state=int(f["state"]), mean=mean, max=most)
+        tab.add(
+            "f",
+            f"Cortex-M4F float, method efficient, {kind}: instructions per sample mean / max",
+            f"{mean} / {most}",
+            "<= 12,000 / <= 40,000",
+            mean <= 12000 and most <= 40000,
+        )
+        tab.add(
+            "f",
+            f"Cortex-M4F float, method efficient, {kind}: flash, state",
+            f"{int(f['flash'])} B, {int(f['state'])} B",
+            "<= 24 KiB, <= 8 KiB",
+            int(f["flash"]) <= 24 * 1024 and int(f["state"]) <= 8 * 1024,
+        )
+    res["m4f"] = figs

@@ -11,6 +11,7 @@ Standalone (needs cmake, arm-none-eabi-gcc with newlib, qemu-system-arm)::
     python benchmarks/fw_size.py --sensors aaaaaa             # accelerations only
     python benchmarks/fw_size.py loop_rows=False --window 0.2 # an option, 0.2 s windows
     python benchmarks/fw_size.py --precision double --settings plain
+    python benchmarks/fw_size.py --method efficient --decimation 10 --duration 2.5 --window 0.5
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import msd_casadi as msd
 from msd_casadi.codegen import generate, harness_dir, write_vectors
+from msd_casadi.identification import settings_from
 
 
 def measure(sensors=None, duration=1.0, window=1.0, precision="float", settings=None, **options):
@@ -68,9 +70,14 @@ def main(argv=None):
     ap.add_argument("--window", type=float, default=1.0)
     ap.add_argument("--precision", default="float")
     ap.add_argument("--settings", help="an estimator preset, e.g. plain")
+    ap.add_argument("--method", help="the estimator's method, e.g. efficient")
+    ap.add_argument("--decimation", type=int, default=0, help="the efficient method's D")
     a = ap.parse_args(argv)
     opts = {k: ast.literal_eval(v) for k, v in (o.split("=", 1) for o in a.options)}
-    f = measure(a.sensors, a.duration, a.window, a.precision, a.settings, **opts)
+    st = a.settings
+    if a.method:
+        st = settings_from(a.settings, method=a.method, decimation=a.decimation)
+    f = measure(a.sensors, a.duration, a.window, a.precision, st, **opts)
     print(
         f"flash {f['flash']} B, state {f['state']} B, stack {f['stack']} B "
         f"({f['stack_path']}), controller {f['controller_flash']} B, "

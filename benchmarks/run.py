@@ -558,6 +558,10 @@ def main(argv=None):
 
     c_figures(tab, results, quick)
     _log("generated C done")
+    from c_bench import efficient_c_figures
+
+    efficient_c_figures(tab, results, quick)
+    _log("generated C, method efficient, done")
 
     # ---- (i) the float module that never lies (issue 16): accuracy under OK, subnormals ------
     from c_bench import safety_figures

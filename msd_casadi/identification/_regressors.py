@@ -677,10 +677,9 @@ class Regressors:
         return out
 
     def carriage_newest(self, kinds) -> ca.Function:
-        """The integrand at the last sample of one carriage's chains, from the
-        chains and each chain's level-1 integrand.
+        """One carriage's integrand at the last sample, from its chains.
 
-        Every level ``j > 1`` of a chain integrates the level before, so its
+        The chains and each chain's level-1 integrand give it: every level ``j > 1`` of a chain integrates the level before, so its
         integrand as :meth:`_advance_chain` stores it is ``z[j-1] - lam z[j]``
         (``z[j-1]`` without a filter) of the chains it stored: the same
         operations on the same values while the chain's flush factor is 1 (x
