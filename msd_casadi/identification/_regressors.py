@@ -897,9 +897,10 @@ class Regressors:
 
     @property
     def fit_function(self) -> ca.Function:
-        """``fit(A, b, c, theta) -> c - 2 b . theta + theta^T A theta``: a
-        window's fit error ``int w |P theta - Q|^2`` from its normal equations
-        (``A`` the upper triangle's nonzeros), as a CasADi Function: the
+        """A window's fit error from its normal equations, as a Function.
+
+        ``fit(A, b, c, theta) -> c - 2 b . theta + theta^T A theta`` (``A``
+        the upper triangle's nonzeros) is ``int w |P theta - Q|^2``: the
         efficient method judges its IV estimate with it, in Python and in the
         generated C alike."""
         fn = getattr(self, "_fit_function", None)
