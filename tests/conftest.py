@@ -1,5 +1,6 @@
 import concurrent.futures as cf
 import importlib.util
+import os
 import subprocess
 import sys
 import threading
@@ -170,3 +171,41 @@ def pytest_terminal_summary(terminalreporter, config):
 def pytest_collection_modifyitems(config, items):
     """The docs test last: it renders the notebooks the notebook tests executed."""
     items.sort(key=lambda item: item.get_closest_marker("docs") is not None)
+
+
+class GeneratedModules:
+    """``generate(out_dir=..., **kw)`` with each set of keywords generated once
+    per session: the first call generates into a cache folder, every call gets
+    its own copy of that folder at ``out_dir`` (the files ``generate`` writes do
+    not depend on the folder: tests/test_codegen.py regenerates elsewhere and
+    compares them byte for byte).  Only plain keywords (numbers, strings,
+    booleans) are cached; a test that checks generation itself calls
+    ``generate``."""
+
+    def __init__(self, base: Path):
+        self.base = base
+        self._done: dict = {}
+
+    def __call__(self, out_dir, **kw):
+        import shutil
+        from dataclasses import replace
+
+        from msd_casadi.codegen import generate
+
+        if not all(isinstance(v, (bool, int, float, str)) for v in kw.values()):
+            raise TypeError(f"not a cacheable generate() call: {kw}")
+        key = tuple(sorted(kw.items()))
+        if key not in self._done:
+            folder = self.base / f"m{len(self._done)}"
+            self._done[key] = generate(out_dir=str(folder), **kw)
+        mod = self._done[key]
+        out = Path(os.path.abspath(out_dir))  # as generate() records it
+        shutil.copytree(mod.directory, out, dirs_exist_ok=True)
+        files = [str(out / Path(f).relative_to(mod.directory)) for f in mod.files]
+        return replace(mod, directory=str(out), files=files)
+
+
+@pytest.fixture(scope="session")
+def generated(tmp_path_factory) -> GeneratedModules:
+    """Generated C modules shared by the C tests (:class:`GeneratedModules`)."""
+    return GeneratedModules(tmp_path_factory.mktemp("generated"))

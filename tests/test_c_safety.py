@@ -19,7 +19,7 @@ import pytest
 from _tools import require_tools
 
 from msd_casadi import AlgebraicEstimator, benchmark_record, chain
-from msd_casadi.codegen import compile_host, generate, harness_dir
+from msd_casadi.codegen import compile_host, harness_dir
 from msd_casadi.identification import FLOAT_MAX_WINDOW_STEPS, parameter_bounds
 from msd_casadi.status import Status
 
@@ -30,7 +30,7 @@ NAN_OP, SKIP_OP = 1.0, -1.0
 
 
 @pytest.fixture(scope="module")
-def stream(tmp_path_factory):
+def stream(tmp_path_factory, generated):
     """stream(precision) -> the stream program built against a 6-DOF module."""
     require_tools("gcc", packages="gcc")
     work = tmp_path_factory.mktemp("safety")
@@ -38,7 +38,7 @@ def stream(tmp_path_factory):
 
     def get(precision):
         if precision not in exes:
-            mod = generate(dof=6, out_dir=str(work / f"mod_{precision}"), precision=precision)
+            mod = generated(work / f"mod_{precision}", dof=6, precision=precision)
             flags = ["-Wdouble-promotion"] if precision == "float" else []
             exes[precision] = compile_host(
                 mod, [harness_dir() / "stream.c"], work / f"stream_{precision}", flags=flags

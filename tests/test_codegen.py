@@ -165,12 +165,11 @@ def work(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def modules(work):
-    """The 6-DOF modules, prefix msd: {'double': GeneratedModule, 'float': ...}."""
-    return {
-        p: generate(out_dir=str(work / f"mod_{p}"), dof=6, precision=p, prefix="msd")
-        for p in ("double", "float")
-    }
+def modules(work, generated):
+    """The 6-DOF modules, prefix msd: {'double': GeneratedModule, 'float': ...}
+    (copies of the session's one generation of each, conftest.GeneratedModules;
+    the regeneration test below generates them afresh)."""
+    return {p: generated(work / f"mod_{p}", dof=6, precision=p) for p in ("double", "float")}
 
 
 @pytest.fixture(scope="session")
@@ -339,7 +338,7 @@ def test_template_renderer_substitutes_keeps_blocks_and_refuses_unknown_names():
             render_text(bad, {}, {"a": True}, "t")
 
 
-def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work):
+def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work, generated):
     import casadi as ca
 
     from msd_casadi.codegen._kernels import in_place, kernel_sources
@@ -359,7 +358,7 @@ def test_in_place_check_accepts_read_before_write_and_refuses_a_later_read(work)
     # the default 6-DOF module updates its chains and normal equations in place
     # (one bank each), the chain loop's blocks too; the row loop of the normal
     # equations carries partial sums and keeps two banks
-    sizes = generate(out_dir=work / "banks_default", dof=6).sizes
+    sizes = generated(work / "banks_default", dof=6).sizes
     assert (sizes["Z_BANKS"], sizes["A_BANKS"]) == (1, 1)
     # and the new integrand overwrites the oldest of the N_HIST = 3 it reads
     assert (sizes["N_HIST"], sizes["N_RING"]) == (3, 3)
@@ -772,7 +771,7 @@ def test_firmware_float_fits_and_matches_the_host_build(firmware, builds):
 # ------------------------------------------- (f) large models: loop paths
 
 
-def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
+def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s, generated):
     """At small n the chain update and the start-up step are one kernel that
     loops over the carriages (``loop_carriages``, issue 14 item 4), and the C's
     chains hold only their active levels (``compact_chains``).  The same
@@ -785,7 +784,7 @@ def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
     require_tools("cmake", "gcc", packages="cmake gcc")
     r = bench_1s
     for name, kw in (("default", {}), ("plain", {"settings": "plain"})):
-        mod = generate(out_dir=str(work / f"mod_car_{name}"), dof=6, **kw)
+        mod = generated(work / f"mod_car_{name}", dof=6, **kw)
         text = Path(mod.directory, "msd_kernels.c").read_text()
         assert text.count("one carriage at a time") == 2  # advance and start
         assert "for (i = 0; i < 6; ++i)" in text
@@ -802,7 +801,7 @@ def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
         b.check("fuzz")
     # the default: 60 of the 72 chain levels active (force and plain position
     # chains use 3 of their 4), carriage by carriage
-    assert generate(out_dir=str(work / "mod_car_sizes"), dof=6).sizes["N_Z"] == 60
+    assert generated(work / "mod_car_sizes", dof=6).sizes["N_Z"] == 60
     unrolled = generate(out_dir=str(work / "mod_car_off"), dof=6, loop_carriages=False)
     assert unrolled.sizes["N_Z"] == 72
     text = Path(unrolled.directory, "msd_kernels.c").read_text()
@@ -823,7 +822,7 @@ def test_carriage_loop_does_the_unrolled_kernels_operations(work, bench_1s):
         )
 
 
-def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
+def test_large_chain_loop_paths_replay_python_bit_for_bit(work, generated):
     """Above 12 carriages the chain update and the solve run as loops over small
     kernels (automatic); ``loop_accumulate=True`` also loops the normal
     equations over row kernels (automatic above 48 carriages).  The loops do
@@ -832,7 +831,7 @@ def test_large_chain_loop_paths_replay_python_bit_for_bit(work):
     from msd_casadi import benchmark_record, random_chain_theta
 
     n = 24
-    small = Path(generate(out_dir=str(work / "mod_loop6"), dof=6).directory, "msd_kernels.c")
+    small = Path(generated(work / "mod_loop6", dof=6).directory, "msd_kernels.c")
     assert "msd_kernel_advance(" in small.read_text()  # the carriage loop (test above)
     assert "advance_block" not in small.read_text() and "acc_row" not in small.read_text()
     rec = benchmark_record(duration=0.3, n=n, theta=random_chain_theta(n, seed=n), oversample=1)

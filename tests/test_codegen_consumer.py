@@ -114,11 +114,10 @@ def work(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def modules(work):
-    """The 6-DOF modules as ``generate()`` writes them, prefix msd."""
-    return {
-        p: generate(out_dir=str(work / f"mod_{p}"), dof=6, precision=p) for p in ("double", "float")
-    }
+def modules(work, generated):
+    """The 6-DOF modules as ``generate()`` writes them, prefix msd (each a copy
+    of the session's one generation, conftest.GeneratedModules)."""
+    return {p: generated(work / f"mod_{p}", dof=6, precision=p) for p in ("double", "float")}
 
 
 @pytest.fixture(scope="module")

@@ -56,19 +56,19 @@ def vectors(tmp_path_factory):
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
-def test_controller_c_matches_functions(vectors, cc):
+def test_controller_c_matches_functions(vectors, cc, generated):
     require_tools(cc, packages=cc)
     tmp, path = vectors
-    mod = generate(dof=6, out_dir=str(tmp / f"mod_{cc}"))
+    mod = generated(tmp / f"mod_{cc}", dof=6)
     exe = compile_host(mod, [REPLAY], tmp / f"replay_{cc}", cc=shutil.which(cc))
     out = subprocess.run([str(exe), str(path), "1e-12"], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "max_rel_err" in out.stdout
 
 
-def test_controller_float_module_has_no_double_arithmetic(vectors):
+def test_controller_float_module_has_no_double_arithmetic(vectors, generated):
     tmp, path = vectors
-    mod = generate(dof=6, out_dir=str(tmp / "mod_f"), precision="float")
+    mod = generated(tmp / "mod_f", dof=6, precision="float")
     src = [s for s in mod.sources if "controller" in s]
     assert len(src) == 2
     cc = host_compiler()

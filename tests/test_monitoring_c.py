@@ -29,7 +29,7 @@ WINDOW = 0.5
 
 
 @pytest.fixture(scope="module")
-def replay(tmp_path_factory):
+def replay(tmp_path_factory, generated):
     """replay(precision, windows) -> the C's lines for window records."""
     require_tools("gcc", packages="gcc")
     work = tmp_path_factory.mktemp("monitor_c")
@@ -37,7 +37,7 @@ def replay(tmp_path_factory):
 
     def run(precision, windows):
         if precision not in exes:
-            mod = generate(dof=6, out_dir=str(work / precision), precision=precision)
+            mod = generated(work / precision, dof=6, precision=precision)
             _, mon_c = generate_monitor(mod, WINDOW, SETTINGS)
             flags = ["-Wdouble-promotion"] if precision == "float" else []
             sources = [mon_c, harness_dir() / "monitor_replay.c"]
