@@ -551,7 +551,9 @@ def predict(experiment: Experiment, sens: WindowSensitivity | None = None) -> Pr
                 exp.seed,
                 None if exp.theta is None else tuple(exp.true_theta()),
             )
-            sens = _SENS_CACHE.get(key)
+            sens = _SENS_CACHE.pop(key, None)
+            if sens is not None:
+                _SENS_CACHE[key] = sens  # the most recently used last: evicted last
         if sens is None:
             t, y, u = exp.clean_record()
             sens = window_sensitivity(exp.regressors(), t, y, u, T=exp.window)

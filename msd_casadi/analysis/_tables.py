@@ -216,7 +216,9 @@ def unmodelled_spring(experiment: Experiment, k_extra, between=(1, 3)) -> list[d
     truth = exp.true_theta()
     t, y0, u = exp.clean_record(windows=1)
     reg = exp.regressors()
-    sens = window_sensitivity(reg, t, y0, u, T=exp.window)
+    # the Jacobians of this very window, kept by predict between calls
+    # (predict's record is clean_record() = clean_record(windows=1) here)
+    sens = predict(exp).sensitivity
     x0 = benchmark_record(duration=2 * exp.dt, dt=exp.dt, seed=exp.seed, n=n, theta=truth).x0
     fn = window_estimate_function(reg, t.size)
     rows = []
