@@ -38,6 +38,19 @@ def _docs_build():
     return mod
 
 
+#: Set in the notebooks' kernels by the tests: a notebook may then run a smaller
+#: case of a heavy cell, as its text says (``make docs`` runs the full cases).
+QUICK_ENV = "MSD_NOTEBOOK_QUICK"
+
+
+def _quick_executor(base):
+    class QuickExecutor(base):
+        def env(self, work: Path) -> dict:
+            return {**super().env(work), QUICK_ENV: "1"}
+
+    return QuickExecutor
+
+
 class ExecutedNotebooks:
     """Each notebook executed at most once per session, by the docs build's
     executor (a private kernelspec for this interpreter, a fresh temporary
@@ -55,7 +68,7 @@ class ExecutedNotebooks:
         self.build = _docs_build()
         self.dir = base / "executed"
         self.dir.mkdir()
-        self._executor = self.build.NotebookExecutor(base / "scratch")
+        self._executor = _quick_executor(self.build.NotebookExecutor)(base / "scratch")
         self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="notebooks")
         self._futures: dict = {}
         self._lock = threading.Lock()

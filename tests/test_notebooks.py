@@ -7,7 +7,9 @@ The kernel is the interpreter running the tests: the executor of
 whose argv starts with ``sys.executable``, so a ``python3`` kernelspec
 installed elsewhere (user, system, another environment) cannot be picked up.
 The executed copies are kept for the session: ``tests/test_docs.py`` renders
-them.
+them.  The kernels see ``MSD_NOTEBOOK_QUICK=1`` (conftest.py): notebooks 04 and
+06 then skip work their text names (a repeated timing run, two windows of a
+plot that no check uses).
 """
 
 from __future__ import annotations
