@@ -171,15 +171,53 @@ _ADJ_CACHE: dict = {}
 
 #: Samples per call of the chunked adjoint sweep.
 CHUNK = 512
+#: The shorter calls: a remainder of fewer than CHUNK steps is swept in
+#: powers of two (at most 9 calls) instead of one call per step.
+SIZES = tuple(CHUNK >> k for k in range(CHUNK.bit_length()))
+
+
+def _sizes(K: int) -> list:
+    """``K`` steps as calls of :data:`SIZES`: CHUNK while it fits, then the
+    binary digits of the rest, largest first."""
+    out = [CHUNK] * (K // CHUNK)
+    return out + [c for c in SIZES[1:] if (K % CHUNK) & c]
+
+
+class _Sized(dict):
+    """size -> Function, each built on first use."""
+
+    def __init__(self, build):
+        super().__init__()
+        self.build = build
+
+    def __missing__(self, c):
+        self[c] = fn = self.build(c)
+        return fn
+
+
+def _adjoint_chunk(one, c, nS, n, m, p):
+    """``one`` over ``c`` steps, ``lam`` accumulated, only the last one returned."""
+    L = ca.MX.sym("lam", nS, p)
+    Sc, X, U = ca.MX.sym("S", nS, c), ca.MX.sym("X", n, c), ca.MX.sym("U", m, c)
+    sc, hc, Tc = ca.MX.sym("s", 1, c), ca.MX.sym("h", 1, c), ca.MX.sym("T", 1, c)
+    lams, gx, gu = one.mapaccum(c)(L, Sc, X, U, sc, hc, Tc)
+    return ca.Function(
+        f"msd_adjoint_chunk_{c}",
+        [L, Sc, X, U, sc, hc, Tc],
+        [lams[:, -p:], gx, gu],
+        ["lam_end", "S", "X", "U", "s", "h", "T"],
+        ["lam_start", "gx", "gu"],
+    )
 
 
 def _adjoint_functions(reg):
     """The adjoints of ``init``, ``start``, ``solve`` and ``step`` for all
     ``p`` parameters at once, built once per regressors: ``step`` as
-    ``msd_step_adjoint(lam_next, S, x, u, s, h, T) -> (lam, gx, gu)`` and as
-    ``msd_adjoint_chunk``, the same over :data:`CHUNK` steps with ``lam``
-    accumulated and only the last one returned (the intermediate ones never
-    leave CasADi)."""
+    ``msd_step_adjoint(lam_next, S, x, u, s, h, T) -> (lam, gx, gu)`` and,
+    for every call size c of :data:`SIZES`, as ``msd_adjoint_chunk_<c>``,
+    the same over c steps with ``lam`` accumulated and only the last one
+    returned (the intermediate ones never leave CasADi); ``forward[c]`` is
+    ``step`` over c steps (each size built when first needed)."""
     fns = _ADJ_CACHE.get(id(reg))
     if fns is not None and fns[0] is reg:
         return fns[1]
@@ -197,22 +235,10 @@ def _adjoint_functions(reg):
         ["lam_next", "S", "x", "u", "s", "h", "T"],
         ["lam", "gx", "gu"],
     )
-    c = CHUNK
-    L = ca.MX.sym("lam", nS, p)
-    Sc, X, U = ca.MX.sym("S", nS, c), ca.MX.sym("X", n, c), ca.MX.sym("U", m, c)
-    sc, hc, Tc = ca.MX.sym("s", 1, c), ca.MX.sym("h", 1, c), ca.MX.sym("T", 1, c)
-    lams, gx, gu = one.mapaccum(c)(L, Sc, X, U, sc, hc, Tc)
-    chunk = ca.Function(
-        "msd_adjoint_chunk",
-        [L, Sc, X, U, sc, hc, Tc],
-        [lams[:, -p:], gx, gu],
-        ["lam_end", "S", "X", "U", "s", "h", "T"],
-        ["lam_start", "gx", "gu"],
-    )
     fns = {
-        "forward": reg.step.mapaccum(CHUNK),
+        "forward": _Sized(reg.step.mapaccum),
         "one": one,
-        "chunk": chunk,
+        "chunk": _Sized(lambda c: _adjoint_chunk(one, c, nS, n, m, p)),
         "init": reg.init.reverse(p),
         "start": reg.start.reverse(p),
         "solve": reg.solve.reverse(p),
@@ -262,19 +288,15 @@ def window_jacobians(reg, y, u, dt, T):
     s_idx = np.arange(ns, ns + K, dtype=float)[None, :]
     adj = _adjoint_functions(reg)
     # forward, keeping every state: CHUNK steps per call (one Function for
-    # any length), then the last ones one at a time
+    # any length), then the rest in powers of two
     parts, state, j = [], S[-1], 0
     Xs, Us = y[ns + 1 :].T, u[ns + 1 :].T
-    while K - j >= CHUNK:
-        sl = slice(j, j + CHUNK)
-        block = adj["forward"](state, Xs[:, sl], Us[:, sl], s_idx[:, sl], h, T)
+    for c in _sizes(K):
+        sl = slice(j, j + c)
+        block = adj["forward"][c](state, Xs[:, sl], Us[:, sl], s_idx[:, sl], h, T)
         parts.append(block)
         state = block[:, -1]
-        j += CHUNK
-    while j < K:
-        state = reg.step(state, Xs[:, j], Us[:, j], s_idx[0, j], h, T)
-        parts.append(state)
-        j += 1
+        j += c
     S_all = ca.horzcat(*parts)  # S_all[:, j] = state after step j
     theta, rcond, res = reg.solve(S_all[:, -1])
     zeros = np.zeros((1, p))
@@ -284,27 +306,23 @@ def window_jacobians(reg, y, u, dt, T):
     Jy = np.zeros((p, N, n))
     Ju = np.zeros((p, N, m))
     end = K
-    while end >= CHUNK:
-        a = end - CHUNK
+    for c in _sizes(K):  # from the last step back: CHUNK, then powers of two
+        a = end - c
         back = list(range(end - 1, a - 1, -1))  # steps end-1 .. a
-        lam, gx, gu = adj["chunk"](
+        lam, gx, gu = adj["chunk"][c](
             lam,
             S_prev[:, back],
             y[ns + 1 :][back].T,
             u[ns + 1 :][back].T,
             s_idx[:, back],
-            h * np.ones((1, CHUNK)),
-            T * np.ones((1, CHUNK)),
+            h * np.ones((1, c)),
+            T * np.ones((1, c)),
         )
-        gx = np.array(gx).reshape(n, CHUNK, p)  # block i: step end-1-i
-        gu = np.array(gu).reshape(m, CHUNK, p)
+        gx = np.array(gx).reshape(n, c, p)  # block i: step end-1-i
+        gu = np.array(gu).reshape(m, c, p)
         Jy[:, ns + 1 + a : ns + 1 + end, :] = gx[:, ::-1, :].transpose(2, 1, 0)
         Ju[:, ns + 1 + a : ns + 1 + end, :] = gu[:, ::-1, :].transpose(2, 1, 0)
         end = a
-    for j in range(end - 1, -1, -1):  # the first steps, one at a time
-        lam, gx, gu = adj["one"](lam, S_prev[:, j], y[ns + 1 + j], u[ns + 1 + j], j + ns, h, T)
-        Jy[:, ns + 1 + j, :] = np.array(gx).T
-        Ju[:, ns + 1 + j, :] = np.array(gu).T
     for k in range(ns - 1, -1, -1):  # the start steps, then init
         S_next = reg.start(S[k], y[k + 1], u[k + 1], k, h, T)
         out = adj["start"](S[k], y[k + 1], u[k + 1], k, h, T, S_next, lam)
