@@ -181,31 +181,9 @@ def pytest_terminal_summary(terminalreporter, config):
             terminalreporter.write_line(f"{sec:7.1f}s  {name}")
 
 
-#: The modules of the C builds (make -j2, ctest -j2: both cores), run after the
-#: other tests, by when the notebooks' background runs are over.
-C_BUILD_MODULES = (
-    "test_c_safety.py",
-    "test_codegen.py",
-    "test_codegen_consumer.py",
-    "test_codegen_controller.py",
-    "test_monitoring_c.py",
-)
-
-
-def _lane(item) -> int:
-    if item.get_closest_marker("docs"):
-        return 3  # last: it renders the notebooks the notebook tests executed
-    if item.get_closest_marker("notebook"):
-        return 2  # they wait for the background runs: after everything else
-    return 1 if item.path.name in C_BUILD_MODULES else 0
-
-
 def pytest_collection_modifyitems(config, items):
-    """The single-core tests first (beside the notebooks' background runs on
-    the other core), then the C builds, which use both cores, then the
-    notebook tests and the docs tests, which wait for the background runs.
-    The sort is stable: each module's tests stay together and in order."""
-    items.sort(key=_lane)
+    """The docs test last: it renders the notebooks the notebook tests executed."""
+    items.sort(key=lambda item: item.get_closest_marker("docs") is not None)
 
 
 class GeneratedModules:
