@@ -53,9 +53,12 @@ the algebraic estimate instead would throw away the better one: on the hard
 family at T = 0.2 s most windows have a negative damper estimate, because
 the bound on the dampers is 530 %.
 
-All of it is CasADi SX, built once per model: :meth:`IVFunctions.prefilter`
-(the discretisation), ``init`` and ``step`` (per sample, fixed cost) and
-``solve`` (once per window).
+All of it is built once per model from CasADi expressions:
+:meth:`IVFunctions.prefilter` (the discretisation), ``fine`` (per sample),
+``block`` (per block) and ``solve`` (once per window).  The last three and the
+prefilter are programs of small kernels (:mod:`._ivbuild`, :mod:`._ivprog`),
+which the generated C runs from tables (``codegen --method efficient``): the
+same operations, so the double C gives these numbers bit for bit.
 """
 
 from __future__ import annotations
@@ -170,7 +173,11 @@ class IVFunctions:
         ``macro(X, Y, U, P) -> X``: ``D`` samples (``Y`` n D, ``U`` m D,
         sample-major) and their block, ``X = [S; Sf]``.
     solve : casadi.Function
-        ``solve(S, Sf, P) -> (theta, z_next, rcond, rcond_h)``.
+        ``solve(S, Sf, P, theta_hat) -> (theta, z_next, rcond, rcond_h, J_hat,
+        curv, slope)`` (with ``cov`` also ``z0, G, V``).
+    kernels, ws, programs : dict, Workspace, dict
+        The kernels, the workspace and the programs the Functions are
+        composed from (:func:`._ivbuild.build_programs`).
 
     Raises
     ------
@@ -523,11 +530,14 @@ class EfficientStage:
         self._macro = None
         self._calls = None
 
-    def begin(self, y, u, held, continuous: bool):
+    def begin(self, y, u, held, continuous: bool, zc=None):
         """Start a window at the sample ``(y, u)``; ``held`` the estimate held
         then (None: nothing), ``continuous`` whether the window starts where
-        the last one ended (the carried state is forgotten otherwise)."""
-        if not continuous:
+        the last one ended (the carried state is forgotten otherwise); ``zc``
+        the auxiliary model's state to start from instead of the carried one."""
+        if zc is not None:
+            self.zc = np.asarray(zc, dtype=float)
+        elif not continuous:
             self.zc = None
         self.mode, self.S = None, None
         theta = None if held is None else _prefilter_model(self.model, held)
@@ -667,8 +677,7 @@ def efficient_covariance(model: Model, dt: float, D: int, theta, y, u, sigma_y) 
     st = EfficientStage(model, dt, D, wts=wts)
     z0 = None
     for _ in range(2):  # the warm-up, then the step from its initial state
-        st.zc = z0
-        st.begin(y[0], u[0], theta, continuous=z0 is not None)
+        st.begin(y[0], u[0], theta, continuous=False, zc=z0)
         if st.mode is None:
             raise InputError("the prefilter model is not usable: no covariance")
         st.feed(y[1:], u[1:])
