@@ -73,7 +73,9 @@ def test_discretisation_matches_scipy_expm(h, D):
         Phi, Gam, Lam = E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n : 3 * n], E[: 2 * n, 3 * n :]
         # a few ulps of the largest entry: the series is summed to 2e-20 and
         # each of the (up to 8) doublings adds rounding of order eps
-        assert np.abs(par["Phi" + suffix] - Phi).max() <= 1e-13 * np.abs(Phi).max()
+        # the prefilter holds e^(A h) - I (the delta form)
+        dPhi = par["dPhi" + suffix]
+        assert np.abs(dPhi + np.eye(2 * n) - Phi).max() <= 1e-13 * np.abs(Phi).max()
         assert np.abs(par["L1" + suffix] - Lam).max() <= 1e-13 * np.abs(Lam).max()
         assert np.abs(par["L0" + suffix] - (Gam - Lam)).max() <= 1e-13 * np.abs(Gam).max()
 

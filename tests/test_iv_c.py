@@ -99,8 +99,9 @@ def test_double_c_is_python_bit_for_bit(tmp_path, sensors, dt, D):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="not met yet: the float stage is 0.35 of the CRLB std off the double one "
-    "(the springs; IV normal equations summed and solved in float), issue 11",
+    reason="not met yet: the float stage is 0.06-0.23 of the CRLB std off the double one "
+    "(the IV normal equations summed in float; the prefilter's share is < 0.01 in the delta "
+    "form), issue 11",
 )
 def test_float_c_stays_near_python(tmp_path):
     """The float stage on the same calls: the same steps taken, each estimate
@@ -111,14 +112,15 @@ def test_float_c_stays_near_python(tmp_path):
     rec = msd.benchmark_record(duration=1.2, dt=1e-4, noise_y=1e-5, noise_seed=4)
     calls, returns, _ = _record_calls(model, rec, 0.2, 10)
     closes, _ = _replay(_build(tmp_path, model, 10, "float"), calls)
-    W = 2000
+    W, errs = 2000, []
     for w, ((ret, _a, theta), (py, _pa)) in enumerate(zip(closes, returns, strict=True)):
         assert ret == (py is not None)
         if py is not None:
             sl = slice(w * W, (w + 1) * W + 1)
             std = msd.crlb(model, rec.theta, rec.t[sl] - rec.t[w * W], rec.u[sl], np.r_[rec.x[w * W], rec.v[w * W]],
                            noise_y=1e-5)["std"]  # fmt: skip
-            assert np.max(np.abs(theta - py) / std) < 0.1  # measured 0.35 (window 3)
+            errs.append(np.max(np.abs(theta - py) / std))
+    assert max(errs) < 0.1  # measured 0.226, 0.056, 0.152, 0.234
 
 
 @pytest.mark.parametrize("sensors, dt, D", [("y", 1e-4, 10), ("a", 1e-3, 1)])

@@ -226,10 +226,10 @@ class IVFunctions:
         )
         self.fine_layout, self.n_fine = _layout(xu=2 * n, up=m, sy=n, sxu=n)
         self._par_shapes = dict(
-            Phi_h=(2 * n, 2 * n),
+            dPhi_h=(2 * n, 2 * n),
             L0_h=(2 * n, n),
             L1_h=(2 * n, n),
-            Phi=(2 * n, 2 * n),
+            dPhi=(2 * n, 2 * n),
             L0=(2 * n, n),
             L1=(2 * n, n),
             A21=(n, n),
@@ -285,7 +285,9 @@ class IVFunctions:
         Returns
         -------
         numpy.ndarray (n_par,)
-            At the sample rate ``Phi_h = e^(A h)`` and the first-order-hold
+            At the sample rate ``dPhi_h = e^(A h) - I`` (the delta form: at
+            fast sampling ``e^(A h)`` is I plus a small part, which a float
+            ``e^(A h)`` would round away) and the first-order-hold
             input matrices ``L0_h``, ``L1_h``; the same at the block rate
             ``H = D h``; the acceleration's ``A21 = -M^-1 K``,
             ``A22 = -M^-1 C`` and ``M^-1``; ``zbar = Psi zc`` with ``Psi``
@@ -352,10 +354,11 @@ class IVFunctions:
         )
         f = {k: Sf[v] for k, v in self.fine_layout.items()}
         xu = (
-            ca.mtimes(pr["Phi_h"], f["xu"])
+            ca.mtimes(pr["dPhi_h"], f["xu"])
             + ca.mtimes(pr["L0_h"], ca.mtimes(B, f["up"]))
             + ca.mtimes(pr["L1_h"], ca.mtimes(B, u))
         )
+        xu = f["xu"] + xu  # the delta form: the state plus its (small) increment
         Sf_next = ca.vertcat(xu, u, f["sy"] + y, f["sxu"] + self._measured(xu, pr, u))
         self.fine = ca.Function(
             "msd_iv_fine", [Sf, y, u, P], [Sf_next], ["Sf", "y", "u", "P"], ["Sf_next"]

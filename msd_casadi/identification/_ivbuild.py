@@ -107,8 +107,18 @@ def build_kernels(fn) -> dict:
         [("phi", N), ("s1", N), ("s2", N), ("pk", N), ("f0", 1), ("f1", 1), ("f2", 1)],
         lambda phi, s1, s2, pk, f0, f1, f2: (phi + pk / f0, s1 + pk / f1, s2 + pk / f2),
     )
+    add(  # the series' first term, I: e^(A t) - I has none
+        "ser0",
+        [("s1", N), ("s2", N), ("pk", N), ("f1", 1), ("f2", 1)],
+        lambda s1, s2, pk, f1, f2: (s1 + pk / f1, s2 + pk / f2),
+    )
+    add("g2m", [("g", N), ("m", N)], lambda g, m: (g + g) + m)  # doublings in the delta form
+    add(
+        "mvr", [("A", N * N), ("x", N), ("a", N)], lambda A_, x, a: a + ca.mtimes(_mat(A_, N, N), x)
+    )
+    add("inc", [("a", 1)], lambda a: a + 1)
     add("mv", [("A", N * N), ("x", N)], lambda A_, x: ca.mtimes(_mat(A_, N, N), x))
-    add("h3", [("g", N), ("l", N), ("m", N)], lambda g, lam, m: (g + lam + m) / 2)
+    add("h3", [("g", N), ("l", N), ("m", N)], lambda g, lam, m: (g + (lam + lam) + m) / 2)
     add("subN", [("a", N), ("b", N)], lambda a, b: a - b)
     add("addN", [("a", N), ("b", N)], lambda a, b: a + b)
     add("ps", [("psi", N), ("pk", N)], lambda s, pk: s + pk / D)
@@ -118,11 +128,14 @@ def build_kernels(fn) -> dict:
     add("avg", [("s", n)], lambda s: s / D)
     add(
         "adv",
-        [("x", N), ("Phi", N * N), ("L0", N * n), ("L1", N * n), ("f0", n), ("f1", n)],
+        [("x", N), ("dPhi", N * N), ("L0", N * n), ("L1", N * n), ("f0", n), ("f1", n)],
         lambda x, P_, L0, L1, f0, f1: (
-            ca.mtimes(_mat(P_, N, N), x)
-            + ca.mtimes(_mat(L0, N, n), f0)
-            + ca.mtimes(_mat(L1, N, n), f1)
+            x
+            + (
+                ca.mtimes(_mat(P_, N, N), x)
+                + ca.mtimes(_mat(L0, N, n), f0)
+                + ca.mtimes(_mat(L1, N, n), f1)
+            )
         ),
     )
     add("forces", [("y", n)], lambda y: ca.vertcat(*[ca.mtimes(ca.DM(G), y) for G in fn.groups]))
@@ -260,7 +273,7 @@ def _block_program(fn, prog: Program, R: _Refs, first: bool) -> None:
         prog.call("one", [], [R.S("F", 0, N + 1)], N)
         _measured_of(prog, fn, R, R.P("zbar"), b("t2"))
     else:
-        prog.call("mv", [R.P("Phi"), R.S("F", 0, N)], [b("Fn", 0, N)], N)
+        prog.call("mvr", [R.P("dPhi"), R.S("F", 0, N), R.S("F", 0, N)], [b("Fn", 0, N)], N)
         prog.copy(R.S("F"), b("Fn"), N * N)
         prog.call("mv", [R.S("F"), R.P("zbar")], [b("t")])
         _measured_of(prog, fn, R, b("t"), b("t2"))
@@ -269,7 +282,7 @@ def _block_program(fn, prog: Program, R: _Refs, first: bool) -> None:
     if not first:
         for src, name in ((R.S("yp"), "fyp"), (b("y"), "fy"), (R.S("xp"), "fxp"), (b("xh"), "fx")):
             prog.call("forces", [src], [b(name)])
-        adv = [R.P("Phi"), R.P("L0"), R.P("L1")]
+        adv = [R.P("dPhi"), R.P("L0"), R.P("L1")]
         prog.call("adv", [R.S("xy", 0, N), *adv, b("fyp", 0, n), b("fy", 0, n)],
                   [b("bank", 0, N)], ng)  # fmt: skip
         prog.copy(R.S("xy"), b("bank"), ng * N)
@@ -436,9 +449,11 @@ def _solve_program(fn, prog: Program, R: _Refs) -> None:
 
 
 def _foh_program(prog, R: _Refs, fn, tau_kernel: str, reg: str, k: int, dst: tuple) -> None:
-    """``e^(A H)`` and the first-order-hold input matrices at ``H = h`` or
-    ``D h`` into the prefilter parts ``dst`` (Phi, L0, L1): the series at
-    ``H / 2^s`` (:data:`TAYLOR_TERMS` terms), then s doublings."""
+    """``e^(A H) - I`` and the first-order-hold input matrices at ``H = h``
+    or ``D h`` into the prefilter parts ``dst`` (dPhi, L0, L1): the series at
+    ``H / 2^s`` (:data:`TAYLOR_TERMS` terms), then s doublings, all in the
+    delta form (``D = Phi - I``: ``D <- 2 D + D D``, ``Gam <- 2 Gam + D Gam``,
+    ``Lam <- (Gam + 2 Lam + D Lam) / 2``)."""
     n, N = fn.n, 2 * fn.n
     c = lambda name, off=0, stride=0: Ref("p_" + name, off, stride)  # noqa: E731
     prog.squarings(c("rho", k), reg, c("pow2", k))
@@ -449,10 +464,14 @@ def _foh_program(prog, R: _Refs, fn, tau_kernel: str, reg: str, k: int, dst: tup
     for name in ("phi", "s1", "s2"):
         prog.zero(c(name), N * N)
     pk, pk2 = "pk", "pk2"
-    for j in range(TAYLOR_TERMS + 1):
+    for j in range(TAYLOR_TERMS + 1):  # phi: e^(A tau) - I, the delta form
         f = [Ref("fact", j + i) for i in range(3)]
-        prog.call("ser", [c("phi", 0, N), c("s1", 0, N), c("s2", 0, N), c(pk, 0, N), *f],
-                  [c("phi", 0, N), c("s1", 0, N), c("s2", 0, N)], N)  # fmt: skip
+        if j == 0:
+            prog.call("ser0", [c("s1", 0, N), c("s2", 0, N), c(pk, 0, N), *f[1:]],
+                      [c("s1", 0, N), c("s2", 0, N)], N)  # fmt: skip
+        else:
+            prog.call("ser", [c("phi", 0, N), c("s1", 0, N), c("s2", 0, N), c(pk, 0, N), *f],
+                      [c("phi", 0, N), c("s1", 0, N), c("s2", 0, N)], N)  # fmt: skip
         if j < TAYLOR_TERMS:
             prog.call("mv", [c(pk), c("At", 0, N)], [c(pk2, 0, N)], N)
             pk, pk2 = pk2, pk
@@ -463,8 +482,10 @@ def _foh_program(prog, R: _Refs, fn, tau_kernel: str, reg: str, k: int, dst: tup
         prog.call("mv", [c("phi"), c("lam", 0, N)], [c("m1", 0, N)], n)
         prog.call("h3", [c("gam", 0, N), c("lam", 0, N), c("m1", 0, N)], [c("lam2", 0, N)], n)
         prog.call("mv", [c("phi"), c("gam", 0, N)], [c("m2", 0, N)], n)
-        prog.call("addN", [c("gam", 0, N), c("m2", 0, N)], [c("gam2", 0, N)], n)
+        prog.call("g2m", [c("gam", 0, N), c("m2", 0, N)], [c("gam2", 0, N)], n)
+        # (I + D)^2 - I = 2 D + D D
         prog.call("mv", [c("phi"), c("phi", 0, N)], [c("phi2", 0, N)], N)
+        prog.call("g2m", [c("phi", 0, N), c("phi2", 0, N)], [c("phi2", 0, N)], N)
         prog.copy(c("lam"), c("lam2"), N * n)
         prog.copy(c("gam"), c("gam2"), N * n)
         prog.copy(c("phi"), c("phi2"), N * N)
@@ -481,8 +502,8 @@ def _prefilter_program(fn, prog: Program, R: _Refs) -> None:
     prog.call("model", [Ref("th0"), Ref("h")],
               [c("A"), c("Bf"), R.P("A21"), R.P("A22"), R.P("Minv"), c("rho"), c("rho", 1),
                c("mcond")])  # fmt: skip
-    _foh_program(prog, R, fn, "tau", "s_h", 0, ("Phi_h", "L0_h", "L1_h"))
-    _foh_program(prog, R, fn, "tauH", "s_H", 1, ("Phi", "L0", "L1"))
+    _foh_program(prog, R, fn, "tau", "s_h", 0, ("dPhi_h", "L0_h", "L1_h"))
+    _foh_program(prog, R, fn, "tauH", "s_H", 1, ("dPhi", "L0", "L1"))
     # Psi = the mean of Phi_h^i, i < D: the block average of the free response
     prog.zero(c("psi"), N * N)
     prog.zero(c("pk"), N * N)
@@ -491,13 +512,15 @@ def _prefilter_program(fn, prog: Program, R: _Refs) -> None:
     for i in range(D):
         prog.call("ps", [c("psi", 0, N), c(pk, 0, N)], [c("psi", 0, N)], N)
         if i < D - 1:
-            prog.call("mv", [c(pk), R.P("Phi_h", 0, N)], [c(pk2, 0, N)], N)
+            prog.call("mvr", [c(pk), R.P("dPhi_h", 0, N), c(pk, 0, N)], [c(pk2, 0, N)], N)
             pk, pk2 = pk2, pk
     # the state at the window's last sample is Phi_h^W z; after the last complete
     # block F = Phi^(J-1), and W = J D (D > 1: the window's last sample starts a
     # block) or W = J - 1 (D = 1): E = Psi^-1 Phi carries a fitted Psi z there
     if D > 1:
-        _psi_solve(prog, fn, c, R.P("Phi"), R.P("E"))
+        prog.copy(c("pk2"), R.P("dPhi"), N * N)  # Phi = I + dPhi
+        prog.call("inc", [c("pk2", 0, N + 1)], [c("pk2", 0, N + 1)], N)
+        _psi_solve(prog, fn, c, c("pk2"), R.P("E"))
     else:
         prog.zero(R.P("E"), N * N)
         prog.call("one", [], [R.P("E", 0, N + 1)], N)
