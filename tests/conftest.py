@@ -1,10 +1,5 @@
-import concurrent.futures as cf
 import importlib.util
 import os
-import subprocess
-import sys
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -54,131 +49,39 @@ def _quick_executor(base):
 class ExecutedNotebooks:
     """Each notebook executed at most once per session, by the docs build's
     executor (a private kernelspec for this interpreter, a fresh temporary
-    folder per notebook): the notebook tests and the docs test share the runs.
-
-    When the session selects notebook or docs tests, :meth:`start` queues
-    every notebook on one background thread at the session's first test, so
-    the kernels (separate processes) run on the second core while the other
-    tests run on the first; :meth:`run` waits for its notebook's run (or
-    executes it itself if it was not queued).  Same runs, same checks: only
-    when they happen changes.
-    """
+    folder per notebook), in the main thread when a test asks: the notebook
+    tests and the docs test share the runs.  (Running them on a background
+    thread beside the other tests was tried; notebook runs then hung in three
+    of five sessions here, a kernel idle and its client waiting, so it went.)"""
 
     def __init__(self, base: Path):
         self.build = _docs_build()
         self.dir = base / "executed"
         self.dir.mkdir()
         self._executor = _quick_executor(self.build.NotebookExecutor)(base / "scratch")
-        self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="notebooks")
-        self._futures: dict = {}
-        self._lock = threading.Lock()
-        self.seconds: dict = {}  # notebook name -> wall time of its run
-        self._docs = None  # (folder, future) of the docs build
-
-    def _execute(self, path: Path):
-        import nbformat
-
-        t0 = time.perf_counter()
-        try:
-            nb = self._executor.execute(path)
-        except Exception as exc:  # kept for the other test that asks
-            return exc
-        finally:
-            self.seconds[path.name] = time.perf_counter() - t0
-        nbformat.write(nb, self.dir / path.name)
-        return nb
-
-    def _future(self, path: Path) -> cf.Future:
-        with self._lock:
-            if path.name not in self._futures:
-                self._futures[path.name] = self._pool.submit(self._execute, path)
-            return self._futures[path.name]
-
-    def start(self, paths) -> None:
-        """Queue ``paths`` for execution in the background, in this order."""
-        for path in paths:
-            self._future(Path(path))
+        self._done: dict = {}
 
     def run(self, path: Path):
         """The executed notebook of ``path``; re-raises its execution error."""
-        out = self._future(Path(path)).result()
+        import nbformat
+
+        if path.name not in self._done:
+            try:
+                nb = self._executor.execute(path)
+            except Exception as exc:  # kept for the other test that asks
+                self._done[path.name] = exc
+            else:
+                nbformat.write(nb, self.dir / path.name)
+                self._done[path.name] = nb
+        out = self._done[path.name]
         if isinstance(out, Exception):
             raise out
         return out
 
-    def _build_docs(self, out: Path) -> subprocess.CompletedProcess:
-        t0 = time.perf_counter()
-        try:
-            return subprocess.run(
-                [sys.executable, str(ROOT / "docs" / "build.py"), str(out)]
-                + ["--executed", str(self.dir)],
-                capture_output=True,
-                text=True,
-                timeout=600,
-            )
-        finally:
-            self.seconds["docs build"] = time.perf_counter() - t0
-
-    def queue_docs(self, out: Path) -> None:
-        """Queue ``docs/build.py`` into ``out`` on these executed notebooks
-        (after the notebooks queued so far); once per session."""
-        with self._lock:
-            if self._docs is None:
-                self._docs = (out, self._pool.submit(self._build_docs, out))
-
-    def docs(self, out: Path):
-        """The docs build, queued into ``out`` if it was not yet:
-        ``(its folder, CompletedProcess)``."""
-        self.queue_docs(out)
-        folder, future = self._docs
-        return folder, future.result()
-
-    def close(self) -> None:
-        """Drop the runs not started yet; wait for the one in progress."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
 
 @pytest.fixture(scope="session")
-def executed_notebooks(tmp_path_factory):
-    runs = ExecutedNotebooks(tmp_path_factory.mktemp("notebooks"))
-    yield runs
-    runs.close()
-
-
-_RUNS = pytest.StashKey()
-
-
-@pytest.fixture(scope="session", autouse=True)
-def _notebooks_in_background(request):
-    """At the session's first test, queue the notebooks the selected tests
-    execute (every notebook when the docs build is selected), then the docs
-    build."""
-    items = request.session.items
-    docs = any(item.get_closest_marker("docs") for item in items)
-    notebooks = sorted((ROOT / "notebooks").glob("*.ipynb"))
-    if not docs:
-        chosen = {
-            Path(item.callspec.params["path"]).name
-            for item in items
-            if item.get_closest_marker("notebook") and hasattr(item, "callspec")
-        }
-        notebooks = [p for p in notebooks if p.name in chosen]
-    if notebooks:
-        runs = request.getfixturevalue("executed_notebooks")
-        runs.start(notebooks)
-        if docs:
-            runs.queue_docs(request.getfixturevalue("tmp_path_factory").mktemp("docs"))
-        request.config.stash[_RUNS] = runs
-
-
-def pytest_terminal_summary(terminalreporter, config):
-    """The notebooks' run times (they run in the background, so the notebook
-    tests' own durations do not show them)."""
-    runs = config.stash.get(_RUNS, None)
-    if runs is not None and runs.seconds:
-        terminalreporter.section("notebook run times")
-        for name, sec in sorted(runs.seconds.items(), key=lambda kv: -kv[1]):
-            terminalreporter.write_line(f"{sec:7.1f}s  {name}")
+def executed_notebooks(tmp_path_factory) -> ExecutedNotebooks:
+    return ExecutedNotebooks(tmp_path_factory.mktemp("notebooks"))
 
 
 def pytest_collection_modifyitems(config, items):

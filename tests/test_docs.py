@@ -8,6 +8,8 @@ those tests were deselected), so the suite executes every notebook once.
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -19,9 +21,15 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 @pytest.fixture(scope="module")
 def html(executed_notebooks, tmp_path_factory) -> Path:
     for path in NOTEBOOKS:
-        executed_notebooks.run(path)  # a notebook's own error, if it has one
-    # the build queued behind the notebooks at the session's start (conftest.py)
-    out, proc = executed_notebooks.docs(tmp_path_factory.mktemp("docs"))
+        executed_notebooks.run(path)
+    out = tmp_path_factory.mktemp("docs")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "docs" / "build.py"), str(out)]
+        + ["--executed", str(executed_notebooks.dir)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     warnings = out / "warnings.txt"
     report = warnings.read_text() if warnings.exists() else ""
     assert proc.returncode == 0, f"docs build failed:\n{report}\n{proc.stdout}\n{proc.stderr}"

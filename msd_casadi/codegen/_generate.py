@@ -107,8 +107,11 @@ class GeneratedModule:
     sizes : dict
         The sizes and settings of ``<prefix>_config.h`` (``N_DOF``, ``N_Z``...).
     functions : dict
-        name -> CasADi Function of every generated kernel (C:
-        ``<prefix>_kernel_<name>``).
+        name -> CasADi Function of every generated kernel whose C
+        (``<prefix>_kernel_<name>``) takes that Function's arguments: all but
+        ``start`` and ``advance`` of a module with the implicit history
+        (``CodegenOptions.implicit_newest``), whose C keeps only the history's
+        level-1 integrands.
     """
 
     directory: str
@@ -374,8 +377,18 @@ def generate(
         files=written,
         digest=digest,
         sizes=_sizes(model, built, options),
-        functions={**built.functions, **built.controller},
+        functions={**_same_signature(built), **built.controller},
     )
+
+
+def _same_signature(built) -> dict:
+    """The kernels whose C takes their Function's arguments: with the implicit
+    history (``implicit_newest``) ``start`` and ``advance`` read and write only
+    the level-1 integrands of the last sample (and ``advance`` also the
+    recomputed sample), checked against their Functions at generation
+    (``CarriageAdvance._check_newest``) and by the replay instead."""
+    skip = ("start", "advance") if built.implicit else ()
+    return {k: f for k, f in built.functions.items() if k not in skip}
 
 
 def _kernels_c(built, options) -> str:
