@@ -424,3 +424,38 @@ def test_identify_on_the_command_line(tmp_path, capsys):
     assert d["efficient"]["steps"] == 2 and d["error_bars"]["source"] == "efficient"
     assert main(["identify", str(rec), "--method", "efficient"]) == EXIT_BAD_INPUT
     assert "give a window" in capsys.readouterr().err
+
+
+def test_the_programs_interpreted_call_by_call_equal_their_functions():
+    """The C runs the programs one kernel call after another; Python evaluates
+    them composed into Functions.  The interpreter (``Program.run``, what the
+    C does) must give the Functions' numbers bit for bit: the prefilter, a
+    first block, twenty blocks and the window's solve."""
+    from msd_casadi.identification import FACTORIALS
+
+    fn = iv_functions(msd.chain(2), 4)
+    ws, progs = fn.ws, fn.programs
+    rng = np.random.default_rng(5)
+    zc = 1e-3 * rng.standard_normal(4)
+    w = np.zeros(ws.length)
+    w[ws.slice("fact")], w[ws.slice("th0")], w[ws.slice("zc")] = FACTORIALS, THETA2, zc
+    w[ws.slice("h")] = 1e-3
+    progs["prefilter"].run(w, squarings=squarings)
+    P = fn.prefilter(THETA2, 1e-3, zc)
+    np.testing.assert_array_equal(w[ws.slice("P")], P)
+    Sf = np.array(fn.fine_init(1e-3 * rng.standard_normal(2), rng.standard_normal(2), P)).ravel()
+    w[ws.slice("Sf")] = Sf
+    progs["block_init"].run(w)
+    S, Sf = (np.array(v).ravel() for v in fn.block_init(Sf, P))
+    for _ in range(20):
+        np.testing.assert_array_equal(w[ws.slice("S")], S)
+        for _ in range(4):
+            y, u = 1e-3 * rng.standard_normal(2), rng.standard_normal(2)
+            Sf = np.array(fn.fine(Sf, y, u, P)).ravel()
+        w[ws.slice("Sf")] = Sf
+        progs["block"].run(w)
+        S, Sf = (np.array(v).ravel() for v in fn.block(S, Sf, P))
+    np.testing.assert_array_equal(w[ws.slice("S")], S)
+    progs["solve"].run(w)
+    out = np.concatenate([np.array(v).ravel() for v in fn.solve(S, Sf, P, THETA2)])
+    np.testing.assert_array_equal(w[ws.slice("out")][: out.size], out)

@@ -34,7 +34,7 @@ _OPS = {"call": 0, "copy": 1, "zero": 2, "squarings": 3, "repeat": 4}
 _REGS = {"s_h": 0, "s_H": 1}
 
 
-def _encode(code, ws, kid: dict, kernels: dict) -> list[int]:
+def _encode(code, ws, kid: dict) -> list[int]:
     out: list[int] = []
     for ins in code:
         op = ins[0]
@@ -54,7 +54,7 @@ def _encode(code, ws, kid: dict, kernels: dict) -> list[int]:
         else:
             if any(b[0] == "repeat" for b in ins[2]):
                 raise RuntimeError("the C interpreter runs repeats one level deep")
-            body = _encode(ins[2], ws, kid, kernels)
+            body = _encode(ins[2], ws, kid)
             out += [_OPS[op], _REGS[ins[1]], len(body), *body]
     return out
 
@@ -143,7 +143,7 @@ def iv_stage_files(
             kernels_c = kernels_c.replace(sig, sig + "  (void)arg;\n")
     tables, longest = [], 0
     for name, prog in progs.items():
-        words = _encode(prog.code, ws, kid, fn.kernels)
+        words = _encode(prog.code, ws, kid)
         longest = max(longest, *words)
         tables.append(f"static const {prefix}_iv_idx {prefix}_iv_prog_{name}[] = {{\n"
                       + _wrap(words) + "\n};")  # fmt: skip

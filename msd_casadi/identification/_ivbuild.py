@@ -250,7 +250,7 @@ def build_programs(fn) -> tuple[Workspace, dict]:
     return ws, progs
 
 
-def _measured_of(prog, fn, R, x: Ref, out: Ref, count=1, xstride=None):
+def _measured_of(prog, fn, R, x: Ref, out: Ref, count=1):
     """``out`` = what the sensors see of prefilter-model state(s) ``x`` (no
     feedthrough): positions or velocities copied, accelerations by ``acc0``."""
     n = fn.n

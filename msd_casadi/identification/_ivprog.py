@@ -298,20 +298,3 @@ class Program:
                 elems.append(w[a][off : off + size])
             outs.append(ca.vertcat(*elems))
         return ca.Function(name, syms, outs, list(inputs), list(outputs))
-
-    def cost(self) -> int:
-        """Operations of one run (CasADi instructions of the kernels called;
-        ``repeat`` bodies once)."""
-        return _cost(self.code, self.kernels)
-
-
-def _cost(code, kernels) -> int:
-    c = 0
-    for ins in code:
-        if ins[0] == "call":
-            c += ins[2] * kernels[ins[1]].n_instructions()
-        elif ins[0] == "copy":
-            c += ins[1] * ins[4]
-        elif ins[0] == "repeat":
-            c += _cost(ins[2], kernels)
-    return c
